@@ -1,0 +1,31 @@
+# The two set-up commands of the README: `make train` and `make test`.
+# Each creates .venv if needed, installs torch (the CPU wheel where this machine has one)
+# and then psvrl with its dev extra; reinstalling only when pyproject.toml changes.
+PYTHON ?= python3
+VENV ?= .venv
+TORCH_SPEC ?= torch==2.13.0
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.psvrl-installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+.PHONY: train test bench install
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH_SPEC)"
+	$(PY) -m pip install -q -e ".[dev]"
+	rm -f $(VENV)/.psvrl-installed-*
+	touch $@
+
+# Train the default task (task=qt_servo); pass overrides with ARGS="key=value ...".
+train: $(STAMP)
+	$(PY) -m psvrl.train $(ARGS)
+
+# Run the whole test suite.
+test: $(STAMP)
+	$(PY) -m pytest $(ARGS)
+
+bench: $(STAMP)
+	$(PY) -m benchmarks.qt_throughput $(ARGS)

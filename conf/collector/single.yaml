@@ -1,0 +1,9 @@
+# In-process collector over one batched env. Typed by CollectorConfig.
+defaults:
+  - collector_schema
+
+kind: single
+num_workers: 1
+envs_per_worker: 64
+frames_per_batch: 6400
+total_frames: 2000000

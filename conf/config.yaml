@@ -1,0 +1,15 @@
+# Root config of `python -m psvrl.train`. Schemas: psvrl/config.py.
+defaults:
+  - train_schema
+  - task: qt_servo
+  - algo: a2c
+  - model: thesis
+  - collector: single
+  - _self_
+
+seed: 0
+device: cpu
+num_threads: 0
+eval_every: 10
+progress: true
+out: ""

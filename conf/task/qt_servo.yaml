@@ -1,0 +1,16 @@
+# Quadruple-tank servo-tracking (thesis chapter 3). Every key is typed by QTTaskConfig.
+defaults:
+  - qt_schema
+
+name: qt_servo
+episode_steps: 1800   # 2.5 h at 5 s (§3.4)
+dt: 5.0               # s (§3.4)
+substeps: 1           # Euler sub-steps per sample (1 = the thesis's scheme)
+dv_max: 0.5           # V per step
+reward_lambda: 0.25   # eq 3.18
+noise_std: 0.0        # cm
+initial: random       # nominal | random
+setpoints: random     # training schedules: random | standard | FILE.csv
+eval_setpoints: standard
+observation: voltages # thesis (eq 3.12) | voltages (eq 3.12 + v1, v2)
+param_spread: 0.0

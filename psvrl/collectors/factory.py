@@ -1,0 +1,74 @@
+"""One factory for the experience collectors of §3.2.3's workers.
+
+``kind="single"``: TorchRL's in-process :class:`~torchrl.collectors.Collector` over one
+batched env of ``envs_per_worker`` copies. ``"multi_sync"`` / ``"multi_async"``:
+``num_workers`` spawned processes, each with its own batched env (its own seed, so its own
+setpoint schedules, noise and plant spread), gathered synchronously (A2C) or as they come
+(A3C-like). Collectors receive env *constructors*, never env instances.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+from torch import nn
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
+
+__all__ = ["COLLECTORS", "make_collector"]
+
+COLLECTORS = ("single", "multi_sync", "multi_async")
+
+
+def _get(cfg: Any, key: str):
+    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
+
+
+def make_collector(
+    collector: Any,
+    make_env: Callable[..., Any],
+    policy: nn.Module,
+    *,
+    seed: int = 0,
+    total_frames: int | None = None,
+):
+    """Build the collector named by ``collector.kind``.
+
+    Args:
+        collector: a ``CollectorConfig``.
+        make_env: ``make_env(num_envs=..., seed=...)`` returning a batched env; must be
+            picklable (a module-level function or a ``functools.partial`` of one).
+        policy: the acting policy (the actor).
+        seed: base seed; worker ``i`` uses ``seed + 1000 * i``.
+        total_frames: overrides ``collector.total_frames``.
+    """
+    kind = _get(collector, "kind")
+    workers = int(_get(collector, "num_workers"))
+    per_worker = int(_get(collector, "envs_per_worker"))
+    frames = int(_get(collector, "frames_per_batch"))
+    total = int(total_frames if total_frames is not None else _get(collector, "total_frames"))
+    if kind not in COLLECTORS:
+        raise ValueError(f"collector.kind={kind!r}; allowed: {list(COLLECTORS)}")
+    if workers < 1 or per_worker < 1:
+        raise ValueError(f"collector.num_workers={workers} and envs_per_worker={per_worker} must be >= 1")
+    if kind == "single" and workers != 1:
+        raise ValueError(
+            f"collector.kind='single' runs in-process with one worker, got num_workers={workers}; "
+            "use collector.kind=multi_sync or multi_async for several workers"
+        )
+    envs_total = workers * per_worker
+    if frames < envs_total or frames % envs_total:
+        raise ValueError(
+            f"collector.frames_per_batch={frames} must be a positive multiple of num_workers x "
+            f"envs_per_worker = {envs_total} (every env copy steps the same number of times)"
+        )
+    common = dict(frames_per_batch=frames, total_frames=total, trust_policy=True)
+    if kind == "single":
+        env_fn = functools.partial(make_env, num_envs=per_worker, seed=seed)
+        return Collector(env_fn, policy, **common)
+    env_fns = [functools.partial(make_env, num_envs=per_worker, seed=seed + 1000 * i) for i in range(workers)]
+    cls = MultiSyncCollector if kind == "multi_sync" else MultiAsyncCollector
+    if kind == "multi_async":
+        common["frames_per_batch"] = frames // workers  # each worker's batch arrives on its own
+    return cls(env_fns, policy, num_threads=1, **common)

@@ -1,0 +1,133 @@
+"""Typed config schemas for every Hydra group, registered in Hydra's ConfigStore.
+
+Each YAML under ``conf/`` is validated against the dataclass of its group: a wrong type or
+an unknown key fails at start-up with Hydra's message and exit code 1, before any work.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING
+
+__all__ = [
+    "AlgoConfig",
+    "CollectorConfig",
+    "ModelConfig",
+    "QTPlantConfig",
+    "QTTaskConfig",
+    "TrainConfig",
+    "register_configs",
+]
+
+
+@dataclass
+class QTPlantConfig:
+    """Quadruple-tank parameters (Table 3.1; see :class:`psvrl.envs.plants.QuadrupleTankParams`)."""
+
+    A1: float = 28.0
+    A2: float = 32.0
+    A3: float = 28.0
+    A4: float = 32.0
+    a1: float = 0.071
+    a2: float = 0.057
+    a3: float = 0.071
+    a4: float = 0.057
+    k1: float = 3.14
+    k2: float = 3.29
+    gamma1: float = 0.35
+    gamma2: float = 0.35
+    g: float = 981.0
+    tank_height: float = 20.0
+    v_min: float = 0.0
+    v_max: float = 6.0
+
+
+@dataclass
+class QTTaskConfig:
+    """The quadruple-tank servo task (thesis chapter 3)."""
+
+    name: str = "qt_servo"
+    plant: QTPlantConfig = field(default_factory=QTPlantConfig)
+    episode_steps: int = 1800  # 2.5 h at 5 s (§3.4)
+    dt: float = 5.0  # s, sample time (§3.4)
+    substeps: int = 1  # Euler sub-steps per sample; 1 is the thesis's scheme
+    dv_max: float = 0.5  # V per step, action bound
+    reward_lambda: float = 0.25  # eq 3.18
+    noise_std: float = 0.0  # cm, level measurement noise
+    initial: str = "random"  # nominal | random
+    setpoints: str = "random"  # random | standard | path to a CSV file (training)
+    eval_setpoints: str = "standard"  # standard | random | path to a CSV file (evaluation)
+    observation: str = "voltages"  # thesis (eq 3.12) | voltages (eq 3.12 + v1, v2)
+    param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
+
+
+@dataclass
+class ModelConfig:
+    """Actor and critic networks (§3.4.1)."""
+
+    actor_hidden: list[int] = field(default_factory=lambda: [200, 200])
+    actor_activation: str = "sigmoid"
+    critic_hidden: list[int] = field(default_factory=lambda: [100])
+    critic_activation: str = "sigmoid"
+    critic: str = "state_value"  # state_value V(s) | action_value Q(s, a) (thesis eq 3.16)
+    distribution: str = "tanh_normal"  # tanh_normal | normal (clipped by the env)
+    init_std: float = 0.3  # initial policy std as a fraction of the action bound
+
+
+@dataclass
+class AlgoConfig:
+    """A2C with entropy bonus (eqs 3.6-3.7, 4.27)."""
+
+    name: str = "a2c"
+    optimizer: str = "rmsprop"  # rmsprop (thesis §3.2.2) | adam
+    lr: float = 3e-4
+    gamma: float = 0.99
+    estimator: str = "gae"  # gae | td_lambda | td0
+    gae_lambda: float = 0.95
+    entropy_coeff: float = 1e-3
+    critic_coeff: float = 0.5
+    loss_critic_type: str = "l2"  # l2 (eq 3.6) | smooth_l1 | l1
+    max_grad_norm: float = 1.0
+    normalize_advantage: bool = True
+    anneal_lr: bool = False
+    num_minibatches: int = 1  # gradient steps per collected batch (1 = plain A2C)
+
+
+@dataclass
+class CollectorConfig:
+    """How experience is gathered (§3.2.3 workers)."""
+
+    kind: str = "single"  # single | multi_sync | multi_async
+    num_workers: int = 1
+    envs_per_worker: int = 64
+    frames_per_batch: int = 6400  # across all workers
+    total_frames: int = 2_000_000
+
+
+@dataclass
+class TrainConfig:
+    """Root config of ``python -m psvrl.train``."""
+
+    task: Any = MISSING
+    algo: AlgoConfig = MISSING
+    model: ModelConfig = MISSING
+    collector: CollectorConfig = MISSING
+    seed: int = 0
+    device: str = "cpu"
+    num_threads: int = 0  # torch threads in the trainer; 0 = all cores
+    eval_every: int = 10  # evaluate every N collector batches (0: only at the end)
+    progress: bool = True
+    out: str = ""  # extra path for the final evaluation JSON (besides the run directory)
+
+
+def register_configs() -> None:
+    """Register the schemas under the names the YAML files' ``defaults`` refer to."""
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=TrainConfig)
+    cs.store(group="task", name="qt_schema", node=QTTaskConfig)
+    cs.store(group="algo", name="a2c_schema", node=AlgoConfig)
+    cs.store(group="model", name="model_schema", node=ModelConfig)
+    cs.store(group="collector", name="collector_schema", node=CollectorConfig)

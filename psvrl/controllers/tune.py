@@ -1,0 +1,80 @@
+"""Tune the decentralised PI of :mod:`psvrl.controllers.pi` by grid search.
+
+``python -m psvrl.controllers.tune`` evaluates every gain combination on the same set of
+random training schedules (seeded, never the README's standard schedule nor the held-out
+evaluation schedules), all in one batched rollout, and prints the gains with the lowest
+sum of the two levels' MSE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+
+import torch
+
+from psvrl.config import QTTaskConfig
+from psvrl.controllers.pi import PIGains, PIPolicy
+from psvrl.envs.factory import make_qt_env, plant_params
+from psvrl.envs.schedules import ReachableRegion, random_schedules
+
+__all__ = ["evaluate_gains", "tune_pi"]
+
+
+@torch.no_grad()
+def evaluate_gains(
+    task: QTTaskConfig, gains: list[PIGains], schedules: torch.Tensor
+) -> torch.Tensor:
+    """MSE ``[len(gains), 2]`` of each gain set, averaged over ``schedules [K, steps, 2]``."""
+    g, k = len(gains), schedules.shape[0]
+    env = make_qt_env(task, num_envs=g * k, setpoints="standard")
+    base = env.base_env
+    base._fixed_schedule = schedules.repeat(g, 1, 1).to(base.device)
+    policy = PIPolicy(gains[0], dt=base.dt, dv_max=base.dv_max)
+    policy.kp = torch.tensor([[x.kp1, x.kp2] for x in gains]).repeat_interleave(k, 0)
+    policy.ki = torch.tensor([[x.kp1 * base.dt / x.ti1, x.kp2 * base.dt / x.ti2] for x in gains]).repeat_interleave(k, 0)
+    td = base.reset()
+    previous = td["setpoint", "h"] - td["measurement", "h"][..., :2]
+    sq = torch.zeros(g * k, 2)
+    for _ in range(base.episode_steps):
+        td.set(("controller", "error"), previous)
+        policy(td)
+        previous = td["next", "controller", "error"]
+        del td["next"]
+        out = base._step(td)
+        sq += (td["setpoint", "h"] - out["plant", "h"][..., :2]) ** 2
+        td = out.exclude("reward", "done", "terminated")
+    return (sq / base.episode_steps).reshape(g, k, 2).mean(1)
+
+
+def tune_pi(task: QTTaskConfig | None = None, n_schedules: int = 8, seed: int = 12345) -> tuple[PIGains, torch.Tensor]:
+    """Grid-search Kp and Ti of both loops; returns the best gains and their MSE ``[2]``."""
+    task = task or QTTaskConfig()
+    params = plant_params(task)
+    gen = torch.Generator().manual_seed(seed)
+    schedules = random_schedules(
+        n_schedules, task.episode_steps, params.to_tensordict((n_schedules,)), ReachableRegion(), gen
+    )
+    crossed = not params.minimum_phase
+    kps = [0.1, 0.2, 0.3, 0.5, 0.8, 1.2, 2.0]
+    tis = [10.0, 20.0, 40.0, 60.0, 100.0, 150.0, 250.0]
+    loop = list(itertools.product(kps, tis))
+    grid = [PIGains(a, b, c, d, crossed) for (a, b), (c, d) in itertools.product(loop, loop)]
+    mse = torch.cat([evaluate_gains(task, grid[i : i + 300], schedules) for i in range(0, len(grid), 300)])
+    best = int(mse.sum(-1).argmin())
+    return grid[best], mse[best]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--schedules", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=12345)
+    args = parser.parse_args()
+    torch.manual_seed(0)
+    gains, mse = tune_pi(n_schedules=args.schedules, seed=args.seed)
+    print(f"best gains: {gains}")
+    print(f"training-schedule MSE: h1 {float(mse[0]):.4f} cm^2, h2 {float(mse[1]):.4f} cm^2")
+
+
+if __name__ == "__main__":
+    main()

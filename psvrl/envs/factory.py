@@ -1,0 +1,138 @@
+"""One factory per task: the plant env plus every transform the task needs.
+
+Nothing here is physics: step counting, flattening named keys into the actor's input,
+normalisation and reward sums are TorchRL transforms around the plant env.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
+
+from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
+from psvrl.envs.quadruple_tank import QuadrupleTankEnv
+from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule, read_schedule_csv
+
+__all__ = ["OBSERVATIONS", "make_qt_env", "plant_params", "resolve_schedule"]
+
+# Which named keys make up the flat actor input "observation".
+OBSERVATIONS: dict[str, list] = {
+    "thesis": [("measurement", "h"), ("setpoint", "h")],  # eq 3.12
+    "voltages": [("measurement", "h"), ("setpoint", "h"), ("plant", "v")],  # eq 3.12 + v (Markov)
+}
+
+
+def _as_dict(cfg: Any) -> dict:
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    if dataclasses.is_dataclass(cfg):
+        return dataclasses.asdict(cfg)
+    return dict(cfg)
+
+
+def plant_params(task: Any) -> QuadrupleTankParams:
+    """The plant of ``task.plant``, validated (raises ValueError naming the bad value)."""
+    return QuadrupleTankParams(**_as_dict(task["plant"] if isinstance(task, Mapping) else task.plant))
+
+
+def resolve_schedule(spec: str, task: Any, params: QuadrupleTankParams) -> str | torch.Tensor:
+    """``"random"``, ``"standard"`` or a CSV path -> what :class:`QuadrupleTankEnv` takes."""
+    if spec == "random":
+        return "random"
+    if spec == "standard":
+        rows = STANDARD_SCHEDULE
+    else:
+        path = Path(spec).expanduser()
+        if path.suffix.lower() != ".csv" and not path.exists():
+            raise ValueError(f"setpoints={spec!r}: allowed are 'random', 'standard' or the path of a CSV file")
+        rows = read_schedule_csv(path, params.to_tensordict())
+    return expand_schedule(rows, int(task["episode_steps"]), float(task["dt"]))
+
+
+def _spread_params(base: QuadrupleTankParams, n: int, spread: float, seed: int) -> list[QuadrupleTankParams]:
+    """``n`` plants whose valve ratios, pump gains and outlet holes vary by ±``spread`` (§3.2.3)."""
+    gen = torch.Generator().manual_seed(seed + 7919)
+    names = ("gamma1", "gamma2", "k1", "k2", "a1", "a2", "a3", "a4")
+    factors = 1.0 + spread * (2.0 * torch.rand(n, len(names), generator=gen) - 1.0)
+    plants = []
+    for row in factors.tolist():
+        changes = {name: getattr(base, name) * f for name, f in zip(names, row)}
+        changes["gamma1"] = min(max(changes["gamma1"], 0.01), 0.99)
+        changes["gamma2"] = min(max(changes["gamma2"], 0.01), 0.99)
+        plants.append(base.replace(**changes))
+    return plants
+
+
+def observation_norm(task: Any, params: QuadrupleTankParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed loc/scale from the physical ranges (levels 0..tank height, voltages v_min..v_max)."""
+    keys = OBSERVATIONS[task["observation"]]
+    loc, scale = [], []
+    for key in keys:
+        if key[-1] == "v":
+            lo, hi = params.v_min, params.v_max
+            width = 2
+        else:
+            lo, hi = 0.0, params.tank_height
+            width = 4 if key[0] in ("measurement", "plant") else 2
+        loc += [(lo + hi) / 2] * width
+        scale += [(hi - lo) / 4] * width
+    return torch.tensor(loc), torch.tensor(scale)
+
+
+def make_qt_env(
+    task: Any,
+    *,
+    num_envs: int = 0,
+    seed: int = 0,
+    setpoints: str | None = None,
+    device: str | torch.device = "cpu",
+) -> TransformedEnv:
+    """The quadruple-tank env of ``task`` with its transforms.
+
+    Args:
+        task: a ``QTTaskConfig`` (dataclass, DictConfig or mapping).
+        num_envs: env copies batched in the env; 0 gives batch size ``()``.
+        seed: seeds the setpoint draws, the noise and the per-copy plant spread.
+        setpoints: overrides ``task.setpoints`` (``"random"``, ``"standard"`` or a CSV path).
+        device: where the env's tensors live.
+    """
+    task = _as_dict(task)
+    if task["observation"] not in OBSERVATIONS:
+        raise ValueError(f"task.observation={task['observation']!r}; allowed: {sorted(OBSERVATIONS)}")
+    params = plant_params(task)
+    spread = float(task.get("param_spread", 0.0))
+    if not 0.0 <= spread < 1.0:
+        raise ValueError(f"task.param_spread={spread!r} must lie in [0, 1)")
+    batch = (num_envs,) if num_envs else ()
+    plants: Any = params
+    if spread > 0 and num_envs:
+        plants = _spread_params(params, num_envs, spread, seed)
+    schedule = resolve_schedule(setpoints or task["setpoints"], task, params)
+    env = QuadrupleTankEnv(
+        plants,
+        batch_size=batch,
+        schedule=schedule,
+        episode_steps=int(task["episode_steps"]),
+        dt=float(task["dt"]),
+        substeps=int(task["substeps"]),
+        dv_max=float(task["dv_max"]),
+        reward_lambda=float(task["reward_lambda"]),
+        noise_std=float(task["noise_std"]),
+        initial=task["initial"] if schedule == "random" else "nominal",
+        seed=seed,
+        device=device,
+    )
+    loc, scale = observation_norm(task, params)
+    transforms = Compose(
+        StepCounter(max_steps=int(task["episode_steps"])),  # truncation at 2.5 h (§3.4)
+        CatTensors(in_keys=OBSERVATIONS[task["observation"]], out_key="observation", del_keys=False, sort=False),
+        ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
+        RewardSum(),
+    )
+    return TransformedEnv(env, transforms)

@@ -1,0 +1,252 @@
+"""Batched TorchRL environment for servo-tracking of the quadruple tank (thesis chapter 3)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from psvrl.envs.plants.quadruple_tank import (
+    QuadrupleTankParams,
+    euler_step,
+    steady_state_levels,
+    steady_state_voltages,
+)
+from psvrl.envs.schedules import ReachableRegion, expand_schedule, random_schedules
+
+__all__ = ["QuadrupleTankEnv", "stack_params"]
+
+
+def stack_params(params: QuadrupleTankParams | Sequence[QuadrupleTankParams], batch_size: torch.Size) -> TensorDict:
+    """One parameter TensorDict of shape ``batch_size`` from one plant or one plant per copy."""
+    if isinstance(params, QuadrupleTankParams):
+        return params.to_tensordict(batch_size)
+    params = list(params)
+    numel = batch_size.numel()
+    if len(params) != numel:
+        raise ValueError(f"got {len(params)} plant parameter sets for a batch of {numel} env copies")
+    return torch.stack([p.to_tensordict() for p in params]).reshape(batch_size)
+
+
+class QuadrupleTankEnv(EnvBase):
+    """Servo-tracking of the two bottom-tank levels of the quadruple tank.
+
+    Description:
+        Four interconnected tanks (eqs 3.8-3.11, Table 3.1). Pump 1 feeds tank 1 and tank 4,
+        pump 2 feeds tank 2 and tank 3; the upper tanks drain into the lower ones. With the
+        thesis's gamma1 + gamma2 = 0.7 < 1 the plant is non-minimum-phase. The controller
+        moves the pump voltages to make h1, h2 follow a setpoint schedule.
+
+    Action Space:
+        ``"action"``: voltage moves (dv1, dv2) in V per 5 s step (eqs 3.14-3.15), bounded to
+        ``[-dv_max, dv_max]``. The pumps then hold ``clip(v + dv, v_min, v_max)``.
+
+    Observation Space (named keys):
+        ``("plant", "h")`` true levels [cm] (4), ``("measurement", "h")`` measured levels [cm]
+        (true plus optional Gaussian noise), ``("plant", "v")`` pump voltages [V] (2),
+        ``("setpoint", "h")`` bottom-tank setpoints [cm] (2) for the coming step,
+        ``"time_step"`` index of the coming step. The flat actor input of eq 3.12 is built by
+        a transform (:func:`psvrl.envs.factory.make_qt_env`), not here.
+
+    Rewards:
+        eq 3.18 as a penalty: ``-(|h1_sp - h1| + |h2_sp - h2| + lambda (|dv1| + |dv2|))`` with
+        the levels after the step and the setpoint the step was taken for; lambda = 0.25.
+
+    Starting State:
+        ``initial="nominal"``: the steady state of v1 = v2 = 3.15 V (Table 3.1, computed from
+        the parameters). ``initial="random"``: the steady state of the first setpoint of a
+        random schedule, moved by a random voltage offset.
+
+    Episode End:
+        Never terminates; a :class:`~torchrl.envs.StepCounter` transform truncates after
+        ``episode_steps`` (1800 steps = 2.5 h, §3.4).
+
+    Arguments:
+        params: one :class:`QuadrupleTankParams` for every copy, or one per copy.
+        batch_size: env copies in this env, ``()`` or ``(N,)``.
+        schedule: ``"random"``, or a ``[episode_steps, 2]`` tensor shared by all copies, or
+            one ``[*batch_size, episode_steps, 2]`` per copy, or rows ``(time_s, h1_sp, h2_sp)``.
+        region: where random setpoints are drawn.
+        dt: sample time in s (5 s, §3.4); substeps: Euler sub-steps per sample.
+        dv_max: action bound in V; reward_lambda: lambda of eq 3.18.
+        noise_std: standard deviation of the level measurement noise in cm.
+        initial: ``"nominal"`` or ``"random"``.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        params: QuadrupleTankParams | Sequence[QuadrupleTankParams] | None = None,
+        *,
+        batch_size: Sequence[int] | torch.Size = (),
+        schedule: str | torch.Tensor | Sequence[tuple[float, float, float]] = "random",
+        region: ReachableRegion | None = None,
+        episode_steps: int = 1800,
+        dt: float = 5.0,
+        substeps: int = 1,
+        dv_max: float = 0.5,
+        reward_lambda: float = 0.25,
+        noise_std: float = 0.0,
+        initial: str = "nominal",
+        nominal_voltage: float = 3.15,
+        seed: int | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        super().__init__(device=device, batch_size=torch.Size(batch_size))
+        for name, value, ok in (
+            ("episode_steps", episode_steps, isinstance(episode_steps, int) and episode_steps >= 1),
+            ("dt", dt, dt > 0),
+            ("substeps", substeps, isinstance(substeps, int) and substeps >= 1),
+            ("dv_max", dv_max, dv_max > 0),
+            ("reward_lambda", reward_lambda, reward_lambda >= 0),
+            ("noise_std", noise_std, noise_std >= 0),
+        ):
+            if not ok:
+                raise ValueError(f"QuadrupleTankEnv: {name}={value!r} is not allowed")
+        if initial not in ("nominal", "random"):
+            raise ValueError(f"QuadrupleTankEnv: initial={initial!r}; allowed: 'nominal', 'random'")
+        self.plant = params if isinstance(params, QuadrupleTankParams) else (params or QuadrupleTankParams())
+        self.params = stack_params(self.plant, self.batch_size).to(self.device)
+        self.region = region or ReachableRegion()
+        self.episode_steps = episode_steps
+        self.dt, self.substeps = float(dt), int(substeps)
+        self.dv_max, self.reward_lambda, self.noise_std = float(dv_max), float(reward_lambda), float(noise_std)
+        self.initial, self.nominal_voltage = initial, float(nominal_voltage)
+        if isinstance(schedule, str):
+            if schedule != "random":
+                raise ValueError(f"QuadrupleTankEnv: schedule={schedule!r}; allowed: 'random', a tensor or rows")
+            self._fixed_schedule = None
+        else:
+            if not isinstance(schedule, torch.Tensor):
+                schedule = expand_schedule(schedule, episode_steps, dt)
+            if schedule.shape not in ((episode_steps, 2), (*self.batch_size, episode_steps, 2)):
+                raise ValueError(
+                    f"schedule must have shape ({episode_steps}, 2) or (*batch_size, {episode_steps}, 2), "
+                    f"got {tuple(schedule.shape)}"
+                )
+            schedule = schedule.to(self.device, torch.float32)
+            self._fixed_schedule = schedule.expand(*self.batch_size, episode_steps, 2).clone()
+        self.schedule = torch.zeros(*self.batch_size, episode_steps, 2, device=self.device)
+        self._generator = torch.Generator()
+        self._generator.manual_seed(0 if seed is None else int(seed))
+        self._make_specs()
+
+    # ---------------------------------------------------------------- specs
+    def _make_specs(self) -> None:
+        shape = self.batch_size
+        height = float(self.params["tank_height"].max())
+        v_lo, v_hi = float(self.params["v_min"].min()), float(self.params["v_max"].max())
+        self.observation_spec = Composite(
+            plant=Composite(
+                h=Bounded(0.0, height, shape=(*shape, 4), device=self.device),
+                v=Bounded(v_lo, v_hi, shape=(*shape, 2), device=self.device),
+                shape=shape,
+            ),
+            measurement=Composite(h=Unbounded(shape=(*shape, 4), device=self.device), shape=shape),
+            setpoint=Composite(h=Bounded(0.0, height, shape=(*shape, 2), device=self.device), shape=shape),
+            time_step=Unbounded(shape=(*shape, 1), dtype=torch.int64, device=self.device),
+            shape=shape,
+        )
+        self.action_spec = Bounded(-self.dv_max, self.dv_max, shape=(*shape, 2), device=self.device)
+        self.reward_spec = Unbounded(shape=(*shape, 1), device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=self.device),
+            terminated=Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=self.device),
+            shape=shape,
+        )
+
+    # ---------------------------------------------------------------- helpers
+    def _measure(self, h: torch.Tensor) -> torch.Tensor:
+        if self.noise_std == 0.0:
+            return h.clone()
+        noise = torch.randn(h.shape, generator=self._generator).to(h.device)
+        return h + self.noise_std * noise
+
+    def _setpoint_at(self, t: torch.Tensor) -> torch.Tensor:
+        idx = t.clamp_max(self.episode_steps - 1)  # past the schedule's end the last value holds
+        return torch.gather(self.schedule, -2, idx.unsqueeze(-1).expand(*idx.shape, 2)).squeeze(-2)
+
+    # ---------------------------------------------------------------- EnvBase API
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        shape = self.batch_size
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(shape)
+        else:
+            mask = torch.ones(shape, dtype=torch.bool, device=self.device)
+        n = int(mask.sum())
+        params = self.params[mask] if shape else self.params.unsqueeze(0)
+        if self._fixed_schedule is not None:
+            new_schedule = self._fixed_schedule[mask] if shape else self._fixed_schedule.unsqueeze(0)
+        else:
+            new_schedule = random_schedules(n, self.episode_steps, params.cpu(), self.region, self._generator)
+            new_schedule = new_schedule.to(self.device)
+        if self.initial == "nominal":
+            v0 = torch.full((n, 2), self.nominal_voltage, device=self.device)
+        else:
+            offset = (torch.rand(n, 2, generator=self._generator) - 0.5).to(self.device)  # ±0.5 V
+            v0 = steady_state_voltages(new_schedule[:, 0], params) + offset
+            v0 = torch.minimum(v0.clamp_min(params["v_min"].unsqueeze(-1)), params["v_max"].unsqueeze(-1))
+        h0 = torch.minimum(steady_state_levels(v0, params), params["tank_height"].unsqueeze(-1))
+
+        if tensordict is not None and ("plant", "h") in tensordict.keys(True) and shape:
+            h = tensordict["plant", "h"].clone()
+            v = tensordict["plant", "v"].clone()
+            t = tensordict["time_step"].clone()
+        else:
+            h = torch.zeros(*shape, 4, device=self.device)
+            v = torch.zeros(*shape, 2, device=self.device)
+            t = torch.zeros(*shape, 1, dtype=torch.int64, device=self.device)
+        if shape:
+            h[mask], v[mask], t[mask] = h0, v0, 0
+            self.schedule[mask] = new_schedule
+        else:
+            h, v, t = h0[0], v0[0], torch.zeros(1, dtype=torch.int64, device=self.device)
+            self.schedule = new_schedule[0].clone()
+        return TensorDict(
+            {
+                ("plant", "h"): h,
+                ("plant", "v"): v,
+                ("measurement", "h"): self._measure(h),
+                ("setpoint", "h"): self._setpoint_at(t),
+                "time_step": t,
+                "done": torch.zeros(*shape, 1, dtype=torch.bool, device=self.device),
+                "terminated": torch.zeros(*shape, 1, dtype=torch.bool, device=self.device),
+            },
+            batch_size=shape,
+            device=self.device,
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        h, v = tensordict["plant", "h"], tensordict["plant", "v"]
+        t = tensordict["time_step"]
+        setpoint = tensordict["setpoint", "h"]
+        dv = tensordict["action"].clamp(-self.dv_max, self.dv_max)
+        v_min, v_max = self.params["v_min"].unsqueeze(-1), self.params["v_max"].unsqueeze(-1)
+        v_next = torch.minimum((v + dv).clamp_min(v_min), v_max)  # pumps hold their range
+        h_next = euler_step(h, v_next, self.params, self.dt, self.substeps)
+        tracking = (setpoint - h_next[..., :2]).abs().sum(-1, keepdim=True)
+        effort = dv.abs().sum(-1, keepdim=True)
+        reward = -(tracking + self.reward_lambda * effort)  # eq 3.18 as a penalty
+        t_next = t + 1
+        done = torch.zeros_like(reward, dtype=torch.bool)
+        return TensorDict(
+            {
+                ("plant", "h"): h_next,
+                ("plant", "v"): v_next,
+                ("measurement", "h"): self._measure(h_next),
+                ("setpoint", "h"): self._setpoint_at(t_next),
+                "time_step": t_next,
+                "reward": reward,
+                "done": done,
+                "terminated": done.clone(),
+            },
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(0 if seed is None else int(seed))

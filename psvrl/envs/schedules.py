@@ -1,0 +1,207 @@
+"""Setpoint schedules for the quadruple tank: random, standard, or read from a CSV file.
+
+A schedule is a tensor ``[steps, 2]`` holding the bottom-tank setpoints (h1_sp, h2_sp) in
+cm for every control step of an episode. Each source yields one such tensor per env copy.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+from psvrl.envs.plants.quadruple_tank import steady_state_levels, steady_state_voltages
+
+__all__ = [
+    "STANDARD_SCHEDULE",
+    "ReachableRegion",
+    "ScheduleError",
+    "check_reachable",
+    "expand_schedule",
+    "random_schedules",
+    "read_schedule_csv",
+]
+
+# (time_s, h1_sp, h2_sp): the README's standard servo schedule. The plant starts at the
+# steady state of v1 = v2 = 3.15 V (Table 3.1) and the setpoint moves four more times. Every
+# point is a steady state of voltages inside 2.4-3.9 V.
+STANDARD_SCHEDULE: tuple[tuple[float, float, float], ...] = (
+    (0.0, 12.0, 14.0),
+    (1800.0, 9.0, 12.0),
+    (3600.0, 13.0, 17.0),
+    (5400.0, 8.0, 13.0),
+    (7200.0, 11.0, 16.0),
+)
+
+
+class ScheduleError(ValueError):
+    """A setpoint schedule that cannot be used (malformed file, unreachable level)."""
+
+
+@dataclass(frozen=True)
+class ReachableRegion:
+    """Where random setpoints are drawn: uniform in level space, kept where reachable.
+
+    A candidate ``(h1_sp, h2_sp)`` is drawn uniformly from ``[min_level, max_level]`` cm
+    squared and kept only if its steady-state voltages lie in ``[v_low, v_high]`` and no tank
+    of its steady state fills above ``max_fill`` of the tank height. Drawing in level space
+    (not voltage space) covers the standard schedule's points evenly.
+    """
+
+    min_level: float = 4.0  # cm
+    max_level: float = 18.0  # cm
+    v_low: float = 1.0  # V
+    v_high: float = 4.5  # V
+    max_fill: float = 0.9  # fraction of the tank height
+    hold_min_steps: int = 300  # a setpoint holds 25-50 min (5 s steps)
+    hold_max_steps: int = 600
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.v_low < self.v_high:
+            raise ValueError(f"reachable region: need 0 <= v_low < v_high, got {self.v_low}, {self.v_high}")
+        if not 0.0 < self.min_level < self.max_level:
+            raise ValueError(
+                f"reachable region: need 0 < min_level < max_level, got {self.min_level}, {self.max_level}"
+            )
+        if not 1 <= self.hold_min_steps <= self.hold_max_steps:
+            raise ValueError(
+                f"reachable region: need 1 <= hold_min_steps <= hold_max_steps, got "
+                f"{self.hold_min_steps}, {self.hold_max_steps}"
+            )
+        if not 0.0 < self.max_fill <= 1.0:
+            raise ValueError(f"reachable region: max_fill={self.max_fill} must lie in (0, 1]")
+
+    def contains(self, setpoints: torch.Tensor, params: TensorDict) -> torch.Tensor:
+        """Bool mask: True where ``setpoints [..., 2]`` lie in this region for plant ``params``."""
+        v = steady_state_voltages(setpoints, params)
+        levels = steady_state_levels(v.clamp_min(0.0), params)
+        return (
+            ((v >= self.v_low) & (v <= self.v_high)).all(-1)
+            & (levels <= self.max_fill * params["tank_height"].unsqueeze(-1)).all(-1)
+            & ((setpoints >= self.min_level) & (setpoints <= self.max_level)).all(-1)
+        )
+
+
+def check_reachable(setpoints: torch.Tensor, params: TensorDict, margin: float = 1.0) -> torch.Tensor:
+    """Bool mask ``[...]``: True where the bottom levels ``setpoints [..., 2]`` can be held.
+
+    Reachable means the steady-state voltages lie inside the pump range and no tank of the
+    steady state rises above ``margin`` times the tank height.
+    """
+    v = steady_state_voltages(setpoints, params)
+    levels = steady_state_levels(v.clamp_min(0.0), params)
+    in_range = ((v >= params["v_min"].unsqueeze(-1)) & (v <= params["v_max"].unsqueeze(-1))).all(-1)
+    fits = (levels <= margin * params["tank_height"].unsqueeze(-1)).all(-1)
+    return in_range & fits & (setpoints > 0).all(-1)
+
+
+def random_schedules(
+    n: int, steps: int, params: TensorDict, region: ReachableRegion, generator: torch.Generator
+) -> torch.Tensor:
+    """``n`` random piecewise-constant schedules ``[n, steps, 2]`` inside ``region``.
+
+    Args:
+        n: number of schedules (one per env copy being reset).
+        steps: control steps per episode.
+        params: plant parameters with batch shape ``[n]`` (each copy its own plant).
+        region: where and how long setpoints are held.
+        generator: the env's random generator (so the env is deterministic under a seed).
+    """
+    segments = math.ceil(steps / region.hold_min_steps) + 1
+    dtype = params["A1"].dtype
+    seg_params = params.unsqueeze(-1).expand(n, segments)
+    levels = torch.empty(n, segments, 2, dtype=dtype)
+    todo = torch.ones(n, segments, dtype=torch.bool)
+    for _ in range(100):
+        k = int(todo.sum())
+        if k == 0:
+            break
+        h = region.min_level + (region.max_level - region.min_level) * torch.rand(
+            k, 2, generator=generator, dtype=dtype
+        )
+        ok = region.contains(h, seg_params[todo])
+        chosen = levels[todo]
+        chosen[ok] = h[ok]
+        levels[todo] = chosen
+        idx = todo.nonzero()
+        todo[idx[ok, 0], idx[ok, 1]] = False
+    if todo.any():
+        raise ScheduleError(
+            f"no reachable setpoint found for {int(todo.sum())} segments after 100 draws: the plant "
+            f"parameters admit (almost) no steady state with levels in [{region.min_level}, "
+            f"{region.max_level}] cm for voltages in [{region.v_low}, {region.v_high}] V"
+        )
+    holds = torch.randint(region.hold_min_steps, region.hold_max_steps + 1, (n, segments), generator=generator)
+    ends = holds.cumsum(-1)  # segment j covers steps [ends[j-1], ends[j])
+    t = torch.arange(steps).expand(n, steps).contiguous()
+    seg = torch.searchsorted(ends, t, right=True).clamp_max(segments - 1)
+    return torch.gather(levels, 1, seg.unsqueeze(-1).expand(n, steps, 2))
+
+
+def expand_schedule(rows: list[tuple[float, float, float]] | tuple, steps: int, dt: float) -> torch.Tensor:
+    """Turn ``(time_s, h1_sp, h2_sp)`` rows (each holds from its time on) into ``[steps, 2]``."""
+    times = torch.tensor([r[0] for r in rows], dtype=torch.float64)
+    values = torch.tensor([[r[1], r[2]] for r in rows], dtype=torch.float32)
+    t = torch.arange(steps, dtype=torch.float64) * dt
+    idx = torch.searchsorted(times, t, right=True) - 1
+    return values[idx.clamp_min(0)]
+
+
+def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> list[tuple[float, float, float]]:
+    """Read and validate a schedule file with header ``time_s,h1_sp,h2_sp``.
+
+    Rows hold from their time on; the first row must be at time 0, times strictly increase,
+    levels are positive and (where ``params`` is given) reachable by the plant.
+
+    Raises:
+        ScheduleError: naming the file, the row (1-based, the header is row 1) and the fault.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ScheduleError(f"setpoint schedule {str(path)!r}: no such file")
+    with path.open(newline="") as handle:
+        reader = csv.DictReader(handle)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        missing = [c for c in ("time_s", "h1_sp", "h2_sp") if c not in header]
+        if missing:
+            raise ScheduleError(
+                f"setpoint schedule {str(path)!r}, row 1 (header): missing column(s) {missing}; "
+                f"the header must be 'time_s,h1_sp,h2_sp', found {header}"
+            )
+        rows: list[tuple[float, float, float]] = []
+        for line, raw in enumerate(reader, start=2):
+            record = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
+            try:
+                t, h1, h2 = (float(record[c]) for c in ("time_s", "h1_sp", "h2_sp"))
+            except ValueError:
+                raise ScheduleError(
+                    f"setpoint schedule {str(path)!r}, row {line}: values must be numbers, got "
+                    f"time_s={record.get('time_s')!r}, h1_sp={record.get('h1_sp')!r}, h2_sp={record.get('h2_sp')!r}"
+                ) from None
+            where = f"setpoint schedule {str(path)!r}, row {line}"
+            if not all(math.isfinite(x) for x in (t, h1, h2)):
+                raise ScheduleError(f"{where}: values must be finite, got {t}, {h1}, {h2}")
+            if t < 0:
+                raise ScheduleError(f"{where}: time_s={t} is negative")
+            if not rows and t != 0:
+                raise ScheduleError(f"{where}: the first row must be at time_s=0 (got {t}); rows hold from their time on")
+            if rows and t <= rows[-1][0]:
+                raise ScheduleError(f"{where}: time_s={t} is not after the previous row's {rows[-1][0]}; times must increase")
+            if h1 <= 0 or h2 <= 0:
+                raise ScheduleError(f"{where}: levels must be positive, got h1_sp={h1}, h2_sp={h2}")
+            if params is not None and not bool(check_reachable(torch.tensor([h1, h2]), params)):
+                v = steady_state_voltages(torch.tensor([h1, h2]), params)
+                raise ScheduleError(
+                    f"{where}: setpoint (h1_sp={h1}, h2_sp={h2}) cm is not reachable: it needs pump "
+                    f"voltages ({float(v[0]):.2f}, {float(v[1]):.2f}) V against the pump range "
+                    f"[{float(params['v_min'])}, {float(params['v_max'])}] V, or overflows a tank of "
+                    f"height {float(params['tank_height'])} cm"
+                )
+            rows.append((t, h1, h2))
+    if not rows:
+        raise ScheduleError(f"setpoint schedule {str(path)!r}: no data rows after the header")
+    return rows

@@ -1,0 +1,237 @@
+"""The training experiment: set-up in a fixed order, then a loop that reads top to bottom.
+
+Set-up order: seed -> task -> models -> loss -> collector -> logger and callbacks. Side
+effects (metrics CSV, checkpoints, evaluation) hang on callbacks, never inside the env.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from psvrl.checkpoint import save_checkpoint
+from psvrl.collectors import make_collector
+from psvrl.metrics import tracking_metrics
+from psvrl.modules import make_actor, make_state_value_critic
+from psvrl.objectives import make_objective, make_optimizer
+from psvrl.tasks import get_task
+
+__all__ = ["Experiment", "evaluate_policy", "VALIDATION_SEED", "HELDOUT_SEED"]
+
+# Seeds of the random setpoint schedules used to pick the best policy (validation) and to
+# judge it (held out). Training workers use cfg.seed + 1000 i, far from both.
+VALIDATION_SEED = 900_001
+HELDOUT_SEED = 700_001
+
+CSV_FIELDS = [
+    "episode", "frames", "batch", "return", "loss_objective", "loss_critic", "loss_entropy",
+    "entropy", "frames_per_s", "wall_s",
+]  # fmt: skip
+
+
+def make_task_env(task: dict, **kwargs):
+    """Module-level (picklable) env constructor for collectors."""
+    return get_task(task["name"]).make_env(task, **kwargs)
+
+
+@torch.no_grad()
+def evaluate_policy(env, policy, steps: int | None = None) -> tuple[dict, TensorDictBase]:
+    """One deterministic episode per env copy; returns the metrics and the rollout."""
+    steps = steps or env.base_env.episode_steps
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(steps, policy, break_when_any_done=False)
+    return tracking_metrics(rollout), rollout
+
+
+class Experiment:
+    """A2C training of one task, configured by a resolved ``TrainConfig``.
+
+    Args:
+        cfg: the Hydra config (``TrainConfig`` schema).
+        run_dir: where the config, metrics CSV, checkpoints and evaluation go.
+    """
+
+    def __init__(self, cfg: Any, run_dir: str | Path) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        container = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
+        self.config = container
+        # 1. seed and threads
+        torch.manual_seed(int(cfg.seed))
+        if int(cfg.num_threads) > 0:
+            torch.set_num_threads(int(cfg.num_threads))
+        # 2. task
+        self.task = dict(container["task"])
+        get_task(self.task["name"])  # fail early on an unknown task
+        self.make_env = functools.partial(make_task_env, self.task)
+        probe = self.make_env(num_envs=1, seed=int(cfg.seed))
+        self.obs_dim = probe.observation_spec["observation"].shape[-1]
+        self.action_spec = probe.action_spec_unbatched
+        self.validation_env = self.make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
+        # 3. models
+        self.actor = make_actor(cfg.model, self.obs_dim, self.action_spec)
+        self.critic = make_state_value_critic(cfg.model, self.obs_dim)
+        # 4. loss and optimiser
+        self.objective = make_objective(cfg.algo, self.actor, self.critic)
+        self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
+        # 5. collector
+        self.collector = make_collector(cfg.collector, self.make_env, self.actor, seed=int(cfg.seed))
+        # 6. logger and bookkeeping
+        self.frames = 0
+        self.batches = 0
+        self.episodes = 0
+        self.best_return = -math.inf
+        self.returns: list[float] = []
+
+    # ------------------------------------------------------------------ callbacks
+    def _save(self, name: str, extra: dict | None = None) -> Path:
+        payload = {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "model": dict(self.config["model"]),
+            "task": dict(self.task),
+            "obs_dim": int(self.obs_dim),
+            "frames": int(self.frames),
+            "batches": int(self.batches),
+            **(extra or {}),
+        }
+        return save_checkpoint(self.run_dir / name, payload)
+
+    def _validate(self) -> dict:
+        self.actor.eval()
+        self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
+        metrics, _ = evaluate_policy(self.validation_env, self.actor)
+        self.actor.train()
+        if metrics["episode_return"] > self.best_return:
+            self.best_return = metrics["episode_return"]
+            self._save("best.pt", {"validation": metrics})
+        return metrics
+
+    # ------------------------------------------------------------------ loop
+    def run(self) -> dict:
+        cfg = self.cfg
+        (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(self.config)))
+        total = int(cfg.collector.total_frames)
+        csv_path = self.run_dir / "metrics.csv"
+        minibatches = int(cfg.algo.num_minibatches)
+        max_norm = float(cfg.algo.max_grad_norm)
+        lr0 = float(cfg.algo.lr)
+        progress = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            progress = tqdm(total=total, unit="frame", unit_scale=True, dynamic_ncols=True)
+        start = time.perf_counter()
+        eval_rows = []
+        with csv_path.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=CSV_FIELDS)
+            writer.writeheader()
+            for batch in self.collector:
+                # --- collect
+                n = batch.numel()
+                self.frames += n
+                self.batches += 1
+                # --- learn
+                if cfg.algo.anneal_lr:
+                    for group in self.optimizer.param_groups:
+                        group["lr"] = lr0 * max(0.0, 1.0 - self.frames / total)
+                self.objective.estimate(batch)
+                flat = batch.reshape(-1)
+                order = torch.randperm(flat.numel()) if minibatches > 1 else torch.arange(flat.numel())
+                for chunk in order.chunk(minibatches):
+                    losses = self.objective(flat[chunk])
+                    loss = self.objective.total(losses)
+                    self.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(self.objective.parameters(), max_norm)
+                    self.optimizer.step()
+                self.collector.update_policy_weights_()
+                # --- log finished episodes
+                wall = time.perf_counter() - start
+                fps = self.frames / wall
+                done = batch["next", "done"].squeeze(-1)
+                finished = batch["next", "episode_reward"][done].flatten().tolist()
+                logged = {k: float(losses[k].detach()) for k in CSV_FIELDS if k in losses.keys()}
+                for ret in finished:
+                    self.episodes += 1
+                    self.returns.append(ret)
+                    writer.writerow(
+                        {"episode": self.episodes, "frames": self.frames, "batch": self.batches, "return": ret,
+                         **logged, "frames_per_s": round(fps, 1), "wall_s": round(wall, 2)}
+                    )  # fmt: skip
+                handle.flush()
+                # --- evaluate and checkpoint
+                if cfg.eval_every and self.batches % int(cfg.eval_every) == 0:
+                    val = self._validate()
+                    eval_rows.append({"frames": self.frames, **val})
+                if progress is not None:
+                    progress.update(n)
+                    recent = self.returns[-16:]
+                    progress.set_postfix(
+                        fps=f"{fps:,.0f}",
+                        ret=f"{sum(recent) / len(recent):.0f}" if recent else "-",
+                        best_val=f"{self.best_return:.0f}",
+                    )
+        if progress is not None:
+            progress.close()
+        self.collector.shutdown()
+        train_wall = time.perf_counter() - start
+        val = self._validate()
+        eval_rows.append({"frames": self.frames, **val})
+        self._save("last.pt")
+        (self.run_dir / "validation.json").write_text(json.dumps(eval_rows, indent=1))
+        result = self.final_evaluation(train_wall)
+        return result
+
+    def final_evaluation(self, train_wall: float) -> dict:
+        """Evaluate the best checkpoint on the task's evaluation and held-out schedules."""
+        from psvrl.checkpoint import load_checkpoint
+        from psvrl.policies import actor_from_checkpoint
+
+        best_path = self.run_dir / "best.pt"
+        checkpoint = load_checkpoint(best_path)
+        eval_env = self.make_env(num_envs=0, seed=HELDOUT_SEED, setpoints=self.task["eval_setpoints"])
+        actor = actor_from_checkpoint(checkpoint, eval_env)
+        metrics, _ = evaluate_policy(eval_env, actor)
+        heldout_env = self.make_env(num_envs=16, seed=HELDOUT_SEED, setpoints="random")
+        heldout, _ = evaluate_policy(heldout_env, actor)
+        result = {
+            **metrics,
+            "schedule": self.task["eval_setpoints"],
+            "heldout_random_16": heldout,
+            "checkpoint": "best.pt",
+            "frames": self.frames,
+            "train_wall_s": round(train_wall, 1),
+            "peak_rss_mb": _peak_rss_mb(),
+        }
+        text = json.dumps(result, indent=2)
+        _atomic_write(self.run_dir / "eval.json", text)
+        if self.cfg.out:
+            _atomic_write(Path(self.cfg.out), text)
+        return result
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

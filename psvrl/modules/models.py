@@ -1,0 +1,138 @@
+"""Actor and critics of §3.4.1, sizes and activations from config.
+
+* Actor: eq 3.12's observation (or its Markov extension) -> two hidden layers of 200 sigmoid
+  units -> eq 3.13's ``(mu, sigma)`` per action -> a Gaussian over the voltage moves
+  (eqs 3.14-3.15), squashed by tanh into the action bounds by default.
+* Critics: the thesis's action-value critic Q(s, a) (eq 3.16: actor input plus action, one
+  hidden layer of 100) and the state-value critic V(s) of the same shape without the action.
+  The A2C objective uses V(s): an advantage ``R_t - Q(s_t, a_t)`` subtracts a baseline that
+  depends on the action taken, which biases the policy gradient; ``R_t - V(s_t)`` does not.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, IndependentNormal, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
+
+__all__ = ["ACTIVATIONS", "make_action_value_critic", "make_actor", "make_state_value_critic"]
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {
+    "sigmoid": nn.Sigmoid,  # §3.4.1
+    "tanh": nn.Tanh,
+    "relu": nn.ReLU,
+    "elu": nn.ELU,
+}
+
+
+def _activation(name: str) -> type[nn.Module]:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"activation {name!r} is not known; allowed: {sorted(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
+
+def _get(cfg: Any, key: str):
+    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
+
+
+def make_actor(model: Any, obs_dim: int, action_spec: Bounded) -> ProbabilisticActor:
+    """The Gaussian actor of eqs 3.12-3.15.
+
+    Args:
+        model: a ``ModelConfig``.
+        obs_dim: size of the flat ``"observation"``.
+        action_spec: the env's (unbatched) bounded action spec.
+    """
+    act_dim = action_spec.shape[-1]
+    hidden = list(_get(model, "actor_hidden"))
+    if not hidden or any(int(h) < 1 for h in hidden):
+        raise ValueError(f"model.actor_hidden={hidden!r} must be a non-empty list of positive sizes")
+    net = MLP(
+        in_features=obs_dim,
+        out_features=2 * act_dim,  # eq 3.13: mu and sigma per action
+        num_cells=hidden,
+        activation_class=_activation(_get(model, "actor_activation")),
+    )
+    init_std = float(_get(model, "init_std"))
+    if not 0.0 < init_std:
+        raise ValueError(f"model.init_std={init_std!r} must be > 0")
+    # Start with mean ~0 (no voltage move) and std = init_std (in units of the action bound).
+    last = net[-1]
+    with torch.no_grad():
+        last.weight.mul_(0.01)
+        last.bias.zero_()
+    bias = math.log(math.expm1(init_std))  # softplus^-1
+    module = nn.Sequential(net, NormalParamExtractor(scale_mapping="softplus", scale_lb=1e-3))
+    with torch.no_grad():
+        last.bias[act_dim:] = bias
+    low, high = action_spec.space.low, action_spec.space.high
+    half = (high - low) / 2
+    distribution = _get(model, "distribution")
+    if distribution == "tanh_normal":
+        # loc/scale act on the pre-tanh variable, in units of the action bound.
+        dist_class, dist_kwargs = TanhNormal, {"low": low, "high": high}
+    elif distribution == "normal":
+        dist_class, dist_kwargs = IndependentNormal, {}
+        module = nn.Sequential(module, _Scale(half))
+    else:
+        raise ValueError(f"model.distribution={distribution!r}; allowed: 'tanh_normal', 'normal'")
+    td_module = TensorDictModule(module, in_keys=["observation"], out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        td_module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=dist_class,
+        distribution_kwargs=dist_kwargs,
+        return_log_prob=True,
+    )
+
+
+class _Scale(nn.Module):
+    """Scale (loc, scale) from units of the action bound to volts."""
+
+    def __init__(self, half: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("half", half.clone())
+
+    def forward(self, loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return loc * self.half, scale * self.half
+
+
+def _critic_mlp(model: Any, in_features: int) -> MLP:
+    hidden = list(_get(model, "critic_hidden"))
+    if not hidden or any(int(h) < 1 for h in hidden):
+        raise ValueError(f"model.critic_hidden={hidden!r} must be a non-empty list of positive sizes")
+    return MLP(
+        in_features=in_features,
+        out_features=1,
+        num_cells=hidden,
+        activation_class=_activation(_get(model, "critic_activation")),
+    )
+
+
+def make_state_value_critic(model: Any, obs_dim: int) -> ValueOperator:
+    """V(s): the thesis's critic shape (one hidden layer of 100) without the action input."""
+    return ValueOperator(_critic_mlp(model, obs_dim), in_keys=["observation"], out_keys=["state_value"])
+
+
+def make_action_value_critic(model: Any, obs_dim: int, act_dim: int) -> ValueOperator:
+    """Q(s, a) of eq 3.16: the actor's input augmented with the action."""
+    return ValueOperator(
+        _CatInputs(_critic_mlp(model, obs_dim + act_dim)),
+        in_keys=["observation", "action"],
+        out_keys=["state_action_value"],
+    )
+
+
+class _CatInputs(nn.Module):
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([observation, action], dim=-1))

@@ -1,0 +1,134 @@
+"""The A2C objective on TorchRL's :class:`~torchrl.objectives.A2CLoss`.
+
+eq 3.6 (critic regression on returns), eq 3.7 (policy gradient weighted by the advantage)
+and the entropy bonus of eq 4.27. Returns come from a TorchRL value estimator: GAE,
+TD(lambda) or one-step TD. Further terms (behavioural cloning of chapter 4 comes next) are
+separate loss modules registered in :data:`LOSS_TERMS`, each returning its own ``loss_*``
+keys; the trainer sums every key that starts with ``loss_``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.objectives import A2CLoss, LossModule, ValueEstimators
+
+__all__ = ["LOSS_TERMS", "Objective", "make_a2c_loss", "make_objective", "make_optimizer", "register_loss_term"]
+
+ESTIMATORS = {"gae": ValueEstimators.GAE, "td_lambda": ValueEstimators.TDLambda, "td0": ValueEstimators.TD0}
+
+
+def _get(cfg: Any, key: str):
+    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
+
+
+def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> A2CLoss:
+    """A2CLoss with entropy bonus and the configured value estimator."""
+    if _get(algo, "loss_critic_type") not in ("l2", "smooth_l1", "l1"):
+        raise ValueError(f"algo.loss_critic_type={_get(algo, 'loss_critic_type')!r}; allowed: l2, smooth_l1, l1")
+    estimator = _get(algo, "estimator")
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"algo.estimator={estimator!r}; allowed: {sorted(ESTIMATORS)}")
+    gamma = float(_get(algo, "gamma"))
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"algo.gamma={gamma!r} must lie in (0, 1]")
+    loss = A2CLoss(
+        actor_network=actor,
+        critic_network=critic,
+        entropy_bonus=float(_get(algo, "entropy_coeff")) > 0,
+        entropy_coeff=float(_get(algo, "entropy_coeff")),
+        critic_coeff=float(_get(algo, "critic_coeff")),
+        loss_critic_type=_get(algo, "loss_critic_type"),
+    )
+    hyper: dict[str, float] = {"gamma": gamma}
+    if estimator in ("gae", "td_lambda"):
+        lmbda = float(_get(algo, "gae_lambda"))
+        if not 0.0 <= lmbda <= 1.0:
+            raise ValueError(f"algo.gae_lambda={lmbda!r} must lie in [0, 1]")
+        hyper["lmbda"] = lmbda
+    loss.make_value_estimator(ESTIMATORS[estimator], **hyper)
+    return loss
+
+
+# name -> factory(algo_cfg, actor, critic) -> LossModule; one entry per loss term.
+LOSS_TERMS: dict[str, Callable[..., LossModule]] = {}
+
+
+def register_loss_term(name: str, factory: Callable[..., LossModule]) -> None:
+    """Add a loss term; its module must return only keys of its own (``loss_<name>``, ...)."""
+    if name in LOSS_TERMS:
+        raise KeyError(f"loss term {name!r} is already registered")
+    LOSS_TERMS[name] = factory
+
+
+register_loss_term("a2c", make_a2c_loss)
+
+
+class Objective(nn.Module):
+    """The sum of registered loss terms, A2C first.
+
+    ``estimate(batch)`` writes ``advantage`` and ``value_target`` once per batch (with the
+    advantage normalised if asked); ``forward(batch)`` returns a TensorDict with every term's
+    outputs (``loss_objective``, ``loss_critic``, ``loss_entropy``, ``entropy``, ...).
+    """
+
+    def __init__(self, terms: dict[str, LossModule], normalize_advantage: bool = True) -> None:
+        super().__init__()
+        if "a2c" not in terms:
+            raise ValueError("an Objective needs the 'a2c' term")
+        self.terms = nn.ModuleDict(terms)
+        self.normalize_advantage = normalize_advantage
+
+    @property
+    def a2c(self) -> A2CLoss:
+        return self.terms["a2c"]
+
+    @torch.no_grad()
+    def estimate(self, batch: TensorDictBase) -> TensorDictBase:
+        self.a2c.value_estimator(batch)
+        if self.normalize_advantage:
+            adv = batch["advantage"]
+            batch.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+        return batch
+
+    def forward(self, batch: TensorDictBase) -> TensorDictBase:
+        out = TensorDict({}, batch_size=[])
+        for name, term in self.terms.items():
+            values = term(batch)
+            clash = set(values.keys()) & set(out.keys())
+            if clash:
+                raise KeyError(f"loss term {name!r} returns keys already set by another term: {sorted(clash)}")
+            out.update(values)
+        return out
+
+    @staticmethod
+    def total(losses: TensorDictBase) -> torch.Tensor:
+        """Sum of every ``loss_*`` entry."""
+        return sum(v for k, v in losses.items() if k.startswith("loss_"))
+
+
+def make_objective(algo: Any, actor: nn.Module, critic: nn.Module, extra_terms: tuple[str, ...] = ()) -> Objective:
+    """The A2C objective plus any registered ``extra_terms``."""
+    terms = {"a2c": LOSS_TERMS["a2c"](algo, actor, critic)}
+    for name in extra_terms:
+        if name not in LOSS_TERMS:
+            raise ValueError(f"loss term {name!r} is not registered; known: {sorted(LOSS_TERMS)}")
+        terms[name] = LOSS_TERMS[name](algo, actor, critic)
+    return Objective(terms, normalize_advantage=bool(_get(algo, "normalize_advantage")))
+
+
+def make_optimizer(algo: Any, parameters) -> torch.optim.Optimizer:
+    """RMSprop (the thesis's optimiser, §3.2.2) or Adam."""
+    lr = float(_get(algo, "lr"))
+    if not lr > 0:
+        raise ValueError(f"algo.lr={lr!r} must be > 0")
+    name = _get(algo, "optimizer")
+    if name == "rmsprop":
+        return torch.optim.RMSprop(parameters, lr=lr, alpha=0.99, eps=1e-5)
+    if name == "adam":
+        return torch.optim.Adam(parameters, lr=lr, eps=1e-5)
+    raise ValueError(f"algo.optimizer={name!r}; allowed: 'rmsprop', 'adam'")

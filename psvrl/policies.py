@@ -1,0 +1,70 @@
+"""Build any policy the entry points accept: ``pretrained``, ``pi`` or a checkpoint path."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+from torch import nn
+from torchrl.envs import TransformedEnv
+
+from psvrl.checkpoint import CheckpointError, load_checkpoint
+from psvrl.config import ModelConfig
+from psvrl.controllers.pi import PIGains, attach_pi
+from psvrl.modules import make_actor
+from psvrl.tasks import get_task
+
+__all__ = ["actor_from_checkpoint", "make_policy", "pretrained_path"]
+
+
+def pretrained_path(task_name: str) -> Path:
+    spec = get_task(task_name)
+    if spec.pretrained is None:
+        raise ValueError(f"task {task_name!r} ships no pretrained policy")
+    return Path(str(resources.files("psvrl") / "pretrained" / spec.pretrained))
+
+
+def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
+    """Rebuild the actor stored in ``checkpoint`` for ``env`` and load its weights."""
+    model = ModelConfig(**checkpoint["model"])
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    if obs_dim != checkpoint["obs_dim"]:
+        raise CheckpointError(
+            f"checkpoint was trained with a {checkpoint['obs_dim']}-dim observation "
+            f"(task.observation={checkpoint['task'].get('observation')!r}), the env gives {obs_dim}"
+        )
+    actor = make_actor(model, obs_dim, env.action_spec_unbatched)
+    actor.load_state_dict(checkpoint["actor"])
+    return actor.eval()
+
+
+def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedEnv, nn.Module, dict]:
+    """``(env, policy, info)`` for ``spec`` = ``pretrained`` | ``pi`` | PATH of a checkpoint.
+
+    For a checkpoint, ``task.observation`` is taken from the checkpoint, so a policy is
+    always fed the observation it was trained on; the caller builds ``env`` for it.
+    """
+    if spec == "pi":
+        env, policy = attach_pi(env, PIGains())
+        return env, policy, {"policy": "pi", "gains": str(PIGains())}
+    path = pretrained_path(task["name"]) if spec == "pretrained" else Path(spec)
+    if spec != "pretrained" and not path.exists():
+        raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi' or the path of a checkpoint file")
+    checkpoint = load_checkpoint(path)
+    return env, actor_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
+
+
+def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
+    """The task keys a checkpoint fixes (its observation layout), or {} for ``pi``."""
+    if spec == "pi":
+        return {}
+    path = pretrained_path(task_name) if spec == "pretrained" else Path(spec)
+    if not path.exists():
+        raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi' or the path of a checkpoint file")
+    return {"observation": load_checkpoint(path)["task"]["observation"]}
+
+
+def to_container(cfg: Any) -> dict:
+    return OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
