@@ -15,6 +15,7 @@ from omegaconf import MISSING
 __all__ = [
     "AlgoConfig",
     "CollectorConfig",
+    "EvaluateConfig",
     "ModelConfig",
     "QTPlantConfig",
     "QTTaskConfig",
@@ -60,7 +61,7 @@ class QTTaskConfig:
     initial: str = "random"  # nominal | random
     setpoints: str = "random"  # random | standard | path to a CSV file (training)
     eval_setpoints: str = "standard"  # standard | random | path to a CSV file (evaluation)
-    observation: str = "voltages"  # thesis (eq 3.12) | voltages (eq 3.12 + v1, v2)
+    observation: str = "voltages"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h)
     param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
 
 
@@ -74,7 +75,7 @@ class ModelConfig:
     critic_activation: str = "sigmoid"
     critic: str = "state_value"  # state_value V(s) | action_value Q(s, a) (thesis eq 3.16)
     distribution: str = "tanh_normal"  # tanh_normal | normal (clipped by the env)
-    init_std: float = 0.3  # initial policy std as a fraction of the action bound
+    init_std: float = 0.1  # initial policy std as a fraction of the action bound
 
 
 @dataclass
@@ -94,6 +95,7 @@ class AlgoConfig:
     normalize_advantage: bool = True
     anneal_lr: bool = False
     num_minibatches: int = 1  # gradient steps per collected batch (1 = plain A2C)
+    reward_scale: float = 0.05  # rewards are multiplied by this before returns are estimated
 
 
 @dataclass
@@ -123,10 +125,21 @@ class TrainConfig:
     out: str = ""  # extra path for the final evaluation JSON (besides the run directory)
 
 
+@dataclass
+class EvaluateConfig:
+    """Root config of ``python -m psvrl.evaluate``."""
+
+    task: Any = MISSING
+    policy: str = "pretrained"  # pretrained | pi | PATH of a checkpoint
+    out: str = ""  # JSON file to write (atomically); empty: print only
+    seed: int = 700_001  # seeds random schedules (task.setpoints=random): the held-out seed
+
+
 def register_configs() -> None:
     """Register the schemas under the names the YAML files' ``defaults`` refer to."""
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
+    cs.store(name="evaluate_schema", node=EvaluateConfig)
     cs.store(group="task", name="qt_schema", node=QTTaskConfig)
     cs.store(group="algo", name="a2c_schema", node=AlgoConfig)
     cs.store(group="model", name="model_schema", node=ModelConfig)

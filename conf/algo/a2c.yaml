@@ -15,3 +15,4 @@ max_grad_norm: 1.0
 normalize_advantage: true
 anneal_lr: false
 num_minibatches: 1
+reward_scale: 0.05

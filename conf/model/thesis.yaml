@@ -8,4 +8,4 @@ critic_hidden: [100]
 critic_activation: sigmoid
 critic: state_value
 distribution: tanh_normal
-init_std: 0.3
+init_std: 0.1

@@ -40,10 +40,10 @@ class PIGains:
     Kp in V/cm, Ti in s. The defaults are tuned by ``python -m psvrl.controllers.tune``.
     """
 
-    kp1: float = 2.0
-    ti1: float = 60.0
-    kp2: float = 2.0
-    ti2: float = 60.0
+    kp1: float = 1.2
+    ti1: float = 45.0
+    kp2: float = 0.2
+    ti2: float = 80.0
     crossed: bool = True  # True: v2 <- e1, v1 <- e2 (non-minimum-phase pairing)
 
     def __post_init__(self) -> None:
@@ -70,6 +70,7 @@ class PIPolicy(TensorDictModuleBase):
         g = gains
         self.register_buffer("kp", torch.tensor([g.kp1, g.kp2]))
         self.register_buffer("ki", torch.tensor([g.kp1 * dt / g.ti1, g.kp2 * dt / g.ti2]))
+        self.register_buffer("crossed", torch.tensor([g.crossed]))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         error = tensordict["setpoint", "h"] - tensordict["measurement", "h"][..., :2]
@@ -80,8 +81,8 @@ class PIPolicy(TensorDictModuleBase):
         if first is not None:
             previous = torch.where(first.expand_as(error), error, previous)
         move = self.kp * (error - previous) + self.ki * error  # [loop1, loop2]
-        if self.gains.crossed:
-            move = move.flip(-1)  # loop 1 (h1) drives pump 2, loop 2 (h2) drives pump 1
+        # crossed: loop 1 (h1) drives pump 2, loop 2 (h2) drives pump 1
+        move = torch.where(self.crossed, move.flip(-1), move)
         tensordict.set("action", move.clamp(-self.dv_max, self.dv_max))
         tensordict.set(("next", "controller", "error"), error)
         return tensordict

@@ -33,6 +33,7 @@ def evaluate_gains(
     policy = PIPolicy(gains[0], dt=base.dt, dv_max=base.dv_max)
     policy.kp = torch.tensor([[x.kp1, x.kp2] for x in gains]).repeat_interleave(k, 0)
     policy.ki = torch.tensor([[x.kp1 * base.dt / x.ti1, x.kp2 * base.dt / x.ti2] for x in gains]).repeat_interleave(k, 0)
+    policy.crossed = torch.tensor([[x.crossed] for x in gains]).repeat_interleave(k, 0)
     td = base.reset()
     previous = td["setpoint", "h"] - td["measurement", "h"][..., :2]
     sq = torch.zeros(g * k, 2)
@@ -56,8 +57,8 @@ def tune_pi(task: QTTaskConfig | None = None, n_schedules: int = 8, seed: int = 
         n_schedules, task.episode_steps, params.to_tensordict((n_schedules,)), ReachableRegion(), gen
     )
     crossed = not params.minimum_phase
-    kps = [0.1, 0.2, 0.3, 0.5, 0.8, 1.2, 2.0]
-    tis = [10.0, 20.0, 40.0, 60.0, 100.0, 150.0, 250.0]
+    kps = [0.2, 0.3, 0.5, 0.8, 1.2, 2.0, 3.0, 5.0]
+    tis = [20.0, 30.0, 45.0, 60.0, 80.0, 100.0, 150.0, 250.0]
     loop = list(itertools.product(kps, tis))
     grid = [PIGains(a, b, c, d, crossed) for (a, b), (c, d) in itertools.product(loop, loop)]
     mse = torch.cat([evaluate_gains(task, grid[i : i + 300], schedules) for i in range(0, len(grid), 300)])

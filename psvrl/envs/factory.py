@@ -13,7 +13,9 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, Transform, TransformedEnv
 
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
@@ -25,7 +27,28 @@ __all__ = ["OBSERVATIONS", "make_qt_env", "plant_params", "resolve_schedule"]
 OBSERVATIONS: dict[str, list] = {
     "thesis": [("measurement", "h"), ("setpoint", "h")],  # eq 3.12
     "voltages": [("measurement", "h"), ("setpoint", "h"), ("plant", "v")],  # eq 3.12 + v (Markov)
+    "voltages_error": [("measurement", "h"), ("setpoint", "h"), ("plant", "v"), ("setpoint", "error")],
 }
+
+
+class TrackingError(Transform):
+    """Writes ``("setpoint", "error") = ("setpoint", "h") - ("measurement", "h")[..., :2]`` (cm)."""
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[("setpoint", "h"), ("measurement", "h")], out_keys=[("setpoint", "error")])
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        error = next_tensordict["setpoint", "h"] - next_tensordict["measurement", "h"][..., :2]
+        next_tensordict.set(("setpoint", "error"), error)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        setpoint = observation_spec["setpoint", "h"]
+        observation_spec["setpoint", "error"] = Unbounded(shape=setpoint.shape, device=setpoint.device)
+        return observation_spec
 
 
 def _as_dict(cfg: Any) -> dict:
@@ -76,6 +99,9 @@ def observation_norm(task: Any, params: QuadrupleTankParams) -> tuple[torch.Tens
     for key in keys:
         if key[-1] == "v":
             lo, hi = params.v_min, params.v_max
+            width = 2
+        elif key[-1] == "error":
+            lo, hi = -params.tank_height / 4, params.tank_height / 4  # +-5 cm -> +-2
             width = 2
         else:
             lo, hi = 0.0, params.tank_height
@@ -131,6 +157,7 @@ def make_qt_env(
     loc, scale = observation_norm(task, params)
     transforms = Compose(
         StepCounter(max_steps=int(task["episode_steps"])),  # truncation at 2.5 h (§3.4)
+        TrackingError(),
         CatTensors(in_keys=OBSERVATIONS[task["observation"]], out_key="observation", del_keys=False, sort=False),
         ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
         RewardSum(),

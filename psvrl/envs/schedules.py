@@ -173,7 +173,8 @@ def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> lis
                 f"the header must be 'time_s,h1_sp,h2_sp', found {header}"
             )
         rows: list[tuple[float, float, float]] = []
-        for line, raw in enumerate(reader, start=2):
+        for raw in reader:
+            line = reader.line_num  # the file's line (the header is row 1), blank lines counted
             record = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
             try:
                 t, h1, h2 = (float(record[c]) for c in ("time_s", "h1_sp", "h2_sp"))

@@ -76,12 +76,15 @@ class Objective(nn.Module):
     outputs (``loss_objective``, ``loss_critic``, ``loss_entropy``, ``entropy``, ...).
     """
 
-    def __init__(self, terms: dict[str, LossModule], normalize_advantage: bool = True) -> None:
+    def __init__(self, terms: dict[str, LossModule], normalize_advantage: bool = True, reward_scale: float = 1.0) -> None:
         super().__init__()
         if "a2c" not in terms:
             raise ValueError("an Objective needs the 'a2c' term")
+        if not reward_scale > 0:
+            raise ValueError(f"algo.reward_scale={reward_scale!r} must be > 0")
         self.terms = nn.ModuleDict(terms)
         self.normalize_advantage = normalize_advantage
+        self.reward_scale = float(reward_scale)
 
     @property
     def a2c(self) -> A2CLoss:
@@ -89,6 +92,9 @@ class Objective(nn.Module):
 
     @torch.no_grad()
     def estimate(self, batch: TensorDictBase) -> TensorDictBase:
+        if self.reward_scale != 1.0:
+            # The critic regresses scaled returns; the logged episode rewards stay unscaled.
+            batch.set(("next", "reward"), batch["next", "reward"] * self.reward_scale)
         self.a2c.value_estimator(batch)
         if self.normalize_advantage:
             adv = batch["advantage"]
@@ -118,7 +124,11 @@ def make_objective(algo: Any, actor: nn.Module, critic: nn.Module, extra_terms: 
         if name not in LOSS_TERMS:
             raise ValueError(f"loss term {name!r} is not registered; known: {sorted(LOSS_TERMS)}")
         terms[name] = LOSS_TERMS[name](algo, actor, critic)
-    return Objective(terms, normalize_advantage=bool(_get(algo, "normalize_advantage")))
+    return Objective(
+        terms,
+        normalize_advantage=bool(_get(algo, "normalize_advantage")),
+        reward_scale=float(_get(algo, "reward_scale")),
+    )
 
 
 def make_optimizer(algo: Any, parameters) -> torch.optim.Optimizer:

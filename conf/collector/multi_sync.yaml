@@ -1,0 +1,9 @@
+# multi sync collector: num_workers spawned processes, each with its own batched env.
+defaults:
+  - collector_schema
+
+kind: multi_sync
+num_workers: 4
+envs_per_worker: 16
+frames_per_batch: 6400
+total_frames: 2000000

@@ -1,0 +1,100 @@
+"""End to end: a tiny `python -m psvrl.train` run whose checkpoint `psvrl.evaluate` then loads."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = [
+    "collector.total_frames=512",
+    "collector.envs_per_worker=4",
+    "collector.frames_per_batch=128",
+    "task.episode_steps=64",
+    "eval_every=2",
+    "progress=false",
+    "num_threads=1",
+]
+
+
+def _run(module: str, *args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run(
+        [sys.executable, "-m", module, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env
+    )
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run_dir = tmp_path_factory.mktemp("run")
+    proc = _run("psvrl.train", *TINY, f"hydra.run.dir={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir
+
+
+def test_train_writes_run_directory(tiny_run: Path) -> None:
+    for name in ("config.yaml", "metrics.csv", "best.pt", "last.pt", "eval.json", "validation.json"):
+        assert (tiny_run / name).is_file(), name
+    rows = list(csv.DictReader((tiny_run / "metrics.csv").open()))
+    # 512 frames over 4 copies = 128 steps each = 2 episodes of 64 steps per copy.
+    assert len(rows) == 8
+    assert {"return", "loss_objective", "loss_critic", "loss_entropy", "frames_per_s"} <= set(rows[0])
+    result = json.loads((tiny_run / "eval.json").read_text())
+    assert set(result["h1"]) == {"mse", "iae", "vc"} and result["frames"] == 512
+
+
+def test_evaluate_loads_the_checkpoint(tiny_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    proc = _run("psvrl.evaluate", f"policy={tiny_run / 'best.pt'}", "task.episode_steps=64", f"out={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert set(result) >= {"h1", "h2", "episode_return"}
+    assert result["h1"]["mse"] >= 0 and "| h1 |" in proc.stdout
+
+
+def test_bad_plant_override_fails_clearly(tmp_path: Path) -> None:
+    proc = _run("psvrl.train", *TINY, "task.plant.gamma1=1.5", f"hydra.run.dir={tmp_path / 'bad'}")
+    assert proc.returncode != 0
+    assert "gamma1=1.5" in proc.stderr and "between 0 and 1" in proc.stderr
+
+
+def test_bad_policy_leaves_existing_output_untouched(tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    out.write_text("keep me")
+    proc = _run("psvrl.evaluate", f"policy={tmp_path / 'missing.pt'}", f"out={out}")
+    assert proc.returncode == 2
+    assert "missing.pt" in proc.stderr and "allowed" in proc.stderr
+    assert out.read_text() == "keep me"
+
+
+def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    bad = tmp_path / "broken.pt"
+    bad.write_bytes(b"not a checkpoint")
+    proc = _run("psvrl.evaluate", f"policy={bad}")
+    assert proc.returncode == 2
+    assert "cannot be read" in proc.stderr
+
+
+def test_multi_sync_collector_trains_under_spawn(tmp_path: Path) -> None:
+    proc = _run(
+        "psvrl.train",
+        "collector=multi_sync",
+        "collector.num_workers=2",
+        "collector.envs_per_worker=2",
+        "collector.frames_per_batch=64",
+        "collector.total_frames=256",
+        "task.episode_steps=32",
+        "eval_every=0",
+        "progress=false",
+        f"hydra.run.dir={tmp_path / 'ms'}",
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = list(csv.DictReader((tmp_path / "ms" / "metrics.csv").open()))
+    # 256 frames over 2 workers x 2 copies = 64 steps each = 2 episodes of 32 steps per copy.
+    assert len(rows) == 8
