@@ -96,6 +96,7 @@ class AlgoConfig:
     anneal_lr: bool = False
     num_minibatches: int = 1  # gradient steps per collected batch (1 = plain A2C)
     reward_scale: float = 0.05  # rewards are multiplied by this before returns are estimated
+    critic_warmup_batches: int = 0  # batches that train only the critic before the actor moves
 
 
 @dataclass

@@ -86,6 +86,7 @@ class Experiment:
         # 4. loss and optimiser
         self.objective = make_objective(cfg.algo, self.actor, self.critic)
         self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
+        self.param_groups = self.objective.parameter_groups()
         # 5. collector
         self.collector = make_collector(cfg.collector, self.make_env, self.actor, seed=int(cfg.seed))
         # 6. logger and bookkeeping
@@ -151,12 +152,14 @@ class Experiment:
                 self.objective.estimate(batch)
                 flat = batch.reshape(-1)
                 order = torch.randperm(flat.numel()) if minibatches > 1 else torch.arange(flat.numel())
+                warmup = self.batches <= int(cfg.algo.critic_warmup_batches)
                 for chunk in order.chunk(minibatches):
                     losses = self.objective(flat[chunk])
-                    loss = self.objective.total(losses)
+                    loss = self.objective.total(losses, critic_only=warmup)
                     self.optimizer.zero_grad(set_to_none=True)
                     loss.backward()
-                    torch.nn.utils.clip_grad_norm_(self.objective.parameters(), max_norm)
+                    for params in self.param_groups.values():
+                        torch.nn.utils.clip_grad_norm_(params, max_norm)
                     self.optimizer.step()
                 self.collector.update_policy_weights_()
                 # --- log finished episodes

@@ -16,3 +16,4 @@ normalize_advantage: true
 anneal_lr: false
 num_minibatches: 1
 reward_scale: 0.05
+critic_warmup_batches: 0

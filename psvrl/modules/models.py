@@ -97,10 +97,11 @@ class _Scale(nn.Module):
 
     def __init__(self, half: torch.Tensor) -> None:
         super().__init__()
-        self.register_buffer("half", half.clone())
+        self.register_buffer("bound", half.clone())
 
-    def forward(self, loc: torch.Tensor, scale: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return loc * self.half, scale * self.half
+    def forward(self, loc_scale: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, scale = loc_scale  # nn.Sequential hands the previous module's tuple over as one value
+        return loc * self.bound, scale * self.bound
 
 
 def _critic_mlp(model: Any, in_features: int) -> MLP:

@@ -111,9 +111,22 @@ class Objective(nn.Module):
             out.update(values)
         return out
 
+    def parameter_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Parameters by network (``actor``, ``critic``), for per-network gradient clipping.
+
+        Clipping the sum would let the critic's gradient, which is orders of magnitude larger
+        early on, scale the actor's step down to nothing.
+        """
+        groups: dict[str, list[nn.Parameter]] = {"actor": [], "critic": []}
+        for name, param in self.named_parameters():
+            groups["critic" if "critic_network_params" in name else "actor"].append(param)
+        return groups
+
     @staticmethod
-    def total(losses: TensorDictBase) -> torch.Tensor:
-        """Sum of every ``loss_*`` entry."""
+    def total(losses: TensorDictBase, critic_only: bool = False) -> torch.Tensor:
+        """Sum of every ``loss_*`` entry (only ``loss_critic`` while the critic warms up)."""
+        if critic_only:
+            return losses["loss_critic"]
         return sum(v for k, v in losses.items() if k.startswith("loss_"))
 
 

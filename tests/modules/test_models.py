@@ -1,0 +1,66 @@
+"""Actor and critics of §3.4.1."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from psvrl.config import ModelConfig, QTTaskConfig
+from psvrl.envs.factory import make_qt_env
+from psvrl.modules import make_action_value_critic, make_actor, make_state_value_critic
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_qt_env(QTTaskConfig(), num_envs=8, seed=0)
+
+
+def test_thesis_actor_shape(env) -> None:
+    actor = make_actor(ModelConfig(), 8, env.action_spec_unbatched)
+    linears = [m for m in actor.modules() if isinstance(m, nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(8, 200), (200, 200), (200, 4)]  # eq 3.13
+    assert sum(isinstance(m, nn.Sigmoid) for m in actor.modules()) == 2
+
+
+@pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
+def test_actor_samples_and_deterministic_mode(env, distribution: str) -> None:
+    actor = make_actor(ModelConfig(distribution=distribution, init_std=0.2), 8, env.action_spec_unbatched)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.RANDOM):
+        a1 = actor(td.clone())["action"]
+        a2 = actor(td.clone())["action"]
+    assert a1.shape == (8, 2) and not torch.equal(a1, a2)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        d1 = actor(td.clone())["action"]
+        d2 = actor(td.clone())["action"]
+    torch.testing.assert_close(d1, d2)
+    # initial std is init_std in units of the action bound (0.5 V)
+    out = actor(td.clone())
+    torch.testing.assert_close(out["scale"], torch.full((8, 2), 0.2 * (0.5 if distribution == "normal" else 1.0)), atol=2e-3, rtol=0)
+    if distribution == "tanh_normal":
+        assert (a1.abs() <= 0.5).all()
+
+
+def test_critics_shapes(env) -> None:
+    td = env.reset()
+    v = make_state_value_critic(ModelConfig(), 8)
+    q = make_action_value_critic(ModelConfig(), 8, 2)
+    td["action"] = torch.zeros(8, 2)
+    assert v(td)["state_value"].shape == (8, 1)
+    assert q(td)["state_action_value"].shape == (8, 1)
+    first = next(m for m in q.modules() if isinstance(m, nn.Linear))
+    assert first.in_features == 10  # eq 3.16: actor input plus both actions
+    td2 = td.clone()
+    td2["action"] = torch.ones(8, 2)
+    assert not torch.allclose(q(td2)["state_action_value"], q(td)["state_action_value"])
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [("actor_activation", "swish", "activation 'swish'"), ("actor_hidden", [], "actor_hidden"), ("distribution", "beta", "distribution")],
+)
+def test_bad_model_config(env, field: str, value, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make_actor(ModelConfig(**{field: value}), 8, env.action_spec_unbatched)

@@ -1,0 +1,106 @@
+"""The A2C objective and its extension point for further loss terms."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import LossModule
+
+from psvrl.config import AlgoConfig, ModelConfig, QTTaskConfig
+from psvrl.envs.factory import make_qt_env
+from psvrl.modules import make_actor, make_state_value_critic
+from psvrl.objectives import LOSS_TERMS, make_objective, make_optimizer, register_loss_term
+
+
+@pytest.fixture()
+def setup():
+    torch.manual_seed(0)
+    env = make_qt_env(QTTaskConfig(episode_steps=50), num_envs=4, seed=0)
+    actor = make_actor(ModelConfig(), 8, env.action_spec_unbatched)
+    critic = make_state_value_critic(ModelConfig(), 8)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        batch = env.rollout(20, actor, break_when_any_done=False)
+    return env, actor, critic, batch
+
+
+def test_a2c_returns_separate_terms(setup) -> None:
+    _, actor, critic, batch = setup
+    objective = make_objective(AlgoConfig(), actor, critic)
+    objective.estimate(batch)
+    assert {"advantage", "value_target"} <= set(batch.keys())
+    assert abs(float(batch["advantage"].mean())) < 1e-5  # normalised
+    losses = objective(batch.reshape(-1))
+    assert {"loss_objective", "loss_critic", "loss_entropy"} <= set(losses.keys())
+    total = objective.total(losses)
+    expected = losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"]
+    torch.testing.assert_close(total, expected)
+    assert objective.total(losses, critic_only=True) is losses["loss_critic"]
+
+
+def test_reward_scale_scales_targets(setup) -> None:
+    _, actor, critic, batch = setup
+    raw = batch["next", "reward"].clone()
+    objective = make_objective(AlgoConfig(reward_scale=0.1), actor, critic)
+    objective.estimate(batch)
+    torch.testing.assert_close(batch["next", "reward"], raw * 0.1)
+
+
+def test_a2c_step_moves_both_networks(setup) -> None:
+    _, actor, critic, batch = setup
+    objective = make_objective(AlgoConfig(), actor, critic)
+    opt = make_optimizer(AlgoConfig(optimizer="adam", lr=1e-2), objective.parameters())
+    before_a = [p.clone() for p in actor.parameters()]
+    before_c = [p.clone() for p in critic.parameters()]
+    objective.estimate(batch)
+    objective.total(objective(batch.reshape(-1))).backward()
+    opt.step()
+    assert any(not torch.equal(a, b) for a, b in zip(before_a, actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(before_c, critic.parameters()))
+    groups = objective.parameter_groups()
+    assert len(groups["actor"]) == len(list(actor.parameters()))
+    assert len(groups["critic"]) == len(list(critic.parameters()))
+
+
+class ActionL2(LossModule):
+    """A real extra term: penalises large mean voltage moves (keys of its own)."""
+
+    def __init__(self, actor) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, tensordict):
+        td = self.actor(tensordict.select("observation").clone())
+        return TensorDict({"loss_action_l2": (td["loc"] ** 2).mean()}, batch_size=[])
+
+
+def test_extra_loss_terms_are_added_not_edited(setup) -> None:
+    _, actor, critic, batch = setup
+    name = "action_l2_test"
+    if name not in LOSS_TERMS:
+        register_loss_term(name, lambda algo, a, c: ActionL2(a))
+    objective = make_objective(AlgoConfig(), actor, critic, extra_terms=(name,))
+    objective.estimate(batch)
+    losses = objective(batch.reshape(-1))
+    assert "loss_action_l2" in losses.keys()
+    total = objective.total(losses)
+    torch.testing.assert_close(
+        total, losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] + losses["loss_action_l2"]
+    )
+    with pytest.raises(KeyError, match="already registered"):
+        register_loss_term(name, lambda algo, a, c: ActionL2(a))
+    with pytest.raises(ValueError, match="not registered"):
+        make_objective(AlgoConfig(), actor, critic, extra_terms=("nope",))
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [("optimizer", "sgd2", "optimizer"), ("estimator", "mc", "estimator"), ("gamma", 1.5, "gamma"), ("lr", -1.0, "lr")],
+)
+def test_bad_algo_config(setup, field: str, value, match: str) -> None:
+    _, actor, critic, _ = setup
+    algo = AlgoConfig(**{field: value})
+    with pytest.raises(ValueError, match=match):
+        objective = make_objective(algo, actor, critic)
+        make_optimizer(algo, objective.parameters())
