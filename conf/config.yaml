@@ -3,13 +3,13 @@ defaults:
   - train_schema
   - task: qt_servo
   - algo: a2c
-  - model: thesis
+  - model: tanh
   - collector: single
   - _self_
 
 seed: 0
 device: cpu
 num_threads: 0
-eval_every: 10
+eval_every: 40
 progress: true
 out: ""

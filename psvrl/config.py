@@ -75,6 +75,7 @@ class ModelConfig:
     critic_activation: str = "sigmoid"
     critic: str = "state_value"  # state_value V(s) | action_value Q(s, a) (thesis eq 3.16)
     distribution: str = "tanh_normal"  # tanh_normal | normal (clipped by the env)
+    head: str = "move"  # move (thesis: mu is the move) | target (mu moves toward a voltage target)
     init_std: float = 0.1  # initial policy std as a fraction of the action bound
 
 

@@ -79,9 +79,10 @@ class Experiment:
         probe = self.make_env(num_envs=1, seed=int(cfg.seed))
         self.obs_dim = probe.observation_spec["observation"].shape[-1]
         self.action_spec = probe.action_spec_unbatched
+        self.actuator_spec = probe.observation_spec_unbatched["plant", "v"]
         self.validation_env = self.make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
         # 3. models
-        self.actor = make_actor(cfg.model, self.obs_dim, self.action_spec)
+        self.actor = make_actor(cfg.model, self.obs_dim, self.action_spec, actuator_spec=self.actuator_spec)
         self.critic = make_state_value_critic(cfg.model, self.obs_dim)
         # 4. loss and optimiser
         self.objective = make_objective(cfg.algo, self.actor, self.critic)
@@ -180,6 +181,7 @@ class Experiment:
                 if cfg.eval_every and self.batches % int(cfg.eval_every) == 0:
                     val = self._validate()
                     eval_rows.append({"frames": self.frames, **val})
+                    _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
                 if progress is not None:
                     progress.update(n)
                     recent = self.returns[-16:]
@@ -195,7 +197,7 @@ class Experiment:
         val = self._validate()
         eval_rows.append({"frames": self.frames, **val})
         self._save("last.pt")
-        (self.run_dir / "validation.json").write_text(json.dumps(eval_rows, indent=1))
+        _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
         result = self.final_evaluation(train_wall)
         return result
 

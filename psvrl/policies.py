@@ -35,7 +35,9 @@ def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
             f"checkpoint was trained with a {checkpoint['obs_dim']}-dim observation "
             f"(task.observation={checkpoint['task'].get('observation')!r}), the env gives {obs_dim}"
         )
-    actor = make_actor(model, obs_dim, env.action_spec_unbatched)
+    actor = make_actor(
+        model, obs_dim, env.action_spec_unbatched, actuator_spec=env.observation_spec_unbatched["plant", "v"]
+    )
     actor.load_state_dict(checkpoint["actor"])
     return actor.eval()
 

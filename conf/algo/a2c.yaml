@@ -1,13 +1,15 @@
-# A2C with entropy bonus (eqs 3.6-3.7, 4.27). Typed by AlgoConfig.
+# A2C with entropy bonus (eqs 3.6-3.7, 4.27). Typed by AlgoConfig. The values are the
+# best of the sweep recorded in docs/design.md ("Training settings"), not the thesis's
+# (which it does not give beyond the optimiser).
 defaults:
   - a2c_schema
 
 name: a2c
-optimizer: rmsprop
-lr: 3.0e-4
-gamma: 0.99
+optimizer: adam
+lr: 5.0e-5
+gamma: 0.995
 estimator: gae
-gae_lambda: 0.95
+gae_lambda: 0.98
 entropy_coeff: 1.0e-3
 critic_coeff: 0.5
 loss_critic_type: l2
@@ -15,5 +17,5 @@ max_grad_norm: 1.0
 normalize_advantage: true
 anneal_lr: false
 num_minibatches: 1
-reward_scale: 0.05
+reward_scale: 0.02
 critic_warmup_batches: 0

@@ -4,6 +4,6 @@ defaults:
 
 kind: single
 num_workers: 1
-envs_per_worker: 64
-frames_per_batch: 6400
-total_frames: 2000000
+envs_per_worker: 128
+frames_per_batch: 4096
+total_frames: 6000000

@@ -8,4 +8,5 @@ critic_hidden: [100]
 critic_activation: sigmoid
 critic: state_value
 distribution: tanh_normal
+head: move
 init_std: 0.1

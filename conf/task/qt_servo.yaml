@@ -12,5 +12,5 @@ noise_std: 0.0        # cm
 initial: random       # nominal | random
 setpoints: random     # training schedules: random | standard | FILE.csv
 eval_setpoints: standard
-observation: voltages # thesis (eq 3.12) | voltages (eq 3.12 + v1, v2)
+observation: voltages_error # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h)
 param_spread: 0.0

@@ -40,13 +40,26 @@ def _get(cfg: Any, key: str):
     return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
 
 
-def make_actor(model: Any, obs_dim: int, action_spec: Bounded) -> ProbabilisticActor:
+def make_actor(
+    model: Any,
+    obs_dim: int,
+    action_spec: Bounded,
+    actuator_key: Any = ("plant", "v"),
+    actuator_spec: Bounded | None = None,
+) -> ProbabilisticActor:
     """The Gaussian actor of eqs 3.12-3.15.
 
     Args:
-        model: a ``ModelConfig``.
+        model: a ``ModelConfig``. ``model.head="move"`` is the thesis's head: the network's
+            ``mu`` is the mean voltage move. ``model.head="target"``: the network outputs a
+            voltage *target* inside the pump range and the mean move is the step toward it,
+            ``mu = dv_max tanh((target - v) / dv_max)``; the action is still the move of
+            eqs 3.14-3.15, but the policy holds its voltage where the target is instead of
+            integrating every bias of its mean (see docs/design.md).
         obs_dim: size of the flat ``"observation"``.
         action_spec: the env's (unbatched) bounded action spec.
+        actuator_key: where the env keeps the actuator value the moves act on (``head="target"``).
+        actuator_spec: its bounded spec (the pump range), needed for ``head="target"``.
     """
     act_dim = action_spec.shape[-1]
     hidden = list(_get(model, "actor_hidden"))
@@ -72,16 +85,27 @@ def make_actor(model: Any, obs_dim: int, action_spec: Bounded) -> ProbabilisticA
         last.bias[act_dim:] = bias
     low, high = action_spec.space.low, action_spec.space.high
     half = (high - low) / 2
+    head = _get(model, "head")
+    in_keys: list = ["observation"]
+    if head == "target":
+        if actuator_spec is None:
+            raise ValueError("model.head='target' needs the actuator's bounded spec (the pump range)")
+        with torch.no_grad():
+            last.bias[:act_dim] = 0.0  # target starts mid-range
+        module = _TargetHead(module, actuator_spec.space.low, actuator_spec.space.high, half)
+        in_keys = ["observation", actuator_key]
+    elif head != "move":
+        raise ValueError(f"model.head={head!r}; allowed: 'move', 'target'")
     distribution = _get(model, "distribution")
     if distribution == "tanh_normal":
         # loc/scale act on the pre-tanh variable, in units of the action bound.
         dist_class, dist_kwargs = TanhNormal, {"low": low, "high": high}
     elif distribution == "normal":
         dist_class, dist_kwargs = IndependentNormal, {}
-        module = nn.Sequential(module, _Scale(half))
+        module = _Chain(module, _Scale(half))
     else:
         raise ValueError(f"model.distribution={distribution!r}; allowed: 'tanh_normal', 'normal'")
-    td_module = TensorDictModule(module, in_keys=["observation"], out_keys=["loc", "scale"])
+    td_module = TensorDictModule(module, in_keys=in_keys, out_keys=["loc", "scale"])
     return ProbabilisticActor(
         td_module,
         in_keys=["loc", "scale"],
@@ -90,6 +114,27 @@ def make_actor(model: Any, obs_dim: int, action_spec: Bounded) -> ProbabilisticA
         distribution_kwargs=dist_kwargs,
         return_log_prob=True,
     )
+
+
+class _TargetHead(nn.Module):
+    """(observation, v) -> (loc, scale) of a move toward a network-chosen voltage target.
+
+    ``loc`` is in units of the action bound (pre-tanh for TanhNormal): ``(target - v) / bound``,
+    so the mean move is ``bound * tanh((target - v) / bound)`` and the policy settles where
+    its target equals the present voltage.
+    """
+
+    def __init__(self, body: nn.Module, v_low: torch.Tensor, v_high: torch.Tensor, bound: torch.Tensor) -> None:
+        super().__init__()
+        self.body = body
+        self.register_buffer("v_low", v_low.clone())
+        self.register_buffer("v_span", (v_high - v_low).clone())
+        self.register_buffer("bound", bound.clone())
+
+    def forward(self, observation: torch.Tensor, voltage: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raw, scale = self.body(observation)
+        target = self.v_low + self.v_span * torch.sigmoid(raw)
+        return (target - voltage) / self.bound, scale
 
 
 class _Scale(nn.Module):
@@ -128,6 +173,17 @@ def make_action_value_critic(model: Any, obs_dim: int, act_dim: int) -> ValueOpe
         in_keys=["observation", "action"],
         out_keys=["state_action_value"],
     )
+
+
+class _Chain(nn.Module):
+    """``second(first(*inputs))`` for a first module with several inputs."""
+
+    def __init__(self, first: nn.Module, second: nn.Module) -> None:
+        super().__init__()
+        self.first, self.second = first, second
+
+    def forward(self, *inputs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.second(self.first(*inputs))
 
 
 class _CatInputs(nn.Module):

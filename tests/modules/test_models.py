@@ -64,3 +64,27 @@ def test_critics_shapes(env) -> None:
 def test_bad_model_config(env, field: str, value, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         make_actor(ModelConfig(**{field: value}), 8, env.action_spec_unbatched)
+
+
+@pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
+def test_target_head_moves_toward_its_target(env, distribution: str) -> None:
+    actuator = env.observation_spec_unbatched["plant", "v"]
+    actor = make_actor(ModelConfig(head="target", distribution=distribution), 8, env.action_spec_unbatched, actuator_spec=actuator)
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        low = td.clone()
+        low["plant", "v"] = torch.zeros(8, 2)  # far below any target: move up at the bound
+        high = td.clone()
+        high["plant", "v"] = torch.full((8, 2), 6.0)  # far above: move down at the bound
+        up, down = actor(low)["action"], actor(high)["action"]
+    assert (up > 0.45).all() and (down < -0.45).all()
+    # the target is the same for both (it depends on the observation only), and lies in the pump range
+    head = next(m for m in actor.modules() if type(m).__name__ == "_TargetHead")
+    raw, _ = head.body(td["observation"])
+    target = head.v_low + head.v_span * torch.sigmoid(raw)
+    assert ((target >= 0) & (target <= 6)).all()
+
+
+def test_target_head_needs_the_pump_range(env) -> None:
+    with pytest.raises(ValueError, match="pump range"):
+        make_actor(ModelConfig(head="target"), 8, env.action_spec_unbatched)
