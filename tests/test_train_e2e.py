@@ -81,10 +81,11 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
     assert "cannot be read" in proc.stderr
 
 
-def test_multi_sync_collector_trains_under_spawn(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind", ["multi_sync", "multi_async"])
+def test_multi_process_collectors_train_under_spawn(tmp_path: Path, kind: str) -> None:
     proc = _run(
         "psvrl.train",
-        "collector=multi_sync",
+        f"collector={kind}",
         "collector.num_workers=2",
         "collector.envs_per_worker=2",
         "collector.frames_per_batch=64",
@@ -96,5 +97,10 @@ def test_multi_sync_collector_trains_under_spawn(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = list(csv.DictReader((tmp_path / "ms" / "metrics.csv").open()))
-    # 256 frames over 2 workers x 2 copies = 64 steps each = 2 episodes of 32 steps per copy.
-    assert len(rows) == 8
+    assert int(rows[-1]["frames"]) == 256
+    if kind == "multi_sync":
+        # 256 frames over 2 workers x 2 copies = 64 steps each = 2 episodes of 32 steps per copy.
+        assert len(rows) == 8
+    else:
+        # async batches come from whichever worker is ready: episodes end in whole 32-step units
+        assert 4 <= len(rows) <= 8

@@ -57,8 +57,8 @@ def tune_pi(task: QTTaskConfig | None = None, n_schedules: int = 8, seed: int = 
         n_schedules, task.episode_steps, params.to_tensordict((n_schedules,)), ReachableRegion(), gen
     )
     crossed = not params.minimum_phase
-    kps = [0.2, 0.3, 0.5, 0.8, 1.2, 2.0, 3.0, 5.0]
-    tis = [20.0, 30.0, 45.0, 60.0, 80.0, 100.0, 150.0, 250.0]
+    kps = [0.05, 0.1, 0.2, 0.3, 0.5, 0.8, 1.2, 2.0, 3.0, 5.0]
+    tis = [15.0, 20.0, 30.0, 45.0, 60.0, 80.0, 100.0, 150.0, 250.0, 400.0]
     loop = list(itertools.product(kps, tis))
     grid = [PIGains(a, b, c, d, crossed) for (a, b), (c, d) in itertools.product(loop, loop)]
     mse = torch.cat([evaluate_gains(task, grid[i : i + 300], schedules) for i in range(0, len(grid), 300)])
