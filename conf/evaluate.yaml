@@ -2,6 +2,7 @@
 defaults:
   - evaluate_schema
   - task: qt_servo
+  - override hydra/job_logging: stdout
   - _self_
 
 policy: pretrained
@@ -10,7 +11,8 @@ seed: 700001
 task:
   setpoints: standard   # the schedule evaluated: standard | random | FILE.csv
 
+# An evaluation writes only `out`: no run directory, no log file.
 hydra:
   run:
-    dir: outputs/evaluate/${now:%Y-%m-%d_%H-%M-%S}
+    dir: .
   output_subdir: null

@@ -45,3 +45,37 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"checkpoint {str(path)!r} is not a psvrl checkpoint (format {FORMAT!r} expected)")
     return data
+
+
+POLICY_KEYS = ("actor", "model", "task", "obs_dim", "frames", "batches", "validation")
+
+
+def export_policy(src: str | Path, dst: str | Path) -> Path:
+    """Copy only what acting needs (actor weights, model and task config) into ``dst``.
+
+    This is how the shipped ``psvrl/pretrained/*.pt`` files are made: no optimiser or critic
+    state, so the file stays small.
+    """
+    data = load_checkpoint(src)
+    return save_checkpoint(dst, {k: data[k] for k in POLICY_KEYS if k in data})
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        prog="python -m psvrl.checkpoint", description="Export the policy part of a checkpoint."
+    )
+    parser.add_argument("command", choices=["export"])
+    parser.add_argument("src", type=Path)
+    parser.add_argument("dst", type=Path)
+    args = parser.parse_args(argv)
+    try:
+        out = export_policy(args.src, args.dst)
+    except CheckpointError as exc:
+        parser.exit(2, f"error: {exc}\n")
+    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB)")
+
+
+if __name__ == "__main__":
+    main()
