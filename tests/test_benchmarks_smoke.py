@@ -124,3 +124,4 @@ def test_training_run_reports_its_frames_and_own_peak_memory() -> None:
     assert out["peak_rss_mb"] > 100  # torch alone takes more: this is the child's, in MB
     assert out["command"].startswith("python -m psvrl.train collector.total_frames=128 eval_every=0 progress=false")
     assert "hydra.run.dir" not in out["command"]
+    assert out["config"]["num_threads"] == 1 and out["config"]["collector"]["envs_per_worker"] == 8

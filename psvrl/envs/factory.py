@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, Transform, TransformedEnv
 
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
@@ -28,7 +28,52 @@ OBSERVATIONS: dict[str, list] = {
     "thesis": [("measurement", "h"), ("setpoint", "h")],  # eq 3.12
     "voltages": [("measurement", "h"), ("setpoint", "h"), ("plant", "v")],  # eq 3.12 + v (Markov)
     "voltages_error": [("measurement", "h"), ("setpoint", "h"), ("plant", "v"), ("setpoint", "error")],
+    "voltages_integral": [
+        ("measurement", "h"),
+        ("setpoint", "h"),
+        ("plant", "v"),
+        ("setpoint", "error"),
+        ("setpoint", "error_integral"),
+    ],
 }
+
+
+class ErrorIntegral(Transform):
+    """Clamped running integral of the tracking error, ``("setpoint", "error_integral")``.
+
+    ``I_{k+1} = clip(I_k + e_{k+1} dt / tau, -limit, limit)``, zero at reset. It gives a
+    static policy what a PI's integrator gives the PI: a state that keeps moving until the
+    error is zero, so the steady state needs no exact inverse of the plant. The clamp is the
+    anti-windup. Units: cm (an error of 1 cm held for ``tau`` seconds adds 1).
+    """
+
+    def __init__(self, dt: float, tau: float = 100.0, limit: float = 5.0) -> None:
+        super().__init__(in_keys=[("setpoint", "error")], out_keys=[("setpoint", "error_integral")])
+        self.dt, self.tau, self.limit = float(dt), float(tau), float(limit)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        previous = tensordict.get(("setpoint", "error_integral"))
+        error = next_tensordict["setpoint", "error"]
+        next_tensordict.set(
+            ("setpoint", "error_integral"), (previous + error * self.dt / self.tau).clamp(-self.limit, self.limit)
+        )
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        error = tensordict_reset["setpoint", "error"]
+        fresh = torch.zeros_like(error)
+        if tensordict is not None and "_reset" in tensordict.keys() and ("setpoint", "error_integral") in tensordict.keys(True):
+            keep = ~tensordict["_reset"].reshape(error.shape[:-1]).unsqueeze(-1)
+            fresh = torch.where(keep, tensordict["setpoint", "error_integral"], fresh)
+        tensordict_reset.set(("setpoint", "error_integral"), fresh)
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        error = observation_spec["setpoint", "error"]
+        observation_spec["setpoint", "error_integral"] = Bounded(
+            -self.limit, self.limit, shape=error.shape, device=error.device
+        )
+        return observation_spec
 
 
 class TrackingError(Transform):
@@ -100,7 +145,7 @@ def observation_norm(task: Any, params: QuadrupleTankParams) -> tuple[torch.Tens
         if key[-1] == "v":
             lo, hi = params.v_min, params.v_max
             width = 2
-        elif key[-1] == "error":
+        elif key[-1] in ("error", "error_integral"):
             lo, hi = -params.tank_height / 4, params.tank_height / 4  # +-5 cm -> +-2
             width = 2
         else:
@@ -158,6 +203,7 @@ def make_qt_env(
     transforms = Compose(
         StepCounter(max_steps=int(task["episode_steps"])),  # truncation at 2.5 h (§3.4)
         TrackingError(),
+        ErrorIntegral(dt=float(task["dt"])),
         CatTensors(in_keys=OBSERVATIONS[task["observation"]], out_key="observation", del_keys=False, sort=False),
         ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
         RewardSum(),

@@ -19,14 +19,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
 
 __all__ = [
+    "PlantCoefficients",
     "QuadrupleTankParams",
     "derivatives",
+    "derivatives_from_coefficients",
     "euler_step",
+    "euler_step_from_coefficients",
+    "plant_coefficients",
     "steady_state_levels",
     "steady_state_voltages",
 ]
@@ -105,6 +110,71 @@ def _stack_params(params: TensorDict, *names: str) -> torch.Tensor:
     return torch.stack([params[n] for n in names], dim=-1)
 
 
+class PlantCoefficients(NamedTuple):
+    """The per-copy constants of eqs 3.8-3.11, gathered once from a parameter TensorDict.
+
+    :func:`derivatives` and :func:`euler_step` read eight parameters by name and stack them
+    on every call; an env that steps the same plants millions of times builds these once
+    (:func:`plant_coefficients`) and calls the ``*_from_coefficients`` variants, which give
+    bit-identical results. Every field has the parameters' batch shape plus a last dimension
+    of 4 (one column per tank, already expanded: torch's CPU kernels are several times
+    slower when they broadcast a ``[..., 1]`` operand).
+    """
+
+    two_g: torch.Tensor  # cm/s^2, 2 g of Torricelli's law
+    hole: torch.Tensor  # cm^2, outlet holes a1..a4
+    area: torch.Tensor  # cm^2, cross-sections A1..A4
+    pump_gain: torch.Tensor  # cm^3/(V s): gamma1 k1, gamma2 k2, (1-gamma2) k2, (1-gamma1) k1
+    pump_of_tank: torch.Tensor  # int64 [4]: the pump that feeds each tank, (v1, v2, v2, v1)
+    empty: torch.Tensor  # cm, zero: the lower clip of the levels
+    height: torch.Tensor  # cm, tank height: the upper clip of the levels
+
+
+def plant_coefficients(params: TensorDict) -> PlantCoefficients:
+    """Gather the constants of eqs 3.8-3.11 from ``params`` (batch shape ``[...]``)."""
+    k1, k2 = params["k1"], params["k2"]
+    g1, g2 = params["gamma1"], params["gamma2"]
+
+    def per_tank(x: torch.Tensor) -> torch.Tensor:
+        return x.unsqueeze(-1).expand(*x.shape, 4).contiguous()
+
+    height = per_tank(params["tank_height"])
+    return PlantCoefficients(
+        two_g=per_tank(2.0 * params["g"]),
+        hole=_stack_params(params, "a1", "a2", "a3", "a4"),
+        area=_stack_params(params, "A1", "A2", "A3", "A4"),
+        # the products are taken in the order eqs 3.8-3.11 are written, (gamma k) v, so the
+        # flows round exactly as in the equations
+        pump_gain=torch.stack([g1 * k1, g2 * k2, (1.0 - g2) * k2, (1.0 - g1) * k1], dim=-1),
+        pump_of_tank=torch.tensor([0, 1, 1, 0], device=height.device),
+        empty=torch.zeros_like(height),
+        height=height,
+    )
+
+
+def derivatives_from_coefficients(h: torch.Tensor, v: torch.Tensor, coeffs: PlantCoefficients) -> torch.Tensor:
+    """dh/dt of eqs 3.8-3.11 in cm/s from prepared coefficients (see :func:`derivatives`)."""
+    outflow = coeffs.hole * torch.sqrt(coeffs.two_g * h.clamp_min(0.0))  # cm^3/s, Torricelli
+    inflow = coeffs.pump_gain * v.index_select(-1, coeffs.pump_of_tank)
+    if inflow.shape != outflow.shape:  # levels with more batch dimensions than the voltages
+        inflow = inflow.expand(torch.broadcast_shapes(inflow.shape, outflow.shape)).clone()
+    # tank 3 drains into tank 1 (eq 3.8), tank 4 into tank 2 (eq 3.9)
+    inflow.narrow(-1, 0, 2).add_(outflow.narrow(-1, 2, 2))
+    return (inflow - outflow) / coeffs.area
+
+
+def euler_step_from_coefficients(
+    h: torch.Tensor, v: torch.Tensor, coeffs: PlantCoefficients, dt: float, substeps: int = 1
+) -> torch.Tensor:
+    """:func:`euler_step` from prepared coefficients (bit-identical results)."""
+    if substeps < 1:
+        raise ValueError(f"substeps={substeps!r} must be an integer >= 1")
+    h_dt = dt / substeps
+    for _ in range(substeps):
+        h = torch.clamp(h + derivatives_from_coefficients(h, v, coeffs) * h_dt, coeffs.empty, coeffs.height)
+    return h
+
+
 def derivatives(h: torch.Tensor, v: torch.Tensor, params: TensorDict) -> torch.Tensor:
     """dh/dt of eqs 3.8-3.11 in cm/s.
 
@@ -116,23 +186,7 @@ def derivatives(h: torch.Tensor, v: torch.Tensor, params: TensorDict) -> torch.T
     Returns:
         ``[..., 4]`` level rates in cm/s.
     """
-    area = _stack_params(params, "A1", "A2", "A3", "A4")
-    hole = _stack_params(params, "a1", "a2", "a3", "a4")
-    g = params["g"].unsqueeze(-1)
-    outflow = hole * torch.sqrt(2.0 * g * h.clamp_min(0.0))  # cm^3/s, Torricelli
-    k1, k2 = params["k1"], params["k2"]
-    g1, g2 = params["gamma1"], params["gamma2"]
-    v1, v2 = v[..., 0], v[..., 1]
-    inflow = torch.stack(
-        [
-            outflow[..., 2] + g1 * k1 * v1,  # eq 3.8: tank 3 drains into tank 1
-            outflow[..., 3] + g2 * k2 * v2,  # eq 3.9: tank 4 drains into tank 2
-            (1.0 - g2) * k2 * v2,  # eq 3.10
-            (1.0 - g1) * k1 * v1,  # eq 3.11
-        ],
-        dim=-1,
-    )
-    return (inflow - outflow) / area
+    return derivatives_from_coefficients(h, v, plant_coefficients(params))
 
 
 def euler_step(h: torch.Tensor, v: torch.Tensor, params: TensorDict, dt: float, substeps: int = 1) -> torch.Tensor:
@@ -143,11 +197,7 @@ def euler_step(h: torch.Tensor, v: torch.Tensor, params: TensorDict, dt: float, 
     """
     if substeps < 1:
         raise ValueError(f"substeps={substeps!r} must be an integer >= 1")
-    height = params["tank_height"].unsqueeze(-1)
-    h_dt = dt / substeps
-    for _ in range(substeps):
-        h = torch.minimum((h + h_dt * derivatives(h, v, params)).clamp_min(0.0), height)
-    return h
+    return euler_step_from_coefficients(h, v, plant_coefficients(params), dt, substeps)
 
 
 def steady_state_levels(v: torch.Tensor, params: TensorDict) -> torch.Tensor:
