@@ -61,7 +61,7 @@ class QTTaskConfig:
     initial: str = "random"  # nominal | random
     setpoints: str = "random"  # random | standard | path to a CSV file (training)
     eval_setpoints: str = "standard"  # standard | random | path to a CSV file (evaluation)
-    observation: str = "voltages"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h)
+    observation: str = "voltages"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h) | voltages_integral
     param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
 
 

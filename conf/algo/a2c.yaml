@@ -6,7 +6,7 @@ defaults:
 
 name: a2c
 optimizer: adam
-lr: 5.0e-5
+lr: 2.0e-4
 gamma: 0.995
 estimator: gae
 gae_lambda: 0.98
@@ -15,7 +15,7 @@ critic_coeff: 0.5
 loss_critic_type: l2
 max_grad_norm: 1.0
 normalize_advantage: true
-anneal_lr: false
+anneal_lr: true
 num_minibatches: 1
 reward_scale: 0.02
 critic_warmup_batches: 0

@@ -8,5 +8,5 @@ critic_hidden: [100]
 critic_activation: tanh
 critic: state_value
 distribution: tanh_normal
-head: move
+head: target
 init_std: 0.1

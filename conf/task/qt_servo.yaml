@@ -12,5 +12,5 @@ noise_std: 0.0        # cm
 initial: random       # nominal | random
 setpoints: random     # training schedules: random | standard | FILE.csv
 eval_setpoints: standard
-observation: voltages_error # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h)
+observation: voltages_integral # thesis (eq 3.12) | voltages | voltages_error | voltages_integral (see docs/design.md)
 param_spread: 0.0

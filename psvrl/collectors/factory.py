@@ -63,7 +63,8 @@ def make_collector(
             f"collector.frames_per_batch={frames} must be a positive multiple of num_workers x "
             f"envs_per_worker = {envs_total} (every env copy steps the same number of times)"
         )
-    common = dict(frames_per_batch=frames, total_frames=total, trust_policy=True)
+    # The policies here need no extra env transforms: opt out of torchrl 0.15's auto-registration.
+    common = dict(frames_per_batch=frames, total_frames=total, trust_policy=True, auto_register_policy_transforms=False)
     if kind == "single":
         env_fn = functools.partial(make_env, num_envs=per_worker, seed=seed)
         return Collector(env_fn, policy, **common)
