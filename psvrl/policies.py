@@ -49,8 +49,13 @@ def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedE
     always fed the observation it was trained on; the caller builds ``env`` for it.
     """
     if spec == "pi":
-        env, policy = attach_pi(env, PIGains())
-        return env, policy, {"policy": "pi", "gains": str(PIGains())}
+        # The pairing follows the plant (crossed for gamma1 + gamma2 < 1, §3.3); the gains are
+        # those tuned for the thesis's plant (psvrl.controllers.tune re-tunes them).
+        plant = getattr(env.base_env, "plant", None)
+        plant = plant[0] if isinstance(plant, (list, tuple)) else plant  # per-copy plants: the first
+        gains = PIGains(crossed=not plant.minimum_phase) if plant is not None else PIGains()
+        env, policy = attach_pi(env, gains)
+        return env, policy, {"policy": "pi", "gains": str(gains)}
     path = pretrained_path(task["name"]) if spec == "pretrained" else Path(spec)
     if spec != "pretrained" and not path.exists():
         raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi' or the path of a checkpoint file")

@@ -154,3 +154,14 @@ def test_attach_pi_reuses_an_existing_init_tracker():
     with torch.no_grad():
         rollout = env.rollout(12, policy, break_when_any_done=False)
     assert rollout["is_init"].squeeze(-1).sum() == 4  # steps 0 and 10 of both copies
+
+
+def test_policy_pi_follows_the_plant_pairing():
+    from psvrl.policies import make_policy
+
+    for gammas, crossed in (((0.35, 0.35), True), ((0.7, 0.6), False)):
+        task = QTTaskConfig()
+        task.plant.gamma1, task.plant.gamma2 = gammas
+        env = make_qt_env(task, num_envs=2, setpoints="standard")
+        _, policy, info = make_policy("pi", vars(task), env)
+        assert bool(policy.crossed.all()) is crossed, info
