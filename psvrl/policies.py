@@ -6,7 +6,6 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from omegaconf import OmegaConf
 from torch import nn
 from torchrl.envs import TransformedEnv
 
@@ -72,6 +71,3 @@ def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
         raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi' or the path of a checkpoint file")
     return {"observation": load_checkpoint(path)["task"]["observation"]}
 
-
-def to_container(cfg: Any) -> dict:
-    return OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
