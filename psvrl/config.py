@@ -98,6 +98,9 @@ class AlgoConfig:
     num_minibatches: int = 1  # gradient steps per collected batch (1 = plain A2C)
     reward_scale: float = 0.05  # rewards are multiplied by this before returns are estimated
     critic_warmup_batches: int = 0  # batches that train only the critic before the actor moves
+    bc_expert: str = ""  # "" (none) | pi: clone this controller into the actor before A2C
+    bc_envs: int = 32  # expert rollouts for cloning, one 1800-step episode each
+    bc_epochs: int = 10
 
 
 @dataclass

@@ -84,6 +84,18 @@ class Experiment:
         # 3. models
         self.actor = make_actor(cfg.model, self.obs_dim, self.action_spec, actuator_spec=self.actuator_spec)
         self.critic = make_state_value_critic(cfg.model, self.obs_dim)
+        # 3b. optional warm start: clone an expert controller into the actor (coerced learning)
+        self.bc_report: dict | None = None
+        if cfg.algo.bc_expert:
+            from psvrl.objectives.bc import collect_expert, pretrain_actor
+
+            if cfg.algo.bc_expert != "pi":
+                raise ValueError(f"algo.bc_expert={cfg.algo.bc_expert!r}; allowed: '' (none) or 'pi'")
+            data = collect_expert(
+                self.make_env, "pi", int(cfg.algo.bc_envs), int(self.task["episode_steps"]), seed=int(cfg.seed) + 424_242
+            )
+            mse = pretrain_actor(self.actor, data, epochs=int(cfg.algo.bc_epochs), seed=int(cfg.seed))
+            self.bc_report = {"expert": cfg.algo.bc_expert, "frames": int(data.numel()), "action_mse": mse}
         # 4. loss and optimiser
         self.objective = make_objective(cfg.algo, self.actor, self.critic)
         self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
@@ -138,6 +150,10 @@ class Experiment:
             progress = tqdm(total=total, unit="frame", unit_scale=True, dynamic_ncols=True)
         start = time.perf_counter()
         eval_rows = []
+        if self.bc_report is not None:
+            # the cloned policy is the first candidate for best.pt
+            _atomic_write(self.run_dir / "bc.json", json.dumps(self.bc_report, indent=1))
+            eval_rows.append({"frames": 0, **self._validate()})
         with csv_path.open("w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=CSV_FIELDS)
             writer.writeheader()

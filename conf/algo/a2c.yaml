@@ -19,3 +19,6 @@ anneal_lr: true
 num_minibatches: 1
 reward_scale: 0.02
 critic_warmup_batches: 0
+bc_expert: ""
+bc_envs: 32
+bc_epochs: 10
