@@ -10,6 +10,6 @@ defaults:
 seed: 0
 device: cpu
 num_threads: 1   # torch threads in the trainer; 1 is fastest on 2 cores (benchmarks/qt_throughput.py)
-eval_every: 40
+eval_every: 3
 progress: true
 out: ""

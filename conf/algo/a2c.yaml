@@ -6,11 +6,11 @@ defaults:
 
 name: a2c
 optimizer: adam
-lr: 2.0e-4
+lr: 1.0e-5
 gamma: 0.995
 estimator: gae
-gae_lambda: 0.98
-entropy_coeff: 1.0e-3
+gae_lambda: 1.0
+entropy_coeff: 0.0
 critic_coeff: 0.5
 loss_critic_type: l2
 max_grad_norm: 1.0
@@ -18,7 +18,7 @@ normalize_advantage: true
 anneal_lr: true
 num_minibatches: 1
 reward_scale: 0.02
-critic_warmup_batches: 0
-bc_expert: ""
-bc_envs: 32
-bc_epochs: 10
+critic_warmup_batches: 25
+bc_expert: pi        # clone the tuned PI into the actor first ("" for pure A2C)
+bc_envs: 64
+bc_epochs: 30

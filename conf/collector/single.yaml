@@ -5,5 +5,5 @@ defaults:
 kind: single
 num_workers: 1
 envs_per_worker: 128
-frames_per_batch: 4096
-total_frames: 6000000
+frames_per_batch: 16384
+total_frames: 2000000

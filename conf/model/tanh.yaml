@@ -9,4 +9,4 @@ critic_activation: tanh
 critic: state_value
 distribution: tanh_normal
 head: target
-init_std: 0.1
+init_std: 0.05
