@@ -104,3 +104,16 @@ def test_multi_process_collectors_train_under_spawn(tmp_path: Path, kind: str) -
     else:
         # async batches come from whichever worker is ready: episodes end in whole 32-step units
         assert 4 <= len(rows) <= 8
+
+
+def test_evaluate_reads_a_schedule_file(tmp_path: Path) -> None:
+    schedule = tmp_path / "sched.csv"
+    schedule.write_text("time_s,h1_sp,h2_sp\n0,12,14\n150,9,12\n")
+    out = tmp_path / "pi.json"
+    proc = _run("psvrl.evaluate", "policy=pi", f"task.setpoints={schedule}", "task.episode_steps=60", f"out={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(out.read_text())["schedule"] == str(schedule)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("time_s,h1_sp,h2_sp\n0,12,14\n-5,9,12\n")
+    proc = _run("psvrl.evaluate", "policy=pi", f"task.setpoints={bad}")
+    assert proc.returncode == 2 and "row 3" in proc.stderr
