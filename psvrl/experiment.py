@@ -65,6 +65,12 @@ class Experiment:
     def __init__(self, cfg: Any, run_dir: str | Path) -> None:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
+        existing = [n for n in ("best.pt", "last.pt", "metrics.csv") if (self.run_dir / n).exists()]
+        if existing:
+            raise ValueError(
+                f"run directory {str(self.run_dir)!r} already holds a training run ({', '.join(existing)}); "
+                "it is left untouched: choose a new hydra.run.dir"
+            )
         self.run_dir.mkdir(parents=True, exist_ok=True)
         container = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
         self.config = container

@@ -120,3 +120,10 @@ def test_evaluate_reads_a_schedule_file(tmp_path: Path) -> None:
     bad.write_text("time_s,h1_sp,h2_sp\n0,12,14\n-5,9,12\n")
     proc = _run("psvrl.evaluate", "policy=pi", f"task.setpoints={bad}")
     assert proc.returncode == 2 and "row 3" in proc.stderr
+
+
+def test_train_refuses_to_overwrite_a_run(tiny_run: Path) -> None:
+    before = (tiny_run / "best.pt").read_bytes()
+    proc = _run("psvrl.train", *TINY, f"hydra.run.dir={tiny_run}")
+    assert proc.returncode == 2 and "already holds a training run" in proc.stderr
+    assert (tiny_run / "best.pt").read_bytes() == before
