@@ -20,6 +20,7 @@ __all__ = [
     "QTPlantConfig",
     "QTTaskConfig",
     "TrainConfig",
+    "cfg_value",
     "register_configs",
 ]
 
@@ -138,6 +139,11 @@ class EvaluateConfig:
     policy: str = "pretrained"  # pretrained | pi | PATH of a checkpoint
     out: str = ""  # JSON file to write (atomically); empty: print only
     seed: int = 700_001  # seeds random schedules (task.setpoints=random): the held-out seed
+
+
+def cfg_value(cfg: Any, key: str) -> Any:
+    """``cfg[key]`` for a mapping, ``cfg.key`` for a dataclass or DictConfig."""
+    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
 
 
 def register_configs() -> None:

@@ -16,13 +16,12 @@ from typing import Any
 from torch import nn
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 
+from psvrl.config import cfg_value
+
 __all__ = ["COLLECTORS", "make_collector"]
 
 COLLECTORS = ("single", "multi_sync", "multi_async")
 
-
-def _get(cfg: Any, key: str):
-    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
 
 
 def make_collector(
@@ -43,11 +42,11 @@ def make_collector(
         seed: base seed; worker ``i`` uses ``seed + 1000 * i``.
         total_frames: overrides ``collector.total_frames``.
     """
-    kind = _get(collector, "kind")
-    workers = int(_get(collector, "num_workers"))
-    per_worker = int(_get(collector, "envs_per_worker"))
-    frames = int(_get(collector, "frames_per_batch"))
-    total = int(total_frames if total_frames is not None else _get(collector, "total_frames"))
+    kind = cfg_value(collector, "kind")
+    workers = int(cfg_value(collector, "num_workers"))
+    per_worker = int(cfg_value(collector, "envs_per_worker"))
+    frames = int(cfg_value(collector, "frames_per_batch"))
+    total = int(total_frames if total_frames is not None else cfg_value(collector, "total_frames"))
     if kind not in COLLECTORS:
         raise ValueError(f"collector.kind={kind!r}; allowed: {list(COLLECTORS)}")
     if workers < 1 or per_worker < 1:

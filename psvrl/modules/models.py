@@ -20,6 +20,8 @@ from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import MLP, IndependentNormal, NormalParamExtractor, ProbabilisticActor, TanhNormal, ValueOperator
 
+from psvrl.config import cfg_value
+
 __all__ = ["ACTIVATIONS", "make_action_value_critic", "make_actor", "make_state_value_critic"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
@@ -35,9 +37,6 @@ def _activation(name: str) -> type[nn.Module]:
         raise ValueError(f"activation {name!r} is not known; allowed: {sorted(ACTIVATIONS)}")
     return ACTIVATIONS[name]
 
-
-def _get(cfg: Any, key: str):
-    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
 
 
 def make_actor(
@@ -62,16 +61,16 @@ def make_actor(
         actuator_spec: its bounded spec (the pump range), needed for ``head="target"``.
     """
     act_dim = action_spec.shape[-1]
-    hidden = list(_get(model, "actor_hidden"))
+    hidden = list(cfg_value(model, "actor_hidden"))
     if not hidden or any(int(h) < 1 for h in hidden):
         raise ValueError(f"model.actor_hidden={hidden!r} must be a non-empty list of positive sizes")
     net = MLP(
         in_features=obs_dim,
         out_features=2 * act_dim,  # eq 3.13: mu and sigma per action
         num_cells=hidden,
-        activation_class=_activation(_get(model, "actor_activation")),
+        activation_class=_activation(cfg_value(model, "actor_activation")),
     )
-    init_std = float(_get(model, "init_std"))
+    init_std = float(cfg_value(model, "init_std"))
     if not 0.0 < init_std:
         raise ValueError(f"model.init_std={init_std!r} must be > 0")
     # Start with mean ~0 (no voltage move) and std = init_std (in units of the action bound).
@@ -85,7 +84,7 @@ def make_actor(
         last.bias[act_dim:] = bias
     low, high = action_spec.space.low, action_spec.space.high
     half = (high - low) / 2
-    head = _get(model, "head")
+    head = cfg_value(model, "head")
     in_keys: list = ["observation"]
     if head == "target":
         if actuator_spec is None:
@@ -96,7 +95,7 @@ def make_actor(
         in_keys = ["observation", actuator_key]
     elif head != "move":
         raise ValueError(f"model.head={head!r}; allowed: 'move', 'target'")
-    distribution = _get(model, "distribution")
+    distribution = cfg_value(model, "distribution")
     if distribution == "tanh_normal":
         # loc/scale act on the pre-tanh variable, in units of the action bound.
         dist_class, dist_kwargs = TanhNormal, {"low": low, "high": high}
@@ -150,14 +149,14 @@ class _Scale(nn.Module):
 
 
 def _critic_mlp(model: Any, in_features: int) -> MLP:
-    hidden = list(_get(model, "critic_hidden"))
+    hidden = list(cfg_value(model, "critic_hidden"))
     if not hidden or any(int(h) < 1 for h in hidden):
         raise ValueError(f"model.critic_hidden={hidden!r} must be a non-empty list of positive sizes")
     return MLP(
         in_features=in_features,
         out_features=1,
         num_cells=hidden,
-        activation_class=_activation(_get(model, "critic_activation")),
+        activation_class=_activation(cfg_value(model, "critic_activation")),
     )
 
 

@@ -17,36 +17,35 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import A2CLoss, LossModule, ValueEstimators
 
+from psvrl.config import cfg_value
+
 __all__ = ["LOSS_TERMS", "Objective", "make_a2c_loss", "make_objective", "make_optimizer", "register_loss_term"]
 
 ESTIMATORS = {"gae": ValueEstimators.GAE, "td_lambda": ValueEstimators.TDLambda, "td0": ValueEstimators.TD0}
 
 
-def _get(cfg: Any, key: str):
-    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
-
 
 def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> A2CLoss:
     """A2CLoss with entropy bonus and the configured value estimator."""
-    if _get(algo, "loss_critic_type") not in ("l2", "smooth_l1", "l1"):
-        raise ValueError(f"algo.loss_critic_type={_get(algo, 'loss_critic_type')!r}; allowed: l2, smooth_l1, l1")
-    estimator = _get(algo, "estimator")
+    if cfg_value(algo, "loss_critic_type") not in ("l2", "smooth_l1", "l1"):
+        raise ValueError(f"algo.loss_critic_type={cfg_value(algo, 'loss_critic_type')!r}; allowed: l2, smooth_l1, l1")
+    estimator = cfg_value(algo, "estimator")
     if estimator not in ESTIMATORS:
         raise ValueError(f"algo.estimator={estimator!r}; allowed: {sorted(ESTIMATORS)}")
-    gamma = float(_get(algo, "gamma"))
+    gamma = float(cfg_value(algo, "gamma"))
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"algo.gamma={gamma!r} must lie in (0, 1]")
     loss = A2CLoss(
         actor_network=actor,
         critic_network=critic,
-        entropy_bonus=float(_get(algo, "entropy_coeff")) > 0,
-        entropy_coeff=float(_get(algo, "entropy_coeff")),
-        critic_coeff=float(_get(algo, "critic_coeff")),
-        loss_critic_type=_get(algo, "loss_critic_type"),
+        entropy_bonus=float(cfg_value(algo, "entropy_coeff")) > 0,
+        entropy_coeff=float(cfg_value(algo, "entropy_coeff")),
+        critic_coeff=float(cfg_value(algo, "critic_coeff")),
+        loss_critic_type=cfg_value(algo, "loss_critic_type"),
     )
     hyper: dict[str, float] = {"gamma": gamma}
     if estimator in ("gae", "td_lambda"):
-        lmbda = float(_get(algo, "gae_lambda"))
+        lmbda = float(cfg_value(algo, "gae_lambda"))
         if not 0.0 <= lmbda <= 1.0:
             raise ValueError(f"algo.gae_lambda={lmbda!r} must lie in [0, 1]")
         hyper["lmbda"] = lmbda
@@ -139,17 +138,17 @@ def make_objective(algo: Any, actor: nn.Module, critic: nn.Module, extra_terms: 
         terms[name] = LOSS_TERMS[name](algo, actor, critic)
     return Objective(
         terms,
-        normalize_advantage=bool(_get(algo, "normalize_advantage")),
-        reward_scale=float(_get(algo, "reward_scale")),
+        normalize_advantage=bool(cfg_value(algo, "normalize_advantage")),
+        reward_scale=float(cfg_value(algo, "reward_scale")),
     )
 
 
 def make_optimizer(algo: Any, parameters) -> torch.optim.Optimizer:
     """RMSprop (the thesis's optimiser, §3.2.2) or Adam."""
-    lr = float(_get(algo, "lr"))
+    lr = float(cfg_value(algo, "lr"))
     if not lr > 0:
         raise ValueError(f"algo.lr={lr!r} must be > 0")
-    name = _get(algo, "optimizer")
+    name = cfg_value(algo, "optimizer")
     if name == "rmsprop":
         return torch.optim.RMSprop(parameters, lr=lr, alpha=0.99, eps=1e-5)
     if name == "adam":
