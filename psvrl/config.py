@@ -19,6 +19,8 @@ __all__ = [
     "ModelConfig",
     "QTPlantConfig",
     "QTTaskConfig",
+    "RecordConfig",
+    "RecordingConfig",
     "TrainConfig",
     "cfg_value",
     "register_configs",
@@ -63,6 +65,8 @@ class QTTaskConfig:
     setpoints: str = "random"  # random | standard | path to a CSV file (training)
     eval_setpoints: str = "standard"  # standard | random | path to a CSV file (evaluation)
     observation: str = "voltages"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h) | voltages_integral
+    reward: str = "thesis"  # thesis (eq 3.18, |e|) | squared (e^2 in place of |e|)
+    critic_observation: str = "actor"  # actor (the critic sees the actor's input) | preview (+ schedule preview)
     param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
 
 
@@ -76,7 +80,7 @@ class ModelConfig:
     critic_activation: str = "sigmoid"
     critic: str = "state_value"  # state_value V(s) | action_value Q(s, a) (thesis eq 3.16)
     distribution: str = "tanh_normal"  # tanh_normal | normal (clipped by the env)
-    head: str = "move"  # move (thesis: mu is the move) | target (mu moves toward a voltage target)
+    head: str = "move"  # move (thesis: mu is the move) | target (mu moves toward a voltage target) | residual_pi (PI + correction)
     init_std: float = 0.1  # initial policy std as a fraction of the action bound
 
 
@@ -116,6 +120,16 @@ class CollectorConfig:
 
 
 @dataclass
+class RecordingConfig:
+    """Rerun recordings of validation episodes during training (psvrl.callbacks.RecordingCallback)."""
+
+    every: int = 0  # record every N-th validation (0: never)
+    keep: int = 3  # recordings kept in RUN_DIR/recordings (the oldest are deleted)
+    episodes: int = 1  # validation episodes per recording (of the 16)
+    compare: str = ""  # "" | pi: the PI baseline on the same schedules beside the policy
+
+
+@dataclass
 class TrainConfig:
     """Root config of ``python -m psvrl.train``."""
 
@@ -129,6 +143,8 @@ class TrainConfig:
     eval_every: int = 10  # evaluate every N collector batches (0: only at the end)
     progress: bool = True
     out: str = ""  # extra path for the final evaluation JSON (besides the run directory)
+    logger: str = "csv"  # csv (metrics.csv) | rerun (metrics.csv and training curves in training.rrd)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
 
 
 @dataclass
@@ -141,6 +157,19 @@ class EvaluateConfig:
     seed: int = 700_001  # seeds random schedules (task.setpoints=random): the held-out seed
 
 
+@dataclass
+class RecordConfig:
+    """Root config of ``python -m psvrl.record``."""
+
+    task: Any = MISSING
+    policy: str = "pretrained"  # pretrained | pi | PATH of a checkpoint
+    compare: str = ""  # "" | pi: also record the PI baseline on the same schedule
+    out: str = "episode.rrd"  # the .rrd file to write (atomically)
+    episodes: int = 1  # episodes per controller (a batched env; distinct only for random schedules)
+    seed: int = 700_001  # seeds random schedules (task.setpoints=random): the held-out seed
+    drawing: bool = True  # also log the drawing of the plant (tank levels as boxes)
+
+
 def cfg_value(cfg: Any, key: str) -> Any:
     """``cfg[key]`` for a mapping, ``cfg.key`` for a dataclass or DictConfig."""
     return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
@@ -151,6 +180,7 @@ def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
+    cs.store(name="record_schema", node=RecordConfig)
     cs.store(group="task", name="qt_schema", node=QTTaskConfig)
     cs.store(group="algo", name="a2c_schema", node=AlgoConfig)
     cs.store(group="model", name="model_schema", node=ModelConfig)

@@ -12,6 +12,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from psvrl.callbacks import Callback, make_callbacks
 from psvrl.checkpoint import save_checkpoint
 from psvrl.collectors import make_collector
 from psvrl.metrics import tracking_metrics
@@ -60,9 +62,10 @@ class Experiment:
     Args:
         cfg: the Hydra config (``TrainConfig`` schema).
         run_dir: where the config, metrics CSV, checkpoints and evaluation go.
+        callbacks: hooks of the loop (:mod:`psvrl.callbacks`); default: those ``cfg`` asks for.
     """
 
-    def __init__(self, cfg: Any, run_dir: str | Path) -> None:
+    def __init__(self, cfg: Any, run_dir: str | Path, callbacks: Sequence[Callback] | None = None) -> None:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         existing = [n for n in ("best.pt", "last.pt", "metrics.csv") if (self.run_dir / n).exists()]
@@ -86,12 +89,29 @@ class Experiment:
         self.obs_dim = probe.observation_spec["observation"].shape[-1]
         self.action_spec = probe.action_spec_unbatched
         self.actuator_spec = probe.observation_spec_unbatched["plant", "v"]
+        # the critic's input: the actor's observation, or that plus privileged features
+        self.critic_key = "critic_observation" if "critic_observation" in probe.observation_spec.keys() else "observation"
+        self.critic_dim = probe.observation_spec[self.critic_key].shape[-1]
         self.validation_env = self.make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
         # 3. models
-        self.actor = make_actor(cfg.model, self.obs_dim, self.action_spec, actuator_spec=self.actuator_spec)
-        self.critic = make_state_value_critic(cfg.model, self.obs_dim)
+        from psvrl.policies import pi_gains_for
+
+        self.actor = make_actor(
+            cfg.model,
+            self.obs_dim,
+            self.action_spec,
+            actuator_spec=self.actuator_spec,
+            pi_gains=pi_gains_for(probe),
+            dt=float(probe.base_env.dt),
+        )
+        self.critic = make_state_value_critic(cfg.model, self.critic_dim, in_key=self.critic_key)
         # 3b. optional warm start: clone an expert controller into the actor (coerced learning)
         self.bc_report: dict | None = None
+        if cfg.algo.bc_expert and cfg.model.head == "residual_pi":
+            raise ValueError(
+                f"model.head=residual_pi starts as the PI already; algo.bc_expert={cfg.algo.bc_expert!r} "
+                "would clone the PI on top of it: set algo.bc_expert=''"
+            )
         if cfg.algo.bc_expert:
             from psvrl.objectives.bc import collect_expert, pretrain_actor
 
@@ -114,6 +134,7 @@ class Experiment:
         self.episodes = 0
         self.best_return = -math.inf
         self.returns: list[float] = []
+        self.callbacks = list(callbacks) if callbacks is not None else make_callbacks(cfg, self.run_dir)
 
     # ------------------------------------------------------------------ callbacks
     def _save(self, name: str, extra: dict | None = None) -> Path:
@@ -133,17 +154,22 @@ class Experiment:
     def _validate(self) -> dict:
         self.actor.eval()
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
-        metrics, _ = evaluate_policy(self.validation_env, self.actor)
+        metrics, rollout = evaluate_policy(self.validation_env, self.actor)
         self.actor.train()
         if metrics["episode_return"] > self.best_return:
             self.best_return = metrics["episode_return"]
             self._save("best.pt", {"validation": metrics})
+        for callback in self.callbacks:
+            callback.on_validation(self, metrics, rollout)
         return metrics
 
     # ------------------------------------------------------------------ loop
     def run(self) -> dict:
         cfg = self.cfg
-        (self.run_dir / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(self.config)))
+        from psvrl.provenance import run_provenance
+
+        _atomic_write(self.run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(self.config)))
+        _atomic_write(self.run_dir / "provenance.json", json.dumps(run_provenance(), indent=1))
         total = int(cfg.collector.total_frames)
         csv_path = self.run_dir / "metrics.csv"
         minibatches = int(cfg.algo.num_minibatches)
@@ -199,6 +225,8 @@ class Experiment:
                          **logged, "frames_per_s": round(fps, 1), "wall_s": round(wall, 2)}
                     )  # fmt: skip
                 handle.flush()
+                for callback in self.callbacks:
+                    callback.on_batch(self, batch, logged, finished)
                 # --- evaluate and checkpoint
                 if cfg.eval_every and self.batches % int(cfg.eval_every) == 0:
                     val = self._validate()
@@ -221,6 +249,8 @@ class Experiment:
         self._save("last.pt")
         _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
         result = self.final_evaluation(train_wall)
+        for callback in self.callbacks:
+            callback.on_end(self, result)
         return result
 
     def final_evaluation(self, train_wall: float) -> dict:

@@ -15,7 +15,18 @@ from psvrl.controllers.pi import PIGains, attach_pi
 from psvrl.modules import make_actor
 from psvrl.tasks import get_task
 
-__all__ = ["actor_from_checkpoint", "make_policy", "pretrained_path"]
+__all__ = ["actor_from_checkpoint", "make_policy", "pi_gains_for", "pretrained_path"]
+
+
+def pi_gains_for(env: TransformedEnv) -> PIGains:
+    """The tuned PI's gains with the pairing of ``env``'s plant (crossed for gamma1 + gamma2 < 1, §3.3).
+
+    With per-copy plants the first copy decides; the gains are those tuned for the thesis's
+    plant (``psvrl.controllers.tune`` re-tunes them).
+    """
+    plant = getattr(env.base_env, "plant", None)
+    plant = plant[0] if isinstance(plant, (list, tuple)) else plant
+    return PIGains(crossed=not plant.minimum_phase) if plant is not None else PIGains()
 
 
 def pretrained_path(task_name: str) -> Path:
@@ -35,7 +46,12 @@ def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
             f"(task.observation={checkpoint['task'].get('observation')!r}), the env gives {obs_dim}"
         )
     actor = make_actor(
-        model, obs_dim, env.action_spec_unbatched, actuator_spec=env.observation_spec_unbatched["plant", "v"]
+        model,
+        obs_dim,
+        env.action_spec_unbatched,
+        actuator_spec=env.observation_spec_unbatched["plant", "v"],
+        pi_gains=pi_gains_for(env),
+        dt=float(env.base_env.dt),
     )
     actor.load_state_dict(checkpoint["actor"])
     return actor.eval()
@@ -48,11 +64,7 @@ def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedE
     always fed the observation it was trained on; the caller builds ``env`` for it.
     """
     if spec == "pi":
-        # The pairing follows the plant (crossed for gamma1 + gamma2 < 1, §3.3); the gains are
-        # those tuned for the thesis's plant (psvrl.controllers.tune re-tunes them).
-        plant = getattr(env.base_env, "plant", None)
-        plant = plant[0] if isinstance(plant, (list, tuple)) else plant  # per-copy plants: the first
-        gains = PIGains(crossed=not plant.minimum_phase) if plant is not None else PIGains()
+        gains = pi_gains_for(env)
         env, policy = attach_pi(env, gains)
         return env, policy, {"policy": "pi", "gains": str(gains)}
     path = pretrained_path(task["name"]) if spec == "pretrained" else Path(spec)

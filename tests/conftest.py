@@ -58,3 +58,41 @@ def small_task() -> QTTaskConfig:
 def action_generator() -> torch.Generator:
     """A fixed-seed generator for hand-made action sequences (never the global RNG)."""
     return torch.Generator().manual_seed(1234)
+
+
+# A tiny training run that also records validation episodes (every 2nd of 6 validations,
+# the last 2 kept, PI beside the policy) and logs its curves to Rerun. Shared by the
+# recording and report tests: one ~10 s run for the session.
+TINY_RECORDED_RUN = [
+    "collector.total_frames=512",
+    "collector.envs_per_worker=4",
+    "collector.frames_per_batch=128",
+    "task.episode_steps=64",
+    "eval_every=1",
+    "progress=false",
+    "num_threads=1",
+    "recording.every=2",
+    "recording.keep=2",
+    "recording.compare=pi",
+    "logger=rerun",
+]
+
+
+@pytest.fixture(scope="session")
+def tiny_recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Run directory of ``python -m psvrl.train`` with :data:`TINY_RECORDED_RUN`."""
+    import os
+    import subprocess
+    import sys
+
+    run_dir = tmp_path_factory.mktemp("recorded_run")
+    proc = subprocess.run(
+        [sys.executable, "-m", "psvrl.train", *TINY_RECORDED_RUN, f"hydra.run.dir={run_dir}"],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir

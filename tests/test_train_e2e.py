@@ -39,8 +39,18 @@ def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_train_writes_run_directory(tiny_run: Path) -> None:
-    for name in ("config.yaml", "metrics.csv", "best.pt", "last.pt", "eval.json", "validation.json"):
+    for name in ("config.yaml", "provenance.json", "metrics.csv", "best.pt", "last.pt", "eval.json", "validation.json"):
         assert (tiny_run / name).is_file(), name
+    provenance = json.loads((tiny_run / "provenance.json").read_text())
+    import tensordict
+    import torch
+    import torchrl
+
+    assert provenance["versions"]["torch"] == torch.__version__
+    assert provenance["versions"]["torchrl"] == torchrl.__version__
+    assert provenance["versions"]["tensordict"] == tensordict.__version__
+    assert provenance["versions"]["psvrl"]
+    assert provenance["git"] is None or len(provenance["git"]["commit"]) == 40
     rows = list(csv.DictReader((tiny_run / "metrics.csv").open()))
     # 512 frames over 4 copies = 128 steps each = 2 episodes of 64 steps per copy.
     assert len(rows) == 8

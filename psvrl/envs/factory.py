@@ -21,7 +21,7 @@ from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule, read_schedule_csv
 
-__all__ = ["OBSERVATIONS", "make_qt_env", "plant_params", "resolve_schedule"]
+__all__ = ["CRITIC_OBSERVATIONS", "OBSERVATIONS", "PreviousError", "REWARDS", "SchedulePreview", "SquaredErrorReward", "make_qt_env", "plant_params", "resolve_schedule"]
 
 # Which named keys make up the flat actor input "observation".
 OBSERVATIONS: dict[str, list] = {
@@ -36,6 +36,80 @@ OBSERVATIONS: dict[str, list] = {
         ("setpoint", "error_integral"),
     ],
 }
+
+
+# What the critic sees (``task.critic_observation``): the actor's observation, or that plus
+# a preview of the setpoint schedule (an asymmetric critic, see docs/design.md).
+CRITIC_OBSERVATIONS = ("actor", "preview")
+PREVIEW_STEPS = (6, 24, 60, 120, 240)  # 30 s .. 20 min ahead (5 s steps)
+
+
+class SchedulePreview(Transform):
+    """Privileged critic input: the setpoints ``PREVIEW_STEPS`` ahead and the time left.
+
+    Writes ``("critic", "preview")`` = ``[(h_sp(t + k) - loc) / scale for k in steps]`` (two
+    values per offset, normalised like the levels of the actor's observation) followed by
+    ``1 - t / episode_steps``. The actor never sees it; it only lets the critic know when the
+    schedule will jump and when the episode is truncated, which a baseline V(s) may depend
+    on without biasing the policy gradient (asymmetric actor-critic, Pinto et al. 2018).
+    The plant env is only read (its schedule buffer and clock), never changed.
+    """
+
+    def __init__(self, loc: float, scale: float, steps: tuple[int, ...] = PREVIEW_STEPS) -> None:
+        super().__init__(in_keys=["time_step"], out_keys=[("critic", "preview")])
+        self.loc, self.scale = float(loc), float(scale)
+        self.offsets = tuple(int(k) for k in steps)
+
+    def _preview(self, out: TensorDictBase) -> TensorDictBase:
+        base = self.parent.base_env
+        t = out["time_step"]  # index of the coming step, [..., 1]
+        ahead = [base._setpoint_at(t + k) for k in self.offsets]  # each [..., 1, 2] -> [..., 2]
+        ahead = [a.reshape(*t.shape[:-1], 2) for a in ahead]
+        left = 1.0 - t.to(ahead[0].dtype) / float(base.episode_steps)
+        out.set(("critic", "preview"), torch.cat([(a - self.loc) / self.scale for a in ahead] + [left], dim=-1))
+        return out
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._preview(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._preview(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        t = observation_spec["time_step"]
+        observation_spec["critic", "preview"] = Unbounded(
+            shape=(*t.shape[:-1], 2 * len(self.offsets) + 1), device=t.device
+        )
+        return observation_spec
+
+
+REWARDS = ("thesis", "squared")
+
+
+class SquaredErrorReward(Transform):
+    """Replaces eq 3.18's absolute tracking error by its square: ``-(sum e^2 + lambda sum |dv|)``.
+
+    ``e = h_sp(t) - h(t + 1)`` and ``dv`` (clipped to the action bound) are exactly the terms
+    the plant env's eq 3.18 reward uses, so with ``|e|`` in place of ``e^2`` this transform
+    would give the env's reward bit for bit (tested). Squaring weighs the large errors of a
+    setpoint transient over the small persistent ones, which is what the thesis's own figure
+    of merit (Tables 3.3-3.4, MSE) measures; see docs/design.md.
+    """
+
+    def __init__(self, reward_lambda: float, dv_max: float, power: float = 2.0) -> None:
+        super().__init__(in_keys=["reward"], out_keys=["reward"])
+        self.reward_lambda, self.dv_max, self.power = float(reward_lambda), float(dv_max), float(power)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        error = tensordict["setpoint", "h"] - next_tensordict["plant", "h"][..., :2]
+        move = tensordict["action"].clamp(-self.dv_max, self.dv_max)
+        tracking = error.abs().pow(self.power).sum(-1, keepdim=True)
+        effort = move.abs().sum(-1, keepdim=True)
+        next_tensordict.set("reward", -(tracking + self.reward_lambda * effort))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
 
 
 class ErrorIntegral(Transform):
@@ -73,6 +147,36 @@ class ErrorIntegral(Transform):
         observation_spec["setpoint", "error_integral"] = Bounded(
             -self.limit, self.limit, shape=error.shape, device=error.device
         )
+        return observation_spec
+
+
+class PreviousError(Transform):
+    """``("setpoint", "error_previous")``: the tracking error one step earlier (cm).
+
+    Equal to the present error at reset (so a velocity-form PI is not kicked by the jump from
+    zero), kept across partial resets for the rows that go on. It is the state of the
+    velocity-form PI (``psvrl/controllers/pi.py``) that ``model.head=residual_pi`` builds
+    into the actor.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[("setpoint", "error")], out_keys=[("setpoint", "error_previous")])
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(("setpoint", "error_previous"), tensordict["setpoint", "error"].clone())
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        fresh = tensordict_reset["setpoint", "error"].clone()
+        if tensordict is not None and "_reset" in tensordict.keys() and ("setpoint", "error_previous") in tensordict.keys(True):
+            keep = ~tensordict["_reset"].reshape(fresh.shape[:-1]).unsqueeze(-1)
+            fresh = torch.where(keep, tensordict["setpoint", "error_previous"], fresh)
+        tensordict_reset.set(("setpoint", "error_previous"), fresh)
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        error = observation_spec["setpoint", "error"]
+        observation_spec["setpoint", "error_previous"] = Unbounded(shape=error.shape, device=error.device)
         return observation_spec
 
 
@@ -200,12 +304,29 @@ def make_qt_env(
         device=device,
     )
     loc, scale = observation_norm(task, params)
+    critic_obs = task.get("critic_observation", "actor")
+    if critic_obs not in CRITIC_OBSERVATIONS:
+        raise ValueError(f"task.critic_observation={critic_obs!r}; allowed: {list(CRITIC_OBSERVATIONS)}")
+    extra = []  # reward shaping and the critic's privileged input, when configured
+    if critic_obs == "preview":
+        height = params.tank_height
+        extra += [
+            SchedulePreview(loc=height / 2, scale=height / 4),
+            CatTensors(in_keys=["observation", ("critic", "preview")], out_key="critic_observation", del_keys=False, sort=False),
+        ]
+    reward = task.get("reward", "thesis")
+    if reward not in REWARDS:
+        raise ValueError(f"task.reward={reward!r}; allowed: {list(REWARDS)}")
+    if reward == "squared":
+        extra.insert(0, SquaredErrorReward(float(task["reward_lambda"]), float(task["dv_max"])))
     transforms = Compose(
         StepCounter(max_steps=int(task["episode_steps"])),  # truncation at 2.5 h (§3.4)
         TrackingError(),
         ErrorIntegral(dt=float(task["dt"])),
+        PreviousError(),
         CatTensors(in_keys=OBSERVATIONS[task["observation"]], out_key="observation", del_keys=False, sort=False),
         ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
+        *extra,
         RewardSum(),
     )
     return TransformedEnv(env, transforms)

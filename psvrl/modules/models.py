@@ -45,6 +45,8 @@ def make_actor(
     action_spec: Bounded,
     actuator_key: Any = ("plant", "v"),
     actuator_spec: Bounded | None = None,
+    pi_gains: Any = None,
+    dt: float = 5.0,
 ) -> ProbabilisticActor:
     """The Gaussian actor of eqs 3.12-3.15.
 
@@ -59,6 +61,11 @@ def make_actor(
         action_spec: the env's (unbatched) bounded action spec.
         actuator_key: where the env keeps the actuator value the moves act on (``head="target"``).
         actuator_spec: its bounded spec (the pump range), needed for ``head="target"``.
+        pi_gains: the ``PIGains`` of the expert for ``head="residual_pi"`` (default: the tuned
+            PI with the crossed pairing). ``head="residual_pi"``: the mean move is the
+            velocity-form PI's move plus the network's correction, which starts at zero, so
+            the untrained actor *is* the PI (coerced learning, §4.3.4; see docs/design.md).
+        dt: sample time in s (the PI's integral gain).
     """
     act_dim = action_spec.shape[-1]
     hidden = list(cfg_value(model, "actor_hidden"))
@@ -93,8 +100,17 @@ def make_actor(
             last.bias[:act_dim] = 0.0  # target starts mid-range
         module = _TargetHead(module, actuator_spec.space.low, actuator_spec.space.high, half)
         in_keys = ["observation", actuator_key]
+    elif head == "residual_pi":
+        from psvrl.controllers.pi import PIGains
+
+        with torch.no_grad():
+            last.weight[:act_dim] = 0.0  # the correction starts at exactly zero
+            last.bias[:act_dim] = 0.0
+        squashed = cfg_value(model, "distribution") == "tanh_normal"
+        module = _ResidualPIHead(module, pi_gains or PIGains(), float(dt), half, squashed)
+        in_keys = ["observation", ("setpoint", "error"), ("setpoint", "error_previous")]
     elif head != "move":
-        raise ValueError(f"model.head={head!r}; allowed: 'move', 'target'")
+        raise ValueError(f"model.head={head!r}; allowed: 'move', 'target', 'residual_pi'")
     distribution = cfg_value(model, "distribution")
     if distribution == "tanh_normal":
         # loc/scale act on the pre-tanh variable, in units of the action bound.
@@ -136,6 +152,34 @@ class _TargetHead(nn.Module):
         return (target - voltage) / self.bound, scale
 
 
+class _ResidualPIHead(nn.Module):
+    """(observation, e, e_prev) -> (loc, scale) of the PI's move plus a learned correction.
+
+    The PI is the velocity form of ``psvrl.controllers.pi.PIPolicy``,
+    ``dv = Kp (e - e_prev) + Kp dt / Ti e`` with its pairing, written in the units of ``loc``:
+    pre-tanh (``atanh(dv / bound)``) for the tanh-squashed Gaussian, so that its deterministic
+    action ``bound tanh(loc)`` is the PI's move exactly, or ``dv / bound`` for the plain one.
+    """
+
+    def __init__(self, body: nn.Module, gains: Any, dt: float, bound: torch.Tensor, squashed: bool) -> None:
+        super().__init__()
+        self.body, self.squashed = body, bool(squashed)
+        self.register_buffer("kp", torch.tensor([gains.kp1, gains.kp2]))
+        self.register_buffer("ki", torch.tensor([gains.kp1 * dt / gains.ti1, gains.kp2 * dt / gains.ti2]))
+        self.register_buffer("crossed", torch.tensor([bool(gains.crossed)]))
+        self.register_buffer("bound", bound.clone())
+
+    def forward(
+        self, observation: torch.Tensor, error: torch.Tensor, error_previous: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        raw, scale = self.body(observation)
+        move = self.kp * (error - error_previous) + self.ki * error  # [loop 1, loop 2]
+        move = torch.where(self.crossed, move.flip(-1), move)  # crossed: loop 1 drives pump 2
+        unit = move / self.bound
+        base = torch.atanh(unit.clamp(-0.999, 0.999)) if self.squashed else unit.clamp(-1.0, 1.0)
+        return base + raw, scale
+
+
 class _Scale(nn.Module):
     """Scale (loc, scale) from units of the action bound to volts."""
 
@@ -160,9 +204,13 @@ def _critic_mlp(model: Any, in_features: int) -> MLP:
     )
 
 
-def make_state_value_critic(model: Any, obs_dim: int) -> ValueOperator:
-    """V(s): the thesis's critic shape (one hidden layer of 100) without the action input."""
-    return ValueOperator(_critic_mlp(model, obs_dim), in_keys=["observation"], out_keys=["state_value"])
+def make_state_value_critic(model: Any, obs_dim: int, in_key: str = "observation") -> ValueOperator:
+    """V(s): the thesis's critic shape (one hidden layer of 100) without the action input.
+
+    ``in_key`` is ``"observation"`` (the actor's input) or ``"critic_observation"`` (the
+    actor's input plus privileged features, ``task.critic_observation=preview``).
+    """
+    return ValueOperator(_critic_mlp(model, obs_dim), in_keys=[in_key], out_keys=["state_value"])
 
 
 def make_action_value_critic(model: Any, obs_dim: int, act_dim: int) -> ValueOperator:

@@ -88,3 +88,40 @@ def test_target_head_moves_toward_its_target(env, distribution: str) -> None:
 def test_target_head_needs_the_pump_range(env) -> None:
     with pytest.raises(ValueError, match="pump range"):
         make_actor(ModelConfig(head="target"), 8, env.action_spec_unbatched)
+
+
+@pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
+def test_residual_pi_head_starts_as_the_pi(distribution: str) -> None:
+    """Untrained, ``head=residual_pi`` acts exactly as the velocity-form PI on the same trajectory."""
+    from psvrl.controllers.pi import attach_pi
+    from psvrl.policies import pi_gains_for
+
+    task = QTTaskConfig(observation="voltages_integral", episode_steps=200)
+    env = make_qt_env(task, num_envs=4, seed=11)
+    gains = pi_gains_for(env)
+    env, pi = attach_pi(env, gains)
+    actor = make_actor(
+        ModelConfig(head="residual_pi", distribution=distribution, init_std=0.1),
+        env.observation_spec["observation"].shape[-1],
+        env.action_spec_unbatched,
+        pi_gains=gains,
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        rollout = env.rollout(200, pi, break_when_any_done=False)  # the PI drives the plant
+        replay = actor(rollout.exclude("action", "loc", "scale", "sample_log_prob").clone())
+    moving = rollout["action"].abs() < 0.499  # away from the bound the atanh round trip is exact
+    assert moving.float().mean() > 0.9
+    torch.testing.assert_close(replay["action"][moving], rollout["action"][moving], atol=2e-5, rtol=1e-4)
+    # the PI really moves the pumps in this episode, so the comparison is not of zeros
+    assert rollout["action"].abs().max() > 0.05
+
+
+def test_residual_pi_head_is_trainable() -> None:
+    task = QTTaskConfig(observation="voltages_integral", episode_steps=50)
+    env = make_qt_env(task, num_envs=4, seed=1)
+    actor = make_actor(ModelConfig(head="residual_pi"), env.observation_spec["observation"].shape[-1], env.action_spec_unbatched)
+    td = env.rollout(20, actor, break_when_any_done=False)
+    dist = actor.get_dist(td)
+    dist.log_prob(td["action"]).sum().backward()
+    last = [m for m in actor.modules() if isinstance(m, nn.Linear)][-1]
+    assert last.weight.grad is not None and last.weight.grad[:2].abs().sum() > 0

@@ -1,0 +1,428 @@
+"""``python -m psvrl.report``: thesis-style figures and a metrics table from run directories.
+
+Examples:
+    python -m psvrl.report runs/a2c_seed0 runs/a2c_seed1 out=report
+    python -m psvrl.report runs/a2c_seed0 episode.rrd out=report baseline=none
+
+Each input is a run directory of ``python -m psvrl.train`` (``metrics.csv``, ``best.pt``)
+or a recording of ``python -m psvrl.record`` (``.rrd``). Written to ``out`` (each file
+atomically):
+
+* ``reward_per_episode.png``: accumulated reward per training episode of every run, raw
+  and as a moving average (like thesis figure 3.5, one line per run);
+* ``servo_<name>.png`` per input: h1 and h2 against their setpoints and the manipulated
+  variables v1, v2 (like figure 3.7): a run's ``best.pt`` on the standard schedule (or
+  ``schedule=FILE.csv``), beside the PI baseline on the same schedule unless
+  ``baseline=none``; for a recording, the controllers it holds (its first episode);
+* ``metrics.md``: level MSE, IAE and the VC of the paired pump per input, as
+  ``psvrl.evaluate`` computes them, plus the PI baseline; ``report.json`` the same numbers.
+
+A missing or damaged input stops the command with status 2 and a message naming it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["ReportError", "Trajectory", "load_metrics_csv", "main", "report"]
+
+SETTINGS = ("out", "schedule", "baseline")
+
+
+class ReportError(ValueError):
+    """An input the report cannot use (missing, not a run directory, damaged)."""
+
+
+@dataclass
+class Trajectory:
+    """One controller's episode: states at ``T + 1`` times, setpoints and rewards at ``T`` steps."""
+
+    label: str
+    time: np.ndarray  # [T + 1] s
+    levels: np.ndarray  # [T + 1, 4] cm
+    voltages: np.ndarray  # [T + 1, 2] V
+    setpoints: np.ndarray  # [T, 2] cm, in force during step k
+    rewards: np.ndarray  # [T]
+
+    def metrics(self) -> dict:
+        """MSE, IAE, VC per bottom tank and the return, by the formulas of :func:`psvrl.metrics.tracking_metrics`."""
+        from psvrl.metrics import PAIRED_PUMP
+
+        error = self.setpoints - self.levels[1:, :2]
+        out: dict = {}
+        for i, name in enumerate(("h1", "h2")):
+            e = error[:, i]
+            v = self.voltages[1:, PAIRED_PUMP[name]]
+            out[name] = {"mse": float(np.mean(e**2)), "iae": float(np.abs(e).sum()), "vc": float(np.var(v, ddof=1))}
+        out["episode_return"] = float(self.rewards.sum())
+        return out
+
+
+@dataclass
+class Entry:
+    """One input of the report and what was taken from it."""
+
+    name: str
+    source: Path
+    returns: list[float] = field(default_factory=list)
+    frames: int | None = None
+    trajectories: list[Trajectory] = field(default_factory=list)
+    metrics: dict[str, dict] = field(default_factory=dict)  # label -> metrics
+
+
+# ---------------------------------------------------------------------- inputs
+def load_metrics_csv(run_dir: Path) -> tuple[list[float], int | None]:
+    """Accumulated reward per episode and the last frame count of ``run_dir/metrics.csv``."""
+    path = run_dir / "metrics.csv"
+    if not path.is_file():
+        raise ReportError(
+            f"{str(run_dir)!r} is not a psvrl run directory: metrics.csv is missing "
+            "(a run directory of python -m psvrl.train holds config.yaml, metrics.csv, best.pt)"
+        )
+    try:
+        with path.open(newline="") as handle:
+            rows = list(csv.DictReader(handle))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise ReportError(f"{str(path)!r} cannot be read ({exc})") from None
+    if not rows:
+        raise ReportError(f"{str(path)!r} holds no episodes")
+    if "return" not in rows[0]:
+        raise ReportError(f"{str(path)!r} has no 'return' column (columns: {list(rows[0])})")
+    returns = []
+    for i, row in enumerate(rows, start=2):  # line 1 is the header
+        try:
+            value = float(row["return"])
+        except (TypeError, ValueError):
+            raise ReportError(f"{str(path)!r} line {i}: return={row['return']!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ReportError(f"{str(path)!r} line {i}: return={row['return']!r} is not finite")
+        returns.append(value)
+    try:
+        frames = int(rows[-1]["frames"]) if rows[-1].get("frames") else None
+    except ValueError:
+        frames = None
+    return returns, frames
+
+
+def trajectory_from_rollout(rollout: Any, dt: float, label: str) -> Trajectory:
+    """The :class:`Trajectory` of a ``[T]`` rollout (or the first episode of ``[N, T]``)."""
+    if rollout.ndim == 2:
+        rollout = rollout[0]
+
+    def states(key: tuple[str, ...]) -> np.ndarray:
+        return np.concatenate([rollout[key][:1].numpy(), rollout[("next", *key)].numpy()], 0).astype(np.float64)
+
+    steps = rollout.shape[0]
+    return Trajectory(
+        label=label,
+        time=np.arange(steps + 1) * dt,
+        levels=states(("plant", "h")),
+        voltages=states(("plant", "v")),
+        setpoints=rollout["setpoint", "h"].numpy().astype(np.float64),
+        rewards=rollout["next", "reward"].reshape(-1).numpy().astype(np.float64),
+    )
+
+
+def trajectories_from_recording(path: Path) -> list[Trajectory]:
+    """The first episode of every controller in a recording of :mod:`psvrl.record` (QT layout)."""
+    from psvrl.record import SHARED_ROOT, read_recording
+
+    rec = read_recording(path)
+    agents = sorted({e.split("/")[1] for e in rec.scalars if e.endswith("/episode_0/level/h1")})
+    if not agents:
+        raise ReportError(f"recording {str(path)!r} holds no quadruple-tank episode (no /*/episode_0/level/h1)")
+
+    def series(entity: str) -> tuple[np.ndarray, np.ndarray]:
+        if entity not in rec.scalars:
+            raise ReportError(f"recording {str(path)!r} lacks {entity}")
+        s = rec.scalars[entity]
+        return s.time, s.values
+
+    setpoints = np.stack([series(f"/{SHARED_ROOT}/episode_0/setpoint/h{i}")[1] for i in (1, 2)], -1)
+    out = []
+    for agent in ("policy", "pi"):  # the policy first, then its baseline
+        if agent not in agents:
+            continue
+        prefix = f"/{agent}/episode_0"
+        time, _ = series(f"{prefix}/level/h1")
+        levels = np.stack([series(f"{prefix}/level/h{i}")[1] for i in range(1, 5)], -1)
+        voltages = np.stack([series(f"{prefix}/pump/v{i}")[1] for i in (1, 2)], -1)
+        rewards = series(f"{prefix}/reward")[1]
+        if not (len(levels) == len(voltages) == len(setpoints) + 1 == len(rewards) + 1):
+            raise ReportError(f"recording {str(path)!r}: the series of {agent!r} have inconsistent lengths")
+        out.append(Trajectory("PI" if agent == "pi" else agent, time, levels, voltages, setpoints, rewards))
+    return out
+
+
+def _servo_from_run(run_dir: Path, schedule: str, baseline: bool) -> tuple[list[Trajectory], int | None]:
+    from psvrl.checkpoint import CheckpointError, load_checkpoint
+    from psvrl.experiment import HELDOUT_SEED, evaluate_policy
+    from psvrl.policies import actor_from_checkpoint, make_policy
+    from psvrl.tasks import get_task
+
+    best = run_dir / "best.pt"
+    try:
+        checkpoint = load_checkpoint(best)
+    except CheckpointError as exc:
+        raise ReportError(f"run directory {str(run_dir)!r}: {exc}") from None
+    task = dict(checkpoint["task"])
+    make_env = get_task(task["name"]).make_env
+    env = make_env(task, num_envs=0, seed=HELDOUT_SEED, setpoints=schedule)
+    actor = actor_from_checkpoint(checkpoint, env)
+    _, rollout = evaluate_policy(env, actor)
+    trajectories = [trajectory_from_rollout(rollout, float(task["dt"]), "best.pt")]
+    if baseline:
+        env = make_env(task, num_envs=0, seed=HELDOUT_SEED, setpoints=schedule)
+        env, pi, _ = make_policy("pi", task, env)
+        _, rollout = evaluate_policy(env, pi)
+        trajectories.append(trajectory_from_rollout(rollout, float(task["dt"]), "PI"))
+    return trajectories, checkpoint.get("frames")
+
+
+def load_entry(path: Path, name: str, schedule: str, baseline: bool) -> Entry:
+    """Read one input (run directory or ``.rrd``) and simulate what its figures need."""
+    if not path.exists():
+        raise ReportError(f"{str(path)!r}: no such run directory or recording")
+    entry = Entry(name=name, source=path)
+    if path.is_file():
+        if path.suffix != ".rrd":
+            raise ReportError(f"{str(path)!r}: allowed are run directories and .rrd recordings")
+        from psvrl.record import RecordingError
+
+        try:
+            entry.trajectories = trajectories_from_recording(path)
+        except RecordingError as exc:
+            raise ReportError(str(exc)) from None
+        if not baseline:
+            entry.trajectories = [t for t in entry.trajectories if t.label != "PI"]
+    else:
+        entry.returns, entry.frames = load_metrics_csv(path)
+        entry.trajectories, frames = _servo_from_run(path, schedule, baseline)
+        entry.frames = entry.frames if entry.frames is not None else frames
+    entry.metrics = {t.label: t.metrics() for t in entry.trajectories}
+    return entry
+
+
+# ---------------------------------------------------------------------- figures
+def _atomic_savefig(fig: Any, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", dpi=120)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def moving_average(values: Sequence[float], window: int) -> np.ndarray:
+    """Mean of the last ``window`` values at each episode (fewer at the start)."""
+    v = np.asarray(values, dtype=np.float64)
+    csum = np.concatenate([[0.0], np.cumsum(v)])
+    idx = np.arange(1, len(v) + 1)
+    lo = np.maximum(0, idx - window)
+    return (csum[idx] - csum[lo]) / (idx - lo)
+
+
+def plot_rewards(entries: Sequence[Entry], path: Path) -> Path:
+    """Figure 3.5: accumulated reward per episode, one colour per run."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for i, entry in enumerate(entries):
+        color = f"C{i % 10}"
+        episodes = np.arange(1, len(entry.returns) + 1)
+        window = max(1, len(entry.returns) // 20)
+        ax.plot(episodes, entry.returns, color=color, alpha=0.25, linewidth=0.8)
+        ax.plot(episodes, moving_average(entry.returns, window), color=color, linewidth=1.8,
+                label=f"{entry.name} (mean of {window})")  # fmt: skip
+    ax.set_xlabel("episode")
+    ax.set_ylabel("accumulated reward")
+    ax.set_title("Accumulated reward per episode (cf. thesis fig. 3.5)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)
+    return path
+
+
+def plot_servo(entry: Entry, path: Path, v_range: tuple[float, float] = (0.0, 6.0)) -> Path:
+    """Figure 3.7: h1, h2 against setpoints (top), manipulated variables v1, v2 (bottom)."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 6.5), sharex=True)
+    styles = {0: {"linestyle": "-", "linewidth": 1.4}, 1: {"linestyle": "--", "linewidth": 1.1}}
+    reference = entry.trajectories[0]
+    for col, name in enumerate(("h1", "h2")):
+        ax = axes[0, col]
+        ax.step(reference.time[:-1], reference.setpoints[:, col], where="post", color="k", linewidth=1.0,
+                label="setpoint")  # fmt: skip
+        for i, traj in enumerate(entry.trajectories):
+            ax.plot(traj.time, traj.levels[:, col], color=f"C{i}", label=traj.label, **styles[min(i, 1)])
+        ax.set_ylabel(f"{name} [cm]")
+        ax.set_title(f"{name} against setpoint")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    for col in range(2):
+        ax = axes[1, col]
+        for i, traj in enumerate(entry.trajectories):
+            ax.plot(traj.time, traj.voltages[:, col], color=f"C{i}", label=traj.label, **styles[min(i, 1)])
+        for bound in v_range:
+            ax.axhline(bound, color="C3", linewidth=0.8, linestyle=":")
+        ax.set_ylabel(f"v{col + 1} [V]")
+        ax.set_title(f"manipulated variable v{col + 1} (pump range {v_range[0]:g}-{v_range[1]:g} V)")
+        ax.set_xlabel("time [s]")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"Servo tracking: {entry.name} (cf. thesis fig. 3.7)")
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------- table
+def metrics_table(entries: Sequence[Entry]) -> str:
+    """Markdown: one row per controller of each input, the PI baseline once per distinct result."""
+    lines = [
+        "| input | controller | frames | episodes | last-10 % mean return | h1 MSE [cm²] | h2 MSE [cm²] | "
+        "h1 IAE [cm] | h2 IAE [cm] | VC h1↔v2 [V²] | VC h2↔v1 [V²] | return |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    seen_pi: list[dict] = []
+    for entry in entries:
+        for label, m in entry.metrics.items():
+            if label == "PI":
+                if any(m == other for other in seen_pi):
+                    continue  # the same baseline on the same schedule: one row is enough
+                seen_pi.append(m)
+            learnt = label != "PI" and entry.returns
+            tail = entry.returns[-max(1, len(entry.returns) // 10) :] if learnt else []
+            lines.append(
+                f"| {entry.name} | {label} | {entry.frames if learnt and entry.frames is not None else '-'} | "
+                f"{len(entry.returns) if learnt else '-'} | {(sum(tail) / len(tail)) if tail else float('nan'):.1f} | "
+                f"{m['h1']['mse']:.4f} | {m['h2']['mse']:.4f} | {m['h1']['iae']:.1f} | {m['h2']['iae']:.1f} | "
+                f"{m['h1']['vc']:.4f} | {m['h2']['vc']:.4f} | {m['episode_return']:.1f} |"
+            )
+    return "\n".join(lines).replace("| nan |", "| - |")
+
+
+# ---------------------------------------------------------------------- command
+def _names(paths: Sequence[Path]) -> list[str]:
+    """Short unique names: the folder or file name, with its parent where two would clash."""
+    names = [p.stem if p.is_file() else p.name for p in paths]
+    for i, name in enumerate(names):
+        if names.count(name) > 1:
+            names[i] = f"{paths[i].parent.name}/{name}"
+    return names
+
+
+def _slug(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "run"
+
+
+def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", baseline: bool = True,
+           log: Callable[[str], None] = print) -> dict:  # fmt: skip
+    """Write the figures and tables of ``inputs`` to ``out``; returns ``{"files", "metrics"}``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    if not inputs:
+        raise ReportError("give at least one run directory or .rrd recording")
+    if out.exists() and not out.is_dir():
+        raise ReportError(f"out={str(out)!r} is a file; allowed is a directory (created if missing)")
+    entries = [load_entry(path, name, schedule, baseline) for path, name in zip(inputs, _names(inputs))]
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    runs = [e for e in entries if e.returns]
+    if runs:
+        files.append(plot_rewards(runs, out / "reward_per_episode.png"))
+    for entry in entries:
+        files.append(plot_servo(entry, out / f"servo_{_slug(entry.name)}.png"))
+    table = metrics_table(entries)
+    note = (
+        f"Schedule: {schedule} (recordings: the schedule they were recorded on). Generated by `python -m psvrl.report`."
+    )
+    _atomic_text(out / "metrics.md", f"{table}\n\n{note}\n")
+    files.append(out / "metrics.md")
+    summary = {e.name: {"source": str(e.source), "frames": e.frames, "episodes": len(e.returns), "metrics": e.metrics}
+               for e in entries}  # fmt: skip
+    _atomic_text(out / "report.json", json.dumps(summary, indent=2))
+    files.append(out / "report.json")
+    for path in files:
+        log(f"wrote {path}")
+    return {"files": files, "metrics": summary, "table": table}
+
+
+def _split_settings(argv: Sequence[str]) -> tuple[list[str], dict[str, str]]:
+    """``out=DIR``-style settings apart from the positional inputs (a path that exists stays an input)."""
+    inputs, settings = [], {}
+    for arg in argv:
+        key, sep, value = arg.partition("=")
+        if sep and not Path(arg).exists() and re.fullmatch(r"[A-Za-z_]\w*", key):
+            if key not in SETTINGS:
+                raise ReportError(f"unknown setting {arg!r}; allowed: {', '.join(k + '=...' for k in SETTINGS)}")
+            settings[key] = value
+        else:
+            inputs.append(arg)
+    return inputs, settings
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m psvrl.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("inputs", nargs="*", help="run directories of psvrl.train and/or .rrd recordings")
+    parser.add_argument("--out", default=None, help="output directory (same as out=DIR)")
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    try:
+        positional, settings = _split_settings(args_in)
+    except ReportError as exc:
+        parser.exit(2, f"error: {exc}\n")
+    args = parser.parse_args(positional)
+    out = settings.get("out") or args.out
+    if not out:
+        parser.exit(2, "error: out=DIR is required (the folder the figures and tables are written to)\n")
+    baseline = settings.get("baseline", "pi")
+    if baseline not in ("pi", "none"):
+        parser.exit(2, f"error: baseline={baseline!r}; allowed: pi, none\n")
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        parser.exit(2, "error: psvrl.report needs matplotlib (pip install matplotlib)\n")
+    import torch
+
+    from psvrl.checkpoint import CheckpointError
+    from psvrl.envs.schedules import ScheduleError
+
+    torch.set_num_threads(1)
+    try:
+        report([Path(p) for p in args.inputs], Path(out), schedule=settings.get("schedule", "standard"),
+               baseline=baseline == "pi")  # fmt: skip
+    except (ReportError, ValueError, ScheduleError, CheckpointError) as exc:
+        parser.exit(2, f"error: {exc}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""The static report: figures and the metrics table from a tiny run directory and a recording."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from psvrl.config import register_configs
+from psvrl.evaluate import evaluate
+from psvrl.record import record
+from psvrl.report import main, moving_average, report
+
+REPO = Path(__file__).resolve().parents[1]
+register_configs()
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def _compose(name: str, *overrides: str):
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        return compose(config_name=name, overrides=list(overrides))
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("report_rec") / "pi_vs_pretrained.rrd"
+    return record(_compose("record", "compare=pi", "task.episode_steps=90", f"out={out}"))
+
+
+def _rows(table: str) -> list[list[str]]:
+    lines = [line for line in table.splitlines() if line.startswith("|")]
+    return [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+
+
+def test_report_of_a_run_and_a_recording(tiny_recorded_run: Path, recording, tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    result = report([tiny_recorded_run, recording["path"]], out, log=lambda _: None)
+    names = sorted(p.name for p in out.iterdir())
+    run, rec = tiny_recorded_run.name, recording["path"].stem
+    assert names == sorted(
+        ["reward_per_episode.png", f"servo_{run}.png", f"servo_{rec}.png", "metrics.md", "report.json"]
+    )
+    for png in out.glob("*.png"):
+        data = png.read_bytes()
+        assert data.startswith(PNG) and len(data) > 20_000, png.name  # a drawn figure, not an empty canvas
+    rows = _rows((out / "metrics.md").read_text())
+    assert [(r[0], r[1]) for r in rows] == [(run, "best.pt"), (run, "PI"), (rec, "policy"), (rec, "PI")]
+
+    # the run's row is what `psvrl.evaluate policy=RUN/best.pt` reports on the standard schedule
+    expected = evaluate(_compose("evaluate", f"policy={tiny_recorded_run / 'best.pt'}", "task.episode_steps=64"))
+    best = rows[0]
+    assert best[5:11] == [
+        f"{expected['h1']['mse']:.4f}", f"{expected['h2']['mse']:.4f}", f"{expected['h1']['iae']:.1f}",
+        f"{expected['h2']['iae']:.1f}", f"{expected['h1']['vc']:.4f}", f"{expected['h2']['vc']:.4f}",
+    ]  # fmt: skip
+    episodes = len((tiny_recorded_run / "metrics.csv").read_text().splitlines()) - 1
+    assert best[2] == "512" and best[3] == str(episodes)
+
+    # the recording's rows are recomputed from its series: the metrics psvrl.record computed
+    got = result["metrics"][rec]["metrics"]
+    for agent, label in (("policy", "policy"), ("pi", "PI")):
+        want = recording["metrics"][agent]
+        for level in ("h1", "h2"):
+            for name in ("mse", "iae", "vc"):
+                assert got[label][level][name] == pytest.approx(want[level][name], rel=1e-4), (agent, level, name)
+        assert got[label]["episode_return"] == pytest.approx(want["episode_return"], rel=1e-5)
+    assert json.loads((out / "report.json").read_text())[run]["frames"] == 512
+
+
+def test_cli_takes_out_as_written(tiny_recorded_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cli"
+    proc = subprocess.run(
+        [sys.executable, "-m", "psvrl.report", str(tiny_recorded_run), f"out={out}", "baseline=none"],
+        cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"wrote {out / 'metrics.md'}" in proc.stdout
+    assert [r[1] for r in _rows((out / "metrics.md").read_text())] == ["best.pt"]  # baseline=none: no PI row
+
+
+def _fails(capsys: pytest.CaptureFixture, argv: list[str], message: str) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err, err
+
+
+def test_missing_and_damaged_inputs_are_named(tiny_recorded_run: Path, tmp_path: Path, capsys) -> None:
+    out = f"out={tmp_path / 'r'}"
+    _fails(capsys, [str(tmp_path / "nowhere"), out], "nowhere': no such run directory or recording")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _fails(capsys, [str(empty), out], "is not a psvrl run directory: metrics.csv is missing")
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_recorded_run, broken)
+    lines = (broken / "metrics.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[2].split(",")
+    cells[header.index("return")] = "abc"
+    lines[2] = ",".join(cells)
+    (broken / "metrics.csv").write_text("\n".join(lines) + "\n")
+    _fails(capsys, [str(broken), out], "line 3: return='abc' is not a number")
+
+    no_best = tmp_path / "no_best"
+    shutil.copytree(tiny_recorded_run, no_best)
+    (no_best / "best.pt").write_bytes(b"not a checkpoint")
+    _fails(capsys, [str(no_best), out], "cannot be read")
+
+    bad_rrd = tmp_path / "bad.rrd"
+    bad_rrd.write_bytes(b"no rerun data here")
+    _fails(capsys, [str(bad_rrd), out], "cannot be read as a Rerun .rrd file")
+
+    _fails(capsys, [str(tiny_recorded_run)], "out=DIR is required")
+    _fails(capsys, [str(tiny_recorded_run), out, "colour=red"], "unknown setting 'colour=red'")
+    _fails(capsys, [str(tiny_recorded_run), out, "baseline=mpc"], "baseline='mpc'; allowed: pi, none")
+    assert not (tmp_path / "r").exists()  # nothing is written when an input is bad
+
+
+def test_moving_average() -> None:
+    np.testing.assert_allclose(moving_average([1, 2, 3, 4], 2), [1.0, 1.5, 2.5, 3.5])
+    np.testing.assert_allclose(moving_average([5.0], 10), [5.0])
