@@ -1,0 +1,172 @@
+"""Throughput of the PSV plant: simulated plant-hours per wall second, torch batched vs scipy.
+
+``python -m benchmarks.psv_throughput`` prints one Markdown table:
+
+* (a) scipy ``solve_ivp`` (LSODA, rtol 1e-6, atol 1e-9), one env, the continuous model of
+  :func:`psvrl.envs.plants.psv.derivatives` called on float64 tensors of one env, integrated
+  hour by hour with the inputs held (the control step);
+* (b) :func:`psvrl.envs.plants.psv.step_from_coefficients`, the implicit 60 s iteration of the
+  thesis (§4.3.5), eager torch, float32, ``N`` copies at once, N = 1, 64, 1024.
+
+Each torch row is also given in plant steps per second and in "equivalent 5 s explicit
+sub-steps" per second (the review's explicit-Euler step, 12 per minute), which is the unit of
+the issue's target of 10 M/s at N = 1024; and as a multiple of (a). Targets are reported, not
+asserted. What limits it: per-operation overhead of eager torch (~80 tensor ops per step)
+below N ~ 256, memory traffic above. Timings on a shared 2-core machine vary 30-40 %
+between runs: compare ratios within one run.
+
+Examples:
+    python -m benchmarks.psv_throughput
+    python -m benchmarks.psv_throughput --quick --json psv_bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from psvrl.envs.plants.psv import (
+    PSVInputs,
+    PSVParams,
+    PSVState,
+    derivatives,
+    nominal_inputs,
+    plant_coefficients,
+    step_from_coefficients,
+)
+
+__all__ = ["bench_scipy", "bench_torch", "format_table", "main", "run_benchmarks"]
+
+EXPLICIT_SUBSTEPS_PER_STEP = 12  # 5 s explicit sub-steps in one 60 s iteration
+
+
+def _batched(params: PSVParams, n: int, dtype: torch.dtype):
+    st, inp = nominal_inputs(params)
+    state = PSVState(*(t.to(dtype).expand(n, *t.shape).clone() for t in st))
+    inputs = PSVInputs(*(t.to(dtype).expand(n, *t.shape).clone() for t in inp))
+    # spread the copies over the F_m range so that they do not all compute the same numbers
+    spread = torch.linspace(0.9, 1.1, n, dtype=dtype) if n > 1 else torch.ones(1, dtype=dtype)
+    inputs = inputs._replace(middlings_flow=inputs.middlings_flow * spread)
+    return state, inputs, plant_coefficients(params.to_tensordict((n,), dtype=dtype))
+
+
+def bench_torch(n: int, hours: float = 2.0, repeats: int = 3, dtype=torch.float32) -> dict:
+    """Best-of-``repeats`` rate of the 60 s implicit iteration for ``n`` copies."""
+    params = PSVParams()
+    state, inputs, c = _batched(params, n, dtype)
+    steps = max(1, int(hours * 60))
+    with torch.no_grad():
+        for _ in range(5):
+            state, _ = step_from_coefficients(state, inputs, c, 60.0)
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            s = state
+            for _ in range(steps):
+                s, _ = step_from_coefficients(s, inputs, c, 60.0)
+            best = min(best, time.perf_counter() - t0)
+    finite = bool(torch.isfinite(s.froth).all())
+    steps_per_s = n * steps / best
+    return {
+        "plant_hours_per_s": steps_per_s / 60.0,
+        "steps_per_s": steps_per_s,
+        "explicit_substeps_per_s": steps_per_s * EXPLICIT_SUBSTEPS_PER_STEP,
+        "finite": finite,
+    }
+
+
+def bench_scipy(hours: int = 2) -> dict:
+    """One env, scipy LSODA over each hour (inputs held), on the same continuous equations."""
+    from scipy.integrate import solve_ivp
+
+    params = PSVParams()
+    st, inp = nominal_inputs(params)
+    inp = inp._replace(middlings_flow=inp.middlings_flow * 0.97)  # a move, so there is something to integrate
+    c = plant_coefficients(params.to_tensordict())
+
+    def rhs(_t, y):
+        t = torch.from_numpy(y)
+        d = derivatives(PSVState(t[0], t[1], t[2:8], t[8:14], t[14:20], t[20:26]), inp, c)
+        return torch.cat([d.froth_volume[None], d.middlings_volume[None], d.froth, d.middlings, d.tailings, d.mixer]).numpy()
+
+    y = torch.cat([st.froth_volume[None], st.middlings_volume[None], st.froth, st.middlings, st.tailings, st.mixer]).numpy()
+    t0 = time.perf_counter()
+    nfev = 0
+    for _ in range(hours):
+        sol = solve_ivp(rhs, (0.0, 3600.0), y, method="LSODA", rtol=1e-6, atol=1e-9)
+        y, nfev = sol.y[:, -1], nfev + sol.nfev
+    elapsed = time.perf_counter() - t0
+    return {"plant_hours_per_s": hours / elapsed, "rhs_evaluations_per_hour": nfev / hours, "finite": bool(np.isfinite(y).all())}
+
+
+def run_benchmarks(sizes=(1, 64, 1024), hours: float = 2.0, scipy_hours: int = 2, repeats: int = 3) -> dict:
+    scipy_row = bench_scipy(scipy_hours)
+    rows = {str(n): bench_torch(n, hours, repeats) for n in sizes}
+    return {
+        "sizes": list(sizes),
+        "scipy": scipy_row,
+        "torch": rows,
+        "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
+        "settings": {"hours": hours, "scipy_hours": scipy_hours, "repeats": repeats},
+    }
+
+
+def _si(x: float) -> str:
+    for unit, scale in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
+        if x >= scale:
+            return f"{x / scale:.3g} {unit}"
+    return f"{x:.3g}"
+
+
+def format_table(results: dict) -> str:
+    sizes = results["sizes"]
+    base = results["scipy"]["plant_hours_per_s"]
+    lines = ["| PSV plant | " + " | ".join(f"N = {n}" for n in sizes) + " |", "|---|" + "---:|" * len(sizes)]
+    lines.append("| (a) scipy solve_ivp, one env: plant-h/s | " + " | ".join([f"{base:.3g} (1×)"] + [""] * (len(sizes) - 1)) + " |")
+    t = results["torch"]
+    lines.append("| (b) torch implicit 60 s: plant-h/s (× scipy) | " + " | ".join(f"{_si(t[str(n)]['plant_hours_per_s'])} ({t[str(n)]['plant_hours_per_s'] / base:,.0f}×)" for n in sizes) + " |")
+    lines.append("| (b) plant steps/s | " + " | ".join(_si(t[str(n)]["steps_per_s"]) for n in sizes) + " |")
+    lines.append("| (b) equivalent 5 s explicit sub-steps/s | " + " | ".join(_si(t[str(n)]["explicit_substeps_per_s"]) for n in sizes) + " |")
+    if "1024" in t:
+        r = t["1024"]
+        met = "met" if r["explicit_substeps_per_s"] >= 1e7 else "not met"
+        ratio = r["plant_hours_per_s"] / base
+        lines.append("")
+        lines.append(
+            f"Targets at N = 1024: 10 M sub-steps/s: {_si(r['explicit_substeps_per_s'])}/s ({met}); "
+            f"1000× scipy: {ratio:,.0f}× ({'met' if ratio >= 1000 else 'not met'}). "
+            f"20,000 episodes × 4000 h would take {20000 * 4000 / r['plant_hours_per_s'] / 3600:.1f} h of plant stepping."
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1,64,1024")
+    ap.add_argument("--hours", type=float, default=2.0, help="plant hours per timed torch repeat")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="tiny run (smoke test)")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    sizes = tuple(int(x) for x in args.sizes.split(","))
+    hours, scipy_hours, repeats = (0.1, 1, 1) if args.quick else (args.hours, 2, args.repeats)
+    results = run_benchmarks(sizes, hours, scipy_hours, repeats)
+    results["settings"]["quick"] = args.quick
+    print(format_table(results))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

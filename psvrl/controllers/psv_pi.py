@@ -1,0 +1,237 @@
+"""Conventional control of the PSV: interface-level PI via F_m and tailings-density PI via F_t.
+
+Both loops are decentralised PI controllers in velocity form, sampled every control step
+(1 h, §4.3.5), batched over env copies and free of TorchRL:
+
+* **Interface level** (the "conventional controller" of Table 4.2): error ``e = I - I_SP``
+  (eq 4.54). In this model the interface (froth thickness, eq 4.28) rises with F_m (less
+  overflow, so the froth thickens; ``docs/psv_model.md``), so ``dF_m = -(Kp (e_k - e_{k-1}) +
+  Kp dt / Ti e_k)``.
+* **Tailings density** (sanding prevention, §4.4.4): error ``e = rho_t - rho_SP``; more F_t
+  thins the tailings, so ``dF_t = +(Kp (e_k - e_{k-1}) + Kp dt / Ti e_k)``. §4.4.4 activates
+  this control only when the density exceeds the sanding threshold, so the default mode is
+  ``"limit"``: F_t is raised above its nominal value while rho_t is above the setpoint and
+  walks back down to nominal (never below it) once the density is under it. Mode
+  ``"regulate"`` is a plain two-sided PI to the setpoint over the whole eq 4.49 range; with it
+  a richer ore (lighter tailings) makes the loop cut F_t, which raises the froth overflow
+  faster than F_m's ±20 % can follow, and the interface runs away (the two loops interact:
+  F_t's ±20 % is 0.26 m^3/s, F_m's only 0.12 m^3/s).
+
+Each output is clipped to ±20 % of its nominal value (eqs 4.33 and 4.49). The velocity form is
+the anti-windup: the integral lives in the flow itself, so while a flow sits on its bound the
+controller accumulates nothing and leaves the bound on the first step its error changes sign
+(``tests/controllers/test_psv_pi.py::test_no_windup_after_long_saturation``). The move is the
+same kind of action the RL agents emit (ΔF_m, ΔF_t of eqs 4.31-4.32 and 4.47-4.48).
+
+A regulated-interface baseline for recovery (Table 4.3's comparison) is the interface PI at a
+fixed setpoint: :func:`closed_loop` with a constant setpoint.
+
+Gains were chosen by the step tests of ``python -m psvrl.envs.plants.psv_report`` (integrator
+gain of the interface: 3600 / A = 7.3 m per m^3/s per hour; tailings-density gain about
+-150 kg/m^3 per m^3/s), not on the 4000 h evaluation run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+
+from psvrl.envs.plants.psv import (
+    SECONDS_PER_HOUR,
+    PSVInputs,
+    PSVParams,
+    PSVState,
+    outputs,
+    plant_coefficients,
+    step_from_coefficients,
+)
+
+__all__ = ["PSVPIGains", "PSVPIState", "PSVPIController", "ClosedLoopTrace", "closed_loop"]
+
+
+@dataclass(frozen=True)
+class PSVPIGains:
+    """Gains of the two loops. Kp in (m^3/s)/m and (m^3/s)/(kg/m^3); Ti in hours."""
+
+    interface_kp: float = 0.06
+    interface_ti: float = 3.0
+    density_kp: float = 2.0e-3
+    density_ti: float = 2.0
+    bound: float = 0.2  # ±20 % of nominal (eqs 4.33, 4.49)
+    density_mode: str = "limit"  # "limit": sanding prevention only above the setpoint (§4.4.4); "regulate": two-sided
+
+    def __post_init__(self) -> None:
+        for name in ("interface_kp", "interface_ti", "density_kp", "density_ti"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PSVPIGains.{name}={getattr(self, name)!r} must be > 0")
+        if not 0 < self.bound < 1:
+            raise ValueError(f"PSVPIGains.bound={self.bound!r} must lie in (0, 1)")
+        if self.density_mode not in ("limit", "regulate"):
+            raise ValueError(f"PSVPIGains.density_mode={self.density_mode!r} must be 'limit' or 'regulate'")
+
+
+class PSVPIState(NamedTuple):
+    """Previous errors ``[...]`` and whether there is one (False right after a reset)."""
+
+    interface_error: torch.Tensor
+    density_error: torch.Tensor
+    started: torch.Tensor  # bool
+
+
+class PSVPIController:
+    """The two PI loops, stepping batched measurements to new flows.
+
+    Args:
+        nominal_middlings_flow: F_m-bar (m^3/s), the centre of the eq 4.33 bounds.
+        nominal_tailings_flow: F_t-bar (m^3/s), the centre of the eq 4.49 bounds.
+        gains: loop gains.
+        dt_hours: control sample time (1 h, §4.3.5).
+    """
+
+    def __init__(
+        self,
+        nominal_middlings_flow: float,
+        nominal_tailings_flow: float,
+        gains: PSVPIGains | None = None,
+        dt_hours: float = 1.0,
+    ) -> None:
+        self.gains = gains or PSVPIGains()
+        self.dt_hours = float(dt_hours)
+        b = self.gains.bound
+        self.middlings_bounds = ((1 - b) * nominal_middlings_flow, (1 + b) * nominal_middlings_flow)
+        self.tailings_bounds = ((1 - b) * nominal_tailings_flow, (1 + b) * nominal_tailings_flow)
+        self.nominal_tailings_flow = float(nominal_tailings_flow)
+
+    def reset(self, like: torch.Tensor) -> PSVPIState:
+        zero = torch.zeros_like(like)
+        return PSVPIState(zero, zero.clone(), torch.zeros(like.shape, dtype=torch.bool))
+
+    def __call__(
+        self,
+        memory: PSVPIState,
+        interface_level: torch.Tensor,
+        interface_setpoint: torch.Tensor,
+        tailings_density: torch.Tensor,
+        density_setpoint: torch.Tensor,
+        middlings_flow: torch.Tensor,
+        tailings_flow: torch.Tensor,
+        density_loop: bool = True,
+    ) -> tuple[torch.Tensor, torch.Tensor, PSVPIState]:
+        """New (F_m, F_t) and controller memory. ``density_loop=False`` holds F_t."""
+        g = self.gains
+        e_i = interface_level - interface_setpoint  # eq 4.54
+        e_d = tailings_density - density_setpoint
+        prev_i = torch.where(memory.started, memory.interface_error, e_i)  # no kick on the first step
+        prev_d = torch.where(memory.started, memory.density_error, e_d)
+        d_fm = -g.interface_kp * ((e_i - prev_i) + self.dt_hours / g.interface_ti * e_i)
+        d_ft = g.density_kp * ((e_d - prev_d) + self.dt_hours / g.density_ti * e_d)
+        f_m = (middlings_flow + d_fm).clamp(*self.middlings_bounds)
+        low, high = self.tailings_bounds
+        if g.density_mode == "limit":
+            low = self.nominal_tailings_flow  # only ever raised above nominal, to prevent sanding
+            # under the setpoint (and not rising across it) the flow only walks back to nominal
+            d_ft = torch.where(e_d > 0, d_ft, d_ft.clamp_max(0.0))
+        f_t = (tailings_flow + d_ft).clamp(low, high) if density_loop else tailings_flow
+        return f_m, f_t, PSVPIState(e_i, e_d, torch.ones_like(memory.started))
+
+
+class ClosedLoopTrace(NamedTuple):
+    """Hourly samples ``[..., hours + 1]`` (row 0 is the start) and per-minute RR ``[..., minutes]``."""
+
+    interface_level: torch.Tensor
+    thesis_interface_level: torch.Tensor
+    interface_setpoint: torch.Tensor
+    tailings_density: torch.Tensor
+    middlings_flow: torch.Tensor
+    tailings_flow: torch.Tensor
+    froth_flow: torch.Tensor
+    recovery_rate: torch.Tensor  # hourly sample of eq 4.13
+    recovery_rate_minutes: torch.Tensor  # eq 4.13 after every 1-minute iteration
+    ore_bitumen: torch.Tensor  # ore bitumen volume fraction, mean over each hour
+    final_state: PSVState
+
+
+def closed_loop(
+    params: PSVParams,
+    state: PSVState,
+    inputs: PSVInputs,
+    setpoints: torch.Tensor,
+    ore: Callable[[int, int], tuple[torch.Tensor, torch.Tensor | None]] | None = None,
+    controller: PSVPIController | None = None,
+    density_setpoint: float = 1460.0,
+    density_loop: bool = True,
+    dt: float = 60.0,
+    nominal_middlings_flow: float | None = None,
+    record_minutes: bool = False,
+) -> ClosedLoopTrace:
+    """Run the PI loops on the plant: one control move per hour, ``3600/dt`` plant steps in each.
+
+    Args:
+        params: plant parameters (one plant for the whole batch).
+        state, inputs: start state and inputs, batch shape ``[B]`` (or ``()``).
+        setpoints: interface setpoints (model metres) ``[..., hours]``.
+        ore: a disturbance of :mod:`psvrl.envs.plants.psv_disturbances`, called as
+            ``ore(hour, step)`` before every plant step (default: hold ``inputs.ore``).
+        controller: defaults to :class:`PSVPIController` around ``nominal_middlings_flow``
+            (default ``inputs.middlings_flow``) and ``params.tailings_flow``.
+        density_setpoint: tailings density setpoint (kg/m^3): 1460, a 20 kg/m^3 margin under the
+            1480 sanding threshold of §4.4.4.
+        dt: plant step (s), the thesis's 1-minute iteration by default.
+        record_minutes: also record RR after every plant step (costs a second rate evaluation).
+    """
+    hours = setpoints.shape[-1]
+    c = plant_coefficients(params.to_tensordict(state.froth_volume.shape, dtype=state.froth.dtype))
+    if controller is None:
+        f_bar = float(inputs.middlings_flow.flatten()[0]) if nominal_middlings_flow is None else nominal_middlings_flow
+        controller = PSVPIController(f_bar, params.tailings_flow)
+    steps = int(round(SECONDS_PER_HOUR / dt))
+    memory = controller.reset(state.froth_volume)
+    cols: dict[str, list[torch.Tensor]] = {k: [] for k in ClosedLoopTrace._fields[:8]}
+    rr_minutes, bitumen = [], []
+
+    def record(o, sp):
+        cols["interface_level"].append(o.interface_level)
+        cols["thesis_interface_level"].append(o.thesis_interface_level)
+        cols["interface_setpoint"].append(sp)
+        cols["tailings_density"].append(o.tailings_density)
+        cols["middlings_flow"].append(o.middlings_flow)
+        cols["tailings_flow"].append(o.tailings_flow)
+        cols["froth_flow"].append(o.froth_flow)
+        cols["recovery_rate"].append(o.recovery_rate)
+
+    o = outputs(state, inputs, c)
+    record(o, setpoints[..., 0])
+    for k in range(hours):
+        f_m, f_t, memory = controller(
+            memory,
+            o.interface_level,
+            setpoints[..., k],
+            o.tailings_density,
+            torch.full_like(o.tailings_density, density_setpoint),
+            inputs.middlings_flow,
+            inputs.tailings_flow,
+            density_loop=density_loop,
+        )
+        inputs = inputs._replace(middlings_flow=f_m, tailings_flow=f_t)
+        bitumen_sum = torch.zeros_like(o.interface_level)
+        for i in range(steps):
+            if ore is not None:
+                fractions, flow = ore(k, i)
+                inputs = inputs._replace(ore=fractions, ore_flow=inputs.ore_flow if flow is None else flow)
+            bitumen_sum = bitumen_sum + inputs.ore[..., :3].sum(-1)
+            state, _ = step_from_coefficients(state, inputs, c, dt)
+            if record_minutes:
+                rr_minutes.append(outputs(state, inputs, c).recovery_rate)
+        o = outputs(state, inputs, c)
+        record(o, setpoints[..., k])
+        bitumen.append(bitumen_sum / steps)
+    stacked = {k: torch.stack(v, dim=-1) for k, v in cols.items()}
+    return ClosedLoopTrace(
+        **stacked,
+        recovery_rate_minutes=torch.stack(rr_minutes, dim=-1) if rr_minutes else torch.empty(0),
+        ore_bitumen=torch.stack(bitumen, dim=-1),
+        final_state=state,
+    )

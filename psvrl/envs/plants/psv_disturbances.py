@@ -1,0 +1,177 @@
+"""Ore disturbances of the PSV (§4.4.2): constant grade, ±30 % white noise, or a CSV profile.
+
+A disturbance is called once per plant step with the hour index and the step within the hour
+and returns the ore's volume fractions ``[..., 6]`` (and, for a profile with an ``ore_flow``
+column, the ore flow ``[...]`` in m^3/s; ``None`` keeps the current flow).
+
+* :class:`ConstantOre`: the nominal grade (or any fixed bitumen mass fraction).
+* :class:`WhiteNoiseOre`: bitumen mass fraction ``b = b_nom (1 + a u)``, ``u ~ U(-1, 1)``,
+  ``a = 0.3`` ("white noise of magnitude ±30 % of the nominal bitumen content", §4.4.2). The
+  thesis does not give the noise's sample time. The default draws a new value at every
+  1-minute plant iteration (white at the simulation's own resolution); ``hold="hour"`` draws
+  once per control step. The hourly variant moves the interface by about 0.2 m (std) per hour
+  through the Wallis term, more than any hourly controller can cancel (``docs/psv_model.md``).
+* :class:`ProfileOre`: a zero-order hold of a CSV profile ``time_h,bitumen_fraction[,ore_flow]``
+  read by :func:`load_ore_profile` (bitumen as a mass fraction of the ore, ore flow in m^3/s).
+  The value of the last row whose time is <= t applies; the first row must be at time 0.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from psvrl.envs.plants.psv import PSVParams, ore_fractions
+
+__all__ = ["ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
+
+
+class ConstantOre:
+    """Constant ore grade (bitumen mass fraction ``bitumen_mass``, default nominal)."""
+
+    def __init__(self, params: PSVParams, bitumen_mass: float | None = None, batch_shape=(), dtype=torch.float64):
+        self._fractions = ore_fractions(params, bitumen_mass, dtype=dtype).expand(*batch_shape, 6).clone()
+
+    def __call__(self, hour: int, step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        return self._fractions, None
+
+
+class WhiteNoiseOre:
+    """Bitumen mass fraction ``b_nom (1 + amplitude U(-1, 1))``, fresh per plant step or per hour.
+
+    Args:
+        params: plant parameters (nominal grade and size splits).
+        amplitude: relative magnitude (0.3 in §4.4.2).
+        seed: seed of this disturbance's own generator (never the global RNG).
+        hold: ``"step"`` (new draw every plant step) or ``"hour"`` (one per control step).
+        batch_shape: one independent sequence per env copy.
+    """
+
+    def __init__(
+        self,
+        params: PSVParams,
+        amplitude: float = 0.3,
+        seed: int = 0,
+        hold: str = "step",
+        batch_shape=(),
+        dtype=torch.float64,
+    ) -> None:
+        if not 0 <= amplitude < 1:
+            raise ValueError(f"amplitude={amplitude!r} must lie in [0, 1)")
+        if hold not in ("step", "hour"):
+            raise ValueError(f"hold={hold!r} must be 'step' or 'hour'")
+        self.params, self.amplitude, self.hold = params, float(amplitude), hold
+        self.batch_shape, self.dtype = torch.Size(batch_shape), dtype
+        self.generator = torch.Generator().manual_seed(seed)
+        self._last_hour, self._value = None, None
+
+    def bitumen_mass(self) -> torch.Tensor:
+        u = torch.rand(self.batch_shape, generator=self.generator, dtype=self.dtype) * 2.0 - 1.0
+        return self.params.ore_bitumen_mass * (1.0 + self.amplitude * u)
+
+    def __call__(self, hour: int, step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self.hold == "step" or self._last_hour != hour or self._value is None:
+            self._value = ore_fractions(self.params, self.bitumen_mass(), dtype=self.dtype)
+            self._last_hour = hour
+        return self._value, None
+
+
+@dataclass(frozen=True)
+class OreProfile:
+    """A validated ore profile: times (h, strictly increasing from 0), bitumen mass fractions, flows."""
+
+    time_h: tuple[float, ...]
+    bitumen_fraction: tuple[float, ...]
+    ore_flow: tuple[float, ...] | None = None  # m^3/s
+
+    def at(self, t_h: float) -> tuple[float, float | None]:
+        """Zero-order hold: the row with the largest time <= ``t_h``."""
+        k = 0
+        for i, t in enumerate(self.time_h):
+            if t <= t_h:
+                k = i
+            else:
+                break
+        return self.bitumen_fraction[k], (None if self.ore_flow is None else self.ore_flow[k])
+
+
+def load_ore_profile(path: str | Path, max_bitumen: float = 0.5) -> OreProfile:
+    """Read and check ``time_h,bitumen_fraction[,ore_flow]``; errors name the file and the line.
+
+    Rules: the header is exactly those names; at least one data row; every value a finite
+    number; times strictly increasing, the first 0; bitumen mass fractions in (0, max_bitumen]
+    (0.5: richer than any oil sand; it must leave room for connate water and solids); ore
+    flows > 0.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"ore profile {path}: no such file")
+    with path.open(newline="") as handle:
+        rows = list(csv.reader(handle))
+    rows = [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]
+    if not rows:
+        raise ValueError(f"ore profile {path}: the file is empty (expected a header time_h,bitumen_fraction[,ore_flow])")
+    header_line, header = rows[0]
+    header = [h.strip() for h in header]
+    if header not in (["time_h", "bitumen_fraction"], ["time_h", "bitumen_fraction", "ore_flow"]):
+        raise ValueError(
+            f"ore profile {path}, line {header_line}: header {','.join(header)!r} must be"
+            " 'time_h,bitumen_fraction' or 'time_h,bitumen_fraction,ore_flow'"
+        )
+    if len(rows) < 2:
+        raise ValueError(f"ore profile {path}: no data rows after the header")
+    times, bitumen, flows = [], [], []
+    for line, row in rows[1:]:
+        if len(row) != len(header):
+            raise ValueError(f"ore profile {path}, line {line}: {len(row)} values, expected {len(header)} ({','.join(header)})")
+        values = []
+        for name, cell in zip(header, row):
+            try:
+                value = float(cell)
+            except ValueError:
+                raise ValueError(f"ore profile {path}, line {line}: {name}={cell.strip()!r} is not a number") from None
+            if not math.isfinite(value):
+                raise ValueError(f"ore profile {path}, line {line}: {name}={cell.strip()!r} is not finite")
+            values.append(value)
+        t, b = values[0], values[1]
+        if not times and t != 0.0:
+            raise ValueError(f"ore profile {path}, line {line}: the first time_h must be 0, got {t!r}")
+        if times and t <= times[-1]:
+            raise ValueError(f"ore profile {path}, line {line}: time_h={t!r} is not after the previous {times[-1]!r}")
+        if not 0.0 < b <= max_bitumen:
+            raise ValueError(f"ore profile {path}, line {line}: bitumen_fraction={b!r} must lie in (0, {max_bitumen}]")
+        if len(values) == 3 and not values[2] > 0:
+            raise ValueError(f"ore profile {path}, line {line}: ore_flow={values[2]!r} must be > 0 (m^3/s)")
+        times.append(t)
+        bitumen.append(b)
+        if len(values) == 3:
+            flows.append(values[2])
+    return OreProfile(tuple(times), tuple(bitumen), tuple(flows) if flows else None)
+
+
+class ProfileOre:
+    """A profile applied with a zero-order hold at plant-step resolution."""
+
+    def __init__(
+        self,
+        params: PSVParams,
+        profile: OreProfile,
+        steps_per_hour: int = 60,
+        batch_shape=(),
+        dtype=torch.float64,
+    ) -> None:
+        if profile.bitumen_fraction and max(profile.bitumen_fraction) + params.ore_water_mass >= 1:
+            raise ValueError("ore profile: bitumen_fraction + the connate water mass fraction must stay below 1")
+        self.params, self.profile, self.steps_per_hour = params, profile, int(steps_per_hour)
+        self.batch_shape, self.dtype = torch.Size(batch_shape), dtype
+
+    def __call__(self, hour: int, step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        b, flow = self.profile.at(hour + step / self.steps_per_hour)
+        fractions = ore_fractions(self.params, b, dtype=self.dtype).expand(*self.batch_shape, 6)
+        if flow is not None:
+            flow = torch.full(self.batch_shape, flow, dtype=self.dtype)
+        return fractions, flow

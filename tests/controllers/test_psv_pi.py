@@ -1,0 +1,92 @@
+"""PI loops of the PSV (psvrl/controllers/psv_pi.py): signs, bounds, anti-windup, settling, envelope."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, closed_loop
+from psvrl.envs.plants.psv import PSVParams, from_thesis_level, nominal_inputs
+from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
+
+P = PSVParams()
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return nominal_inputs(P)
+
+
+def _ctrl(nominal, **gains):
+    return PSVPIController(float(nominal[1].middlings_flow), P.tailings_flow, PSVPIGains(**gains))
+
+
+def _call(ctrl, memory, level, sp, rho, rho_sp, fm, ft):
+    t = lambda x: torch.tensor(x, dtype=F64)  # noqa: E731
+    return ctrl(memory, t(level), t(sp), t(rho), t(rho_sp), t(fm), t(ft))
+
+
+def test_signs_and_bounds(nominal):
+    ctrl = _ctrl(nominal, density_mode="regulate")
+    fm0, ft0 = float(nominal[1].middlings_flow), P.tailings_flow
+    mem = ctrl.reset(torch.tensor(0.0, dtype=F64))
+    # froth too thick (e > 0, eq 4.54) -> less F_m; tailings too dense -> more F_t
+    fm, ft, _ = _call(ctrl, mem, 1.1, 1.0, 1500.0, 1460.0, fm0, ft0)
+    assert float(fm) < fm0 and float(ft) > ft0
+    fm, ft, _ = _call(ctrl, mem, 0.9, 1.0, 1400.0, 1460.0, fm0, ft0)
+    assert float(fm) > fm0 and float(ft) < ft0
+    # huge errors: clipped to ±20 % of nominal (eqs 4.33, 4.49)
+    fm, ft, _ = _call(ctrl, mem, 50.0, 1.0, 5000.0, 1460.0, fm0, ft0)
+    assert float(fm) == pytest.approx(0.8 * fm0) and float(ft) == pytest.approx(1.2 * ft0)
+
+
+def test_limit_mode_never_cuts_tailings_flow_below_nominal(nominal):
+    ctrl = _ctrl(nominal)
+    mem = ctrl.reset(torch.tensor(0.0, dtype=F64))
+    _, ft, _ = _call(ctrl, mem, 1.0, 1.0, 1300.0, 1460.0, 0.6, P.tailings_flow)
+    assert float(ft) == pytest.approx(P.tailings_flow)
+    _, ft, _ = _call(ctrl, mem, 1.0, 1.0, 1300.0, 1460.0, 0.6, 1.4)  # raised earlier: walks back
+    assert P.tailings_flow <= float(ft) < 1.4
+
+
+def test_no_windup_after_long_saturation(nominal):
+    ctrl = _ctrl(nominal)
+    fm0 = float(nominal[1].middlings_flow)
+    mem = ctrl.reset(torch.tensor(0.0, dtype=F64))
+    fm = torch.tensor(fm0, dtype=F64)
+    for _ in range(200):  # 200 h with the froth far too thin: F_m sits on its upper bound
+        fm, _, mem = ctrl(mem, torch.tensor(0.2, dtype=F64), torch.tensor(1.0, dtype=F64), torch.tensor(1400.0, dtype=F64),
+                          torch.tensor(1460.0, dtype=F64), fm, torch.tensor(P.tailings_flow, dtype=F64))  # fmt: skip
+    assert float(fm) == pytest.approx(1.2 * fm0)
+    fm, _, mem = ctrl(mem, torch.tensor(1.05, dtype=F64), torch.tensor(1.0, dtype=F64), torch.tensor(1400.0, dtype=F64),
+                      torch.tensor(1460.0, dtype=F64), fm, torch.tensor(P.tailings_flow, dtype=F64))  # fmt: skip
+    assert float(fm) < 1.2 * fm0  # leaves the bound at once: nothing was accumulated
+
+
+def test_interface_loop_settles_after_a_thesis_move(nominal):
+    state, inputs = nominal
+    sp = torch.full((30,), 1.0, dtype=F64)
+    target = float(from_thesis_level(23.5 - 1.2, P))  # a -1.2 m move (eq 4.41)
+    sp[2:] = target
+    tr = closed_loop(P, state, inputs, sp)
+    assert abs(float(tr.interface_level[-1]) - target) < 0.01
+    assert abs(float(tr.interface_level[-4:].max() - tr.interface_level[-4:].min())) < 0.01
+    assert float(tr.middlings_flow.min()) >= 0.8 * float(inputs.middlings_flow) - 1e-12
+
+
+def test_long_noisy_episode_stays_in_envelope(nominal):
+    # 4000 h (the thesis's episode length) under both loops, ±30 % white ore noise. For test
+    # time the plant steps at 600 s, so the noise is drawn every 10 min instead of every
+    # minute: a harsher disturbance than the 60 s run of psv_report (same loops).
+    state, inputs = nominal
+    hours = 4000
+    sp = torch.full((hours,), 1.0, dtype=F64)
+    tr = closed_loop(P, state, inputs, sp, ore=WhiteNoiseOre(P, 0.3, seed=3), dt=600.0)
+    level = tr.thesis_interface_level
+    assert float(level.min()) >= 18.8 and float(level.max()) <= 28.2
+    assert float(tr.tailings_density.max()) < 1480
+    fm0 = float(inputs.middlings_flow)
+    assert 0.8 * fm0 - 1e-9 <= float(tr.middlings_flow.min()) and float(tr.middlings_flow.max()) <= 1.2 * fm0 + 1e-9
+    assert float(tr.froth_flow.min()) >= 0
+    assert float(tr.ore_bitumen.std()) > 0  # the noise acted

@@ -1,0 +1,64 @@
+"""Ore disturbances of the PSV (§4.4.2): white noise bounds, CSV profiles and their errors."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from psvrl.envs.plants.psv import PSVParams, ore_fractions
+from psvrl.envs.plants.psv_disturbances import ConstantOre, ProfileOre, WhiteNoiseOre, load_ore_profile
+
+P = PSVParams()
+
+
+def test_white_noise_is_bounded_seeded_and_held_per_hour_on_request():
+    a = WhiteNoiseOre(P, 0.3, seed=5, batch_shape=(256,))
+    b = WhiteNoiseOre(P, 0.3, seed=5, batch_shape=(256,))
+    x = torch.stack([a.bitumen_mass() for _ in range(20)])
+    torch.testing.assert_close(x, torch.stack([b.bitumen_mass() for _ in range(20)]))
+    assert float(x.min()) >= 0.7 * P.ore_bitumen_mass and float(x.max()) <= 1.3 * P.ore_bitumen_mass
+    assert float(x.max() - x.min()) > 0.5 * 0.6 * P.ore_bitumen_mass
+    hourly = WhiteNoiseOre(P, 0.3, seed=1, hold="hour")
+    assert torch.equal(hourly(0, 0)[0], hourly(0, 59)[0])
+    assert not torch.equal(hourly(0, 0)[0], hourly(1, 0)[0])
+    assert torch.equal(ConstantOre(P)(7, 3)[0], ore_fractions(P))
+
+
+def test_profile_zero_order_hold(tmp_path):
+    path = tmp_path / "ore.csv"
+    path.write_text("time_h,bitumen_fraction,ore_flow\n0,0.10,0.6\n2.5,0.12,0.7\n")
+    prof = load_ore_profile(path)
+    ore = ProfileOre(P, prof)
+    f, flow = ore(2, 29)  # 2.483 h
+    torch.testing.assert_close(f, ore_fractions(P, 0.10))
+    assert float(flow) == pytest.approx(0.6)
+    f, flow = ore(2, 30)  # 2.5 h
+    torch.testing.assert_close(f, ore_fractions(P, 0.12))
+    assert float(flow) == pytest.approx(0.7)
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("", "empty"),
+        ("time,bitumen\n0,0.1\n", "line 1: header"),
+        ("time_h,bitumen_fraction\n", "no data rows"),
+        ("time_h,bitumen_fraction\n1,0.1\n", "line 2: the first time_h must be 0"),
+        ("time_h,bitumen_fraction\n0,0.1\n0,0.2\n", "line 3: time_h=0.0 is not after"),
+        ("time_h,bitumen_fraction\n0,0.1\n1,abc\n", "line 3: bitumen_fraction='abc' is not a number"),
+        ("time_h,bitumen_fraction\n0,0.1\n1,0.9\n", "line 3: bitumen_fraction=0.9 must lie in"),
+        ("time_h,bitumen_fraction\n0,nan\n", "line 2: bitumen_fraction='nan' is not finite"),
+        ("time_h,bitumen_fraction,ore_flow\n0,0.1,-1\n", "line 2: ore_flow=-1.0 must be > 0"),
+        ("time_h,bitumen_fraction\n0,0.1,3\n", "line 2: 3 values, expected 2"),
+    ],
+)
+def test_bad_profiles_are_rejected_naming_the_line(tmp_path, text, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_ore_profile(path)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ValueError, match="no such file"):
+        load_ore_profile(tmp_path / "nope.csv")

@@ -1,0 +1,35 @@
+"""Smoke test of ``benchmarks.psv_throughput`` at toy sizes (asserts structure, never speed)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from benchmarks.psv_throughput import bench_torch, format_table, main, run_benchmarks
+
+
+@pytest.fixture
+def restore_threads():
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_rates_and_table():
+    assert bench_torch(4, hours=0.05, repeats=1)["plant_hours_per_s"] > 0
+    results = run_benchmarks((1, 4), hours=0.05, scipy_hours=1, repeats=1)
+    json.dumps(results)
+    assert results["scipy"]["finite"] and all(r["finite"] for r in results["torch"].values())
+    lines = format_table(results).splitlines()
+    assert lines[0] == "| PSV plant | N = 1 | N = 4 |"
+    assert lines[2].startswith("| (a) scipy solve_ivp") and "(1×)" in lines[2]
+    assert not any("Targets" in line for line in lines)  # N = 1024 not measured
+
+
+def test_main_quick_writes_json(tmp_path, capsys, restore_threads):
+    path = tmp_path / "b.json"
+    assert main(["--quick", "--sizes", "1,2", "--json", str(path)]) == 0
+    assert capsys.readouterr().out.startswith("| PSV plant |")
+    assert json.loads(path.read_text())["settings"]["quick"] is True
