@@ -3,9 +3,10 @@ defaults:
   - train_schema
   - task: qt_servo
   - algo: a2c
-  - model: tanh
+  - model: scheduled_pi
   - collector: single
   - _self_
+  - sweep: null  # sweep=cohort: the worker-cohort study (conf/sweep/cohort.yaml)
 
 seed: 0
 device: cpu
@@ -13,3 +14,13 @@ num_threads: 1   # torch threads in the trainer; 1 is fastest on 2 cores (benchm
 eval_every: 3
 progress: true
 out: ""
+checkpoint:
+  every: 10      # resumable checkpoint every N batches in RUN_DIR/checkpoints (0: never)
+  keep: 3        # newest ones kept
+resume: ""       # RUN_DIR: continue that run from its newest checkpoint (python -m psvrl.train resume=RUN_DIR)
+
+hydra:
+  run:
+    # a resumed run goes on in its own directory; its .hydra files go beside the first start's
+    dir: ${psvrl_run_dir:${resume},'outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}'}
+  output_subdir: ${psvrl_output_subdir:${resume},'${now:%Y-%m-%d_%H-%M-%S}'}

@@ -14,6 +14,8 @@ from omegaconf import MISSING
 
 __all__ = [
     "AlgoConfig",
+    "CheckpointConfig",
+    "CohortConfig",
     "CollectorConfig",
     "EvaluateConfig",
     "ModelConfig",
@@ -80,7 +82,7 @@ class ModelConfig:
     critic_activation: str = "sigmoid"
     critic: str = "state_value"  # state_value V(s) | action_value Q(s, a) (thesis eq 3.16)
     distribution: str = "tanh_normal"  # tanh_normal | normal (clipped by the env)
-    head: str = "move"  # move (thesis: mu is the move) | target (mu moves toward a voltage target) | residual_pi (PI + correction)
+    head: str = "move"  # move (thesis: mu is the move) | target (mu moves toward a voltage target) | residual_pi (PI + correction) | scheduled_pi (PI with learned gains)
     init_std: float = 0.1  # initial policy std as a fraction of the action bound
 
 
@@ -130,6 +132,33 @@ class RecordingConfig:
 
 
 @dataclass
+class CheckpointConfig:
+    """Resumable checkpoints of a training run (psvrl.resume; ``resume=RUN_DIR`` continues one)."""
+
+    every: int = 10  # write RUN_DIR/checkpoints/batch_N.pt every N collector batches (0: never)
+    keep: int = 3  # newest checkpoints kept (older ones are deleted)
+
+
+@dataclass
+class CohortConfig:
+    """How a worker-cohort sweep sizes each job's batch (conf/sweep/cohort.yaml; thesis §3.4.2).
+
+    ``batch=""`` (the default) leaves ``collector.envs_per_worker`` and ``frames_per_batch``
+    as given. The cohort preset sets them from these keys instead, so that the
+    ``num_workers=1`` job is the same in both treatments:
+
+    * ``total``: the batch is held fixed: ``envs`` env copies and ``envs * steps`` frames a
+      batch, whatever the workers; each worker runs ``envs / num_workers`` copies.
+    * ``per_worker``: each worker runs ``envs`` copies, so the batch grows with the workers:
+      ``envs * num_workers * steps`` frames.
+    """
+
+    batch: str = ""  # "" (collector sizes as given) | total | per_worker
+    envs: int = 16  # env copies of the one-worker job
+    steps: int = 200  # env steps of each copy per batch (the A2C rollout length)
+
+
+@dataclass
 class TrainConfig:
     """Root config of ``python -m psvrl.train``."""
 
@@ -145,6 +174,10 @@ class TrainConfig:
     out: str = ""  # extra path for the final evaluation JSON (besides the run directory)
     logger: str = "csv"  # csv (metrics.csv) | rerun (metrics.csv and training curves in training.rrd)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    cohort: CohortConfig = field(default_factory=CohortConfig)
+    sweep: str = ""  # the sweep preset (conf/sweep/) the run belongs to; set by the preset itself
+    resume: str = ""  # RUN_DIR: continue that run from its newest checkpoint, with its own config
 
 
 @dataclass
@@ -175,13 +208,66 @@ def cfg_value(cfg: Any, key: str) -> Any:
     return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
 
 
+def _resume_run_dir(resume: str, default: str) -> str:
+    return resume or default
+
+
+def _resume_output_subdir(resume: str, stamp: str) -> str:
+    # a resume keeps the first start's .hydra files and adds its own beside them
+    return f".hydra/resume-{stamp}" if resume else ".hydra"
+
+
+COHORT_BATCHES = ("total", "per_worker")
+
+
+def _cohort_check(batch: str, envs: int, workers: int) -> None:
+    if batch not in COHORT_BATCHES:
+        raise ValueError(f"cohort.batch={batch!r}; allowed: {list(COHORT_BATCHES)}")
+    if batch == "total" and (workers < 1 or envs % workers):
+        raise ValueError(
+            f"cohort.batch=total shares cohort.envs={envs} env copies among collector.num_workers={workers}: "
+            "the workers must divide the copies"
+        )
+
+
+def cohort_envs_per_worker(batch: str, envs: int, workers: int) -> int:
+    """``collector.envs_per_worker`` of a cohort job (see :class:`CohortConfig`)."""
+    _cohort_check(batch, int(envs), int(workers))
+    return int(envs) // int(workers) if batch == "total" else int(envs)
+
+
+def cohort_frames_per_batch(batch: str, envs: int, workers: int, steps: int) -> int:
+    """``collector.frames_per_batch`` of a cohort job (see :class:`CohortConfig`)."""
+    _cohort_check(batch, int(envs), int(workers))
+    return int(envs) * int(steps) * (int(workers) if batch == "per_worker" else 1)
+
+
 def register_configs() -> None:
-    """Register the schemas under the names the YAML files' ``defaults`` refer to."""
+    """Register the schemas under the names the YAML files' ``defaults`` refer to.
+
+    Also registers the resolvers ``conf/config.yaml`` uses to run a resumed job in the
+    directory it resumes (``psvrl_run_dir``, ``psvrl_output_subdir``) and those the cohort
+    sweep preset sizes its batches with (``psvrl_cohort_*``).
+    """
+    from omegaconf import OmegaConf
+
+    resolvers = (
+        ("psvrl_run_dir", _resume_run_dir),
+        ("psvrl_output_subdir", _resume_output_subdir),
+        ("psvrl_cohort_envs_per_worker", cohort_envs_per_worker),
+        ("psvrl_cohort_frames_per_batch", cohort_frames_per_batch),
+    )
+    for name, resolver in resolvers:
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, resolver)
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
     cs.store(name="record_schema", node=RecordConfig)
     cs.store(group="task", name="qt_schema", node=QTTaskConfig)
+    from psvrl.envs.psv_factory import PSVTaskConfig  # local: keeps torch out of this module's import
+
+    cs.store(group="task", name="psv_schema", node=PSVTaskConfig)
     cs.store(group="algo", name="a2c_schema", node=AlgoConfig)
     cs.store(group="model", name="model_schema", node=ModelConfig)
     cs.store(group="collector", name="collector_schema", node=CollectorConfig)

@@ -27,7 +27,7 @@ from psvrl.collectors import make_collector
 from psvrl.metrics import tracking_metrics
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective, make_optimizer
-from psvrl.tasks import get_task
+from psvrl.tasks import TASKS, get_task
 
 __all__ = ["Experiment", "evaluate_policy", "VALIDATION_SEED", "HELDOUT_SEED"]
 
@@ -63,27 +63,41 @@ class Experiment:
         cfg: the Hydra config (``TrainConfig`` schema).
         run_dir: where the config, metrics CSV, checkpoints and evaluation go.
         callbacks: hooks of the loop (:mod:`psvrl.callbacks`); default: those ``cfg`` asks for.
+        resume: continue the run in ``run_dir`` from its newest resumable checkpoint
+            (:mod:`psvrl.resume`; ``cfg`` must be the run's own config).
     """
 
-    def __init__(self, cfg: Any, run_dir: str | Path, callbacks: Sequence[Callback] | None = None) -> None:
+    def __init__(
+        self, cfg: Any, run_dir: str | Path, callbacks: Sequence[Callback] | None = None, *, resume: bool = False
+    ) -> None:
         self.cfg = cfg
         self.run_dir = Path(run_dir)
-        existing = [n for n in ("best.pt", "last.pt", "metrics.csv") if (self.run_dir / n).exists()]
-        if existing:
-            raise ValueError(
-                f"run directory {str(self.run_dir)!r} already holds a training run ({', '.join(existing)}); "
-                "it is left untouched: choose a new hydra.run.dir"
-            )
-        self.run_dir.mkdir(parents=True, exist_ok=True)
         container = OmegaConf.to_container(cfg, resolve=True) if OmegaConf.is_config(cfg) else dict(cfg)
         self.config = container
+        self.resumed: dict | None = None
+        if resume:
+            from psvrl.resume import load_resumable
+
+            self.resumed = load_resumable(self.run_dir, container)
+        else:
+            existing = [n for n in ("best.pt", "last.pt", "metrics.csv", "checkpoints") if (self.run_dir / n).exists()]
+            if existing:
+                raise ValueError(
+                    f"run directory {str(self.run_dir)!r} already holds a training run ({', '.join(existing)}); "
+                    "it is left untouched: choose a new hydra.run.dir, or continue it with resume=RUN_DIR"
+                )
+        self.run_dir.mkdir(parents=True, exist_ok=True)
         # 1. seed and threads
         torch.manual_seed(int(cfg.seed))
         if int(cfg.num_threads) > 0:
             torch.set_num_threads(int(cfg.num_threads))
         # 2. task
         self.task = dict(container["task"])
-        get_task(self.task["name"])  # fail early on an unknown task
+        if not get_task(self.task["name"]).trainable:  # fails early on an unknown task too
+            raise ValueError(
+                f"task={self.task['name']!r} has an env but no trainer yet; trainable tasks: "
+                f"{sorted(n for n, t in TASKS.items() if t.trainable)}"
+            )
         self.make_env = functools.partial(make_task_env, self.task)
         probe = self.make_env(num_envs=1, seed=int(cfg.seed))
         self.obs_dim = probe.observation_spec["observation"].shape[-1]
@@ -112,7 +126,7 @@ class Experiment:
                 f"model.head=residual_pi starts as the PI already; algo.bc_expert={cfg.algo.bc_expert!r} "
                 "would clone the PI on top of it: set algo.bc_expert=''"
             )
-        if cfg.algo.bc_expert:
+        if cfg.algo.bc_expert and self.resumed is None:  # a resumed actor comes from its checkpoint
             from psvrl.objectives.bc import collect_expert, pretrain_actor
 
             if cfg.algo.bc_expert != "pi":
@@ -127,18 +141,33 @@ class Experiment:
         self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
         self.param_groups = self.objective.parameter_groups()
         # 5. collector
-        self.collector = make_collector(cfg.collector, self.make_env, self.actor, seed=int(cfg.seed))
+        seed, total = int(cfg.seed), None
+        if self.resumed is not None and self.resumed["collector"] is None:
+            # multi-process workers restart with fresh episodes, on seeds no earlier start used
+            from psvrl.resume import RESUME_SEED_STRIDE
+
+            seed += RESUME_SEED_STRIDE * (int(self.resumed["resumes"]) + 1)
+            total = int(cfg.collector.total_frames) - int(self.resumed["frames"])
+        self.collector = make_collector(cfg.collector, self.make_env, self.actor, seed=seed, total_frames=total)
         # 6. logger and bookkeeping
         self.frames = 0
         self.batches = 0
         self.episodes = 0
         self.best_return = -math.inf
         self.returns: list[float] = []
+        self.resumes = 0
+        self.wall_before = 0.0  # training seconds of the runs this one resumes
+        if self.resumed is not None:
+            self._restore(self.resumed)
+            rrd = self.run_dir / "training.rrd"
+            if rrd.exists():  # the Rerun logger starts its file anew: keep the earlier curves beside it
+                os.replace(rrd, rrd.with_name(f"training.until-resume-{self.resumes}.rrd"))
         self.callbacks = list(callbacks) if callbacks is not None else make_callbacks(cfg, self.run_dir)
 
     # ------------------------------------------------------------------ callbacks
-    def _save(self, name: str, extra: dict | None = None) -> Path:
-        payload = {
+    def _payload(self) -> dict:
+        """What every checkpoint holds: the networks, the optimiser, the configs and the counters."""
+        return {
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
             "optimizer": self.optimizer.state_dict(),
@@ -147,9 +176,44 @@ class Experiment:
             "obs_dim": int(self.obs_dim),
             "frames": int(self.frames),
             "batches": int(self.batches),
-            **(extra or {}),
         }
-        return save_checkpoint(self.run_dir / name, payload)
+
+    def _save(self, name: str, extra: dict | None = None) -> Path:
+        return save_checkpoint(self.run_dir / name, {**self._payload(), **(extra or {})})
+
+    def _save_resumable(self, eval_rows: list[dict], wall: float, metrics_bytes: int) -> Path:
+        from psvrl.resume import collector_state, file_bytes, save_resumable
+
+        payload = {
+            **self._payload(),
+            "config": json.dumps(self.config),
+            "episodes": int(self.episodes),
+            "best_return": float(self.best_return),
+            "wall_s": float(wall),
+            "resumes": int(self.resumes),
+            "eval_rows": json.dumps(eval_rows),
+            "metrics_bytes": int(metrics_bytes),
+            "best_pt": file_bytes(self.run_dir / "best.pt"),
+            "rng_torch": torch.get_rng_state(),
+            "collector": collector_state(self.collector),
+        }
+        return save_resumable(self.run_dir, payload, self.batches, int(self.cfg.checkpoint.keep))
+
+    def _restore(self, state: dict) -> None:
+        """Take up a resumable checkpoint (after set-up, which it overrides)."""
+        from psvrl.resume import restore_collector_state
+
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.frames, self.batches, self.episodes = int(state["frames"]), int(state["batches"]), int(state["episodes"])
+        self.best_return = float(state["best_return"])
+        self.resumes = int(state["resumes"]) + 1
+        self.wall_before = float(state["wall_s"])
+        if state["collector"] is not None:
+            restore_collector_state(self.collector, state["collector"])
+        self.collector.update_policy_weights_()
+        torch.set_rng_state(state["rng_torch"])
 
     def _validate(self) -> dict:
         self.actor.eval()
@@ -168,8 +232,13 @@ class Experiment:
         cfg = self.cfg
         from psvrl.provenance import run_provenance
 
-        _atomic_write(self.run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(self.config)))
-        _atomic_write(self.run_dir / "provenance.json", json.dumps(run_provenance(), indent=1))
+        if self.resumed is None:
+            _atomic_write(self.run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(self.config)))
+            _atomic_write(self.run_dir / "provenance.json", json.dumps(run_provenance(), indent=1))
+        else:  # the first start's provenance stays; each resume adds its own
+            name = f"provenance.resume-{self.resumes}.json"
+            _atomic_write(self.run_dir / name, json.dumps(run_provenance(), indent=1))
+        checkpoint_every = int(cfg.checkpoint.every)
         total = int(cfg.collector.total_frames)
         csv_path = self.run_dir / "metrics.csv"
         minibatches = int(cfg.algo.num_minibatches)
@@ -180,15 +249,20 @@ class Experiment:
             from tqdm import tqdm
 
             progress = tqdm(total=total, unit="frame", unit_scale=True, dynamic_ncols=True)
-        start = time.perf_counter()
+        start = time.perf_counter() - self.wall_before
         eval_rows = []
-        if self.bc_report is not None:
+        if self.resumed is not None:
+            eval_rows = self._take_up_files(self.resumed)
+            if progress is not None:
+                progress.update(self.frames)
+        elif self.bc_report is not None:
             # the cloned policy is the first candidate for best.pt
             _atomic_write(self.run_dir / "bc.json", json.dumps(self.bc_report, indent=1))
             eval_rows.append({"frames": 0, **self._validate()})
-        with csv_path.open("w", newline="") as handle:
+        with csv_path.open("a" if self.resumed is not None else "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=CSV_FIELDS)
-            writer.writeheader()
+            if self.resumed is None:
+                writer.writeheader()
             for batch in self.collector:
                 # --- collect
                 n = batch.numel()
@@ -232,6 +306,8 @@ class Experiment:
                     val = self._validate()
                     eval_rows.append({"frames": self.frames, **val})
                     _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
+                if checkpoint_every and self.batches % checkpoint_every == 0:
+                    self._save_resumable(eval_rows, time.perf_counter() - start, handle.tell())
                 if progress is not None:
                     progress.update(n)
                     recent = self.returns[-16:]
@@ -252,6 +328,40 @@ class Experiment:
         for callback in self.callbacks:
             callback.on_end(self, result)
         return result
+
+    def _take_up_files(self, state: dict) -> list[dict]:
+        """On resume: cut metrics.csv, validation.json and best.pt back to the checkpoint's moment.
+
+        The killed run may have gone on past its last checkpoint; what it wrote after it is
+        replaced by what this run writes when it gets there again. Returns the validation
+        rows so far.
+        """
+        from psvrl.resume import CheckpointError
+
+        csv_path = self.run_dir / "metrics.csv"
+        if not csv_path.is_file():
+            raise CheckpointError(f"resume: {str(csv_path)!r} is missing; the run directory is incomplete")
+        # the file as it was at the checkpoint: its first metrics_bytes bytes (flushed before it)
+        data = csv_path.read_bytes()
+        size = int(state["metrics_bytes"])
+        kept = list(csv.DictReader(data[:size].decode().splitlines()))
+        if len(data) < size or len(kept) != self.episodes or (kept and int(kept[-1]["batch"]) > self.batches):
+            raise CheckpointError(
+                f"resume: {str(csv_path)!r} does not hold the {self.episodes} episodes up to batch {self.batches} "
+                f"that the checkpoint {state['path']!r} counted: they do not belong together"
+            )
+        tmp = csv_path.with_name(f".{csv_path.name}.resume.tmp")
+        tmp.write_bytes(data[:size])
+        os.replace(tmp, csv_path)
+        self.returns = [float(r["return"]) for r in kept]
+        eval_rows = json.loads(state["eval_rows"])
+        _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
+        best = state["best_pt"]
+        if best is not None:
+            tmp = self.run_dir / ".best.pt.resume.tmp"
+            tmp.write_bytes(best.numpy().tobytes())
+            os.replace(tmp, self.run_dir / "best.pt")
+        return eval_rows
 
     def final_evaluation(self, train_wall: float) -> dict:
         """Evaluate the best checkpoint on the task's evaluation and held-out schedules."""

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from psvrl.envs.factory import make_qt_env
+from psvrl.envs.psv_factory import make_psv_env
 
 __all__ = ["TASKS", "TaskSpec", "get_task", "register_task"]
 
@@ -23,11 +24,14 @@ class TaskSpec:
         name: the Hydra ``task.name``.
         make_env: ``make_env(task_cfg, num_envs=, seed=, setpoints=)`` -> transformed env.
         pretrained: file name of the shipped policy under ``psvrl/pretrained/`` (or None).
+        trainable: whether ``psvrl.train`` can train it yet (False: the env exists, the
+            agent's trainer does not).
     """
 
     name: str
     make_env: Callable[..., Any]
     pretrained: str | None = None
+    trainable: bool = True
 
 
 TASKS: dict[str, TaskSpec] = {}
@@ -46,3 +50,6 @@ def get_task(name: str) -> TaskSpec:
 
 
 register_task(TaskSpec("qt_servo", make_qt_env, pretrained="qt_servo.pt"))
+# §4.3.5; schema PSVTaskConfig in psvrl/envs/psv_factory.py. Its env (and gymnasium id) exist,
+# the interface agent's trainer (coerced learning, Tables 4.2-4.3) does not yet.
+register_task(TaskSpec("psv_interface", make_psv_env, trainable=False))

@@ -4,16 +4,26 @@ Examples:
     python -m psvrl.train
     python -m psvrl.train collector=multi_sync collector.num_workers=4 algo.lr=3e-4 seed=1
     python -m psvrl.train task.plant.gamma1=0.30 hydra.run.dir=runs/gamma030
+    python -m psvrl.train resume=runs/gamma030   # go on after a crash or kill (psvrl.resume)
+    python -m psvrl.train --multirun sweep=cohort  # the worker-cohort study; then python -m psvrl.cohort DIR
+
+In a ``--multirun`` sweep a failing job writes its traceback to ``JOB_DIR/error.txt`` and
+the sweep goes on with the next job: Hydra 1.3's basic sweeper launches all jobs of its
+batch (one batch unless ``hydra.sweeper.max_batch_size`` is set) and only then re-raises the
+first failure, so the command still exits non-zero. ``python -m psvrl.cohort`` lists the
+failed jobs and their errors.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+import traceback
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from psvrl.config import register_configs
@@ -23,12 +33,33 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
+    from psvrl.checkpoint import CheckpointError
     from psvrl.experiment import Experiment
 
-    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    run_dir = Path(hydra_cfg.runtime.output_dir)
+    if hydra_cfg.mode == RunMode.MULTIRUN:
+        try:
+            if cfg.resume:
+                raise ValueError("resume=RUN_DIR continues one run; it cannot be part of a --multirun sweep")
+            result = Experiment(cfg, run_dir).run()
+        except Exception as exc:
+            # Hydra only prints a failed job's error at the end: keep it with the job (first
+            # line: the error in one line), and raise, never sys.exit, which would end the sweep
+            summary = " ".join(f"{type(exc).__name__}: {exc}".split())
+            run_dir.mkdir(parents=True, exist_ok=True)
+            (run_dir / "error.txt").write_text(f"{summary}\n\n{traceback.format_exc()}")
+            raise
+        print(f"run directory: {run_dir} (episode_return {result['episode_return']:.1f})")
+        return
     try:
-        result = Experiment(cfg, run_dir).run()
-    except ValueError as exc:  # bad configuration values: say which, exit non-zero
+        if cfg.resume:
+            from psvrl.resume import resume_config
+
+            run_dir = Path(cfg.resume).resolve()
+            cfg = resume_config(run_dir, cfg, list(hydra_cfg.overrides.task))
+        result = Experiment(cfg, run_dir, resume=bool(cfg.resume)).run()
+    except (ValueError, CheckpointError) as exc:  # bad configuration or checkpoint: say which, exit non-zero
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     print(json.dumps({k: result[k] for k in ("h1", "h2", "episode_return", "train_wall_s")}, indent=1))

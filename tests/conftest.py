@@ -75,6 +75,11 @@ TINY_RECORDED_RUN = [
     "recording.keep=2",
     "recording.compare=pi",
     "logger=rerun",
+    # a PI clone as the starting actor, so that validation 1 (before any A2C update) exists
+    "model=tanh",
+    "algo.bc_expert=pi",
+    "algo.bc_envs=4",
+    "algo.bc_epochs=2",
 ]
 
 

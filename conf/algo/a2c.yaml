@@ -6,7 +6,7 @@ defaults:
 
 name: a2c
 optimizer: adam
-lr: 1.0e-5
+lr: 3.0e-5
 gamma: 0.995
 estimator: gae
 gae_lambda: 1.0
@@ -19,6 +19,6 @@ anneal_lr: true
 num_minibatches: 1
 reward_scale: 0.02
 critic_warmup_batches: 25
-bc_expert: pi        # clone the tuned PI into the actor first ("" for pure A2C)
+bc_expert: ""         # pi: clone the tuned PI into the actor first (model=tanh; the scheduled-PI head starts as the PI)
 bc_envs: 64
 bc_epochs: 30

@@ -6,4 +6,4 @@ kind: single
 num_workers: 1
 envs_per_worker: 128
 frames_per_batch: 16384
-total_frames: 2000000
+total_frames: 3000000

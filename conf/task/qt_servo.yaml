@@ -14,5 +14,5 @@ setpoints: random     # training schedules: random | standard | FILE.csv
 eval_setpoints: standard
 observation: voltages_integral # thesis (eq 3.12) | voltages | voltages_error | voltages_integral (see docs/design.md)
 reward: thesis       # thesis (eq 3.18, |e|) | squared (e^2 in its place, see docs/design.md)
-critic_observation: actor # actor | preview: the critic also sees the coming setpoints (docs/design.md)
+critic_observation: preview # actor | preview: the critic also sees the coming setpoints (docs/design.md)
 param_spread: 0.0

@@ -71,9 +71,12 @@ def make_actor(
     hidden = list(cfg_value(model, "actor_hidden"))
     if not hidden or any(int(h) < 1 for h in hidden):
         raise ValueError(f"model.actor_hidden={hidden!r} must be a non-empty list of positive sizes")
+    head = cfg_value(model, "head")
+    scheduled = head == "scheduled_pi"
     net = MLP(
         in_features=obs_dim,
-        out_features=2 * act_dim,  # eq 3.13: mu and sigma per action
+        # eq 3.13: mu and sigma per action (scheduled_pi: 8 gain changes first, then mu and sigma)
+        out_features=2 * act_dim + (_GAINS if scheduled else 0),
         num_cells=hidden,
         activation_class=_activation(cfg_value(model, "actor_activation")),
     )
@@ -88,10 +91,9 @@ def make_actor(
     bias = math.log(math.expm1(init_std))  # softplus^-1
     module = nn.Sequential(net, NormalParamExtractor(scale_mapping="softplus", scale_lb=1e-3))
     with torch.no_grad():
-        last.bias[act_dim:] = bias
+        last.bias[-act_dim:] = bias
     low, high = action_spec.space.low, action_spec.space.high
     half = (high - low) / 2
-    head = cfg_value(model, "head")
     in_keys: list = ["observation"]
     if head == "target":
         if actuator_spec is None:
@@ -109,8 +111,17 @@ def make_actor(
         squashed = cfg_value(model, "distribution") == "tanh_normal"
         module = _ResidualPIHead(module, pi_gains or PIGains(), float(dt), half, squashed)
         in_keys = ["observation", ("setpoint", "error"), ("setpoint", "error_previous")]
+    elif scheduled:
+        from psvrl.controllers.pi import PIGains
+
+        with torch.no_grad():
+            last.weight[:-act_dim] = 0.0  # gain changes and the unused mu start at exactly zero
+            last.bias[:-act_dim] = 0.0
+        squashed = cfg_value(model, "distribution") == "tanh_normal"
+        module = _ScheduledPIHead(net, pi_gains or PIGains(), float(dt), half, squashed)
+        in_keys = ["observation", ("setpoint", "error"), ("setpoint", "error_previous")]
     elif head != "move":
-        raise ValueError(f"model.head={head!r}; allowed: 'move', 'target', 'residual_pi'")
+        raise ValueError(f"model.head={head!r}; allowed: 'move', 'target', 'residual_pi', 'scheduled_pi'")
     distribution = cfg_value(model, "distribution")
     if distribution == "tanh_normal":
         # loc/scale act on the pre-tanh variable, in units of the action bound.
@@ -178,6 +189,53 @@ class _ResidualPIHead(nn.Module):
         unit = move / self.bound
         base = torch.atanh(unit.clamp(-0.999, 0.999)) if self.squashed else unit.clamp(-1.0, 1.0)
         return base + raw, scale
+
+
+_GAINS = 8  # scheduled_pi: a 2 x 2 proportional and a 2 x 2 integral gain matrix
+
+
+class _ScheduledPIHead(nn.Module):
+    """(observation, e, e_prev) -> (loc, scale) of a PI whose gains the network schedules.
+
+    The mean move is ``dv = Kp(s) (e - e_prev) + Ki(s) e`` with 2 x 2 gain matrices (pump x
+    loop) that start at the tuned PI's (its pairing on the anti-diagonal when crossed, zero
+    cross terms) and change by the network's outputs: ``Kp(s) = Kp0 + kp_scale D_p(s)``,
+    ``Ki(s) = Ki0 + ki_scale D_i(s)``. The off-pairing terms make it a decoupling MIMO PI.
+    Because the move is linear in the error and its change, it is zero wherever the error is
+    steady at zero: whatever the network learns, the closed loop keeps the PI's integral
+    action and so has no steady-state offset, which a free additive correction
+    (``residual_pi``) does not guarantee (docs/design.md).
+    """
+
+    def __init__(self, net: nn.Module, gains: Any, dt: float, bound: torch.Tensor, squashed: bool) -> None:
+        super().__init__()
+        self.net, self.squashed = net, bool(squashed)
+        self.extract = NormalParamExtractor(scale_mapping="softplus", scale_lb=1e-3)
+        kp = torch.tensor([gains.kp1, gains.kp2])  # per loop
+        ki = torch.tensor([gains.kp1 * dt / gains.ti1, gains.kp2 * dt / gains.ti2])
+        # rows: pumps, columns: loops. crossed: loop 1 (h1) -> pump 2, loop 2 (h2) -> pump 1
+        pairing = torch.tensor([[0.0, 1.0], [1.0, 0.0]]) if gains.crossed else torch.eye(2)
+        self.register_buffer("kp0", pairing * kp)
+        self.register_buffer("ki0", pairing * ki)
+        self.register_buffer("kp_scale", kp.mean())
+        self.register_buffer("ki_scale", ki.mean())
+        self.register_buffer("bound", bound.clone())
+
+    def gains(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(Kp, Ki, raw)``: the scheduled gain matrices ``[..., pump, loop]`` and the net's output."""
+        raw = self.net(observation)
+        d = raw[..., :_GAINS].unflatten(-1, (2, 2, 2))
+        return self.kp0 + self.kp_scale * d[..., 0, :, :], self.ki0 + self.ki_scale * d[..., 1, :, :], raw
+
+    def forward(
+        self, observation: torch.Tensor, error: torch.Tensor, error_previous: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        kp, ki, raw = self.gains(observation)
+        move = (kp @ (error - error_previous).unsqueeze(-1) + ki @ error.unsqueeze(-1)).squeeze(-1)
+        _, scale = self.extract(raw[..., _GAINS:])
+        unit = move / self.bound
+        loc = torch.atanh(unit.clamp(-0.999, 0.999)) if self.squashed else unit.clamp(-1.0, 1.0)
+        return loc, scale
 
 
 class _Scale(nn.Module):

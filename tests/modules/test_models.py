@@ -90,9 +90,10 @@ def test_target_head_needs_the_pump_range(env) -> None:
         make_actor(ModelConfig(head="target"), 8, env.action_spec_unbatched)
 
 
+@pytest.mark.parametrize("head", ["residual_pi", "scheduled_pi"])
 @pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
-def test_residual_pi_head_starts_as_the_pi(distribution: str) -> None:
-    """Untrained, ``head=residual_pi`` acts exactly as the velocity-form PI on the same trajectory."""
+def test_pi_heads_start_as_the_pi(distribution: str, head: str) -> None:
+    """Untrained, ``head=residual_pi|scheduled_pi`` acts exactly as the velocity-form PI."""
     from psvrl.controllers.pi import attach_pi
     from psvrl.policies import pi_gains_for
 
@@ -101,7 +102,7 @@ def test_residual_pi_head_starts_as_the_pi(distribution: str) -> None:
     gains = pi_gains_for(env)
     env, pi = attach_pi(env, gains)
     actor = make_actor(
-        ModelConfig(head="residual_pi", distribution=distribution, init_std=0.1),
+        ModelConfig(head=head, distribution=distribution, init_std=0.1),
         env.observation_spec["observation"].shape[-1],
         env.action_spec_unbatched,
         pi_gains=gains,
@@ -125,3 +126,23 @@ def test_residual_pi_head_is_trainable() -> None:
     dist.log_prob(td["action"]).sum().backward()
     last = [m for m in actor.modules() if isinstance(m, nn.Linear)][-1]
     assert last.weight.grad is not None and last.weight.grad[:2].abs().sum() > 0
+
+
+def test_scheduled_pi_head_has_no_move_at_zero_error_whatever_its_weights() -> None:
+    """The structural guarantee of ``scheduled_pi``: trained or not, a steady zero error means no move."""
+    task = QTTaskConfig(observation="voltages_integral", episode_steps=50)
+    env = make_qt_env(task, num_envs=6, seed=2)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    actor = make_actor(ModelConfig(head="scheduled_pi"), obs_dim, env.action_spec_unbatched)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(torch.randn_like(p))  # far from the PI
+    td = env.reset()
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        td["setpoint", "error"] = torch.zeros(6, 2)
+        td["setpoint", "error_previous"] = torch.zeros(6, 2)
+        assert actor(td.clone())["action"].abs().max() < 1e-6
+        td["setpoint", "error"] = torch.full((6, 2), 0.5)
+        td["setpoint", "error_previous"] = torch.full((6, 2), 0.5)
+        assert actor(td.clone())["action"].abs().max() > 1e-3  # but it does act on an error

@@ -1,0 +1,38 @@
+# @package _global_
+# The worker-cohort study of thesis §3.4.2-3.4.4 (Tables 3.2-3.4), at a budget reduced for a
+# 2-core machine (102,400 frames a job, ~57 episodes of 1800 steps; the thesis ran 15,000):
+#   python -m psvrl.train --multirun sweep=cohort                          # 1,4,8,16 workers x seeds 0,1,2
+#   python -m psvrl.train --multirun sweep=cohort cohort.batch=per_worker  # the batch grows with the workers
+#   python -m psvrl.train --multirun sweep=cohort collector.kind=multi_async  # A3C-like
+#   python -m psvrl.cohort multirun/cohort/total-multi_sync/DATE out=cohort.md
+# Any key can still be overridden, the swept ones too: collector.num_workers=1,4 seed=0.
+defaults:
+  - override /collector: multi_sync
+  - override /model: tanh   # A2C from scratch (the thesis's study), not the PI-based default head
+
+sweep: cohort    # recorded in each job's config.yaml
+
+cohort:
+  batch: total   # total: frames_per_batch held (envs / num_workers copies a worker) | per_worker: envs copies a worker
+  envs: 16
+  steps: 200
+
+collector:
+  envs_per_worker: ${psvrl_cohort_envs_per_worker:${cohort.batch},${cohort.envs},${collector.num_workers}}
+  frames_per_batch: ${psvrl_cohort_frames_per_batch:${cohort.batch},${cohort.envs},${collector.num_workers},${cohort.steps}}
+  total_frames: 102400   # a multiple of every batch size above for 1, 4, 8 and 16 workers
+
+algo:
+  bc_expert: ""  # from scratch, as the thesis trains (set pi for the warm start of the defaults)
+  critic_warmup_batches: 0  # the warm-up guards a cloned actor; with 16 workers per_worker has only 8 batches
+
+eval_every: 10
+progress: false
+
+hydra:
+  sweep:
+    dir: multirun/cohort/${cohort.batch}-${collector.kind}/${now:%Y-%m-%d_%H-%M-%S}
+  sweeper:
+    params:
+      collector.num_workers: 1,4,8,16
+      seed: 0,1,2

@@ -1,0 +1,26 @@
+# PSV interface-level tracking (thesis §4.3.5, §4.4.2). Every key is typed by PSVTaskConfig
+# (psvrl/envs/psv_factory.py). The env and its gymnasium id exist; its trainer does not yet.
+defaults:
+  - psv_schema
+
+name: psv_interface
+episode_hours: 4000        # §4.4.2: training episodes of 4000 h
+steps_per_hour: 60         # §4.3.5: 1-min iterations in a 1 h control step
+substeps: 1
+setpoints: random          # random | constant | standard | FILE.csv (time_h,interface_setpoint)
+eval_setpoints: standard
+setpoint_period_hours: 400 # §4.4.2
+setpoint_low: 18.8         # m, §4.3.5
+setpoint_high: 28.2        # m, §4.3.5
+setpoint_move_max: 1.2     # m, eq 4.41; null: each setpoint uniform in the range
+initial: nominal           # nominal | random
+ore: constant              # constant | noise (§4.4.2) | FILE.csv
+ore_noise: 0.3
+ore_noise_hold: step       # step | hour
+density_control: pi        # pi (sanding PI on F_t inside the env) | off
+density_setpoint: 1460.0   # kg/m^3, under the 1480 threshold of §4.4.4
+action_scale: 0.2          # |dF_m| per hour at |action| = 1, fraction of F_m-bar
+middlings_bound: 0.2       # eq 4.33
+reward_lambda: 0.0         # 0 = eq 4.37
+observation: markov        # thesis (eq 4.29) | markov
+critic_observation: actor  # actor | thesis (eq 4.34)

@@ -1,0 +1,232 @@
+"""``python -m psvrl.cohort MULTIRUN_DIR [out=FILE.md]``: the worker-cohort tables (§3.4.2-3.4.4).
+
+Reads every job directory of a ``python -m psvrl.train --multirun sweep=cohort`` sweep and
+builds, per cohort (collector kind x batch treatment x number of workers), as median and
+range across its seeds, beside the thesis's numbers:
+
+* Table 3.2 from each job's ``metrics.csv`` (one row per finished training episode):
+  highest accumulated reward, convergence episode (first episode within 10 % of the best,
+  :func:`psvrl.metrics.convergence_episode`) and the variance of accumulated reward after
+  convergence. As in the thesis, the variance of every job of a study is taken over the
+  same number of episodes, set by the slowest-converging job (the episodes it has left).
+* Tables 3.3-3.4 from each job's ``eval.json``: MSE, IAE and VC of the job's best policy
+  (``best.pt``, chosen on the validation schedules) on the standard schedule.
+
+A job without ``eval.json`` is listed as failed with the reason: the first line of its
+``error.txt`` (written by ``psvrl.train`` in a multirun), else the last error line of its
+log, else that it never finished; the other jobs' results are kept.
+
+Example:
+    python -m psvrl.cohort multirun/cohort/total-multi_sync/2026-01-01_12-00-00 out=cohort.md
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import statistics
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from psvrl.metrics import convergence_episode
+
+__all__ = ["THESIS_TABLE_3_2", "THESIS_TABLE_3_3", "THESIS_TABLE_3_4", "Job", "build_tables", "read_jobs", "main"]
+
+# Table 3.2 (A3C, 15,000 episodes a cohort): workers -> highest reward, convergence episode, variance.
+THESIS_TABLE_3_2 = {1: (-878.9, 5291, 32341), 4: (-949.9, 5394, 37680), 8: (-917.8, 8349, 54854), 16: (-1016.9, 8559, 230400)}
+# Tables 3.3 (tank 1) and 3.4 (tank 2): workers -> MSE, IAE, VC of each cohort's best policy.
+THESIS_TABLE_3_3 = {1: (0.2133, 326.4506, 0.2413), 4: (0.2280, 391.3606, 0.2849), 8: (0.2091, 389.3436, 0.2207), 16: (0.2175, 362.5388, 0.2268)}
+THESIS_TABLE_3_4 = {1: (0.1485, 388.8634, 0.2343), 4: (0.1558, 319.5568, 0.2847), 8: (0.1792, 504.7661, 0.2209), 16: (0.1435, 351.7604, 0.2160)}
+KIND_LABELS = {"single": "A2C (sync)", "multi_sync": "A2C (sync)", "multi_async": "A3C-like (async)"}
+
+
+@dataclass
+class Job:
+    """One job directory of a sweep and what it left."""
+
+    path: Path
+    kind: str = "?"
+    batch: str = "?"
+    workers: int = 0
+    seed: int = 0
+    returns: list[float] = field(default_factory=list)
+    eval: dict | None = None
+    error: str | None = None
+
+    @property
+    def study(self) -> tuple[str, str]:
+        return KIND_LABELS.get(self.kind, self.kind), self.batch or "as configured"
+
+
+def _job_config(path: Path) -> dict:
+    """The resolved config the run wrote, else the one Hydra composed (jobs that failed early)."""
+    for candidate in (path / "config.yaml", path / ".hydra" / "config.yaml"):
+        if candidate.is_file():
+            return yaml.safe_load(candidate.read_text()) or {}
+    return {}
+
+
+def _failure(path: Path) -> str:
+    error = path / "error.txt"
+    if error.is_file():
+        lines = [line for line in error.read_text().splitlines() if line.strip()]
+        return lines[0].strip() if lines else "error.txt is empty"  # psvrl.train puts the error first
+    for log in sorted(path.glob("*.log")):
+        lines = [line for line in log.read_text(errors="replace").splitlines() if "error" in line.lower()]
+        if lines:
+            return lines[-1].strip()
+    return "no eval.json: the job did not finish (killed, still running, or resumable with resume=JOB_DIR)"
+
+
+def read_jobs(multirun_dir: str | Path) -> list[Job]:
+    """Every job directory (one holding ``.hydra/``) under ``multirun_dir``, in job order."""
+    root = Path(multirun_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{str(root)!r} is not a directory")
+    dirs = sorted({p.parent.parent for p in root.rglob(".hydra/config.yaml")}, key=lambda p: (len(p.parts), str(p)))
+    jobs = []
+    for path in dirs:
+        cfg = _job_config(path)
+        collector, cohort = cfg.get("collector", {}), cfg.get("cohort", {})
+        job = Job(
+            path=path,
+            kind=str(collector.get("kind", "?")),
+            batch=str(cohort.get("batch", "")),
+            workers=int(collector.get("num_workers", 0) or 0),
+            seed=int(cfg.get("seed", 0) or 0),
+        )
+        metrics = path / "metrics.csv"
+        if metrics.is_file():
+            with metrics.open(newline="") as handle:
+                job.returns = [float(row["return"]) for row in csv.DictReader(handle) if row.get("return")]
+        if (path / "eval.json").is_file():
+            job.eval = json.loads((path / "eval.json").read_text())
+        else:
+            job.error = _failure(path)
+        if job.eval is not None and not job.returns:
+            job.eval, job.error = None, "eval.json but no finished training episode in metrics.csv"
+        jobs.append(job)
+    return jobs
+
+
+def _spread(values: list[float], digits: int) -> str:
+    if not values:
+        return "–"
+    med = statistics.median(values)
+    if len(values) == 1:
+        return f"{med:.{digits}f}"
+    return f"{med:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]"
+
+
+def _thesis(table: dict, workers: int, index: int, digits: int) -> str:
+    return f"{table[workers][index]:.{digits}f}" if workers in table else "–"
+
+
+def build_tables(jobs: list[Job]) -> str:
+    """The Markdown report: one block of Tables 3.2-3.4 per study, then the failed jobs."""
+    lines: list[str] = []
+    done = [j for j in jobs if j.eval is not None]
+    studies = sorted({j.study for j in done})
+    for study in studies:
+        group = [j for j in done if j.study == study]
+        conv = {id(j): convergence_episode(j.returns) for j in group}
+        window = min(len(j.returns) - conv[id(j)] for j in group)  # episodes the slowest one has left
+        label, batch = study
+        seeds = sorted({j.seed for j in group})
+        lines += [
+            f"### {label}, batch treatment: {batch}",
+            "",
+            f"Median [min, max] over seeds {seeds}; thesis (A3C, 15,000 episodes) beside. "
+            f"Variance over the {window} episodes after convergence (set by the slowest job).",
+            "",
+            "**Table 3.2 (training)**",
+            "",
+            "| workers | jobs | episodes | highest reward | thesis | convergence episode | thesis | variance after convergence | thesis |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for workers in sorted({j.workers for j in group}):
+            cohort = [j for j in group if j.workers == workers]
+            best = [max(j.returns) for j in cohort]
+            conv_w = [float(conv[id(j)]) for j in cohort]
+            var = [_variance(j.returns[conv[id(j)] : conv[id(j)] + window]) for j in cohort]
+            episodes = _spread([float(len(j.returns)) for j in cohort], 0)
+            lines.append(
+                f"| {workers} | {len(cohort)} | {episodes} | {_spread(best, 1)} | {_thesis(THESIS_TABLE_3_2, workers, 0, 1)} "
+                f"| {_spread(conv_w, 0)} | {_thesis(THESIS_TABLE_3_2, workers, 1, 0)} "
+                f"| {_spread(var, 0)} | {_thesis(THESIS_TABLE_3_2, workers, 2, 0)} |"
+            )
+        for level, number, table in (("h1", "3.3", THESIS_TABLE_3_3), ("h2", "3.4", THESIS_TABLE_3_4)):
+            tank = level[1]
+            lines += [
+                "",
+                f"**Table {number} (tank {tank} level, best policy, standard schedule)**",
+                "",
+                "| workers | MSE [cm²] | thesis | IAE | thesis | VC | thesis |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            for workers in sorted({j.workers for j in group}):
+                cohort = [j for j in group if j.workers == workers]
+                cells = []
+                for index, (name, digits) in enumerate((("mse", 4), ("iae", 1), ("vc", 4))):
+                    values = [float(j.eval[level][name]) for j in cohort]
+                    cells += [_spread(values, digits), _thesis(table, workers, index, digits)]
+                lines.append(f"| {workers} | " + " | ".join(cells) + " |")
+        lines.append("")
+    failed = [j for j in jobs if j.eval is None]
+    if not done:
+        lines += ["No job of this sweep finished.", ""]
+    if failed:
+        lines += [f"**Failed jobs ({len(failed)} of {len(jobs)})**", "", "| job | kind | batch | workers | seed | why |", "|---|---|---|---|---|---|"]
+        for j in failed:
+            why = (j.error or "").replace("|", "\\|")
+            lines.append(f"| {j.path.name} | {j.kind} | {j.batch or '–'} | {j.workers} | {j.seed} | {why} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _variance(values: list[float]) -> float:
+    return statistics.variance(values) if len(values) >= 2 else 0.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    out = None
+    rest = []
+    for arg in args:
+        if arg.startswith("out="):
+            out = arg[len("out=") :]
+        else:
+            rest.append(arg)
+    if len(rest) != 1 or rest[0] in ("-h", "--help"):
+        print("usage: python -m psvrl.cohort MULTIRUN_DIR [out=FILE.md]", file=sys.stderr)
+        return 2
+    try:
+        jobs = read_jobs(rest[0])
+    except FileNotFoundError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not jobs:
+        print(f"error: no Hydra job directory (with .hydra/config.yaml) under {rest[0]!r}", file=sys.stderr)
+        return 2
+    text = build_tables(jobs)
+    print(text)
+    if out:
+        path = Path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    return 0
+
+
+def _entry() -> Any:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    _entry()
