@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["convergence_episode", "tracking_metrics", "variance_after_convergence"]
+__all__ = ["convergence_episode", "tracking_metrics", "transient_split", "variance_after_convergence"]
 
 # Table 3.3/3.4 pairing for VC: tank 1 with pump 2, tank 2 with pump 1 (§3.4.4).
 PAIRED_PUMP = {"h1": 1, "h2": 0}
@@ -37,6 +37,33 @@ def tracking_metrics(rollout: TensorDictBase) -> dict:
             "vc": float(voltage[..., PAIRED_PUMP[name]].var(dim=-1).mean()),
         }
     out["episode_return"] = float(rollout["next", "reward"].sum(dim=(-2, -1)).mean())
+    return out
+
+
+def transient_split(rollout: TensorDictBase, window: int = 150) -> dict:
+    """Level MSE split into the ``window`` steps after each setpoint change and the rest.
+
+    A change is a step whose setpoint differs from the previous step's; the episode's first
+    step counts as one. ``{"h1": {"transient", "steady"}, "h2": {...}}`` in cm², means over all
+    samples of each part (and over leading episodes). It tells how much of a controller's MSE
+    is settling after a move and how much a steady offset.
+    """
+    if window < 1:
+        raise ValueError(f"window={window!r} must be >= 1 step")
+    setpoint = rollout["setpoint", "h"]  # [..., T, 2]
+    error = setpoint - rollout["next", "plant", "h"][..., :2]
+    changed = torch.ones(setpoint.shape[:-1], dtype=torch.bool)
+    changed[..., 1:] = (setpoint[..., 1:, :] != setpoint[..., :-1, :]).any(-1)
+    steps = torch.arange(changed.shape[-1])
+    last_change = torch.where(changed, steps, torch.zeros_like(steps)).cummax(-1).values
+    transient = (steps - last_change) < window  # [..., T]
+    out: dict = {}
+    for i, name in enumerate(("h1", "h2")):
+        sq = error[..., i] ** 2
+        out[name] = {
+            "transient": float(sq[transient].mean()) if transient.any() else float("nan"),
+            "steady": float(sq[~transient].mean()) if (~transient).any() else float("nan"),
+        }
     return out
 
 

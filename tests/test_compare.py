@@ -15,4 +15,4 @@ def test_compare_pi_and_pretrained_table() -> None:
     assert results["pretrained"]["standard"]["h1"]["mse"] < 1.0
     table = to_markdown(results, 2)
     assert len(table.splitlines()) == 7  # header, rule, 4 policy rows, thesis row
-    assert f"{THESIS['h1']['mse']:.3f}" in table and "2 held-out (mean)" in table
+    assert f"{THESIS['h1']['mse']:.4f}" in table and "2 held-out (mean)" in table

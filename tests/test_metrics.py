@@ -125,3 +125,26 @@ def test_variance_after_convergence():
     # Fewer than two episodes after convergence: no spread to measure.
     assert variance_after_convergence([-100.0, -50.0, -10.0]) == 0.0
     assert variance_after_convergence(RETURNS, window=1) == 0.0
+
+
+def test_transient_split_counts_the_window_after_each_change() -> None:
+    from psvrl.metrics import transient_split
+
+    T = 20
+    setpoint = torch.full((T, 2), 10.0)
+    setpoint[8:] = torch.tensor([12.0, 10.0])  # h1 setpoint moves at step 8
+    level = torch.zeros(T, 4)
+    level[:, :2] = setpoint
+    level[0:3, 0] -= 1.0  # errors of 1 cm right after the start ...
+    level[8:10, 0] -= 2.0  # ... and of 2 cm right after the move
+    level[15, 1] -= 0.5  # an error outside both windows
+    rollout = TensorDict(
+        {"setpoint": {"h": setpoint}, "next": {"plant": {"h": level}}}, batch_size=[T]
+    )
+    split = transient_split(rollout, window=4)
+    # transient samples: steps 0-3 and 8-11 (8 samples)
+    assert abs(split["h1"]["transient"] - (3 * 1.0 + 2 * 4.0) / 8) < 1e-6
+    assert split["h1"]["steady"] == 0.0
+    assert abs(split["h2"]["steady"] - 0.25 / 12) < 1e-6 and split["h2"]["transient"] == 0.0
+    with pytest.raises(ValueError, match="window=0"):
+        transient_split(rollout, window=0)

@@ -1,7 +1,7 @@
-"""Tables of the PSV model for ``docs/psv_model.md``: ``python -m psvrl.envs.plants.psv_report``.
+"""Tables and figures of the PSV model for ``docs/psv_model.md``: ``python -m psvrl.envs.plants.psv_report``.
 
-Prints Markdown tables (matplotlib is not a dependency; every number of the model page comes
-from here):
+Prints Markdown tables and writes PNG figures from the same data (every number and figure of
+the model page comes from here):
 
 1. the nominal steady state (compositions by volume and mass, densities, flows, RR, losses);
 2. integration error of the 60 s schemes against scipy ``solve_ivp`` (Radau, rtol 1e-10);
@@ -10,21 +10,33 @@ from here):
 5. step responses: interface to F_m, tailings density to F_t;
 6. a 4000 h episode under the two PI loops with ±30 % white ore noise (``--hours``).
 
+Figures (matplotlib, Agg backend, into ``--figures DIR``, default ``docs/img`` relative to the
+working directory; each PNG is written to a temporary file in DIR and renamed into place):
+``psv_rr_vs_interface.png`` (table 3), ``psv_rr_transient.png`` (table 4),
+``psv_step_responses.png`` (table 5), ``psv_closed_loop_4000h.png`` (table 6; the name keeps
+``4000h`` whatever ``--hours`` is, the title gives the length).
+
 Examples:
-    python -m psvrl.envs.plants.psv_report
+    python -m psvrl.envs.plants.psv_report             # run from the repository root
     python -m psvrl.envs.plants.psv_report --quick     # 400 h episode instead of 4000 h
+    python -m psvrl.envs.plants.psv_report --figures /tmp/psv_img
+    python -m psvrl.envs.plants.psv_report --no-figures
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import tempfile
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from psvrl.controllers.psv_pi import PSVPIController, closed_loop
+from psvrl.controllers.psv_pi import ClosedLoopTrace, PSVPIController, closed_loop
 from psvrl.envs.plants.psv import (
     BITUMEN,
     SOLIDS,
@@ -41,7 +53,26 @@ from psvrl.envs.plants.psv import (
 )
 from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
 
-__all__ = ["envelope_episode", "integration_errors", "main", "rr_transient", "solve_reference"]
+__all__ = [
+    "FIGURE_NAMES",
+    "FigureData",
+    "FigureDirError",
+    "envelope_episode",
+    "figure_dir",
+    "fm_step_response",
+    "ft_step_response",
+    "integration_errors",
+    "main",
+    "rr_transient",
+    "solve_reference",
+    "steady_rr",
+    "write_figures",
+]
+
+FIGURE_NAMES = ("psv_rr_vs_interface.png", "psv_rr_transient.png", "psv_step_responses.png", "psv_closed_loop_4000h.png")
+ENVELOPE_THESIS_M = (18.8, 28.2)  # §4.3.5 setpoint range
+SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4
+DENSITY_SETPOINT = 1460.0  # kg/m^3, closed_loop's default
 
 
 def _flat(s: PSVState) -> np.ndarray:
@@ -147,6 +178,233 @@ def envelope_episode(params: PSVParams, hours: int, dt: float = 60.0, seed: int 
     return closed_loop(params, st, inp, sp, ore=ore, dt=dt)
 
 
+def steady_rr(params: PSVParams, levels: torch.Tensor) -> dict[bool, tuple[torch.Tensor, torch.Tensor]]:
+    """Steady-state RR (eq 4.13) and holding F_m at held froth thicknesses ``levels`` (m).
+
+    Returns ``{stratified_draw: (rr, middlings_flow)}`` for the thesis-faithful (False) and the
+    ``stratified_draw`` (True) configurations, each ``[len(levels)]``.
+    """
+    out = {}
+    for strat in (False, True):
+        q = params.replace(stratified_draw=strat)
+        s_, i_ = steady_state(q, froth_thickness=levels)
+        cq = plant_coefficients(q.to_tensordict(levels.shape))
+        out[strat] = (outputs(s_, i_, cq).recovery_rate, i_.middlings_flow)
+    return out
+
+
+def fm_step_response(params: PSVParams, minutes: int = 120, factor: float = 1.05) -> np.ndarray:
+    """Open-loop interface (froth thickness, m) after F_m x ``factor`` at t = 0, per minute ``[minutes + 1]``."""
+    c = plant_coefficients(params.to_tensordict())
+    s, inp = nominal_inputs(params)
+    u = inp._replace(middlings_flow=torch.tensor(factor * float(inp.middlings_flow), dtype=torch.float64))
+    levels = [float(s.froth_volume) / params.area]
+    for _ in range(minutes):
+        s, _ = step_from_coefficients(s, u, c, 60.0)
+        levels.append(float(s.froth_volume) / params.area)
+    return np.asarray(levels)
+
+
+def ft_step_response(params: PSVParams, hours: int = 12, factor: float = 1.05) -> ClosedLoopTrace:
+    """F_t x ``factor`` at hour 0, the interface PI holding the nominal level, density loop off."""
+    st, inp = nominal_inputs(params)
+    sp = torch.full((hours,), params.froth_thickness, dtype=torch.float64)
+    u = inp._replace(tailings_flow=torch.tensor(factor * params.tailings_flow, dtype=torch.float64))
+    return closed_loop(params, st, u, sp, density_loop=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# figures
+
+
+class FigureDirError(ValueError):
+    """``--figures`` names something that cannot hold the figures."""
+
+
+def figure_dir(path: str | os.PathLike) -> Path:
+    """Check ``path`` can hold the figures, creating it (and parents) if missing; returns it.
+
+    Raises :class:`FigureDirError` if it is an existing non-directory, cannot be created or is not
+    writable, so that a bad path fails before the report's minutes of simulation.
+    """
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise FigureDirError(f"--figures {str(out)!r} exists and is not a directory; give a directory (created if missing)")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise FigureDirError(f"--figures {str(out)!r}: cannot create the directory ({exc.strerror or exc})") from exc
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise FigureDirError(f"--figures {str(out)!r}: directory is not writable")
+    return out
+
+
+@dataclass
+class FigureData:
+    """What the figures plot: the data tables 3–6 are printed from.
+
+    levels: held froth thicknesses (m) of table 3; ``rr`` its :func:`steady_rr` result.
+    transients: ``{(from, to) thesis m: trace}`` of table 4 (``record_minutes=True``), the move at
+    hour ``move_at``. fm_step: :func:`fm_step_response` per minute; ft_step: :func:`ft_step_response`.
+    episode: :func:`envelope_episode` with ore noise ``noise`` (fraction).
+    """
+
+    params: PSVParams
+    levels: torch.Tensor
+    rr: dict[bool, tuple[torch.Tensor, torch.Tensor]]
+    transients: dict[tuple[float, float], ClosedLoopTrace]
+    move_at: int
+    fm_step: np.ndarray
+    fm_factor: float
+    ft_step: ClosedLoopTrace
+    ft_factor: float
+    episode: ClosedLoopTrace
+    noise: float = 0.3
+
+
+def _atomic_savefig(fig, path: Path, dpi: int = 100) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format="png", dpi=dpi)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _thesis(level, p: PSVParams) -> np.ndarray:
+    return np.asarray(to_thesis_level(torch.as_tensor(level, dtype=torch.float64), p), dtype=np.float64)
+
+
+def _plot_rr_vs_interface(d: FigureData, plt) -> object:
+    p = d.params
+    x = _thesis(d.levels, p)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(x, d.rr[False][0].numpy(), "o-", color="C0", ms=3, label="thesis-faithful (perfectly mixed layers)")
+    ax.plot(x, d.rr[True][0].numpy(), "s-", color="C3", ms=3, label="stratified_draw (froth drawn into the F_m nozzle)")
+    for b in ENVELOPE_THESIS_M:
+        ax.axvline(b, color="0.5", lw=0.8, ls=":")
+    ax.axvline(float(_thesis(p.froth_thickness, p)), color="0.5", lw=0.8, ls="--", label="nominal interface")
+    ax.set_xlabel("interface level, thesis scale (m)  [eq 4.28, 23.5 + 9.4 (I - 1 m)]")
+    ax.set_ylabel("steady-state RR (eq 4.13) (-)")
+    ax.set_title("Steady-state recovery rate (eq 4.13) against interface level (table 3)", fontsize=11)
+    top = ax.secondary_xaxis("top", functions=(lambda t: (t - 23.5) / 9.4 + 1.0, lambda i: 23.5 + 9.4 * (i - 1.0)))
+    top.set_xlabel("froth thickness I = V_f / A (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    return fig
+
+
+def _plot_rr_transient(d: FigureData, plt) -> object:
+    p = d.params
+    fig, (ax_rr, ax_i) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for n, ((a, b), tr) in enumerate(d.transients.items()):
+        color = f"C{n}"
+        minutes = tr.recovery_rate_minutes.numpy()
+        t_min = np.arange(1, minutes.size + 1) / 60.0
+        main_move = (a, b) == (28.2, 18.8)
+        lw = 1.6 if main_move else 1.0
+        ax_rr.plot(t_min, minutes, color=color, lw=lw, label=f"{a} -> {b} m")
+        if main_move:
+            ax_rr.fill_between(t_min, 1.0, minutes, where=minutes > 1.0, color=color, alpha=0.25, label="RR > 1 (froth draining)")
+        hours = np.arange(tr.thesis_interface_level.numel())
+        ax_i.plot(hours, tr.thesis_interface_level.numpy(), "o-", color=color, lw=lw, ms=3)
+        # sample k is the end of hour k - 1 and carries that hour's setpoint
+        ax_i.step(hours, _thesis(tr.interface_setpoint, p), where="pre", color=color, lw=0.9, ls="--")
+    ax_rr.axhline(1.0, color="k", lw=0.8, ls=":")
+    ax_rr.set_ylabel("RR (eq 4.13), per minute (-)")
+    ax_rr.set_title(f"RR after interface setpoint moves at hour {d.move_at}, thesis-faithful, PI on F_m (table 4, cf. fig 4.11)", fontsize=10)
+    ax_rr.grid(alpha=0.3)
+    ax_rr.legend(fontsize=8, ncol=2)
+    for b in ENVELOPE_THESIS_M:
+        ax_i.axhline(b, color="0.5", lw=0.8, ls=":")
+    ax_i.set_ylabel("interface, thesis scale (m)")
+    ax_i.set_xlabel("time (h)")
+    ax_i.set_title("interface level (eq 4.28), hourly samples, colours as above; dashed: setpoint; dotted: 18.8-28.2 m", fontsize=10)
+    ax_i.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def _plot_step_responses(d: FigureData, plt) -> object:
+    p = d.params
+    fig, (ax_i, ax_d) = plt.subplots(1, 2, figsize=(10, 4))
+    t = np.arange(d.fm_step.size)
+    ax_i.plot(t, _thesis(d.fm_step, p), color="C0")
+    ax_i.set_xlabel("time after the step (min)")
+    ax_i.set_ylabel("interface, thesis scale (m)")
+    ax_i.set_title(f"interface (eq 4.28) after F_m x {d.fm_factor:g}, open loop", fontsize=10)
+    right = ax_i.secondary_yaxis("right", functions=(lambda t: (t - 23.5) / 9.4 + 1.0, lambda i: 23.5 + 9.4 * (i - 1.0)))
+    right.set_ylabel("froth thickness (m)")
+    ax_i.grid(alpha=0.3)
+    tr = d.ft_step
+    hours = np.arange(tr.tailings_density.numel())
+    ax_d.plot(hours, tr.tailings_density.numpy(), "o-", color="C1", ms=3)
+    ax_d.set_xlabel("time after the step (h)")
+    ax_d.set_ylabel("tailings density (kg/m^3)")
+    ax_d.set_title(f"tailings density (eq 4.6) after F_t x {d.ft_factor:g}\n(interface PI on, density loop off)", fontsize=10)
+    ax_d.grid(alpha=0.3)
+    fig.suptitle("Step responses from the nominal steady state (table 5): I rises with F_m, density falls with F_t", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _plot_closed_loop(d: FigureData, plt) -> object:
+    tr = d.episode
+    hours = np.arange(tr.thesis_interface_level.numel())
+    fig, (ax_i, ax_d) = plt.subplots(2, 1, figsize=(8.5, 5), sharex=True)
+    ax_i.plot(hours, tr.thesis_interface_level.numpy(), color="C0", lw=0.6, label="interface")
+    ax_i.axhline(float(_thesis(d.params.froth_thickness, d.params)), color="k", lw=0.8, ls="--", label="setpoint 23.5 m")
+    lo, hi = ENVELOPE_THESIS_M
+    ax_i.axhspan(lo, hi, color="C2", alpha=0.08)
+    for b in ENVELOPE_THESIS_M:
+        ax_i.axhline(b, color="C2", lw=1.0, ls=":")
+    ax_i.set_ylim(lo - 1.0, hi + 2.5)
+    ax_i.set_ylabel("interface, thesis scale (m)")
+    ax_i.set_title(f"interface (eq 4.28) under the PI on F_m (eq 4.54), envelope {lo}-{hi} m (dotted)", fontsize=10)
+    ax_i.grid(alpha=0.3)
+    ax_i.legend(fontsize=8, loc="upper center", ncol=2)
+    ax_d.plot(hours, tr.tailings_density.numpy(), color="C1", lw=0.6, label="tailings density")
+    ax_d.axhline(SANDING_THRESHOLD, color="C3", lw=1.0, ls=":", label=f"sanding threshold {SANDING_THRESHOLD:g}")
+    ax_d.axhline(DENSITY_SETPOINT, color="k", lw=0.8, ls="--", label=f"density PI setpoint {DENSITY_SETPOINT:g} (limit mode)")
+    d_min = float(tr.tailings_density.min())
+    ax_d.set_ylim(min(d_min, DENSITY_SETPOINT) - 5.0, SANDING_THRESHOLD + 12.0)
+    ax_d.set_ylabel("tailings density (kg/m^3)")
+    ax_d.set_xlabel("time (h)")
+    ax_d.set_title("tailings density (eq 4.6) under the sanding-prevention PI on F_t (§4.4.4)", fontsize=10)
+    ax_d.grid(alpha=0.3)
+    ax_d.legend(fontsize=8, loc="upper center", ncol=3)
+    fig.suptitle(
+        f"{hours[-1]} h closed loop, ±{100 * d.noise:g} % white ore noise per 1-minute iteration (§4.4.2; table 6), hourly samples",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    return fig
+
+
+def write_figures(data: FigureData, out_dir: str | os.PathLike) -> list[Path]:
+    """Write the four PNGs of :data:`FIGURE_NAMES` into ``out_dir`` (Agg backend, atomic); returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = figure_dir(out_dir)
+    plots = (_plot_rr_vs_interface, _plot_rr_transient, _plot_step_responses, _plot_closed_loop)
+    paths = []
+    for name, plot in zip(FIGURE_NAMES, plots):
+        fig = plot(data, plt)
+        try:
+            _atomic_savefig(fig, out / name)
+        finally:
+            plt.close(fig)
+        paths.append(out / name)
+    return paths
+
+
 def _mass_percent(x: torch.Tensor, p: PSVParams) -> tuple[float, float, float]:
     b, s = float(x[BITUMEN].sum()), float(x[SOLIDS].sum())
     w = 1.0 - b - s
@@ -158,7 +416,20 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=int, default=4000, help="length of the noisy PI episode (h)")
     ap.add_argument("--quick", action="store_true", help="400 h episode")
+    ap.add_argument("--figures", default="docs/img", metavar="DIR",
+                    help="directory for the PNG figures (created if missing; default docs/img, relative to the working directory)")  # fmt: skip
+    ap.add_argument("--no-figures", action="store_true", help="print the tables only")
     args = ap.parse_args(argv)
+    fig_dir = None
+    if not args.no_figures:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            ap.error("--figures needs matplotlib (pip install matplotlib), or pass --no-figures")
+        try:
+            fig_dir = figure_dir(args.figures)
+        except FigureDirError as exc:
+            ap.error(str(exc))
     torch.set_num_threads(1)
     p = PSVParams()
     c = plant_coefficients(p.to_tensordict())
@@ -200,23 +471,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['scenario']} | {r['scheme']} | {r['interface_err_m']:.2e} | {r['fraction_err']:.2e} | {r['finite']} |")
 
     print("\n## 3. Steady-state RR against interface level\n")
-    levels = torch.tensor([0.5, 0.75, 1.0, 1.25, 1.5], dtype=torch.float64)
+    # 0.5-1.5 m in steps of 1/40 m for the figure; the table prints every 10th (0.25 m)
+    levels = torch.tensor([0.5 + k / 40 for k in range(41)], dtype=torch.float64)
     print("| froth thickness (m) | thesis scale (m) | RR thesis-faithful | RR stratified_draw | F_m stratified (m^3/s) |")
     print("|---:|---:|---:|---:|---:|")
-    rr = {}
-    for strat in (False, True):
-        q = p.replace(stratified_draw=strat)
-        s_, i_ = steady_state(q, froth_thickness=levels)
-        cq = plant_coefficients(q.to_tensordict(levels.shape))
-        rr[strat] = (outputs(s_, i_, cq).recovery_rate, i_.middlings_flow)
+    rr = steady_rr(p, levels)
     for k, lv in enumerate(levels.tolist()):
+        if k % 10:
+            continue
         print(f"| {lv:.2f} | {float(to_thesis_level(lv, p)):.1f} | {float(rr[False][0][k]):.4f} | {float(rr[True][0][k]):.4f} | {float(rr[True][1][k]):.4f} |")
 
     print("\n## 4. RR transient after interface setpoint moves (thesis-faithful, PI on F_m, move at hour 2)\n")
     print("| move (thesis m) | RR before | max hourly RR | max per-minute RR | hours with RR > 1 (per-minute) | RR at hour 24 | mean RR over 24 h |")
     print("|---|---:|---:|---:|---:|---:|---:|")
+    transients = {}
     for a, b in ((23.5, 22.3), (28.2, 18.8), (18.8, 28.2)):
-        tr = rr_transient(p, a, b)
+        tr = transients[a, b] = rr_transient(p, a, b)
         minutes = tr.recovery_rate_minutes
         print(
             f"| {a} -> {b} | {float(tr.recovery_rate[0]):.3f} | {float(tr.recovery_rate.max()):.3f} | {float(minutes.max()):.3f} |"
@@ -237,16 +507,12 @@ def main(argv: list[str] | None = None) -> int:
     fm = float(inp.middlings_flow)
     print("Open loop, F_m +5 % at t = 0 (the interface is a pure integrator):\n")
     print("| t (min) | interface (m) | thesis scale (m) |\n|---:|---:|---:|")
-    s = st
-    u = inp._replace(middlings_flow=torch.tensor(1.05 * fm, dtype=torch.float64))
-    for minute in range(0, 121):
-        if minute % 20 == 0:
-            level = float(s.froth_volume) / p.area
-            print(f"| {minute} | {level:.4f} | {float(to_thesis_level(level, p)):.2f} |")
-        s, _ = step_from_coefficients(s, u, c, 60.0)
-    print("\nF_t step +5 % at hour 0 with the interface PI holding 1.0 m (density loop off):\n")
-    sp = torch.full((12,), 1.0, dtype=torch.float64)
-    tr = closed_loop(p, st, inp._replace(tailings_flow=torch.tensor(1.05 * p.tailings_flow, dtype=torch.float64)), sp, density_loop=False)
+    fm_step = fm_step_response(p, minutes=120, factor=1.05)
+    for minute in range(0, 121, 20):
+        level = float(fm_step[minute])
+        print(f"| {minute} | {level:.4f} | {float(to_thesis_level(level, p)):.2f} |")
+    print(f"\nF_t step +5 % at hour 0 with the interface PI holding {p.froth_thickness} m (density loop off):\n")
+    tr = ft_step = ft_step_response(p, hours=12, factor=1.05)
     print("| hour | tailings density (kg/m^3) | interface (m) | F_m (m^3/s) |\n|---:|---:|---:|---:|")
     for k in range(0, 13, 2):
         print(f"| {k} | {float(tr.tailings_density[k]):.1f} | {float(tr.interface_level[k]):.3f} | {float(tr.middlings_flow[k]):.3f} |")
@@ -277,6 +543,10 @@ def main(argv: list[str] | None = None) -> int:
         f"\nSame loops, noise held per hour instead ({min(hours, 400)} h): interface"
         f" {float(hourly.thesis_interface_level.min()):.2f}-{float(hourly.thesis_interface_level.max()):.2f} m thesis scale."
     )
+    if fig_dir is not None:
+        data = FigureData(p, levels, rr, transients, 2, fm_step, 1.05, ft_step, 1.05, tr, 0.3)
+        paths = write_figures(data, fig_dir)
+        print("\nFigures: " + ", ".join(f"{q.name} ({q.stat().st_size // 1024} KB)" for q in paths))
     print(f"\n(total {time.perf_counter() - t_start:.0f} s)")
     return 0
 
