@@ -15,8 +15,9 @@ numpy implementation stepping one env at a time:
   ``_step`` that returns a ready TensorDict;
 
 then A2C training frames/s of the default training config (``python -m psvrl.train`` in a
-subprocess, ``collector.total_frames=200000 eval_every=0 progress=false``, plus any
-``--train-override``) and that subprocess's peak resident memory.
+subprocess, ``collector.total_frames=200000 eval_every=0 algo.critic_warmup_batches=0
+progress=false``, plus any ``--train-override``; without the warm-up every batch updates actor
+and critic, as after the default's first 25 batches) and that subprocess's peak resident memory.
 
 Timings on a shared 2-core machine vary by 30-40 % between runs: compare the ratios of one
 run. The rates exclude resets (each timed repeat starts from a fresh ``reset``); the cost
@@ -167,9 +168,18 @@ class _BookkeepingOnlyEnv(QuadrupleTankEnv):
         return ready.copy()
 
 
+def default_task() -> dict:
+    """The training default's task: ``conf/task/qt_servo.yaml`` over the ``QTTaskConfig`` schema."""
+    from omegaconf import OmegaConf
+
+    yaml = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "task" / "qt_servo.yaml")
+    yaml.pop("defaults", None)
+    return OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(QTTaskConfig), yaml), resolve=True)
+
+
 def _make_env(kind: str, n: int):
     if kind == "env_task":
-        return make_qt_env(QTTaskConfig(), num_envs=n, seed=0)
+        return make_qt_env(default_task(), num_envs=n, seed=0)
     if kind == "env_plant":
         return QuadrupleTankEnv(batch_size=(n,), seed=0, initial="random")
     if kind == "env_plant_compiled":
@@ -240,7 +250,13 @@ def bench_training(
     """
     with tempfile.TemporaryDirectory(prefix="qt-bench-train-") as tmp:
         run_dir, usage_path, log_path = Path(tmp) / "run", Path(tmp) / "usage.json", Path(tmp) / "train.log"
-        args = [f"collector.total_frames={int(total_frames)}", "eval_every=0", "progress=false", *overrides]
+        args = [
+            f"collector.total_frames={int(total_frames)}",
+            "eval_every=0",
+            "algo.critic_warmup_batches=0",  # time full A2C updates, not critic-only ones
+            "progress=false",
+            *overrides,
+        ]
         train = [sys.executable, "-m", "psvrl.train", *args, f"hydra.run.dir={run_dir}"]
         start = time.perf_counter()
         with log_path.open("w") as log:

@@ -63,6 +63,10 @@ def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedE
     For a checkpoint, ``task.observation`` is taken from the checkpoint, so a policy is
     always fed the observation it was trained on; the caller builds ``env`` for it.
     """
+    if spec == "pi" and task["name"] == "psv_interface":
+        from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+
+        return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(env.base_env.gains)}
     if spec == "pi":
         gains = pi_gains_for(env)
         env, policy = attach_pi(env, gains)

@@ -122,6 +122,8 @@ def test_training_run_reports_its_frames_and_own_peak_memory() -> None:
     assert out["returncode"] == 0, out.get("error")
     assert out["frames"] == 128
     assert out["peak_rss_mb"] > 100  # torch alone takes more: this is the child's, in MB
-    assert out["command"].startswith("python -m psvrl.train collector.total_frames=128 eval_every=0 progress=false")
+    assert out["command"].startswith(
+        "python -m psvrl.train collector.total_frames=128 eval_every=0 algo.critic_warmup_batches=0 progress=false"
+    )
     assert "hydra.run.dir" not in out["command"]
     assert out["config"]["num_threads"] == 1 and out["config"]["collector"]["envs_per_worker"] == 8

@@ -23,8 +23,14 @@ collector:
   total_frames: 102400   # a multiple of every batch size above for 1, 4, 8 and 16 workers
 
 algo:
-  bc_expert: ""  # from scratch, as the thesis trains (set pi for the warm start of the defaults)
+  bc_expert: ""  # from scratch, as the thesis trains
   critic_warmup_batches: 0  # the warm-up guards a cloned actor; with 16 workers per_worker has only 8 batches
+  lr: 2.0e-4     # the best pure-A2C settings of docs/design.md ("Training settings")
+  gae_lambda: 0.98
+  entropy_coeff: 1.0e-3
+
+model:
+  init_std: 0.1
 
 eval_every: 10
 progress: false

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
 from psvrl.envs.plants.psv import (
     SECONDS_PER_HOUR,
@@ -49,7 +51,7 @@ from psvrl.envs.plants.psv import (
     step_from_coefficients,
 )
 
-__all__ = ["PSVPIGains", "PSVPIState", "PSVPIController", "ClosedLoopTrace", "closed_loop"]
+__all__ = ["PSVPIGains", "PSVPIState", "PSVPIController", "PSVInterfacePIPolicy", "ClosedLoopTrace", "closed_loop"]
 
 
 @dataclass(frozen=True)
@@ -235,3 +237,22 @@ def closed_loop(
         ore_bitumen=torch.stack(bitumen, dim=-1),
         final_state=state,
     )
+
+
+class PSVInterfacePIPolicy(TensorDictModuleBase):
+    """The interface PI of the PSV env as a TensorDict policy (writes ``"action"``).
+
+    :class:`psvrl.envs.psv.PSVInterfaceEnv` computes the conventional interface controller's
+    move (velocity form, eq 4.54's error, bounded like the agent's action) into
+    ``("expert", "action")`` at every step, from its own gains and the previous error it
+    keeps; this policy plays it, so the conventional controller runs wherever an agent does
+    (rollouts, evaluation, the coerced-learning bound of §4.3.4). The sanding PI runs inside
+    the env (``density_control=pi``).
+    """
+
+    in_keys = [("expert", "action")]
+    out_keys = ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("action", tensordict.get(("expert", "action")).clone())
+        return tensordict

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -90,3 +92,24 @@ def test_long_noisy_episode_stays_in_envelope(nominal):
     assert 0.8 * fm0 - 1e-9 <= float(tr.middlings_flow.min()) and float(tr.middlings_flow.max()) <= 1.2 * fm0 + 1e-9
     assert float(tr.froth_flow.min()) >= 0
     assert float(tr.ore_bitumen.std()) > 0  # the noise acted
+
+
+def test_interface_pi_is_usable_as_a_policy(tmp_path) -> None:
+    """make_policy("pi") on the PSV task plays the env's conventional controller and tracks a move."""
+    from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+    from psvrl.policies import make_policy
+
+    schedule = tmp_path / "move.csv"
+    schedule.write_text("time_h,interface_setpoint\n0,23.5\n4,24.7\n")  # a +1.2 m move (eq 4.41)
+    task = dataclasses.asdict(PSVTaskConfig(episode_hours=48, setpoints=str(schedule)))
+    env = make_psv_env(task, num_envs=2, seed=0)
+    env, policy, info = make_policy("pi", task, env)
+    assert info["policy"] == "pi"
+    rollout = env.rollout(48, policy, break_when_any_done=False)
+    torch.testing.assert_close(rollout["action"], rollout["expert", "action"])
+    error = rollout["next", "setpoint", "interface_error"].abs()
+    assert float(error.max()) > 0.5  # the move is seen ...
+    assert float(error[:, -6:].max()) < 0.1 * float(error.max())  # ... and the loop settles on it
+    idle = make_psv_env(task, num_envs=2, seed=0)
+    held = idle.rollout(48, lambda td: td.set("action", torch.zeros(2, 1)), break_when_any_done=False)
+    assert float(held["next", "setpoint", "interface_error"][:, -6:].abs().min()) > 0.5  # no control, no tracking
