@@ -63,7 +63,7 @@ def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedE
     For a checkpoint, ``task.observation`` is taken from the checkpoint, so a policy is
     always fed the observation it was trained on; the caller builds ``env`` for it.
     """
-    if spec == "pi" and task["name"] == "psv_interface":
+    if spec == "pi" and (task or {}).get("name") == "psv_interface":
         from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
 
         return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(env.base_env.gains)}

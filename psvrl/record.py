@@ -4,6 +4,8 @@ Examples:
     python -m psvrl.record policy=pretrained compare=pi out=episode.rrd
     python -m psvrl.record policy=outputs/2026-12-13/10-00-00/best.pt task.setpoints=random episodes=3 out=ep.rrd
     rerun episode.rrd        # opens with the blueprint laid out like the thesis's figure 3.7
+    python -m psvrl.record task=psv_interface policy=pi task.episode_hours=400 out=psv.rrd
+        # the PSV (figures 4.8-4.12): interface, tailings density, recovery rate, F_m, F_t, vessel
 
 What goes into the file is described per task by a :class:`RecordingSpec` (looked up by
 ``task.name`` in :data:`RECORDING_SPECS`): which rollout keys become which time series,
@@ -53,6 +55,7 @@ from psvrl.config import register_configs
 register_configs()
 
 __all__ = [
+    "PSV_RECORDING",
     "RECORDING_SPECS",
     "Constraint",
     "Drawing",
@@ -153,6 +156,12 @@ class RecordingSpec:
         columns: the blueprint's plot columns, left to right, each top to bottom.
         drawing: an optional drawing of the plant, shown in a last column.
         summary: ``summary(rollout) -> dict`` of metrics per agent for ``/summary``.
+        markdown: ``markdown(metrics, labels) -> str``, the ``/summary`` table of those
+            metrics (default: :func:`summary_markdown`, the quadruple tank's).
+        dt: ``dt(task) -> float``, simulated seconds per env step (default ``task["dt"]``).
+        episode_steps: ``episode_steps(task) -> int``; when given, :func:`record` runs the
+            deterministic rollout itself and scores it with ``summary`` (default: the
+            quadruple tank's ``psvrl.experiment.evaluate_policy``).
     """
 
     task: str
@@ -161,6 +170,9 @@ class RecordingSpec:
     columns: tuple[tuple[Plot, ...], ...]
     drawing: Drawing | None = None
     summary: Callable[[Any], dict] | None = None
+    markdown: Callable[[Mapping[str, Mapping], Mapping[str, str]], str] | None = None
+    dt: Callable[[Mapping[str, Any]], float] | None = None
+    episode_steps: Callable[[Mapping[str, Any]], int] | None = None
 
     def __post_init__(self) -> None:
         paths = [s.path for s in self.series]
@@ -318,6 +330,209 @@ QT_RECORDING = RecordingSpec(
 register_recording_spec(QT_RECORDING)
 
 
+# ---------------------------------------------------------------------- primary separation vessel
+PSV_SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4: tailings denser than this sand the vessel
+PSV_SECONDS_PER_STEP = 3600.0  # one env step is the 1 h control step of §4.3.5
+# the interface limits of §4.3.5 drawn in the recording (18.8 / 28.2 m, the default setpoint range)
+PSV_ENVELOPE = {"interface_low": 18.8, "interface_high": 28.2}
+
+
+def _psv_params(task: Mapping[str, Any]) -> Any:
+    from psvrl.envs.psv_factory import psv_plant_params
+
+    return psv_plant_params(task)
+
+
+def _psv_middlings_flow(task: Mapping[str, Any]) -> float:
+    """F_m-bar (m^3/s), the centre of eq 4.33's bounds."""
+    from psvrl.envs.plants.psv import nominal_inputs
+
+    return float(nominal_inputs(_psv_params(task))[1].middlings_flow)
+
+
+def _psv_tailings_bound() -> float:
+    from psvrl.controllers.psv_pi import PSVPIGains
+
+    return float(PSVPIGains().bound)  # eq 4.49 (make_psv_env runs the env with the default gains)
+
+
+def _psv_summary(rollout: Any) -> dict:
+    """Per agent, mean over episodes: interface tracking, sanding, recovery, time outside the envelope."""
+    interface = rollout["next", "measurement", "interface"][..., 0].double()
+    setpoint = rollout["setpoint", "interface"][..., 0].double()
+    density = rollout["next", "measurement", "tailings_density"][..., 0].double()
+    low = float(PSV_ENVELOPE["interface_low"])
+    high = float(PSV_ENVELOPE["interface_high"])
+    outside_level = (interface < low) | (interface > high)
+    sanding = density > PSV_SANDING_THRESHOLD
+    return {
+        "interface_mae": float((interface - setpoint).abs().mean()),
+        "max_tailings_density": float(density.amax(-1).mean()),
+        "mean_recovery_rate": float(rollout["next", "measurement", "recovery_rate"].double().mean()),
+        "hours_outside_interface_limits": float(outside_level.double().sum(-1).mean()),
+        "hours_over_sanding_threshold": float(sanding.double().sum(-1).mean()),
+        "hours_outside_envelope": float((outside_level | sanding).double().sum(-1).mean()),
+        "episode_return": float(rollout["next", "reward"].double().sum(dim=(-2, -1)).mean()),
+        "hours": int(interface.shape[-1]),
+    }
+
+
+
+def _psv_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:
+    """The ``/summary`` table of :func:`_psv_summary` results, one row per agent."""
+    lines = [
+        "| controller | mean abs interface error [m] | max tailings density [kg/m³] | mean recovery rate | "
+        f"h outside {PSV_ENVELOPE['interface_low']:g}–{PSV_ENVELOPE['interface_high']:g} m | "
+        f"h over {PSV_SANDING_THRESHOLD:g} kg/m³ | h outside envelope | return |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for agent, m in metrics.items():
+        lines.append(
+            f"| {labels[agent]} | {m['interface_mae']:.3f} | {m['max_tailings_density']:.1f} | "
+            f"{m['mean_recovery_rate']:.4f} | {m['hours_outside_interface_limits']:.0f} | "
+            f"{m['hours_over_sanding_threshold']:.0f} | {m['hours_outside_envelope']:.0f} of {m['hours']} | "
+            f"{m['episode_return']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+PSV_VESSEL_WIDTH = 12.0  # drawing units: metres of height are drawn 1:1, the width is schematic
+
+
+def _psv_layers(task: Mapping[str, Any]) -> tuple[float, float, float]:
+    """(area m^2, settling height m, tailings height m) of the vessel drawing."""
+    p = _psv_params(task)
+    return float(p.area), float(p.settling_height), float(p.tailings_volume / p.area)
+
+
+def _density_colors(density: np.ndarray) -> np.ndarray:
+    """Tailings colour per sample: sand-yellow at the density setpoint's side, red at the 1480 threshold."""
+    t = np.clip((density - 1400.0) / (PSV_SANDING_THRESHOLD - 1400.0), 0.0, 1.0)[:, None]
+    light, dark = np.array([230.0, 200.0, 120.0]), np.array([200.0, 30.0, 30.0])
+    return np.round(light + (dark - light) * t).astype(np.uint8)
+
+
+def _psv_log_vessel(rec: Any, entity: str, episode: Any, task: Mapping[str, Any], indexes: list) -> None:
+    """Froth over middlings in the settling zone, tailings below coloured by their density; y grows down."""
+    import rerun as rr
+
+    area, height, tail = _psv_layers(task)
+    w = PSV_VESSEL_WIDTH
+    rec.log(
+        f"{entity}/walls",
+        rr.Boxes2D(
+            centers=[(w / 2, height / 2), (w / 2, height + tail / 2)],
+            half_sizes=[(w / 2, height / 2), (w / 2, tail / 2)],
+            colors=[(120, 120, 120)],
+            labels=["settling zone", "tailings"],
+        ),
+        static=True,
+    )
+    froth = np.clip(_state_values(episode, ("plant", "froth_volume"))[:, 0] / area, 0.0, height)
+    density = _state_values(episode, ("measurement", "tailings_density"))[:, 0]
+    steps = froth.shape[0]
+    inner = w / 2 - 0.3
+    centers = np.empty((steps, 3, 2))
+    half = np.empty((steps, 3, 2))
+    centers[:, :, 0], half[:, :, 0] = w / 2, inner
+    centers[:, 0, 1], half[:, 0, 1] = froth / 2, np.maximum(froth / 2, 1e-3)  # froth on top
+    centers[:, 1, 1], half[:, 1, 1] = (froth + height) / 2, np.maximum((height - froth) / 2, 1e-3)  # middlings
+    centers[:, 2, 1], half[:, 2, 1] = height + tail / 2, tail / 2 - 0.15  # tailings
+    colors = np.empty((steps, 3, 4), dtype=np.uint8)
+    colors[:, 0] = (60, 40, 20, 255)  # bitumen froth
+    colors[:, 1] = (150, 130, 100, 255)  # middlings
+    colors[:, 2, :3], colors[:, 2, 3] = _density_colors(density), 255
+    rec.send_columns(
+        f"{entity}/layers",
+        indexes=indexes,
+        columns=rr.Boxes2D.columns(
+            centers=centers.reshape(-1, 2), half_sizes=half.reshape(-1, 2), colors=colors.reshape(-1, 4)
+        ).partition([3] * steps),
+    )
+    # the interface setpoint, mapped from the thesis scale onto the drawn froth thickness
+    p = _psv_params(task)
+    sp = episode["setpoint", "interface"].reshape(-1).numpy().astype(np.float64)
+    sp = np.concatenate([sp, sp[-1:]])  # the last state keeps the last setpoint
+    y = np.clip(p.froth_thickness + (sp - p.thesis_level_nominal) / p.thesis_level_per_metre, 0.0, height)
+    strips = np.empty((steps, 2, 2))
+    strips[:, 0, 0], strips[:, 1, 0], strips[:, :, 1] = -1.0, w + 1.0, y[:, None]
+    rec.log(f"{entity}/setpoint", rr.LineStrips2D.from_fields(colors=[SHARED_COLOR], radii=[0.08]), static=True)
+    rec.send_columns(
+        f"{entity}/setpoint", indexes=indexes, columns=rr.LineStrips2D.columns(strips=list(strips)).partition([1] * steps)
+    )
+
+
+def _psv_vessel_view(entity: str, name: str, task: Mapping[str, Any]) -> Any:
+    import rerun.blueprint as rrb
+
+    _, height, tail = _psv_layers(task)
+    return rrb.Spatial2DView(
+        origin=entity,
+        name=name,
+        visual_bounds=rrb.VisualBounds2D(x_range=[-2.0, PSV_VESSEL_WIDTH + 2.0], y_range=[-1.0, height + tail + 1.0]),
+    )
+
+
+PSV_RECORDING = RecordingSpec(
+    task="psv_interface",
+    series=(
+        Series("interface", ("measurement", "interface"), 0, "state", "interface"),
+        Series("tailings_density", ("measurement", "tailings_density"), 0, "state", "tailings density"),
+        Series("recovery_rate", ("measurement", "recovery_rate"), 0, "state", "recovery rate"),
+        Series("flow/F_m", ("plant", "F_m"), 0, "state", "F_m"),
+        Series("flow/F_t", ("plant", "F_t"), 0, "state", "F_t"),
+        Series("action", ("action",), 0, "input", "ΔF_m (normalised)", step_after=True),
+        Series("reward", ("reward",), 0, "outcome", "reward"),
+        Series(
+            "setpoint/interface", ("setpoint", "interface"), 0, "input", "interface setpoint",
+            shared=True, step_after=True,
+        ),  # fmt: skip
+        Series(
+            "setpoint/tailings_density", ("setpoint", "tailings_density"), 0, "input", "density setpoint",
+            shared=True, step_after=True,
+        ),  # fmt: skip
+        Series("ore/bitumen", ("measurement", "ore_bitumen"), 0, "state", "ore bitumen fraction", shared=True),
+    ),
+    constraints=(
+        Constraint("interface_low", "interface low limit", lambda task: PSV_ENVELOPE["interface_low"]),
+        Constraint("interface_high", "interface high limit", lambda task: PSV_ENVELOPE["interface_high"]),
+        Constraint("sanding", "sanding threshold", lambda task: PSV_SANDING_THRESHOLD),
+        Constraint(
+            "F_m_min", "F_m −20 % (eq 4.33)", lambda task: (1 - float(task["middlings_bound"])) * _psv_middlings_flow(task)
+        ),
+        Constraint(
+            "F_m_max", "F_m +20 % (eq 4.33)", lambda task: (1 + float(task["middlings_bound"])) * _psv_middlings_flow(task)
+        ),
+        Constraint(
+            "F_t_min", "F_t −20 % (eq 4.49)", lambda task: (1 - _psv_tailings_bound()) * _psv_params(task).tailings_flow
+        ),
+        Constraint(
+            "F_t_max", "F_t +20 % (eq 4.49)", lambda task: (1 + _psv_tailings_bound()) * _psv_params(task).tailings_flow
+        ),
+    ),
+    columns=(
+        (  # figures 4.9-4.12: interface against its setpoint, tailings density, recovery rate
+            Plot("interface against setpoint [m]", ("setpoint/interface", "interface"), ("interface_low", "interface_high")),
+            Plot("tailings density [kg/m³]", ("setpoint/tailings_density", "tailings_density"), ("sanding",)),
+            Plot("recovery rate (eq 4.13)", ("recovery_rate",)),
+            Plot("ore bitumen (volume fraction)", ("ore/bitumen",)),
+        ),
+        (
+            Plot("F_m, middlings [m³/s]", ("flow/F_m",), ("F_m_min", "F_m_max")),
+            Plot("F_t, tailings [m³/s]", ("flow/F_t",), ("F_t_min", "F_t_max")),
+            Plot("move ΔF_m (normalised action)", ("action",)),
+            Plot("reward per hour (eq 4.37)", ("reward",)),
+        ),
+    ),
+    drawing=Drawing("vessel", _psv_log_vessel, _psv_vessel_view),
+    summary=_psv_summary,
+    markdown=_psv_markdown,
+    dt=lambda task: PSV_SECONDS_PER_STEP,
+    episode_steps=lambda task: int(task["episode_hours"]),
+)
+register_recording_spec(PSV_RECORDING)
+
+
 # ---------------------------------------------------------------------- writing
 def _state_values(episode: Any, key: tuple[str, ...]) -> np.ndarray:
     first = episode[key][:1]
@@ -389,7 +604,9 @@ def build_blueprint(spec: RecordingSpec, agents: Mapping[str, str], episodes: in
         side = []
         if spec.drawing is not None:
             side += [
-                spec.drawing.view(f"/{agent}/episode_{k}/{spec.drawing.path}", f"tanks ({label}){suffix}", task)
+                spec.drawing.view(
+                    f"/{agent}/episode_{k}/{spec.drawing.path}", f"{spec.drawing.path} ({label}){suffix}", task
+                )
                 for agent, label in agents.items()
             ]
         if spec.summary is not None:
@@ -457,7 +674,7 @@ def record_episodes(
             raise ValueError(f"agent name {agent!r} cannot be an entity root; use a plain name such as 'policy'")
     spec = get_recording_spec(str(task["name"]))
     labels = {agent: (labels or {}).get(agent, agent) for agent in rollouts}
-    dt = float(task["dt"])
+    dt = float(spec.dt(task)) if spec.dt is not None else float(task["dt"])
     per_agent = {agent: _episodes(r) for agent, r in rollouts.items()}
     counts = {agent: (len(eps), int(eps[0].shape[0])) for agent, eps in per_agent.items()}
     if len(set(counts.values())) != 1:
@@ -523,7 +740,7 @@ def record_episodes(
             title = f"Episode metrics ({n_episodes} episode{'s' if n_episodes > 1 else ''}, mean)\n\n"
             rec.log(
                 "/summary",
-                rr.TextDocument(title + summary_markdown(metrics, labels), media_type="text/markdown"),
+                rr.TextDocument(title + (spec.markdown or summary_markdown)(metrics, labels), media_type="text/markdown"),
                 static=True,
             )
         rec.flush(timeout_sec=60.0)
@@ -662,7 +879,8 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
     if compare == "pi" and str(cfg.policy) == "pi":
         raise ValueError("compare=pi with policy=pi would record the PI twice; use compare='' or another policy")
     task = OmegaConf.to_container(cfg.task, resolve=True)
-    get_recording_spec(task["name"])  # fail before simulating
+    recording_spec = get_recording_spec(task["name"])  # fail before simulating
+    _check_controllers(task["name"], str(cfg.policy), compare)
     task.update(checkpoint_task_overrides(str(cfg.policy), task["name"]))
     make_env = get_task(task["name"]).make_env
     num_envs = episodes if episodes > 1 else 0
@@ -672,11 +890,43 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
             continue
         env = make_env(task, num_envs=num_envs, seed=int(cfg.seed), setpoints=task["setpoints"])
         env, policy, _ = make_policy(spec, task, env)
-        metrics[agent], rollouts[agent] = evaluate_policy(env, policy)
+        if recording_spec.episode_steps is None:
+            metrics[agent], rollouts[agent] = evaluate_policy(env, policy)
+        else:
+            rollouts[agent] = _deterministic_rollout(env, policy, int(recording_spec.episode_steps(task)))
+            metrics[agent] = recording_spec.summary(rollouts[agent]) if recording_spec.summary else {}
         labels[agent] = "PI" if spec == "pi" else ("pretrained" if spec == "pretrained" else Path(spec).stem)
     name = " vs ".join(labels.values()) + f" on {task['setpoints']}"
     path = record_episodes(rollouts, task, out, labels=labels, drawing=bool(cfg.drawing), recording_name=name)
     return {"path": path, "metrics": metrics, "labels": labels, "rollouts": rollouts}
+
+
+def _check_controllers(task_name: str, policy: str, compare: str) -> None:
+    """Refuse ``policy=pretrained`` (and a checkpoint of another task) before simulating."""
+    from psvrl.checkpoint import load_checkpoint
+    from psvrl.tasks import get_task
+
+    if compare and compare != "pi":
+        return  # record() names the allowed compare values
+    if policy == "pretrained" and get_task(task_name).pretrained is None:
+        raise ValueError(
+            f"policy='pretrained': task {task_name!r} ships no pretrained policy; allowed for it are 'pi' "
+            f"(its conventional controller) or the path of a checkpoint file trained on {task_name!r}"
+        )
+    if policy not in ("pi", "pretrained") and Path(policy).is_file():
+        trained_on = (load_checkpoint(Path(policy)).get("task") or {}).get("name", task_name)
+        if trained_on != task_name:
+            raise ValueError(
+                f"policy={policy!r} was trained on task {trained_on!r}, not {task_name!r}; allowed are "
+                f"'pi' or the path of a checkpoint file trained on {task_name!r}"
+            )
+
+
+def _deterministic_rollout(env: Any, policy: Any, steps: int) -> Any:
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return env.rollout(steps, policy, break_when_any_done=False)
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="record")
@@ -690,7 +940,8 @@ def main(cfg: DictConfig) -> None:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     path = result["path"]
-    print(summary_markdown(result["metrics"], result["labels"]))
+    markdown = get_recording_spec(str(cfg.task.name)).markdown or summary_markdown
+    print(markdown(result["metrics"], result["labels"]))
     print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB); open it with: rerun {path}")
 
 

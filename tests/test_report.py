@@ -130,3 +130,20 @@ def test_missing_and_damaged_inputs_are_named(tiny_recorded_run: Path, tmp_path:
 def test_moving_average() -> None:
     np.testing.assert_allclose(moving_average([1, 2, 3, 4], 2), [1.0, 1.5, 2.5, 3.5])
     np.testing.assert_allclose(moving_average([5.0], 10), [5.0])
+
+
+def test_heldout_writes_the_compare_tables(tiny_recorded_run: Path, tmp_path: Path, capsys) -> None:
+    """``heldout=N`` adds psvrl.compare's tables for the run's best.pt and the PI."""
+    from psvrl.compare import compare
+
+    out = tmp_path / "held"
+    result = report([tiny_recorded_run], out, heldout=2, log=lambda _: None)
+    text = (out / "compare.md").read_text()
+    assert out / "compare.md" in result["files"]
+    name = tiny_recorded_run.name
+    assert f"| {name} | 2 held-out (mean) |" in text and "| pi | 2 held-out (mean) |" in text
+    assert "after a change" in text  # the transient split
+    # the run's row is psvrl.compare's number for its best.pt
+    direct = compare([str(tiny_recorded_run / "best.pt")], 2)[str(tiny_recorded_run / "best.pt")]
+    assert f"| {name} | 2 held-out (mean) | {direct['heldout']['h1']['mse']:.4f} |" in text
+    _fails(capsys, [str(tiny_recorded_run), f"out={tmp_path / 'x'}", "heldout=two"], "heldout='two'")
