@@ -114,11 +114,14 @@ class AlgoConfig:
 class CollectorConfig:
     """How experience is gathered (§3.2.3 workers)."""
 
-    kind: str = "single"  # single | multi_sync | multi_async
+    kind: str = "single"  # single | multi_sync | multi_async | ray (pip install psvrl[ray])
     num_workers: int = 1
     envs_per_worker: int = 64
     frames_per_batch: int = 6400  # across all workers
     total_frames: int = 2_000_000
+    # kind=ray only: "" starts a local Ray (num_cpus=num_workers) unless one is already up;
+    # "auto" or "ray://head:10001" attaches to an existing cluster (docs/scale_out.md)
+    ray_address: str = ""
 
 
 @dataclass

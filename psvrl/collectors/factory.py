@@ -4,7 +4,11 @@
 batched env of ``envs_per_worker`` copies. ``"multi_sync"`` / ``"multi_async"``:
 ``num_workers`` spawned processes, each with its own batched env (its own seed, so its own
 setpoint schedules, noise and plant spread), gathered synchronously (A2C) or as they come
-(A3C-like). Collectors receive env *constructors*, never env instances.
+(A3C-like). ``"ray"``: TorchRL's :class:`~torchrl.collectors.distributed.RayCollector`,
+``num_workers`` Ray actors (on this machine or across a cluster, ``collector.ray_address``),
+each an in-process collector over its own batched env, gathered synchronously; needs the
+optional extra ``pip install psvrl[ray]`` (docs/scale_out.md). Collectors receive env
+*constructors*, never env instances.
 """
 
 from __future__ import annotations
@@ -18,9 +22,57 @@ from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollecto
 
 from psvrl.config import cfg_value
 
-__all__ = ["COLLECTORS", "make_collector"]
+__all__ = ["COLLECTORS", "make_collector", "ray_missing_message"]
 
-COLLECTORS = ("single", "multi_sync", "multi_async")
+COLLECTORS = ("single", "multi_sync", "multi_async", "ray")
+
+
+def ray_missing_message(err: BaseException | None = None) -> str:
+    """The error text for ``collector.kind=ray`` when Ray is not installed."""
+    why = f" ({err})" if err is not None else ""
+    return (
+        f"collector.kind=ray needs Ray, which is not installed{why}. Install psvrl's optional "
+        "extra: pip install 'psvrl[ray]' (in a checkout: pip install -e '.[ray]'), or pick "
+        "collector.kind=single, multi_sync or multi_async"
+    )
+
+
+def _make_ray_collector(collector: Any, env_fns: list[Callable[..., Any]], policy: nn.Module, common: dict):
+    """A synchronous RayCollector over one Ray actor per env constructor.
+
+    ``collector.ray_address`` "" starts a local Ray with ``num_workers`` CPUs unless this
+    process is already attached to one; "auto" or "ray://host:port" attaches to an existing
+    cluster. The collector's Ray lease shuts Ray down (or detaches from the cluster) when the
+    collector shuts down, only if the collector started it; a Ray the caller had already
+    initialised is left running.
+    """
+    try:
+        import ray  # noqa: F401
+    except ImportError as err:
+        raise ImportError(ray_missing_message(err)) from err
+    from torchrl.collectors.distributed import RayCollector
+
+    # configs saved before the field existed have no ray_address: start a local Ray
+    address = collector.get("ray_address", "") if isinstance(collector, dict) else getattr(collector, "ray_address", "")
+    address = str(address or "")
+    init = {"address": address or None, "log_to_driver": False, "include_dashboard": False}
+    if not address:
+        init["num_cpus"] = len(env_fns)  # one CPU for each collector actor
+    ray_collector = RayCollector(
+        env_fns,
+        policy,
+        collector_class=Collector,
+        collector_kwargs={"auto_register_policy_transforms": False},
+        num_collectors=len(env_fns),
+        sync=True,
+        ray_init_config=init,
+        frames_per_batch=common["frames_per_batch"],
+        total_frames=common["total_frames"],
+        trust_policy=common["trust_policy"],
+    )
+    # set the weight sync up before the first batch (the actors start from these weights)
+    ray_collector.update_policy_weights_()
+    return ray_collector
 
 
 
@@ -68,6 +120,8 @@ def make_collector(
         env_fn = functools.partial(make_env, num_envs=per_worker, seed=seed)
         return Collector(env_fn, policy, **common)
     env_fns = [functools.partial(make_env, num_envs=per_worker, seed=seed + 1000 * i) for i in range(workers)]
+    if kind == "ray":
+        return _make_ray_collector(collector, env_fns, policy, common)
     cls = MultiSyncCollector if kind == "multi_sync" else MultiAsyncCollector
     if kind == "multi_async":
         common["frames_per_batch"] = frames // workers  # each worker's batch arrives on its own

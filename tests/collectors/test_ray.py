@@ -1,0 +1,98 @@
+"""collector.kind=ray: TorchRL's RayCollector against a local Ray on 2 CPUs (the optional extra psvrl[ray]).
+
+`make test` installs the extra, so these run in CI; without Ray they skip, except the
+missing-Ray error, which is then checked for real.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from psvrl.collectors.factory import make_collector, ray_missing_message
+from psvrl.config import CollectorConfig, ModelConfig, QTTaskConfig
+from psvrl.envs.factory import make_qt_env
+from psvrl.modules import make_actor
+from tests.test_train_e2e import TINY, _run
+
+HAS_RAY = importlib.util.find_spec("ray") is not None
+needs_ray = pytest.mark.skipif(
+    not HAS_RAY, reason="ray is not installed: pip install -e '.[ray]' (make test installs it)"
+)
+TASK = QTTaskConfig(episode_steps=16)
+# 2 Ray actors x 4 env copies x 8 steps = 64 frames a batch
+CFG = CollectorConfig(kind="ray", num_workers=2, envs_per_worker=4, frames_per_batch=64, total_frames=192)
+
+
+def _actor():
+    torch.set_num_threads(1)
+    env = make_qt_env(TASK, num_envs=1)
+    return make_actor(ModelConfig(), env.observation_spec["observation"].shape[-1], env.action_spec_unbatched)
+
+
+def _collect(cfg: CollectorConfig) -> list:
+    collector = make_collector(cfg, functools.partial(make_qt_env, TASK), _actor(), seed=3)
+    try:
+        batches = []
+        for batch in collector:
+            batches.append(batch)
+            collector.update_policy_weights_()
+    finally:
+        collector.shutdown()
+    return batches
+
+
+@needs_ray
+def test_ray_collector_batches_and_total_frames_on_local_ray() -> None:
+    import ray
+
+    assert not ray.is_initialized()
+    batches = _collect(CFG)
+    assert len(batches) == 3
+    for batch in batches:
+        assert tuple(batch.batch_size) == (2, 4, 8)  # actors x env copies x steps
+        assert batch.numel() == 64
+    assert sum(b.numel() for b in batches) == 192
+    # the second batch crosses the 16-step truncation: every copy of every actor ends one episode
+    assert int(batches[1]["next", "truncated"].sum()) == 8
+    # the two actors run different seeds, so different setpoint schedules and noise
+    assert not torch.equal(batches[0]["observation"][0], batches[0]["observation"][1])
+    # psvrl started this Ray, so it shut it down
+    assert not ray.is_initialized()
+
+
+@needs_ray
+def test_ray_collector_leaves_a_callers_ray_running() -> None:
+    import ray
+
+    ray.init(num_cpus=2, log_to_driver=False, include_dashboard=False)
+    try:
+        batches = _collect(CollectorConfig(**{**CFG.__dict__, "total_frames": 64}))
+        assert [b.numel() for b in batches] == [64]
+        assert ray.is_initialized()
+    finally:
+        ray.shutdown()
+
+
+@needs_ray
+def test_train_end_to_end_with_ray_collector(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    proc = _run("psvrl.train", *TINY, "collector=ray", "collector.num_workers=2", f"hydra.run.dir={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads((run_dir / "eval.json").read_text())
+    assert set(result["h1"]) == {"mse", "iae", "vc"} and result["frames"] == 512
+    assert "kind: ray" in (run_dir / "config.yaml").read_text()
+
+
+def test_missing_ray_message_names_the_extra() -> None:
+    message = ray_missing_message(ModuleNotFoundError("No module named 'ray'"))
+    assert "collector.kind=ray" in message and "pip install 'psvrl[ray]'" in message
+    assert "No module named 'ray'" in message
+    if not HAS_RAY:  # the real failure, where Ray is absent
+        with pytest.raises(ImportError, match=r"psvrl\[ray\]"):
+            make_collector(CFG, functools.partial(make_qt_env, TASK), _actor())
