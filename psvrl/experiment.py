@@ -27,6 +27,7 @@ from psvrl.collectors import make_collector
 from psvrl.metrics import tracking_metrics
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective, make_optimizer
+from psvrl.policies import pi_gains_for
 from psvrl.tasks import TASKS, get_task
 
 __all__ = ["Experiment", "evaluate_policy", "VALIDATION_SEED", "HELDOUT_SEED"]
@@ -108,8 +109,6 @@ class Experiment:
         self.critic_dim = probe.observation_spec[self.critic_key].shape[-1]
         self.validation_env = self.make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
         # 3. models
-        from psvrl.policies import pi_gains_for
-
         self.actor = make_actor(
             cfg.model,
             self.obs_dim,

@@ -112,6 +112,14 @@ class SquaredErrorReward(Transform):
         return tensordict_reset
 
 
+def _kept_on_partial_reset(tensordict: TensorDictBase | None, key: tuple, fresh: torch.Tensor) -> torch.Tensor:
+    """``fresh`` for the rows a partial reset names, the present value of ``key`` for the others."""
+    if tensordict is None or "_reset" not in tensordict.keys() or key not in tensordict.keys(True):
+        return fresh
+    keep = ~tensordict["_reset"].reshape(fresh.shape[:-1]).unsqueeze(-1)
+    return torch.where(keep, tensordict[key], fresh)
+
+
 class ErrorIntegral(Transform):
     """Clamped running integral of the tracking error, ``("setpoint", "error_integral")``.
 
@@ -134,12 +142,9 @@ class ErrorIntegral(Transform):
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        error = tensordict_reset["setpoint", "error"]
-        fresh = torch.zeros_like(error)
-        if tensordict is not None and "_reset" in tensordict.keys() and ("setpoint", "error_integral") in tensordict.keys(True):
-            keep = ~tensordict["_reset"].reshape(error.shape[:-1]).unsqueeze(-1)
-            fresh = torch.where(keep, tensordict["setpoint", "error_integral"], fresh)
-        tensordict_reset.set(("setpoint", "error_integral"), fresh)
+        fresh = torch.zeros_like(tensordict_reset["setpoint", "error"])
+        key = ("setpoint", "error_integral")
+        tensordict_reset.set(key, _kept_on_partial_reset(tensordict, key, fresh))
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -163,15 +168,14 @@ class PreviousError(Transform):
         super().__init__(in_keys=[("setpoint", "error")], out_keys=[("setpoint", "error_previous")])
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        next_tensordict.set(("setpoint", "error_previous"), tensordict["setpoint", "error"].clone())
+        # TrackingError writes a new tensor every step and nothing edits it in place: no copy needed
+        next_tensordict.set(("setpoint", "error_previous"), tensordict["setpoint", "error"])
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        fresh = tensordict_reset["setpoint", "error"].clone()
-        if tensordict is not None and "_reset" in tensordict.keys() and ("setpoint", "error_previous") in tensordict.keys(True):
-            keep = ~tensordict["_reset"].reshape(fresh.shape[:-1]).unsqueeze(-1)
-            fresh = torch.where(keep, tensordict["setpoint", "error_previous"], fresh)
-        tensordict_reset.set(("setpoint", "error_previous"), fresh)
+        fresh = tensordict_reset["setpoint", "error"]
+        key = ("setpoint", "error_previous")
+        tensordict_reset.set(key, _kept_on_partial_reset(tensordict, key, fresh))
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
