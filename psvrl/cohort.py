@@ -11,6 +11,11 @@ range across its seeds, beside the thesis's numbers:
   same number of episodes, set by the slowest-converging job (the episodes it has left).
 * Tables 3.3-3.4 from each job's ``eval.json``: MSE, IAE and VC of the job's best policy
   (``best.pt``, chosen on the validation schedules) on the standard schedule.
+* A collection table (not in the thesis): training wall time, frames per second, gradient
+  updates, and for asynchronous jobs how stale their frames were (mean weight versions
+  behind the learner, the stale share, the mean truncated-IS weight of stale frames).
+
+Asynchronous jobs are a separate study per ``algo.stale_correction``.
 
 A job without ``eval.json`` is listed as failed with the reason: the first line of its
 ``error.txt`` (written by ``psvrl.train`` in a multirun), else the last error line of its
@@ -54,13 +59,18 @@ class Job:
     batch: str = "?"
     workers: int = 0
     seed: int = 0
+    correction: str = "none"
+    batches: int = 0
     returns: list[float] = field(default_factory=list)
     eval: dict | None = None
     error: str | None = None
 
     @property
     def study(self) -> tuple[str, str]:
-        return KIND_LABELS.get(self.kind, self.kind), self.batch or "as configured"
+        label = KIND_LABELS.get(self.kind, self.kind)
+        if self.kind == "multi_async":
+            label += ", truncated IS on stale frames" if self.correction == "truncated_is" else ", no stale-frame correction"
+        return label, self.batch or "as configured"
 
 
 def _job_config(path: Path) -> dict:
@@ -69,6 +79,21 @@ def _job_config(path: Path) -> dict:
         if candidate.is_file():
             return yaml.safe_load(candidate.read_text()) or {}
     return {}
+
+
+def _updates(collector: dict, job: Job) -> int:
+    """Gradient updates the job's config asks for (jobs whose eval.json predates its count).
+
+    0 where the config is not resolved (a job that failed before writing its own).
+    """
+    try:
+        frames_per_batch = int(collector.get("frames_per_batch", 0) or 0)
+        total = int(collector.get("total_frames", 0) or 0)
+    except (TypeError, ValueError):
+        return 0
+    if job.kind == "multi_async" and job.workers:
+        frames_per_batch //= job.workers  # each worker's share is one update
+    return -(-total // frames_per_batch) if frames_per_batch > 0 else 0
 
 
 def _failure(path: Path) -> str:
@@ -99,11 +124,14 @@ def read_jobs(multirun_dir: str | Path) -> list[Job]:
             batch=str(cohort.get("batch", "")),
             workers=int(collector.get("num_workers", 0) or 0),
             seed=int(cfg.get("seed", 0) or 0),
+            # runs from before the option existed had no stale-frame correction
+            correction=str((cfg.get("algo") or {}).get("stale_correction", "none")),
         )
         metrics = path / "metrics.csv"
         if metrics.is_file():
             with metrics.open(newline="") as handle:
                 job.returns = [float(row["return"]) for row in csv.DictReader(handle) if row.get("return")]
+        job.batches = _updates(collector, job)
         if (path / "eval.json").is_file():
             job.eval = json.loads((path / "eval.json").read_text())
         else:
@@ -176,6 +204,7 @@ def build_tables(jobs: list[Job]) -> str:
                     values = [float(j.eval[level][name]) for j in cohort]
                     cells += [_spread(values, digits), _thesis(table, workers, index, digits)]
                 lines.append(f"| {workers} | " + " | ".join(cells) + " |")
+        lines += _collection_table(group)
         lines.append("")
     failed = [j for j in jobs if j.eval is None]
     if not done:
@@ -187,6 +216,31 @@ def build_tables(jobs: list[Job]) -> str:
             lines.append(f"| {j.path.name} | {j.kind} | {j.batch or '–'} | {j.workers} | {j.seed} | {why} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def _collection_table(group: list[Job]) -> list[str]:
+    """Wall time, throughput, updates and staleness of each cohort (from eval.json)."""
+    lines = [
+        "",
+        "**Collection (training wall time on this machine; staleness of asynchronous frames)**",
+        "",
+        "| workers | train wall [s] | frames/s | updates | versions behind | stale share | IS weight |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for workers in sorted({j.workers for j in group}):
+        cohort = [j for j in group if j.workers == workers]
+        wall = [float(j.eval["train_wall_s"]) for j in cohort if j.eval.get("train_wall_s")]
+        fps = [float(j.eval["frames"]) / float(j.eval["train_wall_s"]) for j in cohort if j.eval.get("train_wall_s")]
+        updates = [float(j.eval.get("updates", j.batches)) for j in cohort if j.eval.get("updates", j.batches)]
+        stale = [j.eval.get("staleness") or {} for j in cohort]
+        behind = [float(s["mean_versions_behind"]) for s in stale if "mean_versions_behind" in s]
+        share = [float(s["stale_fraction"]) for s in stale if "stale_fraction" in s]
+        weight = [float(s["mean_is_weight"]) for s in stale if s.get("mean_is_weight") is not None]
+        lines.append(
+            f"| {workers} | {_spread(wall, 0)} | {_spread(fps, 0)} | {_spread(updates, 0)} "
+            f"| {_spread(behind, 2)} | {_spread(share, 3)} | {_spread(weight, 3)} |"
+        )
+    return lines
 
 
 def _variance(values: list[float]) -> float:

@@ -108,6 +108,10 @@ class AlgoConfig:
     bc_expert: str = ""  # "" (none) | pi: clone this controller into the actor before A2C
     bc_envs: int = 32  # expert rollouts for cloning, one 1800-step episode each
     bc_epochs: int = 10
+    # frames sampled by older weights (collector.kind=multi_async): none (A3C as published) |
+    # truncated_is (advantage x min(is_rho_max, pi/mu), IMPALA's policy-gradient weight)
+    stale_correction: str = "truncated_is"
+    is_rho_max: float = 1.0
 
 
 @dataclass
@@ -206,9 +210,17 @@ class RecordConfig:
     drawing: bool = True  # also log the drawing of the plant (tank levels as boxes)
 
 
-def cfg_value(cfg: Any, key: str) -> Any:
-    """``cfg[key]`` for a mapping, ``cfg.key`` for a dataclass or DictConfig."""
-    return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
+_REQUIRED = object()
+
+
+def cfg_value(cfg: Any, key: str, default: Any = _REQUIRED) -> Any:
+    """``cfg[key]`` for a mapping, ``cfg.key`` for a dataclass or DictConfig.
+
+    With ``default``, a missing key (a config saved before the key existed) gives ``default``.
+    """
+    if default is _REQUIRED:
+        return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
+    return cfg.get(key, default) if isinstance(cfg, dict) else getattr(cfg, key, default)
 
 
 def _resume_run_dir(resume: str, default: str) -> str:
@@ -245,6 +257,16 @@ def cohort_frames_per_batch(batch: str, envs: int, workers: int, steps: int) -> 
     return int(envs) * int(steps) * (int(workers) if batch == "per_worker" else 1)
 
 
+def cohort_every(every: int, kind: str, workers: int) -> int:
+    """A cadence in synchronous batches (``eval_every``, ``checkpoint.every``) for a cohort job.
+
+    A ``multi_async`` batch is one worker's share (``frames_per_batch / num_workers`` frames),
+    so the same cadence in frames is ``every * num_workers`` of its batches; every cohort job
+    then validates (and checkpoints) after the same frame counts.
+    """
+    return int(every) * (int(workers) if kind == "multi_async" else 1)
+
+
 def register_configs() -> None:
     """Register the schemas under the names the YAML files' ``defaults`` refer to.
 
@@ -259,6 +281,7 @@ def register_configs() -> None:
         ("psvrl_output_subdir", _resume_output_subdir),
         ("psvrl_cohort_envs_per_worker", cohort_envs_per_worker),
         ("psvrl_cohort_frames_per_batch", cohort_frames_per_batch),
+        ("psvrl_cohort_every", cohort_every),
     )
     for name, resolver in resolvers:
         if not OmegaConf.has_resolver(name):

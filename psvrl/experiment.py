@@ -24,6 +24,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from psvrl.callbacks import Callback, make_callbacks
 from psvrl.checkpoint import save_checkpoint
 from psvrl.collectors import make_collector
+from psvrl.config import cfg_value
 from psvrl.metrics import tracking_metrics
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective, make_optimizer
@@ -39,7 +40,7 @@ HELDOUT_SEED = 700_001
 
 CSV_FIELDS = [
     "episode", "frames", "batch", "return", "loss_objective", "loss_critic", "loss_entropy",
-    "entropy", "frames_per_s", "wall_s",
+    "entropy", "frames_per_s", "wall_s", "staleness",
 ]  # fmt: skip
 
 
@@ -156,6 +157,10 @@ class Experiment:
         self.returns: list[float] = []
         self.resumes = 0
         self.wall_before = 0.0  # training seconds of the runs this one resumes
+        # weight updates sent to this collector's workers: the learner's policy version, which
+        # frames tagged by multi_async workers are compared with (psvrl.objectives, stale frames)
+        self.weight_updates = 0
+        self.stale = {"frames": 0, "behind": 0.0, "stale_frames": 0.0, "is_weight": 0.0}
         if self.resumed is not None:
             self._restore(self.resumed)
             rrd = self.run_dir / "training.rrd"
@@ -175,6 +180,7 @@ class Experiment:
             "obs_dim": int(self.obs_dim),
             "frames": int(self.frames),
             "batches": int(self.batches),
+            "stale": json.dumps(self.stale),
         }
 
     def _save(self, name: str, extra: dict | None = None) -> Path:
@@ -207,12 +213,33 @@ class Experiment:
         self.optimizer.load_state_dict(state["optimizer"])
         self.frames, self.batches, self.episodes = int(state["frames"]), int(state["batches"]), int(state["episodes"])
         self.best_return = float(state["best_return"])
+        if "stale" in state:  # checkpoints from before the staleness totals start them at zero
+            self.stale = json.loads(state["stale"])
         self.resumes = int(state["resumes"]) + 1
         self.wall_before = float(state["wall_s"])
         if state["collector"] is not None:
             restore_collector_state(self.collector, state["collector"])
         self.collector.update_policy_weights_()
         torch.set_rng_state(state["rng_torch"])
+
+    def _count_stale(self, frames: int, stale: dict) -> None:
+        """Add a batch's staleness statistics to the run's frame-weighted totals."""
+        self.stale["frames"] += frames
+        self.stale["behind"] += stale["staleness"] * frames
+        stale_frames = stale["stale_frac"] * frames
+        self.stale["stale_frames"] += stale_frames
+        self.stale["is_weight"] += stale.get("is_weight", 1.0) * stale_frames
+
+    def staleness_summary(self) -> dict:
+        """Mean versions behind per frame, the stale share, the mean IS weight of stale frames."""
+        frames = max(1, int(self.stale["frames"]))
+        stale_frames = self.stale["stale_frames"]
+        return {
+            "mean_versions_behind": round(self.stale["behind"] / frames, 4),
+            "stale_fraction": round(stale_frames / frames, 4),
+            "mean_is_weight": round(self.stale["is_weight"] / stale_frames, 4) if stale_frames else None,
+            "correction": str(cfg_value(self.cfg.algo, "stale_correction", "none")),
+        }
 
     def _validate(self) -> dict:
         self.actor.eval()
@@ -258,8 +285,12 @@ class Experiment:
             # the cloned policy is the first candidate for best.pt
             _atomic_write(self.run_dir / "bc.json", json.dumps(self.bc_report, indent=1))
             eval_rows.append({"frames": 0, **self._validate()})
+        fields = CSV_FIELDS
+        if self.resumed is not None:  # keep the header of the file being continued
+            with csv_path.open(newline="") as existing:
+                fields = next(csv.reader(existing), None) or CSV_FIELDS
         with csv_path.open("a" if self.resumed is not None else "w", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=CSV_FIELDS)
+            writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
             if self.resumed is None:
                 writer.writeheader()
             for batch in self.collector:
@@ -271,7 +302,8 @@ class Experiment:
                 if cfg.algo.anneal_lr:
                     for group in self.optimizer.param_groups:
                         group["lr"] = lr0 * max(0.0, 1.0 - self.frames / total)
-                self.objective.estimate(batch)
+                stale = self.objective.estimate(batch, policy_version=self.weight_updates)
+                self._count_stale(n, stale)
                 flat = batch.reshape(-1)
                 order = torch.randperm(flat.numel()) if minibatches > 1 else torch.arange(flat.numel())
                 warmup = self.batches <= int(cfg.algo.critic_warmup_batches)
@@ -284,12 +316,14 @@ class Experiment:
                         torch.nn.utils.clip_grad_norm_(params, max_norm)
                     self.optimizer.step()
                 self.collector.update_policy_weights_()
+                self.weight_updates += 1
                 # --- log finished episodes
                 wall = time.perf_counter() - start
                 fps = self.frames / wall
                 done = batch["next", "done"].squeeze(-1)
                 finished = batch["next", "episode_reward"][done].flatten().tolist()
                 logged = {k: float(losses[k].detach()) for k in CSV_FIELDS if k in losses.keys()}
+                logged["staleness"] = round(stale["staleness"], 3)
                 for ret in finished:
                     self.episodes += 1
                     self.returns.append(ret)
@@ -380,8 +414,10 @@ class Experiment:
             "heldout_random_16": heldout,
             "checkpoint": "best.pt",
             "frames": self.frames,
+            "updates": self.batches,
             "train_wall_s": round(train_wall, 1),
             "peak_rss_mb": _peak_rss_mb(),
+            "staleness": self.staleness_summary(),
         }
         text = json.dumps(result, indent=2)
         _atomic_write(self.run_dir / "eval.json", text)

@@ -57,6 +57,17 @@ def test_preset_sizes_the_batch_by_treatment(batch: str, workers: int, envs: int
     assert cfg.collector.total_frames % frames == 0
 
 
+@pytest.mark.parametrize(("kind", "workers", "every"), [("multi_sync", 8, 10), ("multi_async", 8, 80), ("multi_async", 1, 10)])
+def test_preset_validates_after_the_same_frames_whatever_the_collector(kind: str, workers: int, every: int) -> None:
+    # an async batch is one worker's share of a sync batch: validate every num_workers x as many
+    register_configs()
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["sweep=cohort", f"collector.kind={kind}", f"collector.num_workers={workers}"])
+    assert cfg.eval_every == every and cfg.checkpoint.every == every
+    share = cfg.collector.frames_per_batch // (workers if kind == "multi_async" else 1)
+    assert every * share == 10 * 3200  # the same frames between validations in every job
+
+
 def test_a_failing_job_does_not_stop_the_sweep(sweep: Path) -> None:
     jobs = read_jobs(sweep)
     assert len(jobs) == 6
@@ -85,6 +96,11 @@ def test_cohort_command_builds_the_tables(sweep: Path, tmp_path: Path) -> None:
     row = next(line for line in text.splitlines() if line.startswith("| 1 | 2 |"))
     assert f"{statistics.median(maxima):.1f} [{min(maxima):.1f}, {max(maxima):.1f}]" in row
     assert f"{THESIS_TABLE_3_2[1][0]:.1f}" in row
+    # the collection table: sync jobs have no stale frames; 256 frames / 32-frame batches = 8 updates
+    assert "**Collection" in text
+    collection = text.split("**Collection")[1].splitlines()
+    row = next(line for line in collection if line.startswith("| 1 |"))
+    assert "| 8 [8, 8] | 0.00 [0.00, 0.00] | 0.000 [0.000, 0.000] | – |" in row
 
 
 def test_unfinished_job_is_reported_and_the_rest_kept(sweep: Path, tmp_path: Path) -> None:

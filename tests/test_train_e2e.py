@@ -117,6 +117,15 @@ def test_multi_process_collectors_train_under_spawn(tmp_path: Path, kind: str) -
         frames = int(rows[-1]["frames"])
         assert 128 <= frames <= 256 and frames % 32 == 0
         assert len(rows) >= 2
+    stale = json.loads((tmp_path / "ms" / "eval.json").read_text())["staleness"]
+    assert stale["correction"] == "truncated_is"
+    if kind == "multi_sync":  # every frame comes from the weights just sent: nothing to correct
+        assert stale["mean_versions_behind"] == 0 and stale["stale_fraction"] == 0 and stale["mean_is_weight"] is None
+        assert all(float(r["staleness"]) == 0 for r in rows)
+    else:
+        # two workers step while the learner updates: the one not just served is behind
+        assert stale["stale_fraction"] > 0 and stale["mean_versions_behind"] > 0
+        assert 0 < stale["mean_is_weight"] <= 1
 
 
 def test_evaluate_reads_a_schedule_file(tmp_path: Path) -> None:

@@ -22,3 +22,5 @@ critic_warmup_batches: 25
 bc_expert: ""         # pi: clone the tuned PI into the actor first (model=tanh; the scheduled-PI head starts as the PI)
 bc_envs: 64
 bc_epochs: 30
+stale_correction: truncated_is  # frames of older weights (multi_async): weight min(1, pi/mu); none: as A3C
+is_rho_max: 1.0

@@ -32,7 +32,11 @@ algo:
 model:
   init_std: 0.1
 
-eval_every: 10
+# validate and checkpoint after the same frame counts in every job: an async batch is one
+# worker's share of a sync batch, so async jobs count num_workers times as many batches
+eval_every: ${psvrl_cohort_every:10,${collector.kind},${collector.num_workers}}
+checkpoint:
+  every: ${psvrl_cohort_every:10,${collector.kind},${collector.num_workers}}
 progress: false
 
 hydra:

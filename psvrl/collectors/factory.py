@@ -4,7 +4,8 @@
 batched env of ``envs_per_worker`` copies. ``"multi_sync"`` / ``"multi_async"``:
 ``num_workers`` spawned processes, each with its own batched env (its own seed, so its own
 setpoint schedules, noise and plant spread), gathered synchronously (A2C) or as they come
-(A3C-like). ``"ray"``: TorchRL's :class:`~torchrl.collectors.distributed.RayCollector`,
+(A3C-like; each frame carries the ``policy_version`` of the weights that sampled it, the
+number of weight updates its worker had received). ``"ray"``: TorchRL's :class:`~torchrl.collectors.distributed.RayCollector`,
 ``num_workers`` Ray actors (on this machine or across a cluster, ``collector.ray_address``),
 each an in-process collector over its own batched env, gathered synchronously; needs the
 optional extra ``pip install psvrl[ray]`` (docs/scale_out.md). Collectors receive env
@@ -125,4 +126,7 @@ def make_collector(
     cls = MultiSyncCollector if kind == "multi_sync" else MultiAsyncCollector
     if kind == "multi_async":
         common["frames_per_batch"] = frames // workers  # each worker's batch arrives on its own
+        # tag every frame with the weight version that sampled it: the learner compares it with
+        # its own to weigh stale frames (psvrl.objectives, algo.stale_correction)
+        common["track_policy_version"] = True
     return cls(env_fns, policy, num_threads=1, **common)

@@ -5,6 +5,13 @@ and the entropy bonus of eq 4.27. Returns come from a TorchRL value estimator: G
 TD(lambda) or one-step TD. Further terms (behavioural cloning of chapter 4 comes next) are
 separate loss modules registered in :data:`LOSS_TERMS`, each returning its own ``loss_*``
 keys; the trainer sums every key that starts with ``loss_``.
+
+Stale frames (A3C-like asynchronous collection, :mod:`psvrl.collectors`): a frame tagged
+with a ``policy_version`` older than the learner's was sampled by older weights ``mu``. With
+``algo.stale_correction=truncated_is`` its advantage is weighted by the truncated importance
+ratio ``min(rho_max, pi(a|s) / mu(a|s))`` (Espeholt et al. 2018, IMPALA's policy-gradient
+weight), which makes the policy gradient on-policy again up to the truncation; frames of the
+current version keep weight 1 exactly, so synchronous runs are unchanged.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ from psvrl.config import cfg_value
 __all__ = ["LOSS_TERMS", "Objective", "make_a2c_loss", "make_objective", "make_optimizer", "register_loss_term"]
 
 ESTIMATORS = {"gae": ValueEstimators.GAE, "td_lambda": ValueEstimators.TDLambda, "td0": ValueEstimators.TD0}
+STALE_CORRECTIONS = ("none", "truncated_is")
 
 
 
@@ -75,22 +83,42 @@ class Objective(nn.Module):
     outputs (``loss_objective``, ``loss_critic``, ``loss_entropy``, ``entropy``, ...).
     """
 
-    def __init__(self, terms: dict[str, LossModule], normalize_advantage: bool = True, reward_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        terms: dict[str, LossModule],
+        normalize_advantage: bool = True,
+        reward_scale: float = 1.0,
+        stale_correction: str = "none",
+        rho_max: float = 1.0,
+    ) -> None:
         super().__init__()
         if "a2c" not in terms:
             raise ValueError("an Objective needs the 'a2c' term")
         if not reward_scale > 0:
             raise ValueError(f"algo.reward_scale={reward_scale!r} must be > 0")
+        if stale_correction not in STALE_CORRECTIONS:
+            raise ValueError(f"algo.stale_correction={stale_correction!r}; allowed: {list(STALE_CORRECTIONS)}")
+        if not rho_max > 0:
+            raise ValueError(f"algo.is_rho_max={rho_max!r} must be > 0")
         self.terms = nn.ModuleDict(terms)
         self.normalize_advantage = normalize_advantage
         self.reward_scale = float(reward_scale)
+        self.stale_correction = stale_correction
+        self.rho_max = float(rho_max)
 
     @property
     def a2c(self) -> A2CLoss:
         return self.terms["a2c"]
 
     @torch.no_grad()
-    def estimate(self, batch: TensorDictBase) -> TensorDictBase:
+    def estimate(self, batch: TensorDictBase, policy_version: int | None = None) -> dict[str, float]:
+        """Write ``advantage`` and ``value_target`` into ``batch``; return staleness statistics.
+
+        ``policy_version`` is the learner's version (weight updates sent to the workers so
+        far); with it, frames tagged with an older ``policy_version`` are stale. Returns
+        ``staleness`` (mean versions behind over the batch's frames), ``stale_frac`` and,
+        with ``truncated_is``, ``is_weight`` (mean weight over the stale frames).
+        """
         if self.reward_scale != 1.0:
             # The critic regresses scaled returns; the logged episode rewards stay unscaled.
             batch.set(("next", "reward"), batch["next", "reward"] * self.reward_scale)
@@ -98,7 +126,30 @@ class Objective(nn.Module):
         if self.normalize_advantage:
             adv = batch["advantage"]
             batch.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
-        return batch
+        stats = {"staleness": 0.0, "stale_frac": 0.0}
+        if policy_version is None or "policy_version" not in batch.keys():
+            return stats
+        behind = (int(policy_version) - batch["policy_version"]).clamp_min(0)
+        behind = behind.reshape(batch["advantage"].shape[:-1]) if behind.dim() > len(batch.batch_size) else behind
+        stale = behind > 0
+        stats["staleness"] = float(behind.float().mean())
+        stats["stale_frac"] = float(stale.float().mean())
+        if self.stale_correction == "truncated_is" and bool(stale.any()):
+            rho = self.importance_weights(batch).clamp(max=self.rho_max)
+            rho = torch.where(stale, rho, torch.ones_like(rho))  # fresh frames: weight 1 exactly
+            batch.set("advantage", batch["advantage"] * rho.unsqueeze(-1))
+            stats["is_weight"] = float(rho[stale].mean())
+        return stats
+
+    def importance_weights(self, batch: TensorDictBase) -> torch.Tensor:
+        """``pi(a|s) / mu(a|s)`` of each frame: the current actor over the behaviour policy's
+        ``action_log_prob``, in the batch's shape."""
+        actor = self.a2c.actor_network
+        with self.a2c.actor_network_params.to_module(actor):
+            dist = actor.get_dist(batch.select(*actor.in_keys, strict=False))
+        log_prob = dist.log_prob(batch["action"])
+        old = batch[self.a2c.tensor_keys.sample_log_prob]
+        return (log_prob.reshape(old.shape) - old).clamp(max=20.0).exp()
 
     def forward(self, batch: TensorDictBase) -> TensorDictBase:
         out = TensorDict({}, batch_size=[])
@@ -140,6 +191,8 @@ def make_objective(algo: Any, actor: nn.Module, critic: nn.Module, extra_terms: 
         terms,
         normalize_advantage=bool(cfg_value(algo, "normalize_advantage")),
         reward_scale=float(cfg_value(algo, "reward_scale")),
+        stale_correction=str(cfg_value(algo, "stale_correction", "none")),
+        rho_max=float(cfg_value(algo, "is_rho_max", 1.0)),
     )
 
 

@@ -43,3 +43,21 @@ def test_single_collector_batches_env_copies_by_time() -> None:
 def test_bad_collector_settings(cfg: CollectorConfig, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         make_collector(cfg, functools.partial(make_qt_env, TASK), _actor())
+
+
+def test_async_frames_carry_the_weight_version_that_sampled_them() -> None:
+    make_env = functools.partial(make_qt_env, TASK)
+    cfg = CollectorConfig(kind="multi_async", num_workers=2, envs_per_worker=1, frames_per_batch=16, total_frames=96)
+    collector = make_collector(cfg, make_env, _actor(), seed=3)
+    versions = []
+    try:
+        for sent, batch in enumerate(collector):
+            assert batch["policy_version"].shape == batch.batch_size
+            version = batch["policy_version"]
+            assert int(version.min()) >= 0 and int(version.max()) <= sent  # never newer than the learner's
+            assert bool((version[..., 1:] >= version[..., :-1]).all())  # within a rollout it only grows
+            versions.append(int(version.max()))
+            collector.update_policy_weights_()
+    finally:
+        collector.shutdown()
+    assert versions[0] == 0 and versions[-1] > 0  # the workers took up the weights they were sent

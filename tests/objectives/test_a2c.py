@@ -94,9 +94,53 @@ def test_extra_loss_terms_are_added_not_edited(setup) -> None:
         make_objective(AlgoConfig(), actor, critic, extra_terms=("nope",))
 
 
+def _perturbed(actor, scale: float = 0.02) -> None:
+    with torch.no_grad():
+        for param in actor.parameters():
+            param.add_(scale * torch.randn_like(param))
+
+
+def test_fresh_frames_are_untouched_by_the_stale_correction(setup) -> None:
+    _, actor, critic, batch = setup
+    plain = batch.clone()
+    make_objective(AlgoConfig(stale_correction="none"), actor, critic).estimate(plain)
+    tagged = batch.clone()
+    tagged.set("policy_version", torch.full(batch.batch_size, 3, dtype=torch.long))
+    stats = make_objective(AlgoConfig(stale_correction="truncated_is"), actor, critic).estimate(tagged, policy_version=3)
+    assert torch.equal(tagged["advantage"], plain["advantage"])  # bit for bit
+    assert stats == {"staleness": 0.0, "stale_frac": 0.0}
+
+
+def test_stale_frames_get_the_truncated_importance_weight(setup) -> None:
+    _, actor, critic, batch = setup
+    version = torch.zeros(batch.batch_size, dtype=torch.long)
+    version[:, 10:] = 2  # the second half of each copy's rollout is from the current weights
+    batch.set("policy_version", version)
+    _perturbed(actor)  # the learner moved on after the first half was sampled
+    plain = batch.clone()
+    make_objective(AlgoConfig(stale_correction="none"), actor, critic).estimate(plain)
+    objective = make_objective(AlgoConfig(stale_correction="truncated_is"), actor, critic)
+    corrected = batch.clone()
+    stats = objective.estimate(corrected, policy_version=2)
+    with torch.no_grad():
+        dist = actor.get_dist(batch.select("observation"))
+        ratio = (dist.log_prob(batch["action"]) - batch["action_log_prob"]).exp()
+    rho = torch.where(version < 2, ratio.clamp(max=1.0), torch.ones_like(ratio))
+    torch.testing.assert_close(corrected["advantage"], plain["advantage"] * rho.unsqueeze(-1))
+    assert torch.equal(corrected["advantage"][:, 10:], plain["advantage"][:, 10:])
+    assert stats["stale_frac"] == 0.5 and stats["staleness"] == 1.0
+    assert 0 < stats["is_weight"] < 1  # the perturbation makes some stale actions less likely
+    torch.testing.assert_close(torch.tensor(stats["is_weight"]), rho[:, :10].mean(), rtol=1e-5, atol=1e-6)
+    # without the correction the staleness is still measured
+    assert make_objective(AlgoConfig(stale_correction="none"), actor, critic).estimate(batch.clone(), policy_version=2)[
+        "stale_frac"
+    ] == 0.5
+
+
 @pytest.mark.parametrize(
     ("field", "value", "match"),
-    [("optimizer", "sgd2", "optimizer"), ("estimator", "mc", "estimator"), ("gamma", 1.5, "gamma"), ("lr", -1.0, "lr")],
+    [("stale_correction", "vtrace", "stale_correction='vtrace'"), ("is_rho_max", 0.0, "is_rho_max"),
+     ("optimizer", "sgd2", "optimizer"), ("estimator", "mc", "estimator"), ("gamma", 1.5, "gamma"), ("lr", -1.0, "lr")],
 )
 def test_bad_algo_config(setup, field: str, value, match: str) -> None:
     _, actor, critic, _ = setup
