@@ -69,7 +69,7 @@ class Job:
     def study(self) -> tuple[str, str]:
         label = KIND_LABELS.get(self.kind, self.kind)
         if self.kind == "multi_async":
-            label += ", truncated IS on stale frames" if self.correction == "truncated_is" else ", no stale-frame correction"
+            label += ", truncated IS" if self.correction == "truncated_is" else ", no correction"
         return label, self.batch or "as configured"
 
 
@@ -155,11 +155,46 @@ def _thesis(table: dict, workers: int, index: int, digits: int) -> str:
     return f"{table[workers][index]:.{digits}f}" if workers in table else "–"
 
 
+def summary_table(jobs: list[Job]) -> list[str]:
+    """One row per study and cohort: updates, both level MSEs, highest reward, staleness."""
+    done = [j for j in jobs if j.eval is not None]
+    lines = [
+        "| study | batch | workers | jobs | updates | h1 MSE [cm²] | h2 MSE [cm²] | highest reward | versions behind |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for label, batch in sorted({j.study for j in done}):
+        group = [j for j in done if j.study == (label, batch)]
+        for workers in sorted({j.workers for j in group}):
+            cohort = [j for j in group if j.workers == workers]
+            updates = [float(j.eval.get("updates", j.batches)) for j in cohort]
+            behind = [float((j.eval.get("staleness") or {}).get("mean_versions_behind", 0.0)) for j in cohort]
+            lines.append(
+                f"| {label} | {batch} | {workers} | {len(cohort)} | {_spread(updates, 0)} "
+                f"| {_spread([float(j.eval['h1']['mse']) for j in cohort], 2)} "
+                f"| {_spread([float(j.eval['h2']['mse']) for j in cohort], 2)} "
+                f"| {_spread([max(j.returns) for j in cohort], 0)} | {_spread(behind, 2)} |"
+            )
+    return lines
+
+
 def build_tables(jobs: list[Job]) -> str:
-    """The Markdown report: one block of Tables 3.2-3.4 per study, then the failed jobs."""
+    """The Markdown report: a summary over every study, one block of Tables 3.2-3.4 and the
+    collection table per study, then the failed jobs."""
     lines: list[str] = []
     done = [j for j in jobs if j.eval is not None]
     studies = sorted({j.study for j in done})
+    if done:
+        seeds = sorted({j.seed for j in done})
+        lines += [
+            "### Summary",
+            "",
+            f"Median [min, max] over seeds {seeds}: updates, level MSE of each job's best policy on the "
+            "standard schedule, highest accumulated training reward, mean weight versions a frame is "
+            "behind the learner.",
+            "",
+            *summary_table(jobs),
+            "",
+        ]
     for study in studies:
         group = [j for j in done if j.study == study]
         conv = {id(j): convergence_episode(j.returns) for j in group}
@@ -235,7 +270,11 @@ def _collection_table(group: list[Job]) -> list[str]:
         stale = [j.eval.get("staleness") or {} for j in cohort]
         behind = [float(s["mean_versions_behind"]) for s in stale if "mean_versions_behind" in s]
         share = [float(s["stale_fraction"]) for s in stale if "stale_fraction" in s]
-        weight = [float(s["mean_is_weight"]) for s in stale if s.get("mean_is_weight") is not None]
+        weight = [
+            float(s["mean_is_weight"])
+            for s, j in zip(stale, cohort)
+            if s.get("mean_is_weight") is not None and j.correction == "truncated_is"  # none: never weighed
+        ]
         lines.append(
             f"| {workers} | {_spread(wall, 0)} | {_spread(fps, 0)} | {_spread(updates, 0)} "
             f"| {_spread(behind, 2)} | {_spread(share, 3)} | {_spread(weight, 3)} |"

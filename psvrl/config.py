@@ -151,18 +151,24 @@ class CohortConfig:
     """How a worker-cohort sweep sizes each job's batch (conf/sweep/cohort.yaml; thesis §3.4.2).
 
     ``batch=""`` (the default) leaves ``collector.envs_per_worker`` and ``frames_per_batch``
-    as given. The cohort preset sets them from these keys instead, so that the
-    ``num_workers=1`` job is the same in both treatments:
+    as given. The cohort preset sets them from these keys instead:
 
     * ``total``: the batch is held fixed: ``envs`` env copies and ``envs * steps`` frames a
       batch, whatever the workers; each worker runs ``envs / num_workers`` copies.
-    * ``per_worker``: each worker runs ``envs`` copies, so the batch grows with the workers:
-      ``envs * num_workers * steps`` frames.
+    * ``per_worker``: each worker runs ``worker_envs`` copies (1, as each of the thesis's A3C
+      workers runs one process), so the batch grows with the workers:
+      ``worker_envs * num_workers * steps`` frames.
+
+    With the defaults the two treatments meet at 16 workers (16 copies, one a worker). The
+    preset validates and checkpoints every ``every_frames`` frames in every job
+    (:func:`cohort_every`).
     """
 
     batch: str = ""  # "" (collector sizes as given) | total | per_worker
-    envs: int = 16  # env copies of the one-worker job
+    envs: int = 16  # env copies of every job of the total treatment
+    worker_envs: int = 1  # env copies of each worker in the per_worker treatment
     steps: int = 200  # env steps of each copy per batch (the A2C rollout length)
+    every_frames: int = 32_000  # validation and checkpoint cadence of every cohort job, in frames
 
 
 @dataclass
@@ -245,26 +251,33 @@ def _cohort_check(batch: str, envs: int, workers: int) -> None:
         )
 
 
-def cohort_envs_per_worker(batch: str, envs: int, workers: int) -> int:
+def cohort_envs_per_worker(batch: str, envs: int, worker_envs: int, workers: int) -> int:
     """``collector.envs_per_worker`` of a cohort job (see :class:`CohortConfig`)."""
     _cohort_check(batch, int(envs), int(workers))
-    return int(envs) // int(workers) if batch == "total" else int(envs)
+    if batch == "per_worker" and int(worker_envs) < 1:
+        raise ValueError(f"cohort.worker_envs={worker_envs} must be >= 1")
+    return int(envs) // int(workers) if batch == "total" else int(worker_envs)
 
 
-def cohort_frames_per_batch(batch: str, envs: int, workers: int, steps: int) -> int:
+def cohort_frames_per_batch(batch: str, envs: int, worker_envs: int, workers: int, steps: int) -> int:
     """``collector.frames_per_batch`` of a cohort job (see :class:`CohortConfig`)."""
-    _cohort_check(batch, int(envs), int(workers))
-    return int(envs) * int(steps) * (int(workers) if batch == "per_worker" else 1)
+    copies = cohort_envs_per_worker(batch, envs, worker_envs, workers) * int(workers)
+    if int(steps) < 1:
+        raise ValueError(f"cohort.steps={steps} must be >= 1")
+    return copies * int(steps)
 
 
-def cohort_every(every: int, kind: str, workers: int) -> int:
-    """A cadence in synchronous batches (``eval_every``, ``checkpoint.every``) for a cohort job.
+def cohort_every(every_frames: int, frames_per_batch: int, kind: str, workers: int) -> int:
+    """``eval_every`` / ``checkpoint.every`` (counted in updates) of a cohort job.
 
-    A ``multi_async`` batch is one worker's share (``frames_per_batch / num_workers`` frames),
-    so the same cadence in frames is ``every * num_workers`` of its batches; every cohort job
-    then validates (and checkpoints) after the same frame counts.
+    One update learns from ``frames_per_batch`` frames, or from one worker's share of them
+    (``frames_per_batch / num_workers``) with ``multi_async``; validating every
+    ``every_frames / that`` updates puts every job's validations at the same frame counts.
     """
-    return int(every) * (int(workers) if kind == "multi_async" else 1)
+    update = int(frames_per_batch) // (int(workers) if kind == "multi_async" else 1)
+    if int(every_frames) < 1:
+        raise ValueError(f"cohort.every_frames={every_frames} must be >= 1")
+    return max(1, int(every_frames) // max(1, update))
 
 
 def register_configs() -> None:

@@ -160,7 +160,7 @@ class Experiment:
         # weight updates sent to this collector's workers: the learner's policy version, which
         # frames tagged by multi_async workers are compared with (psvrl.objectives, stale frames)
         self.weight_updates = 0
-        self.stale = {"frames": 0, "behind": 0.0, "stale_frames": 0.0, "is_weight": 0.0}
+        self.stale = {"frames": 0, "behind": 0.0, "stale_frames": 0.0, "is_weight": 0.0, "weighted_frames": 0.0}
         if self.resumed is not None:
             self._restore(self.resumed)
             rrd = self.run_dir / "training.rrd"
@@ -228,16 +228,19 @@ class Experiment:
         self.stale["behind"] += stale["staleness"] * frames
         stale_frames = stale["stale_frac"] * frames
         self.stale["stale_frames"] += stale_frames
-        self.stale["is_weight"] += stale.get("is_weight", 1.0) * stale_frames
+        if "is_weight" in stale:  # only where the correction weighed them
+            self.stale["is_weight"] += stale["is_weight"] * stale_frames
+            self.stale["weighted_frames"] = self.stale.get("weighted_frames", 0.0) + stale_frames
 
     def staleness_summary(self) -> dict:
         """Mean versions behind per frame, the stale share, the mean IS weight of stale frames."""
         frames = max(1, int(self.stale["frames"]))
-        stale_frames = self.stale["stale_frames"]
+        weighted = self.stale.get("weighted_frames", 0.0)
         return {
             "mean_versions_behind": round(self.stale["behind"] / frames, 4),
-            "stale_fraction": round(stale_frames / frames, 4),
-            "mean_is_weight": round(self.stale["is_weight"] / stale_frames, 4) if stale_frames else None,
+            "stale_fraction": round(self.stale["stale_frames"] / frames, 4),
+            # None where no stale frame was weighed (none of them, or stale_correction=none)
+            "mean_is_weight": round(self.stale["is_weight"] / weighted, 4) if weighted else None,
             "correction": str(cfg_value(self.cfg.algo, "stale_correction", "none")),
         }
 

@@ -47,7 +47,7 @@ def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-@pytest.mark.parametrize(("batch", "workers", "envs", "frames"), [("total", 4, 4, 3200), ("per_worker", 4, 16, 12800)])
+@pytest.mark.parametrize(("batch", "workers", "envs", "frames"), [("total", 4, 4, 3200), ("per_worker", 4, 1, 800), ("per_worker", 16, 1, 3200)])
 def test_preset_sizes_the_batch_by_treatment(batch: str, workers: int, envs: int, frames: int) -> None:
     register_configs()
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
@@ -57,15 +57,22 @@ def test_preset_sizes_the_batch_by_treatment(batch: str, workers: int, envs: int
     assert cfg.collector.total_frames % frames == 0
 
 
-@pytest.mark.parametrize(("kind", "workers", "every"), [("multi_sync", 8, 10), ("multi_async", 8, 80), ("multi_async", 1, 10)])
-def test_preset_validates_after_the_same_frames_whatever_the_collector(kind: str, workers: int, every: int) -> None:
-    # an async batch is one worker's share of a sync batch: validate every num_workers x as many
+@pytest.mark.parametrize(
+    ("kind", "batch", "workers", "every"),
+    [("multi_sync", "total", 8, 10), ("multi_async", "total", 8, 80), ("multi_async", "total", 1, 10),
+     ("multi_sync", "per_worker", 1, 160), ("multi_sync", "per_worker", 16, 10), ("multi_async", "per_worker", 4, 160)],
+)  # fmt: skip
+def test_preset_validates_after_the_same_frames_whatever_the_collector(kind: str, batch: str, workers: int, every: int) -> None:
+    # an update learns from a sync batch or one worker's share of it (async): the cadence in
+    # updates differs, the frames between validations do not
     register_configs()
+    overrides = ["sweep=cohort", f"collector.kind={kind}", f"cohort.batch={batch}", f"collector.num_workers={workers}"]
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["sweep=cohort", f"collector.kind={kind}", f"collector.num_workers={workers}"])
+        cfg = compose(config_name="config", overrides=overrides)
     assert cfg.eval_every == every and cfg.checkpoint.every == every
-    share = cfg.collector.frames_per_batch // (workers if kind == "multi_async" else 1)
-    assert every * share == 10 * 3200  # the same frames between validations in every job
+    update = cfg.collector.frames_per_batch // (workers if kind == "multi_async" else 1)
+    assert every * update == cfg.cohort.every_frames == 32_000
+    assert cfg.collector.total_frames % cfg.collector.frames_per_batch == 0
 
 
 def test_a_failing_job_does_not_stop_the_sweep(sweep: Path) -> None:
@@ -96,6 +103,10 @@ def test_cohort_command_builds_the_tables(sweep: Path, tmp_path: Path) -> None:
     row = next(line for line in text.splitlines() if line.startswith("| 1 | 2 |"))
     assert f"{statistics.median(maxima):.1f} [{min(maxima):.1f}, {max(maxima):.1f}]" in row
     assert f"{THESIS_TABLE_3_2[1][0]:.1f}" in row
+    # the summary: one row per cohort, 256 frames / 32-frame batches = 8 updates
+    summary = text.split("### Summary")[1].split("###")[0]
+    assert sum(line.startswith("| A2C (sync) | total |") for line in summary.splitlines()) == 2  # 1 and 2 workers
+    assert "| A2C (sync) | total | 1 | 2 | 8 [8, 8] |" in summary
     # the collection table: sync jobs have no stale frames; 256 frames / 32-frame batches = 8 updates
     assert "**Collection" in text
     collection = text.split("**Collection")[1].splitlines()

@@ -9,6 +9,7 @@ seed must too (same seed -> same result on CPU).
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import os
 import shutil
@@ -168,11 +169,27 @@ def test_corrupt_or_foreign_checkpoint_is_a_clear_error(runs: dict[str, Path], t
     assert newest.read_bytes() == data[: len(data) // 2]
 
 
-def test_multi_process_run_resumes_with_right_counters(tmp_path: Path) -> None:
-    """Workers' envs are not checkpointed: a resumed run goes on with fresh episodes (psvrl.resume)."""
+@pytest.mark.parametrize(
+    "kind",
+    [
+        "multi_sync",
+        pytest.param(
+            "ray",
+            marks=pytest.mark.skipif(
+                importlib.util.find_spec("ray") is None, reason="ray is not installed (make test installs it)"
+            ),
+        ),
+    ],
+)
+def test_multi_process_run_resumes_with_right_counters(tmp_path: Path, kind: str) -> None:
+    """Workers' envs are not checkpointed: a resumed run goes on with fresh episodes (psvrl.resume).
+
+    With ``ray`` the killed run's local Ray loses its driver; it winds itself down, and the
+    resumed run starts its own.
+    """
     run = tmp_path / "multi"
     args = [
-        "collector=multi_sync",
+        f"collector={kind}",
         "collector.num_workers=2",
         "collector.envs_per_worker=2",
         "collector.frames_per_batch=64",

@@ -2,7 +2,7 @@
 # The worker-cohort study of thesis §3.4.2-3.4.4 (Tables 3.2-3.4), at a budget reduced for a
 # 2-core machine (102,400 frames a job, ~57 episodes of 1800 steps; the thesis ran 15,000):
 #   python -m psvrl.train --multirun sweep=cohort                          # 1,4,8,16 workers x seeds 0,1,2
-#   python -m psvrl.train --multirun sweep=cohort cohort.batch=per_worker  # the batch grows with the workers
+#   python -m psvrl.train --multirun sweep=cohort cohort.batch=per_worker  # one copy a worker: the batch grows with them
 #   python -m psvrl.train --multirun sweep=cohort collector.kind=multi_async  # A3C-like
 #   python -m psvrl.cohort multirun/cohort/total-multi_sync/DATE out=cohort.md
 # Any key can still be overridden, the swept ones too: collector.num_workers=1,4 seed=0.
@@ -13,13 +13,15 @@ defaults:
 sweep: cohort    # recorded in each job's config.yaml
 
 cohort:
-  batch: total   # total: frames_per_batch held (envs / num_workers copies a worker) | per_worker: envs copies a worker
-  envs: 16
-  steps: 200
+  batch: total   # total: frames_per_batch held (envs / num_workers copies a worker) | per_worker: worker_envs copies a worker
+  envs: 16         # total: the copies of every job, shared by its workers
+  worker_envs: 1   # per_worker: each worker's copies (the treatments meet at 16 workers)
+  steps: 200       # steps of each copy per batch
+  every_frames: 32000  # validate and checkpoint after the same frame counts in every job
 
 collector:
-  envs_per_worker: ${psvrl_cohort_envs_per_worker:${cohort.batch},${cohort.envs},${collector.num_workers}}
-  frames_per_batch: ${psvrl_cohort_frames_per_batch:${cohort.batch},${cohort.envs},${collector.num_workers},${cohort.steps}}
+  envs_per_worker: ${psvrl_cohort_envs_per_worker:${cohort.batch},${cohort.envs},${cohort.worker_envs},${collector.num_workers}}
+  frames_per_batch: ${psvrl_cohort_frames_per_batch:${cohort.batch},${cohort.envs},${cohort.worker_envs},${collector.num_workers},${cohort.steps}}
   total_frames: 102400   # a multiple of every batch size above for 1, 4, 8 and 16 workers
 
 algo:
@@ -32,11 +34,11 @@ algo:
 model:
   init_std: 0.1
 
-# validate and checkpoint after the same frame counts in every job: an async batch is one
-# worker's share of a sync batch, so async jobs count num_workers times as many batches
-eval_every: ${psvrl_cohort_every:10,${collector.kind},${collector.num_workers}}
+# eval_every and checkpoint.every count updates; an update learns from a sync batch or from one
+# worker's share of it (async), so they are set from cohort.every_frames for each job
+eval_every: ${psvrl_cohort_every:${cohort.every_frames},${collector.frames_per_batch},${collector.kind},${collector.num_workers}}
 checkpoint:
-  every: ${psvrl_cohort_every:10,${collector.kind},${collector.num_workers}}
+  every: ${psvrl_cohort_every:${cohort.every_frames},${collector.frames_per_batch},${collector.kind},${collector.num_workers}}
 progress: false
 
 hydra:

@@ -56,7 +56,18 @@ def _make_ray_collector(collector: Any, env_fns: list[Callable[..., Any]], polic
     # configs saved before the field existed have no ray_address: start a local Ray
     address = collector.get("ray_address", "") if isinstance(collector, dict) else getattr(collector, "ray_address", "")
     address = str(address or "")
-    init = {"address": address or None, "log_to_driver": False, "include_dashboard": False}
+    if address.startswith("ray://"):
+        import importlib.util
+
+        if importlib.util.find_spec("grpc") is None:
+            raise ImportError(
+                f"collector.ray_address={address!r} attaches through Ray Client, which needs grpcio: "
+                "pip install 'ray[client]' (same Ray version as the cluster), or run on a node of the "
+                "cluster with collector.ray_address=auto"
+            )
+    # "local" (not None): never attach to a cluster that Ray's own lookup (RAY_ADDRESS, the
+    # ray_current_cluster file that a `ray start --block` head leaves behind) happens to find
+    init = {"address": address or "local", "log_to_driver": False, "include_dashboard": False}
     if not address:
         init["num_cpus"] = len(env_fns)  # one CPU for each collector actor
     ray_collector = RayCollector(

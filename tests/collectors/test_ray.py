@@ -9,6 +9,12 @@ from __future__ import annotations
 import functools
 import importlib.util
 import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -87,6 +93,73 @@ def test_train_end_to_end_with_ray_collector(tmp_path: Path) -> None:
     result = json.loads((run_dir / "eval.json").read_text())
     assert set(result["h1"]) == {"mse", "iae", "vc"} and result["frames"] == 512
     assert "kind: ray" in (run_dir / "config.yaml").read_text()
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _ray_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    cli = Path(sys.executable).with_name("ray")
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    return subprocess.run([str(cli), *args], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+@needs_ray
+def test_train_attaches_to_a_running_cluster_and_leaves_it_up(tmp_path: Path) -> None:
+    """The cluster path of docs/scale_out.md on one machine: a Ray head started by ``ray start``
+    (as on a cluster's head node), training attached to it by address, the cluster still up after."""
+    address = f"127.0.0.1:{_free_port()}"
+    cli = Path(sys.executable).with_name("ray")
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    # --block: the head runs as this child and stops the processes it started on SIGTERM
+    head = subprocess.Popen(
+        [str(cli), "start", "--head", f"--port={address.split(':')[1]}", "--num-cpus=2", "--block",
+         "--include-dashboard=false", "--disable-usage-stats"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while _ray_cli("status", f"--address={address}").returncode != 0:
+            if head.poll() is not None:
+                pytest.fail(f"ray start --head exited with {head.returncode}: {head.stderr.read()[-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("the Ray head did not come up in 120 s")
+            time.sleep(1)
+        run_dir = tmp_path / "run"
+        proc = _run(
+            "psvrl.train", *TINY, "collector=ray", "collector.num_workers=2", f"collector.ray_address={address}",
+            f"hydra.run.dir={run_dir}",
+        )  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert json.loads((run_dir / "eval.json").read_text())["frames"] == 512
+        # psvrl only detached: the cluster it did not start is still there
+        assert head.poll() is None
+        assert _ray_cli("status", f"--address={address}").returncode == 0
+        # and a later local start (ray_address "") must not attach to this cluster
+        assert _run("psvrl.train", *TINY, "collector=ray", "collector.num_workers=2", "collector.total_frames=128",
+                    f"hydra.run.dir={tmp_path / 'local'}").returncode == 0  # fmt: skip
+    finally:
+        head.terminate()
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+            head.wait(timeout=30)
+        # a head stopped by signal leaves Ray's "current cluster" file behind; drop it if it is ours
+        current = Path(tempfile.gettempdir()) / "ray" / "ray_current_cluster"
+        if current.is_file() and current.read_text().strip().endswith(address.split(":")[1]):
+            current.unlink()
+
+
+@needs_ray
+@pytest.mark.skipif(importlib.util.find_spec("grpc") is not None, reason="Ray Client's grpcio is installed")
+def test_ray_client_address_without_grpc_names_the_extra() -> None:
+    cfg = CollectorConfig(**{**CFG.__dict__, "ray_address": "ray://127.0.0.1:10001"})
+    with pytest.raises(ImportError, match=r"ray_address='ray://127.0.0.1:10001'.*pip install 'ray\[client\]'"):
+        make_collector(cfg, functools.partial(make_qt_env, TASK), _actor())
 
 
 def test_missing_ray_message_names_the_extra() -> None:
