@@ -66,9 +66,11 @@ class QTTaskConfig:
     initial: str = "random"  # nominal | random
     setpoints: str = "random"  # random | standard | path to a CSV file (training)
     eval_setpoints: str = "standard"  # standard | random | path to a CSV file (evaluation)
-    observation: str = "voltages"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h) | voltages_integral
+    # the defaults are conf/task/qt_servo.yaml's, so code that builds QTTaskConfig() (or
+    # gymnasium.make("psvrl/QuadrupleTank-v0")) gets the task the shipped policy was trained on
+    observation: str = "voltages_integral"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h) | voltages_integral (+ e, its integral)
     reward: str = "thesis"  # thesis (eq 3.18, |e|) | squared (e^2 in place of |e|)
-    critic_observation: str = "actor"  # actor (the critic sees the actor's input) | preview (+ schedule preview)
+    critic_observation: str = "preview"  # actor (the critic sees the actor's input) | preview (+ schedule preview)
     param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
 
 

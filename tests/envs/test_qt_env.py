@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import pickle
+from pathlib import Path
 
 import pytest
 import torch
@@ -322,8 +323,10 @@ def test_in_place_parameter_edit_takes_effect_next_step():
 
 # --------------------------------------------------------------------------- observation
 def test_default_observation_adds_voltages(small_task):
-    """eq 3.12 lacks the voltages the action changes; the default observation adds v1, v2."""
-    assert small_task.observation == "voltages"
+    """eq 3.12 lacks the voltages the action changes; the default observation adds v1, v2,
+    the tracking error and its integral (docs/design.md)."""
+    assert small_task.observation == "voltages_integral"
+    assert OBSERVATIONS["voltages_integral"][:3] == OBSERVATIONS["voltages"]
     assert OBSERVATIONS["voltages"] == [("measurement", "h"), ("setpoint", "h"), ("plant", "v")]
     assert OBSERVATIONS["thesis"] == [("measurement", "h"), ("setpoint", "h")]  # eq 3.12
 
@@ -393,3 +396,13 @@ def test_env_states_stay_physical_under_admissible_actions(h0, v0, moves):
         assert (h >= 0).all() and (h <= 20.0).all()
         assert (v >= 0).all() and (v <= 6.0).all()
         assert _ENV.observation_spec["plant"].is_in(td["plant"])
+
+
+def test_schema_defaults_are_the_training_task():
+    """QTTaskConfig() (and the gymnasium env built from it) is conf/task/qt_servo.yaml's task."""
+    import yaml
+
+    yaml_task = yaml.safe_load((Path(__file__).resolve().parents[2] / "conf" / "task" / "qt_servo.yaml").read_text())
+    schema = dataclasses.asdict(QTTaskConfig())
+    differing = {k: (v, schema[k]) for k, v in yaml_task.items() if k in schema and k != "plant" and v != schema[k]}
+    assert differing == {}

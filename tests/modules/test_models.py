@@ -14,7 +14,8 @@ from psvrl.modules import make_action_value_critic, make_actor, make_state_value
 
 @pytest.fixture(scope="module")
 def env():
-    return make_qt_env(QTTaskConfig(), num_envs=8, seed=0)
+    # the 8-input layout (eq 3.12 + v) the network shapes below are written for
+    return make_qt_env(QTTaskConfig(observation="voltages", critic_observation="actor"), num_envs=8, seed=0)
 
 
 def test_thesis_actor_shape(env) -> None:

@@ -17,7 +17,8 @@ from psvrl.objectives import LOSS_TERMS, make_objective, make_optimizer, registe
 @pytest.fixture()
 def setup():
     torch.manual_seed(0)
-    env = make_qt_env(QTTaskConfig(episode_steps=50), num_envs=4, seed=0)
+    # the 8-input layout (eq 3.12 + v); the critic reads the actor's observation
+    env = make_qt_env(QTTaskConfig(episode_steps=50, observation="voltages", critic_observation="actor"), num_envs=4, seed=0)
     actor = make_actor(ModelConfig(), 8, env.action_spec_unbatched)
     critic = make_state_value_critic(ModelConfig(), 8)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
