@@ -151,6 +151,11 @@ def _spread(values: list[float], digits: int) -> str:
     return f"{med:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]"
 
 
+def _cohorts(group: list[Job]) -> list[tuple[int, list[Job]]]:
+    """The jobs of ``group`` by number of workers, fewest first."""
+    return [(w, [j for j in group if j.workers == w]) for w in sorted({j.workers for j in group})]
+
+
 def _thesis(table: dict, workers: int, index: int, digits: int) -> str:
     return f"{table[workers][index]:.{digits}f}" if workers in table else "–"
 
@@ -164,8 +169,7 @@ def summary_table(jobs: list[Job]) -> list[str]:
     ]
     for label, batch in sorted({j.study for j in done}):
         group = [j for j in done if j.study == (label, batch)]
-        for workers in sorted({j.workers for j in group}):
-            cohort = [j for j in group if j.workers == workers]
+        for workers, cohort in _cohorts(group):
             updates = [float(j.eval.get("updates", j.batches)) for j in cohort]
             behind = [float((j.eval.get("staleness") or {}).get("mean_versions_behind", 0.0)) for j in cohort]
             lines.append(
@@ -212,8 +216,7 @@ def build_tables(jobs: list[Job]) -> str:
             "| workers | jobs | episodes | highest reward | thesis | convergence episode | thesis | variance after convergence | thesis |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
-        for workers in sorted({j.workers for j in group}):
-            cohort = [j for j in group if j.workers == workers]
+        for workers, cohort in _cohorts(group):
             best = [max(j.returns) for j in cohort]
             conv_w = [float(conv[id(j)]) for j in cohort]
             var = [_variance(j.returns[conv[id(j)] : conv[id(j)] + window]) for j in cohort]
@@ -232,8 +235,7 @@ def build_tables(jobs: list[Job]) -> str:
                 "| workers | MSE [cm²] | thesis | IAE | thesis | VC | thesis |",
                 "|---|---|---|---|---|---|---|",
             ]
-            for workers in sorted({j.workers for j in group}):
-                cohort = [j for j in group if j.workers == workers]
+            for workers, cohort in _cohorts(group):
                 cells = []
                 for index, (name, digits) in enumerate((("mse", 4), ("iae", 1), ("vc", 4))):
                     values = [float(j.eval[level][name]) for j in cohort]
@@ -262,8 +264,7 @@ def _collection_table(group: list[Job]) -> list[str]:
         "| workers | train wall [s] | frames/s | updates | versions behind | stale share | IS weight |",
         "|---|---|---|---|---|---|---|",
     ]
-    for workers in sorted({j.workers for j in group}):
-        cohort = [j for j in group if j.workers == workers]
+    for workers, cohort in _cohorts(group):
         wall = [float(j.eval["train_wall_s"]) for j in cohort if j.eval.get("train_wall_s")]
         fps = [float(j.eval["frames"]) / float(j.eval["train_wall_s"]) for j in cohort if j.eval.get("train_wall_s")]
         updates = [float(j.eval.get("updates", j.batches)) for j in cohort if j.eval.get("updates", j.batches)]

@@ -214,7 +214,7 @@ class Experiment:
         self.frames, self.batches, self.episodes = int(state["frames"]), int(state["batches"]), int(state["episodes"])
         self.best_return = float(state["best_return"])
         if "stale" in state:  # checkpoints from before the staleness totals start them at zero
-            self.stale = json.loads(state["stale"])
+            self.stale.update(json.loads(state["stale"]))
         self.resumes = int(state["resumes"]) + 1
         self.wall_before = float(state["wall_s"])
         if state["collector"] is not None:
@@ -230,12 +230,12 @@ class Experiment:
         self.stale["stale_frames"] += stale_frames
         if "is_weight" in stale:  # only where the correction weighed them
             self.stale["is_weight"] += stale["is_weight"] * stale_frames
-            self.stale["weighted_frames"] = self.stale.get("weighted_frames", 0.0) + stale_frames
+            self.stale["weighted_frames"] += stale_frames
 
     def staleness_summary(self) -> dict:
         """Mean versions behind per frame, the stale share, the mean IS weight of stale frames."""
         frames = max(1, int(self.stale["frames"]))
-        weighted = self.stale.get("weighted_frames", 0.0)
+        weighted = self.stale["weighted_frames"]
         return {
             "mean_versions_behind": round(self.stale["behind"] / frames, 4),
             "stale_fraction": round(self.stale["stale_frames"] / frames, 4),

@@ -54,8 +54,7 @@ def _make_ray_collector(collector: Any, env_fns: list[Callable[..., Any]], polic
     from torchrl.collectors.distributed import RayCollector
 
     # configs saved before the field existed have no ray_address: start a local Ray
-    address = collector.get("ray_address", "") if isinstance(collector, dict) else getattr(collector, "ray_address", "")
-    address = str(address or "")
+    address = str(cfg_value(collector, "ray_address", "") or "")
     if address.startswith("ray://"):
         import importlib.util
 

@@ -129,8 +129,7 @@ class Objective(nn.Module):
         stats = {"staleness": 0.0, "stale_frac": 0.0}
         if policy_version is None or "policy_version" not in batch.keys():
             return stats
-        behind = (int(policy_version) - batch["policy_version"]).clamp_min(0)
-        behind = behind.reshape(batch["advantage"].shape[:-1]) if behind.dim() > len(batch.batch_size) else behind
+        behind = (int(policy_version) - batch["policy_version"]).clamp_min(0)  # shape: the batch's
         stale = behind > 0
         stats["staleness"] = float(behind.float().mean())
         stats["stale_frac"] = float(stale.float().mean())
