@@ -7,6 +7,8 @@ defaults:
   - collector: single
   - _self_
   - sweep: null  # sweep=cohort: the worker-cohort study (conf/sweep/cohort.yaml)
+  # the job log goes to stdout; psvrl.train opens RUN_DIR/train.log once the run is validated
+  - override hydra/job_logging: stdout
 
 seed: 0
 device: cpu
@@ -20,6 +22,11 @@ checkpoint:
 resume: ""       # RUN_DIR: continue that run from its newest checkpoint (python -m psvrl.train resume=RUN_DIR)
 
 hydra:
+  callbacks:
+    # checks the run directory before Hydra writes into it; psvrl.train writes the .hydra
+    # record only after the run is validated (psvrl/rundir.py)
+    run_dir_guard:
+      _target_: psvrl.rundir.RunDirGuard
   run:
     # a resumed run goes on in its own directory; its .hydra files go beside the first start's
     dir: ${psvrl_run_dir:${resume},'outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}'}

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
+import pickle
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from psvrl.files import atomic_path
 
 __all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
 
@@ -22,28 +23,45 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         torch.save({"format": FORMAT, **payload}, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint` (tensors and plain types only)."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise CheckpointError(f"checkpoint {str(path)!r}: no such file")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(path)!r} is not a file")
+    remedy = "give a best.pt / last.pt of a psvrl training run, or a file made by python -m psvrl.checkpoint export"
+    size = path.stat().st_size
+    if size == 0:
+        raise CheckpointError(f"checkpoint {str(path)!r} is empty (0 bytes): not a psvrl checkpoint; {remedy}")
+    with path.open("rb") as handle:
+        magic = handle.read(4)
+    if magic != b"PK\x03\x04":  # torch.save writes a zip archive
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is not a torch checkpoint (a {size}-byte file that is not a torch.save "
+            f"archive; a truncated copy or another file type?); {remedy}"
+        )
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise CheckpointError(f"checkpoint {str(path)!r} cannot be read ({type(exc).__name__}: {exc})") from None
+    except pickle.UnpicklingError:
+        # weights_only refused an object: such a file can run code when loaded, and is never loaded here
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} holds Python objects other than tensors and plain containers, so it is "
+            f"not a psvrl checkpoint and is not loaded (loading such a file can run code); {remedy}"
+        ) from None
+    except Exception as exc:  # noqa: BLE001 - a damaged archive
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is damaged and cannot be read ({type(exc).__name__}); {remedy}"
+        ) from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise CheckpointError(f"checkpoint {str(path)!r} is not a psvrl checkpoint (format {FORMAT!r} expected)")
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is a torch file but not a psvrl checkpoint (format {FORMAT!r} expected); {remedy}"
+        )
     return data
 
 

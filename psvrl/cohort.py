@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import statistics
 import sys
 from dataclasses import dataclass, field
@@ -38,9 +37,10 @@ from typing import Any
 
 import yaml
 
+from psvrl.files import atomic_write, check_output_path
 from psvrl.metrics import convergence_episode
 
-__all__ = ["THESIS_TABLE_3_2", "THESIS_TABLE_3_3", "THESIS_TABLE_3_4", "Job", "build_tables", "read_jobs", "main"]
+__all__ = ["THESIS_TABLE_3_2", "THESIS_TABLE_3_3", "THESIS_TABLE_3_4", "Job", "build_tables", "main", "read_jobs"]
 
 # Table 3.2 (A3C, 15,000 episodes a cohort): workers -> highest reward, convergence episode, variance.
 THESIS_TABLE_3_2 = {1: (-878.9, 5291, 32341), 4: (-949.9, 5394, 37680), 8: (-917.8, 8349, 54854), 16: (-1016.9, 8559, 230400)}
@@ -299,6 +299,12 @@ def main(argv: list[str] | None = None) -> int:
     if len(rest) != 1 or rest[0] in ("-h", "--help"):
         print("usage: python -m psvrl.cohort MULTIRUN_DIR [out=FILE.md]", file=sys.stderr)
         return 2
+    if out:
+        try:
+            check_output_path(out)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     try:
         jobs = read_jobs(rest[0])
     except FileNotFoundError as exc:
@@ -310,11 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     text = build_tables(jobs)
     print(text)
     if out:
-        path = Path(out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        atomic_write(out, text)
     return 0
 
 

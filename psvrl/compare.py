@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import torch
 
 from psvrl.config import QTTaskConfig
 from psvrl.experiment import HELDOUT_SEED, evaluate_policy
+from psvrl.files import atomic_write, check_output_path
 from psvrl.metrics import transient_split
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.tasks import get_task
@@ -54,7 +54,7 @@ def compare(policies: list[str], heldout: int, task: dict | None = None, window:
 
 def to_markdown(results: dict, heldout: int) -> str:
     lines = [
-        f"| policy | schedule | h1 MSE [cm²] | h2 MSE [cm²] | h1 IAE | h2 IAE | VC (h1↔v2) | VC (h2↔v1) |",
+        "| policy | schedule | h1 MSE [cm²] | h2 MSE [cm²] | h1 IAE | h2 IAE | VC (h1↔v2) | VC (h2↔v1) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for spec, row in results.items():
@@ -102,6 +102,11 @@ def main() -> None:
         "--window", type=int, default=150, help="steps after a setpoint change counted as transient (second table)"
     )
     args = parser.parse_args()
+    if args.json is not None:
+        try:
+            check_output_path(args.json, what="--json")
+        except ValueError as exc:
+            parser.exit(2, f"error: {exc}\n")
     if args.heldout < 1:
         parser.error(f"--heldout={args.heldout} must be >= 1")
     if args.window < 1:
@@ -115,9 +120,7 @@ def main() -> None:
     print()
     print(split_markdown(results, args.heldout, args.window))
     if args.json:
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(results, indent=2))
-        os.replace(tmp, args.json)
+        atomic_write(args.json, json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":

@@ -305,10 +305,10 @@ def register_configs() -> None:
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
     cs.store(name="record_schema", node=RecordConfig)
-    cs.store(group="task", name="qt_schema", node=QTTaskConfig)
+    cs.store(group="schema/task", name="qt", node=QTTaskConfig)
     from psvrl.envs.psv_factory import PSVTaskConfig  # local: keeps torch out of this module's import
 
-    cs.store(group="task", name="psv_schema", node=PSVTaskConfig)
-    cs.store(group="algo", name="a2c_schema", node=AlgoConfig)
-    cs.store(group="model", name="model_schema", node=ModelConfig)
-    cs.store(group="collector", name="collector_schema", node=CollectorConfig)
+    cs.store(group="schema/task", name="psv", node=PSVTaskConfig)
+    cs.store(group="schema/algo", name="a2c", node=AlgoConfig)
+    cs.store(group="schema/model", name="model", node=ModelConfig)
+    cs.store(group="schema/collector", name="collector", node=CollectorConfig)

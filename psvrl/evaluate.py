@@ -13,14 +13,13 @@ exits with status 2 and a message naming the value; an existing ``out`` is left 
 from __future__ import annotations
 
 import json
-import os
 import sys
-from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from psvrl.config import register_configs
+from psvrl.files import atomic_write, check_output_path
 
 register_configs()
 
@@ -40,6 +39,8 @@ def evaluate(cfg: DictConfig) -> dict:
     from psvrl.policies import checkpoint_task_overrides, make_policy
     from psvrl.tasks import get_task
 
+    if cfg.out:
+        check_output_path(str(cfg.out))  # before the episode, not after it
     task = OmegaConf.to_container(cfg.task, resolve=True)
     task.update(checkpoint_task_overrides(cfg.policy, task["name"]))
     env = get_task(task["name"]).make_env(task, num_envs=0, seed=int(cfg.seed), setpoints=task["setpoints"])
@@ -60,12 +61,7 @@ def main(cfg: DictConfig) -> None:
         sys.exit(2)
     print(format_table(result))
     if cfg.out:
-        path = Path(cfg.out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        os.replace(tmp, path)
-        print(f"wrote {path}")
+        print(f"wrote {atomic_write(cfg.out, json.dumps(result, indent=2))}")
 
 
 if __name__ == "__main__":

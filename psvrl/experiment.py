@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import functools
 import json
+import logging
 import math
 import os
 import time
@@ -25,13 +26,16 @@ from psvrl.callbacks import Callback, make_callbacks
 from psvrl.checkpoint import save_checkpoint
 from psvrl.collectors import make_collector
 from psvrl.config import cfg_value
+from psvrl.files import atomic_write, check_output_path
 from psvrl.metrics import tracking_metrics
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective, make_optimizer
 from psvrl.policies import pi_gains_for
 from psvrl.tasks import TASKS, get_task
 
-__all__ = ["Experiment", "evaluate_policy", "VALIDATION_SEED", "HELDOUT_SEED"]
+log = logging.getLogger(__name__)
+
+__all__ = ["HELDOUT_SEED", "VALIDATION_SEED", "Experiment", "evaluate_policy"]
 
 # Seeds of the random setpoint schedules used to pick the best policy (validation) and to
 # judge it (held out). Training workers use cfg.seed + 1000 i, far from both.
@@ -88,7 +92,8 @@ class Experiment:
                     f"run directory {str(self.run_dir)!r} already holds a training run ({', '.join(existing)}); "
                     "it is left untouched: choose a new hydra.run.dir, or continue it with resume=RUN_DIR"
                 )
-        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if cfg_value(cfg, "out", ""):
+            check_output_path(str(cfg.out))
         # 1. seed and threads
         torch.manual_seed(int(cfg.seed))
         if int(cfg.num_threads) > 0:
@@ -119,7 +124,12 @@ class Experiment:
             dt=float(probe.base_env.dt),
         )
         self.critic = make_state_value_critic(cfg.model, self.critic_dim, in_key=self.critic_key)
-        # 3b. optional warm start: clone an expert controller into the actor (coerced learning)
+        # 3b. loss and optimiser (before any expensive work: their settings are checked here)
+        self.objective = make_objective(cfg.algo, self.actor, self.critic)
+        self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
+        self.param_groups = self.objective.parameter_groups()
+        # 4. optional warm start: clone an expert controller into the actor (coerced learning); in place,
+        # so the objective, which shares the actor's parameters, trains the clone
         self.bc_report: dict | None = None
         if cfg.algo.bc_expert and cfg.model.head == "residual_pi":
             raise ValueError(
@@ -136,10 +146,6 @@ class Experiment:
             )
             mse = pretrain_actor(self.actor, data, epochs=int(cfg.algo.bc_epochs), seed=int(cfg.seed))
             self.bc_report = {"expert": cfg.algo.bc_expert, "frames": int(data.numel()), "action_mse": mse}
-        # 4. loss and optimiser
-        self.objective = make_objective(cfg.algo, self.actor, self.critic)
-        self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
-        self.param_groups = self.objective.parameter_groups()
         # 5. collector
         seed, total = int(cfg.seed), None
         if self.resumed is not None and self.resumed["collector"] is None:
@@ -163,10 +169,12 @@ class Experiment:
         self.stale = {"frames": 0, "behind": 0.0, "stale_frames": 0.0, "is_weight": 0.0, "weighted_frames": 0.0}
         if self.resumed is not None:
             self._restore(self.resumed)
+            self._check_run_files(self.resumed)
             rrd = self.run_dir / "training.rrd"
             if rrd.exists():  # the Rerun logger starts its file anew: keep the earlier curves beside it
                 os.replace(rrd, rrd.with_name(f"training.until-resume-{self.resumes}.rrd"))
         self.callbacks = list(callbacks) if callbacks is not None else make_callbacks(cfg, self.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
 
     # ------------------------------------------------------------------ callbacks
     def _payload(self) -> dict:
@@ -249,9 +257,14 @@ class Experiment:
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
         metrics, rollout = evaluate_policy(self.validation_env, self.actor)
         self.actor.train()
-        if metrics["episode_return"] > self.best_return:
+        improved = metrics["episode_return"] > self.best_return
+        if improved:
             self.best_return = metrics["episode_return"]
             self._save("best.pt", {"validation": metrics})
+        log.info(
+            "validation at %d frames (%d updates): return %.2f%s",
+            self.frames, self.batches, metrics["episode_return"], ", new best.pt" if improved else "",
+        )  # fmt: skip
         for callback in self.callbacks:
             callback.on_validation(self, metrics, rollout)
         return metrics
@@ -261,12 +274,17 @@ class Experiment:
         cfg = self.cfg
         from psvrl.provenance import run_provenance
 
+        log.info(
+            "%s task=%s in %s: %d frames, collector %s",
+            "resuming" if self.resumed is not None else "training", self.task["name"], self.run_dir,
+            int(cfg.collector.total_frames), cfg_value(cfg.collector, "kind", "single"),
+        )  # fmt: skip
         if self.resumed is None:
-            _atomic_write(self.run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(self.config)))
-            _atomic_write(self.run_dir / "provenance.json", json.dumps(run_provenance(), indent=1))
+            atomic_write(self.run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(self.config)))
+            atomic_write(self.run_dir / "provenance.json", json.dumps(run_provenance(), indent=1))
         else:  # the first start's provenance stays; each resume adds its own
             name = f"provenance.resume-{self.resumes}.json"
-            _atomic_write(self.run_dir / name, json.dumps(run_provenance(), indent=1))
+            atomic_write(self.run_dir / name, json.dumps(run_provenance(), indent=1))
         checkpoint_every = int(cfg.checkpoint.every)
         total = int(cfg.collector.total_frames)
         csv_path = self.run_dir / "metrics.csv"
@@ -286,7 +304,7 @@ class Experiment:
                 progress.update(self.frames)
         elif self.bc_report is not None:
             # the cloned policy is the first candidate for best.pt
-            _atomic_write(self.run_dir / "bc.json", json.dumps(self.bc_report, indent=1))
+            atomic_write(self.run_dir / "bc.json", json.dumps(self.bc_report, indent=1))
             eval_rows.append({"frames": 0, **self._validate()})
         fields = CSV_FIELDS
         if self.resumed is not None:  # keep the header of the file being continued
@@ -341,9 +359,10 @@ class Experiment:
                 if cfg.eval_every and self.batches % int(cfg.eval_every) == 0:
                     val = self._validate()
                     eval_rows.append({"frames": self.frames, **val})
-                    _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
+                    atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
                 if checkpoint_every and self.batches % checkpoint_every == 0:
-                    self._save_resumable(eval_rows, time.perf_counter() - start, handle.tell())
+                    path = self._save_resumable(eval_rows, time.perf_counter() - start, handle.tell())
+                    log.info("checkpoint %s (%d frames, %d episodes)", path.name, self.frames, self.episodes)
                 if progress is not None:
                     progress.update(n)
                     recent = self.returns[-16:]
@@ -359,19 +378,14 @@ class Experiment:
         val = self._validate()
         eval_rows.append({"frames": self.frames, **val})
         self._save("last.pt")
-        _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
+        atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
         result = self.final_evaluation(train_wall)
         for callback in self.callbacks:
             callback.on_end(self, result)
         return result
 
-    def _take_up_files(self, state: dict) -> list[dict]:
-        """On resume: cut metrics.csv, validation.json and best.pt back to the checkpoint's moment.
-
-        The killed run may have gone on past its last checkpoint; what it wrote after it is
-        replaced by what this run writes when it gets there again. Returns the validation
-        rows so far.
-        """
+    def _check_run_files(self, state: dict) -> None:
+        """On resume, before anything is written: metrics.csv must hold what the checkpoint counted."""
         from psvrl.resume import CheckpointError
 
         csv_path = self.run_dir / "metrics.csv"
@@ -386,17 +400,26 @@ class Experiment:
                 f"resume: {str(csv_path)!r} does not hold the {self.episodes} episodes up to batch {self.batches} "
                 f"that the checkpoint {state['path']!r} counted: they do not belong together"
             )
-        tmp = csv_path.with_name(f".{csv_path.name}.resume.tmp")
-        tmp.write_bytes(data[:size])
-        os.replace(tmp, csv_path)
+
+    def _take_up_files(self, state: dict) -> list[dict]:
+        """On resume: cut metrics.csv, validation.json and best.pt back to the checkpoint's moment.
+
+        The killed run may have gone on past its last checkpoint; what it wrote after it is
+        replaced by what this run writes when it gets there again. Returns the validation
+        rows so far.
+        """
+
+        csv_path = self.run_dir / "metrics.csv"
+        data = csv_path.read_bytes()
+        size = int(state["metrics_bytes"])
+        kept = list(csv.DictReader(data[:size].decode().splitlines()))
+        atomic_write(csv_path, data[:size])
         self.returns = [float(r["return"]) for r in kept]
         eval_rows = json.loads(state["eval_rows"])
-        _atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
+        atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
         best = state["best_pt"]
         if best is not None:
-            tmp = self.run_dir / ".best.pt.resume.tmp"
-            tmp.write_bytes(best.numpy().tobytes())
-            os.replace(tmp, self.run_dir / "best.pt")
+            atomic_write(self.run_dir / "best.pt", best.numpy().tobytes())
         return eval_rows
 
     def final_evaluation(self, train_wall: float) -> dict:
@@ -423,9 +446,10 @@ class Experiment:
             "staleness": self.staleness_summary(),
         }
         text = json.dumps(result, indent=2)
-        _atomic_write(self.run_dir / "eval.json", text)
+        atomic_write(self.run_dir / "eval.json", text)
+        log.info("finished after %d frames in %.1f s: eval.json written", self.frames, train_wall)
         if self.cfg.out:
-            _atomic_write(Path(self.cfg.out), text)
+            atomic_write(Path(self.cfg.out), text)
         return result
 
 
@@ -435,8 +459,3 @@ def _peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)

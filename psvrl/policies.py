@@ -15,7 +15,15 @@ from psvrl.controllers.pi import PIGains, attach_pi
 from psvrl.modules import make_actor
 from psvrl.tasks import get_task
 
-__all__ = ["actor_from_checkpoint", "make_policy", "pi_gains_for", "pretrained_path"]
+__all__ = [
+    "actor_from_checkpoint",
+    "checkpoint_task_overrides",
+    "load_task_checkpoint",
+    "make_policy",
+    "pi_gains_for",
+    "policy_path",
+    "pretrained_path",
+]
 
 
 def pi_gains_for(env: TransformedEnv) -> PIGains:
@@ -71,19 +79,42 @@ def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedE
         gains = pi_gains_for(env)
         env, policy = attach_pi(env, gains)
         return env, policy, {"policy": "pi", "gains": str(gains)}
-    path = pretrained_path(task["name"]) if spec == "pretrained" else Path(spec)
-    if spec != "pretrained" and not path.exists():
-        raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi' or the path of a checkpoint file")
-    checkpoint = load_checkpoint(path)
+    checkpoint = load_task_checkpoint(spec, task["name"])
     return env, actor_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
+
+
+def policy_path(spec: str, task_name: str) -> Path:
+    """The checkpoint file ``spec`` names (``pretrained``: the task's shipped policy); errors say what is wrong."""
+    if spec == "pretrained":
+        return pretrained_path(task_name)
+    path = Path(spec)
+    if path.exists():
+        if path.is_dir():
+            raise ValueError(f"policy={spec!r} is a directory; give a checkpoint file in it (best.pt or last.pt)")
+        return path
+    if path.suffix or len(path.parts) > 1:  # meant as a file
+        raise ValueError(
+            f"policy={spec!r}: no such checkpoint file (allowed: 'pretrained', 'pi' or the path of a checkpoint file)"
+        )
+    raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi' or the path of a checkpoint file")
+
+
+def load_task_checkpoint(spec: str, task_name: str) -> dict:
+    """Load the checkpoint ``spec`` names and check that it was trained on ``task_name``."""
+    path = policy_path(spec, task_name)
+    checkpoint = load_checkpoint(path)
+    trained_on = (checkpoint.get("task") or {}).get("name")
+    if trained_on != task_name:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} was trained on task {trained_on!r}, not on task={task_name!r}: give a "
+            f"{task_name} checkpoint, or evaluate it with task={trained_on}"
+        )
+    return checkpoint
 
 
 def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
     """The task keys a checkpoint fixes (its observation layout), or {} for ``pi``."""
     if spec == "pi":
         return {}
-    path = pretrained_path(task_name) if spec == "pretrained" else Path(spec)
-    if not path.exists():
-        raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi' or the path of a checkpoint file")
-    return {"observation": load_checkpoint(path)["task"]["observation"]}
+    return {"observation": load_task_checkpoint(spec, task_name)["task"]["observation"]}
 

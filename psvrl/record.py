@@ -37,9 +37,7 @@ naming the value and what is allowed.
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
-import tempfile
 import uuid
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -51,6 +49,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from psvrl.config import register_configs
+from psvrl.files import atomic_path, check_output_path
 
 register_configs()
 
@@ -665,8 +664,6 @@ def record_episodes(
     Returns:
         ``path``.
     """
-    import rerun as rr
-
     if not rollouts:
         raise ValueError("record_episodes needs at least one rollout")
     for agent in rollouts:
@@ -679,84 +676,89 @@ def record_episodes(
     counts = {agent: (len(eps), int(eps[0].shape[0])) for agent, eps in per_agent.items()}
     if len(set(counts.values())) != 1:
         raise ValueError(f"every agent needs the same episodes (count, length); got {counts}")
-    n_episodes, steps = next(iter(counts.values()))
-    agents = list(rollouts)
-
+    summary = {agent: spec.summary(r) for agent, r in rollouts.items()} if spec.summary is not None else None
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; the recording is an ordinary file
-    rec = rr.RecordingStream(f"psvrl_{spec.task}", recording_id=str(uuid.uuid4()), send_properties=False)
-    try:
-        rec.save(tmp)
-        rec.send_blueprint(build_blueprint(spec, labels, n_episodes, task), make_active=True, make_default=True)
-        if recording_name:
-            rec.send_recording_name(recording_name)
-        limits = [rr.TimeColumn("step", sequence=[0, steps]), rr.TimeColumn("time", duration=[0.0, steps * dt])]
-        for constraint in spec.constraints:
-            entity = f"/constraints/{constraint.path}"
-            value = float(constraint.value(task))
-            rec.log(
-                entity,
-                rr.SeriesLines(colors=[CONSTRAINT_COLOR], widths=[1.0], names=[f"{constraint.name} ({value:g})"]),
-                static=True,
-            )
-            rec.send_columns(entity, indexes=limits, columns=rr.Scalars.columns(scalars=[value, value]))
-        for k in range(n_episodes):
-            for series in spec.series:
-                owners = agents[:1] if series.shared else agents
-                reference = None
-                for agent in agents:
-                    values, first = _series_values(per_agent[agent][k], series)
-                    if series.shared:
-                        if reference is None:
-                            reference = values
-                        elif not np.allclose(values, reference):
-                            raise ValueError(
-                                f"{series.path!r} differs between {agents[0]!r} and {agent!r} in episode {k}: "
-                                "record controllers on the same schedule"
-                            )
-                    if agent not in owners:
-                        continue
-                    root = SHARED_ROOT if series.shared else agent
-                    entity = f"/{root}/episode_{k}/{series.path}"
-                    style = rr.SeriesLines(
-                        colors=[SHARED_COLOR if series.shared else _color(agent, agents, series.shade)],
-                        widths=[1.0 if series.shared else 1.5],
-                        names=[series.name if series.shared else f"{series.name} ({labels[agent]})"],
-                        interpolation_mode="StepAfter" if series.step_after else "Linear",
-                    )
-                    rec.log(entity, style, static=True)
-                    rec.send_columns(
-                        entity, indexes=_indexes(first, len(values), dt), columns=rr.Scalars.columns(scalars=values)
-                    )
-            if drawing and spec.drawing is not None:
-                for agent in agents:
-                    entity = f"/{agent}/episode_{k}/{spec.drawing.path}"
-                    spec.drawing.log(rec, entity, per_agent[agent][k], task, _indexes(0, steps + 1, dt))
-        if spec.summary is not None:
-            metrics = {agent: spec.summary(rollouts[agent]) for agent in agents}
-            title = f"Episode metrics ({n_episodes} episode{'s' if n_episodes > 1 else ''}, mean)\n\n"
-            rec.log(
-                "/summary",
-                rr.TextDocument(title + (spec.markdown or summary_markdown)(metrics, labels), media_type="text/markdown"),
-                static=True,
-            )
-        rec.flush(timeout_sec=60.0)
-        rec.disconnect()
-        del rec
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    path.parent.mkdir(parents=True, exist_ok=True)  # the CLI checked out= before any episode ran
+    with atomic_path(path) as tmp:
+        _write_recording(tmp, spec, per_agent, labels, task, dt, summary, drawing=drawing, recording_name=recording_name)
     return path
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _write_recording(
+    tmp: Path,
+    spec: RecordingSpec,
+    per_agent: Mapping[str, list],
+    labels: Mapping[str, str],
+    task: Mapping[str, Any],
+    dt: float,
+    summary: Mapping[str, dict] | None,
+    *,
+    drawing: bool,
+    recording_name: str | None,
+) -> None:
+    """Log every agent's episodes (already checked to agree in count and length) into ``tmp``."""
+    import rerun as rr
+
+    agents = list(per_agent)
+    n_episodes, steps = len(per_agent[agents[0]]), int(per_agent[agents[0]][0].shape[0])
+    rec = rr.RecordingStream(f"psvrl_{spec.task}", recording_id=str(uuid.uuid4()), send_properties=False)
+    rec.save(tmp)
+    rec.send_blueprint(build_blueprint(spec, labels, n_episodes, task), make_active=True, make_default=True)
+    if recording_name:
+        rec.send_recording_name(recording_name)
+    limits = [rr.TimeColumn("step", sequence=[0, steps]), rr.TimeColumn("time", duration=[0.0, steps * dt])]
+    for constraint in spec.constraints:
+        entity = f"/constraints/{constraint.path}"
+        value = float(constraint.value(task))
+        rec.log(
+            entity,
+            rr.SeriesLines(colors=[CONSTRAINT_COLOR], widths=[1.0], names=[f"{constraint.name} ({value:g})"]),
+            static=True,
+        )
+        rec.send_columns(entity, indexes=limits, columns=rr.Scalars.columns(scalars=[value, value]))
+    for k in range(n_episodes):
+        for series in spec.series:
+            owners = agents[:1] if series.shared else agents
+            reference = None
+            for agent in agents:
+                values, first = _series_values(per_agent[agent][k], series)
+                if series.shared:
+                    if reference is None:
+                        reference = values
+                    elif not np.allclose(values, reference):
+                        raise ValueError(
+                            f"{series.path!r} differs between {agents[0]!r} and {agent!r} in episode {k}: "
+                            "record controllers on the same schedule"
+                        )
+                if agent not in owners:
+                    continue
+                root = SHARED_ROOT if series.shared else agent
+                entity = f"/{root}/episode_{k}/{series.path}"
+                style = rr.SeriesLines(
+                    colors=[SHARED_COLOR if series.shared else _color(agent, agents, series.shade)],
+                    widths=[1.0 if series.shared else 1.5],
+                    names=[series.name if series.shared else f"{series.name} ({labels[agent]})"],
+                    interpolation_mode="StepAfter" if series.step_after else "Linear",
+                )
+                rec.log(entity, style, static=True)
+                rec.send_columns(
+                    entity, indexes=_indexes(first, len(values), dt), columns=rr.Scalars.columns(scalars=values)
+                )
+        if drawing and spec.drawing is not None:
+            for agent in agents:
+                entity = f"/{agent}/episode_{k}/{spec.drawing.path}"
+                spec.drawing.log(rec, entity, per_agent[agent][k], task, _indexes(0, steps + 1, dt))
+    if summary is not None:
+        metrics = summary
+        title = f"Episode metrics ({n_episodes} episode{'s' if n_episodes > 1 else ''}, mean)\n\n"
+        rec.log(
+            "/summary",
+            rr.TextDocument(title + (spec.markdown or summary_markdown)(metrics, labels), media_type="text/markdown"),
+            static=True,
+        )
+    rec.flush(timeout_sec=60.0)
+    rec.disconnect()
+    del rec
 
 
 # ---------------------------------------------------------------------- reading
@@ -868,8 +870,7 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
     out = str(cfg.out)
     if not out or Path(out).suffix != ".rrd":
         raise ValueError(f"out={out!r}: allowed is the path of a .rrd file, e.g. out=episode.rrd")
-    if Path(out).is_dir():
-        raise ValueError(f"out={out!r} is a directory; allowed is the path of a .rrd file")
+    check_output_path(out)  # before any episode is run
     episodes = int(cfg.episodes)
     if episodes < 1:
         raise ValueError(f"episodes={episodes!r}: allowed is an integer >= 1")

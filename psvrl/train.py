@@ -35,6 +35,7 @@ register_configs()
 def main(cfg: DictConfig) -> None:
     from psvrl.checkpoint import CheckpointError
     from psvrl.experiment import Experiment
+    from psvrl.rundir import current_plan, discard_created, open_train_log, write_record
 
     hydra_cfg = HydraConfig.get()
     run_dir = Path(hydra_cfg.runtime.output_dir)
@@ -42,7 +43,9 @@ def main(cfg: DictConfig) -> None:
         try:
             if cfg.resume:
                 raise ValueError("resume=RUN_DIR continues one run; it cannot be part of a --multirun sweep")
-            result = Experiment(cfg, run_dir).run()
+            experiment = Experiment(cfg, run_dir)
+            open_train_log(run_dir)
+            result = experiment.run()
         except Exception as exc:
             # Hydra only prints a failed job's error at the end: keep it with the job (first
             # line: the error in one line), and raise, never sys.exit, which would end the sweep
@@ -52,14 +55,30 @@ def main(cfg: DictConfig) -> None:
             raise
         print(f"run directory: {run_dir} (episode_return {result['episode_return']:.1f})")
         return
+    # one run: nothing is written into the run directory before the whole config is validated
+    # (RunDirGuard checked the directory itself before Hydra created it)
+    plan = current_plan()
+    job_cfg = cfg
     try:
         if cfg.resume:
             from psvrl.resume import resume_config
 
             run_dir = Path(cfg.resume).resolve()
             cfg = resume_config(run_dir, cfg, list(hydra_cfg.overrides.task))
-        result = Experiment(cfg, run_dir, resume=bool(cfg.resume)).run()
+        experiment = Experiment(cfg, run_dir, resume=bool(cfg.resume))
     except (ValueError, CheckpointError) as exc:  # bad configuration or checkpoint: say which, exit non-zero
+        discard_created(plan)
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except BaseException:
+        discard_created(plan)
+        raise
+    if plan is not None:
+        write_record(plan, job_cfg)
+    open_train_log(run_dir)
+    try:
+        result = experiment.run()
+    except (ValueError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     print(json.dumps({k: result[k] for k in ("h1", "h2", "episode_return", "train_wall_s")}, indent=1))

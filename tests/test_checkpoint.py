@@ -32,7 +32,7 @@ def test_failed_save_keeps_the_previous_file(tmp_path) -> None:
 def test_corrupt_or_foreign_files_are_clear_errors(tmp_path) -> None:
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00garbage")
-    with pytest.raises(CheckpointError, match="cannot be read"):
+    with pytest.raises(CheckpointError, match="not a torch checkpoint"):
         load_checkpoint(bad)
     foreign = tmp_path / "foreign.pt"
     torch.save({"weights": torch.ones(1)}, foreign)

@@ -142,7 +142,7 @@ def test_controllers_on_different_schedules_are_refused(tmp_path: Path) -> None:
         ("episodes=0", "episodes=0: allowed is an integer >= 1"),
         ("compare=mpc", "compare='mpc': allowed are ''"),
         ("out=episode.txt", "out='episode.txt': allowed is the path of a .rrd file"),
-        ("policy=nowhere.pt", "policy='nowhere.pt': allowed are 'pretrained', 'pi'"),
+        ("policy=nowhere.pt", "policy='nowhere.pt': no such checkpoint file (allowed: 'pretrained', 'pi'"),
         ("task.name=psv", "task 'psv' has no recording spec"),
     ],
 )

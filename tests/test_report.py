@@ -115,7 +115,7 @@ def test_missing_and_damaged_inputs_are_named(tiny_recorded_run: Path, tmp_path:
     no_best = tmp_path / "no_best"
     shutil.copytree(tiny_recorded_run, no_best)
     (no_best / "best.pt").write_bytes(b"not a checkpoint")
-    _fails(capsys, [str(no_best), out], "cannot be read")
+    _fails(capsys, [str(no_best), out], "is not a torch checkpoint")
 
     bad_rrd = tmp_path / "bad.rrd"
     bad_rrd.write_bytes(b"no rerun data here")

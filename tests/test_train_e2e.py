@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.fs_snapshot import changes, snapshot
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = [
     "collector.total_frames=512",
@@ -88,7 +90,7 @@ def test_corrupt_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
     bad.write_bytes(b"not a checkpoint")
     proc = _run("psvrl.evaluate", f"policy={bad}")
     assert proc.returncode == 2
-    assert "cannot be read" in proc.stderr
+    assert "is not a torch checkpoint" in proc.stderr
 
 
 @pytest.mark.parametrize("kind", ["multi_sync", "multi_async"])
@@ -142,7 +144,18 @@ def test_evaluate_reads_a_schedule_file(tmp_path: Path) -> None:
 
 
 def test_train_refuses_to_overwrite_a_run(tiny_run: Path) -> None:
-    before = (tiny_run / "best.pt").read_bytes()
-    proc = _run("psvrl.train", *TINY, f"hydra.run.dir={tiny_run}")
+    # every file of the first run (its .hydra record included) stays byte-identical
+    before = snapshot(tiny_run)
+    assert ".hydra/overrides.yaml" in before and "train.log" in before
+    proc = _run("psvrl.train", *TINY, "checkpoint.every=0", f"hydra.run.dir={tiny_run}")
     assert proc.returncode == 2 and "already holds a training run" in proc.stderr
-    assert (tiny_run / "best.pt").read_bytes() == before
+    assert changes(before, snapshot(tiny_run)) == []
+
+
+def test_train_log_and_file_modes(tiny_run: Path) -> None:
+    log = (tiny_run / "train.log").read_text()
+    assert "training task=qt_servo" in log and "validation at" in log and "eval.json written" in log
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("best.pt", "last.pt", "metrics.csv", "eval.json"):
+        assert (tiny_run / name).stat().st_mode & 0o777 == 0o666 & ~mask, name

@@ -2,7 +2,7 @@
 # best of the sweep recorded in docs/design.md ("Training settings"), not the thesis's
 # (which it does not give beyond the optimiser).
 defaults:
-  - a2c_schema
+  - /schema/algo/a2c@_here_
 
 name: a2c
 optimizer: adam

@@ -1,6 +1,6 @@
 # multi async collector: num_workers spawned processes, each with its own batched env.
 defaults:
-  - collector_schema
+  - /schema/collector/collector@_here_
 
 kind: multi_async
 num_workers: 4

@@ -1,6 +1,6 @@
 # multi sync collector: num_workers spawned processes, each with its own batched env.
 defaults:
-  - collector_schema
+  - /schema/collector/collector@_here_
 
 kind: multi_sync
 num_workers: 4

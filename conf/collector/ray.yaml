@@ -3,7 +3,7 @@
 # ray_address: "" starts a local Ray on num_workers CPUs (shut down at the end of the run);
 # "auto" or "ray://head:10001" attaches to an existing cluster (left running).
 defaults:
-  - collector_schema
+  - /schema/collector/collector@_here_
 
 kind: ray
 num_workers: 2

@@ -1,6 +1,6 @@
 # In-process collector over one batched env. Typed by CollectorConfig.
 defaults:
-  - collector_schema
+  - /schema/collector/collector@_here_
 
 kind: single
 num_workers: 1

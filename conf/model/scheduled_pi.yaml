@@ -2,7 +2,7 @@
 # MIMO PI with decoupling terms; no steady-state offset by construction). The network is the
 # thesis's layer sizes (§3.4.1) with tanh units. See docs/design.md ("The scheduled-PI head").
 defaults:
-  - model_schema
+  - /schema/model/model@_here_
 
 actor_hidden: [200, 200]
 actor_activation: tanh

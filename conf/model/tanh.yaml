@@ -1,6 +1,6 @@
 # The thesis's layer sizes (§3.4.1) with tanh units: the default (see docs/design.md).
 defaults:
-  - model_schema
+  - /schema/model/model@_here_
 
 actor_hidden: [200, 200]
 actor_activation: tanh

@@ -1,6 +1,6 @@
 # §3.4.1: actor 2 x 200 sigmoid, critic 1 x 100 sigmoid. Typed by ModelConfig.
 defaults:
-  - model_schema
+  - /schema/model/model@_here_
 
 actor_hidden: [200, 200]
 actor_activation: sigmoid

@@ -1,6 +1,6 @@
 # Quadruple-tank servo-tracking (thesis chapter 3). Every key is typed by QTTaskConfig.
 defaults:
-  - qt_schema
+  - /schema/task/qt@_here_
 
 name: qt_servo
 episode_steps: 1800   # 2.5 h at 5 s (§3.4)

@@ -284,6 +284,8 @@ def make_qt_env(
     task = _as_dict(task)
     if task["observation"] not in OBSERVATIONS:
         raise ValueError(f"task.observation={task['observation']!r}; allowed: {sorted(OBSERVATIONS)}")
+    if task["initial"] not in ("nominal", "random"):  # checked on every schedule, not only where it is used
+        raise ValueError(f"task.initial={task['initial']!r}; allowed: 'nominal', 'random'")
     params = plant_params(task)
     spread = float(task.get("param_spread", 0.0))
     if not 0.0 <= spread < 1.0:

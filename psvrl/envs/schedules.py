@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +19,7 @@ from tensordict import TensorDict
 from psvrl.envs.plants.quadruple_tank import steady_state_levels, steady_state_voltages
 
 __all__ = [
+    "MAX_SCHEDULE_BYTES",
     "STANDARD_SCHEDULE",
     "ReachableRegion",
     "ScheduleError",
@@ -142,20 +145,33 @@ def random_schedules(
     return torch.gather(levels, 1, seg.unsqueeze(-1).expand(n, steps, 2))
 
 
-def expand_schedule(rows: list[tuple[float, float, float]] | tuple, steps: int, dt: float) -> torch.Tensor:
+def expand_schedule(rows: Sequence[tuple[float, float, float]] | torch.Tensor, steps: int, dt: float) -> torch.Tensor:
     """Turn ``(time_s, h1_sp, h2_sp)`` rows (each holds from its time on) into ``[steps, 2]``."""
-    times = torch.tensor([r[0] for r in rows], dtype=torch.float64)
-    values = torch.tensor([[r[1], r[2]] for r in rows], dtype=torch.float32)
+    rows = torch.as_tensor(rows, dtype=torch.float64).reshape(-1, 3)
+    times = rows[:, 0].contiguous()
+    values = rows[:, 1:].to(torch.float32)
     t = torch.arange(steps, dtype=torch.float64) * dt
     idx = torch.searchsorted(times, t, right=True) - 1
     return values[idx.clamp_min(0)]
 
 
-def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> list[tuple[float, float, float]]:
-    """Read and validate a schedule file with header ``time_s,h1_sp,h2_sp``.
+# Larger schedule files are refused before reading: an episode reads only its first rows, and
+# 64 MiB is about 2.5 M rows of "time_s,h1_sp,h2_sp", months of 5 s steps.
+MAX_SCHEDULE_BYTES = 64 * 2**20
+_COLUMNS = ("time_s", "h1_sp", "h2_sp")
+
+
+def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> torch.Tensor:
+    """Read and validate a schedule file with header ``time_s,h1_sp,h2_sp``: rows ``[n, 3]`` (float64).
 
     Rows hold from their time on; the first row must be at time 0, times strictly increase,
-    levels are positive and (where ``params`` is given) reachable by the plant.
+    levels are positive and (where ``params`` is given) reachable by the plant. A UTF-8
+    byte-order mark (what spreadsheets write as "CSV UTF-8") is accepted. Files above
+    ``MAX_SCHEDULE_BYTES`` are refused unread.
+
+    A well-formed file is parsed and checked in one vectorised pass (numpy's C parser, several
+    million rows a second); only when that pass finds a fault is the file walked row by row,
+    to name the row.
 
     Raises:
         ScheduleError: naming the file, the row (1-based, the header is row 1) and the fault.
@@ -163,25 +179,72 @@ def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> lis
     path = Path(path)
     if not path.is_file():
         raise ScheduleError(f"setpoint schedule {str(path)!r}: no such file")
-    with path.open(newline="") as handle:
-        reader = csv.DictReader(handle)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in ("time_s", "h1_sp", "h2_sp") if c not in header]
-        if missing:
-            raise ScheduleError(
-                f"setpoint schedule {str(path)!r}, row 1 (header): missing column(s) {missing}; "
-                f"the header must be 'time_s,h1_sp,h2_sp', found {header}"
-            )
-        rows: list[tuple[float, float, float]] = []
+    size = path.stat().st_size
+    if size > MAX_SCHEDULE_BYTES:
+        raise ScheduleError(
+            f"setpoint schedule {str(path)!r} is {size / 2**20:.1f} MiB; the limit is "
+            f"{MAX_SCHEDULE_BYTES // 2**20} MiB (MAX_SCHEDULE_BYTES): keep the rows an episode needs"
+        )
+    rows = _read_fast(path, params)
+    return rows if rows is not None else torch.tensor(_read_checked(path, params), dtype=torch.float64)
+
+
+def _header(path: Path, handle) -> list[str]:
+    header = [h.strip() for h in next(csv.reader([handle.readline()]), [])]
+    missing = [c for c in _COLUMNS if c not in header]
+    if missing:
+        raise ScheduleError(
+            f"setpoint schedule {str(path)!r}, row 1 (header): missing column(s) {missing}; "
+            f"the header must be 'time_s,h1_sp,h2_sp', found {header}"
+        )
+    return header
+
+
+def _read_fast(path: Path, params: TensorDict | None) -> torch.Tensor | None:
+    """The rows of a valid file, or None where anything is off (then the row-by-row reader names it)."""
+    import numpy as np
+
+    with path.open(newline="", encoding="utf-8-sig") as handle:
+        header = _header(path, handle)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "input contained no data": handled below
+                data = np.loadtxt(
+                    handle, delimiter=",", ndmin=2, usecols=[header.index(c) for c in _COLUMNS], comments=None
+                )
+        except ValueError:
+            return None
+    if data.shape[0] == 0 or not np.isfinite(data).all():
+        return None
+    t, levels = data[:, 0], data[:, 1:]
+    if t[0] != 0 or (np.diff(t) <= 0).any() or (levels <= 0).any():
+        return None
+    if params is not None:
+        changes = np.r_[True, (levels[1:] != levels[:-1]).any(-1)]  # one check per held setpoint
+        if not bool(check_reachable(torch.from_numpy(levels[changes].astype(np.float32)), params).all()):
+            return None
+    return torch.from_numpy(data)
+
+
+def _read_checked(path: Path, params: TensorDict | None) -> list[tuple[float, float, float]]:
+    """Row-by-row reading that names the first faulty row (reachability checked in one batch)."""
+    rows: list[tuple[float, float, float]] = []
+    lines: list[int] = []
+    with path.open(newline="", encoding="utf-8-sig") as handle:
+        header = _header(path, handle)
+        columns = [header.index(c) for c in _COLUMNS]
+        reader = csv.reader(handle)
         for raw in reader:
-            line = reader.line_num  # the file's line (the header is row 1), blank lines counted
-            record = {k.strip(): (v or "").strip() for k, v in raw.items() if k is not None}
+            line = reader.line_num + 1  # the file's line (the header is row 1), blank lines counted
+            if not any(c.strip() for c in raw):
+                continue
+            record = {c: (raw[i].strip() if i < len(raw) else "") for c, i in zip(_COLUMNS, columns)}
             try:
-                t, h1, h2 = (float(record[c]) for c in ("time_s", "h1_sp", "h2_sp"))
+                t, h1, h2 = (float(record[c]) for c in _COLUMNS)
             except ValueError:
                 raise ScheduleError(
                     f"setpoint schedule {str(path)!r}, row {line}: values must be numbers, got "
-                    f"time_s={record.get('time_s')!r}, h1_sp={record.get('h1_sp')!r}, h2_sp={record.get('h2_sp')!r}"
+                    f"time_s={record['time_s']!r}, h1_sp={record['h1_sp']!r}, h2_sp={record['h2_sp']!r}"
                 ) from None
             where = f"setpoint schedule {str(path)!r}, row {line}"
             if not all(math.isfinite(x) for x in (t, h1, h2)):
@@ -194,15 +257,20 @@ def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> lis
                 raise ScheduleError(f"{where}: time_s={t} is not after the previous row's {rows[-1][0]}; times must increase")
             if h1 <= 0 or h2 <= 0:
                 raise ScheduleError(f"{where}: levels must be positive, got h1_sp={h1}, h2_sp={h2}")
-            if params is not None and not bool(check_reachable(torch.tensor([h1, h2]), params)):
-                v = steady_state_voltages(torch.tensor([h1, h2]), params)
-                raise ScheduleError(
-                    f"{where}: setpoint (h1_sp={h1}, h2_sp={h2}) cm is not reachable: it needs pump "
-                    f"voltages ({float(v[0]):.2f}, {float(v[1]):.2f}) V against the pump range "
-                    f"[{float(params['v_min'])}, {float(params['v_max'])}] V, or overflows a tank of "
-                    f"height {float(params['tank_height'])} cm"
-                )
             rows.append((t, h1, h2))
+            lines.append(line)
     if not rows:
         raise ScheduleError(f"setpoint schedule {str(path)!r}: no data rows after the header")
+    if params is not None:
+        levels = torch.tensor([r[1:] for r in rows])
+        bad = (~check_reachable(levels, params)).nonzero()
+        if len(bad):
+            k = int(bad[0, 0])
+            (h1, h2), v = rows[k][1:], steady_state_voltages(levels[k], params)
+            raise ScheduleError(
+                f"setpoint schedule {str(path)!r}, row {lines[k]}: setpoint (h1_sp={h1}, h2_sp={h2}) cm is not "
+                f"reachable: it needs pump voltages ({float(v[0]):.2f}, {float(v[1]):.2f}) V against the pump range "
+                f"[{float(params['v_min'])}, {float(params['v_max'])}] V, or overflows a tank of "
+                f"height {float(params['tank_height'])} cm"
+            )
     return rows

@@ -7,6 +7,7 @@ import torch
 
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, steady_state_voltages
 from psvrl.envs.schedules import (
+    MAX_SCHEDULE_BYTES,
     STANDARD_SCHEDULE,
     ReachableRegion,
     ScheduleError,
@@ -116,10 +117,10 @@ def _write(tmp_path, text: str, name: str = "sched.csv"):
 def test_read_schedule_csv_accepts_good_file(tmp_path):
     params = QuadrupleTankParams().to_tensordict()
     rows = read_schedule_csv(_write(tmp_path, GOOD), params)
-    assert rows == [(0.0, 12.0, 14.0), (1800.0, 9.0, 12.0), (3600.0, 13.0, 17.0)]
+    assert rows.tolist() == [[0.0, 12.0, 14.0], [1800.0, 9.0, 12.0], [3600.0, 13.0, 17.0]]
     # Spaces around names and values, and column order, do not matter.
     rows2 = read_schedule_csv(_write(tmp_path, " h2_sp , time_s ,h1_sp\n 14 , 0 , 12\n", "b.csv"))
-    assert rows2 == [(0.0, 12.0, 14.0)]
+    assert rows2.tolist() == [[0.0, 12.0, 14.0]]
 
 
 @pytest.mark.parametrize(
@@ -153,7 +154,7 @@ def test_read_schedule_csv_rejects_malformed(tmp_path, text, row, fault):
 
 def test_read_schedule_csv_without_params_skips_reachability(tmp_path):
     rows = read_schedule_csv(_write(tmp_path, "time_s,h1_sp,h2_sp\n0,19.5,2\n"))
-    assert rows == [(0.0, 19.5, 2.0)]
+    assert rows.tolist() == [[0.0, 19.5, 2.0]]
 
 
 def test_read_schedule_csv_missing_and_empty(tmp_path):
@@ -161,6 +162,56 @@ def test_read_schedule_csv_missing_and_empty(tmp_path):
         read_schedule_csv(tmp_path / "nope.csv")
     with pytest.raises(ScheduleError, match="no data rows"):
         read_schedule_csv(_write(tmp_path, "time_s,h1_sp,h2_sp\n"))
+
+
+def test_read_schedule_csv_accepts_a_byte_order_mark(tmp_path):
+    # what spreadsheet programs write as "CSV UTF-8"
+    path = tmp_path / "excel.csv"
+    path.write_bytes("time_s,h1_sp,h2_sp\r\n0,12,14\r\n1800,9,12\r\n".encode("utf-8-sig"))
+    rows = read_schedule_csv(path, QuadrupleTankParams().to_tensordict())
+    assert rows.tolist() == [[0.0, 12.0, 14.0], [1800.0, 9.0, 12.0]]
+
+
+def test_read_schedule_csv_refuses_a_file_over_the_limit(tmp_path):
+    path = tmp_path / "huge.csv"
+    with path.open("wb") as handle:  # sparse: over the limit without using the disk
+        handle.write(b"time_s,h1_sp,h2_sp\n0,12,14\n")
+        handle.truncate(MAX_SCHEDULE_BYTES + 1)
+    with pytest.raises(ScheduleError, match=r"huge.csv.*the limit is 64 MiB"):
+        read_schedule_csv(path)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "time_s,h1_sp,h2_sp\n0,12,14\n\n1800,9,12\n",  # a blank line
+        'time_s,h1_sp,h2_sp\n"0","12","14"\n1800,9,12\n',  # quoted values
+        "time_s,h1_sp,h2_sp,note\n0,12,14,start\n1800,9,12,down\n",  # an extra column
+    ],
+    ids=["blank-line", "quoted", "extra-column"],
+)
+def test_fast_and_row_by_row_readers_agree(tmp_path, text):
+    from psvrl.envs.schedules import _read_checked, _read_fast
+
+    path = _write(tmp_path, text)
+    params = QuadrupleTankParams().to_tensordict()
+    fast = _read_fast(path, params)
+    checked = torch.tensor(_read_checked(path, params), dtype=torch.float64)
+    assert torch.equal(read_schedule_csv(path, params), checked)
+    assert fast is None or torch.equal(fast, checked)  # the fast path may decline, never differ
+
+
+def test_long_schedule_is_read_whole_and_fast_path_checks_every_row(tmp_path):
+    n = 20_000
+    lines = ["time_s,h1_sp,h2_sp"] + [f"{5 * k},{12 if (k // 100) % 2 else 9},{14 if (k // 100) % 2 else 12}" for k in range(n)]
+    path = _write(tmp_path, "\n".join(lines) + "\n")
+    params = QuadrupleTankParams().to_tensordict()
+    rows = read_schedule_csv(path, params)
+    assert rows.shape == (n, 3) and rows[-1, 0] == 5 * (n - 1)
+    # one unreachable row at the very end is found and named by its line
+    path.write_text("\n".join(lines) + "\n99999999,12,99\n")
+    with pytest.raises(ScheduleError, match=f"row {n + 2}: setpoint .* not reachable"):
+        read_schedule_csv(path, params)
 
 
 # --------------------------------------------------------------------------- standard schedule

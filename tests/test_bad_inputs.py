@@ -1,0 +1,250 @@
+"""The bad-input table: every CLI refuses bad values with a clear message, a non-zero exit, and no file touched.
+
+Each case runs one command line in a workspace that holds earlier work (a finished run, a
+killed run, checkpoints, schedules) and checks three things: the exit status, the key words
+of the message (the value and what is allowed), and that no file or folder under the
+workspace was added, removed or changed (byte for byte, modes included).
+
+The commands run in this process (``sys.argv`` set, the module's ``main`` called, its
+``SystemExit`` caught), which is what ``python -m MODULE ARGS`` does after the imports; the
+end-to-end tests run the same entry points as real subprocesses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import io
+import os
+import shutil
+import sys
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.fs_snapshot import changes, snapshot
+
+TINY = ["collector.total_frames=512", "collector.envs_per_worker=4", "collector.frames_per_batch=128",
+        "task.episode_steps=64", "eval_every=2", "progress=false"]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Case:
+    id: str
+    module: str
+    args: tuple[str, ...]
+    code: int  # 2: refused by psvrl; 1: refused by Hydra's config check
+    words: tuple[str, ...]  # all must appear in stderr (case-insensitive)
+    absent: tuple[str, ...] = ()  # none may appear
+
+
+def _case(id: str, module: str, args: str, code: int, *words: str, absent: tuple[str, ...] = ()) -> Case:
+    return Case(id, module, tuple(args.split()), code, words, absent)
+
+
+T = " ".join(TINY)
+CASES = [
+    # --- train: config values
+    _case("train-lr-negative", "psvrl.train", f"algo.lr=-1 {T}", 2, "algo.lr=-1", "> 0"),
+    _case("train-lr-not-a-number", "psvrl.train", f"algo.lr=abc {T}", 1, "algo.lr", "abc"),
+    _case("train-unknown-key", "psvrl.train", f"algo.foo=1 {T}", 1, "foo"),
+    _case("train-unknown-algo", "psvrl.train", f"algo=ppo {T}", 1, "algo/ppo", "a2c"),
+    _case("train-schema-as-task", "psvrl.train", f"task=qt_schema {T}", 1, "task/qt_schema", "qt_servo"),
+    _case("train-unknown-task", "psvrl.train", f"task=cstr {T}", 1, "task/cstr"),
+    _case("train-plant-out-of-range", "psvrl.train", f"task.plant.gamma1=2 {T}", 2, "gamma1"),
+    _case("train-collector-kind", "psvrl.train", f"collector.kind=bogus {T}", 2, "collector.kind", "allowed"),
+    _case(
+        "train-frames-per-batch",
+        "psvrl.train",
+        "collector.frames_per_batch=100 progress=false",
+        2,
+        "frames_per_batch=100",
+        "multiple",
+    ),  # fmt: skip
+    _case("train-initial", "psvrl.train", f"task.initial=foo {T}", 2, "task.initial='foo'", "nominal"),
+    _case("train-model-head", "psvrl.train", f"model.head=bogus {T}", 2, "model.head", "allowed"),
+    _case("train-logger", "psvrl.train", f"logger=bogus {T}", 2, "logger='bogus'", "allowed"),
+    _case("train-recording-every", "psvrl.train", f"recording.every=-1 {T}", 2, "recording.every", "allowed"),
+    _case("train-bc-expert", "psvrl.train", f"algo.bc_expert=bogus {T}", 2, "algo.bc_expert", "allowed"),
+    _case(
+        "train-untrainable-task", "psvrl.train", "task=psv_interface progress=false", 2, "psv_interface", "trainable"
+    ),
+    _case("train-missing-schedule", "psvrl.train", f"task.setpoints=nope.csv {T}", 2, "nope.csv", "no such file"),
+    _case("train-bad-schedule", "psvrl.train", f"task.setpoints=bad.csv {T}", 2, "bad.csv", "row 3"),
+    # --- train: where it writes
+    _case("train-into-finished-run", "psvrl.train", f"hydra.run.dir=runs/done {T}", 2, "already holds a training run"),
+    _case("train-into-nonempty-dir", "psvrl.train", f"hydra.run.dir=. {T}", 2, "already holds", "untouched"),
+    _case("train-run-dir-is-file", "psvrl.train", f"hydra.run.dir=plain.txt {T}", 2, "plain.txt", "is a file"),
+    _case("train-new-dir-bad-value", "psvrl.train", f"hydra.run.dir=runs/new/deep algo.lr=-1 {T}", 2, "algo.lr"),
+    _case("train-out-missing-folder", "psvrl.train", f"out=nodir/eval.json {T}", 2, "nodir", "does not exist"),
+    # --- resume
+    _case("resume-missing", "psvrl.train", "resume=runs/nope", 2, "runs/nope", "no such directory"),
+    _case("resume-file", "psvrl.train", "resume=plain.txt", 2, "plain.txt", "is a file"),
+    _case("resume-not-a-run", "psvrl.train", "resume=.", 2, "not a training run"),
+    _case("resume-finished", "psvrl.train", "resume=runs/done", 2, "finished", "nothing to resume"),
+    _case("resume-no-checkpoint", "psvrl.train", "resume=runs/nockpt", 2, "no resumable checkpoint"),
+    _case("resume-changed-config", "psvrl.train", "resume=runs/killed algo.lr=0.5", 2, "algo.lr"),
+    _case("resume-in-multirun", "psvrl.train", "--multirun resume=runs/killed", 2, "multirun", "one run"),
+    # --- evaluate: policies and checkpoints
+    _case("evaluate-unknown-policy", "psvrl.evaluate", "policy=bogus", 2, "policy='bogus'", "allowed"),
+    _case("evaluate-missing-checkpoint", "psvrl.evaluate", "policy=gone.pt", 2, "gone.pt", "no such checkpoint file"),
+    _case("evaluate-empty-checkpoint", "psvrl.evaluate", "policy=empty.pt", 2, "empty.pt", "empty", "best.pt"),
+    _case("evaluate-text-checkpoint", "psvrl.evaluate", "policy=text.pt", 2, "text.pt", "not a torch checkpoint"),
+    _case(
+        "evaluate-code-checkpoint",
+        "psvrl.evaluate",
+        "policy=evil.pt",
+        2,
+        "evil.pt",
+        "not loaded",
+        absent=("weights_only", "PWNED"),
+    ),  # fmt: skip
+    _case("evaluate-foreign-torch-file", "psvrl.evaluate", "policy=other.pt", 2, "not a psvrl checkpoint"),
+    _case("evaluate-checkpoint-is-dir", "psvrl.evaluate", "policy=runs/done", 2, "directory", "best.pt"),
+    _case(
+        "evaluate-wrong-task",
+        "psvrl.evaluate",
+        "task=psv_interface policy=runs/done/best.pt",
+        2,
+        "trained on task 'qt_servo'",
+        "task=qt_servo",
+    ),  # fmt: skip
+    # --- evaluate: schedules and output paths
+    _case(
+        "evaluate-out-under-file", "psvrl.evaluate", "policy=pi out=plain.txt/x.json", 2, "plain.txt", "not a folder"
+    ),  # fmt: skip
+    _case("evaluate-out-missing-folder", "psvrl.evaluate", "policy=pi out=nodir/x.json", 2, "does not exist"),
+    _case("evaluate-out-is-dir", "psvrl.evaluate", "policy=pi out=runs", 2, "is a directory"),
+    _case("evaluate-out-proc", "psvrl.evaluate", "policy=pi out=/proc/x.json", 2, "/proc", "cannot create"),
+    _case(
+        "evaluate-schedule-too-large",
+        "psvrl.evaluate",
+        "policy=pi task.setpoints=huge.csv",
+        2,
+        "huge.csv",
+        "MiB",
+        "limit",
+    ),  # fmt: skip
+    _case(
+        "evaluate-schedule-unreachable",
+        "psvrl.evaluate",
+        "policy=pi task.setpoints=unreachable.csv",
+        2,
+        "row 3",
+        "not reachable",
+    ),  # fmt: skip
+    _case("evaluate-schedule-not-csv", "psvrl.evaluate", "policy=pi task.setpoints=sched", 2, "allowed"),
+    _case("evaluate-initial", "psvrl.evaluate", "policy=pi task.initial=foo", 2, "task.initial"),
+    _case("evaluate-seed-type", "psvrl.evaluate", "policy=pi seed=abc", 1, "seed"),
+    # --- record
+    _case("record-out-suffix", "psvrl.record", "policy=pi out=episode.txt", 2, ".rrd"),
+    _case("record-out-missing-folder", "psvrl.record", "policy=pi out=nodir/e.rrd", 2, "does not exist"),
+    _case("record-out-under-file", "psvrl.record", "policy=pi out=plain.txt/e.rrd", 2, "not a folder"),
+    _case("record-episodes", "psvrl.record", "policy=pi episodes=0", 2, "episodes=0", "allowed"),
+    _case("record-compare", "psvrl.record", "policy=pi compare=foo", 2, "compare='foo'", "allowed"),
+    _case("record-pi-twice", "psvrl.record", "policy=pi compare=pi", 2, "twice"),
+    _case(
+        "record-code-checkpoint", "psvrl.record", "policy=evil.pt out=e.rrd", 2, "not loaded", absent=("weights_only",)
+    ),  # fmt: skip
+    # --- compare, report, cohort
+    _case("compare-unknown-policy", "psvrl.compare", "--policies bogus --heldout 1", 2, "policy='bogus'"),
+    _case("compare-heldout", "psvrl.compare", "--heldout 0", 2, "--heldout=0"),
+    _case("compare-json-missing-folder", "psvrl.compare", "--policies pi --json nodir/x.json", 2, "does not exist"),
+    _case("report-no-out", "psvrl.report", "runs/done", 2, "out=DIR"),
+    _case("report-missing-input", "psvrl.report", "runs/nope out=rep", 2, "runs/nope"),
+    _case("report-out-is-file", "psvrl.report", "runs/done out=plain.txt", 2, "plain.txt", "is a file"),
+    _case("report-out-missing-parent", "psvrl.report", "runs/done out=nodir/rep", 2, "does not exist"),
+    _case("report-baseline", "psvrl.report", "runs/done out=rep baseline=mpc9", 2, "baseline", "allowed"),
+    _case("cohort-missing-dir", "psvrl.cohort", "multirun/nope", 2, "multirun/nope"),
+    _case("cohort-no-jobs", "psvrl.cohort", "nojobs", 2, "no Hydra job directory"),
+    _case("cohort-out-missing-folder", "psvrl.cohort", "runs out=nodir/c.md", 2, "does not exist"),
+]
+
+
+class _Evil:
+    """Unpickling this runs code: a checkpoint loader that is not weights-only would create PWNED."""
+
+    def __reduce__(self):
+        return (os.system, ("touch PWNED",))
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory, tiny_recorded_run: Path) -> Path:
+    """A folder with earlier work in it: finished, killed and checkpoint-less runs, files of every kind."""
+    root = tmp_path_factory.mktemp("workspace")
+    runs = root / "runs"
+    shutil.copytree(tiny_recorded_run, runs / "done")
+    shutil.copytree(tiny_recorded_run, runs / "nockpt")
+    (runs / "nockpt" / "eval.json").unlink()
+    shutil.copytree(tiny_recorded_run, runs / "killed")
+    (runs / "killed" / "eval.json").unlink()
+    (runs / "killed" / "checkpoints").mkdir()
+    shutil.copy(runs / "done" / "last.pt", runs / "killed" / "checkpoints" / "batch_00000004.pt")
+    (root / "plain.txt").write_text("not a folder\n")
+    (root / "nojobs").mkdir()
+    (root / "nojobs" / "notes.txt").write_text("no job here\n")
+    (root / "empty.pt").write_bytes(b"")
+    (root / "text.pt").write_text("hello\n")
+    torch.save({"weights": _Evil()}, root / "evil.pt")
+    torch.save({"a": torch.zeros(2)}, root / "other.pt")
+    (root / "bad.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n-5,9,12\n")
+    (root / "unreachable.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n600,12,99\n")
+    with (root / "huge.csv").open("wb") as handle:  # sparse: over the limit without the disk space
+        handle.write(b"time_s,h1_sp,h2_sp\n0,12,14\n")
+        handle.truncate(65 * 2**20)
+    return root
+
+
+def run_cli(module: str, args: tuple[str, ...], cwd: Path) -> tuple[int, str, str]:
+    """``python -m module *args`` in ``cwd``, in this process: (exit status, stdout, stderr)."""
+    mod = importlib.import_module(module)
+    out, err = io.StringIO(), io.StringIO()
+    argv, old_cwd, old_main = sys.argv, os.getcwd(), os.environ.get("HYDRA_MAIN_MODULE")
+    sys.argv = [module.replace(".", "/") + ".py", *args]
+    # Hydra finds conf/ beside the entry point's file as under `python -m`, not as package "conf"
+    os.environ["HYDRA_MAIN_MODULE"] = "__main__"
+    os.chdir(cwd)
+    code = 0
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                result = mod.main()
+                code = result if isinstance(result, int) else 0
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+            except Exception:  # a raw traceback is what a user would get: exit 1
+                traceback.print_exc()
+                code = 1
+    finally:
+        sys.argv = argv
+        os.chdir(old_cwd)
+        if old_main is None:
+            os.environ.pop("HYDRA_MAIN_MODULE", None)
+        else:
+            os.environ["HYDRA_MAIN_MODULE"] = old_main
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_table_is_large_and_covers_every_cli() -> None:
+    assert len(CASES) >= 40
+    assert len({c.id for c in CASES}) == len(CASES)
+    modules = {c.module for c in CASES}
+    assert modules >= {"psvrl.train", "psvrl.evaluate", "psvrl.record", "psvrl.report", "psvrl.compare", "psvrl.cohort"}
+    assert any(a.startswith("resume=") for c in CASES for a in c.args)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_is_refused_and_changes_nothing(case: Case, workspace: Path) -> None:
+    before = snapshot(workspace)
+    code, _, err = run_cli(case.module, case.args, workspace)
+    assert code == case.code, f"exit {code}, expected {case.code}; stderr:\n{err[-3000:]}"
+    assert "Traceback" not in err, err[-3000:]
+    low = err.lower()
+    for word in case.words:
+        assert word.lower() in low, f"{word!r} not in the message:\n{err[-2000:]}"
+    for word in case.absent:
+        assert word.lower() not in low, f"{word!r} in the message:\n{err[-2000:]}"
+    assert changes(before, snapshot(workspace)) == []
