@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 
@@ -185,8 +186,15 @@ def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> tor
             f"setpoint schedule {str(path)!r} is {size / 2**20:.1f} MiB; the limit is "
             f"{MAX_SCHEDULE_BYTES // 2**20} MiB (MAX_SCHEDULE_BYTES): keep the rows an episode needs"
         )
-    rows = _read_fast(path, params)
-    return rows if rows is not None else torch.tensor(_read_checked(path, params), dtype=torch.float64)
+    with path.open(newline="", encoding="utf-8-sig") as handle:
+        header = _header(path, handle)
+        columns = [header.index(c) for c in _COLUMNS]
+        data = _parse_fast(handle, columns)
+    lines = None  # file line of each data row: counted only where a fault must be named
+    if data is None:  # something numpy's parser does not take (quotes, short rows, text): row by row
+        data, lines = _parse_rows(path, columns)
+    _validate(path, data, lines, params)
+    return torch.from_numpy(data)
 
 
 def _header(path: Path, handle) -> list[str]:
@@ -200,77 +208,92 @@ def _header(path: Path, handle) -> list[str]:
     return header
 
 
-def _read_fast(path: Path, params: TensorDict | None) -> torch.Tensor | None:
-    """The rows of a valid file, or None where anything is off (then the row-by-row reader names it)."""
-    import numpy as np
-
-    with path.open(newline="", encoding="utf-8-sig") as handle:
-        header = _header(path, handle)
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # "input contained no data": handled below
-                data = np.loadtxt(
-                    handle, delimiter=",", ndmin=2, usecols=[header.index(c) for c in _COLUMNS], comments=None
-                )
-        except ValueError:
-            return None
-    if data.shape[0] == 0 or not np.isfinite(data).all():
+def _parse_fast(handle, columns: list[int]) -> np.ndarray | None:
+    """The rows ``[n, 3]`` as numpy's C parser reads them (blank lines skipped), or None."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "input contained no data": handled by _validate
+            return np.loadtxt(handle, delimiter=",", ndmin=2, usecols=columns, comments=None, dtype=np.float64)
+    except ValueError:
         return None
-    t, levels = data[:, 0], data[:, 1:]
-    if t[0] != 0 or (np.diff(t) <= 0).any() or (levels <= 0).any():
-        return None
-    if params is not None:
-        changes = np.r_[True, (levels[1:] != levels[:-1]).any(-1)]  # one check per held setpoint
-        if not bool(check_reachable(torch.from_numpy(levels[changes].astype(np.float32)), params).all()):
-            return None
-    return torch.from_numpy(data)
 
 
-def _read_checked(path: Path, params: TensorDict | None) -> list[tuple[float, float, float]]:
-    """Row-by-row reading that names the first faulty row (reachability checked in one batch)."""
+def _parse_rows(path: Path, columns: list[int]) -> tuple[np.ndarray, list[int]]:
+    """Row by row with the csv module: the rows ``[n, 3]`` and their file lines; names a row that is not numbers."""
     rows: list[tuple[float, float, float]] = []
     lines: list[int] = []
     with path.open(newline="", encoding="utf-8-sig") as handle:
-        header = _header(path, handle)
-        columns = [header.index(c) for c in _COLUMNS]
+        handle.readline()  # the header, checked already
         reader = csv.reader(handle)
         for raw in reader:
-            line = reader.line_num + 1  # the file's line (the header is row 1), blank lines counted
             if not any(c.strip() for c in raw):
                 continue
+            line = reader.line_num + 1  # the file's line (the header is row 1), blank lines counted
             record = {c: (raw[i].strip() if i < len(raw) else "") for c, i in zip(_COLUMNS, columns)}
             try:
-                t, h1, h2 = (float(record[c]) for c in _COLUMNS)
+                rows.append(tuple(float(record[c]) for c in _COLUMNS))
             except ValueError:
                 raise ScheduleError(
                     f"setpoint schedule {str(path)!r}, row {line}: values must be numbers, got "
                     f"time_s={record['time_s']!r}, h1_sp={record['h1_sp']!r}, h2_sp={record['h2_sp']!r}"
                 ) from None
-            where = f"setpoint schedule {str(path)!r}, row {line}"
-            if not all(math.isfinite(x) for x in (t, h1, h2)):
-                raise ScheduleError(f"{where}: values must be finite, got {t}, {h1}, {h2}")
-            if t < 0:
-                raise ScheduleError(f"{where}: time_s={t} is negative")
-            if not rows and t != 0:
-                raise ScheduleError(f"{where}: the first row must be at time_s=0 (got {t}); rows hold from their time on")
-            if rows and t <= rows[-1][0]:
-                raise ScheduleError(f"{where}: time_s={t} is not after the previous row's {rows[-1][0]}; times must increase")
-            if h1 <= 0 or h2 <= 0:
-                raise ScheduleError(f"{where}: levels must be positive, got h1_sp={h1}, h2_sp={h2}")
-            rows.append((t, h1, h2))
             lines.append(line)
-    if not rows:
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 3), lines
+
+
+def _data_line(path: Path, index: int) -> int:
+    """The file line (header = 1) of data row ``index`` (0-based), blank lines counted."""
+    with path.open(newline="", encoding="utf-8-sig") as handle:
+        handle.readline()
+        seen = -1
+        for line, text in enumerate(handle, start=2):
+            if text.strip(" \t\r\n,"):
+                seen += 1
+                if seen == index:
+                    return line
+    raise AssertionError(f"data row {index} not found in {path}")  # pragma: no cover
+
+
+def _validate(path: Path, data: np.ndarray, lines: list[int] | None, params: TensorDict | None) -> None:
+    """All rules on all rows at once; the first faulty row (in file order) is named."""
+    if data.shape[0] == 0:
         raise ScheduleError(f"setpoint schedule {str(path)!r}: no data rows after the header")
-    if params is not None:
-        levels = torch.tensor([r[1:] for r in rows])
-        bad = (~check_reachable(levels, params)).nonzero()
-        if len(bad):
-            k = int(bad[0, 0])
-            (h1, h2), v = rows[k][1:], steady_state_voltages(levels[k], params)
-            raise ScheduleError(
-                f"setpoint schedule {str(path)!r}, row {lines[k]}: setpoint (h1_sp={h1}, h2_sp={h2}) cm is not "
-                f"reachable: it needs pump voltages ({float(v[0]):.2f}, {float(v[1]):.2f}) V against the pump range "
-                f"[{float(params['v_min'])}, {float(params['v_max'])}] V, or overflows a tank of "
-                f"height {float(params['tank_height'])} cm"
-            )
-    return rows
+    t, h1, h2 = data[:, 0], data[:, 1], data[:, 2]
+    previous = np.r_[-np.inf, t[:-1]]
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(data).all(-1)
+        faults = [
+            (~finite, lambda k: f"values must be finite, got {t[k]}, {h1[k]}, {h2[k]}"),
+            (t < 0, lambda k: f"time_s={t[k]} is negative"),
+            (
+                (np.arange(len(t)) == 0) & (t != 0),
+                lambda k: f"the first row must be at time_s=0 (got {t[k]}); rows hold from their time on",
+            ),
+            (
+                (np.arange(len(t)) > 0) & (t <= previous),
+                lambda k: f"time_s={t[k]} is not after the previous row's {previous[k]}; times must increase",
+            ),
+            ((h1 <= 0) | (h2 <= 0), lambda k: f"levels must be positive, got h1_sp={h1[k]}, h2_sp={h2[k]}"),
+        ]
+        if params is not None:
+            levels = data[:, 1:]
+            held = np.flatnonzero(np.r_[True, (levels[1:] != levels[:-1]).any(-1)] & finite)  # one check a setpoint
+            reachable = check_reachable(torch.from_numpy(levels[held].astype(np.float32)), params).numpy()
+            unreachable = np.zeros(len(t), dtype=bool)
+            unreachable[held[~reachable]] = True
+
+            def message(k: int) -> str:
+                v = steady_state_voltages(torch.tensor([h1[k], h2[k]], dtype=torch.float32), params)
+                return (
+                    f"setpoint (h1_sp={h1[k]}, h2_sp={h2[k]}) cm is not reachable: it needs pump voltages "
+                    f"({float(v[0]):.2f}, {float(v[1]):.2f}) V against the pump range "
+                    f"[{float(params['v_min'])}, {float(params['v_max'])}] V, or overflows a tank of height "
+                    f"{float(params['tank_height'])} cm"
+                )
+
+            faults.append((unreachable, message))
+    first = [(int(np.argmax(mask)), n) for n, (mask, _) in enumerate(faults) if mask.any()]
+    if first:
+        k, n = min(first)
+        line = lines[k] if lines is not None else _data_line(path, k)
+        raise ScheduleError(f"setpoint schedule {str(path)!r}, row {line}: {faults[n][1](k)}")

@@ -190,15 +190,18 @@ def test_read_schedule_csv_refuses_a_file_over_the_limit(tmp_path):
     ],
     ids=["blank-line", "quoted", "extra-column"],
 )
-def test_fast_and_row_by_row_readers_agree(tmp_path, text):
-    from psvrl.envs.schedules import _read_checked, _read_fast
+def test_fast_and_row_by_row_parsers_agree(tmp_path, text):
+    from psvrl.envs.schedules import _header, _parse_fast, _parse_rows
 
     path = _write(tmp_path, text)
-    params = QuadrupleTankParams().to_tensordict()
-    fast = _read_fast(path, params)
-    checked = torch.tensor(_read_checked(path, params), dtype=torch.float64)
-    assert torch.equal(read_schedule_csv(path, params), checked)
-    assert fast is None or torch.equal(fast, checked)  # the fast path may decline, never differ
+    with path.open(newline="") as handle:
+        header = _header(path, handle)
+        columns = [header.index(c) for c in ("time_s", "h1_sp", "h2_sp")]
+        fast = _parse_fast(handle, columns)
+    rows, lines = _parse_rows(path, columns)
+    assert lines == [2, 4] if "\n\n" in text else lines == [2, 3]
+    assert torch.equal(read_schedule_csv(path, QuadrupleTankParams().to_tensordict()), torch.from_numpy(rows))
+    assert fast is None or (fast == rows).all()  # numpy's parser may decline a file, never read it otherwise
 
 
 def test_long_schedule_is_read_whole_and_fast_path_checks_every_row(tmp_path):
