@@ -30,7 +30,6 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -38,13 +37,25 @@ import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
+
+from psvrl.gym_common import import_torchrl  # noqa: I001  (before anything imports torchrl)
+from psvrl.gym_qt import QuadrupleTankGymEnv, QuadrupleTankVectorEnv, task_dict
 from torchrl.envs.utils import step_mdp
 
-__all__ = ["ENV_IDS", "PSVInterfaceGymEnv", "QuadrupleTankGymEnv", "TorchRLGymEnv", "register_envs"]
+__all__ = [
+    "ENV_IDS",
+    "PSVInterfaceGymEnv",
+    "QuadrupleTankGymEnv",
+    "QuadrupleTankVectorEnv",
+    "TorchRLGymEnv",
+    "import_torchrl",
+    "register_envs",
+]
 
+# id -> (entry point, vector entry point, max_episode_steps: the task's default length)
 ENV_IDS = {
-    "psvrl/QuadrupleTank-v0": "psvrl.gym:QuadrupleTankGymEnv",
-    "psvrl/PSVInterface-v0": "psvrl.gym:PSVInterfaceGymEnv",
+    "psvrl/QuadrupleTank-v0": ("psvrl.gym_qt:QuadrupleTankGymEnv", "psvrl.gym_qt:QuadrupleTankVectorEnv", 1800),
+    "psvrl/PSVInterface-v0": ("psvrl.gym:PSVInterfaceGymEnv", None, 4000),
 }
 
 
@@ -120,38 +131,6 @@ class TorchRLGymEnv(gymnasium.Env):
         return obs, reward, terminated, truncated, info
 
 
-def _task(defaults: Any, task: Mapping | Any | None) -> dict:
-    base = dataclasses.asdict(defaults)
-    if task is None:
-        return base
-    overrides = dataclasses.asdict(task) if dataclasses.is_dataclass(task) else dict(task)
-    unknown = sorted(set(overrides) - set(base))
-    if unknown:
-        raise ValueError(f"unknown task field(s) {unknown}; allowed: {sorted(base)}")
-    return {**base, **overrides}
-
-
-class QuadrupleTankGymEnv(TorchRLGymEnv):
-    """``psvrl/QuadrupleTank-v0``: the quadruple-tank servo task (chapter 3), one env.
-
-    Observation: the task's normalised flat observation (``task.observation``); action:
-    ``Box(-1, 1)^2`` mapped onto the voltage moves ``±dv_max`` (eqs 3.14-3.15); reward eq
-    3.18; truncated after ``task.episode_steps`` (1800 = 2.5 h, §3.4).
-    """
-
-    def __init__(self, task: Mapping | Any | None = None, *, seed: int = 0, render_mode: str | None = None) -> None:
-        from psvrl.config import QTTaskConfig
-        from psvrl.envs.factory import make_qt_env
-
-        super().__init__(
-            make_qt_env,
-            _task(QTTaskConfig(), task),
-            seed=seed,
-            info_keys=[("measurement", "h"), ("setpoint", "h"), ("plant", "v")],
-            render_mode=render_mode,
-        )
-
-
 class PSVInterfaceGymEnv(TorchRLGymEnv):
     """``psvrl/PSVInterface-v0``: the PSV interface-level task (§4.3.5), one env.
 
@@ -166,7 +145,7 @@ class PSVInterfaceGymEnv(TorchRLGymEnv):
 
         super().__init__(
             make_psv_env,
-            _task(PSVTaskConfig(), task),
+            task_dict(PSVTaskConfig(), task),
             seed=seed,
             info_keys=[
                 ("measurement", "interface"),
@@ -183,9 +162,11 @@ class PSVInterfaceGymEnv(TorchRLGymEnv):
 
 def register_envs() -> None:
     """Register :data:`ENV_IDS` with gymnasium (again importing this module is harmless)."""
-    for env_id, entry_point in ENV_IDS.items():
+    for env_id, (entry_point, vector_entry_point, max_steps) in ENV_IDS.items():
         if env_id not in gymnasium.registry:
-            gymnasium.register(id=env_id, entry_point=entry_point)
+            gymnasium.register(
+                id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point, max_episode_steps=max_steps
+            )
 
 
 register_envs()
