@@ -1,0 +1,269 @@
+"""psvrl's gymnasium envs as gymnasium and Stable-Baselines3 users meet them, against pc-gym.
+
+``python -m benchmarks.gym_clients`` (needs the ``bench`` extra: stable-baselines3, pcgym)
+prints, all measured in one run:
+
+* env-steps/s with random actions in [-1, 1] (drawn beforehand, resets included where an
+  episode ends) of ``gymnasium.make(id)`` (the wrappers gymnasium adds included) for
+  ``psvrl/QuadrupleTank-v0`` and ``psvrl/PSVInterface-v0``, beside pc-gym's ``four_tank``
+  (casadi integration; the set-up of pc-gym's own four-tank example: 60 steps over 1000 s,
+  setpoints on h3, h4; an episode also ends where its integrator fails, see
+  :class:`EndOnIntegratorFailure`), the baseline of every ratio;
+* for one copy, the quadruple tank's step alone in Python floats (the single env's path),
+  numpy (the vector env's) and one-thread torch (the TorchRL env's ``_step_core``): why the
+  single env computes in floats;
+* env-steps/s of the vector envs (``gymnasium.make_vec(id, num_envs=N,
+  vectorization_mode="vector_entry_point")``) at N = 1, 16, 256, 1024, and the seconds of
+  their first reset;
+* SB3 PPO training frames/s (``model.learn``) on psvrl's vector env through
+  :func:`psvrl.sb3.make_sb3_vec_env` beside SB3 PPO on pc-gym's four_tank in SB3's
+  ``DummyVecEnv`` with the same number of envs and the same PPO settings.
+
+Timings on a shared machine vary by 30-40 % between runs: compare the ratios of one run.
+Torch runs with one thread.
+
+Examples:
+    python -m benchmarks.gym_clients
+    python -m benchmarks.gym_clients --quick --json gym_bench.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import torch
+
+import psvrl.gym  # noqa: F401  (registers the ids)
+from psvrl.config import QTTaskConfig
+from psvrl.envs.factory import make_qt_env
+from psvrl.envs.quadruple_tank import _step_core
+from psvrl.gym_qt import _QTCopies, _QTOne, task_dict
+
+__all__ = ["EndOnIntegratorFailure", "bench_one_copy", "bench_ppo", "bench_single", "bench_vector", "format_report", "main", "pcgym_four_tank"]
+
+QT, PSV = "psvrl/QuadrupleTank-v0", "psvrl/PSVInterface-v0"
+SIZES = (1, 16, 256, 1024)
+QUICK_SIZES = (1, 16)
+
+
+class EndOnIntegratorFailure(gymnasium.Wrapper):
+    """Ends pc-gym's episode (truncated, reward 0, the last observation) where casadi's CVODES fails.
+
+    pc-gym's four_tank takes ``sqrt(2 g h)`` of every level without a clip; a policy that
+    holds a pump near 0 V empties a tank within a few of its 16.7 s steps and the integrator
+    stops with ``CV_REPTD_RHSFUNC_ERR``. Early PPO policies do that, so without this wrapper
+    SB3 PPO on four_tank crashes. The failed call is timed with the rest.
+    """
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._last = obs
+        return obs, info
+
+    def step(self, action):
+        try:
+            obs, reward, terminated, truncated, info = self.env.step(action)
+        except RuntimeError:
+            return self._last, 0.0, False, True, {"integrator_failure": True}
+        self._last = obs
+        return obs, reward, terminated, truncated, info
+
+
+def pcgym_four_tank() -> gymnasium.Env:
+    """pc-gym's ``four_tank`` as its own four-tank example sets it up (casadi, 60 steps of 1000/60 s).
+
+    Wrapped in :class:`EndOnIntegratorFailure`.
+    """
+    import pcgym
+
+    nsteps, tsim = 60, 1000
+    setpoints = {"h3": [0.5] * 30 + [0.1] * 30, "h4": [0.2] * 30 + [0.3] * 30}
+    params = {
+        "N": nsteps,
+        "tsim": tsim,
+        "SP": setpoints,
+        "o_space": {"low": np.zeros(6), "high": np.full(6, 0.5)},
+        "a_space": {"low": np.zeros(2), "high": np.full(2, 10.0)},
+        "x0": np.array([0.141, 0.112, 0.072, 0.42, 0.5, 0.2]),
+        "model": "four_tank",
+        "normalise_a": True,
+        "normalise_o": True,
+        "noise": True,
+        "noise_percentage": 0.001,
+        "integration_method": "casadi",
+    }
+    return EndOnIntegratorFailure(pcgym.make_env(params))
+
+
+def _rate(step: Callable[[int], None], seconds: float, per_call: int = 1) -> float:
+    """Calls of ``step(i)`` per second over about ``seconds`` (after one warm-up call), times ``per_call``."""
+    step(0)
+    calls, start = 0, time.perf_counter()
+    while True:
+        for _ in range(64):
+            step(calls)
+            calls += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= seconds:
+            return calls * per_call / elapsed
+
+
+def bench_single(make: Callable[[], gymnasium.Env], seconds: float) -> float:
+    """Env-steps/s of one gymnasium env under random actions, resetting where an episode ends."""
+    env = make()
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (4096, *env.action_space.shape)).astype(np.float32)
+
+    def step(i: int) -> None:
+        _, _, terminated, truncated, _ = env.step(actions[i % 4096])
+        if terminated or truncated:
+            env.reset()
+
+    return _rate(step, seconds)
+
+
+def bench_vector(env_id: str, n: int, seconds: float, **kwargs) -> tuple[float, float]:
+    """Env-steps/s of the vector env of ``env_id`` with ``n`` copies, and its first reset's seconds."""
+    env = gymnasium.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
+    start = time.perf_counter()
+    env.reset(seed=0)
+    reset_s = time.perf_counter() - start
+    actions = np.random.default_rng(0).uniform(-1, 1, (64, *env.action_space.shape)).astype(np.float32)
+    return _rate(lambda i: env.step(actions[i % 64]), seconds, per_call=n), reset_s
+
+
+def bench_one_copy(seconds: float) -> dict[str, float]:
+    """Steps/s of the quadruple tank's step alone for one copy: floats, numpy, one-thread torch."""
+    task = task_dict(QTTaskConfig(), None)
+    one = _QTOne(task, 0)
+    one.reset_copy(0, 0)
+    copies = _QTCopies(task, 1, 0)
+    copies.reset_copies(np.ones(1, bool))
+    a = np.zeros((1, 2), np.float32)
+    env = make_qt_env(task, num_envs=1, seed=0).base_env
+    td = env.reset()
+    v_min, v_max, coeffs = env._step_constants()
+    args = (td["plant", "h"], td["plant", "v"], td["time_step"], td["setpoint", "h"], torch.zeros(1, 2), env.schedule,
+            env._copy_index, None, v_min, v_max, coeffs, env.dt, env.substeps, env.dv_max, env.reward_lambda, 0.0)
+
+    def floats(i: int) -> None:
+        one.step_one(0.0, 0.0, None)
+        one._t = 0  # stay inside the episode
+
+    def numpy_step(i: int) -> None:
+        copies.step(a, None)
+        copies.t[:] = 0
+
+    return {
+        "floats": _rate(floats, seconds),
+        "numpy": _rate(numpy_step, seconds),
+        "torch": _rate(lambda i: _step_core(*args), seconds),
+    }
+
+
+def bench_ppo(make_venv: Callable[[], object], frames: int, **ppo_kwargs) -> float:
+    """SB3 PPO training frames/s (``learn``, rollouts and updates) on the VecEnv ``make_venv()`` gives."""
+    from stable_baselines3 import PPO
+
+    model = PPO("MlpPolicy", make_venv(), seed=0, device="cpu", **ppo_kwargs)
+    start = time.perf_counter()
+    model.learn(frames)
+    return frames / (time.perf_counter() - start)
+
+
+def _pcgym_venv(n: int):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+
+    return VecMonitor(DummyVecEnv([pcgym_four_tank for _ in range(n)]))
+
+
+def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frames: int = 8192) -> dict:
+    """Every measurement of the report, in one process."""
+    from psvrl.sb3 import make_sb3_vec_env
+
+    sizes = QUICK_SIZES if quick else SIZES
+    out: dict = {"single": {}, "vector": {}, "ppo": {}}
+    out["single"]["pcgym_four_tank"] = bench_single(pcgym_four_tank, seconds)
+    out["single"][QT] = bench_single(lambda: gymnasium.make(QT), seconds)
+    out["single"][PSV] = bench_single(lambda: gymnasium.make(PSV), seconds)
+    out["one_copy"] = bench_one_copy(seconds / 2)
+    for env_id in (QT, PSV):
+        if gymnasium.spec(env_id).vector_entry_point is None:
+            continue
+        out["vector"][env_id] = {}
+        for n in sizes:
+            rate, reset_s = bench_vector(env_id, n, seconds)
+            out["vector"][env_id][n] = {"steps_per_s": rate, "reset_s": reset_s}
+    n, frames = ppo_envs, ppo_frames
+    settings = {"n_steps": max(frames // (4 * n), 8), "batch_size": 256, "n_epochs": 4}
+    out["ppo"] = {
+        "n_envs": n,
+        "frames": frames,
+        "settings": settings,
+        "pcgym_four_tank": bench_ppo(lambda: _pcgym_venv(n), frames, **settings),
+        QT: bench_ppo(lambda: make_sb3_vec_env(QT, n_envs=n, seed=0), frames, **settings),
+    }
+    out["machine"] = {"python": sys.version.split()[0], "torch": torch.__version__, "cpus": os.cpu_count(),
+                      "platform": platform.platform()}
+    return out
+
+
+def format_report(res: dict) -> str:
+    """Markdown tables of :func:`run`'s results, every rate also as a multiple of pc-gym's."""
+    base = res["single"]["pcgym_four_tank"]
+    lines = ["| env (one copy, `gymnasium.make`) | steps/s | × pc-gym four_tank |", "|---|---:|---:|"]
+    for name, rate in res["single"].items():
+        lines.append(f"| {name} | {rate:,.0f} | {rate / base:.1f} |")
+    one = res["one_copy"]
+    lines += ["", "| QT step alone, one copy | steps/s | × torch |", "|---|---:|---:|"]
+    for name in ("floats", "numpy", "torch"):
+        lines.append(f"| {name} | {one[name]:,.0f} | {one[name] / one['torch']:.1f} |")
+    lines += ["", "| vector env (`make_vec`, vector_entry_point) | N | steps/s | × pc-gym four_tank | first reset s |",
+              "|---|---:|---:|---:|---:|"]
+    for env_id, rows in res["vector"].items():
+        for n, row in rows.items():
+            lines.append(f"| {env_id} | {n} | {row['steps_per_s']:,.0f} | {row['steps_per_s'] / base:,.0f} | "
+                         f"{row['reset_s']:.3f} |")
+    ppo = res["ppo"]
+    s = ppo["settings"]
+    lines += ["", f"| SB3 PPO, {ppo['n_envs']} envs, {ppo['frames']} frames (n_steps={s['n_steps']}, "
+              f"batch_size={s['batch_size']}, n_epochs={s['n_epochs']}) | frames/s | × pc-gym |", "|---|---:|---:|"]
+    for name in ("pcgym_four_tank", QT):
+        label = "pc-gym four_tank in `DummyVecEnv`" if name == "pcgym_four_tank" else f"{name} via `psvrl.sb3`"
+        lines.append(f"| {label} | {ppo[name]:,.0f} | {ppo[name] / ppo['pcgym_four_tank']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="N = 1, 16 only, shorter timings, fewer PPO frames")
+    parser.add_argument("--seconds", type=float, default=None, help="seconds per timed row (default 2, quick 0.5)")
+    parser.add_argument("--ppo-envs", type=int, default=16)
+    parser.add_argument("--ppo-frames", type=int, default=None, help="default 8192 (quick 1024)")
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore", category=FutureWarning)  # pc-gym's imports announce numpy changes
+    seconds = args.seconds or (0.5 if args.quick else 2.0)
+    frames = args.ppo_frames or (1024 if args.quick else 8192)
+    res = run(quick=args.quick, seconds=seconds, ppo_envs=args.ppo_envs, ppo_frames=frames)
+    print(format_report(res))
+    if args.json is not None:
+        tmp = args.json.with_suffix(args.json.suffix + ".tmp")
+        tmp.write_text(json.dumps(res, indent=2, default=str))
+        os.replace(tmp, args.json)  # atomic: a reader never sees half a file
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
