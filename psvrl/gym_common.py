@@ -13,9 +13,13 @@ import math
 import multiprocessing
 from collections.abc import Sequence
 
+import gymnasium
 import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
 
-__all__ = ["Canvas", "check_action", "final_info", "import_torchrl", "seeds_for"]
+__all__ = ["BatchedVectorEnv", "Canvas", "check_action", "final_info", "import_torchrl", "seeds_for"]
 
 
 def import_torchrl() -> None:
@@ -79,6 +83,110 @@ def final_info(ended: np.ndarray, final_obs: np.ndarray, infos: dict) -> dict:
         obs[i] = final_obs[i].copy()  # copies: the caller overwrites these rows with the reset's
         info[i] = {k: np.copy(v[i]) for k, v in infos.items() if not k.startswith("_")}
     return {"final_obs": obs, "_final_obs": ended.copy(), "final_info": info, "_final_info": ended.copy()}
+
+
+class BatchedVectorEnv(gymnasium.vector.VectorEnv):
+    """A gymnasium 1.x vector env over one batched set of task copies (gymnasium's autoreset modes).
+
+    ``copies`` holds the batched state and provides ``low``/``high`` (the single observation
+    bounds), ``max_steps``, ``generator`` (the batched draws), ``reset_copies(mask)`` (one
+    batched reset), ``reset_copy(i, seed)`` (copy ``i`` on its own seed), ``advance(actions)``
+    (normalised actions ``[N, *action_shape]`` -> ``(reward [N], truncated [N])``),
+    ``observation()`` ``[N, D]``, ``info()`` (arrays ``[N, ...]``) and ``draw(i)`` (an RGB image).
+    Subclasses document the task; this class is gymnasium's contract.
+    """
+
+    def __init__(
+        self,
+        copies,
+        action_shape: tuple[int, ...],
+        *,
+        render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        max_episode_steps: int | None = None,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
+        try:
+            self.autoreset_mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            allowed = [m.value for m in AutoresetMode]
+            raise ValueError(f"autoreset_mode={autoreset_mode!r}; allowed: {allowed}") from None
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
+        self._copies = copies
+        self.num_envs, self.render_mode = int(copies.n), render_mode
+        if max_episode_steps is not None:  # what gymnasium's TimeLimit does for the single env
+            if not (isinstance(max_episode_steps, (int, np.integer)) and max_episode_steps >= 1):
+                raise ValueError(f"max_episode_steps={max_episode_steps!r}; allowed: an integer >= 1 or None")
+            copies.max_steps = min(copies.max_steps, int(max_episode_steps))
+        self._action_shape = tuple(action_shape)
+        self.single_observation_space = spaces.Box(copies.low, copies.high, dtype=np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=self._action_shape, dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._ended = np.zeros(self.num_envs, bool)
+        self._was_reset = False
+
+    @staticmethod
+    def _check_num_envs(num_envs) -> None:
+        if not (isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, bool) and num_envs >= 1):
+            raise ValueError(f"num_envs={num_envs!r}; allowed: an integer >= 1")
+
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None
+    ) -> tuple[np.ndarray, dict]:
+        mask = np.ones(self.num_envs, bool)
+        if options is not None and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"])
+            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},)")
+        copies = self._copies
+        if seed is None or isinstance(seed, (int, np.integer)):
+            if seed is not None:  # one seed: the batched generator, as the TorchRL env's set_seed(seed)
+                copies.generator.manual_seed(int(seed))
+            copies.reset_copies(mask)
+        else:  # one seed per copy: each starts as the single env reset with its seed
+            seeds = seeds_for(seed, self.num_envs)
+            for i in np.flatnonzero(mask):
+                if seeds[i] is None:
+                    raise ValueError("reset(seed=[...]) needs an int for every copy it resets")
+                copies.reset_copy(int(i), seeds[i])
+        self._ended[mask] = False
+        self._was_reset = True
+        return copies.observation(), copies.info()
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        if not self._was_reset:
+            raise RuntimeError("step() called before reset(): call reset() first")
+        a = check_action(actions, self._action_shape, batch=self.num_envs)
+        copies = self._copies
+        restart = self._ended.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
+        if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
+            raise RuntimeError(
+                f"copies {np.flatnonzero(self._ended).tolist()} ended: reset them with "
+                "reset(options={'reset_mask': mask}) before step() (autoreset_mode='Disabled')"
+            )
+        reward, truncated = copies.advance(a)
+        terminated = np.zeros(self.num_envs, bool)
+        if restart is not None and restart.any():  # NextStep: this step restarts them instead
+            copies.reset_copies(restart)
+            reward[restart], truncated[restart] = 0.0, False
+        obs, info = copies.observation(), copies.info()
+        self._ended = truncated.copy()
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and truncated.any():
+            info.update(final_info(truncated, obs, info))
+            copies.reset_copies(truncated)
+            fresh, fresh_info = copies.observation(), copies.info()
+            obs[truncated] = fresh[truncated]
+            for k, v in fresh_info.items():
+                info[k][truncated] = v[truncated]
+            self._ended[:] = False
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return tuple(self._copies.draw(i) for i in range(self.num_envs))
 
 
 class Canvas:

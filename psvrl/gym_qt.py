@@ -19,7 +19,7 @@ TorchRL env. Both are tested in ``tests/test_gym_qt.py``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium
@@ -27,10 +27,9 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
-from gymnasium.vector.utils import batch_space
 from tensordict import TensorDict
 
-from psvrl.gym_common import Canvas, check_action, final_info, seeds_for  # noqa: I001  (imports torchrl first)
+from psvrl.gym_common import BatchedVectorEnv, Canvas, check_action  # noqa: I001  (imports torchrl first)
 from psvrl.config import QTTaskConfig
 from psvrl.envs.factory import ErrorIntegral, SquaredErrorReward, make_qt_env
 from psvrl.envs.plants.quadruple_tank import plant_coefficients
@@ -257,6 +256,13 @@ class _QTCopies:
         """``Box(-1, 1)`` onto the voltage moves ``±dv_max`` (clipping values outside)."""
         return np.clip(a, -1.0, 1.0) * np.float32(self.dv_max)
 
+    def advance(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One step of all copies with normalised actions ``a`` [N, 2]; noise drawn as the TorchRL env does."""
+        noise = None
+        if self.noise_std != 0.0:
+            noise = torch.randn((self.n, 4), generator=self.generator).numpy()
+        return self.step(self.scale_action(a), noise)
+
     def draw(self, i: int) -> np.ndarray:
         """Copy ``i`` as an RGB image: tanks 3, 4 above tanks 1, 2, setpoints red, pumps green."""
         canvas = Canvas(256, 256)
@@ -441,7 +447,7 @@ class QuadrupleTankGymEnv(gymnasium.Env):
         return self._copies.draw(0)
 
 
-class QuadrupleTankVectorEnv(gymnasium.vector.VectorEnv):
+class QuadrupleTankVectorEnv(BatchedVectorEnv):
     """``num_envs`` copies of ``psvrl/QuadrupleTank-v0`` stepped as one batched plant.
 
     ``gymnasium.make_vec("psvrl/QuadrupleTank-v0", num_envs=N, vectorization_mode="vector_entry_point")``.
@@ -481,83 +487,7 @@ class QuadrupleTankVectorEnv(gymnasium.vector.VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         max_episode_steps: int | None = None,
     ) -> None:
-        if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
-            raise ValueError(f"num_envs={num_envs!r}; allowed: an integer >= 1")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
-        try:
-            self.autoreset_mode = AutoresetMode(autoreset_mode)
-        except ValueError:
-            allowed = [m.value for m in AutoresetMode]
-            raise ValueError(f"autoreset_mode={autoreset_mode!r}; allowed: {allowed}") from None
-        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
-        self.num_envs, self.render_mode = int(num_envs), render_mode
-        self._copies = _QTCopies(task_dict(QTTaskConfig(), task), self.num_envs, int(seed))
-        if max_episode_steps is not None:  # what gymnasium's TimeLimit does for the single env
-            if not (isinstance(max_episode_steps, (int, np.integer)) and max_episode_steps >= 1):
-                raise ValueError(f"max_episode_steps={max_episode_steps!r}; allowed: an integer >= 1 or None")
-            self._copies.max_steps = min(self._copies.max_steps, int(max_episode_steps))
-        self.single_observation_space = spaces.Box(self._copies.low, self._copies.high, dtype=np.float32)
-        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._ended = np.zeros(self.num_envs, bool)
-        self._was_reset = False
-        self._noise = self._copies.noise_std != 0.0
-
-    def reset(
-        self, *, seed: int | Sequence[int | None] | None = None, options: dict | None = None
-    ) -> tuple[np.ndarray, dict]:
-        mask = np.ones(self.num_envs, bool)
-        if options is not None and "reset_mask" in options:
-            mask = np.asarray(options["reset_mask"])
-            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
-                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},)")
-        copies = self._copies
-        if seed is None or isinstance(seed, (int, np.integer)):
-            if seed is not None:  # one seed: the batched plant's generator, as TorchRL's env.set_seed(seed)
-                copies.generator.manual_seed(int(seed))
-            copies.reset_copies(mask)
-        else:  # one seed per copy: each starts as the single env reset with its seed
-            seeds = seeds_for(seed, self.num_envs)
-            for i in np.flatnonzero(mask):
-                if seeds[i] is None:
-                    raise ValueError("reset(seed=[...]) needs an int for every copy it resets")
-                copies.reset_copy(int(i), seeds[i])
-        self._ended[mask] = False
-        self._was_reset = True
-        return self._copies.observation(), self._copies.info()
-
-    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-        if not self._was_reset:
-            raise RuntimeError("step() called before reset(): call reset() first")
-        a = check_action(actions, (2,), batch=self.num_envs)
-        copies = self._copies
-        restart = self._ended.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
-        if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
-            raise RuntimeError(
-                f"copies {np.flatnonzero(self._ended).tolist()} ended: reset them with "
-                "reset(options={'reset_mask': mask}) before step() (autoreset_mode='Disabled')"
-            )
-        noise = torch.randn((self.num_envs, 4), generator=copies.generator).numpy() if self._noise else None
-        reward, truncated = copies.step(copies.scale_action(a), noise)
-        terminated = np.zeros(self.num_envs, bool)
-        if restart is not None and restart.any():  # NextStep: this step restarts them instead
-            copies.reset_copies(restart)
-            reward[restart], truncated[restart] = 0.0, False
-        obs, info = copies.observation(), copies.info()
-        self._ended = truncated.copy()
-        if self.autoreset_mode == AutoresetMode.SAME_STEP and truncated.any():
-            info.update(final_info(truncated, obs, info))
-            copies.reset_copies(truncated)
-            fresh, fresh_info = copies.observation(), copies.info()
-            obs[truncated] = fresh[truncated]
-            for k, v in fresh_info.items():
-                info[k][truncated] = v[truncated]
-            self._ended[:] = False
-        return obs, reward, terminated, truncated, info
-
-    def render(self) -> tuple[np.ndarray, ...] | None:
-        if self.render_mode != "rgb_array":
-            return None
-        return tuple(self._copies.draw(i) for i in range(self.num_envs))
+        self._check_num_envs(num_envs)
+        copies = _QTCopies(task_dict(QTTaskConfig(), task), int(num_envs), int(seed))
+        super().__init__(copies, (2,), render_mode=render_mode, autoreset_mode=autoreset_mode,
+                         max_episode_steps=max_episode_steps)
