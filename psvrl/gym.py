@@ -3,21 +3,26 @@
 ``import psvrl.gym`` registers
 
 * ``psvrl/QuadrupleTank-v0``: the quadruple-tank servo task (thesis chapter 3,
-  :func:`psvrl.envs.factory.make_qt_env`);
+  :func:`psvrl.envs.factory.make_qt_env`), :mod:`psvrl.gym_qt`;
 * ``psvrl/PSVInterface-v0``: the PSV interface-level task (thesis §4.3.5,
-  :func:`psvrl.envs.psv_factory.make_psv_env`).
+  :func:`psvrl.envs.psv_factory.make_psv_env`), :mod:`psvrl.gym_psv`.
 
-Each is a single-env numpy :class:`gymnasium.Env` over the task's batched TorchRL env at batch
-size ``()``, with its transforms: the observation is the task's flat, normalised
-``"observation"`` (float32), the action a float32 ``Box(-1, 1)`` mapped affinely onto the
-env's action bounds, ``reset(seed=...)`` reseeds the env (the same seed gives the same
-episode), and an episode ends in ``truncated`` at the task's length (it never terminates).
-``info`` carries the named measurements and setpoints of the step. Keyword arguments of
-``gymnasium.make`` go to the task: ``gymnasium.make("psvrl/PSVInterface-v0",
-task={"ore": "noise", "episode_hours": 400}, seed=3)``.
+Each id has a single env (``gymnasium.make``) and a vector env on one batched plant
+(``gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")``), both
+following the TorchRL task env of the same seed and actions. The observation is the task's
+flat, normalised ``"observation"`` (float32) in a Box with finite bounds from the physical
+ranges, the action a float32 ``Box(-1, 1)`` mapped onto the env's action bounds,
+``reset(seed=...)`` reseeds the env (the same seed gives the same episode), and an episode
+ends in ``truncated`` at the task's length (it never terminates; ``max_episode_steps`` is
+registered: 1800 and 4000). ``render_mode="rgb_array"`` draws the plant. ``info`` carries
+the named measurements and setpoints of the step. Keyword arguments of ``gymnasium.make`` go
+to the task: ``gymnasium.make("psvrl/PSVInterface-v0", task={"ore": "noise", "episode_hours":
+400}, seed=3)``. :mod:`psvrl.sb3` hands the vector envs to Stable-Baselines3.
 
-Gymnasium 1.x has no plugin entry points: a process that did not import this module can use
-the ``"psvrl.gym:psvrl/QuadrupleTank-v0"`` form of the id, which imports it first (needed by
+Importing this module does not change the process's multiprocessing start method (TorchRL
+would set ``spawn``; see :func:`psvrl.gym_common.import_torchrl`). Gymnasium 1.x has no
+plugin entry points: a process that did not import this module can use the
+``"psvrl.gym:psvrl/QuadrupleTank-v0"`` form of the id, which imports it first (needed by
 ``AsyncVectorEnv`` workers under the spawn start method).
 
 Example:
@@ -30,24 +35,18 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
-from typing import Any
-
 import gymnasium
-import numpy as np
-import torch
-from gymnasium import spaces
 
 from psvrl.gym_common import import_torchrl  # noqa: I001  (before anything imports torchrl)
-from psvrl.gym_qt import QuadrupleTankGymEnv, QuadrupleTankVectorEnv, task_dict
-from torchrl.envs.utils import step_mdp
+from psvrl.gym_psv import PSVInterfaceGymEnv, PSVInterfaceVectorEnv
+from psvrl.gym_qt import QuadrupleTankGymEnv, QuadrupleTankVectorEnv
 
 __all__ = [
     "ENV_IDS",
     "PSVInterfaceGymEnv",
+    "PSVInterfaceVectorEnv",
     "QuadrupleTankGymEnv",
     "QuadrupleTankVectorEnv",
-    "TorchRLGymEnv",
     "import_torchrl",
     "register_envs",
 ]
@@ -55,109 +54,8 @@ __all__ = [
 # id -> (entry point, vector entry point, max_episode_steps: the task's default length)
 ENV_IDS = {
     "psvrl/QuadrupleTank-v0": ("psvrl.gym_qt:QuadrupleTankGymEnv", "psvrl.gym_qt:QuadrupleTankVectorEnv", 1800),
-    "psvrl/PSVInterface-v0": ("psvrl.gym:PSVInterfaceGymEnv", None, 4000),
+    "psvrl/PSVInterface-v0": ("psvrl.gym_psv:PSVInterfaceGymEnv", "psvrl.gym_psv:PSVInterfaceVectorEnv", 4000),
 }
-
-
-class TorchRLGymEnv(gymnasium.Env):
-    """A task's TorchRL env at batch size ``()`` as a numpy gymnasium env.
-
-    Args:
-        make_env: the task's factory, ``make_env(task, num_envs=0, seed=...)``.
-        task: the task config (a dataclass or mapping).
-        seed: the env's seed until ``reset(seed=...)`` gives another.
-        info_keys: named keys copied (as float32 arrays, named by their joined key) into ``info``.
-        render_mode: only ``None`` (these envs do not render).
-    """
-
-    metadata = {"render_modes": []}
-
-    def __init__(
-        self,
-        make_env: Callable[..., Any],
-        task: Any,
-        *,
-        seed: int = 0,
-        info_keys: Sequence[tuple[str, ...]] = (),
-        render_mode: str | None = None,
-    ) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r}: psvrl envs do not render (allowed: None)")
-        self.render_mode = render_mode
-        self._env = make_env(task, num_envs=0, seed=int(seed))
-        if self._env.batch_size != torch.Size([]):
-            raise ValueError("TorchRLGymEnv wraps an env of batch size ()")
-        obs_spec = self._env.observation_spec["observation"]
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=tuple(obs_spec.shape), dtype=np.float32)
-        action_spec = self._env.action_spec
-        self._action_low = action_spec.space.low.to(torch.float32)
-        self._action_high = action_spec.space.high.to(torch.float32)
-        self._action_dtype = action_spec.dtype
-        self.action_space = spaces.Box(-1.0, 1.0, shape=tuple(action_spec.shape), dtype=np.float32)
-        self._info_keys = tuple(tuple(k) for k in info_keys)
-        self._td = None
-
-    @property
-    def torchrl_env(self):
-        """The wrapped TorchRL env (with its transforms)."""
-        return self._env
-
-    def _obs(self, td) -> np.ndarray:
-        return td["observation"].detach().cpu().numpy().astype(np.float32)
-
-    def _info(self, td) -> dict[str, np.ndarray]:
-        return {"/".join(k): td[k].detach().cpu().numpy().astype(np.float32) for k in self._info_keys}
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        super().reset(seed=seed)
-        if seed is not None:
-            self._env.set_seed(int(seed))
-        self._td = self._env.reset()
-        return self._obs(self._td), self._info(self._td)
-
-    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if self._td is None:
-            raise RuntimeError("call reset() before step()")
-        a = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(self.action_space.shape).clamp(-1.0, 1.0)
-        scaled = self._action_low + (a + 1.0) * 0.5 * (self._action_high - self._action_low)
-        td = self._td.set("action", scaled.to(self._action_dtype))
-        td = self._env.step(td)
-        nxt = td["next"]
-        obs, info = self._obs(nxt), self._info(nxt)
-        reward = float(nxt["reward"].reshape(()))
-        terminated = bool(nxt["terminated"].reshape(()))
-        truncated = bool(nxt["truncated"].reshape(())) if "truncated" in nxt.keys() else False
-        self._td = step_mdp(td)
-        return obs, reward, terminated, truncated, info
-
-
-class PSVInterfaceGymEnv(TorchRLGymEnv):
-    """``psvrl/PSVInterface-v0``: the PSV interface-level task (§4.3.5), one env.
-
-    Observation: the task's normalised flat observation (``task.observation``); action:
-    ``Box(-1, 1)``, the normalised move of F_m (eqs 4.31-4.33); reward eq 4.37; one step is
-    1 h of 60 one-minute plant iterations; truncated after ``task.episode_hours`` (4000 h,
-    §4.4.2). ``info["expert/action"]`` is the interface PI's move (coerced learning, eq 4.52).
-    """
-
-    def __init__(self, task: Mapping | Any | None = None, *, seed: int = 0, render_mode: str | None = None) -> None:
-        from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
-
-        super().__init__(
-            make_psv_env,
-            task_dict(PSVTaskConfig(), task),
-            seed=seed,
-            info_keys=[
-                ("measurement", "interface"),
-                ("setpoint", "interface"),
-                ("measurement", "tailings_density"),
-                ("measurement", "recovery_rate"),
-                ("plant", "F_m"),
-                ("plant", "F_t"),
-                ("expert", "action"),
-            ],
-            render_mode=render_mode,
-        )
 
 
 def register_envs() -> None:

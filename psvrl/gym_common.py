@@ -89,7 +89,7 @@ class BatchedVectorEnv(gymnasium.vector.VectorEnv):
     """A gymnasium 1.x vector env over one batched set of task copies (gymnasium's autoreset modes).
 
     ``copies`` holds the batched state and provides ``low``/``high`` (the single observation
-    bounds), ``max_steps``, ``generator`` (the batched draws), ``reset_copies(mask)`` (one
+    bounds), ``max_steps``, ``seed(s)`` (seeds the batched draws), ``reset_copies(mask)`` (one
     batched reset), ``reset_copy(i, seed)`` (copy ``i`` on its own seed), ``advance(actions)``
     (normalised actions ``[N, *action_shape]`` -> ``(reward [N], truncated [N])``),
     ``observation()`` ``[N, D]``, ``info()`` (arrays ``[N, ...]``) and ``draw(i)`` (an RGB image).
@@ -142,8 +142,8 @@ class BatchedVectorEnv(gymnasium.vector.VectorEnv):
                 raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},)")
         copies = self._copies
         if seed is None or isinstance(seed, (int, np.integer)):
-            if seed is not None:  # one seed: the batched generator, as the TorchRL env's set_seed(seed)
-                copies.generator.manual_seed(int(seed))
+            if seed is not None:  # one seed for the batched draws, as the TorchRL env's set_seed(seed)
+                copies.seed(int(seed))
             copies.reset_copies(mask)
         else:  # one seed per copy: each starts as the single env reset with its seed
             seeds = seeds_for(seed, self.num_envs)

@@ -164,6 +164,10 @@ class _QTCopies:
         return {"measurement/h": self.measured.copy(), "setpoint/h": self.setpoint.copy(), "plant/v": self.v.copy()}
 
     # ------------------------------------------------------------ reset and step
+    def seed(self, seed: int) -> None:
+        """Seed the batched draws (the TorchRL env's ``set_seed``)."""
+        self.generator.manual_seed(int(seed))
+
     def reset_copies(self, mask: np.ndarray) -> None:
         """Start the next episode of the copies in ``mask`` [N] through the batched plant env's ``_reset``.
 

@@ -1,4 +1,4 @@
-"""Gymnasium ids of psvrl: registration on import, the env checker, seeding, truncation."""
+"""Gymnasium ids of psvrl: registration on import, the env checker, seeding, truncation (both ids)."""
 
 from __future__ import annotations
 
@@ -36,8 +36,7 @@ def test_make_after_import_passes_check_env(env_id):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped)
-    # the only complaint allowed: the normalised observation has no finite bounds
-    assert all("infinity" in str(w.message) for w in caught), [str(w.message) for w in caught]
+    assert not caught, [str(w.message) for w in caught]  # finite bounds: no complaint at all
 
 
 @pytest.mark.parametrize("env_id", sorted(SHORT))

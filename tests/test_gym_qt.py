@@ -226,9 +226,9 @@ def test_step_after_the_end_without_reset_is_an_error():
     env.step(np.zeros(2, np.float32))  # fine again after reset
 
 
-def test_importing_psvrl_gym_keeps_the_multiprocessing_start_method():
+def test_importing_psvrl_gym_and_sb3_keeps_the_multiprocessing_start_method():
     code = (
-        "import multiprocessing as mp, psvrl.gym, gymnasium;"
+        "import multiprocessing as mp, psvrl.gym, psvrl.sb3, gymnasium;"
         "gymnasium.make('psvrl/QuadrupleTank-v0');"
         "print(mp.get_start_method(allow_none=True))"
     )

@@ -1,0 +1,245 @@
+"""``psvrl/PSVInterface-v0`` for gymnasium users: one env and a vector env on one batched plant.
+
+A thin layer over the TorchRL task env that :func:`psvrl.envs.psv_factory.make_psv_env`
+builds: each step calls the plant env's own ``_step`` (the hour of 60 one-minute plant
+iterations, the sanding PI, the ore) and each reset its ``_reset``, directly, without
+TorchRL's per-step bookkeeping (spec checks, ``"next"`` nesting, the transforms); the task's
+transforms (step counting, the flat observation and its normalisation) are computed here in
+numpy from their constants, read off the built env. The same seed and actions therefore give
+the TorchRL env's trajectory (tested). The vector env steps all copies as one batched plant
+env, so its per-copy cost falls with N; the single env's speed is that of the plant step at
+batch size ``()`` (about 60 x 100 small torch operations an hour; see the README's
+benchmark section).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+
+from psvrl.gym_common import BatchedVectorEnv, Canvas, check_action  # noqa: I001  (imports torchrl first)
+from psvrl.envs.plants.psv import to_thesis_level
+from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+from psvrl.gym_qt import task_dict
+from torchrl.envs import CatTensors, ObservationNorm, StepCounter
+
+__all__ = ["PSVInterfaceGymEnv", "PSVInterfaceVectorEnv"]
+
+RENDER_FPS = 10  # one frame per plant hour
+INFO_KEYS = (
+    ("measurement", "interface"),
+    ("setpoint", "interface"),
+    ("measurement", "tailings_density"),
+    ("measurement", "recovery_rate"),
+    ("plant", "F_m"),
+    ("plant", "F_t"),
+    ("expert", "action"),
+)
+
+
+class _PSVCopies:
+    """``N`` PSV task copies (or one at batch size ``()``) behind the plant env's ``_reset``/``_step``."""
+
+    def __init__(self, task: dict, num_envs: int, seed: int) -> None:
+        env = make_psv_env(task, num_envs=num_envs, seed=seed)
+        self.base = env.base_env
+        self.n, self.batched = max(num_envs, 1), num_envs > 0
+        counter = [t for t in env.transform if isinstance(t, StepCounter)][0]
+        cat = [t for t in env.transform if isinstance(t, CatTensors) and t.out_keys[0] == "observation"][0]
+        norm = [t for t in env.transform if isinstance(t, ObservationNorm) and t.in_keys == ["observation"]][0]
+        self.max_steps = int(counter.max_steps)
+        self.obs_keys = [tuple(k) for k in cat.in_keys]
+        self.loc, self.scale = norm.loc.numpy().astype(np.float32), norm.scale.numpy().astype(np.float32)
+        self.low, self.high = self._bounds()
+        self.td = None
+        self.count = np.zeros(self.n, np.int64)
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        p, base = self.base.plant, self.base
+        # the interface can sit anywhere between an empty froth and an empty middlings zone:
+        # froth thickness 0 .. settling height, on the thesis scale (eq 4.28 mapped, docs/psv_model.md)
+        ends = sorted(to_thesis_level(x, p) for x in (0.0, p.settling_height))
+        width = ends[1] - ends[0]
+        ranges = {
+            ("measurement", "interface"): ends,
+            ("setpoint", "interface"): ends,  # a setpoint outside the vessel is clipped to it
+            ("plant", "F_m"): base.middlings_bounds,  # eq 4.33
+            ("measurement", "interface_change"): (-width, width),
+            ("setpoint", "interface_error"): (-width, width),
+        }
+        missing = [k for k in self.obs_keys if k not in ranges]
+        if missing:
+            raise ValueError(f"observation keys {missing} have no known physical range (known: {sorted(ranges)})")
+        lo = np.array([ranges[k][0] for k in self.obs_keys], np.float32)
+        hi = np.array([ranges[k][1] for k in self.obs_keys], np.float32)
+        return ((lo - self.loc) / self.scale).astype(np.float32), ((hi - self.loc) / self.scale).astype(np.float32)
+
+    def _rows(self, key) -> np.ndarray:
+        return self.td[key].numpy().reshape(self.n, -1)
+
+    def observation(self) -> np.ndarray:
+        flat = np.concatenate([self._rows(k) for k in self.obs_keys], axis=-1).astype(np.float32)
+        return np.clip((flat - self.loc) / self.scale, self.low, self.high)
+
+    def info(self) -> dict[str, np.ndarray]:
+        return {"/".join(k): self._rows(k)[:, 0].astype(np.float32) for k in INFO_KEYS}
+
+    def seed(self, seed: int) -> None:
+        """Seed setpoint draws, random starts and ore noise (the TorchRL env's ``set_seed``)."""
+        self.base.set_seed(int(seed))
+
+    def reset_copies(self, mask: np.ndarray) -> None:
+        td_in = None
+        if self.td is not None and self.batched and not mask.all():
+            td_in = self.td.clone(recurse=False)
+            td_in.set("_reset", torch.from_numpy(mask.copy()).reshape(self.n, 1))
+        self.td = self.base._reset(td_in)
+        self.count[mask] = 0
+
+    def reset_copy(self, i: int, seed: int | None) -> None:
+        raise ValueError(
+            "PSVInterface vector envs take one seed, reset(seed=s), for the batched plant: its resets "
+            "are one batched draw (per-copy seed lists are not supported)"
+        )
+
+    def advance(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        action = torch.from_numpy(np.clip(a, -1.0, 1.0).reshape(self.n, 1))
+        td = self.td.set("action", action if self.batched else action.reshape(1))
+        self.td = self.base._step(td)  # the hour: the plant env's own step, without TorchRL's bookkeeping
+        self.count += 1
+        return self.td["reward"].numpy().reshape(self.n).astype(np.float32), self.count >= self.max_steps
+
+    def draw(self, i: int) -> np.ndarray:
+        """Copy ``i``: the vessel's froth (top) and middlings, the interface setpoint red, F_m green."""
+        p, base = self.base.plant, self.base
+        froth = float(self._rows(("plant", "froth_volume"))[i, 0]) / p.settling_volume
+        canvas = Canvas(256, 256)
+        top, left, bottom, right = 16, 72, 200, 184
+        canvas.vessel(top, left, bottom, right, 1.0, color=(150, 150, 140))  # middlings fill the zone
+        canvas.rect(top, left, top + froth * (bottom - top), right, (200, 160, 60))  # froth from the top
+        ends = sorted(to_thesis_level(x, p) for x in (0.0, p.settling_height))
+        setpoint = float(self._rows(("setpoint", "interface"))[i, 0])
+        # the thesis scale grows with the froth thickness, i.e. downward from the top
+        canvas.mark(top, left, bottom, right, 1.0 - (setpoint - ends[0]) / (ends[1] - ends[0]))
+        lo, hi = base.middlings_bounds
+        f_m = float(self._rows(("plant", "F_m"))[i, 0])
+        canvas.rect(220, left, 232, left + (right - left) * (f_m - lo) / (hi - lo), Canvas.PUMP)
+        return canvas.image
+
+
+class PSVInterfaceGymEnv(gymnasium.Env):
+    """``psvrl/PSVInterface-v0``: the PSV interface-level task (thesis §4.3.5), one env.
+
+    Description:
+        Move the middlings withdrawal F_m so that the froth-middlings interface of the Primary
+        Separation Vessel follows a setpoint schedule; the task of
+        :func:`psvrl.envs.psv_factory.make_psv_env` (defaults: :class:`PSVTaskConfig`).
+
+    Action Space:
+        ``Box(-1, 1, (1,), float32)``: the normalised move of F_m (eqs 4.31-4.33); values
+        outside are clipped. A wrong shape or a non-finite value raises ``ValueError`` and
+        leaves the state as it was.
+
+    Observation Space:
+        The task's flat normalised observation (``task.observation``, default ``markov``:
+        interface, setpoint, F_m, last hour's interface change). The Box's bounds are the
+        physical ranges: the interface anywhere in the vessel (froth thickness 0 to the
+        settling height, on the thesis scale: about 14-91 m), F_m within eq 4.33's ±20 %,
+        the hour's change and the error within ± that range's width; setpoints are clipped
+        to the vessel's range (no other value can leave its bound).
+
+    Rewards:
+        eq 4.37: ``-|I(t+1) - I_SP(t)|`` in thesis m (minus ``task.reward_lambda |a|``).
+
+    Starting State:
+        The plant env's reset (``task.initial``, ``task.setpoints``).
+
+    Episode End:
+        One step is one plant hour (60 one-minute iterations). Never terminates; truncated
+        after ``task.episode_hours`` (4000 h, §4.4.2, the registered ``max_episode_steps``).
+        Stepping after the end without ``reset()`` raises ``RuntimeError``.
+
+    Arguments:
+        task: task fields to change (a mapping or a :class:`PSVTaskConfig`).
+        seed: the env's seed until ``reset(seed=...)`` gives another.
+        render_mode: ``None`` or ``"rgb_array"`` (the vessel, interface setpoint and F_m).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
+
+    def __init__(self, task: Mapping | Any | None = None, *, seed: int = 0, render_mode: str | None = None) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
+        self.render_mode = render_mode
+        self._copies = _PSVCopies(task_dict(PSVTaskConfig(), task), 0, int(seed))
+        self.observation_space = spaces.Box(self._copies.low, self._copies.high, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._state = "new"
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        if seed is not None:
+            self._copies.seed(seed)
+        self._copies.reset_copies(np.ones(1, bool))
+        self._state = "running"
+        return self._copies.observation()[0], {k: v[0] for k, v in self._copies.info().items()}
+
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self._state != "running":
+            why = "the episode ended" if self._state == "ended" else "the env was never reset"
+            raise RuntimeError(f"step() called but {why}: call reset() first")
+        a = check_action(action, (1,))
+        reward, truncated = self._copies.advance(a[None])
+        if truncated[0]:
+            self._state = "ended"
+        info = {k: v[0] for k, v in self._copies.info().items()}
+        return self._copies.observation()[0], float(reward[0]), False, bool(truncated[0]), info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return self._copies.draw(0)
+
+
+class PSVInterfaceVectorEnv(BatchedVectorEnv):
+    """``num_envs`` copies of ``psvrl/PSVInterface-v0`` stepped as one batched plant env.
+
+    ``gymnasium.make_vec("psvrl/PSVInterface-v0", num_envs=N, vectorization_mode="vector_entry_point")``.
+    Each copy behaves as a :class:`PSVInterfaceGymEnv`; the env follows
+    ``make_psv_env(task, num_envs=N, seed=seed)`` step for step, partial resets included.
+    ``reset(seed=s)`` seeds the batched plant (setpoint draws, random starts, ore noise);
+    autoreset modes as :class:`psvrl.gym_qt.QuadrupleTankVectorEnv`. ``info`` holds arrays
+    ``[N]`` of the interface, its setpoint, the tailings density, recovery, F_m, F_t and the
+    expert's move.
+
+    Arguments:
+        num_envs: copies (>= 1).
+        task: task fields to change (a mapping or a :class:`PSVTaskConfig`).
+        seed: the batched plant's seed until ``reset(seed=...)`` gives another.
+        render_mode: ``None`` or ``"rgb_array"`` (one image per copy).
+        autoreset_mode: an :class:`~gymnasium.vector.AutoresetMode` or its value.
+        max_episode_steps: truncate earlier than the task's length (``make_vec`` passes 4000).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        task: Mapping | Any | None = None,
+        *,
+        seed: int = 0,
+        render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        max_episode_steps: int | None = None,
+    ) -> None:
+        self._check_num_envs(num_envs)
+        copies = _PSVCopies(task_dict(PSVTaskConfig(), task), int(num_envs), int(seed))
+        super().__init__(copies, (1,), render_mode=render_mode, autoreset_mode=autoreset_mode,
+                         max_episode_steps=max_episode_steps)

@@ -1,0 +1,108 @@
+"""``psvrl/PSVInterface-v0`` through the plant env's own ``_reset``/``_step``: the TorchRL env's
+trajectories, and gymnasium's and SB3's contract (render, bounds, length, bad actions, order)."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from torchrl.envs.utils import step_mdp
+
+import psvrl.gym  # noqa: F401  (registers the ids)
+from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+from psvrl.gym_psv import PSVInterfaceGymEnv, PSVInterfaceVectorEnv
+from psvrl.gym_qt import task_dict
+
+PSV = "psvrl/PSVInterface-v0"
+SHORT = {"episode_hours": 5, "ore": "noise", "initial": "random"}
+ATOL = 1e-5  # the same float32 plant calls on both sides; only the normalisation is redone in numpy
+
+
+def _actions(steps: int, n: int | None = None, seed: int = 0) -> np.ndarray:
+    shape = (steps, 1) if n is None else (steps, n, 1)
+    return np.random.default_rng(seed).uniform(-1.2, 1.2, shape).astype(np.float32)
+
+
+def test_single_env_follows_the_torchrl_task_env():
+    task = task_dict(PSVTaskConfig(), SHORT)
+    env, ref = PSVInterfaceGymEnv(task), make_psv_env(task, num_envs=0, seed=0)
+    obs, _ = env.reset(seed=4)
+    ref.set_seed(4)
+    td = ref.reset()
+    np.testing.assert_allclose(obs, td["observation"].numpy(), atol=ATOL)
+    for a in _actions(5):
+        obs, reward, terminated, truncated, info = env.step(a)
+        td["action"] = torch.from_numpy(np.clip(a, -1, 1))
+        td = ref.step(td)
+        nxt = td["next"]
+        np.testing.assert_allclose(obs, nxt["observation"].numpy(), atol=ATOL)
+        assert reward == pytest.approx(float(nxt["reward"]), abs=ATOL)
+        assert (terminated, truncated) == (False, bool(nxt["truncated"]))
+        assert info["plant/F_m"] == pytest.approx(float(nxt["plant", "F_m"]), rel=1e-6)
+        td = step_mdp(td)
+    assert truncated
+
+
+def test_vector_env_follows_the_torchrl_batched_env_through_autoresets():
+    task = task_dict(PSVTaskConfig(), {**SHORT, "episode_hours": 2})
+    vec = PSVInterfaceVectorEnv(3, task, seed=1, autoreset_mode="SameStep")
+    ref = make_psv_env(task, num_envs=3, seed=1)
+    obs, _ = vec.reset(seed=1)
+    ref.set_seed(1)
+    td = ref.reset()
+    np.testing.assert_allclose(obs, td["observation"].numpy(), atol=ATOL)
+    for k, a in enumerate(_actions(5, 3)):
+        obs, reward, _, truncated, info = vec.step(a)
+        td["action"] = torch.from_numpy(np.clip(a, -1, 1))
+        td, root = ref.step_and_maybe_reset(td)
+        assert np.array_equal(truncated, td["next", "truncated"].numpy().reshape(3)), k
+        np.testing.assert_allclose(reward, td["next", "reward"].numpy().reshape(3), atol=ATOL)
+        np.testing.assert_allclose(obs, root["observation"].numpy(), atol=ATOL, err_msg=f"step {k}")
+        td = root
+    with pytest.raises(ValueError, match="one seed"):
+        vec.reset(seed=[1, 2, 3])
+
+
+def test_checkers_pass_without_warnings_and_make_vec_env_runs():
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = gymnasium.make(PSV, task=SHORT)
+    assert env.spec.max_episode_steps == 4000
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+        sb3_check_env(gymnasium.make(PSV, task=SHORT).unwrapped)
+    assert not caught, [str(w.message) for w in caught]
+    venv = make_vec_env(PSV, n_envs=4)  # as the issue writes it: SB3 asks for rgb_array
+    assert venv.reset().shape == (4, 4)
+    vec = gymnasium.make_vec(PSV, num_envs=2, vectorization_mode="vector_entry_point")
+    assert isinstance(vec.unwrapped, PSVInterfaceVectorEnv) and vec.reset(seed=0)[0].shape == (2, 4)
+
+
+def test_render_bounds_bad_actions_and_order():
+    env = gymnasium.make(PSV, render_mode="rgb_array", task={"episode_hours": 3})
+    assert env.metadata["render_fps"] > 0
+    space = env.observation_space
+    assert np.isfinite(space.low).all() and np.isfinite(space.high).all()
+    obs, _ = env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.shape == (256, 256, 3)
+    froth = (frame == np.array([200, 160, 60], np.uint8)).all(-1).sum()
+    assert 0 < froth < 0.5 * 112 * 184  # the nominal froth is a thin top layer of the zone
+    for bad in (np.array([0.1, 0.2], np.float32), np.array([np.nan], np.float32)):
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad)
+    unwrapped = env.unwrapped
+    assert unwrapped._copies.count[0] == 0  # nothing stepped
+    seen = [obs]
+    for _ in range(3):  # full F_m: the interface runs away (issue 15 saw 28.4 normalised)
+        obs, _, _, truncated, _ = env.step(np.array([1.0], np.float32))
+        seen.append(obs)
+    assert all(o in space for o in seen) and truncated
+    with pytest.raises(RuntimeError, match="episode ended"):
+        unwrapped.step(np.array([0.0], np.float32))
