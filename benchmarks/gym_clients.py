@@ -12,6 +12,9 @@ prints, all measured in one run:
 * for one copy, the quadruple tank's step alone in Python floats (the single env's path),
   numpy (the vector env's) and one-thread torch (the TorchRL env's ``_step_core``): why the
   single env computes in floats;
+* at batch size ``()``, steps/s of the TorchRL task env's ``step`` (TensorDict bookkeeping
+  and transforms) and of its plant env's ``_step`` alone: what a gym step costs at least
+  where it calls the plant env (the PSV);
 * env-steps/s of the vector envs (``gymnasium.make_vec(id, num_envs=N,
   vectorization_mode="vector_entry_point")``) at N = 1, 16, 256, 1024, and the seconds of
   their first reset;
@@ -25,6 +28,7 @@ Torch runs with one thread.
 Examples:
     python -m benchmarks.gym_clients
     python -m benchmarks.gym_clients --quick --json gym_bench.json
+    python -m benchmarks.gym_clients --ppo-vs-pi 1000000   # the README's SB3 example
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ from psvrl.envs.factory import make_qt_env
 from psvrl.envs.quadruple_tank import _step_core
 from psvrl.gym_qt import _QTCopies, _QTOne, task_dict
 
-__all__ = ["EndOnIntegratorFailure", "bench_one_copy", "bench_ppo", "bench_single", "bench_vector", "format_report", "main", "pcgym_four_tank"]
+__all__ = ["EndOnIntegratorFailure", "bench_one_copy", "bench_ppo", "bench_single", "bench_torchrl_step", "bench_vector", "format_ppo_vs_pi", "format_report", "main", "ppo_vs_pi", "pcgym_four_tank"]
 
 QT, PSV = "psvrl/QuadrupleTank-v0", "psvrl/PSVInterface-v0"
 SIZES = (1, 16, 256, 1024)
@@ -171,6 +175,20 @@ def bench_one_copy(seconds: float) -> dict[str, float]:
     }
 
 
+def bench_torchrl_step(make_env: Callable, seconds: float) -> dict[str, float]:
+    """Steps/s at batch size ``()`` of the TorchRL task env (``env.step``, transforms included)
+    and of its plant env's ``_step`` alone (what the gym envs call for the PSV)."""
+    env = make_env()
+    td = env.reset()
+    td["action"] = torch.zeros(env.action_spec.shape)
+    base = env.base_env
+    plain = base._reset(None).set("action", td["action"].clone())
+    return {
+        "torchrl_env_step": _rate(lambda i: env.step(td.clone(False)), seconds),
+        "plant_env_step": _rate(lambda i: base._step(plain), seconds),
+    }
+
+
 def bench_ppo(make_venv: Callable[[], object], frames: int, **ppo_kwargs) -> float:
     """SB3 PPO training frames/s (``learn``, rollouts and updates) on the VecEnv ``make_venv()`` gives."""
     from stable_baselines3 import PPO
@@ -187,6 +205,42 @@ def _pcgym_venv(n: int):
     return VecMonitor(DummyVecEnv([pcgym_four_tank for _ in range(n)]))
 
 
+def ppo_vs_pi(frames: int, n_envs: int = 64, seed: int = 0) -> dict:
+    """The README's SB3 example: PPO on the vector env, then psvrl's metrics beside ``policy=pi``.
+
+    Both run one deterministic episode of the standard schedule through the TorchRL task env
+    (:func:`psvrl.experiment.evaluate_policy`, Tables 3.3-3.4 metrics).
+    """
+    import dataclasses
+
+    from stable_baselines3 import PPO
+
+    from psvrl.experiment import evaluate_policy
+    from psvrl.policies import make_policy
+    from psvrl.sb3 import as_torchrl_policy, make_sb3_vec_env
+
+    venv = make_sb3_vec_env(QT, n_envs=n_envs, seed=seed)
+    start = time.perf_counter()
+    model = PPO("MlpPolicy", venv, n_steps=256, batch_size=1024, seed=seed, device="cpu").learn(frames)
+    seconds = time.perf_counter() - start
+    task = dataclasses.asdict(QTTaskConfig())
+    env = make_qt_env(task, setpoints="standard")
+    ppo, _ = evaluate_policy(env, as_torchrl_policy(model, env))
+    pi_env, pi, _ = make_policy("pi", task, make_qt_env(task, setpoints="standard"))
+    pi_metrics, _ = evaluate_policy(pi_env, pi)
+    return {"frames": frames, "n_envs": n_envs, "train_s": seconds, "ppo": ppo, "pi": pi_metrics}
+
+
+def format_ppo_vs_pi(res: dict) -> str:
+    lines = [f"SB3 PPO, {res['frames']:,} frames on {res['n_envs']} copies ({res['train_s']:.0f} s), standard schedule:",
+             "| policy | MSE h1 | MSE h2 | IAE h1 | IAE h2 | episode return |", "|---|---:|---:|---:|---:|---:|"]
+    for name in ("ppo", "pi"):
+        m = res[name]
+        lines.append(f"| {name} | {m['h1']['mse']:.3f} | {m['h2']['mse']:.3f} | {m['h1']['iae']:.0f} | "
+                     f"{m['h2']['iae']:.0f} | {m['episode_return']:.0f} |")
+    return "\n".join(lines)
+
+
 def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frames: int = 8192) -> dict:
     """Every measurement of the report, in one process."""
     from psvrl.sb3 import make_sb3_vec_env
@@ -197,6 +251,12 @@ def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frame
     out["single"][QT] = bench_single(lambda: gymnasium.make(QT), seconds)
     out["single"][PSV] = bench_single(lambda: gymnasium.make(PSV), seconds)
     out["one_copy"] = bench_one_copy(seconds / 2)
+    from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+
+    out["torchrl"] = {
+        QT: bench_torchrl_step(lambda: make_qt_env(QTTaskConfig(), num_envs=0, seed=0), seconds / 2),
+        PSV: bench_torchrl_step(lambda: make_psv_env(PSVTaskConfig(), num_envs=0, seed=0), seconds),
+    }
     for env_id in (QT, PSV):
         if gymnasium.spec(env_id).vector_entry_point is None:
             continue
@@ -228,6 +288,11 @@ def format_report(res: dict) -> str:
     lines += ["", "| QT step alone, one copy | steps/s | × torch |", "|---|---:|---:|"]
     for name in ("floats", "numpy", "torch"):
         lines.append(f"| {name} | {one[name]:,.0f} | {one[name] / one['torch']:.1f} |")
+    lines += ["", "| batch `()`, one step | TorchRL `env.step` steps/s | plant env `_step` steps/s | gym env steps/s |",
+              "|---|---:|---:|---:|"]
+    for env_id, row in res["torchrl"].items():
+        lines.append(f"| {env_id} | {row['torchrl_env_step']:,.0f} | {row['plant_env_step']:,.0f} | "
+                     f"{res['single'][env_id]:,.0f} |")
     lines += ["", "| vector env (`make_vec`, vector_entry_point) | N | steps/s | × pc-gym four_tank | first reset s |",
               "|---|---:|---:|---:|---:|"]
     for env_id, rows in res["vector"].items():
@@ -251,9 +316,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ppo-envs", type=int, default=16)
     parser.add_argument("--ppo-frames", type=int, default=None, help="default 8192 (quick 1024)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--ppo-vs-pi", type=int, default=None, metavar="FRAMES",
+                        help="instead: the README's SB3 example (PPO for FRAMES frames, then psvrl's metrics beside PI)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", category=FutureWarning)  # pc-gym's imports announce numpy changes
+    if args.ppo_vs_pi is not None:
+        print(format_ppo_vs_pi(ppo_vs_pi(args.ppo_vs_pi)))
+        return 0
     seconds = args.seconds or (0.5 if args.quick else 2.0)
     frames = args.ppo_frames or (1024 if args.quick else 8192)
     res = run(quick=args.quick, seconds=seconds, ppo_envs=args.ppo_envs, ppo_frames=frames)

@@ -23,12 +23,14 @@ from typing import Any
 
 import gymnasium
 import numpy as np
+import torch
 from gymnasium.vector import AutoresetMode
+
+import psvrl.gym  # noqa: F401  (registers the ids; imports torchrl keeping the start method)
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+from tensordict.nn import TensorDictModule
 
-import psvrl.gym  # noqa: F401  (registers the ids)
-
-__all__ = ["SB3VecEnv", "make_sb3_vec_env"]
+__all__ = ["SB3VecEnv", "as_torchrl_policy", "make_sb3_vec_env"]
 
 
 class SB3VecEnv(VecEnv):
@@ -124,3 +126,28 @@ def make_sb3_vec_env(
     if seed is not None:
         venv.seed(seed)
     return VecMonitor(venv) if monitor else venv
+
+
+class _Predict(torch.nn.Module):
+    """``model.predict`` (deterministic) from the normalised observation to the env's action units."""
+
+    def __init__(self, model, low: torch.Tensor, high: torch.Tensor) -> None:
+        super().__init__()
+        self.model, self.low, self.high = model, low, high
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        a, _ = self.model.predict(observation.detach().cpu().numpy(), deterministic=True)
+        a = torch.as_tensor(a, dtype=self.low.dtype).clamp(-1.0, 1.0).reshape(observation.shape[:-1] + self.low.shape)
+        return self.low + (a + 1.0) * 0.5 * (self.high - self.low)  # Box(-1, 1) onto the env's bounds, as the gym envs
+
+
+def as_torchrl_policy(model, env) -> TensorDictModule:
+    """An SB3 model trained on a psvrl id as a policy of the task's TorchRL env ``env``.
+
+    So psvrl's own evaluation (:func:`psvrl.experiment.evaluate_policy`, the Tables 3.3-3.4
+    metrics) can score it beside ``policy=pi`` on the same schedule. ``env`` must give the
+    observation the model was trained on (the same ``task``).
+    """
+    space = env.action_spec.space
+    low, high = space.low.reshape(env.action_spec.shape[-1:]), space.high.reshape(env.action_spec.shape[-1:])
+    return TensorDictModule(_Predict(model, low.float(), high.float()), in_keys=["observation"], out_keys=["action"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import gymnasium
@@ -64,3 +65,23 @@ def test_adapter_seeding_is_deterministic_and_needs_same_step_autoreset():
     assert not np.array_equal(a, c)
     with pytest.raises(ValueError, match="SameStep"):
         SB3VecEnv(gymnasium.make_vec(QT, num_envs=2, vectorization_mode="vector_entry_point"))
+
+
+def test_an_sb3_model_is_scored_by_psvrls_own_evaluation():
+    from tensordict import TensorDict
+
+    from psvrl.config import QTTaskConfig
+    from psvrl.envs.factory import make_qt_env
+    from psvrl.experiment import evaluate_policy
+    from psvrl.sb3 import as_torchrl_policy
+
+    task = {"episode_steps": 6}
+    model = PPO("MlpPolicy", make_sb3_vec_env(QT, n_envs=2, seed=0, task=task), n_steps=8, batch_size=16, seed=0, device="cpu")
+    env = make_qt_env({**dataclasses.asdict(QTTaskConfig()), **task})
+    policy = as_torchrl_policy(model, env)
+    obs = env.reset()["observation"]
+    expected, _ = model.predict(obs.numpy(), deterministic=True)
+    action = policy(TensorDict({"observation": obs}, []))["action"]
+    np.testing.assert_allclose(action.numpy(), np.clip(expected, -1, 1) * 0.5, atol=1e-6)  # onto ±dv_max
+    metrics, rollout = evaluate_policy(env, policy)
+    assert rollout.shape == (6,) and set(metrics) >= {"h1", "h2", "episode_return"}
