@@ -249,13 +249,13 @@ def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frame
     out: dict = {"single": {}, "vector": {}, "ppo": {}}
     out["single"]["pcgym_four_tank"] = bench_single(pcgym_four_tank, seconds)
     out["single"][QT] = bench_single(lambda: gymnasium.make(QT), seconds)
-    out["single"][PSV] = bench_single(lambda: gymnasium.make(PSV), seconds)
+    out["single"][PSV] = bench_single(lambda: gymnasium.make(PSV), 3 * seconds)  # ~25 ms a step: time more
     out["one_copy"] = bench_one_copy(seconds / 2)
     from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
 
     out["torchrl"] = {
         QT: bench_torchrl_step(lambda: make_qt_env(QTTaskConfig(), num_envs=0, seed=0), seconds / 2),
-        PSV: bench_torchrl_step(lambda: make_psv_env(PSVTaskConfig(), num_envs=0, seed=0), seconds),
+        PSV: bench_torchrl_step(lambda: make_psv_env(PSVTaskConfig(), num_envs=0, seed=0), 3 * seconds),
     }
     for env_id in (QT, PSV):
         if gymnasium.spec(env_id).vector_entry_point is None:
@@ -278,12 +278,16 @@ def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frame
     return out
 
 
+def _times(ratio: float) -> str:
+    return f"{ratio:,.0f}" if ratio >= 100 else f"{ratio:.1f}" if ratio >= 1 else f"{ratio:.3f}"
+
+
 def format_report(res: dict) -> str:
     """Markdown tables of :func:`run`'s results, every rate also as a multiple of pc-gym's."""
     base = res["single"]["pcgym_four_tank"]
     lines = ["| env (one copy, `gymnasium.make`) | steps/s | × pc-gym four_tank |", "|---|---:|---:|"]
     for name, rate in res["single"].items():
-        lines.append(f"| {name} | {rate:,.0f} | {rate / base:.1f} |")
+        lines.append(f"| {name} | {rate:,.0f} | {_times(rate / base)} |")
     one = res["one_copy"]
     lines += ["", "| QT step alone, one copy | steps/s | × torch |", "|---|---:|---:|"]
     for name in ("floats", "numpy", "torch"):
@@ -297,7 +301,7 @@ def format_report(res: dict) -> str:
               "|---|---:|---:|---:|---:|"]
     for env_id, rows in res["vector"].items():
         for n, row in rows.items():
-            lines.append(f"| {env_id} | {n} | {row['steps_per_s']:,.0f} | {row['steps_per_s'] / base:,.0f} | "
+            lines.append(f"| {env_id} | {n} | {row['steps_per_s']:,.0f} | {_times(row['steps_per_s'] / base)} | "
                          f"{row['reset_s']:.3f} |")
     ppo = res["ppo"]
     s = ppo["settings"]

@@ -205,8 +205,8 @@ class Canvas:
     def rect(self, top: float, left: float, bottom: float, right: float, color: tuple[int, int, int]) -> None:
         """Fill the pixels from (top, left) to (bottom, right), clipped to the image."""
         h, w = self.image.shape[:2]
-        t, b = int(round(np.clip(top, 0, h))), int(round(np.clip(bottom, 0, h)))
-        lft, r = int(round(np.clip(left, 0, w))), int(round(np.clip(right, 0, w)))
+        t, b = round(float(np.clip(top, 0, h))), round(float(np.clip(bottom, 0, h)))
+        lft, r = round(float(np.clip(left, 0, w))), round(float(np.clip(right, 0, w)))
         if b > t and r > lft:
             self.image[t:b, lft:r] = color
 

@@ -61,7 +61,7 @@ class SB3VecEnv(VecEnv):
             seeds = None
         elif all(s is not None for s in seeds) and seeds == list(range(seeds[0], seeds[0] + self.num_envs)):
             seeds = seeds[0]  # SB3's seed(s): one seed for the batched plant
-        obs, info = self.env.reset(seed=seeds)
+        obs, _ = self.env.reset(seed=seeds)
         self.reset_infos = [{} for _ in range(self.num_envs)]
         self._reset_seeds()
         self._reset_options()

@@ -1,0 +1,40 @@
+"""Smoke test of ``benchmarks.gym_clients`` without pc-gym (the ``bench`` extra): the psvrl
+measurements run at toy durations and the report keeps its structure. No speed is asserted."""
+
+from __future__ import annotations
+
+import gymnasium
+import pytest
+import torch
+
+from benchmarks.gym_clients import PSV, QT, bench_one_copy, bench_single, bench_torchrl_step, bench_vector, format_report
+from psvrl.config import QTTaskConfig
+from psvrl.envs.factory import make_qt_env
+
+
+@pytest.fixture
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_measurements_run_and_the_report_has_every_row(one_thread):
+    single = bench_single(lambda: gymnasium.make(QT, task={"episode_steps": 5}), 0.02)  # resets included
+    vector, reset_s = bench_vector(PSV, 2, 0.01, task={"episode_hours": 2})
+    one = bench_one_copy(0.01)
+    torchrl = bench_torchrl_step(lambda: make_qt_env(QTTaskConfig(), num_envs=0, seed=0), 0.01)
+    assert single > 0 and vector > 0 and reset_s > 0 and all(v > 0 for v in (*one.values(), *torchrl.values()))
+    res = {
+        # the report's baseline row is pc-gym's; here the measured QT rate stands in for it
+        "single": {"pcgym_four_tank": single, QT: single, PSV: vector / 2},
+        "one_copy": one,
+        "torchrl": {QT: torchrl, PSV: torchrl},
+        "vector": {PSV: {2: {"steps_per_s": vector, "reset_s": reset_s}}},
+        "ppo": {"n_envs": 2, "frames": 8, "settings": {"n_steps": 4, "batch_size": 8, "n_epochs": 1},
+                "pcgym_four_tank": 1.0, QT: 2.0},
+    }
+    table = format_report(res)
+    for label in ("pcgym_four_tank", "floats", "numpy", "torch", "TorchRL `env.step`", f"| {PSV} | 2 |", "via `psvrl.sb3`"):
+        assert label in table, label
