@@ -153,7 +153,13 @@ class BatchedVectorEnv(gymnasium.vector.VectorEnv):
                 copies.reset_copy(int(i), seeds[i])
         self._ended[mask] = False
         self._was_reset = True
-        return copies.observation(), copies.info()
+        return copies.observation(), self._masked(copies.info())
+
+    def _masked(self, info: dict) -> dict:
+        """Gymnasium's vector ``info``: every key ``k`` with its ``_k`` mask of the copies it holds."""
+        every = np.ones(self.num_envs, bool)
+        info.update({f"_{k}": every for k in list(info) if not k.startswith("_")})
+        return info
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         if not self._was_reset:
@@ -181,7 +187,7 @@ class BatchedVectorEnv(gymnasium.vector.VectorEnv):
             for k, v in fresh_info.items():
                 info[k][truncated] = v[truncated]
             self._ended[:] = False
-        return obs, reward, terminated, truncated, info
+        return obs, reward, terminated, truncated, self._masked(info)
 
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode != "rgb_array":

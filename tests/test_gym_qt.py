@@ -131,6 +131,16 @@ def test_vector_env_next_step_autoreset_ignores_the_action_and_restarts():
     assert (vec.unwrapped._copies.t == 0).all()
 
 
+def test_gymnasiums_vector_wrappers_read_the_vector_env():
+    vec = gymnasium.make_vec(QT, num_envs=2, vectorization_mode="vector_entry_point", task={"episode_steps": 3})
+    vec = gymnasium.wrappers.vector.RecordEpisodeStatistics(vec)
+    _, info = vec.reset(seed=0)
+    assert info["_setpoint/h"].all() and info["setpoint/h"].shape == (2, 2)
+    for _ in range(3):
+        _, _, _, truncated, info = vec.step(np.zeros((2, 2), np.float32))
+    assert truncated.all() and info["_episode"].all() and (info["episode"]["l"] == 3).all()
+
+
 def test_make_vec_gets_the_registered_length_and_a_disabled_mode_needs_reset_mask():
     vec = gymnasium.make_vec(QT, num_envs=2, vectorization_mode="vector_entry_point", max_episode_steps=2)
     vec.reset(seed=0)
