@@ -99,7 +99,8 @@ class _PSVCopies:
         if self.td is not None and self.batched and not mask.all():
             td_in = self.td.clone(recurse=False)
             td_in.set("_reset", torch.from_numpy(mask.copy()).reshape(self.n, 1))
-        self.td = self.base._reset(td_in)
+        with torch.inference_mode():
+            self.td = self.base._reset(td_in)
         self.count[mask] = 0
 
     def reset_copy(self, i: int, seed: int | None) -> None:
@@ -111,7 +112,11 @@ class _PSVCopies:
     def advance(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         action = torch.from_numpy(np.clip(a, -1.0, 1.0).reshape(self.n, 1))
         td = self.td.set("action", action if self.batched else action.reshape(1))
-        self.td = self.base._step(td)  # the hour: the plant env's own step, without TorchRL's bookkeeping
+        # the hour: the plant env's own step, without TorchRL's bookkeeping; no autograd
+        # records (inference mode: about 20 % faster at batch size (), where each of the
+        # hour's ~9000 small tensor operations costs its dispatch)
+        with torch.inference_mode():
+            self.td = self.base._step(td)
         self.count += 1
         return self.td["reward"].numpy().reshape(self.n).astype(np.float32), self.count >= self.max_steps
 

@@ -237,10 +237,16 @@ def test_step_after_the_end_without_reset_is_an_error():
 
 
 def test_importing_psvrl_gym_and_sb3_keeps_the_multiprocessing_start_method():
+    # a user's script with no __main__ guard: with the platform's start method (fork on
+    # Linux) gymnasium's AsyncVectorEnv works; under the spawn TorchRL would set, it fails
     code = (
-        "import multiprocessing as mp, psvrl.gym, psvrl.sb3, gymnasium;"
-        "gymnasium.make('psvrl/QuadrupleTank-v0');"
-        "print(mp.get_start_method(allow_none=True))"
+        "import multiprocessing as mp, numpy as np, psvrl.gym, psvrl.sb3, gymnasium\n"
+        "print(mp.get_start_method(allow_none=True))\n"
+        "env = gymnasium.make_vec('psvrl/QuadrupleTank-v0', num_envs=2, vectorization_mode='async')\n"
+        "env.reset(seed=0)\n"
+        "print(env.step(np.zeros((2, 2), np.float32))[0].shape)\n"
+        "env.close()\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "None"  # not set: the platform default applies (fork on Linux)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["None", "(2,", "12)"]  # not set: the platform default applies
