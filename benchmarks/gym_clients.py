@@ -29,6 +29,7 @@ Examples:
     python -m benchmarks.gym_clients
     python -m benchmarks.gym_clients --quick --json gym_bench.json
     python -m benchmarks.gym_clients --ppo-vs-pi 1000000   # the README's SB3 example
+    python -m benchmarks.gym_clients --psv-compile 1 10     # what limits the PSV single env
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ from psvrl.envs.factory import make_qt_env
 from psvrl.envs.quadruple_tank import _step_core
 from psvrl.gym_qt import _QTCopies, _QTOne, task_dict
 
-__all__ = ["EndOnIntegratorFailure", "bench_one_copy", "bench_ppo", "bench_single", "bench_torchrl_step", "bench_vector", "format_ppo_vs_pi", "format_report", "main", "ppo_vs_pi", "pcgym_four_tank"]
+__all__ = ["EndOnIntegratorFailure", "bench_one_copy", "bench_ppo", "bench_single", "bench_torchrl_step", "bench_vector", "format_ppo_vs_pi", "format_report", "main", "ppo_vs_pi", "psv_compiled_minutes", "pcgym_four_tank"]
 
 QT, PSV = "psvrl/QuadrupleTank-v0", "psvrl/PSVInterface-v0"
 SIZES = (1, 16, 256, 1024)
@@ -241,6 +242,41 @@ def format_ppo_vs_pi(res: dict) -> str:
     return "\n".join(lines)
 
 
+def psv_compiled_minutes(minutes: int, calls: int = 200) -> dict:
+    """What ``torch.compile`` makes of ``minutes`` one-minute PSV plant iterations at batch size ``()``.
+
+    The plant's ``step_from_coefficients`` repeated ``minutes`` times (inputs held), compiled
+    whole (``fullgraph=True``): the compile's seconds and the microseconds per iteration after
+    it, beside eager. An hour is 60 iterations; 500 hours/s needs about 33 µs an iteration.
+    """
+    from psvrl.envs.plants.psv import step_from_coefficients
+    from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+
+    base = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=0, seed=0).base_env
+    td = base._reset(None)
+    state = base._state_of(td)
+    fractions, flow = base._ore_at(td["time_step"], 0)
+    inputs = base._inputs(td["plant", "F_m"], td["plant", "F_t"], flow, fractions)
+
+    def chunk(state, inputs):
+        for _ in range(minutes):
+            state, _ = step_from_coefficients(state, inputs, base._coeffs, base.plant_dt, base.substeps)
+        return state
+
+    def per_iteration_us(fn) -> float:
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn(state, inputs)
+        return (time.perf_counter() - start) / calls / minutes * 1e6
+
+    eager = per_iteration_us(chunk)
+    compiled = torch.compile(chunk, dynamic=False, fullgraph=True)
+    start = time.perf_counter()
+    compiled(state, inputs)
+    compile_s = time.perf_counter() - start
+    return {"minutes": minutes, "compile_s": compile_s, "eager_us": eager, "compiled_us": per_iteration_us(compiled)}
+
+
 def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frames: int = 8192) -> dict:
     """Every measurement of the report, in one process."""
     from psvrl.sb3 import make_sb3_vec_env
@@ -320,11 +356,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ppo-envs", type=int, default=16)
     parser.add_argument("--ppo-frames", type=int, default=None, help="default 8192 (quick 1024)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--psv-compile", type=int, nargs="+", default=None, metavar="MINUTES",
+                        help="instead: torch.compile of MINUTES PSV plant iterations (compile s, µs per iteration)")
     parser.add_argument("--ppo-vs-pi", type=int, default=None, metavar="FRAMES",
                         help="instead: the README's SB3 example (PPO for FRAMES frames, then psvrl's metrics beside PI)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", category=FutureWarning)  # pc-gym's imports announce numpy changes
+    if args.psv_compile is not None:
+        print("| compiled PSV iterations | compile s | eager µs / iteration | compiled µs / iteration |")
+        print("|---:|---:|---:|---:|")
+        for minutes in args.psv_compile:
+            r = psv_compiled_minutes(minutes)
+            print(f"| {minutes} | {r['compile_s']:.0f} | {r['eager_us']:.0f} | {r['compiled_us']:.0f} |", flush=True)
+        return 0
     if args.ppo_vs_pi is not None:
         print(format_ppo_vs_pi(ppo_vs_pi(args.ppo_vs_pi)))
         return 0

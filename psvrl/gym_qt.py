@@ -1,14 +1,16 @@
 """``psvrl/QuadrupleTank-v0`` for gymnasium users: one env and a vector env on one batched plant.
 
 Both step the quadruple tank's numbers (eqs 3.8-3.11, reward eq 3.18, the task's
-observation transforms) in numpy float32, without TensorDicts or TorchRL transforms. They are
+observation transforms) without TensorDicts or TorchRL transforms: the vector env in numpy
+float32 on ``[N, ...]`` arrays, the single env in Python floats. They are
 built from the TorchRL task env that :func:`psvrl.envs.factory.make_qt_env` makes for the
 same task and seed, and read everything from it: the plant parameters (one set per copy
 with ``task.param_spread``), the Euler settings, the transforms' constants (observation keys
 and normalisation, the error integral's ``tau`` and clamp, the reward), and its reset: each
 episode starts through the plant env's own ``_reset`` (random schedule, initial state), so
 the same seed and actions give the TorchRL env's trajectory to float rounding (tested).
-Numpy was measured faster than one-thread torch for one copy: see ``benchmarks/gym_clients.py``.
+For one copy, Python floats were measured several times faster than numpy, and numpy
+faster than one-thread torch (``python -m benchmarks.gym_clients``, "QT step alone").
 
 The vector env resets and draws measurement noise (``task.noise_std > 0``) for all copies
 at once from the batched TorchRL env's generator, so it follows that env (same seed, same
@@ -18,6 +20,7 @@ TorchRL env. Both are tested in ``tests/test_gym_qt.py``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -43,8 +46,6 @@ NOISE_SIGMAS = 6.0  # measured levels are bounded at this many noise std outside
 
 def task_dict(defaults: Any, task: Mapping | Any | None) -> dict:
     """``defaults`` (a dataclass) with the fields of ``task`` replaced; unknown fields raise."""
-    import dataclasses
-
     base = dataclasses.asdict(defaults)
     if task is None:
         return base
