@@ -54,7 +54,20 @@ from psvrl.envs.factory import make_qt_env
 from psvrl.envs.quadruple_tank import _step_core
 from psvrl.gym_qt import _QTCopies, _QTOne, task_dict
 
-__all__ = ["EndOnIntegratorFailure", "bench_one_copy", "bench_ppo", "bench_single", "bench_torchrl_step", "bench_vector", "format_ppo_vs_pi", "format_report", "main", "ppo_vs_pi", "psv_compiled_minutes", "pcgym_four_tank"]
+__all__ = [
+    "EndOnIntegratorFailure",
+    "bench_one_copy",
+    "bench_ppo",
+    "bench_single",
+    "bench_torchrl_step",
+    "bench_vector",
+    "format_ppo_vs_pi",
+    "format_report",
+    "main",
+    "ppo_vs_pi",
+    "psv_compiled_minutes",
+    "pcgym_four_tank",
+]
 
 QT, PSV = "psvrl/QuadrupleTank-v0", "psvrl/PSVInterface-v0"
 SIZES = (1, 16, 256, 1024)
@@ -158,8 +171,24 @@ def bench_one_copy(seconds: float) -> dict[str, float]:
     env = make_qt_env(task, num_envs=1, seed=0).base_env
     td = env.reset()
     v_min, v_max, coeffs = env._step_constants()
-    args = (td["plant", "h"], td["plant", "v"], td["time_step"], td["setpoint", "h"], torch.zeros(1, 2), env.schedule,
-            env._copy_index, None, v_min, v_max, coeffs, env.dt, env.substeps, env.dv_max, env.reward_lambda, 0.0)
+    args = (
+        td["plant", "h"],
+        td["plant", "v"],
+        td["time_step"],
+        td["setpoint", "h"],
+        torch.zeros(1, 2),
+        env.schedule,
+        env._copy_index,
+        None,
+        v_min,
+        v_max,
+        coeffs,
+        env.dt,
+        env.substeps,
+        env.dv_max,
+        env.reward_lambda,
+        0.0,
+    )
 
     def floats(i: int) -> None:
         one.step_one(0.0, 0.0, None)
@@ -233,12 +262,17 @@ def ppo_vs_pi(frames: int, n_envs: int = 64, seed: int = 0) -> dict:
 
 
 def format_ppo_vs_pi(res: dict) -> str:
-    lines = [f"SB3 PPO, {res['frames']:,} frames on {res['n_envs']} copies ({res['train_s']:.0f} s), standard schedule:",
-             "| policy | MSE h1 | MSE h2 | IAE h1 | IAE h2 | episode return |", "|---|---:|---:|---:|---:|---:|"]
+    lines = [
+        f"SB3 PPO, {res['frames']:,} frames on {res['n_envs']} copies ({res['train_s']:.0f} s), standard schedule:",
+        "| policy | MSE h1 | MSE h2 | IAE h1 | IAE h2 | episode return |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for name in ("ppo", "pi"):
         m = res[name]
-        lines.append(f"| {name} | {m['h1']['mse']:.3f} | {m['h2']['mse']:.3f} | {m['h1']['iae']:.0f} | "
-                     f"{m['h2']['iae']:.0f} | {m['episode_return']:.0f} |")
+        lines.append(
+            f"| {name} | {m['h1']['mse']:.3f} | {m['h2']['mse']:.3f} | {m['h1']['iae']:.0f} | "
+            f"{m['h2']['iae']:.0f} | {m['episode_return']:.0f} |"
+        )
     return "\n".join(lines)
 
 
@@ -309,8 +343,12 @@ def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frame
         "pcgym_four_tank": bench_ppo(lambda: _pcgym_venv(n), frames, **settings),
         QT: bench_ppo(lambda: make_sb3_vec_env(QT, n_envs=n, seed=0), frames, **settings),
     }
-    out["machine"] = {"python": sys.version.split()[0], "torch": torch.__version__, "cpus": os.cpu_count(),
-                      "platform": platform.platform()}
+    out["machine"] = {
+        "python": sys.version.split()[0],
+        "torch": torch.__version__,
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+    }
     return out
 
 
@@ -328,21 +366,35 @@ def format_report(res: dict) -> str:
     lines += ["", "| QT step alone, one copy | steps/s | × torch |", "|---|---:|---:|"]
     for name in ("floats", "numpy", "torch"):
         lines.append(f"| {name} | {one[name]:,.0f} | {one[name] / one['torch']:.1f} |")
-    lines += ["", "| batch `()`, one step | TorchRL `env.step` steps/s | plant env `_step` steps/s | gym env steps/s |",
-              "|---|---:|---:|---:|"]
+    lines += [
+        "",
+        "| batch `()`, one step | TorchRL `env.step` steps/s | plant env `_step` steps/s | gym env steps/s |",
+        "|---|---:|---:|---:|",
+    ]
     for env_id, row in res["torchrl"].items():
-        lines.append(f"| {env_id} | {row['torchrl_env_step']:,.0f} | {row['plant_env_step']:,.0f} | "
-                     f"{res['single'][env_id]:,.0f} |")
-    lines += ["", "| vector env (`make_vec`, vector_entry_point) | N | steps/s | × pc-gym four_tank | first reset s |",
-              "|---|---:|---:|---:|---:|"]
+        lines.append(
+            f"| {env_id} | {row['torchrl_env_step']:,.0f} | {row['plant_env_step']:,.0f} | "
+            f"{res['single'][env_id]:,.0f} |"
+        )
+    lines += [
+        "",
+        "| vector env (`make_vec`, vector_entry_point) | N | steps/s | × pc-gym four_tank | first reset s |",
+        "|---|---:|---:|---:|---:|",
+    ]
     for env_id, rows in res["vector"].items():
         for n, row in rows.items():
-            lines.append(f"| {env_id} | {n} | {row['steps_per_s']:,.0f} | {_times(row['steps_per_s'] / base)} | "
-                         f"{row['reset_s']:.3f} |")
+            lines.append(
+                f"| {env_id} | {n} | {row['steps_per_s']:,.0f} | {_times(row['steps_per_s'] / base)} | "
+                f"{row['reset_s']:.3f} |"
+            )
     ppo = res["ppo"]
     s = ppo["settings"]
-    lines += ["", f"| SB3 PPO, {ppo['n_envs']} envs, {ppo['frames']} frames (n_steps={s['n_steps']}, "
-              f"batch_size={s['batch_size']}, n_epochs={s['n_epochs']}) | frames/s | × pc-gym |", "|---|---:|---:|"]
+    lines += [
+        "",
+        f"| SB3 PPO, {ppo['n_envs']} envs, {ppo['frames']} frames (n_steps={s['n_steps']}, "
+        f"batch_size={s['batch_size']}, n_epochs={s['n_epochs']}) | frames/s | × pc-gym |",
+        "|---|---:|---:|",
+    ]
     for name in ("pcgym_four_tank", QT):
         label = "pc-gym four_tank in `DummyVecEnv`" if name == "pcgym_four_tank" else f"{name} via `psvrl.sb3`"
         lines.append(f"| {label} | {ppo[name]:,.0f} | {ppo[name] / ppo['pcgym_four_tank']:.1f} |")
@@ -356,10 +408,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ppo-envs", type=int, default=16)
     parser.add_argument("--ppo-frames", type=int, default=None, help="default 8192 (quick 1024)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
-    parser.add_argument("--psv-compile", type=int, nargs="+", default=None, metavar="MINUTES",
-                        help="instead: torch.compile of MINUTES PSV plant iterations (compile s, µs per iteration)")
-    parser.add_argument("--ppo-vs-pi", type=int, default=None, metavar="FRAMES",
-                        help="instead: the README's SB3 example (PPO for FRAMES frames, then psvrl's metrics beside PI)")
+    parser.add_argument(
+        "--psv-compile",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="MINUTES",
+        help="instead: torch.compile of MINUTES PSV plant iterations (compile s, µs per iteration)",
+    )
+    parser.add_argument(
+        "--ppo-vs-pi",
+        type=int,
+        default=None,
+        metavar="FRAMES",
+        help="instead: the README's SB3 example (PPO for FRAMES frames, then psvrl's metrics beside PI)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", category=FutureWarning)  # pc-gym's imports announce numpy changes

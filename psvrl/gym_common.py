@@ -50,7 +50,11 @@ def check_action(action, shape: tuple[int, ...], *, batch: int | None = None) ->
     except (TypeError, ValueError) as err:
         raise ValueError(f"action {action!r} is not a number array of shape {want}: {err}") from None
     if a.shape != want:
-        if a.size == int(np.prod(want)) and a.ndim <= len(want) and (batch is None or a.ndim == 0 or a.shape[0] == batch):
+        if (
+            a.size == int(np.prod(want))
+            and a.ndim <= len(want)
+            and (batch is None or a.ndim == 0 or a.shape[0] == batch)
+        ):
             a = a.reshape(want)  # e.g. a scalar for a one-dimensional action
         else:
             raise ValueError(f"action of shape {a.shape}: expected shape {want} (allowed: values in [-1, 1])")

@@ -246,5 +246,6 @@ class PSVInterfaceVectorEnv(BatchedVectorEnv):
     ) -> None:
         self._check_num_envs(num_envs)
         copies = _PSVCopies(task_dict(PSVTaskConfig(), task), int(num_envs), int(seed))
-        super().__init__(copies, (1,), render_mode=render_mode, autoreset_mode=autoreset_mode,
-                         max_episode_steps=max_episode_steps)
+        super().__init__(
+            copies, (1,), render_mode=render_mode, autoreset_mode=autoreset_mode, max_episode_steps=max_episode_steps
+        )

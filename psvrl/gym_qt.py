@@ -102,8 +102,9 @@ class _QTCopies:
         self.loc, self.scale = norm.loc.numpy().astype(np.float32), norm.scale.numpy().astype(np.float32)
         squared = _transform(env, SquaredErrorReward)
         self.reward_power = None if squared is None else squared.power
-        self.low, self.high = self._bounds(float(params["tank_height"].max()), float(params["v_min"].min()),
-                                           float(params["v_max"].max()))
+        self.low, self.high = self._bounds(
+            float(params["tank_height"].max()), float(params["v_min"].min()), float(params["v_max"].max())
+        )
 
         n = self.n
         self.batch_env = base if num_envs else None
@@ -187,8 +188,12 @@ class _QTCopies:
             batch_size=[self.n],
         )
         out = self.batch_env._reset(td)
-        for name, key in (("h", ("plant", "h")), ("v", ("plant", "v")), ("measured", ("measurement", "h")),
-                          ("setpoint", ("setpoint", "h"))):
+        for name, key in (
+            ("h", ("plant", "h")),
+            ("v", ("plant", "v")),
+            ("measured", ("measurement", "h")),
+            ("setpoint", ("setpoint", "h")),
+        ):
             getattr(self, name)[mask] = out[key].numpy()[mask]
         self._started(mask)
 
@@ -358,7 +363,10 @@ class _QTOne(_QTCopies):
     def observation_one(self) -> np.ndarray:
         flat = [x for name in self._obs_attrs for x in getattr(self, name)]
         return np.array(
-            [min(max((x - m) / s, lo), hi) for x, m, s, lo, hi in zip(flat, self._loc, self._scale, self._lo, self._hi)],
+            [
+                min(max((x - m) / s, lo), hi)
+                for x, m, s, lo, hi in zip(flat, self._loc, self._scale, self._lo, self._hi)
+            ],
             dtype=np.float32,
         )
 
@@ -494,5 +502,6 @@ class QuadrupleTankVectorEnv(BatchedVectorEnv):
     ) -> None:
         self._check_num_envs(num_envs)
         copies = _QTCopies(task_dict(QTTaskConfig(), task), int(num_envs), int(seed))
-        super().__init__(copies, (2,), render_mode=render_mode, autoreset_mode=autoreset_mode,
-                         max_episode_steps=max_episode_steps)
+        super().__init__(
+            copies, (2,), render_mode=render_mode, autoreset_mode=autoreset_mode, max_episode_steps=max_episode_steps
+        )

@@ -120,7 +120,11 @@ def make_sb3_vec_env(
         kwargs: passed to the vector env (e.g. ``task={...}``, ``render_mode="rgb_array"``).
     """
     env = gymnasium.make_vec(
-        env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", autoreset_mode=AutoresetMode.SAME_STEP, **kwargs
+        env_id,
+        num_envs=n_envs,
+        vectorization_mode="vector_entry_point",
+        autoreset_mode=AutoresetMode.SAME_STEP,
+        **kwargs,
     )
     venv: VecEnv = SB3VecEnv(env)
     if seed is not None:

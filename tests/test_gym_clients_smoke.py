@@ -7,7 +7,15 @@ import gymnasium
 import pytest
 import torch
 
-from benchmarks.gym_clients import PSV, QT, bench_one_copy, bench_single, bench_torchrl_step, bench_vector, format_report
+from benchmarks.gym_clients import (
+    PSV,
+    QT,
+    bench_one_copy,
+    bench_single,
+    bench_torchrl_step,
+    bench_vector,
+    format_report,
+)
 from psvrl.config import QTTaskConfig
 from psvrl.envs.factory import make_qt_env
 
@@ -32,9 +40,22 @@ def test_measurements_run_and_the_report_has_every_row(one_thread):
         "one_copy": one,
         "torchrl": {QT: torchrl, PSV: torchrl},
         "vector": {PSV: {2: {"steps_per_s": vector, "reset_s": reset_s}}},
-        "ppo": {"n_envs": 2, "frames": 8, "settings": {"n_steps": 4, "batch_size": 8, "n_epochs": 1},
-                "pcgym_four_tank": 1.0, QT: 2.0},
+        "ppo": {
+            "n_envs": 2,
+            "frames": 8,
+            "settings": {"n_steps": 4, "batch_size": 8, "n_epochs": 1},
+            "pcgym_four_tank": 1.0,
+            QT: 2.0,
+        },
     }
     table = format_report(res)
-    for label in ("pcgym_four_tank", "floats", "numpy", "torch", "TorchRL `env.step`", f"| {PSV} | 2 |", "via `psvrl.sb3`"):
+    for label in (
+        "pcgym_four_tank",
+        "floats",
+        "numpy",
+        "torch",
+        "TorchRL `env.step`",
+        f"| {PSV} | 2 |",
+        "via `psvrl.sb3`",
+    ):
         assert label in table, label

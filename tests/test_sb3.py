@@ -76,7 +76,9 @@ def test_an_sb3_model_is_scored_by_psvrls_own_evaluation():
     from psvrl.sb3 import as_torchrl_policy
 
     task = {"episode_steps": 6}
-    model = PPO("MlpPolicy", make_sb3_vec_env(QT, n_envs=2, seed=0, task=task), n_steps=8, batch_size=16, seed=0, device="cpu")
+    model = PPO(
+        "MlpPolicy", make_sb3_vec_env(QT, n_envs=2, seed=0, task=task), n_steps=8, batch_size=16, seed=0, device="cpu"
+    )
     env = make_qt_env({**dataclasses.asdict(QTTaskConfig()), **task})
     policy = as_torchrl_policy(model, env)
     obs = env.reset()["observation"]
