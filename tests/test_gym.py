@@ -81,3 +81,15 @@ def test_module_prefixed_id_unknown_fields_and_render_mode():
         gymnasium.make("psvrl/PSVInterface-v0", task={"episode_length": 2})
     with pytest.raises(ValueError, match="render_mode"):
         psvrl.gym.QuadrupleTankGymEnv(render_mode="human")
+
+
+@pytest.mark.parametrize("env_id", sorted(SHORT))
+def test_rgb_array_frames_feed_gymnasiums_render_wrappers(env_id):
+    # RecordVideo (gymnasium's video recorder; needs moviepy) takes the same frames as this wrapper
+    env = gymnasium.wrappers.RenderCollection(gymnasium.make(env_id, render_mode="rgb_array", task=SHORT[env_id]))
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(np.zeros(env.action_space.shape, np.float32))
+    frames = env.render()
+    assert len(frames) == 4 and all(f.dtype == np.uint8 and f.shape == (256, 256, 3) for f in frames)
+    assert not np.array_equal(frames[0], np.zeros_like(frames[0]))
