@@ -481,7 +481,7 @@ class QuadrupleTankVectorEnv(BatchedVectorEnv):
     Arguments:
         num_envs: copies (>= 1).
         task: task fields to change (a mapping or a ``QTTaskConfig``).
-        seed: seeds copy ``i`` with ``seed + i`` until ``reset(seed=...)`` gives others.
+        seed: the batched plant's seed (schedules, starts, noise, per-copy plants) until ``reset(seed=...)``.
         render_mode: ``None`` or ``"rgb_array"`` (``render()`` gives one image per copy).
         autoreset_mode: an :class:`~gymnasium.vector.AutoresetMode` or its value.
         max_episode_steps: truncate earlier than the task's length (``make_vec`` passes the
