@@ -13,6 +13,7 @@ both sampled hourly, for the interface level and the 24 fractions.
 from __future__ import annotations
 
 import csv
+import math
 import sys
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from hypothesis import strategies as st
 from psvrl.envs.plants.psv import (
     BITUMEN,
     SOLIDS,
+    PSVInputs,
     PSVParams,
     PSVState,
     derivatives,
@@ -288,6 +290,49 @@ def test_states_stay_physical_under_admissible_inputs(thickness, fm, ft, grade, 
             assert P.rho_water - 1e-6 <= float(rho) <= P.rho_solids
 
 
+def test_a_million_random_admissible_steps_stay_within_fractions_and_packing():
+    # 2048 copies x 512 one-minute iterations = 1,048,576 plant steps, batched. Each copy starts
+    # from the nominal compositions at a random froth thickness (floor to 3 m) and draws new
+    # inputs every 8 minutes anywhere in the admissible box: F_m and F_t +-20 % (eqs 4.33,
+    # 4.49; their sum can exceed the feed, so F_f = 0 is visited), ore grade +-30 % (§4.4.2)
+    # and ore flow +-20 %. No fraction may leave [0, 1], no layer may pass the packing limit
+    # phi_max = 1/1.45 of eq 4.4 (the froth reached 0.7036 before the packing projection).
+    n, steps = 2048, 512
+    g = torch.Generator().manual_seed(11)
+    state, inputs = _batch(*nominal_inputs(P), n)
+    c = plant_coefficients(P.to_tensordict((n,)))
+    vf = (0.05 + 2.95 * torch.rand(n, generator=g, dtype=F64)) * P.area
+    state = state._replace(froth_volume=vf, middlings_volume=P.settling_volume - vf)
+    phi_max = 1.0 / P.hindered_coefficient
+    worst_phi = torch.zeros(4, dtype=F64)
+    lowest = torch.tensor(math.inf, dtype=F64)
+    starved = torch.zeros(n, dtype=torch.bool)
+
+    def box(nominal, half):
+        return nominal * (1.0 - half + 2.0 * half * torch.rand(n, generator=g, dtype=F64))
+
+    for k in range(steps):
+        if k % 8 == 0:
+            inp = PSVInputs(
+                box(inputs.middlings_flow, 0.2),
+                box(inputs.tailings_flow, 0.2),
+                box(inputs.ore_flow, 0.2),
+                inputs.flood_flow,
+                ore_fractions(P, box(torch.tensor(P.ore_bitumen_mass, dtype=F64), 0.3)),
+            )
+            starved |= inp.middlings_flow + inp.tailings_flow >= inp.ore_flow + inp.flood_flow
+        state, _ = step_from_coefficients(state, inp, c, 60.0)
+        layers = torch.stack([state.froth, state.middlings, state.tailings, state.mixer])  # [4, n, 6]
+        worst_phi = torch.maximum(worst_phi, layers.sum(-1).amax(-1))
+        lowest = torch.minimum(lowest, layers.min())
+    assert bool(starved.any())  # the F_f = 0 corner was visited
+    assert float(lowest) >= 0.0
+    assert bool((worst_phi <= phi_max * (1 + 1e-12)).all()), worst_phi
+    assert float(worst_phi[0]) > phi_max - 1e-3  # the froth did reach packing: the bound is tight
+    assert bool((state.froth_volume >= c.min_volume * (1 - 1e-9)).all())
+    assert bool((state.middlings_volume >= c.min_volume * (1 - 1e-9)).all())
+
+
 # --------------------------------------------------------------------------- directions
 def test_interface_rises_with_middlings_flow_and_tailings_density_falls_with_tailings_flow(nominal, coeffs):
     state, inputs = nominal
@@ -360,10 +405,13 @@ def test_golden_trajectory(data_dir, nominal, coeffs):
     # regression: the implicit step is deterministic float64; 1e-10 allows for summation order
     np.testing.assert_allclose(now, stored, rtol=0, atol=1e-10)
     # accuracy against the continuous model (first-order scheme at 60 s), measured when the
-    # file was made: 5.9e-3 m of interface (of a 0.31 m swing) and 1.2e-3 in any fraction over
-    # these 6 h; the bounds leave ~30 % for platform differences only
-    assert np.abs(now[:, 0] - ref[:, 0]).max() < 8e-3
-    assert np.abs(now[:, 1:] - ref[:, 1:]).max() < 1.5e-3
+    # file was made: 1.2e-2 m of interface (of a 0.31 m swing) and 1.4e-3 in any fraction over
+    # these 6 h; the bounds leave ~30 % for platform differences only. (Before the froth
+    # packing projection of step_from_coefficients, 5.9e-3 m and 1.2e-3: the old step
+    # over-packed the froth to 0.6905 at hour 3, which the continuous model never does, and
+    # the two errors partly cancelled; docs/psv_model.md, "Integration".)
+    assert np.abs(now[:, 0] - ref[:, 0]).max() < 1.6e-2
+    assert np.abs(now[:, 1:] - ref[:, 1:]).max() < 1.9e-3
     assert np.abs(ref[:, 0] - ref[0, 0]).max() > 0.05  # the run moves the interface
 
 

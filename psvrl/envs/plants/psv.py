@@ -95,7 +95,7 @@ class PSVParams:
     vessel_diameter: float = 25.0  # m, public PSV diameters are 24-30 m (PSV_MODEL "plant facts")
     settling_volume: float = 4000.0  # m^3, froth + middlings (V_f + V_m, constant, eqs 4.1/4.8): 8.1 m of cylinder at 25 m; assumption
     tailings_volume: float = 1500.0  # m^3, V_t (constant, §4.2.4): the cone below the middlings; assumption
-    mixer_volume: float = 300.0  # m^3, V_mix (eq 4.12): ~3.5 min of feed, a pump-box scale; assumption
+    mixer_volume: float = 300.0  # m^3, V_mix (eq 4.12): 2.4 min of the nominal 2.075 m^3/s feed, a pump-box scale; assumption
     min_layer_thickness: float = 0.05  # m, floor of V_f/A and V_m/A (not in the thesis: keeps 1/V finite)
     # --- materials
     rho_water: float = 1000.0  # kg/m^3, water (thesis: constant species densities, §4.2.1)
@@ -537,6 +537,17 @@ def step_from_coefficients(
             h * (f_m_own * x_m + q_e * x_f),
             h * f_t * x_t,
         )
+        # Froth packing (an addition): the capacity cap of :func:`transport` limits the upward
+        # flux with the start-of-step middlings, but the implicit x_m can be richer, and with
+        # F_f ~ 0 the froth then ends the step above phi_max = 1/1.45 (0.7036 was seen). What the
+        # froth cannot hold at packing stays in the middlings: the excess is moved back across
+        # the interface, per class in proportion. Conservative (V_f' x_f + V_m' x_m unchanged,
+        # the outflows of the solve are kept) and it keeps every fraction >= 0.
+        phi_f = x_f.sum(-1, keepdim=True)
+        phi_max = 1.0 / c.hindered_coefficient
+        keep = torch.where(phi_f > phi_max, phi_max / phi_f.clamp_min(1e-30), torch.ones_like(phi_f))
+        x_m = x_m + (1.0 - keep) * x_f * vf1 / vm1
+        x_f = x_f * keep
         if ore_in is None:
             ore_in, froth_out, middlings_out, tailings_out = flows
         else:
