@@ -4,9 +4,11 @@ Examples:
     python -m psvrl.evaluate policy=pretrained out=eval.json
     python -m psvrl.evaluate policy=pi task.setpoints=my_schedule.csv
     python -m psvrl.evaluate policy=outputs/2026-12-13/10-00-00/best.pt task.setpoints=random seed=3
+    python -m psvrl.evaluate task=psv_interface policy=pi task.ore=ore.csv out=psv.json
 
-Writes ``{"h1": {"mse", "iae", "vc"}, "h2": {...}, "episode_return", ...}`` to ``out`` (atomically)
-and prints it as a table. Bad input (unknown policy, unreadable checkpoint, malformed schedule)
+Writes the task's metrics (``psvrl.tasks.TaskSpec.metrics``) to ``out`` (atomically) and prints
+them as the task's table: for the quadruple tank ``{"h1": {"mse", "iae", "vc"}, "h2": {...},
+"episode_return", ...}``, for ``task=psv_interface`` those of :func:`psvrl.psv_metrics.psv_metrics`. Bad input (unknown policy, unreadable checkpoint, malformed schedule)
 exits with status 2 and a message naming the value; an existing ``out`` is left untouched.
 """
 
@@ -25,13 +27,11 @@ from psvrl.config import register_configs
 register_configs()
 
 
-def format_table(result: dict) -> str:
-    lines = ["| level | MSE [cm^2] | IAE [cm] | VC [V^2] |", "|---|---|---|---|"]
-    for name in ("h1", "h2"):
-        m = result[name]
-        lines.append(f"| {name} | {m['mse']:.4f} | {m['iae']:.2f} | {m['vc']:.4f} |")
-    lines.append(f"episode return: {result['episode_return']:.2f}")
-    return "\n".join(lines)
+def format_table(result: dict, task: str = "qt_servo") -> str:
+    """The result as the task's table (``psvrl.tasks.TaskSpec.format_table``)."""
+    from psvrl.tasks import get_task
+
+    return get_task(task).format_table(result)
 
 
 def evaluate(cfg: DictConfig) -> dict:
@@ -42,9 +42,10 @@ def evaluate(cfg: DictConfig) -> dict:
 
     task = OmegaConf.to_container(cfg.task, resolve=True)
     task.update(checkpoint_task_overrides(cfg.policy, task["name"]))
-    env = get_task(task["name"]).make_env(task, num_envs=0, seed=int(cfg.seed), setpoints=task["setpoints"])
+    spec = get_task(task["name"])
+    env = spec.make_env(task, num_envs=0, seed=int(cfg.seed), setpoints=task["setpoints"])
     env, policy, info = make_policy(cfg.policy, task, env)
-    metrics, _ = evaluate_policy(env, policy)
+    metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics)
     return {**metrics, **info, "schedule": task["setpoints"], "observation": task["observation"]}
 
 
@@ -58,7 +59,7 @@ def main(cfg: DictConfig) -> None:
     except (ValueError, ScheduleError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
-    print(format_table(result))
+    print(format_table(result, cfg.task.name))
     if cfg.out:
         path = Path(cfg.out)
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -50,12 +50,17 @@ def make_task_env(task: dict, **kwargs):
 
 
 @torch.no_grad()
-def evaluate_policy(env, policy, steps: int | None = None) -> tuple[dict, TensorDictBase]:
-    """One deterministic episode per env copy; returns the metrics and the rollout."""
+def evaluate_policy(
+    env, policy, steps: int | None = None, metrics: Callable[[TensorDictBase], dict] = tracking_metrics
+) -> tuple[dict, TensorDictBase]:
+    """One deterministic episode per env copy; returns ``metrics(rollout)`` and the rollout.
+
+    ``metrics`` is the task's (``psvrl.tasks.TaskSpec.metrics``; the quadruple tank's by default).
+    """
     steps = steps or env.base_env.episode_steps
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(steps, policy, break_when_any_done=False)
-    return tracking_metrics(rollout), rollout
+    return metrics(rollout), rollout
 
 
 class Experiment:

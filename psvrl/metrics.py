@@ -7,7 +7,13 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["convergence_episode", "tracking_metrics", "transient_split", "variance_after_convergence"]
+__all__ = [
+    "convergence_episode",
+    "format_tracking_table",
+    "tracking_metrics",
+    "transient_split",
+    "variance_after_convergence",
+]
 
 # Table 3.3/3.4 pairing for VC: tank 1 with pump 2, tank 2 with pump 1 (§3.4.4).
 PAIRED_PUMP = {"h1": 1, "h2": 0}
@@ -38,6 +44,16 @@ def tracking_metrics(rollout: TensorDictBase) -> dict:
         }
     out["episode_return"] = float(rollout["next", "reward"].sum(dim=(-2, -1)).mean())
     return out
+
+
+def format_tracking_table(result: dict) -> str:
+    """The figures of :func:`tracking_metrics` as a Markdown table (Tables 3.3-3.4)."""
+    lines = ["| level | MSE [cm^2] | IAE [cm] | VC [V^2] |", "|---|---|---|---|"]
+    for name in ("h1", "h2"):
+        m = result[name]
+        lines.append(f"| {name} | {m['mse']:.4f} | {m['iae']:.2f} | {m['vc']:.4f} |")
+    lines.append(f"episode return: {result['episode_return']:.2f}")
+    return "\n".join(lines)
 
 
 def transient_split(rollout: TensorDictBase, window: int = 150) -> dict:

@@ -123,7 +123,10 @@ class PSVInterfaceEnv(EnvBase):
         the env scales it, ``dF_m = a * action_scale * F_m_bar`` (m^3/s per hour), updates
         ``F_m <- F_m + dF_m`` (eq 4.32) and clips F_m to ``(1 ± middlings_bound) F_m_bar``
         (eq 4.33, ±20 %). The thesis does not state the scale; the default 0.2 lets one move
-        cross half the eq 4.33 range.
+        cross half the eq 4.33 range. The vessel cannot deliver more than its feed (§4.2.5):
+        where F_m + F_t would exceed the least feed flow of the hour, F_m is cut (then F_t),
+        and the effective flows are what ``("plant", "F_m")``, ``("plant", "F_t")`` hold (and
+        what the next move starts from); the cut is ``("measurement", "flow_cut")``.
 
     Observation Space (named keys; scalars are ``[..., 1]``):
         ``("plant", ...)``: the whole plant state (``froth_volume``, ``middlings_volume`` in
@@ -132,7 +135,18 @@ class PSVInterfaceEnv(EnvBase):
         ``("measurement", ...)``: ``interface`` (thesis m, eq 4.28 mapped), ``interface_change``
         (thesis m over the last hour), ``tailings_density`` (kg/m^3, eq 4.6),
         ``recovery_rate`` (eq 4.13, at the end of the hour), ``froth_flow`` (m^3/s),
-        ``ore_bitumen`` (the ore's bitumen volume fraction, mean over the hour).
+        ``ore_bitumen`` (the ore's bitumen volume fraction, mean over the hour). Over the
+        hour just run: ``bitumen_in`` (m^3 of bitumen in with the ore), ``bitumen_froth``
+        (m^3 out with the froth), ``froth_bitumen_change`` (change of the froth's bitumen
+        holdup, m^3), ``bitumen_held_change`` (the same for the whole plant, mixer included:
+        in - froth out - held change is what the middlings and tailings draws took),
+        ``tailings_density_max`` (kg/m^3, highest of any minute), ``interface_min`` /
+        ``interface_max`` (thesis m, any minute), ``flow_cut`` (m^3/s by which the commanded
+        F_m + F_t were cut to keep F_f >= 0). Over the 2 h supervisory step (this hour and
+        the previous one; after a reset the first hour only, and eq 4.13 at the reset itself):
+        ``recovery_rate_window`` (bitumen out with the froth / bitumen in with the ore) and
+        ``recovery_rate_corrected`` (the same with the froth holdup change added to the
+        froth's output, so a drawdown shows as what it is).
         ``("setpoint", ...)``: ``interface`` (thesis m) for the coming hour,
         ``interface_error`` = interface - setpoint (eq 4.35, thesis m), ``tailings_density``.
         ``("controller", "density_error")``: the density PI's previous error (its memory).
@@ -284,6 +298,11 @@ class PSVInterfaceEnv(EnvBase):
         self._constant_ore = nominal_ore.expand(*self.batch_size, N_CLASSES)
         self._make_specs()
 
+    @property
+    def episode_steps(self) -> int:
+        """Control steps (hours) of an episode, the name the evaluation reads (as the QT env's)."""
+        return self.episode_hours
+
     @staticmethod
     def _noise_seed(seed: int | None) -> int:
         return (0 if seed is None else int(seed)) + 104_729  # its own stream, apart from the setpoint draws
@@ -345,6 +364,16 @@ class PSVInterfaceEnv(EnvBase):
                 recovery_rate=scalar(),
                 froth_flow=scalar(),
                 ore_bitumen=scalar(),
+                bitumen_in=scalar(),
+                bitumen_froth=scalar(),
+                bitumen_held_change=scalar(),
+                froth_bitumen_change=scalar(),
+                recovery_rate_window=scalar(),
+                recovery_rate_corrected=scalar(),
+                tailings_density_max=scalar(),
+                interface_min=scalar(),
+                interface_max=scalar(),
+                flow_cut=scalar(),
                 shape=shape,
             ),
             setpoint=Composite(interface=scalar(), interface_error=scalar(), tailings_density=scalar(), shape=shape),
@@ -538,6 +567,23 @@ class PSVInterfaceEnv(EnvBase):
             fractions, flow = self._constant_ore, self._coeffs.area.new_full(shape, self.plant.ore_flow)
         inputs = self._inputs(f_m, f_t, flow, fractions)
         obs = self._observe(state, inputs, t, None, None, fractions[..., BITUMEN].sum(-1, keepdim=True))
+        # no hour run yet: empty integrals; the window RRs start at eq 4.13, the rest at the state
+        zero = torch.zeros_like(obs["measurement", "interface"])
+        rr = obs["measurement", "recovery_rate"]
+        obs.update(
+            {
+                ("measurement", "bitumen_in"): zero,
+                ("measurement", "bitumen_froth"): zero.clone(),
+                ("measurement", "bitumen_held_change"): zero.clone(),
+                ("measurement", "froth_bitumen_change"): zero.clone(),
+                ("measurement", "recovery_rate_window"): rr.clone(),
+                ("measurement", "recovery_rate_corrected"): rr.clone(),
+                ("measurement", "tailings_density_max"): obs["measurement", "tailings_density"].clone(),
+                ("measurement", "interface_min"): obs["measurement", "interface"].clone(),
+                ("measurement", "interface_max"): obs["measurement", "interface"].clone(),
+                ("measurement", "flow_cut"): zero.clone(),
+            }
+        )
         # a fresh row's PI memory is its present error (no kick on its first move)
         fresh_density_error = obs["measurement", "tailings_density"] - self.density_setpoint
         density_error = torch.where(mask.unsqueeze(-1), fresh_density_error, density_error)
@@ -559,6 +605,36 @@ class PSVInterfaceEnv(EnvBase):
         flood = torch.full_like(ore_flow, self.plant.flood_flow)
         return PSVInputs(f_m.squeeze(-1), f_t.squeeze(-1), ore_flow, flood, ore)
 
+    def _bitumen_held(self, state: PSVState) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bitumen volumes (m^3, ``[*B, 1]``) held in the froth, and in the whole plant.
+
+        The whole plant is froth, middlings, tailings and the feed mixer: with the step's
+        outflows it closes the bitumen balance. The froth's holdup is what the inventory-corrected
+        RR corrects for (docs/psv_model.md, "Recovery over a window").
+        """
+        c = self._coeffs
+        froth = state.froth_volume * state.froth[..., BITUMEN].sum(-1)
+        plant = (
+            froth
+            + state.middlings_volume * state.middlings[..., BITUMEN].sum(-1)
+            + c.tailings_volume * state.tailings[..., BITUMEN].sum(-1)
+            + c.mixer_volume * state.mixer[..., BITUMEN].sum(-1)
+        )
+        return froth.unsqueeze(-1), plant.unsqueeze(-1)
+
+    def _cut_to_feed(
+        self, f_m: torch.Tensor, f_t: torch.Tensor, feed: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Effective (F_m, F_t) with F_f = F_fd - F_m - F_t >= 0 (§4.2.5), and the flow cut (m^3/s).
+
+        The vessel cannot deliver more than its feed: F_t (the sanding loop, §4.4.4) is kept
+        first, F_m gives way. ``feed`` is the least feed flow of the coming hour, so the cut
+        holds for every minute of it (the plant's own starving never acts then).
+        """
+        f_t_eff = torch.minimum(f_t, feed)
+        f_m_eff = torch.minimum(f_m, feed - f_t_eff)
+        return f_m_eff, f_t_eff, (f_m - f_m_eff) + (f_t - f_t_eff)
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = self._state_of(tensordict)
         t = tensordict.get("time_step")
@@ -575,13 +651,32 @@ class PSVInterfaceEnv(EnvBase):
             setpoint = torch.full_like(density, self.density_setpoint)
             _, f_t, _ = self._density_pi(memory, zero, zero, density, setpoint, f_m, f_t)  # only its F_t is used
 
+        # the hour's ore, drawn in minute order (the same stream as drawing it minute by minute)
+        ore = [self._ore_at(t, minute) for minute in range(self.steps_per_hour)]
+        least_feed = torch.stack([flow for _, flow in ore]).amin(0).unsqueeze(-1) + self.plant.flood_flow
+        f_m, f_t, flow_cut = self._cut_to_feed(f_m, f_t, least_feed)
+
+        c = self._coeffs
+        froth_before, held_before = self._bitumen_held(state)
         ore_bitumen = torch.zeros_like(f_m)
-        for minute in range(self.steps_per_hour):
-            fractions, flow = self._ore_at(t, minute)
+        bitumen_in = torch.zeros_like(f_m)
+        bitumen_froth = torch.zeros_like(f_m)
+        excess_t = c.species_excess[..., 0, :]
+        rho_t_max = tensordict["measurement", "tailings_density"]
+        level_min = level_max = tensordict["measurement", "interface"]
+        for fractions, flow in ore:
             inputs = self._inputs(f_m, f_t, flow, fractions)
             ore_bitumen = ore_bitumen + fractions[..., BITUMEN].sum(-1, keepdim=True)
-            state, _ = step_from_coefficients(state, inputs, self._coeffs, self.plant_dt, self.substeps)
+            state, flows = step_from_coefficients(state, inputs, c, self.plant_dt, self.substeps)
+            bitumen_in = bitumen_in + flows.ore_in[..., BITUMEN].sum(-1, keepdim=True)
+            bitumen_froth = bitumen_froth + flows.froth_out[..., BITUMEN].sum(-1, keepdim=True)
+            rho_t = c.rho_water.unsqueeze(-1) + (state.tailings * excess_t).sum(-1, keepdim=True)  # eq 4.6
+            level = self._thesis_level(state.froth_volume.unsqueeze(-1))
+            rho_t_max = torch.maximum(rho_t_max, rho_t)
+            level_min, level_max = torch.minimum(level_min, level), torch.maximum(level_max, level)
         self._hours_stepped += 1
+        froth_after, held_after = self._bitumen_held(state)
+        froth_change, held_change = froth_after - froth_before, held_after - held_before
 
         t_next = t + 1
         obs = self._observe(
@@ -591,6 +686,24 @@ class PSVInterfaceEnv(EnvBase):
             tensordict["measurement", "interface"],
             tensordict["setpoint", "interface_error"],
             ore_bitumen / self.steps_per_hour,
+        )
+        # RR over the 2 h supervisory step (§4.3.6 lab sample): this hour and the previous one
+        window_in = bitumen_in + tensordict["measurement", "bitumen_in"]
+        window_froth = bitumen_froth + tensordict["measurement", "bitumen_froth"]
+        window_froth_change = froth_change + tensordict["measurement", "froth_bitumen_change"]
+        obs.update(
+            {
+                ("measurement", "bitumen_in"): bitumen_in,
+                ("measurement", "bitumen_froth"): bitumen_froth,
+                ("measurement", "bitumen_held_change"): held_change,
+                ("measurement", "froth_bitumen_change"): froth_change,
+                ("measurement", "recovery_rate_window"): window_froth / window_in,
+                ("measurement", "recovery_rate_corrected"): (window_froth + window_froth_change) / window_in,
+                ("measurement", "tailings_density_max"): rho_t_max,
+                ("measurement", "interface_min"): level_min,
+                ("measurement", "interface_max"): level_max,
+                ("measurement", "flow_cut"): flow_cut,
+            }
         )
         # eq 4.37 with the setpoint this hour was run for
         tracking = (obs["measurement", "interface"] - tensordict["setpoint", "interface"]).abs()

@@ -13,10 +13,11 @@ from omegaconf.errors import ValidationError
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from psvrl.controllers.psv_pi import closed_loop
+from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, closed_loop
 from psvrl.envs.plants.psv import BITUMEN, PSVParams, from_thesis_level, nominal_inputs, ore_fractions
 from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, PSVInterfaceEnv, expand_level_schedule, read_level_schedule_csv
 from psvrl.envs.psv_factory import PSV_OBSERVATIONS, PSVPlantConfig, PSVTaskConfig, make_psv_env
+from psvrl.psv_metrics import psv_metrics
 
 HOURS = 12  # short schedules keep resets cheap; a step is 60 plant iterations (~10-30 ms)
 P = PSVParams()
@@ -334,3 +335,60 @@ def test_ore_noise_stays_within_30_percent():
 def test_bad_arguments_are_rejected(kwargs):
     with pytest.raises(ValueError):
         PSVInterfaceEnv(**kwargs)
+
+
+# --------------------------------------------------------------------------- recovery over a window
+def test_drawdown_raises_window_rr_but_not_the_inventory_corrected_rr():
+    # 28.2 -> 18.8 m under the interface PI, faithful plant: the froth drains, so the bitumen
+    # leaving with the froth over a 2 h window exceeds the steady 0.7557; the corrected RR
+    # (froth output plus the change of froth holdup, over ore bitumen) stays at the regulated value
+    hours, move = 44, 20
+    schedule = torch.full((hours,), 28.2)
+    schedule[move:] = 18.8
+    env = PSVInterfaceEnv(episode_hours=hours, schedule=schedule, dtype=torch.float64)
+    rollout = env.rollout(hours, PSVInterfacePIPolicy(), break_when_any_done=False)
+    m = rollout["next", "measurement"]
+    regulated = float(m["recovery_rate_window"][move - 1])
+    assert abs(regulated - 0.7557) < 1e-3
+    raw = m["recovery_rate_window"][move:, 0]
+    corrected = m["recovery_rate_corrected"][move:, 0]
+    assert float(raw.max()) > regulated + 0.15
+    assert float((corrected - regulated).abs().max()) < 0.005
+    # the hourly integrals are those of the plant's state: froth holdup change, and the window
+    plant, before = rollout["next", "plant"], rollout["plant"]
+
+    def froth_bitumen(p):
+        return p["froth_volume"][..., 0] * p["froth"][..., BITUMEN].sum(-1)
+
+    torch.testing.assert_close(m["froth_bitumen_change"][..., 0], froth_bitumen(plant) - froth_bitumen(before))
+    k = move + 1
+    window = (m["bitumen_froth"][k - 1 : k + 1].sum() + m["froth_bitumen_change"][k - 1 : k + 1].sum()) / m[
+        "bitumen_in"
+    ][k - 1 : k + 1].sum()
+    torch.testing.assert_close(m["recovery_rate_corrected"][k, 0], window)
+    # whole-plant bitumen balance of the hour: what came in and did not leave with the froth
+    # was either held or drawn with the middlings and tailings (a share >= 0, below 1)
+    lost = (m["bitumen_in"] - m["bitumen_froth"] - m["bitumen_held_change"]) / m["bitumen_in"]
+    assert float(lost.min()) > 0.0 and float(lost.max()) < 1.0
+
+
+def test_flows_are_cut_to_the_feed_and_the_cut_is_recorded(tmp_path):
+    # a lean feed (ore flow 0.3 m^3/s) under full F_m and raised F_t: F_m + F_t > F_fd, so the
+    # env cuts F_m explicitly, holds the effective flow and records the cut
+    path = tmp_path / "lean.csv"
+    path.write_text("time_h,bitumen_fraction,ore_flow\n0,0.11,0.66\n2,0.11,0.30\n")
+    env = PSVInterfaceEnv(episode_hours=6, schedule=23.5, ore=path, density_control="off", dtype=torch.float64)
+    td, _ = _drive(env, [torch.ones(1)] * 6)
+    nxt = td["next"]
+    feed = 0.30 + P.flood_flow
+    f_m, f_t = nxt["plant", "F_m"][..., 0], nxt["plant", "F_t"][..., 0]
+    cut = nxt["measurement", "flow_cut"][..., 0]
+    assert float(cut[:2].abs().max()) == 0.0  # the nominal feed carries any admissible F_m
+    assert bool((cut[2:] > 0).all())
+    torch.testing.assert_close(f_m[2:] + f_t[2:], torch.full((4,), feed, dtype=torch.float64))
+    assert float(nxt["measurement", "froth_flow"].min()) >= 0.0
+    # the cut is the commanded flow (the move on the held, effective F_m, clipped by eq 4.33)
+    # minus the effective one
+    commanded = (td["plant", "F_m"][..., 0] + env.action_flow).clamp(*env.middlings_bounds)
+    torch.testing.assert_close(cut, commanded - f_m)
+    assert psv_metrics(td.unsqueeze(0))["flow_cut_hours"] == 4.0

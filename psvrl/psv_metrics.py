@@ -1,0 +1,126 @@
+"""Evaluation metrics of the PSV interface task (thesis Tables 4.2-4.3, §4.4.4), from a rollout.
+
+:func:`psv_metrics` is the ``metrics`` of the ``psv_interface`` task in :mod:`psvrl.tasks`
+(``python -m psvrl.evaluate task=psv_interface`` calls it); :func:`format_psv_table` prints it.
+It reads only keys that :class:`psvrl.envs.psv.PSVInterfaceEnv` writes every hour.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+__all__ = ["PSV_INTERFACE_LIMITS", "PSV_SANDING_THRESHOLD", "format_psv_table", "psv_metrics"]
+
+PSV_INTERFACE_LIMITS = (18.8, 28.2)  # thesis m, §4.3.5: the interface's operating range
+PSV_SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4: tailings denser than this sand the vessel
+
+
+def _per_episode(x: torch.Tensor) -> torch.Tensor:
+    """``[..., T, 1]`` -> sum over the hours ``[...]``."""
+    return x[..., 0].double().sum(-1)
+
+
+def psv_metrics(
+    rollout: TensorDictBase,
+    interface_limits: tuple[float, float] = PSV_INTERFACE_LIMITS,
+    sanding_threshold: float = PSV_SANDING_THRESHOLD,
+) -> dict:
+    """Tracking, recovery and constraint figures of one or more PSV episodes.
+
+    Args:
+        rollout: a rollout ``[..., T]`` of the PSV env (one step = one hour).
+        interface_limits: (low, high) thesis m; hours with the interface outside count.
+        sanding_threshold: kg/m^3; hours whose tailings density exceeds it count.
+
+    Returns:
+        A dict; every figure is a mean over leading episodes.
+
+        * ``interface``: ``mse`` (thesis m^2, mean over hours of (I - I_SP)^2 with I at the
+          end of the hour and I_SP the setpoint it was run for, as eq 4.37), ``iae`` (thesis
+          m h, sum of |I - I_SP| over hours), ``vc`` (variance of the effective F_m over the
+          episode, (m^3/s)^2; Table 4.2's "variance of control").
+        * ``rho_t_max``: the highest tailings density of any minute (kg/m^3).
+        * ``rr_mean``: bitumen out with the froth over bitumen in with the ore, over the
+          episode (the windowed RR); ``rr_inventory_corrected``: the same with the change of
+          the froth's bitumen holdup added to the froth's output, so that draining froth
+          shows as what it is; ``rr_eq413_mean``: the mean of the hourly samples of eq 4.13
+          (instantaneous flows, the thesis's RR); ``rr_window``: mean, std, min and max of
+          the 2 h windows (the supervisory step, §4.3.6), raw and inventory-corrected.
+        * ``economic_mean``: ``None`` (the economic variant of the plant does not exist yet).
+        * ``flow_cut_hours``: hours in which the commanded F_m + F_t exceeded the feed and were
+          cut so that F_f >= 0.
+        * ``violations``: hours with the interface below / above its limits at any minute,
+          and with the tailings density above the sanding threshold at any minute.
+        * ``episode_return``, ``hours``.
+    """
+    m, nxt = rollout["next", "measurement"], rollout["next"]
+    error = (m["interface"] - rollout["setpoint", "interface"])[..., 0].double()
+    f_m = nxt["plant", "F_m"][..., 0].double()
+    bitumen_in = _per_episode(m["bitumen_in"])
+    froth_out = _per_episode(m["bitumen_froth"])
+    froth_change = _per_episode(m["froth_bitumen_change"])
+    hours = error.shape[-1]
+    # 2 h windows: the env's window RR at the end of every second hour covers hours (2k, 2k + 1)
+    windows = {
+        "raw": m["recovery_rate_window"][..., 1::2, 0].double(),
+        "corrected": m["recovery_rate_corrected"][..., 1::2, 0].double(),
+    }
+    low, high = interface_limits
+
+    def mean(x: torch.Tensor) -> float:
+        return float(x.double().mean())
+
+    def hours_where(mask: torch.Tensor) -> float:
+        return mean(mask[..., 0].double().sum(-1))
+
+    return {
+        "interface": {
+            "mse": mean((error**2).mean(-1)),
+            "iae": mean(error.abs().sum(-1)),
+            "vc": mean(f_m.var(-1)) if hours > 1 else 0.0,
+        },
+        "rho_t_max": float(m["tailings_density_max"].double().amax()),
+        "rr_mean": mean(froth_out / bitumen_in),
+        "rr_inventory_corrected": mean((froth_out + froth_change) / bitumen_in),
+        "rr_eq413_mean": mean(m["recovery_rate"][..., 0].mean(-1)),
+        "rr_window": {
+            name: (
+                {"mean": mean(w), "std": float(w.std()) if w.numel() > 1 else 0.0, "min": float(w.min()), "max": float(w.max())}
+                if w.numel()
+                else None
+            )
+            for name, w in windows.items()
+        },
+        "economic_mean": None,
+        "flow_cut_hours": hours_where(m["flow_cut"] > 0),
+        "violations": {
+            "interface_low": hours_where(m["interface_min"] < low),
+            "interface_high": hours_where(m["interface_max"] > high),
+            "sanding": hours_where(m["tailings_density_max"] > sanding_threshold),
+        },
+        "episode_return": mean(nxt["reward"][..., 0].sum(-1)),
+        "hours": int(hours),
+    }
+
+
+def format_psv_table(result: dict) -> str:
+    """The figures of :func:`psv_metrics` as a Markdown table."""
+    i, v = result["interface"], result["violations"]
+    economic = result.get("economic_mean")
+    rows = [
+        ("interface MSE [m^2]", f"{i['mse']:.4f}"),
+        ("interface IAE [m h]", f"{i['iae']:.2f}"),
+        ("VC, var F_m [(m^3/s)^2]", f"{i['vc']:.3e}"),
+        ("max tailings density [kg/m^3]", f"{result['rho_t_max']:.1f}"),
+        ("RR over the episode", f"{result['rr_mean']:.4f}"),
+        ("RR, froth inventory corrected", f"{result['rr_inventory_corrected']:.4f}"),
+        ("RR, mean of hourly eq 4.13", f"{result['rr_eq413_mean']:.4f}"),
+        ("economic objective, mean", "n/a" if economic is None else f"{economic:.4g}"),
+        ("hours with flows cut to the feed", f"{result['flow_cut_hours']:g}"),
+        ("hours interface low / high", f"{v['interface_low']:g} / {v['interface_high']:g}"),
+        ("hours over the sanding threshold", f"{v['sanding']:g}"),
+    ]
+    lines = ["| quantity | value |", "|---|---:|", *(f"| {name} | {value} |" for name, value in rows)]
+    lines.append(f"episode return: {result['episode_return']:.2f} over {result['hours']} h")
+    return "\n".join(lines)
