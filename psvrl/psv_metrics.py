@@ -10,10 +10,13 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["PSV_INTERFACE_LIMITS", "PSV_SANDING_THRESHOLD", "format_psv_table", "psv_metrics"]
+__all__ = ["PSV_INTERFACE_LIMITS", "PSV_LEVEL_RESOLUTION", "PSV_SANDING_THRESHOLD", "format_psv_table", "psv_metrics"]
 
 PSV_INTERFACE_LIMITS = (18.8, 28.2)  # thesis m, §4.3.5: the interface's operating range
 PSV_SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4: tailings denser than this sand the vessel
+# thesis m (0.1 mm of froth): an interface this close to a limit counts as inside. No level
+# instrument resolves it, and even a steady start drifts by ~1e-4 m/h (docs/psv_model.md).
+PSV_LEVEL_RESOLUTION = 1e-3
 
 
 def _per_episode(x: torch.Tensor) -> torch.Tensor:
@@ -25,6 +28,7 @@ def psv_metrics(
     rollout: TensorDictBase,
     interface_limits: tuple[float, float] = PSV_INTERFACE_LIMITS,
     sanding_threshold: float = PSV_SANDING_THRESHOLD,
+    resolution: float = PSV_LEVEL_RESOLUTION,
 ) -> dict:
     """Tracking, recovery and constraint figures of one or more PSV episodes.
 
@@ -32,6 +36,7 @@ def psv_metrics(
         rollout: a rollout ``[..., T]`` of the PSV env (one step = one hour).
         interface_limits: (low, high) thesis m; hours with the interface outside count.
         sanding_threshold: kg/m^3; hours whose tailings density exceeds it count.
+        resolution: thesis m; the interface must pass a limit by more than this to count.
 
     Returns:
         A dict; every figure is a mean over leading episodes.
@@ -50,8 +55,8 @@ def psv_metrics(
         * ``economic_mean``: ``None`` (the economic variant of the plant does not exist yet).
         * ``flow_cut_hours``: hours in which the commanded F_m + F_t exceeded the feed and were
           cut so that F_f >= 0.
-        * ``violations``: hours with the interface below / above its limits at any minute,
-          and with the tailings density above the sanding threshold at any minute.
+        * ``violations``: hours with the interface below / above its limits (by more than
+          ``resolution``) at any minute, and with the tailings density above the sanding threshold at any minute.
         * ``episode_return``, ``hours``.
     """
     m, nxt = rollout["next", "measurement"], rollout["next"]
@@ -95,8 +100,8 @@ def psv_metrics(
         "economic_mean": None,
         "flow_cut_hours": hours_where(m["flow_cut"] > 0),
         "violations": {
-            "interface_low": hours_where(m["interface_min"] < low),
-            "interface_high": hours_where(m["interface_max"] > high),
+            "interface_low": hours_where(m["interface_min"] < low - resolution),
+            "interface_high": hours_where(m["interface_max"] > high + resolution),
             "sanding": hours_where(m["tailings_density_max"] > sanding_threshold),
         },
         "episode_return": mean(nxt["reward"][..., 0].sum(-1)),

@@ -15,8 +15,8 @@ setpoint_high: 28.2        # m, §4.3.5
 setpoint_move_max: 1.2     # m, eq 4.41; null: each setpoint uniform in the range
 initial: nominal           # nominal | random
 ore: constant              # constant | noise (§4.4.2) | FILE.csv
-ore_noise: 0.3
-ore_noise_hold: step       # step | hour
+ore_noise: 0.3             # ±30 % of the ore's bitumen volume fraction (eq 4.12, §4.4.2)
+ore_hold: hour             # minute | hour | 2h (lab sample): how long a noise draw holds
 density_control: pi        # pi (sanding PI on F_t inside the env) | off
 density_setpoint: 1460.0   # kg/m^3, under the 1480 threshold of §4.4.4
 action_scale: 0.2          # |dF_m| per hour at |action| = 1, fraction of F_m-bar

@@ -5,8 +5,9 @@ Both loops are decentralised PI controllers in velocity form, sampled every cont
 
 * **Interface level** (the "conventional controller" of Table 4.2): error ``e = I - I_SP``
   (eq 4.54). In this model the interface (froth thickness, eq 4.28) rises with F_m (less
-  overflow, so the froth thickens; ``docs/psv_model.md``), so ``dF_m = -(Kp (e_k - e_{k-1}) +
-  Kp dt / Ti e_k)``.
+  overflow, so the froth thickens; ``docs/psv_model.md``), so ``dF_m = -(Kp (e_p,k - e_p,k-1)
+  + Kp dt / Ti e_k)`` with the setpoint-weighted proportional error ``e_p = I - beta I_SP``
+  (:func:`interface_move`; ``beta = 0``, P on measurement, by default).
 * **Tailings density** (sanding prevention, §4.4.4): error ``e = rho_t - rho_SP``; more F_t
   thins the tailings, so ``dF_t = +(Kp (e_k - e_{k-1}) + Kp dt / Ti e_k)``. §4.4.4 activates
   this control only when the density exceeds the sanding threshold, so the default mode is
@@ -26,9 +27,10 @@ same kind of action the RL agents emit (ΔF_m, ΔF_t of eqs 4.31-4.32 and 4.47-4
 A regulated-interface baseline for recovery (Table 4.3's comparison) is the interface PI at a
 fixed setpoint: :func:`closed_loop` with a constant setpoint.
 
-Gains were chosen by the step tests of ``python -m psvrl.envs.plants.psv_report`` (integrator
-gain of the interface: 3600 / A = 7.3 m per m^3/s per hour; tailings-density gain about
--150 kg/m^3 per m^3/s), not on the 4000 h evaluation run.
+The interface gains are chosen by :mod:`psvrl.controllers.psv_tune` (a grid search on training
+schedules only; integrator gain of the interface: 3600 / A = 7.3 m per m^3/s per hour). The
+density gains were chosen by the step tests of ``python -m psvrl.envs.plants.psv_report``
+(tailings-density gain about -150 kg/m^3 per m^3/s), not on the 4000 h evaluation run.
 """
 
 from __future__ import annotations
@@ -51,15 +53,26 @@ from psvrl.envs.plants.psv import (
     step_from_coefficients,
 )
 
-__all__ = ["PSVPIGains", "PSVPIState", "PSVPIController", "PSVInterfacePIPolicy", "ClosedLoopTrace", "closed_loop"]
+__all__ = [
+    "ClosedLoopTrace",
+    "PSVInterfacePIPolicy",
+    "PSVPIController",
+    "PSVPIGains",
+    "PSVPIState",
+    "closed_loop",
+    "interface_move",
+]
 
 
 @dataclass(frozen=True)
 class PSVPIGains:
     """Gains of the two loops. Kp in (m^3/s)/m and (m^3/s)/(kg/m^3); Ti in hours."""
 
-    interface_kp: float = 0.06
+    # interface loop: chosen by `python -m psvrl.controllers.psv_tune` on training schedules
+    # (least IAE without overshoot, also at Kp x/÷ 1.25; docs/psv_model.md). Before: 0.06, 3 h, beta 1
+    interface_kp: float = 0.16
     interface_ti: float = 3.0
+    interface_setpoint_weight: float = 0.25  # beta: P acts on I - beta I_SP (0: P on measurement, 1: on the error)
     density_kp: float = 2.0e-3
     density_ti: float = 2.0
     bound: float = 0.2  # ±20 % of nominal (eqs 4.33, 4.49)
@@ -69,16 +82,37 @@ class PSVPIGains:
         for name in ("interface_kp", "interface_ti", "density_kp", "density_ti"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PSVPIGains.{name}={getattr(self, name)!r} must be > 0")
+        if not 0 <= self.interface_setpoint_weight <= 1:
+            raise ValueError(f"PSVPIGains.interface_setpoint_weight={self.interface_setpoint_weight!r} must lie in [0, 1]")
         if not 0 < self.bound < 1:
             raise ValueError(f"PSVPIGains.bound={self.bound!r} must lie in (0, 1)")
         if self.density_mode not in ("limit", "regulate"):
             raise ValueError(f"PSVPIGains.density_mode={self.density_mode!r} must be 'limit' or 'regulate'")
 
 
-class PSVPIState(NamedTuple):
-    """Previous errors ``[...]`` and whether there is one (False right after a reset)."""
+def interface_move(
+    kp, ti_hours, setpoint_weight, level, previous_level, setpoint, previous_setpoint, dt_hours: float = 1.0
+):
+    """The interface PI's move dF_m (m^3/s), velocity form with setpoint weighting.
 
-    interface_error: torch.Tensor
+    ``dF_m = -Kp [(e_p,k - e_p,k-1) + dt / Ti e_k]`` with ``e = I - I_SP`` (eq 4.54) and the
+    proportional error ``e_p = I - beta I_SP``. With ``beta = 1`` it is the textbook PI; with
+    ``beta = 0`` (P on measurement) a setpoint step acts only through the integral term, so it
+    gives no proportional kick (the kick of ``beta = 1`` is what drove the interface 2.85 m past
+    an 18.8 m setpoint). Disturbance rejection does not depend on ``beta``. Levels in model m
+    for the gains of :class:`PSVPIGains` (per model metre); any tensor shapes that broadcast.
+    """
+    error = level - setpoint
+    proportional = (level - previous_level) - setpoint_weight * (setpoint - previous_setpoint)
+    return -kp * (proportional + dt_hours / ti_hours * error)
+
+
+class PSVPIState(NamedTuple):
+    """Previous interface level and setpoint, previous density error ``[...]``, and whether
+    there are any (False right after a reset)."""
+
+    interface_level: torch.Tensor
+    interface_setpoint: torch.Tensor
     density_error: torch.Tensor
     started: torch.Tensor  # bool
 
@@ -109,7 +143,7 @@ class PSVPIController:
 
     def reset(self, like: torch.Tensor) -> PSVPIState:
         zero = torch.zeros_like(like)
-        return PSVPIState(zero, zero.clone(), torch.zeros(like.shape, dtype=torch.bool))
+        return PSVPIState(zero, zero.clone(), zero.clone(), torch.zeros(like.shape, dtype=torch.bool))
 
     def __call__(
         self,
@@ -124,11 +158,15 @@ class PSVPIController:
     ) -> tuple[torch.Tensor, torch.Tensor, PSVPIState]:
         """New (F_m, F_t) and controller memory. ``density_loop=False`` holds F_t."""
         g = self.gains
-        e_i = interface_level - interface_setpoint  # eq 4.54
         e_d = tailings_density - density_setpoint
-        prev_i = torch.where(memory.started, memory.interface_error, e_i)  # no kick on the first step
+        # no proportional kick on the first step after a reset
+        prev_level = torch.where(memory.started, memory.interface_level, interface_level)
+        prev_setpoint = torch.where(memory.started, memory.interface_setpoint, interface_setpoint)
         prev_d = torch.where(memory.started, memory.density_error, e_d)
-        d_fm = -g.interface_kp * ((e_i - prev_i) + self.dt_hours / g.interface_ti * e_i)
+        d_fm = interface_move(
+            g.interface_kp, g.interface_ti, g.interface_setpoint_weight,
+            interface_level, prev_level, interface_setpoint, prev_setpoint, self.dt_hours,
+        )  # fmt: skip
         d_ft = g.density_kp * ((e_d - prev_d) + self.dt_hours / g.density_ti * e_d)
         f_m = (middlings_flow + d_fm).clamp(*self.middlings_bounds)
         low, high = self.tailings_bounds
@@ -137,7 +175,7 @@ class PSVPIController:
             # under the setpoint (and not rising across it) the flow only walks back to nominal
             d_ft = torch.where(e_d > 0, d_ft, d_ft.clamp_max(0.0))
         f_t = (tailings_flow + d_ft).clamp(low, high) if density_loop else tailings_flow
-        return f_m, f_t, PSVPIState(e_i, e_d, torch.ones_like(memory.started))
+        return f_m, f_t, PSVPIState(interface_level, interface_setpoint, e_d, torch.ones_like(memory.started))
 
 
 class ClosedLoopTrace(NamedTuple):

@@ -12,7 +12,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, PSVPIState
+from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, PSVPIState, interface_move
 from psvrl.envs.plants.psv import (
     BITUMEN,
     CLASSES,
@@ -26,7 +26,7 @@ from psvrl.envs.plants.psv import (
     plant_coefficients,
     step_from_coefficients,
 )
-from psvrl.envs.plants.psv_disturbances import OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
+from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
 
 __all__ = [
     "PSV_STANDARD_SCHEDULE",
@@ -189,8 +189,9 @@ class PSVInterfaceEnv(EnvBase):
         initial: ``"nominal"`` or ``"random"``.
         ore: ``"constant"``, ``"noise"``, an :class:`OreProfile` or the path of a CSV profile
             (``time_h,bitumen_fraction[,ore_flow]``, see :mod:`psv_disturbances`).
-        ore_noise: relative amplitude of the white noise (0.3, §4.4.2); ore_noise_hold:
-            ``"step"`` (a draw per plant iteration) or ``"hour"``.
+        ore_noise: relative amplitude of the white noise of the ore's bitumen volume fraction
+            (0.3, §4.4.2); ore_hold: how long a draw holds, ``"minute"`` (each plant iteration),
+            ``"hour"`` (each control step, the default) or ``"2h"`` (each lab sample, §4.3.6).
         density_control: ``"pi"`` (the sanding PI on F_t) or ``"off"`` (F_t held at F_t_bar).
         density_setpoint: kg/m^3 (1460: 20 under the 1480 threshold of §4.4.4).
         pi_gains: gains of both PI loops (the density loop and the expert's interface loop).
@@ -219,7 +220,7 @@ class PSVInterfaceEnv(EnvBase):
         initial: str = "nominal",
         ore: str | Path | OreProfile = "constant",
         ore_noise: float = 0.3,
-        ore_noise_hold: str = "step",
+        ore_hold: str = "hour",
         density_control: str = "pi",
         density_setpoint: float = 1460.0,
         pi_gains: PSVPIGains | None = None,
@@ -241,7 +242,7 @@ class PSVInterfaceEnv(EnvBase):
             ("setpoint_move_max", setpoint_move_max, _move_ok(setpoint_move_max, high - low)),
             ("initial", initial, initial in ("nominal", "random")),
             ("ore_noise", ore_noise, 0 <= ore_noise < 1),
-            ("ore_noise_hold", ore_noise_hold, ore_noise_hold in ("step", "hour")),
+            ("ore_hold", ore_hold, ore_hold in ORE_HOLDS),
             ("density_control", density_control, density_control in ("pi", "off")),
             ("action_scale", action_scale, action_scale > 0),
             ("middlings_bound", middlings_bound, 0 < middlings_bound < 1),
@@ -291,7 +292,7 @@ class PSVInterfaceEnv(EnvBase):
             )
         elif ore == "noise":
             self._noise = WhiteNoiseOre(
-                p, ore_noise, seed=self._noise_seed(seed), hold=ore_noise_hold, batch_shape=self.batch_size
+                p, ore_noise, seed=self._noise_seed(seed), hold=ore_hold, batch_shape=self.batch_size
             )
         self.ore = ore
         nominal_ore = ore_fractions(p, dtype=torch.float64).to(self.device, dtype)
@@ -435,14 +436,18 @@ class PSVInterfaceEnv(EnvBase):
             flow = flows[idx]
         return fractions, flow
 
-    def _expert_move(self, error: torch.Tensor, previous_error: torch.Tensor) -> torch.Tensor:
-        """The interface PI's normalised move (velocity form, e = I - I_SP of eq 4.54).
+    def _expert_move(
+        self, level: torch.Tensor, setpoint: torch.Tensor, previous_level: torch.Tensor, previous_setpoint: torch.Tensor
+    ) -> torch.Tensor:
+        """The interface PI's normalised move (:func:`~psvrl.controllers.psv_pi.interface_move`).
 
-        Errors are in thesis m; the gains of :class:`PSVPIGains` are per model metre.
+        Levels are in thesis m; the gains of :class:`PSVPIGains` are per model metre.
         """
         g, per_metre = self.gains, self.plant.thesis_level_per_metre
-        e, e_prev = error / per_metre, previous_error / per_metre
-        move = -g.interface_kp * ((e - e_prev) + 1.0 / g.interface_ti * e)
+        move = interface_move(
+            g.interface_kp, g.interface_ti, g.interface_setpoint_weight,
+            level / per_metre, previous_level / per_metre, setpoint / per_metre, previous_setpoint / per_metre,
+        )  # fmt: skip
         return (move / self.action_flow).clamp(-1.0, 1.0)
 
     def _observe(
@@ -470,7 +475,13 @@ class PSVInterfaceEnv(EnvBase):
             ("setpoint", "interface"): setpoint,
             ("setpoint", "interface_error"): error,
             ("setpoint", "tailings_density"): torch.full_like(level, self.density_setpoint),
-            ("expert", "action"): self._expert_move(error, error if previous_error is None else previous_error),
+            ("expert", "action"): self._expert_move(
+                level,
+                setpoint,
+                level if previous_level is None else previous_level,
+                # the setpoint the previous hour ran for: I_prev - e_prev (eq 4.35)
+                setpoint if previous_error is None else previous_level - previous_error,
+            ),
         }
 
     def _setpoint_at(self, time_step: torch.Tensor) -> torch.Tensor:
@@ -647,7 +658,7 @@ class PSVInterfaceEnv(EnvBase):
         if self.density_control == "pi":
             zero = torch.zeros_like(density)
             started = torch.ones(density.shape, dtype=torch.bool, device=self.device)
-            memory = PSVPIState(zero, tensordict["controller", "density_error"], started)
+            memory = PSVPIState(zero, zero, tensordict["controller", "density_error"], started)
             setpoint = torch.full_like(density, self.density_setpoint)
             _, f_t, _ = self._density_pi(memory, zero, zero, density, setpoint, f_m, f_t)  # only its F_t is used
 

@@ -86,8 +86,8 @@ class PSVTaskConfig:
     setpoint_move_max: float | None = 1.2  # m, eq 4.41; null: each setpoint uniform in the range
     initial: str = "nominal"  # nominal (23.5 m) | random (uniform in the setpoint range)
     ore: str = "constant"  # constant | noise (±ore_noise white noise, §4.4.2) | FILE.csv profile
-    ore_noise: float = 0.3  # §4.4.2: ±30 % of the nominal bitumen content
-    ore_noise_hold: str = "step"  # step (a draw per 1-min iteration) | hour
+    ore_noise: float = 0.3  # §4.4.2: ±30 % of the ore's nominal bitumen volume fraction (eq 4.12's alpha_b^ore)
+    ore_hold: str = "hour"  # minute | hour | 2h: how long a noise draw holds (docs/psv_model.md)
     density_control: str = "pi"  # pi (the sanding PI on F_t inside the env) | off (F_t held)
     density_setpoint: float = 1460.0  # kg/m^3, under the 1480 threshold of §4.4.4
     action_scale: float = 0.2  # |dF_m| per hour at |action| = 1, fraction of F_m-bar
@@ -188,7 +188,7 @@ def make_psv_env(
         initial=task["initial"],
         ore=task["ore"],
         ore_noise=float(task["ore_noise"]),
-        ore_noise_hold=task["ore_noise_hold"],
+        ore_hold=task["ore_hold"],
         density_control=task["density_control"],
         density_setpoint=float(task["density_setpoint"]),
         action_scale=float(task["action_scale"]),

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, closed_loop
-from psvrl.envs.plants.psv import PSVParams, from_thesis_level, nominal_inputs
+from psvrl.envs.plants.psv import PSVParams, from_thesis_level, nominal_inputs, steady_state
 from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
+from psvrl.psv_metrics import PSV_LEVEL_RESOLUTION, psv_metrics
 
 P = PSVParams()
 F64 = torch.float64
@@ -84,7 +85,7 @@ def test_long_noisy_episode_stays_in_envelope(nominal):
     state, inputs = nominal
     hours = 4000
     sp = torch.full((hours,), 1.0, dtype=F64)
-    tr = closed_loop(P, state, inputs, sp, ore=WhiteNoiseOre(P, 0.3, seed=3), dt=600.0)
+    tr = closed_loop(P, state, inputs, sp, ore=WhiteNoiseOre(P, 0.3, seed=3, hold="minute"), dt=600.0)
     level = tr.thesis_interface_level
     assert float(level.min()) >= 18.8 and float(level.max()) <= 28.2
     assert float(tr.tailings_density.max()) < 1480
@@ -113,3 +114,40 @@ def test_interface_pi_is_usable_as_a_policy(tmp_path) -> None:
     idle = make_psv_env(task, num_envs=2, seed=0)
     held = idle.rollout(48, lambda td: td.set("action", torch.zeros(2, 1)), break_when_any_done=False)
     assert float(held["next", "setpoint", "interface_error"][:, -6:].abs().min()) > 0.5  # no control, no tracking
+
+
+def test_no_admissible_setpoint_move_takes_the_interface_outside_its_range():
+    # moves of eq 4.41's 1.2 m that end exactly at either limit, smaller ones, and the full-range
+    # jumps of setpoint_move_max=null: with the tuned gains (P mostly on measurement) the
+    # interface approaches each setpoint without passing it at any minute. None of these was
+    # in the tuner's training schedules. (The old gains, Kp 0.06, Ti 3 h, beta 1, undershot
+    # 18.8 m by 2.85 m after the 28.2 -> 18.8 m jump.)
+    from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+    from psvrl.envs.psv import PSVInterfaceEnv
+
+    hours = 30
+    moves = [(20.0, 18.8), (27.0, 28.2), (28.2, 18.8), (18.8, 28.2), (19.0, 18.8), (28.0, 28.2)]
+    schedule = torch.tensor([[a] * 3 + [b] * (hours - 3) for a, b in moves], dtype=F64)
+    env = PSVInterfaceEnv(
+        batch_size=(len(moves),), episode_hours=hours, schedule=schedule, initial="nominal", dtype=F64
+    )
+    td = env.reset()
+    # start each copy in the steady state at its first setpoint, F_m the flow that holds it
+    start = torch.tensor([a for a, _ in moves], dtype=F64)
+    state, held = steady_state(P, froth_thickness=from_thesis_level(start, P))
+    for name, value in state._asdict().items():
+        td["plant", name] = value.unsqueeze(-1) if value.dim() == 1 else value
+    td["plant", "F_m"] = held.middlings_flow.unsqueeze(-1)
+    td["measurement", "interface"] = start.unsqueeze(-1)
+    td["setpoint", "interface_error"] = torch.zeros(len(moves), 1, dtype=F64)
+    td["expert", "action"] = torch.zeros(len(moves), 1, dtype=F64)
+    rollout = env.rollout(hours, PSVInterfacePIPolicy(), tensordict=td, auto_reset=False, break_when_any_done=False)
+    m = rollout["next", "measurement"]
+    # within the 1e-3 thesis m (0.1 mm of froth) that psv_metrics allows for resolution: even
+    # the steady start drifts by ~1e-4 m/h (the froth approaches packing only algebraically)
+    assert float(m["interface_min"].min()) >= 18.8 - PSV_LEVEL_RESOLUTION
+    assert float(m["interface_max"].max()) <= 28.2 + PSV_LEVEL_RESOLUTION
+    assert psv_metrics(rollout)["violations"] == {"interface_low": 0.0, "interface_high": 0.0, "sanding": 0.0}
+    final = m["interface"][:, -1, 0]
+    torch.testing.assert_close(final, torch.tensor([b for _, b in moves], dtype=F64), atol=0.02, rtol=0)
+    assert float(m["tailings_density_max"].max()) < 1480

@@ -5,23 +5,38 @@ from __future__ import annotations
 import pytest
 import torch
 
-from psvrl.envs.plants.psv import PSVParams, ore_fractions
+from psvrl.envs.plants.psv import PSVParams, ore_fractions, ore_fractions_by_volume
 from psvrl.envs.plants.psv_disturbances import ConstantOre, ProfileOre, WhiteNoiseOre, load_ore_profile
 
 P = PSVParams()
 
 
-def test_white_noise_is_bounded_seeded_and_held_per_hour_on_request():
+def test_white_noise_acts_on_the_bitumen_volume_fraction_and_is_seeded():
     a = WhiteNoiseOre(P, 0.3, seed=5, batch_shape=(256,))
     b = WhiteNoiseOre(P, 0.3, seed=5, batch_shape=(256,))
-    x = torch.stack([a.bitumen_mass() for _ in range(20)])
-    torch.testing.assert_close(x, torch.stack([b.bitumen_mass() for _ in range(20)]))
-    assert float(x.min()) >= 0.7 * P.ore_bitumen_mass and float(x.max()) <= 1.3 * P.ore_bitumen_mass
-    assert float(x.max() - x.min()) > 0.5 * 0.6 * P.ore_bitumen_mass
-    hourly = WhiteNoiseOre(P, 0.3, seed=1, hold="hour")
-    assert torch.equal(hourly(0, 0)[0], hourly(0, 59)[0])
-    assert not torch.equal(hourly(0, 0)[0], hourly(1, 0)[0])
+    x = torch.stack([a.bitumen_volume() for _ in range(20)])
+    torch.testing.assert_close(x, torch.stack([b.bitumen_volume() for _ in range(20)]))
+    nominal = P.ore_volume_fractions[0]  # alpha_b^ore of eq 4.12
+    assert float(x.min()) >= 0.7 * nominal and float(x.max()) <= 1.3 * nominal
+    assert float(x.max() - x.min()) > 0.5 * 0.6 * nominal
+    fractions = a(0, 0)[0]
+    assert float((fractions[..., :3].sum(-1) / nominal - 1).abs().max()) <= 0.3 + 1e-12
+    # connate water's volume fraction is held: solids take the rest
+    water = 1 - fractions.sum(-1)
+    torch.testing.assert_close(water, torch.full_like(water, P.ore_volume_fractions[1]))
+    torch.testing.assert_close(ore_fractions_by_volume(P, nominal), ore_fractions(P))
+
+
+@pytest.mark.parametrize("hold,same,differs", [("minute", None, (0, 1)), ("hour", (0, 59), (1, 0)), ("2h", (1, 59), (2, 0))])
+def test_white_noise_holds_for_minute_hour_or_lab_sample(hold, same, differs):
+    ore = WhiteNoiseOre(P, 0.3, seed=1, hold=hold)
+    first = ore(0, 0)[0].clone()
+    if same is not None:
+        assert torch.equal(first, ore(*same)[0])
+    assert not torch.equal(first, ore(*differs)[0])
     assert torch.equal(ConstantOre(P)(7, 3)[0], ore_fractions(P))
+    with pytest.raises(ValueError, match="allowed"):
+        WhiteNoiseOre(P, hold="step")
 
 
 def test_profile_zero_order_hold(tmp_path):

@@ -311,13 +311,21 @@ def test_density_loop_raises_f_t_only_when_on():
     assert (f_t["pi"].diff(dim=-2) > 0).all() and float(f_t["pi"][-1]) <= 1.2 * P.tailings_flow + 1e-6  # eq 4.49
 
 
-def test_ore_noise_stays_within_30_percent():
-    env = PSVInterfaceEnv(batch_size=(8,), episode_hours=HOURS, seed=0, ore="noise")
-    steps, _ = _drive(env, [torch.zeros(8, 1)] * 2)
-    b = steps["next", "measurement", "ore_bitumen"]  # hourly means of per-minute draws
-    lo, hi = (float(ore_fractions(P, P.ore_bitumen_mass * f)[BITUMEN].sum()) for f in (0.7, 1.3))
-    assert float(b.min()) > lo and float(b.max()) < hi
-    assert float(b.std()) > 0 and len(b.unique()) == b.numel()
+@pytest.mark.parametrize("hold", ["minute", "hour", "2h"])
+def test_ore_noise_stays_within_30_percent_of_the_bitumen_volume_fraction(hold):
+    env = PSVInterfaceEnv(batch_size=(8,), episode_hours=HOURS, seed=0, ore="noise", ore_hold=hold)
+    steps, _ = _drive(env, [torch.zeros(8, 1)] * 4)
+    b = steps["next", "measurement", "ore_bitumen"][..., 0]  # hourly means of the draws, [8, 4]
+    nominal = P.ore_volume_fractions[0]  # alpha_b^ore of eq 4.12
+    assert float(b.min()) >= 0.7 * nominal - 1e-6 and float(b.max()) <= 1.3 * nominal + 1e-6
+    assert float(b.std()) > 0
+    if hold == "minute":  # hourly means of 60 draws: well inside the band
+        assert float((b / nominal - 1).abs().max()) < 0.15
+    else:  # a draw holds for whole hours: the hourly mean is the draw
+        assert float((b / nominal - 1).abs().max()) > 0.2
+    if hold == "2h":
+        torch.testing.assert_close(b[:, 0], b[:, 1])
+        assert not torch.equal(b[:, 1], b[:, 2])
 
 
 @pytest.mark.parametrize(

@@ -67,6 +67,7 @@ __all__ = [
     "inputs_like",
     "nominal_inputs",
     "ore_fractions",
+    "ore_fractions_by_volume",
     "outputs",
     "plant_coefficients",
     "steady_state",
@@ -615,6 +616,21 @@ def ore_fractions(params: PSVParams, bitumen_mass: float | torch.Tensor | None =
     bsplit = torch.tensor(params.bitumen_size_split, dtype=dtype)
     ssplit = torch.tensor(params.solids_size_split, dtype=dtype)
     return torch.cat([(vb / total).unsqueeze(-1) * bsplit, (vs / total).unsqueeze(-1) * ssplit], dim=-1)
+
+
+def ore_fractions_by_volume(params: PSVParams, bitumen_volume: float | torch.Tensor, dtype=torch.float64) -> torch.Tensor:
+    """Ore volume fractions ``[..., 6]`` for a bitumen *volume* fraction alpha_b^ore (eq 4.12's variable).
+
+    The connate water's volume fraction is held at the nominal ore's; solids make up the rest.
+    Size splits as in params. This is how the ±30 % of §4.4.2 ("of the nominal bitumen
+    content in the ore (alpha_b^ore)") is applied: to the volume fraction eq 4.12 names.
+    """
+    b = torch.as_tensor(bitumen_volume, dtype=dtype)
+    w = params.ore_volume_fractions[1]
+    s = 1.0 - w - b
+    bsplit = torch.tensor(params.bitumen_size_split, dtype=dtype)
+    ssplit = torch.tensor(params.solids_size_split, dtype=dtype)
+    return torch.cat([b.unsqueeze(-1) * bsplit, s.unsqueeze(-1) * ssplit], dim=-1)
 
 
 def inputs_like(

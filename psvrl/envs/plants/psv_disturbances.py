@@ -5,12 +5,14 @@ and returns the ore's volume fractions ``[..., 6]`` (and, for a profile with an 
 column, the ore flow ``[...]`` in m^3/s; ``None`` keeps the current flow).
 
 * :class:`ConstantOre`: the nominal grade (or any fixed bitumen mass fraction).
-* :class:`WhiteNoiseOre`: bitumen mass fraction ``b = b_nom (1 + a u)``, ``u ~ U(-1, 1)``,
-  ``a = 0.3`` ("white noise of magnitude ±30 % of the nominal bitumen content", §4.4.2). The
-  thesis does not give the noise's sample time. The default draws a new value at every
-  1-minute plant iteration (white at the simulation's own resolution); ``hold="hour"`` draws
-  once per control step. The hourly variant moves the interface by about 0.2 m (std) per hour
-  through the Wallis term, more than any hourly controller can cancel (``docs/psv_model.md``).
+* :class:`WhiteNoiseOre`: the ore's bitumen volume fraction ``alpha_b = alpha_b,nom (1 + a u)``,
+  ``u ~ U(-1, 1)``, ``a = 0.3`` ("white noise of magnitude ±30 % of the nominal bitumen content
+  in the ore (alpha_b^ore)", §4.4.2: the volume fraction of eq 4.12; the connate water's volume
+  fraction is held and solids make up the rest, :func:`~psvrl.envs.plants.psv.ore_fractions_by_volume`).
+  In mass terms that is +27 % / -28 % of the nominal 11 wt %. The thesis does not give the
+  noise's sample time; ``hold`` sets it: ``"minute"`` (a draw per 1-minute plant iteration:
+  the 2.4-minute feed mixer filters it, so an hourly controller sees almost constant ore),
+  ``"hour"`` (one draw per control step) or ``"2h"`` (one per 2 h lab sample, §4.3.6).
 * :class:`ProfileOre`: a zero-order hold of a CSV profile ``time_h,bitumen_fraction[,ore_flow]``
   read by :func:`load_ore_profile` (bitumen as a mass fraction of the ore, ore flow in m^3/s).
   The value of the last row whose time is <= t applies; the first row must be at time 0.
@@ -25,9 +27,9 @@ from pathlib import Path
 
 import torch
 
-from psvrl.envs.plants.psv import PSVParams, ore_fractions
+from psvrl.envs.plants.psv import PSVParams, ore_fractions, ore_fractions_by_volume
 
-__all__ = ["ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
+__all__ = ["ORE_HOLDS", "ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
 
 
 class ConstantOre:
@@ -40,14 +42,18 @@ class ConstantOre:
         return self._fractions, None
 
 
+ORE_HOLDS = {"minute": None, "hour": 1, "2h": 2}  # hours a white-noise draw holds (None: one plant step)
+
+
 class WhiteNoiseOre:
-    """Bitumen mass fraction ``b_nom (1 + amplitude U(-1, 1))``, fresh per plant step or per hour.
+    """Ore bitumen volume fraction ``alpha_b,nom (1 + amplitude U(-1, 1))``, held per ``hold``.
 
     Args:
         params: plant parameters (nominal grade and size splits).
         amplitude: relative magnitude (0.3 in §4.4.2).
         seed: seed of this disturbance's own generator (never the global RNG).
-        hold: ``"step"`` (new draw every plant step) or ``"hour"`` (one per control step).
+        hold: ``"minute"`` (new draw every plant step), ``"hour"`` (one per control step) or
+            ``"2h"`` (one per 2 h lab sample, §4.3.6), counted from hour 0.
         batch_shape: one independent sequence per env copy.
     """
 
@@ -56,27 +62,30 @@ class WhiteNoiseOre:
         params: PSVParams,
         amplitude: float = 0.3,
         seed: int = 0,
-        hold: str = "step",
+        hold: str = "hour",
         batch_shape=(),
         dtype=torch.float64,
     ) -> None:
         if not 0 <= amplitude < 1:
             raise ValueError(f"amplitude={amplitude!r} must lie in [0, 1)")
-        if hold not in ("step", "hour"):
-            raise ValueError(f"hold={hold!r} must be 'step' or 'hour'")
+        if hold not in ORE_HOLDS:
+            raise ValueError(f"hold={hold!r}; allowed: {sorted(ORE_HOLDS)}")
         self.params, self.amplitude, self.hold = params, float(amplitude), hold
         self.batch_shape, self.dtype = torch.Size(batch_shape), dtype
         self.generator = torch.Generator().manual_seed(seed)
-        self._last_hour, self._value = None, None
+        self._last_period, self._value = None, None
 
-    def bitumen_mass(self) -> torch.Tensor:
+    def bitumen_volume(self) -> torch.Tensor:
+        """A fresh draw of the bitumen volume fraction ``[*batch_shape]``."""
         u = torch.rand(self.batch_shape, generator=self.generator, dtype=self.dtype) * 2.0 - 1.0
-        return self.params.ore_bitumen_mass * (1.0 + self.amplitude * u)
+        return self.params.ore_volume_fractions[0] * (1.0 + self.amplitude * u)
 
     def __call__(self, hour: int, step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
-        if self.hold == "step" or self._last_hour != hour or self._value is None:
-            self._value = ore_fractions(self.params, self.bitumen_mass(), dtype=self.dtype)
-            self._last_hour = hour
+        hours = ORE_HOLDS[self.hold]
+        period = None if hours is None else hour // hours
+        if hours is None or self._last_period != period or self._value is None:
+            self._value = ore_fractions_by_volume(self.params, self.bitumen_volume(), dtype=self.dtype)
+            self._last_period = period
         return self._value, None
 
 

@@ -170,7 +170,7 @@ def rr_transient(params: PSVParams, start_thesis: float, end_thesis: float, hour
     return closed_loop(params, st, inp, sp, controller=ctrl, record_minutes=True)
 
 
-def envelope_episode(params: PSVParams, hours: int, dt: float = 60.0, seed: int = 0, hold: str = "step"):
+def envelope_episode(params: PSVParams, hours: int, dt: float = 60.0, seed: int = 0, hold: str = "minute"):
     """The two PI loops at the nominal setpoint under ±30 % white ore noise."""
     st, inp = nominal_inputs(params)
     sp = torch.full((hours,), params.froth_thickness, dtype=torch.float64)
