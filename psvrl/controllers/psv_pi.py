@@ -69,10 +69,11 @@ class PSVPIGains:
     """Gains of the two loops. Kp in (m^3/s)/m and (m^3/s)/(kg/m^3); Ti in hours."""
 
     # interface loop: chosen by `python -m psvrl.controllers.psv_tune` on training schedules
-    # (least IAE without overshoot, also at Kp x/÷ 1.25; docs/psv_model.md). Before: 0.06, 3 h, beta 1
-    interface_kp: float = 0.16
-    interface_ti: float = 3.0
-    interface_setpoint_weight: float = 0.25  # beta: P acts on I - beta I_SP (0: P on measurement, 1: on the error)
+    # (least IAE over setpoint moves and ±30 % hourly ore noise, no overshoot also at Kp x/÷ 1.25;
+    # docs/psv_model.md). Before: 0.06, 3 h, beta 1
+    interface_kp: float = 0.1
+    interface_ti: float = 6.0
+    interface_setpoint_weight: float = 0.5  # beta: P acts on I - beta I_SP (0: P on measurement, 1: on the error)
     density_kp: float = 2.0e-3
     density_ti: float = 2.0
     bound: float = 0.2  # ±20 % of nominal (eqs 4.33, 4.49)

@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 
 from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, PSVPIState, interface_move
+from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
 from psvrl.envs.plants.psv import (
     PSVInputs,
     PSVParams,
@@ -62,7 +63,7 @@ def simulate(
     params: PSVParams,
     schedules: torch.Tensor,
     gains: list[PSVPIGains],
-    bitumen_mass: torch.Tensor | None = None,
+    ore: torch.Tensor | None = None,
     action_scale: float = 0.2,
     density_setpoint: float = 1460.0,
 ) -> dict[str, torch.Tensor]:
@@ -71,7 +72,7 @@ def simulate(
     Args:
         schedules: ``[S, H]`` interface setpoints, thesis m; each copy starts at its first one.
         gains: C candidates (their density-loop fields are used as well).
-        bitumen_mass: ``[S, H]`` ore bitumen mass fraction per hour (default: nominal).
+        ore: ``[S, H, 6]`` ore volume fractions per hour (default: the nominal ore).
 
     Returns:
         ``[C, S, H]`` tensors: ``level`` (thesis m at the end of each hour), ``level_min``,
@@ -94,7 +95,8 @@ def simulate(
     start = (params.froth_thickness + (setpoint[..., 0] - params.thesis_level_nominal) / per_metre) * params.area
     state = PSVState(*(x.expand(*shape, *x.shape).clone() for x in nominal_state))
     state = state._replace(froth_volume=start.clone(), middlings_volume=params.settling_volume - start)
-    grade = torch.full((s_n, hours), params.ore_bitumen_mass, dtype=f64) if bitumen_mass is None else bitumen_mass
+    if ore is None:
+        ore = ore_fractions(params, dtype=f64).expand(s_n, hours, 6)
     f_m = torch.full(shape, f_bar, dtype=f64)
     f_t = torch.full(shape, params.tailings_flow, dtype=f64)
     low, high = (1 - gains[0].bound) * f_bar, (1 + gains[0].bound) * f_bar
@@ -122,8 +124,10 @@ def simulate(
         density_error = rho - density_setpoint
         f_t = torch.minimum(f_t, torch.full_like(f_t, feed))  # flows cut to the feed, as the env does
         f_m = torch.minimum(f_m, feed - f_t)
-        ore = ore_fractions(params, grade[:, k], dtype=f64).expand(*shape, 6)
-        inputs = PSVInputs(f_m, f_t, torch.full(shape, params.ore_flow, dtype=f64), torch.full(shape, params.flood_flow, dtype=f64), ore)
+        inputs = PSVInputs(
+            f_m, f_t, torch.full(shape, params.ore_flow, dtype=f64), torch.full(shape, params.flood_flow, dtype=f64),
+            ore[:, k].expand(*shape, 6),
+        )  # fmt: skip
         lo, hi, rho_max = level.clone(), level.clone(), rho.clone()
         for _ in range(60):
             state, _ = step_from_coefficients(state, inputs, coeffs, 60.0)
@@ -136,6 +140,14 @@ def simulate(
                             ("tailings_density_max", rho_max), ("middlings_flow", f_m)):  # fmt: skip
             out[name].append(value)
     return {k: torch.stack(v, dim=-1) for k, v in out.items()}
+
+
+def training_ore(params: PSVParams, seeds, hours: int, hold: str = "hour", amplitude: float = 0.3) -> torch.Tensor:
+    """``[len(seeds), hours, 6]``: the task's ±30 % ore noise (held per ``hold``), from training seeds."""
+    if hold == "minute":
+        raise ValueError("the tuner applies the ore once per hour: ore_hold 'minute' is not supported here")
+    noise = WhiteNoiseOre(params, amplitude, seed=10_007 + int(seeds[0]), hold=hold, batch_shape=(len(seeds),))
+    return torch.stack([noise(k, 0)[0] for k in range(hours)], dim=1)
 
 
 def overshoot(run: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -166,9 +178,13 @@ def search(
     period: int = 12,
     tolerance: float = 1e-4,
     gain_margin: float = 1.25,
+    ore_hold: str | None = "hour",
 ) -> dict:
     """Grid search (steps 2-3 of the module's procedure); returns every candidate and the choice.
 
+    The objective is the IAE per schedule with the nominal ore plus the IAE on the same
+    schedules under the task's ±30 % ore noise held per ``ore_hold`` (``None``: setpoint moves
+    only): a loop that cancels one hour's grade at once amplifies the next, independent one.
     A candidate is feasible if it does not overshoot (beyond ``tolerance`` thesis m) with its
     Kp, nor with Kp divided or multiplied by ``gain_margin``: the loop gain is Kp times the
     plant's 3600/A, so this keeps the choice off the edge of the feasible region (a 25 % error
@@ -182,13 +198,20 @@ def search(
         for f in factors
         for kp, ti, b in triples
     ]
-    run = simulate(params, schedules, grid)
-    iae = (run["level"] - run["setpoint"]).abs().sum(-1).mean(-1).reshape(len(factors), -1)  # thesis m h per schedule
-    over = overshoot(run).reshape(len(factors), -1)
+    s_n = schedules.shape[0]
+    nominal = ore_fractions(params, dtype=torch.float64).expand(s_n, hours, 6)
+    ores = [nominal] if ore_hold is None else [nominal, training_ore(params, seeds, hours, ore_hold)]
+    run = simulate(params, schedules.repeat(len(ores), 1), grid, ore=torch.cat(ores))
+    error = (run["level"] - run["setpoint"]).abs().sum(-1)  # [C, S x ores], thesis m h
+    iae_moves = error[:, :s_n].mean(-1).reshape(len(factors), -1)
+    iae_ore = error[:, s_n:].mean(-1).reshape(len(factors), -1) if ore_hold is not None else torch.zeros_like(iae_moves)
+    clean = {k: v[:, :s_n] for k, v in run.items()}  # overshoot is a property of the setpoint response
+    over = overshoot(clean).reshape(len(factors), -1)
     rows = [
         {
-            "kp": kp, "ti": ti, "beta": b, "iae": float(iae[0, i]), "overshoot": float(over[0, i]),
-            "overshoot_gain_margin": float(over[1:, i].max()),
+            "kp": kp, "ti": ti, "beta": b, "iae": float(iae_moves[0, i] + iae_ore[0, i]),
+            "iae_moves": float(iae_moves[0, i]), "iae_ore": float(iae_ore[0, i]),
+            "overshoot": float(over[0, i]), "overshoot_gain_margin": float(over[1:, i].max()),
         }
         for i, (kp, ti, b) in enumerate(triples)
     ]  # fmt: skip
@@ -196,7 +219,7 @@ def search(
     best = min(feasible, key=lambda r: r["iae"]) if feasible else None
     return {
         "seeds": list(seeds), "hours": hours, "period": period, "tolerance": tolerance,
-        "gain_margin": gain_margin, "candidates": rows, "best": best,
+        "gain_margin": gain_margin, "ore_hold": ore_hold, "candidates": rows, "best": best,
     }  # fmt: skip
 
 
@@ -219,6 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--period", type=int, default=12, help="hours between setpoint moves")
     parser.add_argument("--tolerance", type=float, default=1e-4, help="allowed overshoot, thesis m")
     parser.add_argument("--gain-margin", type=float, default=1.25, help="Kp is also tried x and ÷ this")
+    parser.add_argument("--ore-hold", default="hour", choices=["hour", "2h", "none"], help="training ore noise in the objective")
     parser.add_argument("--rows", type=int, default=20, help="print the best this many candidates")
     parser.add_argument("--out", default="", help="write the search as JSON here (atomically)")
     args = parser.parse_args(argv)
@@ -239,14 +263,16 @@ def main(argv: list[str] | None = None) -> int:
     result = search(
         PSVParams(), args.kp, args.ti, args.beta, hours=args.hours, period=args.period,
         tolerance=args.tolerance, gain_margin=args.gain_margin,
+        ore_hold=None if args.ore_hold == "none" else args.ore_hold,
     )  # fmt: skip
     print(
-        "| Kp ((m^3/s)/m) | Ti (h) | beta | IAE per schedule (m h) | overshoot (m) | overshoot, Kp x/÷ margin (m) |\n"
-        "|---:|---:|---:|---:|---:|---:|"
+        "| Kp ((m^3/s)/m) | Ti (h) | beta | IAE per schedule (m h) | of which moves | of which ore noise"
+        " | overshoot (m) | overshoot, Kp x/÷ margin (m) |\n|---:|---:|---:|---:|---:|---:|---:|---:|"
     )
     for r in sorted(result["candidates"], key=lambda r: r["iae"])[: args.rows]:
         print(
-            f"| {r['kp']:g} | {r['ti']:g} | {r['beta']:g} | {r['iae']:.2f} | {r['overshoot']:.3f}"
+            f"| {r['kp']:g} | {r['ti']:g} | {r['beta']:g} | {r['iae']:.2f} | {r['iae_moves']:.2f} | {r['iae_ore']:.2f}"
+            f" | {r['overshoot']:.3f}"
             f" | {r['overshoot_gain_margin']:.3f} |"
         )
     print(

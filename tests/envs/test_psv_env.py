@@ -350,7 +350,7 @@ def test_drawdown_raises_window_rr_but_not_the_inventory_corrected_rr():
     # 28.2 -> 18.8 m under the interface PI, faithful plant: the froth drains, so the bitumen
     # leaving with the froth over a 2 h window exceeds the steady 0.7557; the corrected RR
     # (froth output plus the change of froth holdup, over ore bitumen) stays at the regulated value
-    hours, move = 44, 20
+    hours, move = 60, 36  # the PI needs ~30 h to bring the interface from its 23.5 m start to 28.2 m
     schedule = torch.full((hours,), 28.2)
     schedule[move:] = 18.8
     env = PSVInterfaceEnv(episode_hours=hours, schedule=schedule, dtype=torch.float64)

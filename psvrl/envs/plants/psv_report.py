@@ -8,7 +8,10 @@ the model page comes from here):
 3. steady-state RR against interface level, thesis-faithful and ``stratified_draw``;
 4. the RR transient after interface setpoint moves (thesis-faithful), per-minute RR;
 5. step responses: interface to F_m, tailings density to F_t;
-6. a 4000 h episode under the two PI loops with ±30 % white ore noise (``--hours``).
+6. a 4000 h episode under the two PI loops with ±30 % white ore noise (``--hours``);
+7. recovery over 2 h windows, raw and froth-inventory corrected, after a 28.2 -> 18.8 m move
+   (the env, :class:`psvrl.envs.psv.PSVInterfaceEnv`, under its PI policy);
+8. the ore noise's hold time (minute, hour, 2 h lab sample) and what the PI loops make of it.
 
 Figures (matplotlib, Agg backend, into ``--figures DIR``, default ``docs/img`` relative to the
 working directory; each PNG is written to a temporary file in DIR and renamed into place):
@@ -63,7 +66,9 @@ __all__ = [
     "ft_step_response",
     "integration_errors",
     "main",
+    "ore_hold_episodes",
     "rr_transient",
+    "window_rr_drawdown",
     "solve_reference",
     "steady_rr",
     "write_figures",
@@ -176,6 +181,47 @@ def envelope_episode(params: PSVParams, hours: int, dt: float = 60.0, seed: int 
     sp = torch.full((hours,), params.froth_thickness, dtype=torch.float64)
     ore = WhiteNoiseOre(params, 0.3, seed=seed, hold=hold)
     return closed_loop(params, st, inp, sp, ore=ore, dt=dt)
+
+
+def window_rr_drawdown(params: PSVParams, hours: int = 40, move_at: int = 4, start: float = 28.2, end: float = 18.8):
+    """The env under its PI policy (float64), setpoint ``start`` -> ``end`` thesis m at ``move_at``."""
+    from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+    from psvrl.envs.psv import PSVInterfaceEnv
+
+    schedule = torch.full((hours,), start, dtype=torch.float64)
+    schedule[move_at:] = end
+    env = PSVInterfaceEnv(params, episode_hours=hours, schedule=schedule, dtype=torch.float64)
+    td = env.reset()
+    # start in the steady state at ``start`` (the env's own start is the nominal 23.5 m)
+    state, held = steady_state(params, froth_thickness=float(from_thesis_level(start, params)))
+    for name, value in state._asdict().items():
+        td["plant", name] = value.reshape(td["plant", name].shape)
+    td["plant", "F_m"] = held.middlings_flow.reshape(1)
+    td["measurement", "interface"] = torch.full((1,), start, dtype=torch.float64)
+    td["setpoint", "interface_error"] = torch.zeros(1, dtype=torch.float64)
+    td["expert", "action"] = torch.zeros(1, dtype=torch.float64)  # no move at the steady start
+    return env.rollout(hours, PSVInterfacePIPolicy(), tensordict=td, auto_reset=False, break_when_any_done=False)
+
+
+def ore_hold_episodes(params: PSVParams, hours: int = 400, copies: int = 4, seed: int = 0) -> dict[str, dict]:
+    """The env's PI policy at the nominal 23.5 m under ±30 % ore noise held per minute / hour / 2 h."""
+    from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+    from psvrl.envs.psv import PSVInterfaceEnv
+    from psvrl.psv_metrics import psv_metrics
+
+    out = {}
+    for hold in ("minute", "hour", "2h"):
+        env = PSVInterfaceEnv(
+            params, batch_size=(copies,), episode_hours=hours, schedule="constant", ore="noise", ore_hold=hold, seed=seed
+        )
+        rollout = env.rollout(hours, PSVInterfacePIPolicy(), break_when_any_done=False)
+        m = rollout["next", "measurement"]
+        out[hold] = {
+            **psv_metrics(rollout),
+            "interface_low_m": float(m["interface_min"].min()),
+            "interface_high_m": float(m["interface_max"].max()),
+        }
+    return out
 
 
 def steady_rr(params: PSVParams, levels: torch.Tensor) -> dict[bool, tuple[torch.Tensor, torch.Tensor]]:
@@ -518,7 +564,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {k} | {float(tr.tailings_density[k]):.1f} | {float(tr.interface_level[k]):.3f} | {float(tr.middlings_flow[k]):.3f} |")
 
     hours = 400 if args.quick else args.hours
-    print(f"\n## 6. {hours} h under the two PI loops, ±30 % white ore noise (per 1-minute iteration)\n")
+    print(f"\n## 6. {hours} h under the two PI loops, ±30 % white ore noise of the bitumen volume fraction (per 1-minute iteration)\n")
     t0 = time.perf_counter()
     tr = envelope_episode(p, hours)
     elapsed = time.perf_counter() - t0
@@ -543,6 +589,37 @@ def main(argv: list[str] | None = None) -> int:
         f"\nSame loops, noise held per hour instead ({min(hours, 400)} h): interface"
         f" {float(hourly.thesis_interface_level.min()):.2f}-{float(hourly.thesis_interface_level.max()):.2f} m thesis scale."
     )
+
+    print("\n## 7. Recovery over 2 h windows after a 28.2 -> 18.8 m move (env, PI policy, move at hour 4)\n")
+    roll = window_rr_drawdown(p)
+    m = roll["next", "measurement"]
+    print("| hours | interface at the end (thesis m) | RR eq 4.13 at the end | RR over the window | RR, froth inventory corrected |")
+    print("|---|---:|---:|---:|---:|")
+    for k in range(1, 24, 2):
+        print(
+            f"| {k - 1}-{k + 1} | {float(m['interface'][k]):.2f} | {float(m['recovery_rate'][k]):.4f}"
+            f" | {float(m['recovery_rate_window'][k]):.4f} | {float(m['recovery_rate_corrected'][k]):.4f} |"
+        )
+    after = slice(4, None)
+    b_in, b_out = m["bitumen_in"][after].sum(), m["bitumen_froth"][after].sum()
+    b_held = m["froth_bitumen_change"][after].sum()
+    regulated = float(m["recovery_rate_window"][3])
+    print(
+        f"\nOver the {int(m['interface'][after].shape[0])} h from the move: raw {float(b_out / b_in):.4f}, corrected"
+        f" {float((b_out + b_held) / b_in):.4f} (regulated {regulated:.4f}); largest deviation of a corrected 2 h"
+        f" window from the regulated value {float((m['recovery_rate_corrected'][after] - regulated).abs().max()):.1e}."
+    )
+
+    print("\n## 8. Ore noise hold time (env, PI policy, setpoint 23.5 m, ±30 % of the bitumen volume fraction, 4 copies x 400 h)\n")
+    print("| hold | interface min / max (thesis m) | IAE per hour (m) | hours outside 18.8-28.2 | max tailings density | RR over the episode | std of 2 h RR windows |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for hold, r in ore_hold_episodes(p).items():
+        outside = r["violations"]["interface_low"] + r["violations"]["interface_high"]
+        print(
+            f"| {hold} | {r['interface_low_m']:.2f} / {r['interface_high_m']:.2f} | {r['interface']['iae'] / r['hours']:.3f}"
+            f" | {outside:g} | {r['rho_t_max']:.0f} | {r['rr_mean']:.4f} | {r['rr_window']['raw']['std']:.4f} |"
+        )
+
     if fig_dir is not None:
         data = FigureData(p, levels, rr, transients, 2, fm_step, 1.05, ft_step, 1.05, tr, 0.3)
         paths = write_figures(data, fig_dir)
