@@ -7,16 +7,54 @@ It reads only keys that :class:`psvrl.envs.psv.PSVInterfaceEnv` writes every hou
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["PSV_INTERFACE_LIMITS", "PSV_LEVEL_RESOLUTION", "PSV_SANDING_THRESHOLD", "format_psv_table", "psv_metrics"]
+__all__ = [
+    "PSV_INTERFACE_LIMITS",
+    "PSV_LEVEL_RESOLUTION",
+    "PSV_SANDING_THRESHOLD",
+    "PSVPrices",
+    "economic_rate",
+    "format_psv_table",
+    "psv_metrics",
+]
 
 PSV_INTERFACE_LIMITS = (18.8, 28.2)  # thesis m, §4.3.5: the interface's operating range
 PSV_SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4: tailings denser than this sand the vessel
 # thesis m (0.1 mm of froth): an interface this close to a limit counts as inside. No level
 # instrument resolves it, and even a steady start drifts by ~1e-4 m/h (docs/psv_model.md).
 PSV_LEVEL_RESOLUTION = 1e-3
+
+
+@dataclass(frozen=True)
+class PSVPrices:
+    """Prices of the supervisor's economic objective (assumptions; docs/psv_model.md).
+
+    ``bitumen``: value of a m^3 of bitumen recovered to the froth, $/m^3 (about 40 $/bbl,
+    1 bbl = 0.159 m^3). ``froth_treatment``: cost of a m^3 of water and solids that the froth
+    carries to froth treatment, $/m^3 (diluent lost with it, settler / centrifuge capacity,
+    froth-treatment tailings), set equal to the bitumen value: of the three sides of the
+    trade-off it is the least known, and the docs give the optimum's sensitivity to it.
+    """
+
+    bitumen: float = 250.0
+    froth_treatment: float = 250.0
+
+    def __post_init__(self) -> None:
+        for name in ("bitumen", "froth_treatment"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"PSVPrices.{name}={value!r} must be a finite number >= 0 ($/m^3)")
+
+
+def economic_rate(bitumen, water_solids, prices: PSVPrices | None = None):
+    """Value of the froth: ``p_b * bitumen - c_t * (water + solids)`` (same time unit as the volumes)."""
+    prices = prices or PSVPrices()
+    return prices.bitumen * bitumen - prices.froth_treatment * water_solids
 
 
 def _per_episode(x: torch.Tensor) -> torch.Tensor:
@@ -52,7 +90,9 @@ def psv_metrics(
           shows as what it is; ``rr_eq413_mean``: the mean of the hourly samples of eq 4.13
           (instantaneous flows, the thesis's RR); ``rr_window``: mean, std, min and max of
           the 2 h windows (the supervisory step, §4.3.6), raw and inventory-corrected.
-        * ``economic_mean``: ``None`` (the economic variant of the plant does not exist yet).
+        * ``economic_mean``: the economic objective per hour, mean over the episode ($/h,
+          :func:`economic_rate` with :class:`PSVPrices` on the froth's hourly bitumen and
+          water + solids; meaningful on either plant, with a trade-off only on the extended).
         * ``flow_cut_hours``: hours in which the commanded F_m + F_t exceeded the feed and were
           cut so that F_f >= 0.
         * ``violations``: hours with the interface below / above its limits (by more than
@@ -97,7 +137,7 @@ def psv_metrics(
             )
             for name, w in windows.items()
         },
-        "economic_mean": None,
+        "economic_mean": mean(economic_rate(m["bitumen_froth"], m["froth_water_solids"])[..., 0].double().mean(-1)),
         "flow_cut_hours": hours_where(m["flow_cut"] > 0),
         "violations": {
             "interface_low": hours_where(m["interface_min"] < low - resolution),
@@ -121,7 +161,7 @@ def format_psv_table(result: dict) -> str:
         ("RR over the episode", f"{result['rr_mean']:.4f}"),
         ("RR, froth inventory corrected", f"{result['rr_inventory_corrected']:.4f}"),
         ("RR, mean of hourly eq 4.13", f"{result['rr_eq413_mean']:.4f}"),
-        ("economic objective, mean", "n/a" if economic is None else f"{economic:.4g}"),
+        ("economic objective, mean [$/h]", "n/a" if economic is None else f"{economic:.1f}"),
         ("hours with flows cut to the feed", f"{result['flow_cut_hours']:g}"),
         ("hours interface low / high", f"{v['interface_low']:g} / {v['interface_high']:g}"),
         ("hours over the sanding threshold", f"{v['sanding']:g}"),

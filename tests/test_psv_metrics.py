@@ -33,6 +33,7 @@ def _rollout() -> TensorDict:
         "recovery_rate": col(0.7, 0.8, 0.9, 1.0),
         "bitumen_in": col(10.0, 10.0, 10.0, 10.0),
         "bitumen_froth": col(7.0, 8.0, 9.0, 6.0),
+        "froth_water_solids": col(4.0, 4.0, 5.0, 3.0),
         "froth_bitumen_change": col(0.0, -1.0, -2.0, 1.0),
         "recovery_rate_window": col(0.7, 0.75, 0.9, 0.75),
         "recovery_rate_corrected": col(0.7, 0.7, 0.75, 0.7),
@@ -63,12 +64,12 @@ def test_psv_metrics_by_hand():
     assert m["rr_eq413_mean"] == pytest.approx(0.85)
     assert m["rr_window"]["raw"]["mean"] == pytest.approx(0.75)  # the windows end at hours 2 and 4
     assert m["rr_window"]["corrected"]["max"] == pytest.approx(0.7)
-    assert m["economic_mean"] is None
+    assert m["economic_mean"] == pytest.approx(250.0 * (30.0 - 16.0) / 4)  # PSVPrices: 250 $/m^3 each
     assert m["flow_cut_hours"] == 2.0
     assert m["violations"] == {"interface_low": 1.0, "interface_high": 1.0, "sanding": 1.0}
     assert m["episode_return"] == pytest.approx(-1.3)
     table = format_psv_table(m)
-    assert "| RR, froth inventory corrected | 0.7000 |" in table and "n/a" in table
+    assert "| RR, froth inventory corrected | 0.7000 |" in table and "| economic objective, mean [$/h] | 875.0 |" in table
 
 
 def test_every_task_names_its_metrics_and_table():

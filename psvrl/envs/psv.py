@@ -137,7 +137,8 @@ class PSVInterfaceEnv(EnvBase):
         ``recovery_rate`` (eq 4.13, at the end of the hour), ``froth_flow`` (m^3/s),
         ``ore_bitumen`` (the ore's bitumen volume fraction, mean over the hour). Over the
         hour just run: ``bitumen_in`` (m^3 of bitumen in with the ore), ``bitumen_froth``
-        (m^3 out with the froth), ``froth_bitumen_change`` (change of the froth's bitumen
+        (m^3 out with the froth), ``froth_water_solids`` (m^3 of water and solids out with the
+        froth: the froth-treatment load of the economic objective), ``froth_bitumen_change`` (change of the froth's bitumen
         holdup, m^3), ``bitumen_held_change`` (the same for the whole plant, mixer included:
         in - froth out - held change is what the middlings and tailings draws took),
         ``tailings_density_max`` (kg/m^3, highest of any minute), ``interface_min`` /
@@ -367,6 +368,7 @@ class PSVInterfaceEnv(EnvBase):
                 ore_bitumen=scalar(),
                 bitumen_in=scalar(),
                 bitumen_froth=scalar(),
+                froth_water_solids=scalar(),
                 bitumen_held_change=scalar(),
                 froth_bitumen_change=scalar(),
                 recovery_rate_window=scalar(),
@@ -585,6 +587,7 @@ class PSVInterfaceEnv(EnvBase):
             {
                 ("measurement", "bitumen_in"): zero,
                 ("measurement", "bitumen_froth"): zero.clone(),
+                ("measurement", "froth_water_solids"): zero.clone(),
                 ("measurement", "bitumen_held_change"): zero.clone(),
                 ("measurement", "froth_bitumen_change"): zero.clone(),
                 ("measurement", "recovery_rate_window"): rr.clone(),
@@ -672,6 +675,7 @@ class PSVInterfaceEnv(EnvBase):
         ore_bitumen = torch.zeros_like(f_m)
         bitumen_in = torch.zeros_like(f_m)
         bitumen_froth = torch.zeros_like(f_m)
+        froth_out = torch.zeros_like(f_m)
         excess_t = c.species_excess[..., 0, :]
         rho_t_max = tensordict["measurement", "tailings_density"]
         level_min = level_max = tensordict["measurement", "interface"]
@@ -681,6 +685,7 @@ class PSVInterfaceEnv(EnvBase):
             state, flows = step_from_coefficients(state, inputs, c, self.plant_dt, self.substeps)
             bitumen_in = bitumen_in + flows.ore_in[..., BITUMEN].sum(-1, keepdim=True)
             bitumen_froth = bitumen_froth + flows.froth_out[..., BITUMEN].sum(-1, keepdim=True)
+            froth_out = froth_out + flows.froth_volume_out.unsqueeze(-1)
             rho_t = c.rho_water.unsqueeze(-1) + (state.tailings * excess_t).sum(-1, keepdim=True)  # eq 4.6
             level = self._thesis_level(state.froth_volume.unsqueeze(-1))
             rho_t_max = torch.maximum(rho_t_max, rho_t)
@@ -706,6 +711,7 @@ class PSVInterfaceEnv(EnvBase):
             {
                 ("measurement", "bitumen_in"): bitumen_in,
                 ("measurement", "bitumen_froth"): bitumen_froth,
+                ("measurement", "froth_water_solids"): froth_out - bitumen_froth,
                 ("measurement", "bitumen_held_change"): held_change,
                 ("measurement", "froth_bitumen_change"): froth_change,
                 ("measurement", "recovery_rate_window"): window_froth / window_in,

@@ -36,6 +36,7 @@ from psvrl.envs.plants.psv import (
     ore_fractions,
     outputs,
     plant_coefficients,
+    psv_variant,
     steady_state,
     step_from_coefficients,
     to_thesis_level,
@@ -95,14 +96,17 @@ def test_thesis_level_map():
 
 
 # --------------------------------------------------------------------------- mass balance
-def test_every_species_is_conserved_over_a_long_run(coeffs):
+@pytest.mark.parametrize("variant", ["thesis", "extended"])
+def test_every_species_is_conserved_over_a_long_run(variant):
     # 4 copies, 200 h of 60 s iterations with hourly random moves inside the ±20 % bounds.
     # Inventory change + outflow - inflow, summed per species, is float64 round-off only:
-    # the throughput is ~1e5 m^3 per species, so 1e-7 m^3 is a relative 1e-12.
-    state, inputs = nominal_inputs(P)
+    # the throughput is ~1e5 m^3 per species, so 1e-7 m^3 is a relative 1e-12. The extended
+    # variant adds the nozzle draw and the froth carryover, both transfers between layers.
+    plant = psv_variant(variant)
+    state, inputs = nominal_inputs(plant)
     n = 4
     state, inputs = _batch(state, inputs, n)
-    c = plant_coefficients(P.to_tensordict((n,)))
+    c = plant_coefficients(plant.to_tensordict((n,)))
     g = torch.Generator().manual_seed(7)
     start = _inventory(state, c)
     net = torch.zeros_like(start)
@@ -112,11 +116,13 @@ def test_every_species_is_conserved_over_a_long_run(coeffs):
         inp = inputs._replace(
             middlings_flow=inputs.middlings_flow * (1 + u[:, 0]),
             tailings_flow=inputs.tailings_flow * (1 + u[:, 1]),
-            ore=ore_fractions(P, P.ore_bitumen_mass * (1 + 3 * u[:, 2])),
+            ore=ore_fractions(plant, plant.ore_bitumen_mass * (1 + 3 * u[:, 2])),
         )
         for _ in range(60):
             state, flows = step_from_coefficients(state, inp, c, 60.0)
             net += flows.ore_in - flows.froth_out - flows.middlings_out - flows.tailings_out
+            # the overflow's volume is its species and its water (1 - phi of the froth it left)
+            assert bool((flows.froth_volume_out >= flows.froth_out.sum(-1) - 1e-12).all())
             throughput += flows.ore_in
     residual = _inventory(state, c) - start - net
     assert throughput.min() > 1e3
@@ -190,6 +196,28 @@ def test_steady_rr_does_not_depend_on_interface_unless_stratified():
     assert (rr[True][1:] < rr[True][:-1] - 1e-3).all()  # thicker froth, nozzle draws froth
     assert float(rr[True][0]) == pytest.approx(float(rr[False][0]), abs=1e-4)
     assert float(rr[False][0] - rr[True][2]) > 0.05
+
+
+def test_carryover_wets_a_thin_froth_and_is_off_in_the_thesis_plant():
+    # the froth-quality side of §4.1: with the extended variant's carryover, middlings slurry
+    # carried up by the overflow through a thin froth makes the steady froth wetter (more water
+    # and solids per m^3 of bitumen), the more so the thinner the froth; the thesis plant's
+    # froth is at packing at any thickness
+    levels = torch.tensor([0.5, 0.75, 1.0], dtype=F64)  # m of froth: no nozzle draw yet
+    ratio = {}
+    for variant in ("thesis", "extended"):
+        plant = psv_variant(variant, stratified_draw=False)
+        s, _ = steady_state(plant, froth_thickness=levels)
+        bitumen = s.froth[..., BITUMEN].sum(-1)
+        ratio[variant] = (1 - bitumen) / bitumen  # water + solids per bitumen in the overflow
+    assert float(ratio["thesis"].max() - ratio["thesis"].min()) < 1e-3
+    assert (ratio["extended"][:-1] > ratio["extended"][1:] + 0.01).all()
+    assert float(ratio["extended"][0] - ratio["thesis"][0]) > 0.05
+    assert PSVParams().froth_carryover == 0.0 and not PSVParams().stratified_draw
+    with pytest.raises(ValueError, match="froth_carryover"):
+        PSVParams(froth_carryover=1.5)
+    with pytest.raises(ValueError, match="variant"):
+        psv_variant("bogus")
 
 
 # --------------------------------------------------------------------------- integration

@@ -54,6 +54,7 @@ from tensordict import TensorDict
 __all__ = [
     "BITUMEN",
     "CLASSES",
+    "PSV_VARIANTS",
     "SOLIDS",
     "PSVCoefficients",
     "PSVInputs",
@@ -70,6 +71,7 @@ __all__ = [
     "ore_fractions_by_volume",
     "outputs",
     "plant_coefficients",
+    "psv_variant",
     "steady_state",
     "step",
     "step_from_coefficients",
@@ -134,6 +136,11 @@ class PSVParams:
     stratified_draw: bool = False  # entrain froth into the middlings draw near the nozzle (not in the thesis)
     nozzle_depth: float = 2.75  # m below the froth top, fixed: 1.75 m under the nominal interface, about the critical distance at nominal F_m, so froth is drawn only as the interface falls toward it; assumption
     craya_froude: float = 0.154  # -, critical Q/(g'^1/2 h^5/2) of a point sink in a two-layer fluid (Craya 1949)
+    # optional mechanism, off in the thesis-faithful configuration: middlings slurry carried up
+    # into the froth by the overflow when the froth is thin (too little froth to drain it), the
+    # froth-quality side of §4.1 ("reducing the quality of the froth being recovered [38]")
+    froth_carryover: float = 0.0  # -, carried volume per volume of overflow at zero froth thickness (not in the thesis)
+    carryover_length: float = 0.25  # m, froth thickness over which the carryover falls by e; assumption (docs)
 
     def __post_init__(self) -> None:
         problems = []
@@ -142,11 +149,14 @@ class PSVParams:
             "rho_water", "rho_bitumen", "rho_solids", "viscosity", "g", "hindered_coefficient",
             "hindered_exponent", "wallis_min_jump", "ore_tonnage", "feed_density", "tailings_flow",
             "froth_thickness", "thesis_level_nominal", "thesis_level_per_metre", "nozzle_depth", "craya_froude",
+            "carryover_length",
         )  # fmt: skip
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 problems.append(f"{name}={value!r} must be a finite number > 0")
+        if not (isinstance(self.froth_carryover, (int, float)) and 0 <= self.froth_carryover <= 1):
+            problems.append(f"froth_carryover={self.froth_carryover!r} must lie in [0, 1]")
         if not (isinstance(self.hindered_denominator, (int, float)) and self.hindered_denominator >= 0):
             problems.append(f"hindered_denominator={self.hindered_denominator!r} must be >= 0")
         for name, n in (("bitumen_diameters", 3), ("solids_diameters", 3), ("theta", 6), ("epsilon", 6)):
@@ -229,6 +239,23 @@ class PSVParams:
         return TensorDict(data, batch_size=shape)
 
 
+# Plant configurations by name: the thesis-faithful plant (the default, for Table 4.3's
+# reproduction) and the extended one with both sides of §4.1's trade-off, froth quality lost
+# through a thin froth (carryover) and bitumen lost when the interface nears the middlings
+# nozzle (stratified draw). Values: docs/psv_model.md, "The extended variant".
+PSV_VARIANTS: dict[str, dict] = {
+    "thesis": {},
+    "extended": {"stratified_draw": True, "froth_carryover": 0.7, "carryover_length": 0.35},
+}
+
+
+def psv_variant(name: str, **changes) -> PSVParams:
+    """The named configuration (``"thesis"`` or ``"extended"``), with further field changes."""
+    if name not in PSV_VARIANTS:
+        raise ValueError(f"variant={name!r}; allowed: {sorted(PSV_VARIANTS)}")
+    return PSVParams(**{**PSV_VARIANTS[name], **changes})
+
+
 class PSVState(NamedTuple):
     """Plant state. Volumes ``[...]`` in m^3, fractions ``[..., 6]`` (CLASSES order)."""
 
@@ -278,6 +305,8 @@ class PSVCoefficients(NamedTuple):
     stratified: torch.Tensor  # [...], 1.0 where the stratified draw is on
     nozzle_depth: torch.Tensor  # [...]
     craya_froude: torch.Tensor  # [...]
+    froth_carryover: torch.Tensor  # [...], 0 unless the carryover is on
+    carryover_length: torch.Tensor  # [...], m
     g: torch.Tensor  # [...]
     froth_thickness: torch.Tensor  # [...], nominal interface (m), for the thesis-scale map
     thesis_level_nominal: torch.Tensor  # [...]
@@ -316,6 +345,8 @@ def plant_coefficients(params: TensorDict) -> PSVCoefficients:
         stratified=params["stratified_draw"],
         nozzle_depth=params["nozzle_depth"],
         craya_froude=params["craya_froude"],
+        froth_carryover=params["froth_carryover"],
+        carryover_length=params["carryover_length"],
         g=params["g"],
         froth_thickness=params["froth_thickness"],
         thesis_level_nominal=params["thesis_level_nominal"],
@@ -333,6 +364,7 @@ class Transport(NamedTuple):
     froth_rate: torch.Tensor  # [...], dV_f/dt (eq 4.1 with the entrainment sink)
     interface_velocity: torch.Tensor  # [...], v_I, downward positive, after the floors
     entrained: torch.Tensor  # [...], q_e: froth drawn into the middlings nozzle (0 unless stratified)
+    carried: torch.Tensor  # [...], q_c: middlings carried up into the froth (0 unless froth_carryover)
     up: torch.Tensor  # middlings -> froth across the interface (eq 4.3, first case)
     down: torch.Tensor  # froth -> middlings (eq 4.3, second case)
     to_tailings: torch.Tensor  # middlings -> tailings (eq 4.11)
@@ -405,8 +437,12 @@ def transport(
     entrain_share = (1.0 - distance / critical).clamp(0.0, 1.0) ** 2 * c.stratified
     entrained = entrain_share * middlings_flow
 
+    # Optional: middlings carried into a thin froth by the overflow (an addition, docs): a share
+    # of F_f that decays with froth thickness, transferred at the middlings' composition.
+    carried = c.froth_carryover * froth_flow * torch.exp(-froth_thickness / c.carryover_length)
+
     # Floors: the interface cannot pass the froth top or the middlings-tailings boundary.
-    froth_rate = area * v_i - entrained
+    froth_rate = area * v_i - entrained + carried
     if dt is None:
         lower = torch.where(state.froth_volume <= c.min_volume, 0.0, -math.inf)
         upper = torch.where(state.middlings_volume <= c.min_volume, 0.0, math.inf)
@@ -414,7 +450,7 @@ def transport(
         lower = (c.min_volume - state.froth_volume) / dt
         upper = (state.middlings_volume - c.min_volume) / dt
     froth_rate = torch.minimum(torch.maximum(froth_rate, lower.expand_as(froth_rate)), upper.expand_as(froth_rate))
-    v_i = (froth_rate + entrained) / area
+    v_i = (froth_rate + entrained - carried) / area
 
     # eq 4.3 / 4.10 with bulk flow, split by direction (upwind on each side of the interface):
     # a class crosses upward at the middlings' concentration when it rises relative to the
@@ -434,6 +470,8 @@ def transport(
     room = (phi_max * entering + (phi_max - phi_f).clamp_min(0.0) * state.froth_volume / fill_time)
     demand = (up * state.middlings).sum(-1)
     up = up * (room / demand.clamp_min(1e-30)).clamp(max=1.0).unsqueeze(-1)
+    # the carried slurry brings its own water (it is below packing), so it is not capped
+    up = up + carried.unsqueeze(-1)
     # eq 4.11 with the bulk flow F_t/A, upwinded (thesis: v^t, the tailings-side velocity)
     through = tailings_flow.unsqueeze(-1) + area.unsqueeze(-1) * v_t
     return Transport(
@@ -444,6 +482,7 @@ def transport(
         froth_rate=froth_rate,
         interface_velocity=v_i,
         entrained=entrained,
+        carried=carried,
         up=up,
         down=down,
         to_tailings=through.clamp_min(0.0),
@@ -486,6 +525,7 @@ class StepFlows(NamedTuple):
     froth_out: torch.Tensor
     middlings_out: torch.Tensor  # includes entrained froth
     tailings_out: torch.Tensor
+    froth_volume_out: torch.Tensor  # [...], m^3 of froth overflow, water included (F_f h)
 
 
 def step_from_coefficients(
@@ -508,7 +548,7 @@ def step_from_coefficients(
     if substeps < 1:
         raise ValueError(f"substeps={substeps!r} must be an integer >= 1")
     h = dt / substeps
-    ore_in = froth_out = middlings_out = tailings_out = None
+    totals = None
     vt, vx = c.tailings_volume.unsqueeze(-1), c.mixer_volume.unsqueeze(-1)
     for _ in range(substeps):
         r = transport(state, inputs, c, dt=h)
@@ -537,6 +577,7 @@ def step_from_coefficients(
             h * f_f * x_f,
             h * (f_m_own * x_m + q_e * x_f),
             h * f_t * x_t,
+            h * f_f.squeeze(-1),
         )
         # Froth packing (an addition): the capacity cap of :func:`transport` limits the upward
         # flux with the start-of-step middlings, but the implicit x_m can be richer, and with
@@ -549,12 +590,9 @@ def step_from_coefficients(
         keep = torch.where(phi_f > phi_max, phi_max / phi_f.clamp_min(1e-30), torch.ones_like(phi_f))
         x_m = x_m + (1.0 - keep) * x_f * vf1 / vm1
         x_f = x_f * keep
-        if ore_in is None:
-            ore_in, froth_out, middlings_out, tailings_out = flows
-        else:
-            ore_in, froth_out, middlings_out, tailings_out = (a + b for a, b in zip((ore_in, froth_out, middlings_out, tailings_out), flows))
+        totals = flows if totals is None else tuple(a + b for a, b in zip(totals, flows))
         state = PSVState(vf1.squeeze(-1), vm1.squeeze(-1), x_f, x_m, x_t, x_x)
-    return state, StepFlows(ore_in, froth_out, middlings_out, tailings_out)
+    return state, StepFlows(*totals)
 
 
 def step(
@@ -682,7 +720,7 @@ def holding_middlings_flow(state: PSVState, inputs: PSVInputs, c: PSVCoefficient
 
     From eq 4.7 with bulk flow, ``A v_I = A W - F_f`` with ``F_f = F_fd - F_m - F_t``, so
     ``F_m = F_fd - F_t - A W``, where W is the Wallis term (which does not depend on F_m).
-    Without the optional entrainment only.
+    Without the optional entrainment and carryover only.
     """
     probe = inputs._replace(middlings_flow=torch.zeros_like(inputs.middlings_flow))
     r = transport(state, probe, c)
@@ -714,7 +752,8 @@ def steady_state(
 
     With ``stratified_draw`` the froth drawn into the nozzle, q_e(F_m), must be made up by the
     froth's inflow: F_m = F_fd - F_t - A W + q_e(F_m), solved by fixed-point iteration (q_e
-    grows slower than F_m, so the iteration contracts).
+    grows slower than F_m, so the iteration contracts). The froth carryover q_c(F_f) adds to the
+    froth's inflow the same way: F_m = F_fd - F_t - A W + q_e - q_c.
     """
     thickness = torch.as_tensor(params.froth_thickness if froth_thickness is None else froth_thickness, dtype=torch.float64)
     shape = thickness.shape
@@ -728,10 +767,11 @@ def steady_state(
 
     def hold(state: PSVState) -> PSVInputs:
         f_m = holding_middlings_flow(state, inputs, c)
-        if params.stratified_draw:
+        if params.stratified_draw or params.froth_carryover > 0:
             base = f_m
             for _ in range(25):
-                f_m = base + transport(state, inputs._replace(middlings_flow=f_m), c).entrained
+                r = transport(state, inputs._replace(middlings_flow=f_m), c)
+                f_m = base + r.entrained - r.carried
         return inputs._replace(middlings_flow=f_m)
 
     held = hold(state)
