@@ -6,13 +6,15 @@
   :func:`psvrl.envs.plants.psv.derivatives` called on float64 tensors of one env, integrated
   hour by hour with the inputs held (the control step);
 * (b) :func:`psvrl.envs.plants.psv.step_from_coefficients`, the implicit 60 s iteration of the
-  thesis (§4.3.5), eager torch, float32, ``N`` copies at once, N = 1, 64, 1024.
+  thesis (§4.3.5), eager torch, float32, ``N`` copies at once, N = 1, 64, 1024;
+* (c) the same step under ``torch.compile`` (``--no-compile`` skips it).
 
 Each torch row is also given in plant steps per second and in "equivalent 5 s explicit
 sub-steps" per second (the review's explicit-Euler step, 12 per minute), which is the unit of
 the issue's target of 10 M/s at N = 1024; and as a multiple of (a). Targets are reported, not
 asserted. What limits it: per-operation overhead of eager torch (~80 tensor ops per step)
-below N ~ 256, memory traffic above. Timings on a shared 2-core machine vary 30-40 %
+below N ~ 256; above, and once compiled, the arithmetic itself (fractional powers and square
+roots of the settling law, eqs 4.4-4.5, for 18 layer-class pairs per copy and step). Timings on a shared 2-core machine vary 30-40 %
 between runs: compare ratios within one run.
 
 Examples:
@@ -57,20 +59,33 @@ def _batched(params: PSVParams, n: int, dtype: torch.dtype):
     return state, inputs, plant_coefficients(params.to_tensordict((n,), dtype=dtype))
 
 
-def bench_torch(n: int, hours: float = 2.0, repeats: int = 3, dtype=torch.float32) -> dict:
-    """Best-of-``repeats`` rate of the 60 s implicit iteration for ``n`` copies."""
+def bench_torch(n: int, hours: float = 2.0, repeats: int = 3, dtype=torch.float32, compiled: bool = False) -> dict:
+    """Best-of-``repeats`` rate of the 60 s implicit iteration for ``n`` copies.
+
+    ``compiled``: the step under ``torch.compile`` (inductor, static shapes); the compile time
+    of the first call is reported apart and is not in the rate.
+    """
     params = PSVParams()
     state, inputs, c = _batched(params, n, dtype)
     steps = max(1, int(hours * 60))
+
+    def plain(s, i, coeffs):
+        return step_from_coefficients(s, i, coeffs, 60.0)
+
+    step = torch.compile(plain, dynamic=False) if compiled else plain
+    compile_s = 0.0
     with torch.no_grad():
-        for _ in range(5):
-            state, _ = step_from_coefficients(state, inputs, c, 60.0)
+        t0 = time.perf_counter()
+        state, _ = step(state, inputs, c)
+        compile_s = time.perf_counter() - t0 if compiled else 0.0
+        for _ in range(4):
+            state, _ = step(state, inputs, c)
         best = float("inf")
         for _ in range(repeats):
             t0 = time.perf_counter()
             s = state
             for _ in range(steps):
-                s, _ = step_from_coefficients(s, inputs, c, 60.0)
+                s, _ = step(s, inputs, c)
             best = min(best, time.perf_counter() - t0)
     finite = bool(torch.isfinite(s.froth).all())
     steps_per_s = n * steps / best
@@ -79,6 +94,7 @@ def bench_torch(n: int, hours: float = 2.0, repeats: int = 3, dtype=torch.float3
         "steps_per_s": steps_per_s,
         "explicit_substeps_per_s": steps_per_s * EXPLICIT_SUBSTEPS_PER_STEP,
         "finite": finite,
+        "compile_s": compile_s,
     }
 
 
@@ -106,16 +122,21 @@ def bench_scipy(hours: int = 2) -> dict:
     return {"plant_hours_per_s": hours / elapsed, "rhs_evaluations_per_hour": nfev / hours, "finite": bool(np.isfinite(y).all())}
 
 
-def run_benchmarks(sizes=(1, 64, 1024), hours: float = 2.0, scipy_hours: int = 2, repeats: int = 3) -> dict:
+def run_benchmarks(
+    sizes=(1, 64, 1024), hours: float = 2.0, scipy_hours: int = 2, repeats: int = 3, compiled: bool = True
+) -> dict:
     scipy_row = bench_scipy(scipy_hours)
     rows = {str(n): bench_torch(n, hours, repeats) for n in sizes}
-    return {
+    out = {
         "sizes": list(sizes),
         "scipy": scipy_row,
         "torch": rows,
         "machine": {"torch": torch.__version__, "threads": torch.get_num_threads(), "cpu_count": os.cpu_count()},
         "settings": {"hours": hours, "scipy_hours": scipy_hours, "repeats": repeats},
     }
+    if compiled:
+        out["compiled"] = {str(n): bench_torch(n, hours, repeats, compiled=True) for n in sizes}
+    return out
 
 
 def _si(x: float) -> str:
@@ -134,13 +155,17 @@ def format_table(results: dict) -> str:
     lines.append("| (b) torch implicit 60 s: plant-h/s (× scipy) | " + " | ".join(f"{_si(t[str(n)]['plant_hours_per_s'])} ({t[str(n)]['plant_hours_per_s'] / base:,.0f}×)" for n in sizes) + " |")
     lines.append("| (b) plant steps/s | " + " | ".join(_si(t[str(n)]["steps_per_s"]) for n in sizes) + " |")
     lines.append("| (b) equivalent 5 s explicit sub-steps/s | " + " | ".join(_si(t[str(n)]["explicit_substeps_per_s"]) for n in sizes) + " |")
+    cmp = results.get("compiled")
+    if cmp:
+        lines.append("| (c) same, `torch.compile`: plant-h/s (× scipy) | " + " | ".join(f"{_si(cmp[str(n)]['plant_hours_per_s'])} ({cmp[str(n)]['plant_hours_per_s'] / base:,.0f}×)" for n in sizes) + " |")
+        lines.append("| (c) compiling call, not in the rate | " + " | ".join(f"{cmp[str(n)]['compile_s']:.1f} s" for n in sizes) + " |")
     if "1024" in t:
-        r = t["1024"]
+        r = cmp["1024"] if cmp and "1024" in cmp else t["1024"]
         met = "met" if r["explicit_substeps_per_s"] >= 1e7 else "not met"
         ratio = r["plant_hours_per_s"] / base
         lines.append("")
         lines.append(
-            f"Targets at N = 1024: 10 M sub-steps/s: {_si(r['explicit_substeps_per_s'])}/s ({met}); "
+            f"Targets at N = 1024 ({'compiled' if cmp else 'eager'}): 10 M sub-steps/s: {_si(r['explicit_substeps_per_s'])}/s ({met}); "
             f"1000× scipy: {ratio:,.0f}× ({'met' if ratio >= 1000 else 'not met'}). "
             f"20,000 episodes × 4000 h would take {20000 * 4000 / r['plant_hours_per_s'] / 3600:.1f} h of plant stepping."
         )
@@ -155,11 +180,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny run (smoke test)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     sizes = tuple(int(x) for x in args.sizes.split(","))
     hours, scipy_hours, repeats = (0.1, 1, 1) if args.quick else (args.hours, 2, args.repeats)
-    results = run_benchmarks(sizes, hours, scipy_hours, repeats)
+    results = run_benchmarks(sizes, hours, scipy_hours, repeats, compiled=not args.no_compile)
     results["settings"]["quick"] = args.quick
     print(format_table(results))
     if args.json is not None:

@@ -33,7 +33,6 @@ import time
 from pathlib import Path
 
 import torch
-from scipy.optimize import minimize_scalar
 
 from psvrl.envs.plants.psv import (
     BITUMEN,
@@ -68,6 +67,10 @@ def steady_objective(params: PSVParams, setpoints: torch.Tensor, prices: PSVPric
 
 def optimum(variant: str, grade: float, prices: PSVPrices, points: int = 21) -> dict:
     """The curve over the setpoint range and the refined best setpoint for one grade."""
+    try:
+        from scipy.optimize import minimize_scalar
+    except ImportError:
+        raise ValueError("python -m psvrl.psv_optimum needs scipy: pip install 'psvrl[psv]'") from None
     params = psv_variant(variant, ore_bitumen_mass=grade)
     low, high = PSV_INTERFACE_LIMITS
     setpoints = torch.linspace(low, high, points, dtype=torch.float64)

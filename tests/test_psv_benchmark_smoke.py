@@ -19,7 +19,7 @@ def restore_threads():
 
 def test_rates_and_table():
     assert bench_torch(4, hours=0.05, repeats=1)["plant_hours_per_s"] > 0
-    results = run_benchmarks((1, 4), hours=0.05, scipy_hours=1, repeats=1)
+    results = run_benchmarks((1, 4), hours=0.05, scipy_hours=1, repeats=1, compiled=False)
     json.dumps(results)
     assert results["scipy"]["finite"] and all(r["finite"] for r in results["torch"].values())
     lines = format_table(results).splitlines()
@@ -30,6 +30,14 @@ def test_rates_and_table():
 
 def test_main_quick_writes_json(tmp_path, capsys, restore_threads):
     path = tmp_path / "b.json"
-    assert main(["--quick", "--sizes", "1,2", "--json", str(path)]) == 0
+    assert main(["--quick", "--sizes", "1,2", "--no-compile", "--json", str(path)]) == 0
     assert capsys.readouterr().out.startswith("| PSV plant |")
     assert json.loads(path.read_text())["settings"]["quick"] is True
+
+
+def test_compiled_row_is_measured_apart_from_its_compile_time():
+    row = bench_torch(2, hours=0.02, repeats=1, compiled=True)
+    assert row["finite"] and row["plant_hours_per_s"] > 0 and row["compile_s"] > 0
+    eager = run_benchmarks((2,), hours=0.02, scipy_hours=1, repeats=1, compiled=False)
+    table = format_table({**eager, "compiled": {"2": row}})
+    assert "| (c) same, `torch.compile`" in table and "| (c) compiling call" in table

@@ -24,3 +24,4 @@ middlings_bound: 0.2       # eq 4.33
 reward_lambda: 0.0         # 0 = eq 4.37
 observation: markov        # thesis (eq 4.29) | markov
 critic_observation: actor  # actor | thesis (eq 4.34)
+param_spread: 0.0          # per-copy settling parameters (sizes, viscosity) x (1 ± spread)

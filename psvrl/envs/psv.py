@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,6 +30,7 @@ from psvrl.envs.plants.psv import (
 from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
 
 __all__ = [
+    "SPREAD_FIELDS",
     "PSV_STANDARD_SCHEDULE",
     "PSVInterfaceEnv",
     "expand_level_schedule",
@@ -36,6 +38,11 @@ __all__ = [
 ]
 
 N_CLASSES = len(CLASSES)
+# The plant parameters that may differ between the copies of one env (task.param_spread): the
+# settling physics (eqs 4.4-4.5: particle sizes, viscosity), the least known of the model.
+# Geometry, ore and flows stay shared, so F_m-bar, the eq 4.33 bounds and the start are the
+# nominal plant's, as an operator's design values are for a plant that is not quite known.
+SPREAD_FIELDS = ("bitumen_diameters", "solids_diameters", "viscosity")
 
 # (time_h, interface setpoint in thesis m): a fixed evaluation schedule with a setpoint move
 # every 400 h (§4.4.2) in both directions and of several sizes, inside 18.8-28.2 m (§4.3.5).
@@ -202,6 +209,10 @@ class PSVInterfaceEnv(EnvBase):
         seed: seeds setpoint draws, random starts and the ore noise.
         dtype: of every floating tensor (float32 by default; the plant conserves species to
             round-off in either).
+        plant_copies: one PSVParams per copy (batched envs only), differing from ``params`` in
+            :data:`SPREAD_FIELDS` only: each copy settles by its own physics, while F_m-bar, the
+            bounds, the PI and the start state are ``params``' (robustness studies,
+            ``task.param_spread``).
     """
 
     batch_locked = True
@@ -231,6 +242,7 @@ class PSVInterfaceEnv(EnvBase):
         seed: int | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        plant_copies: Sequence[PSVParams] | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         low, high = (float(x) for x in setpoint_range)
@@ -264,7 +276,11 @@ class PSVInterfaceEnv(EnvBase):
         self.gains = pi_gains or PSVPIGains()
 
         p = self.plant
-        self._coeffs = plant_coefficients(p.to_tensordict(self.batch_size, dtype=dtype).to(self.device))
+        if plant_copies is None:
+            plant_td = p.to_tensordict(self.batch_size, dtype=dtype)
+        else:
+            plant_td = self._copies_tensordict(p, plant_copies, dtype)
+        self._coeffs = plant_coefficients(plant_td.to(self.device))
         nominal_state, nominal = nominal_inputs(p)  # F_m_bar of eq 4.33 holds the nominal interface
         self.nominal_middlings_flow = float(nominal.middlings_flow)
         self.nominal_tailings_flow = p.tailings_flow
@@ -299,6 +315,22 @@ class PSVInterfaceEnv(EnvBase):
         nominal_ore = ore_fractions(p, dtype=torch.float64).to(self.device, dtype)
         self._constant_ore = nominal_ore.expand(*self.batch_size, N_CLASSES)
         self._make_specs()
+
+    def _copies_tensordict(self, base: PSVParams, copies: Sequence[PSVParams], dtype: torch.dtype) -> TensorDict:
+        """Per-copy parameters ``[*batch_size]``; copies may differ from ``base`` in SPREAD_FIELDS only."""
+        copies = list(copies)
+        if len(copies) != self.batch_size.numel() or not self.batch_size:
+            raise ValueError(
+                f"PSVInterfaceEnv: plant_copies has {len(copies)} plants; batch_size={tuple(self.batch_size)} needs one per copy"
+            )
+        for i, q in enumerate(copies):
+            other = {f.name for f in dataclasses.fields(PSVParams) if getattr(q, f.name) != getattr(base, f.name)}
+            if other - set(SPREAD_FIELDS):
+                raise ValueError(
+                    f"PSVInterfaceEnv: plant_copies[{i}] differs from params in {sorted(other - set(SPREAD_FIELDS))};"
+                    f" only {list(SPREAD_FIELDS)} may vary per copy (the operating point is params')"
+                )
+        return torch.stack([q.to_tensordict(dtype=dtype) for q in copies]).reshape(self.batch_size)
 
     @property
     def episode_steps(self) -> int:

@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
 
 from psvrl.envs.plants.psv import PSVParams
-from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, PSVInterfaceEnv, read_level_schedule_csv
+from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, SPREAD_FIELDS, PSVInterfaceEnv, read_level_schedule_csv
 
 __all__ = [
     "PSV_CRITIC_OBSERVATIONS",
@@ -30,6 +30,7 @@ __all__ = [
     "make_psv_env",
     "psv_observation_norm",
     "psv_plant_params",
+    "psv_spread_params",
 ]
 
 # Which named keys make up the flat actor input "observation".
@@ -95,6 +96,7 @@ class PSVTaskConfig:
     reward_lambda: float = 0.0  # move penalty; 0 = eq 4.37 as printed
     observation: str = "markov"  # thesis (eq 4.29) | markov (+ F_m, interface change)
     critic_observation: str = "actor"  # actor | thesis (eq 4.34: the interface error alone)
+    param_spread: float = 0.0  # per-copy settling parameters (sizes, viscosity) x (1 ± spread), batched envs
 
 
 def _as_dict(cfg: Any) -> dict:
@@ -114,6 +116,25 @@ def psv_plant_params(task: Mapping) -> PSVParams:
     if unknown:
         raise ValueError(f"task.plant: unknown PSVParams field(s) {unknown}")
     return PSVParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in plant.items()})
+
+
+def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int) -> list[PSVParams]:
+    """``n`` plants whose settling parameters (:data:`~psvrl.envs.psv.SPREAD_FIELDS`: each
+    particle diameter and the viscosity) are ``base``'s times ``1 + spread U(-1, 1)``,
+    independently, from a generator of their own (``seed``)."""
+    gen = torch.Generator().manual_seed(int(seed) + 7919)
+    plants = []
+    for _ in range(n):
+        changes = {}
+        for name in SPREAD_FIELDS:
+            value = getattr(base, name)
+            if isinstance(value, tuple):
+                f = 1.0 + spread * (2.0 * torch.rand(len(value), generator=gen, dtype=torch.float64) - 1.0)
+                changes[name] = tuple(v * float(x) for v, x in zip(value, f))
+            else:
+                changes[name] = value * (1.0 + spread * (2.0 * float(torch.rand((), generator=gen, dtype=torch.float64)) - 1.0))
+        plants.append(base.replace(**changes))
+    return plants
 
 
 def _resolve_setpoints(spec: str) -> str | tuple:
@@ -175,6 +196,10 @@ def make_psv_env(
         allowed = sorted(PSV_CRITIC_OBSERVATIONS)
         raise ValueError(f"task.critic_observation={task['critic_observation']!r}; allowed: {allowed}")
     params = psv_plant_params(task)
+    spread = float(task["param_spread"])
+    if not 0.0 <= spread < 1.0:
+        raise ValueError(f"task.param_spread={spread!r} must lie in [0, 1)")
+    copies = psv_spread_params(params, num_envs, spread, seed) if spread > 0 and num_envs else None
     env = PSVInterfaceEnv(
         params,
         batch_size=(num_envs,) if num_envs else (),
@@ -196,6 +221,7 @@ def make_psv_env(
         reward_lambda=float(task["reward_lambda"]),
         seed=seed,
         device=device,
+        plant_copies=copies,
     )
     keys = PSV_OBSERVATIONS[task["observation"]]
     loc, scale = psv_observation_norm(keys, task, env.nominal_middlings_flow)

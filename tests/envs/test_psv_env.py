@@ -400,3 +400,21 @@ def test_flows_are_cut_to_the_feed_and_the_cut_is_recorded(tmp_path):
     commanded = (td["plant", "F_m"][..., 0] + env.action_flow).clamp(*env.middlings_bounds)
     torch.testing.assert_close(cut, commanded - f_m)
     assert psv_metrics(td.unsqueeze(0))["flow_cut_hours"] == 4.0
+
+
+def test_param_spread_gives_each_copy_its_own_settling_physics():
+    task = PSVTaskConfig(episode_hours=4, setpoints="constant", param_spread=0.2)
+    env = make_psv_env(task, num_envs=3, seed=5)
+    base = env.base_env._coeffs.stokes_numerator
+    assert not torch.allclose(base[0], base[1])  # per-copy particle sizes
+    again = make_psv_env(task, num_envs=3, seed=5).base_env._coeffs.stokes_numerator
+    torch.testing.assert_close(base, again)  # seeded
+    rollout = env.rollout(4, lambda td: td.set("action", torch.zeros(3, 1)), break_when_any_done=False)
+    level = rollout["next", "measurement", "interface"][:, -1, 0]
+    assert float(level.max() - level.min()) > 1e-3  # the same moves, different plants
+    plain = make_psv_env(PSVTaskConfig(episode_hours=4, setpoints="constant"), num_envs=3, seed=5)
+    assert torch.equal(plain.base_env._coeffs.stokes_numerator[0], plain.base_env._coeffs.stokes_numerator[2])
+    with pytest.raises(ValueError, match="param_spread"):
+        make_psv_env(PSVTaskConfig(param_spread=1.5), num_envs=2)
+    with pytest.raises(ValueError, match="only"):
+        PSVInterfaceEnv(batch_size=(2,), episode_hours=4, plant_copies=[P, P.replace(vessel_diameter=30.0)])
