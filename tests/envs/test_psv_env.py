@@ -418,3 +418,21 @@ def test_param_spread_gives_each_copy_its_own_settling_physics():
         make_psv_env(PSVTaskConfig(param_spread=1.5), num_envs=2)
     with pytest.raises(ValueError, match="only"):
         PSVInterfaceEnv(batch_size=(2,), episode_hours=4, plant_copies=[P, P.replace(vessel_diameter=30.0)])
+
+
+def test_extended_task_yaml_is_the_extended_variant():
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from psvrl.config import register_configs
+    from psvrl.envs.plants.psv import psv_variant
+    from psvrl.envs.psv_factory import psv_plant_params
+
+    register_configs()
+    conf = Path(__file__).resolve().parents[2] / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        cfg = compose(config_name="evaluate", overrides=["task=psv_interface_extended"])
+    task = OmegaConf.to_container(cfg.task, resolve=True)
+    assert task["name"] == "psv_interface"
+    assert psv_plant_params(task) == psv_variant("extended")
