@@ -131,7 +131,12 @@ def psv_metrics(
         "rr_eq413_mean": mean(m["recovery_rate"][..., 0].mean(-1)),
         "rr_window": {
             name: (
-                {"mean": mean(w), "std": float(w.std()) if w.numel() > 1 else 0.0, "min": float(w.min()), "max": float(w.max())}
+                {
+                    "mean": mean(w),
+                    "std": float(w.std()) if w.numel() > 1 else 0.0,
+                    "min": float(w.min()),
+                    "max": float(w.max()),
+                }
                 if w.numel()
                 else None
             )

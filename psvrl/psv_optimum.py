@@ -49,11 +49,15 @@ from psvrl.psv_metrics import PSV_INTERFACE_LIMITS, PSVPrices, economic_rate
 
 __all__ = ["main", "optimum", "steady_objective"]
 
-OBJECTIVE = "bitumen_price * bitumen in the froth - treatment_price * (water + solids) in the froth, $/h, at steady state"
+OBJECTIVE = (
+    "bitumen_price * bitumen in the froth - treatment_price * (water + solids) in the froth, $/h, at steady state"
+)
 REGULATED = 23.5  # thesis m: the regulated interface of Table 4.3
 
 
-def steady_objective(params: PSVParams, setpoints: torch.Tensor, prices: PSVPrices) -> tuple[torch.Tensor, torch.Tensor]:
+def steady_objective(
+    params: PSVParams, setpoints: torch.Tensor, prices: PSVPrices
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Objective ($/h) and RR (eq 4.13) at the steady states held at ``setpoints`` (thesis m)."""
     thickness = from_thesis_level(setpoints.to(torch.float64), params)
     state, inputs = steady_state(params, froth_thickness=thickness)

@@ -69,7 +69,9 @@ def test_psv_metrics_by_hand():
     assert m["violations"] == {"interface_low": 1.0, "interface_high": 1.0, "sanding": 1.0}
     assert m["episode_return"] == pytest.approx(-1.3)
     table = format_psv_table(m)
-    assert "| RR, froth inventory corrected | 0.7000 |" in table and "| economic objective, mean [$/h] | 875.0 |" in table
+    assert (
+        "| RR, froth inventory corrected | 0.7000 |" in table and "| economic objective, mean [$/h] | 875.0 |" in table
+    )
 
 
 def test_every_task_names_its_metrics_and_table():
@@ -82,6 +84,7 @@ def _evaluate(*args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     return subprocess.run(
         [sys.executable, "-m", "psvrl.evaluate", "task=psv_interface", "policy=pi", *args],
+        check=False,
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -31,7 +31,6 @@ from pathlib import Path
 import torch
 
 from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, PSVPIState, interface_move
-from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
 from psvrl.envs.plants.psv import (
     PSVInputs,
     PSVParams,
@@ -41,6 +40,7 @@ from psvrl.envs.plants.psv import (
     plant_coefficients,
     step_from_coefficients,
 )
+from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
 
 __all__ = ["TRAINING_SEEDS", "main", "search", "simulate", "training_schedules"]
 
@@ -117,7 +117,9 @@ def simulate(
     zero = torch.zeros(shape, dtype=f64)
     for k in range(hours):
         sp = setpoint[..., k]
-        move = interface_move(kp, ti, beta, level / per_metre, prev_level / per_metre, sp / per_metre, prev_sp / per_metre)
+        move = interface_move(
+            kp, ti, beta, level / per_metre, prev_level / per_metre, sp / per_metre, prev_sp / per_metre
+        )
         f_m = (f_m + (move / (action_scale * f_bar)).clamp(-1, 1) * action_scale * f_bar).clamp(low, high)
         memory = PSVPIState(zero, zero, density_error, started)
         _, f_t, _ = density_pi(memory, zero, zero, rho, torch.full_like(rho, density_setpoint), f_m, f_t)
@@ -242,7 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--period", type=int, default=12, help="hours between setpoint moves")
     parser.add_argument("--tolerance", type=float, default=1e-4, help="allowed overshoot, thesis m")
     parser.add_argument("--gain-margin", type=float, default=1.25, help="Kp is also tried x and ÷ this")
-    parser.add_argument("--ore-hold", default="hour", choices=["hour", "2h", "none"], help="training ore noise in the objective")
+    parser.add_argument(
+        "--ore-hold", default="hour", choices=["hour", "2h", "none"], help="training ore noise in the objective"
+    )
     parser.add_argument("--rows", type=int, default=20, help="print the best this many candidates")
     parser.add_argument("--out", default="", help="write the search as JSON here (atomically)")
     args = parser.parse_args(argv)

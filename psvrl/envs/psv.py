@@ -30,8 +30,8 @@ from psvrl.envs.plants.psv import (
 from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
 
 __all__ = [
-    "SPREAD_FIELDS",
     "PSV_STANDARD_SCHEDULE",
+    "SPREAD_FIELDS",
     "PSVInterfaceEnv",
     "expand_level_schedule",
     "read_level_schedule_csv",

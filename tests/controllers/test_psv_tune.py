@@ -48,7 +48,10 @@ def test_search_keeps_only_candidates_without_overshoot(tmp_path):
     assert all(r["overshoot"] > 1e-3 for r in result["candidates"] if r["beta"] == 1.0)
     assert max(best["overshoot"], best["overshoot_gain_margin"]) <= result["tolerance"]
     out = tmp_path / "t.json"
-    assert main(["--kp", "0.1", "--ti", "6", "--beta", "0.5", "--hours", "24", "--ore-hold", "none", "--out", str(out)]) == 0
+    assert (
+        main(["--kp", "0.1", "--ti", "6", "--beta", "0.5", "--hours", "24", "--ore-hold", "none", "--out", str(out)])
+        == 0
+    )
     assert json.loads(out.read_text())["best"]["kp"] == 0.1
 
 

@@ -68,9 +68,9 @@ __all__ = [
     "main",
     "ore_hold_episodes",
     "rr_transient",
-    "window_rr_drawdown",
     "solve_reference",
     "steady_rr",
+    "window_rr_drawdown",
     "write_figures",
 ]
 
