@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -12,7 +13,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, PSVPIState
+from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, PSVPIState, interface_move
 from psvrl.envs.plants.psv import (
     BITUMEN,
     CLASSES,
@@ -26,16 +27,22 @@ from psvrl.envs.plants.psv import (
     plant_coefficients,
     step_from_coefficients,
 )
-from psvrl.envs.plants.psv_disturbances import OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
+from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
 
 __all__ = [
     "PSV_STANDARD_SCHEDULE",
+    "SPREAD_FIELDS",
     "PSVInterfaceEnv",
     "expand_level_schedule",
     "read_level_schedule_csv",
 ]
 
 N_CLASSES = len(CLASSES)
+# The plant parameters that may differ between the copies of one env (task.param_spread): the
+# settling physics (eqs 4.4-4.5: particle sizes, viscosity), the least known of the model.
+# Geometry, ore and flows stay shared, so F_m-bar, the eq 4.33 bounds and the start are the
+# nominal plant's, as an operator's design values are for a plant that is not quite known.
+SPREAD_FIELDS = ("bitumen_diameters", "solids_diameters", "viscosity")
 
 # (time_h, interface setpoint in thesis m): a fixed evaluation schedule with a setpoint move
 # every 400 h (§4.4.2) in both directions and of several sizes, inside 18.8-28.2 m (§4.3.5).
@@ -123,7 +130,10 @@ class PSVInterfaceEnv(EnvBase):
         the env scales it, ``dF_m = a * action_scale * F_m_bar`` (m^3/s per hour), updates
         ``F_m <- F_m + dF_m`` (eq 4.32) and clips F_m to ``(1 ± middlings_bound) F_m_bar``
         (eq 4.33, ±20 %). The thesis does not state the scale; the default 0.2 lets one move
-        cross half the eq 4.33 range.
+        cross half the eq 4.33 range. The vessel cannot deliver more than its feed (§4.2.5):
+        where F_m + F_t would exceed the least feed flow of the hour, F_m is cut (then F_t),
+        and the effective flows are what ``("plant", "F_m")``, ``("plant", "F_t")`` hold (and
+        what the next move starts from); the cut is ``("measurement", "flow_cut")``.
 
     Observation Space (named keys; scalars are ``[..., 1]``):
         ``("plant", ...)``: the whole plant state (``froth_volume``, ``middlings_volume`` in
@@ -132,7 +142,19 @@ class PSVInterfaceEnv(EnvBase):
         ``("measurement", ...)``: ``interface`` (thesis m, eq 4.28 mapped), ``interface_change``
         (thesis m over the last hour), ``tailings_density`` (kg/m^3, eq 4.6),
         ``recovery_rate`` (eq 4.13, at the end of the hour), ``froth_flow`` (m^3/s),
-        ``ore_bitumen`` (the ore's bitumen volume fraction, mean over the hour).
+        ``ore_bitumen`` (the ore's bitumen volume fraction, mean over the hour). Over the
+        hour just run: ``bitumen_in`` (m^3 of bitumen in with the ore), ``bitumen_froth``
+        (m^3 out with the froth), ``froth_water_solids`` (m^3 of water and solids out with the
+        froth: the froth-treatment load of the economic objective), ``froth_bitumen_change`` (change of the froth's bitumen
+        holdup, m^3), ``bitumen_held_change`` (the same for the whole plant, mixer included:
+        in - froth out - held change is what the middlings and tailings draws took),
+        ``tailings_density_max`` (kg/m^3, highest of any minute), ``interface_min`` /
+        ``interface_max`` (thesis m, any minute), ``flow_cut`` (m^3/s by which the commanded
+        F_m + F_t were cut to keep F_f >= 0). Over the 2 h supervisory step (this hour and
+        the previous one; after a reset the first hour only, and eq 4.13 at the reset itself):
+        ``recovery_rate_window`` (bitumen out with the froth / bitumen in with the ore) and
+        ``recovery_rate_corrected`` (the same with the froth holdup change added to the
+        froth's output, so a drawdown shows as what it is).
         ``("setpoint", ...)``: ``interface`` (thesis m) for the coming hour,
         ``interface_error`` = interface - setpoint (eq 4.35, thesis m), ``tailings_density``.
         ``("controller", "density_error")``: the density PI's previous error (its memory).
@@ -175,8 +197,9 @@ class PSVInterfaceEnv(EnvBase):
         initial: ``"nominal"`` or ``"random"``.
         ore: ``"constant"``, ``"noise"``, an :class:`OreProfile` or the path of a CSV profile
             (``time_h,bitumen_fraction[,ore_flow]``, see :mod:`psv_disturbances`).
-        ore_noise: relative amplitude of the white noise (0.3, §4.4.2); ore_noise_hold:
-            ``"step"`` (a draw per plant iteration) or ``"hour"``.
+        ore_noise: relative amplitude of the white noise of the ore's bitumen volume fraction
+            (0.3, §4.4.2); ore_hold: how long a draw holds, ``"minute"`` (each plant iteration),
+            ``"hour"`` (each control step, the default) or ``"2h"`` (each lab sample, §4.3.6).
         density_control: ``"pi"`` (the sanding PI on F_t) or ``"off"`` (F_t held at F_t_bar).
         density_setpoint: kg/m^3 (1460: 20 under the 1480 threshold of §4.4.4).
         pi_gains: gains of both PI loops (the density loop and the expert's interface loop).
@@ -186,6 +209,10 @@ class PSVInterfaceEnv(EnvBase):
         seed: seeds setpoint draws, random starts and the ore noise.
         dtype: of every floating tensor (float32 by default; the plant conserves species to
             round-off in either).
+        plant_copies: one PSVParams per copy (batched envs only), differing from ``params`` in
+            :data:`SPREAD_FIELDS` only: each copy settles by its own physics, while F_m-bar, the
+            bounds, the PI and the start state are ``params``' (robustness studies,
+            ``task.param_spread``).
     """
 
     batch_locked = True
@@ -205,7 +232,7 @@ class PSVInterfaceEnv(EnvBase):
         initial: str = "nominal",
         ore: str | Path | OreProfile = "constant",
         ore_noise: float = 0.3,
-        ore_noise_hold: str = "step",
+        ore_hold: str = "hour",
         density_control: str = "pi",
         density_setpoint: float = 1460.0,
         pi_gains: PSVPIGains | None = None,
@@ -215,6 +242,7 @@ class PSVInterfaceEnv(EnvBase):
         seed: int | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        plant_copies: Sequence[PSVParams] | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         low, high = (float(x) for x in setpoint_range)
@@ -227,7 +255,7 @@ class PSVInterfaceEnv(EnvBase):
             ("setpoint_move_max", setpoint_move_max, _move_ok(setpoint_move_max, high - low)),
             ("initial", initial, initial in ("nominal", "random")),
             ("ore_noise", ore_noise, 0 <= ore_noise < 1),
-            ("ore_noise_hold", ore_noise_hold, ore_noise_hold in ("step", "hour")),
+            ("ore_hold", ore_hold, ore_hold in ORE_HOLDS),
             ("density_control", density_control, density_control in ("pi", "off")),
             ("action_scale", action_scale, action_scale > 0),
             ("middlings_bound", middlings_bound, 0 < middlings_bound < 1),
@@ -248,7 +276,11 @@ class PSVInterfaceEnv(EnvBase):
         self.gains = pi_gains or PSVPIGains()
 
         p = self.plant
-        self._coeffs = plant_coefficients(p.to_tensordict(self.batch_size, dtype=dtype).to(self.device))
+        if plant_copies is None:
+            plant_td = p.to_tensordict(self.batch_size, dtype=dtype)
+        else:
+            plant_td = self._copies_tensordict(p, plant_copies, dtype)
+        self._coeffs = plant_coefficients(plant_td.to(self.device))
         nominal_state, nominal = nominal_inputs(p)  # F_m_bar of eq 4.33 holds the nominal interface
         self.nominal_middlings_flow = float(nominal.middlings_flow)
         self.nominal_tailings_flow = p.tailings_flow
@@ -277,12 +309,33 @@ class PSVInterfaceEnv(EnvBase):
             )
         elif ore == "noise":
             self._noise = WhiteNoiseOre(
-                p, ore_noise, seed=self._noise_seed(seed), hold=ore_noise_hold, batch_shape=self.batch_size
+                p, ore_noise, seed=self._noise_seed(seed), hold=ore_hold, batch_shape=self.batch_size
             )
         self.ore = ore
         nominal_ore = ore_fractions(p, dtype=torch.float64).to(self.device, dtype)
         self._constant_ore = nominal_ore.expand(*self.batch_size, N_CLASSES)
         self._make_specs()
+
+    def _copies_tensordict(self, base: PSVParams, copies: Sequence[PSVParams], dtype: torch.dtype) -> TensorDict:
+        """Per-copy parameters ``[*batch_size]``; copies may differ from ``base`` in SPREAD_FIELDS only."""
+        copies = list(copies)
+        if len(copies) != self.batch_size.numel() or not self.batch_size:
+            raise ValueError(
+                f"PSVInterfaceEnv: plant_copies has {len(copies)} plants; batch_size={tuple(self.batch_size)} needs one per copy"
+            )
+        for i, q in enumerate(copies):
+            other = {f.name for f in dataclasses.fields(PSVParams) if getattr(q, f.name) != getattr(base, f.name)}
+            if other - set(SPREAD_FIELDS):
+                raise ValueError(
+                    f"PSVInterfaceEnv: plant_copies[{i}] differs from params in {sorted(other - set(SPREAD_FIELDS))};"
+                    f" only {list(SPREAD_FIELDS)} may vary per copy (the operating point is params')"
+                )
+        return torch.stack([q.to_tensordict(dtype=dtype) for q in copies]).reshape(self.batch_size)
+
+    @property
+    def episode_steps(self) -> int:
+        """Control steps (hours) of an episode, the name the evaluation reads (as the QT env's)."""
+        return self.episode_hours
 
     @staticmethod
     def _noise_seed(seed: int | None) -> int:
@@ -345,6 +398,17 @@ class PSVInterfaceEnv(EnvBase):
                 recovery_rate=scalar(),
                 froth_flow=scalar(),
                 ore_bitumen=scalar(),
+                bitumen_in=scalar(),
+                bitumen_froth=scalar(),
+                froth_water_solids=scalar(),
+                bitumen_held_change=scalar(),
+                froth_bitumen_change=scalar(),
+                recovery_rate_window=scalar(),
+                recovery_rate_corrected=scalar(),
+                tailings_density_max=scalar(),
+                interface_min=scalar(),
+                interface_max=scalar(),
+                flow_cut=scalar(),
                 shape=shape,
             ),
             setpoint=Composite(interface=scalar(), interface_error=scalar(), tailings_density=scalar(), shape=shape),
@@ -406,14 +470,18 @@ class PSVInterfaceEnv(EnvBase):
             flow = flows[idx]
         return fractions, flow
 
-    def _expert_move(self, error: torch.Tensor, previous_error: torch.Tensor) -> torch.Tensor:
-        """The interface PI's normalised move (velocity form, e = I - I_SP of eq 4.54).
+    def _expert_move(
+        self, level: torch.Tensor, setpoint: torch.Tensor, previous_level: torch.Tensor, previous_setpoint: torch.Tensor
+    ) -> torch.Tensor:
+        """The interface PI's normalised move (:func:`~psvrl.controllers.psv_pi.interface_move`).
 
-        Errors are in thesis m; the gains of :class:`PSVPIGains` are per model metre.
+        Levels are in thesis m; the gains of :class:`PSVPIGains` are per model metre.
         """
         g, per_metre = self.gains, self.plant.thesis_level_per_metre
-        e, e_prev = error / per_metre, previous_error / per_metre
-        move = -g.interface_kp * ((e - e_prev) + 1.0 / g.interface_ti * e)
+        move = interface_move(
+            g.interface_kp, g.interface_ti, g.interface_setpoint_weight,
+            level / per_metre, previous_level / per_metre, setpoint / per_metre, previous_setpoint / per_metre,
+        )  # fmt: skip
         return (move / self.action_flow).clamp(-1.0, 1.0)
 
     def _observe(
@@ -441,7 +509,13 @@ class PSVInterfaceEnv(EnvBase):
             ("setpoint", "interface"): setpoint,
             ("setpoint", "interface_error"): error,
             ("setpoint", "tailings_density"): torch.full_like(level, self.density_setpoint),
-            ("expert", "action"): self._expert_move(error, error if previous_error is None else previous_error),
+            ("expert", "action"): self._expert_move(
+                level,
+                setpoint,
+                level if previous_level is None else previous_level,
+                # the setpoint the previous hour ran for: I_prev - e_prev (eq 4.35)
+                setpoint if previous_error is None else previous_level - previous_error,
+            ),
         }
 
     def _setpoint_at(self, time_step: torch.Tensor) -> torch.Tensor:
@@ -538,6 +612,24 @@ class PSVInterfaceEnv(EnvBase):
             fractions, flow = self._constant_ore, self._coeffs.area.new_full(shape, self.plant.ore_flow)
         inputs = self._inputs(f_m, f_t, flow, fractions)
         obs = self._observe(state, inputs, t, None, None, fractions[..., BITUMEN].sum(-1, keepdim=True))
+        # no hour run yet: empty integrals; the window RRs start at eq 4.13, the rest at the state
+        zero = torch.zeros_like(obs["measurement", "interface"])
+        rr = obs["measurement", "recovery_rate"]
+        obs.update(
+            {
+                ("measurement", "bitumen_in"): zero,
+                ("measurement", "bitumen_froth"): zero.clone(),
+                ("measurement", "froth_water_solids"): zero.clone(),
+                ("measurement", "bitumen_held_change"): zero.clone(),
+                ("measurement", "froth_bitumen_change"): zero.clone(),
+                ("measurement", "recovery_rate_window"): rr.clone(),
+                ("measurement", "recovery_rate_corrected"): rr.clone(),
+                ("measurement", "tailings_density_max"): obs["measurement", "tailings_density"].clone(),
+                ("measurement", "interface_min"): obs["measurement", "interface"].clone(),
+                ("measurement", "interface_max"): obs["measurement", "interface"].clone(),
+                ("measurement", "flow_cut"): zero.clone(),
+            }
+        )
         # a fresh row's PI memory is its present error (no kick on its first move)
         fresh_density_error = obs["measurement", "tailings_density"] - self.density_setpoint
         density_error = torch.where(mask.unsqueeze(-1), fresh_density_error, density_error)
@@ -559,6 +651,36 @@ class PSVInterfaceEnv(EnvBase):
         flood = torch.full_like(ore_flow, self.plant.flood_flow)
         return PSVInputs(f_m.squeeze(-1), f_t.squeeze(-1), ore_flow, flood, ore)
 
+    def _bitumen_held(self, state: PSVState) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bitumen volumes (m^3, ``[*B, 1]``) held in the froth, and in the whole plant.
+
+        The whole plant is froth, middlings, tailings and the feed mixer: with the step's
+        outflows it closes the bitumen balance. The froth's holdup is what the inventory-corrected
+        RR corrects for (docs/psv_model.md, "Recovery over a window").
+        """
+        c = self._coeffs
+        froth = state.froth_volume * state.froth[..., BITUMEN].sum(-1)
+        plant = (
+            froth
+            + state.middlings_volume * state.middlings[..., BITUMEN].sum(-1)
+            + c.tailings_volume * state.tailings[..., BITUMEN].sum(-1)
+            + c.mixer_volume * state.mixer[..., BITUMEN].sum(-1)
+        )
+        return froth.unsqueeze(-1), plant.unsqueeze(-1)
+
+    def _cut_to_feed(
+        self, f_m: torch.Tensor, f_t: torch.Tensor, feed: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Effective (F_m, F_t) with F_f = F_fd - F_m - F_t >= 0 (§4.2.5), and the flow cut (m^3/s).
+
+        The vessel cannot deliver more than its feed: F_t (the sanding loop, §4.4.4) is kept
+        first, F_m gives way. ``feed`` is the least feed flow of the coming hour, so the cut
+        holds for every minute of it (the plant's own starving never acts then).
+        """
+        f_t_eff = torch.minimum(f_t, feed)
+        f_m_eff = torch.minimum(f_m, feed - f_t_eff)
+        return f_m_eff, f_t_eff, (f_m - f_m_eff) + (f_t - f_t_eff)
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = self._state_of(tensordict)
         t = tensordict.get("time_step")
@@ -571,17 +693,38 @@ class PSVInterfaceEnv(EnvBase):
         if self.density_control == "pi":
             zero = torch.zeros_like(density)
             started = torch.ones(density.shape, dtype=torch.bool, device=self.device)
-            memory = PSVPIState(zero, tensordict["controller", "density_error"], started)
+            memory = PSVPIState(zero, zero, tensordict["controller", "density_error"], started)
             setpoint = torch.full_like(density, self.density_setpoint)
             _, f_t, _ = self._density_pi(memory, zero, zero, density, setpoint, f_m, f_t)  # only its F_t is used
 
+        # the hour's ore, drawn in minute order (the same stream as drawing it minute by minute)
+        ore = [self._ore_at(t, minute) for minute in range(self.steps_per_hour)]
+        least_feed = torch.stack([flow for _, flow in ore]).amin(0).unsqueeze(-1) + self.plant.flood_flow
+        f_m, f_t, flow_cut = self._cut_to_feed(f_m, f_t, least_feed)
+
+        c = self._coeffs
+        froth_before, held_before = self._bitumen_held(state)
         ore_bitumen = torch.zeros_like(f_m)
-        for minute in range(self.steps_per_hour):
-            fractions, flow = self._ore_at(t, minute)
+        bitumen_in = torch.zeros_like(f_m)
+        bitumen_froth = torch.zeros_like(f_m)
+        froth_out = torch.zeros_like(f_m)
+        excess_t = c.species_excess[..., 0, :]
+        rho_t_max = tensordict["measurement", "tailings_density"]
+        level_min = level_max = tensordict["measurement", "interface"]
+        for fractions, flow in ore:
             inputs = self._inputs(f_m, f_t, flow, fractions)
             ore_bitumen = ore_bitumen + fractions[..., BITUMEN].sum(-1, keepdim=True)
-            state, _ = step_from_coefficients(state, inputs, self._coeffs, self.plant_dt, self.substeps)
+            state, flows = step_from_coefficients(state, inputs, c, self.plant_dt, self.substeps)
+            bitumen_in = bitumen_in + flows.ore_in[..., BITUMEN].sum(-1, keepdim=True)
+            bitumen_froth = bitumen_froth + flows.froth_out[..., BITUMEN].sum(-1, keepdim=True)
+            froth_out = froth_out + flows.froth_volume_out.unsqueeze(-1)
+            rho_t = c.rho_water.unsqueeze(-1) + (state.tailings * excess_t).sum(-1, keepdim=True)  # eq 4.6
+            level = self._thesis_level(state.froth_volume.unsqueeze(-1))
+            rho_t_max = torch.maximum(rho_t_max, rho_t)
+            level_min, level_max = torch.minimum(level_min, level), torch.maximum(level_max, level)
         self._hours_stepped += 1
+        froth_after, held_after = self._bitumen_held(state)
+        froth_change, held_change = froth_after - froth_before, held_after - held_before
 
         t_next = t + 1
         obs = self._observe(
@@ -591,6 +734,25 @@ class PSVInterfaceEnv(EnvBase):
             tensordict["measurement", "interface"],
             tensordict["setpoint", "interface_error"],
             ore_bitumen / self.steps_per_hour,
+        )
+        # RR over the 2 h supervisory step (§4.3.6 lab sample): this hour and the previous one
+        window_in = bitumen_in + tensordict["measurement", "bitumen_in"]
+        window_froth = bitumen_froth + tensordict["measurement", "bitumen_froth"]
+        window_froth_change = froth_change + tensordict["measurement", "froth_bitumen_change"]
+        obs.update(
+            {
+                ("measurement", "bitumen_in"): bitumen_in,
+                ("measurement", "bitumen_froth"): bitumen_froth,
+                ("measurement", "froth_water_solids"): froth_out - bitumen_froth,
+                ("measurement", "bitumen_held_change"): held_change,
+                ("measurement", "froth_bitumen_change"): froth_change,
+                ("measurement", "recovery_rate_window"): window_froth / window_in,
+                ("measurement", "recovery_rate_corrected"): (window_froth + window_froth_change) / window_in,
+                ("measurement", "tailings_density_max"): rho_t_max,
+                ("measurement", "interface_min"): level_min,
+                ("measurement", "interface_max"): level_max,
+                ("measurement", "flow_cut"): flow_cut,
+            }
         )
         # eq 4.37 with the setpoint this hour was run for
         tracking = (obs["measurement", "interface"] - tensordict["setpoint", "interface"]).abs()

@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
 
 from psvrl.envs.plants.psv import PSVParams
-from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, PSVInterfaceEnv, read_level_schedule_csv
+from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, SPREAD_FIELDS, PSVInterfaceEnv, read_level_schedule_csv
 
 __all__ = [
     "PSV_CRITIC_OBSERVATIONS",
@@ -30,6 +30,7 @@ __all__ = [
     "make_psv_env",
     "psv_observation_norm",
     "psv_plant_params",
+    "psv_spread_params",
 ]
 
 # Which named keys make up the flat actor input "observation".
@@ -86,8 +87,8 @@ class PSVTaskConfig:
     setpoint_move_max: float | None = 1.2  # m, eq 4.41; null: each setpoint uniform in the range
     initial: str = "nominal"  # nominal (23.5 m) | random (uniform in the setpoint range)
     ore: str = "constant"  # constant | noise (±ore_noise white noise, §4.4.2) | FILE.csv profile
-    ore_noise: float = 0.3  # §4.4.2: ±30 % of the nominal bitumen content
-    ore_noise_hold: str = "step"  # step (a draw per 1-min iteration) | hour
+    ore_noise: float = 0.3  # §4.4.2: ±30 % of the ore's nominal bitumen volume fraction (eq 4.12's alpha_b^ore)
+    ore_hold: str = "hour"  # minute | hour | 2h: how long a noise draw holds (docs/psv_model.md)
     density_control: str = "pi"  # pi (the sanding PI on F_t inside the env) | off (F_t held)
     density_setpoint: float = 1460.0  # kg/m^3, under the 1480 threshold of §4.4.4
     action_scale: float = 0.2  # |dF_m| per hour at |action| = 1, fraction of F_m-bar
@@ -95,6 +96,7 @@ class PSVTaskConfig:
     reward_lambda: float = 0.0  # move penalty; 0 = eq 4.37 as printed
     observation: str = "markov"  # thesis (eq 4.29) | markov (+ F_m, interface change)
     critic_observation: str = "actor"  # actor | thesis (eq 4.34: the interface error alone)
+    param_spread: float = 0.0  # per-copy settling parameters (sizes, viscosity) x (1 ± spread), batched envs
 
 
 def _as_dict(cfg: Any) -> dict:
@@ -114,6 +116,25 @@ def psv_plant_params(task: Mapping) -> PSVParams:
     if unknown:
         raise ValueError(f"task.plant: unknown PSVParams field(s) {unknown}")
     return PSVParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in plant.items()})
+
+
+def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int) -> list[PSVParams]:
+    """``n`` plants whose settling parameters (:data:`~psvrl.envs.psv.SPREAD_FIELDS`: each
+    particle diameter and the viscosity) are ``base``'s times ``1 + spread U(-1, 1)``,
+    independently, from a generator of their own (``seed``)."""
+    gen = torch.Generator().manual_seed(int(seed) + 7919)
+    plants = []
+    for _ in range(n):
+        changes = {}
+        for name in SPREAD_FIELDS:
+            value = getattr(base, name)
+            if isinstance(value, tuple):
+                f = 1.0 + spread * (2.0 * torch.rand(len(value), generator=gen, dtype=torch.float64) - 1.0)
+                changes[name] = tuple(v * float(x) for v, x in zip(value, f))
+            else:
+                changes[name] = value * (1.0 + spread * (2.0 * float(torch.rand((), generator=gen, dtype=torch.float64)) - 1.0))
+        plants.append(base.replace(**changes))
+    return plants
 
 
 def _resolve_setpoints(spec: str) -> str | tuple:
@@ -175,6 +196,10 @@ def make_psv_env(
         allowed = sorted(PSV_CRITIC_OBSERVATIONS)
         raise ValueError(f"task.critic_observation={task['critic_observation']!r}; allowed: {allowed}")
     params = psv_plant_params(task)
+    spread = float(task["param_spread"])
+    if not 0.0 <= spread < 1.0:
+        raise ValueError(f"task.param_spread={spread!r} must lie in [0, 1)")
+    copies = psv_spread_params(params, num_envs, spread, seed) if spread > 0 and num_envs else None
     env = PSVInterfaceEnv(
         params,
         batch_size=(num_envs,) if num_envs else (),
@@ -188,7 +213,7 @@ def make_psv_env(
         initial=task["initial"],
         ore=task["ore"],
         ore_noise=float(task["ore_noise"]),
-        ore_noise_hold=task["ore_noise_hold"],
+        ore_hold=task["ore_hold"],
         density_control=task["density_control"],
         density_setpoint=float(task["density_setpoint"]),
         action_scale=float(task["action_scale"]),
@@ -196,6 +221,7 @@ def make_psv_env(
         reward_lambda=float(task["reward_lambda"]),
         seed=seed,
         device=device,
+        plant_copies=copies,
     )
     keys = PSV_OBSERVATIONS[task["observation"]]
     loc, scale = psv_observation_norm(keys, task, env.nominal_middlings_flow)

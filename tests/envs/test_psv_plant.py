@@ -13,6 +13,7 @@ both sampled hourly, for the interface level and the 24 fractions.
 from __future__ import annotations
 
 import csv
+import math
 import sys
 from pathlib import Path
 
@@ -25,6 +26,7 @@ from hypothesis import strategies as st
 from psvrl.envs.plants.psv import (
     BITUMEN,
     SOLIDS,
+    PSVInputs,
     PSVParams,
     PSVState,
     derivatives,
@@ -34,6 +36,7 @@ from psvrl.envs.plants.psv import (
     ore_fractions,
     outputs,
     plant_coefficients,
+    psv_variant,
     steady_state,
     step_from_coefficients,
     to_thesis_level,
@@ -93,14 +96,17 @@ def test_thesis_level_map():
 
 
 # --------------------------------------------------------------------------- mass balance
-def test_every_species_is_conserved_over_a_long_run(coeffs):
+@pytest.mark.parametrize("variant", ["thesis", "extended"])
+def test_every_species_is_conserved_over_a_long_run(variant):
     # 4 copies, 200 h of 60 s iterations with hourly random moves inside the ±20 % bounds.
     # Inventory change + outflow - inflow, summed per species, is float64 round-off only:
-    # the throughput is ~1e5 m^3 per species, so 1e-7 m^3 is a relative 1e-12.
-    state, inputs = nominal_inputs(P)
+    # the throughput is ~1e5 m^3 per species, so 1e-7 m^3 is a relative 1e-12. The extended
+    # variant adds the nozzle draw and the froth carryover, both transfers between layers.
+    plant = psv_variant(variant)
+    state, inputs = nominal_inputs(plant)
     n = 4
     state, inputs = _batch(state, inputs, n)
-    c = plant_coefficients(P.to_tensordict((n,)))
+    c = plant_coefficients(plant.to_tensordict((n,)))
     g = torch.Generator().manual_seed(7)
     start = _inventory(state, c)
     net = torch.zeros_like(start)
@@ -110,11 +116,13 @@ def test_every_species_is_conserved_over_a_long_run(coeffs):
         inp = inputs._replace(
             middlings_flow=inputs.middlings_flow * (1 + u[:, 0]),
             tailings_flow=inputs.tailings_flow * (1 + u[:, 1]),
-            ore=ore_fractions(P, P.ore_bitumen_mass * (1 + 3 * u[:, 2])),
+            ore=ore_fractions(plant, plant.ore_bitumen_mass * (1 + 3 * u[:, 2])),
         )
         for _ in range(60):
             state, flows = step_from_coefficients(state, inp, c, 60.0)
             net += flows.ore_in - flows.froth_out - flows.middlings_out - flows.tailings_out
+            # the overflow's volume is its species and its water (1 - phi of the froth it left)
+            assert bool((flows.froth_volume_out >= flows.froth_out.sum(-1) - 1e-12).all())
             throughput += flows.ore_in
     residual = _inventory(state, c) - start - net
     assert throughput.min() > 1e3
@@ -188,6 +196,28 @@ def test_steady_rr_does_not_depend_on_interface_unless_stratified():
     assert (rr[True][1:] < rr[True][:-1] - 1e-3).all()  # thicker froth, nozzle draws froth
     assert float(rr[True][0]) == pytest.approx(float(rr[False][0]), abs=1e-4)
     assert float(rr[False][0] - rr[True][2]) > 0.05
+
+
+def test_carryover_wets_a_thin_froth_and_is_off_in_the_thesis_plant():
+    # the froth-quality side of §4.1: with the extended variant's carryover, middlings slurry
+    # carried up by the overflow through a thin froth makes the steady froth wetter (more water
+    # and solids per m^3 of bitumen), the more so the thinner the froth; the thesis plant's
+    # froth is at packing at any thickness
+    levels = torch.tensor([0.5, 0.75, 1.0], dtype=F64)  # m of froth: no nozzle draw yet
+    ratio = {}
+    for variant in ("thesis", "extended"):
+        plant = psv_variant(variant, stratified_draw=False)
+        s, _ = steady_state(plant, froth_thickness=levels)
+        bitumen = s.froth[..., BITUMEN].sum(-1)
+        ratio[variant] = (1 - bitumen) / bitumen  # water + solids per bitumen in the overflow
+    assert float(ratio["thesis"].max() - ratio["thesis"].min()) < 1e-3
+    assert (ratio["extended"][:-1] > ratio["extended"][1:] + 0.01).all()
+    assert float(ratio["extended"][0] - ratio["thesis"][0]) > 0.05
+    assert PSVParams().froth_carryover == 0.0 and not PSVParams().stratified_draw
+    with pytest.raises(ValueError, match="froth_carryover"):
+        PSVParams(froth_carryover=1.5)
+    with pytest.raises(ValueError, match="variant"):
+        psv_variant("bogus")
 
 
 # --------------------------------------------------------------------------- integration
@@ -288,6 +318,59 @@ def test_states_stay_physical_under_admissible_inputs(thickness, fm, ft, grade, 
             assert P.rho_water - 1e-6 <= float(rho) <= P.rho_solids
 
 
+@pytest.fixture
+def one_thread():
+    # ~1 s on one thread; with torch's default intra-op threads on a loaded 2-core machine the
+    # same loop of small ops took 45 s (oversubscription)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_a_million_random_admissible_steps_stay_within_fractions_and_packing(one_thread):
+    # 2048 copies x 512 one-minute iterations = 1,048,576 plant steps, batched. Each copy starts
+    # from the nominal compositions at a random froth thickness (floor to 3 m) and draws new
+    # inputs every 8 minutes anywhere in the admissible box: F_m and F_t +-20 % (eqs 4.33,
+    # 4.49; their sum can exceed the feed, so F_f = 0 is visited), ore grade +-30 % (§4.4.2)
+    # and ore flow +-20 %. No fraction may leave [0, 1], no layer may pass the packing limit
+    # phi_max = 1/1.45 of eq 4.4 (the froth reached 0.7036 before the packing projection).
+    n, steps = 2048, 512
+    g = torch.Generator().manual_seed(11)
+    state, inputs = _batch(*nominal_inputs(P), n)
+    c = plant_coefficients(P.to_tensordict((n,)))
+    vf = (0.05 + 2.95 * torch.rand(n, generator=g, dtype=F64)) * P.area
+    state = state._replace(froth_volume=vf, middlings_volume=P.settling_volume - vf)
+    phi_max = 1.0 / P.hindered_coefficient
+    worst_phi = torch.zeros(4, dtype=F64)
+    lowest = torch.tensor(math.inf, dtype=F64)
+    starved = torch.zeros(n, dtype=torch.bool)
+
+    def box(nominal, half):
+        return nominal * (1.0 - half + 2.0 * half * torch.rand(n, generator=g, dtype=F64))
+
+    for k in range(steps):
+        if k % 8 == 0:
+            inp = PSVInputs(
+                box(inputs.middlings_flow, 0.2),
+                box(inputs.tailings_flow, 0.2),
+                box(inputs.ore_flow, 0.2),
+                inputs.flood_flow,
+                ore_fractions(P, box(torch.tensor(P.ore_bitumen_mass, dtype=F64), 0.3)),
+            )
+            starved |= inp.middlings_flow + inp.tailings_flow >= inp.ore_flow + inp.flood_flow
+        state, _ = step_from_coefficients(state, inp, c, 60.0)
+        layers = torch.stack([state.froth, state.middlings, state.tailings, state.mixer])  # [4, n, 6]
+        worst_phi = torch.maximum(worst_phi, layers.sum(-1).amax(-1))
+        lowest = torch.minimum(lowest, layers.min())
+    assert bool(starved.any())  # the F_f = 0 corner was visited
+    assert float(lowest) >= 0.0
+    assert bool((worst_phi <= phi_max * (1 + 1e-12)).all()), worst_phi
+    assert float(worst_phi[0]) > phi_max - 1e-3  # the froth did reach packing: the bound is tight
+    assert bool((state.froth_volume >= c.min_volume * (1 - 1e-9)).all())
+    assert bool((state.middlings_volume >= c.min_volume * (1 - 1e-9)).all())
+
+
 # --------------------------------------------------------------------------- directions
 def test_interface_rises_with_middlings_flow_and_tailings_density_falls_with_tailings_flow(nominal, coeffs):
     state, inputs = nominal
@@ -360,10 +443,13 @@ def test_golden_trajectory(data_dir, nominal, coeffs):
     # regression: the implicit step is deterministic float64; 1e-10 allows for summation order
     np.testing.assert_allclose(now, stored, rtol=0, atol=1e-10)
     # accuracy against the continuous model (first-order scheme at 60 s), measured when the
-    # file was made: 5.9e-3 m of interface (of a 0.31 m swing) and 1.2e-3 in any fraction over
-    # these 6 h; the bounds leave ~30 % for platform differences only
-    assert np.abs(now[:, 0] - ref[:, 0]).max() < 8e-3
-    assert np.abs(now[:, 1:] - ref[:, 1:]).max() < 1.5e-3
+    # file was made: 1.2e-2 m of interface (of a 0.31 m swing) and 1.4e-3 in any fraction over
+    # these 6 h; the bounds leave ~30 % for platform differences only. (Before the froth
+    # packing projection of step_from_coefficients, 5.9e-3 m and 1.2e-3: the old step
+    # over-packed the froth to 0.6905 at hour 3, which the continuous model never does, and
+    # the two errors partly cancelled; docs/psv_model.md, "Integration".)
+    assert np.abs(now[:, 0] - ref[:, 0]).max() < 1.6e-2
+    assert np.abs(now[:, 1:] - ref[:, 1:]).max() < 1.9e-3
     assert np.abs(ref[:, 0] - ref[0, 0]).max() > 0.05  # the run moves the interface
 
 
