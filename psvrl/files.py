@@ -18,7 +18,19 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["OutputPathError", "atomic_path", "atomic_write", "check_output_path", "file_mode"]
+__all__ = [
+    "MAX_CSV_BYTES",
+    "OutputPathError",
+    "atomic_path",
+    "atomic_write",
+    "check_input_size",
+    "check_output_path",
+    "file_mode",
+]
+
+# Input CSVs (schedules, ore profiles) above this are refused unread: an episode reads only
+# its first rows, and 64 MiB is millions of rows (about 2.5 M of "time_s,h1_sp,h2_sp").
+MAX_CSV_BYTES = 64 * 2**20
 
 
 class OutputPathError(ValueError):
@@ -110,3 +122,14 @@ def check_output_path(out: str | Path, *, what: str = "out", suffixes: tuple[str
     os.close(fd)
     os.unlink(probe_name)
     return path
+
+
+def check_input_size(path: str | Path, what: str, limit: int = MAX_CSV_BYTES) -> None:
+    """Refuse an input file above ``limit`` bytes before reading it (``ValueError`` naming both)."""
+    size = Path(path).stat().st_size
+    if size > limit:
+        raise ValueError(
+            f"{what} {str(path)!r} is {size / 2**20:.1f} MiB; the limit is {limit // 2**20} MiB: keep the rows an "
+            "episode needs"
+        )
+

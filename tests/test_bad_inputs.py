@@ -139,6 +139,12 @@ CASES = [
     _case("evaluate-schedule-not-csv", "psvrl.evaluate", "policy=pi task.setpoints=sched", 2, "allowed"),
     _case("evaluate-initial", "psvrl.evaluate", "policy=pi task.initial=foo", 2, "task.initial"),
     _case("evaluate-seed-type", "psvrl.evaluate", "policy=pi seed=abc", 1, "seed"),
+    _case("evaluate-psv-schedule-too-large", "psvrl.evaluate", "task=psv_interface policy=pi task.setpoints=huge_psv.csv",
+          2, "interface setpoint schedule", "limit"),  # fmt: skip
+    _case("evaluate-psv-bad-ore", "psvrl.evaluate", "task=psv_interface policy=pi task.ore=bad_ore.csv", 2,
+          "ore profile", "line 3"),  # fmt: skip
+    _case("evaluate-psv-out-missing-folder", "psvrl.evaluate", "task=psv_interface policy=pi out=nodir/x.json", 2,
+          "does not exist"),  # fmt: skip
     # --- record
     _case("record-out-suffix", "psvrl.record", "policy=pi out=episode.txt", 2, ".rrd"),
     _case("record-out-missing-folder", "psvrl.record", "policy=pi out=nodir/e.rrd", 2, "does not exist"),
@@ -192,6 +198,10 @@ def workspace(tmp_path_factory: pytest.TempPathFactory, tiny_recorded_run: Path)
     torch.save({"a": torch.zeros(2)}, root / "other.pt")
     (root / "bad.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n-5,9,12\n")
     (root / "unreachable.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n600,12,99\n")
+    (root / "bad_ore.csv").write_text("time_h,bitumen_fraction\n0,0.11\n5,abc\n")
+    with (root / "huge_psv.csv").open("wb") as handle:
+        handle.write(b"time_h,interface_setpoint\n0,23.5\n")
+        handle.truncate(65 * 2**20)
     with (root / "huge.csv").open("wb") as handle:  # sparse: over the limit without the disk space
         handle.write(b"time_s,h1_sp,h2_sp\n0,12,14\n")
         handle.truncate(65 * 2**20)

@@ -28,6 +28,7 @@ from psvrl.envs.plants.psv import (
     step_from_coefficients,
 )
 from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
+from psvrl.files import check_input_size
 
 __all__ = [
     "PSV_STANDARD_SCHEDULE",
@@ -81,7 +82,8 @@ def read_level_schedule_csv(path: str | Path) -> list[tuple[float, float]]:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"interface setpoint schedule {str(path)!r}: no such file")
-    with path.open(newline="") as handle:
+    check_input_size(path, "interface setpoint schedule")
+    with path.open(newline="", encoding="utf-8-sig") as handle:  # a spreadsheet's byte-order mark is fine
         rows = [(n, r) for n, r in enumerate(csv.reader(handle), start=1) if any(c.strip() for c in r)]
     if not rows or [c.strip() for c in rows[0][1]] != ["time_h", "interface_setpoint"]:
         raise ValueError(f"interface setpoint schedule {path}: the header must be 'time_h,interface_setpoint'")

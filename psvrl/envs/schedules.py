@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDict
 
 from psvrl.envs.plants.quadruple_tank import steady_state_levels, steady_state_voltages
+from psvrl.files import MAX_CSV_BYTES, check_input_size
 
 __all__ = [
     "MAX_SCHEDULE_BYTES",
@@ -156,9 +157,7 @@ def expand_schedule(rows: Sequence[tuple[float, float, float]] | torch.Tensor, s
     return values[idx.clamp_min(0)]
 
 
-# Larger schedule files are refused before reading: an episode reads only its first rows, and
-# 64 MiB is about 2.5 M rows of "time_s,h1_sp,h2_sp", months of 5 s steps.
-MAX_SCHEDULE_BYTES = 64 * 2**20
+MAX_SCHEDULE_BYTES = MAX_CSV_BYTES  # larger files are refused unread (psvrl.files)
 _COLUMNS = ("time_s", "h1_sp", "h2_sp")
 
 
@@ -180,12 +179,10 @@ def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> tor
     path = Path(path)
     if not path.is_file():
         raise ScheduleError(f"setpoint schedule {str(path)!r}: no such file")
-    size = path.stat().st_size
-    if size > MAX_SCHEDULE_BYTES:
-        raise ScheduleError(
-            f"setpoint schedule {str(path)!r} is {size / 2**20:.1f} MiB; the limit is "
-            f"{MAX_SCHEDULE_BYTES // 2**20} MiB (MAX_SCHEDULE_BYTES): keep the rows an episode needs"
-        )
+    try:
+        check_input_size(path, "setpoint schedule", MAX_SCHEDULE_BYTES)
+    except ValueError as exc:
+        raise ScheduleError(str(exc)) from None
     with path.open(newline="", encoding="utf-8-sig") as handle:
         header = _header(path, handle)
         columns = [header.index(c) for c in _COLUMNS]

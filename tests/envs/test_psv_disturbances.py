@@ -77,3 +77,16 @@ def test_bad_profiles_are_rejected_naming_the_line(tmp_path, text, message):
 def test_missing_file(tmp_path):
     with pytest.raises(ValueError, match="no such file"):
         load_ore_profile(tmp_path / "nope.csv")
+
+
+def test_ore_profile_with_a_byte_order_mark_and_one_too_large(tmp_path) -> None:
+    path = tmp_path / "excel.csv"  # "CSV UTF-8" as spreadsheet programs write it
+    path.write_bytes("time_h,bitumen_fraction\r\n0,0.11\r\n10,0.09\r\n".encode("utf-8-sig"))
+    profile = load_ore_profile(path)
+    assert profile is not None
+    huge = tmp_path / "huge.csv"
+    with huge.open("wb") as handle:  # sparse: over the limit without the disk space
+        handle.write(b"time_h,bitumen_fraction\n0,0.11\n")
+        handle.truncate(65 * 2**20)
+    with pytest.raises(ValueError, match=r"ore profile .*huge.csv.* the limit is 64 MiB"):
+        load_ore_profile(huge)

@@ -436,3 +436,15 @@ def test_extended_task_yaml_is_the_extended_variant():
     task = OmegaConf.to_container(cfg.task, resolve=True)
     assert task["name"] == "psv_interface"
     assert psv_plant_params(task) == psv_variant("extended")
+
+
+def test_setpoint_csv_with_a_byte_order_mark_and_one_too_large(tmp_path) -> None:
+    path = tmp_path / "excel.csv"  # "CSV UTF-8" as spreadsheet programs write it
+    path.write_bytes("time_h,interface_setpoint\r\n0,23.5\r\n400,24.7\r\n".encode("utf-8-sig"))
+    assert read_level_schedule_csv(path) == [(0.0, 23.5), (400.0, 24.7)]
+    huge = tmp_path / "huge.csv"
+    with huge.open("wb") as handle:
+        handle.write(b"time_h,interface_setpoint\n0,23.5\n")
+        handle.truncate(65 * 2**20)
+    with pytest.raises(ValueError, match=r"huge.csv.* the limit is 64 MiB"):
+        read_level_schedule_csv(huge)

@@ -28,6 +28,7 @@ from pathlib import Path
 import torch
 
 from psvrl.envs.plants.psv import PSVParams, ore_fractions, ore_fractions_by_volume
+from psvrl.files import check_input_size
 
 __all__ = ["ORE_HOLDS", "ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
 
@@ -119,7 +120,8 @@ def load_ore_profile(path: str | Path, max_bitumen: float = 0.5) -> OreProfile:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"ore profile {path}: no such file")
-    with path.open(newline="") as handle:
+    check_input_size(path, "ore profile")
+    with path.open(newline="", encoding="utf-8-sig") as handle:  # a spreadsheet's byte-order mark is fine
         rows = list(csv.reader(handle))
     rows = [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]
     if not rows:
