@@ -357,6 +357,8 @@ def _psv_tailings_bound() -> float:
 
 def _psv_summary(rollout: Any) -> dict:
     """Per agent, mean over episodes: interface tracking, sanding, recovery, time outside the envelope."""
+    from psvrl.psv_metrics import psv_metrics
+
     interface = rollout["next", "measurement", "interface"][..., 0].double()
     setpoint = rollout["setpoint", "interface"][..., 0].double()
     density = rollout["next", "measurement", "tailings_density"][..., 0].double()
@@ -367,7 +369,9 @@ def _psv_summary(rollout: Any) -> dict:
     return {
         "interface_mae": float((interface - setpoint).abs().mean()),
         "max_tailings_density": float(density.amax(-1).mean()),
-        "mean_recovery_rate": float(rollout["next", "measurement", "recovery_rate"].double().mean()),
+        # bitumen out over bitumen in over the episode (psv_metrics.rr_mean), not the mean of the
+        # hourly eq 4.13 ratios, which a noisy ore biases upward (0.781 against 0.758 seen)
+        "mean_recovery_rate": float(psv_metrics(rollout)["rr_mean"]),
         "hours_outside_interface_limits": float(outside_level.double().sum(-1).mean()),
         "hours_over_sanding_threshold": float(sanding.double().sum(-1).mean()),
         "hours_outside_envelope": float((outside_level | sanding).double().sum(-1).mean()),

@@ -20,6 +20,11 @@ from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 
+# The suite's in-process work is many small tensor operations: torch's default intra-op
+# threads oversubscribe a 2-core machine (a million-step PSV property test took 45 s against
+# 1.3 s with one thread). Subprocesses set their own (num_threads=1 in the train config).
+torch.set_num_threads(1)
+
 # Hypothesis keeps an example database and a constants cache under ./.hypothesis; no test may
 # write into the working tree, so both go to a temporary folder removed at exit. Examples are
 # derandomized: a property test draws the same cases on every run (seeds are fixed).
