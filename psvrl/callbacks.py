@@ -72,8 +72,8 @@ class RecordingCallback(Callback):
         self._baseline: TensorDictBase | None = None
 
     def _pi_rollout(self, experiment: Any, batch: int) -> TensorDictBase:
-        from psvrl.experiment import VALIDATION_SEED, evaluate_policy
         from psvrl.policies import make_policy
+        from psvrl.rollouts import VALIDATION_SEED, evaluate_policy
 
         if self._baseline is None:
             # the validation env's own construction and seed, so the schedules and starts match

@@ -13,34 +13,28 @@ import logging
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import OmegaConf
-from tensordict import TensorDictBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.callbacks import Callback, make_callbacks
 from psvrl.checkpoint import save_checkpoint
 from psvrl.collectors import make_collector
 from psvrl.config import cfg_value
 from psvrl.files import atomic_write, check_output_path
-from psvrl.metrics import tracking_metrics
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective, make_optimizer
 from psvrl.policies import pi_gains_for
+from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
 from psvrl.tasks import TASKS, get_task
 
 log = logging.getLogger(__name__)
 
+# HELDOUT_SEED, VALIDATION_SEED and evaluate_policy live in psvrl.rollouts; named here too
 __all__ = ["HELDOUT_SEED", "VALIDATION_SEED", "Experiment", "evaluate_policy"]
-
-# Seeds of the random setpoint schedules used to pick the best policy (validation) and to
-# judge it (held out). Training workers use cfg.seed + 1000 i, far from both.
-VALIDATION_SEED = 900_001
-HELDOUT_SEED = 700_001
 
 CSV_FIELDS = [
     "episode", "frames", "batch", "return", "loss_objective", "loss_critic", "loss_entropy",
@@ -51,20 +45,6 @@ CSV_FIELDS = [
 def make_task_env(task: dict, **kwargs):
     """Module-level (picklable) env constructor for collectors."""
     return get_task(task["name"]).make_env(task, **kwargs)
-
-
-@torch.no_grad()
-def evaluate_policy(
-    env, policy, steps: int | None = None, metrics: Callable[[TensorDictBase], dict] = tracking_metrics
-) -> tuple[dict, TensorDictBase]:
-    """One deterministic episode per env copy; returns ``metrics(rollout)`` and the rollout.
-
-    ``metrics`` is the task's (``psvrl.tasks.TaskSpec.metrics``; the quadruple tank's by default).
-    """
-    steps = steps or env.base_env.episode_steps
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        rollout = env.rollout(steps, policy, break_when_any_done=False)
-    return metrics(rollout), rollout
 
 
 class Experiment:

@@ -866,8 +866,8 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
     Returns ``{"path", "metrics", "labels", "rollouts"}``: the file written, and per agent the
     metrics (mean over episodes), the legend label and the rollout recorded.
     """
-    from psvrl.experiment import evaluate_policy
     from psvrl.policies import checkpoint_task_overrides, make_policy
+    from psvrl.rollouts import evaluate_policy
     from psvrl.tasks import get_task
 
     cfg = OmegaConf.create(cfg) if not OmegaConf.is_config(cfg) else cfg

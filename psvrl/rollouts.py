@@ -1,0 +1,37 @@
+"""Deterministic evaluation episodes and the seeds of the schedules policies are picked and judged on.
+
+Kept apart from :mod:`psvrl.experiment` so that what the experiment's callbacks and the
+recorder need (an evaluation rollout) does not import the experiment: ``experiment ->
+callbacks -> record`` then has no way back (``tests/test_imports.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from psvrl.metrics import tracking_metrics
+
+__all__ = ["HELDOUT_SEED", "VALIDATION_SEED", "evaluate_policy"]
+
+# Seeds of the random setpoint schedules used to pick the best policy (validation) and to
+# judge it (held out). Training workers use cfg.seed + 1000 i, far from both.
+VALIDATION_SEED = 900_001
+HELDOUT_SEED = 700_001
+
+
+@torch.no_grad()
+def evaluate_policy(
+    env, policy, steps: int | None = None, metrics: Callable[[TensorDictBase], dict] = tracking_metrics
+) -> tuple[dict, TensorDictBase]:
+    """One deterministic episode per env copy; returns ``metrics(rollout)`` and the rollout.
+
+    ``metrics`` is the task's (``psvrl.tasks.TaskSpec.metrics``; the quadruple tank's by default).
+    """
+    steps = steps or env.base_env.episode_steps
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        rollout = env.rollout(steps, policy, break_when_any_done=False)
+    return metrics(rollout), rollout
