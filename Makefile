@@ -1,7 +1,7 @@
 # The two set-up commands of the README: `make train` and `make test`.
 # Each creates .venv if needed, installs torch (the CPU wheel where this machine has one)
-# and then psvrl with its dev and ray extras (ray: the local-Ray tests of
-# psvrl.collectors); reinstalling only when pyproject.toml changes.
+# and then psvrl with its dev, ray and mpc extras (ray: the local-Ray tests of
+# psvrl.collectors; mpc: casadi for policy=mpc); reinstalling only when pyproject.toml changes.
 PYTHON ?= python3
 VENV ?= .venv
 TORCH_SPEC ?= torch==2.13.0
@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_SPEC)"
-	$(PY) -m pip install -q -e ".[dev,ray]"
+	$(PY) -m pip install -q -e ".[dev,ray,mpc]"
 	rm -f $(VENV)/.psvrl-installed-*
 	touch $@
 

@@ -18,6 +18,7 @@ __all__ = [
     "CohortConfig",
     "CollectorConfig",
     "EvaluateConfig",
+    "MPCConfig",
     "ModelConfig",
     "QTPlantConfig",
     "QTTaskConfig",
@@ -107,7 +108,7 @@ class AlgoConfig:
     num_minibatches: int = 1  # gradient steps per collected batch (1 = plain A2C)
     reward_scale: float = 0.05  # rewards are multiplied by this before returns are estimated
     critic_warmup_batches: int = 0  # batches that train only the critic before the actor moves
-    bc_expert: str = ""  # "" (none) | pi: clone this controller into the actor before A2C
+    bc_expert: str = ""  # "" (none) | pi | mpc (default options): clone this controller into the actor before A2C
     bc_envs: int = 32  # expert rollouts for cloning, one 1800-step episode each
     bc_epochs: int = 10
     # frames sampled by older weights (collector.kind=multi_async): none (A3C as published) |
@@ -196,12 +197,26 @@ class TrainConfig:
 
 
 @dataclass
+class MPCConfig:
+    """Options of ``policy=mpc``, the nonlinear MPC of :mod:`psvrl.controllers.mpc` (checked there)."""
+
+    horizon: int = 80  # prediction steps (of dt): 80 = 400 s (40 leaves a steady offset: docs/mpc.md)
+    track_weight: float = 1.0  # cost per cm^2 of bottom-level error and step
+    move_weight: float = 0.01  # cost per V^2 of voltage move
+    preview: bool = False  # true: the MPC sees the coming setpoints (no RL actor does: unfair)
+    estimator: str = "none"  # none | offset_free (constant state disturbance: integral action)
+    estimator_gain: float = 0.1  # share of the one-step prediction error taken into the estimate
+    max_iter: int = 100  # IPOPT iterations a solve; a solve that does not converge falls back
+
+
+@dataclass
 class EvaluateConfig:
     """Root config of ``python -m psvrl.evaluate``."""
 
     task: Any = MISSING
-    policy: str = "pretrained"  # pretrained | pi | PATH of a checkpoint
+    policy: str = "pretrained"  # pretrained | pi | mpc | PATH of a checkpoint
     out: str = ""  # JSON file to write (atomically); empty: print only
+    mpc: MPCConfig = field(default_factory=MPCConfig)  # options of policy=mpc
     seed: int = 700_001  # seeds random schedules (task.setpoints=random): the held-out seed
 
 
@@ -210,8 +225,9 @@ class RecordConfig:
     """Root config of ``python -m psvrl.record``."""
 
     task: Any = MISSING
-    policy: str = "pretrained"  # pretrained | pi | PATH of a checkpoint
+    policy: str = "pretrained"  # pretrained | pi | mpc | PATH of a checkpoint
     compare: str = ""  # "" | pi: also record the PI baseline on the same schedule
+    mpc: MPCConfig = field(default_factory=MPCConfig)  # options of policy=mpc
     out: str = "episode.rrd"  # the .rrd file to write (atomically)
     episodes: int = 1  # episodes per controller (a batched env; distinct only for random schedules)
     seed: int = 700_001  # seeds random schedules (task.setpoints=random): the held-out seed

@@ -43,7 +43,7 @@ def evaluate(cfg: DictConfig) -> dict:
     task = OmegaConf.to_container(cfg.task, resolve=True)
     task.update(checkpoint_task_overrides(cfg.policy, task["name"]))
     env = get_task(task["name"]).make_env(task, num_envs=0, seed=int(cfg.seed), setpoints=task["setpoints"])
-    env, policy, info = make_policy(cfg.policy, task, env)
+    env, policy, info = make_policy(cfg.policy, task, env, mpc=cfg.get("mpc"))
     metrics, _ = evaluate_policy(env, policy)
     return {**metrics, **info, "schedule": task["setpoints"], "observation": task["observation"]}
 

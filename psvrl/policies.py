@@ -57,12 +57,16 @@ def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
     return actor.eval()
 
 
-def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedEnv, nn.Module, dict]:
-    """``(env, policy, info)`` for ``spec`` = ``pretrained`` | ``pi`` | PATH of a checkpoint.
+def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> tuple[TransformedEnv, nn.Module, dict]:
+    """``(env, policy, info)`` for ``spec`` = ``pretrained`` | ``pi`` | ``mpc`` | PATH of a checkpoint.
 
     For a checkpoint, ``task.observation`` is taken from the checkpoint, so a policy is
     always fed the observation it was trained on; the caller builds ``env`` for it.
+    ``mpc`` holds the options of ``spec="mpc"`` (:class:`psvrl.config.MPCConfig`); its
+    ``info["mpc"]`` is the policy's live :attr:`~psvrl.controllers.mpc.MPCPolicy.stats`.
     """
+    if spec == "mpc":
+        return _make_mpc(task, env, mpc)
     if spec == "pi" and (task or {}).get("name") == "psv_interface":
         from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
 
@@ -78,9 +82,26 @@ def make_policy(spec: str, task: Any, env: TransformedEnv) -> tuple[TransformedE
     return env, actor_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
 
 
+def _make_mpc(task: Any, env: TransformedEnv, options: Any) -> tuple[TransformedEnv, nn.Module, dict]:
+    """The NMPC of ``psvrl.controllers.mpc`` with the model of ``task.plant`` (else the env's plant)."""
+    from psvrl.controllers.mpc import MPCPolicy
+    from psvrl.envs.factory import plant_params
+
+    task = task or {}
+    base = env.base_env
+    if task.get("name", "qt_servo") != "qt_servo" or not hasattr(base, "substeps"):
+        raise ValueError(f"policy='mpc' is a quadruple-tank controller; task {task.get('name')!r} has none")
+    if "plant" in task:
+        plant = plant_params(task)
+    else:  # no task given (a BC expert): the env's plant, its first copy's where copies differ
+        plant = base.plant[0] if isinstance(base.plant, (list, tuple)) else base.plant
+    policy = MPCPolicy(plant, options, dt=base.dt, substeps=base.substeps, dv_max=base.dv_max, schedule_source=base)
+    return env, policy, {"policy": "mpc", "mpc": policy.stats}
+
+
 def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
-    """The task keys a checkpoint fixes (its observation layout), or {} for ``pi``."""
-    if spec == "pi":
+    """The task keys a checkpoint fixes (its observation layout), or {} for ``pi`` and ``mpc``."""
+    if spec in ("pi", "mpc"):
         return {}
     path = pretrained_path(task_name) if spec == "pretrained" else Path(spec)
     if not path.exists():

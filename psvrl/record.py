@@ -889,7 +889,7 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
         if not spec:
             continue
         env = make_env(task, num_envs=num_envs, seed=int(cfg.seed), setpoints=task["setpoints"])
-        env, policy, _ = make_policy(spec, task, env)
+        env, policy, _ = make_policy(spec, task, env, mpc=cfg.get("mpc"))
         if recording_spec.episode_steps is None:
             metrics[agent], rollouts[agent] = evaluate_policy(env, policy)
         else:
