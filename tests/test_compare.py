@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import pytest
+import torch
+
 from psvrl.compare import THESIS, compare, to_markdown
 
 
@@ -16,3 +21,50 @@ def test_compare_pi_and_pretrained_table() -> None:
     table = to_markdown(results, 2)
     assert len(table.splitlines()) == 7  # header, rule, 4 policy rows, thesis row
     assert f"{THESIS['h1']['mse']:.4f}" in table and "2 held-out (mean)" in table
+
+
+def test_gap_to_oracle_shares() -> None:
+    """The share of the PI -> MPC gap: 0 for the PI, 1 for the MPC, in between for a policy between."""
+    from psvrl.compare import gap_to_oracle
+
+    def metrics(h1: float, h2: float) -> dict:
+        return {"h1": {"mse": h1}, "h2": {"mse": h2}}
+
+    results = {
+        "pi": {"heldout": metrics(0.4, 1.0), "shift": metrics(0.5, 1.0)},
+        "mpc": {"heldout": metrics(0.2, 0.5), "shift": metrics(3.0, 4.0)},
+        "rl": {"heldout": metrics(0.3, 0.6), "shift": metrics(0.6, 1.1)},
+    }
+    gaps = gap_to_oracle(results)
+    assert gaps["pi"]["heldout"]["sum"]["gap_closed"] == 0.0
+    assert gaps["mpc"]["heldout"]["h1"]["gap_closed"] == 1.0
+    rl = gaps["rl"]["heldout"]
+    assert abs(rl["h1"]["gap_closed"] - 0.5) < 1e-12 and abs(rl["h2"]["gap_closed"] - 0.8) < 1e-12
+    assert abs(rl["sum"]["gap_closed"] - (1.4 - 0.9) / (1.4 - 0.7)) < 1e-12
+    assert abs(rl["sum"]["ratio"] - 0.9 / 0.7) < 1e-12
+    # under the shift the MPC is worse than the PI: there is no gap to close
+    assert gaps["rl"]["shift"]["sum"]["gap_closed"] is None
+    assert gap_to_oracle({"pi": results["pi"]}) == {}
+
+
+def test_compare_with_the_mpc_and_a_process_shift() -> None:
+    """Short episodes: the gap table, the shifted set on the nominal schedules, the solver counts."""
+    pytest.importorskip("casadi")
+    from psvrl.compare import DEFAULT_SHIFT, _heldout_schedules, gap_markdown
+    from psvrl.config import QTTaskConfig
+    from psvrl.tasks import get_task
+
+    task = dataclasses.asdict(QTTaskConfig(episode_steps=40))
+    results = compare(["pi", "mpc"], heldout=2, task=task, shift=DEFAULT_SHIFT)
+    assert set(results["mpc"]) == {"standard", "heldout", "shift"}
+    assert results["mpc"]["heldout"]["mpc"]["solves"] == 2 * 40
+    # the shifted plant changes the PI's result on the same schedules
+    assert results["pi"]["shift"]["h1"]["mse"] != results["pi"]["heldout"]["h1"]["mse"]
+    shifted = {**task, "plant": {**task["plant"], **DEFAULT_SHIFT}}
+    make_env = get_task("qt_servo").make_env
+    nominal = _heldout_schedules(make_env, task, 2)
+    assert not torch.equal(_heldout_schedules(make_env, shifted, 2), nominal)  # why compare pins them
+    table = gap_markdown(results, 2)
+    assert "| mpc | 2 held-out (mean) |" in table and "| pi | 2 held-out, shifted plant |" in table
+    assert "loss against nominal" in table
+    assert table.count("| 100 % |") >= 1
