@@ -1,0 +1,46 @@
+"""DAgger toward the MPC: labels on the learner's states, cached; the result loads as a policy."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("casadi")
+
+from psvrl.config import QTTaskConfig  # noqa: E402
+from psvrl.dagger import dagger  # noqa: E402
+from psvrl.envs.factory import make_qt_env  # noqa: E402
+from psvrl.experiment import evaluate_policy  # noqa: E402
+from psvrl.policies import make_policy  # noqa: E402
+
+
+def test_dagger_labels_are_cached_and_the_policy_loads(tmp_path: Path) -> None:
+    task = dataclasses.asdict(QTTaskConfig(episode_steps=20))
+    first = dagger(tmp_path, task=task, iterations=2, envs=1, epochs=3, log=lambda _: None)
+    rows = first["iterations"]
+    assert [r["labels"] for r in rows] == [20, 20] and not any(r["cached"] for r in rows)
+    assert all(r["mpc_failed_solves"] == 0 for r in rows)
+    labels = sorted(p.name for p in tmp_path.glob("labels_*.pt"))
+    assert labels == ["labels_0.pt", "labels_1.pt"]
+    # a rerun with the same settings solves nothing and fits the same actor
+    again = dagger(tmp_path, task=task, iterations=2, envs=1, epochs=3, log=lambda _: None)
+    assert all(r["cached"] and r["label_s"] == 0.0 for r in again["iterations"])
+    assert [r["validation_mse"] for r in again["iterations"]] == [r["validation_mse"] for r in rows]
+    # other settings do not reuse the labels
+    other = dagger(tmp_path, task=task, iterations=1, envs=1, epochs=4, log=lambda _: None)
+    assert not other["iterations"][0]["cached"]
+    assert json.loads((tmp_path / "dagger.json").read_text())["settings"]["epochs"] == 4
+    # best.pt is a policy like a training run's
+    env = make_qt_env(task, num_envs=0, seed=1, setpoints="standard")
+    env, actor, _ = make_policy(str(tmp_path / "best.pt"), task, env)
+    metrics, rollout = evaluate_policy(env, actor)
+    assert rollout.shape == (20,) and torch.isfinite(torch.tensor(metrics["h1"]["mse"]))
+
+
+def test_dagger_refuses_bad_settings(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="iterations=0"):
+        dagger(tmp_path, iterations=0)
