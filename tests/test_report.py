@@ -147,3 +147,4 @@ def test_heldout_writes_the_compare_tables(tiny_recorded_run: Path, tmp_path: Pa
     direct = compare([str(tiny_recorded_run / "best.pt")], 2)[str(tiny_recorded_run / "best.pt")]
     assert f"| {name} | 2 held-out (mean) | {direct['heldout']['h1']['mse']:.4f} |" in text
     _fails(capsys, [str(tiny_recorded_run), f"out={tmp_path / 'x'}", "heldout=two"], "heldout='two'")
+    _fails(capsys, [str(tiny_recorded_run), f"out={tmp_path / 'x'}", "heldout=2", "oracle=lqr"], "oracle='lqr'")
