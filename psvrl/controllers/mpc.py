@@ -34,8 +34,10 @@ model as equality constraints, plant parameters, measured state, setpoints and d
 as NLP parameters) is built once per policy and solved for each env copy in turn, each copy
 warm-started from its own previous solution shifted by one step. Solve time per step and the
 number of failed solves are counted in :attr:`MPCPolicy.stats` (the ``mpc`` entry of
-``psvrl.evaluate``'s JSON). A failed solve (IPOPT not converged, or an exception) does not
-pass silently: the move is taken from the copy's previous plan (the step after the one it
+``psvrl.evaluate``'s JSON). A warm-started solve that fails is retried once from the present
+state with IPOPT's cold-start settings and five times ``max_iter`` (counted as
+``cold_retries``). A solve that still
+fails (IPOPT not converged, or an exception) does not pass silently: the move is taken from the copy's previous plan (the step after the one it
 applied; no move if there is none), a warning names the IPOPT status once per policy, and
 the failure is counted.
 
@@ -63,8 +65,10 @@ __all__ = ["ESTIMATORS", "MPCPolicy", "check_options"]
 ESTIMATORS = ("none", "offset_free")
 # The plant's sqrt(max(h, 0)) has an infinite slope at an empty tank, which IPOPT cannot
 # differentiate: below SQRT_FLOOR (1e-4 cm, a tank empty for every practical purpose) the
-# model's sqrt is the chord h / sqrt(SQRT_FLOOR), equal to the plant's at 0 and at the floor.
+# model's sqrt is the quadratic through 0 that meets sqrt at the floor with the same value
+# and slope (so the model is smooth once), at most 0.003 cm/s of outflow off the plant's.
 SQRT_FLOOR = 1e-4
+CLIP_SMOOTHING = 1e-3  # cm, see _smooth_clip
 
 
 def check_options(options: Any) -> MPCConfig:
@@ -142,7 +146,8 @@ def _model_step(ca, h, v, w, plant, dt: float, substeps: int):
         level = ca.fmax(h, 0.0)
         # both branches are evaluated (and differentiated): the floor inside the sqrt keeps the
         # unused one finite, else its infinite slope at 0 times 0 gives NaN derivatives
-        root = ca.if_else(level >= SQRT_FLOOR, ca.sqrt(ca.fmax(level, SQRT_FLOOR)), level / math.sqrt(SQRT_FLOOR))
+        chord = level / math.sqrt(SQRT_FLOOR) * (1.5 - 0.5 * level / SQRT_FLOOR)
+        root = ca.if_else(level >= SQRT_FLOOR, ca.sqrt(ca.fmax(level, SQRT_FLOOR)), chord)
         outflow = hole * ca.sqrt(two_g) * root
         inflow = ca.vertcat(
             gain[0] * v[0] + outflow[2], gain[1] * v[1] + outflow[3], gain[2] * v[1], gain[3] * v[0]
@@ -150,8 +155,23 @@ def _model_step(ca, h, v, w, plant, dt: float, substeps: int):
         h = h + (inflow - outflow) / area * h_dt
         if i == substeps - 1:
             h = h + w
-        h = ca.fmin(ca.fmax(h, 0.0), height)
+        h = _smooth_clip(ca, h, height)
     return h
+
+
+def _smooth_clip(ca, h, height):
+    """``clip(h, 0, height)`` with its corners rounded over ``CLIP_SMOOTHING`` cm.
+
+    The plant's hard clip puts a kink in the model where an upper tank empties (a pump near
+    0 V, which the optimum uses to move the levels fast); IPOPT stalls on that kink (18 % of
+    the solves on training schedules failed). ``max(x, 0) ~ (x + sqrt(x^2 + e^2)) / 2`` differs
+    from the clip by less than ``e^2 / (4 d)`` at a distance ``d`` from a limit: 2.5e-5 cm at
+    0.01 cm, and at most ``e / 2`` at the limit itself.
+    """
+    e2 = CLIP_SMOOTHING**2
+    low = 0.5 * (h + ca.sqrt(h * h + e2))
+    over = low - height
+    return height - 0.5 * (-over + ca.sqrt(over * over + e2))
 
 
 class _Solver:
@@ -188,12 +208,25 @@ class _Solver:
             "print_time": False,
             "ipopt.max_iter": int(cfg.max_iter),
             "ipopt.tol": 1e-6,
+            # an emptying upper tank (a pump near 0 V) puts the optimum on the model's clip at
+            # 0 cm, where the KKT error stalls near 1e-4: accept 1e-3 when the model holds to
+            # 1e-6 cm (seen on training schedules: 18 % of the solves failed without this)
+            "ipopt.acceptable_tol": 1e-3,
+            "ipopt.acceptable_iter": 5,
+            "ipopt.acceptable_constr_viol_tol": 1e-6,
             "ipopt.warm_start_init_point": "yes",
             "ipopt.warm_start_bound_push": 1e-6,
             "ipopt.warm_start_mult_bound_push": 1e-6,
             "ipopt.mu_init": 1e-4,
         }
-        self.nlp = ca.nlpsol("qt_mpc", "ipopt", {"x": x, "p": p, "f": cost, "g": g}, opts)
+        problem = {"x": x, "p": p, "f": cost, "g": g}
+        self.nlp = ca.nlpsol("qt_mpc", "ipopt", problem, opts)
+        # a second solver with IPOPT's cold-start settings: the retry of a warm start that failed
+        # and five times the iterations (a large setpoint move that empties an upper tank took
+        # about 200 from a cold start)
+        cold = {k: v for k, v in opts.items() if "warm_start" not in k and k != "ipopt.mu_init"}
+        cold["ipopt.max_iter"] = 5 * int(cfg.max_iter)
+        self.nlp_cold = ca.nlpsol("qt_mpc_cold", "ipopt", problem, cold)
         self.lbg = np.concatenate([np.zeros(self.n_dyn), np.full(self.n_move, -dv_max)])
         self.ubg = np.concatenate([np.zeros(self.n_dyn), np.full(self.n_move, dv_max)])
         # one-step model without the NLP, for the disturbance estimator's prediction
@@ -233,7 +266,8 @@ class MPCPolicy(TensorDictModuleBase):
 
     Attributes:
         stats: ``{"solves", "failed_solves", "failed_status" (count per IPOPT status),
-            "solve_ms_mean", "solve_ms_max", "options"}``, updated as the policy runs.
+            "solve_ms_mean", "solve_ms_max", "cold_retries", "options"}``, updated as the
+            policy runs (a solve's time includes its cold retry).
     """
 
     in_keys = [("measurement", "h"), ("plant", "v"), ("setpoint", "h"), "time_step"]
@@ -267,6 +301,7 @@ class MPCPolicy(TensorDictModuleBase):
             "failed_status": {},
             "solve_ms_mean": float("nan"),
             "solve_ms_max": 0.0,
+            "cold_retries": 0,
             "options": dataclasses.asdict(self.cfg),
         }
 
@@ -309,13 +344,13 @@ class MPCPolicy(TensorDictModuleBase):
             kwargs = {"lam_x0": _shift(state["lam_x"], n), "lam_g0": np.concatenate(
                 [_shift_rows(state["lam_g"][: 4 * n], n, 4), _shift_rows(state["lam_g"][4 * n :], n, 2)])}  # fmt: skip
         start = time.perf_counter()
-        status, ok = "exception", False
-        try:
-            sol = self.solver.nlp(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.solver.lbg, ubg=self.solver.ubg, **kwargs)
-            status = self.solver.nlp.stats()["return_status"]
-            ok = bool(self.solver.nlp.stats()["success"])
-        except RuntimeError as exc:
-            status = f"exception: {exc}".splitlines()[0][:120]
+        sol, ok, status = self._run(self.solver.nlp, x0, p, kwargs)
+        if not ok and kwargs:
+            # a warm start from the previous problem can trap IPOPT (seen after a setpoint
+            # move); retry once from the present state with IPOPT's cold-start settings
+            self.stats["cold_retries"] += 1
+            x_cold = np.concatenate([np.tile(v, n), np.tile(np.clip(h_meas, 0.0, self.plant.tank_height), n)])
+            sol, ok, status = self._run(self.solver.nlp_cold, x_cold, p, {})
         elapsed = time.perf_counter() - start
         self._count(elapsed, ok, status)
         state["h_prev"] = h_meas
@@ -333,6 +368,14 @@ class MPCPolicy(TensorDictModuleBase):
             state["x"] = None if state["x"] is None else _shift(state["x"], n)
         # the plant model's next input is the voltage after this move (the env applies it)
         return np.clip(move, -self.dv_max, self.dv_max)
+
+    def _run(self, nlp, x0: np.ndarray, p: np.ndarray, kwargs: dict) -> tuple[Any, bool, str]:
+        try:
+            sol = nlp(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=self.solver.lbg, ubg=self.solver.ubg, **kwargs)
+        except RuntimeError as exc:
+            return None, False, f"exception: {exc}".splitlines()[0][:120]
+        stats = nlp.stats()
+        return sol, bool(stats["success"]), str(stats["return_status"])
 
     def _count(self, elapsed: float, ok: bool, status: str) -> None:
         s = self.stats

@@ -38,8 +38,10 @@ def _run(spec: str, task: dict, *, num_envs: int = 0, setpoints: str = "standard
     return metrics, rollout, info
 
 
-@pytest.mark.parametrize("substeps", [1, 3])
-def test_model_is_the_envs_integrator(substeps: int) -> None:
+# With sub-steps an emptied tank keeps the rounded clip's 5e-4 cm between them, whose outflow
+# (about 0.07 cm^3/s) reaches the tank below: up to 6e-3 cm a 5 s step.
+@pytest.mark.parametrize(("substeps", "atol_inside"), [(1, 2.5e-6), (3, 6e-3)])
+def test_model_is_the_envs_integrator(substeps: int, atol_inside: float) -> None:
     """The casadi model (w = 0) gives the levels of ``euler_step``, clips included."""
     plant = QuadrupleTankParams(gamma1=0.4, gamma2=0.3)
     policy = MPCPolicy(plant, {"horizon": 2}, substeps=substeps)
@@ -47,14 +49,21 @@ def test_model_is_the_envs_integrator(substeps: int) -> None:
     h = torch.rand(64, 4, generator=gen, dtype=torch.float64) * 21.0  # some above the rim
     h[:8, 2:] = 0.0  # empty upper tanks: the clip at the bottom
     v = torch.rand(64, 2, generator=gen, dtype=torch.float64) * 6.0
+    v[:8] = 0.0  # ... that stay empty
+    h[8:16] = 20.0  # full tanks at full pumps: the clip at the rim
+    v[8:16] = 6.0
     expected = euler_step(h, v, plant.to_tensordict((64,), dtype=torch.float64), 5.0, substeps)
     got = torch.stack([
         torch.as_tensor(policy.solver.one_step(h[i].numpy(), v[i].numpy(), [0.0] * 4, policy.plant_vec).full()).reshape(4)
         for i in range(64)
     ])  # fmt: skip
-    # float64 on both sides; the model's chord below 1e-4 cm meets the plant's sqrt at 0, and
-    # sqrt(2 g h) is evaluated as sqrt(2 g) sqrt(h): equal to the last bits
-    torch.testing.assert_close(got, expected, atol=1e-9, rtol=1e-9)
+    # float64 on both sides. Where the plant's clip is not touched (levels 0.1 cm or more
+    # inside the tank) the model's rounded clip is off by at most 1e-3^2 / (4 * 0.1) = 2.5e-6 cm;
+    # at a limit by at most half the rounding, 5e-4 cm (psvrl.controllers.mpc._smooth_clip).
+    inside = (expected > 0.1) & (expected < plant.tank_height - 0.1)
+    assert int(inside.sum()) > 150 and int((~inside).sum()) > 10  # both cases are tried
+    torch.testing.assert_close(got[inside], expected[inside], atol=atol_inside, rtol=0)
+    torch.testing.assert_close(got[~inside], expected[~inside], atol=max(5e-4, atol_inside), rtol=0)
 
 
 def test_mpc_beats_the_pi_on_both_tanks_held_out() -> None:
