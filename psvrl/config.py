@@ -202,6 +202,7 @@ class MPCConfig:
 
     horizon: int = 80  # prediction steps (of dt): 80 = 400 s (40 leaves a steady offset: docs/mpc.md)
     track_weight: float = 1.0  # cost per cm^2 of bottom-level error and step
+    tank_weights: list[float] = field(default_factory=lambda: [1.0, 1.0])  # relative weights of the h1, h2 errors
     move_weight: float = 0.01  # cost per V^2 of voltage move
     preview: bool = False  # true: the MPC sees the coming setpoints (no RL actor does: unfair)
     estimator: str = "none"  # none | offset_free (constant state disturbance: integral action)

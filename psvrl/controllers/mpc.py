@@ -6,7 +6,7 @@ task's plant parameters (Table 3.1 unless overridden). Constraints are the env's
 voltages in ``[v_min, v_max]`` (0-6 V) and moves ``|v_k - v_{k-1}| <= dv_max`` (0.5 V a step).
 The cost, over ``horizon`` steps, is
 
-    sum_k  track_weight * |h12_{k+1} - sp_k|^2  +  move_weight * |v_k - v_{k-1}|^2
+    sum_k  track_weight * sum_i tank_weights_i (h_i,k+1 - sp_i,k)^2  +  move_weight * |v_k - v_{k-1}|^2
 
 with ``sp_k`` the setpoint in force during step ``k``, the error convention of
 :func:`psvrl.metrics.tracking_metrics` (the level *after* a step against the setpoint the
@@ -27,7 +27,8 @@ Options (:class:`psvrl.config.MPCConfig`, the ``mpc.*`` keys of ``psvrl.evaluate
 * ``horizon`` (80 steps = 400 s by default: with 40 the NMPC settles 0.19 cm off the setpoint
   even on the nominal plant, the finite horizon against the non-minimum-phase zero; with 10
   or 20 it drives the upper tanks to their limits and IPOPT fails often; see docs/mpc.md),
-  ``track_weight``, ``move_weight``, ``max_iter`` (IPOPT iterations a solve).
+  ``track_weight``, ``tank_weights`` (h1, h2), ``move_weight``, ``max_iter`` (IPOPT
+  iterations a solve).
 
 Speed: the NLP (multiple shooting: voltages and levels over the horizon as variables, the
 model as equality constraints, plant parameters, measured state, setpoints and disturbance
@@ -99,6 +100,11 @@ def check_options(options: Any) -> MPCConfig:
             problems.append(f"mpc.{name}={value!r} must be a finite number >= 0")
     if isinstance(cfg.track_weight, (int, float)) and cfg.track_weight == 0:
         problems.append("mpc.track_weight=0 would leave nothing to track; allowed: a number > 0")
+    weights = list(cfg.tank_weights) if isinstance(cfg.tank_weights, (list, tuple)) or hasattr(cfg.tank_weights, "__len__") else None
+    if not (weights and len(weights) == 2 and all(isinstance(w, (int, float)) and math.isfinite(w) and w > 0 for w in weights)):
+        problems.append(f"mpc.tank_weights={cfg.tank_weights!r} must be two finite numbers > 0 (h1, h2)")
+    else:
+        cfg.tank_weights = [float(w) for w in weights]
     if not isinstance(cfg.preview, bool):
         problems.append(f"mpc.preview={cfg.preview!r} must be true or false")
     if cfg.estimator not in ESTIMATORS:
@@ -196,7 +202,8 @@ class _Solver:
             move = v[:, k] - v_before
             moves.append(move)
             err = h[0:2, k] - sp[:, k]
-            cost = cost + cfg.track_weight * ca.dot(err, err) + cfg.move_weight * ca.dot(move, move)
+            weighted = cfg.tank_weights[0] * err[0] ** 2 + cfg.tank_weights[1] * err[1] ** 2
+            cost = cost + cfg.track_weight * weighted + cfg.move_weight * ca.dot(move, move)
             h_before, v_before = h[:, k], v[:, k]
         x = ca.vertcat(ca.reshape(v, -1, 1), ca.reshape(h, -1, 1))
         p = ca.vertcat(h0, v_prev, ca.reshape(sp, -1, 1), w, plant)

@@ -164,6 +164,8 @@ def test_failed_solves_fall_back_and_are_counted() -> None:
         ({"move_weight": -1.0}, "mpc.move_weight=-1.0"),
         ({"track_weight": 0.0}, "mpc.track_weight=0"),
         ({"max_iter": 0}, "mpc.max_iter=0"),
+        ({"tank_weights": [1.0]}, "mpc.tank_weights=[1.0] must be two finite numbers > 0"),
+        ({"tank_weights": [1.0, -2.0]}, "mpc.tank_weights=[1.0, -2.0]"),
         ({"horizn": 10}, "unknown MPC option(s) ['horizn']"),
     ],
 )
