@@ -202,3 +202,16 @@ def _env() -> dict:
     import os
 
     return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def test_mpc_as_the_expert_of_behavioural_cloning() -> None:
+    """``algo.bc_expert=mpc``: collect_expert builds the MPC from the env's own plant."""
+    import functools
+
+    from psvrl.objectives.bc import collect_expert
+
+    task = _task(12)
+    data = collect_expert(functools.partial(make_qt_env, task), "mpc", num_envs=2, steps=12, seed=5)
+    assert data.numel() == 2 * 12 and {"observation", "action"} <= set(data.keys())
+    assert float(data["action"].abs().max()) <= 0.5 + 1e-6
+    assert float(data["action"].abs().sum()) > 0.1  # the MPC moves the pumps toward the setpoints
