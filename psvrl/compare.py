@@ -222,6 +222,10 @@ def main() -> None:
     torch.manual_seed(0)
     try:
         mpc = _key_values(args.mpc, "--mpc")
+        if mpc:
+            from psvrl.controllers.mpc import check_options
+
+            check_options(mpc)  # a bad option fails before any policy runs
         shift = {} if args.shift == "none" else {k: float(v) for k, v in _key_values(args.shift.split(","), "--shift").items()}
         results = compare(args.policies, args.heldout, window=args.window, mpc=mpc, shift=shift)
     except (ValueError, RuntimeError) as exc:
