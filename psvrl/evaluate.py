@@ -45,7 +45,7 @@ def evaluate(cfg: DictConfig) -> dict:
     task.update(checkpoint_task_overrides(cfg.policy, task["name"]))
     spec = get_task(task["name"])
     env = spec.make_env(task, num_envs=0, seed=int(cfg.seed), setpoints=task["setpoints"])
-    env, policy, info = make_policy(cfg.policy, task, env)
+    env, policy, info = make_policy(cfg.policy, task, env, mpc=cfg.get("mpc"))
     metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics)
     return {**metrics, **info, "schedule": task["setpoints"], "observation": task["observation"]}
 
