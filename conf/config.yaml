@@ -19,6 +19,7 @@ out: ""
 checkpoint:
   every: 10      # resumable checkpoint every N batches in RUN_DIR/checkpoints (0: never)
   keep: 3        # newest ones kept
+init_policy: ""  # PATH of a checkpoint (best.pt, a psvrl.dagger policy): start A2C from its actor
 resume: ""       # RUN_DIR: continue that run from its newest checkpoint (python -m psvrl.train resume=RUN_DIR)
 
 hydra:

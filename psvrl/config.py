@@ -194,6 +194,7 @@ class TrainConfig:
     cohort: CohortConfig = field(default_factory=CohortConfig)
     sweep: str = ""  # the sweep preset (conf/sweep/) the run belongs to; set by the preset itself
     resume: str = ""  # RUN_DIR: continue that run from its newest checkpoint, with its own config
+    init_policy: str = ""  # PATH of a checkpoint whose actor this run starts from (same model and observation)
 
 
 @dataclass

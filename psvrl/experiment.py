@@ -7,6 +7,7 @@ effects (metrics CSV, checkpoints, evaluation) hang on callbacks, never inside t
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import json
 import logging
@@ -23,7 +24,7 @@ from omegaconf import OmegaConf
 from psvrl.callbacks import Callback, make_callbacks
 from psvrl.checkpoint import save_checkpoint
 from psvrl.collectors import make_collector
-from psvrl.config import cfg_value
+from psvrl.config import ModelConfig, cfg_value
 from psvrl.files import atomic_write, check_output_path
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective, make_optimizer
@@ -113,7 +114,18 @@ class Experiment:
         self.objective = make_objective(cfg.algo, self.actor, self.critic)
         self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
         self.param_groups = self.objective.parameter_groups()
-        # 4. optional warm start: clone an expert controller into the actor (coerced learning); in place,
+        # 4a. optional start from a trained actor (init_policy=PATH), e.g. A2C fine-tuning of a
+        # DAgger or BC policy; checked against this run's model and observation before any work
+        self.init_report: dict | None = None
+        init_policy = str(cfg_value(cfg, "init_policy", "") or "")
+        if init_policy and cfg.algo.bc_expert:
+            raise ValueError(
+                f"init_policy={init_policy!r} and algo.bc_expert={cfg.algo.bc_expert!r} both set the starting actor: "
+                "give one of them"
+            )
+        if init_policy and self.resumed is None:  # a resumed actor comes from its checkpoint
+            self.init_report = self._load_initial_actor(init_policy)
+        # 4b. optional warm start: clone an expert controller into the actor (coerced learning); in place,
         # so the objective, which shares the actor's parameters, trains the clone
         self.bc_report: dict | None = None
         if cfg.algo.bc_expert and cfg.model.head == "residual_pi":
@@ -160,6 +172,32 @@ class Experiment:
                 os.replace(rrd, rrd.with_name(f"training.until-resume-{self.resumes}.rrd"))
         self.callbacks = list(callbacks) if callbacks is not None else make_callbacks(cfg, self.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+
+    def _load_initial_actor(self, spec: str) -> dict:
+        """Load the actor of checkpoint ``spec`` into this run's actor; its model and observation must match."""
+        from psvrl.policies import load_task_checkpoint
+
+        checkpoint = load_task_checkpoint(spec, self.task["name"], what="init_policy")
+        # fields a checkpoint predates take their defaults, as when the policy is evaluated
+        saved = dataclasses.asdict(ModelConfig(**(checkpoint.get("model") or {})))
+        differs = [
+            f"{key}={saved.get(key)!r} there, {value!r} here"
+            for key, value in self.config["model"].items()
+            if saved.get(key) != value
+        ]
+        if differs:
+            raise ValueError(
+                f"init_policy={spec!r}: its actor was built with other model settings ({'; '.join(differs)}); "
+                "pass the checkpoint's model settings (model=NAME, model.KEY=VALUE)"
+            )
+        if int(checkpoint.get("obs_dim", -1)) != int(self.obs_dim):
+            raise ValueError(
+                f"init_policy={spec!r}: its actor reads a {checkpoint.get('obs_dim')}-value observation "
+                f"(task.observation={checkpoint['task'].get('observation')!r}), this run's is {self.obs_dim}-value: "
+                f"set task.observation={checkpoint['task'].get('observation')}"
+            )
+        self.actor.load_state_dict(checkpoint["actor"])
+        return {"init_policy": spec, "frames": checkpoint.get("frames")}
 
     # ------------------------------------------------------------------ callbacks
     def _payload(self) -> dict:
@@ -287,6 +325,10 @@ class Experiment:
             eval_rows = self._take_up_files(self.resumed)
             if progress is not None:
                 progress.update(self.frames)
+        elif self.init_report is not None:
+            log.info("actor initialised from %s (%s frames of training)", *self.init_report.values())
+            # the loaded policy is the first candidate for best.pt
+            eval_rows.append({"frames": 0, **self._validate()})
         elif self.bc_report is not None:
             # the cloned policy is the first candidate for best.pt
             atomic_write(self.run_dir / "bc.json", json.dumps(self.bc_report, indent=1))

@@ -87,25 +87,30 @@ def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> t
     return env, actor_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
 
 
-def policy_path(spec: str, task_name: str) -> Path:
+def policy_path(spec: str, task_name: str, what: str = "policy") -> Path:
     """The checkpoint file ``spec`` names (``pretrained``: the task's shipped policy); errors say what is wrong."""
     if spec == "pretrained":
         return pretrained_path(task_name)
+    allowed = (
+        "'pretrained', 'pi', 'mpc' or the path of a checkpoint file"
+        if what == "policy"
+        else "'pretrained' or the path of a checkpoint file"
+    )
     path = Path(spec)
     if path.exists():
         if path.is_dir():
-            raise ValueError(f"policy={spec!r} is a directory; give a checkpoint file in it (best.pt or last.pt)")
+            raise ValueError(f"{what}={spec!r} is a directory; give a checkpoint file in it (best.pt or last.pt)")
         return path
     if path.suffix or len(path.parts) > 1:  # meant as a file
         raise ValueError(
-            f"policy={spec!r}: no such checkpoint file (allowed: 'pretrained', 'pi', 'mpc' or the path of a checkpoint file)"
+            f"{what}={spec!r}: no such checkpoint file (allowed: {allowed})"
         )
-    raise ValueError(f"policy={spec!r}: allowed are 'pretrained', 'pi', 'mpc' or the path of a checkpoint file")
+    raise ValueError(f"{what}={spec!r}: allowed are {allowed}")
 
 
-def load_task_checkpoint(spec: str, task_name: str) -> dict:
-    """Load the checkpoint ``spec`` names and check that it was trained on ``task_name``."""
-    path = policy_path(spec, task_name)
+def load_task_checkpoint(spec: str, task_name: str, what: str = "policy") -> dict:
+    """Load the checkpoint ``spec`` names and check that it was trained on ``task_name`` (``what``: the setting named in errors)."""
+    path = policy_path(spec, task_name, what)
     checkpoint = load_checkpoint(path)
     trained_on = (checkpoint.get("task") or {}).get("name")
     if trained_on != task_name:

@@ -74,6 +74,12 @@ CASES = [
     ),
     _case("train-missing-schedule", "psvrl.train", f"task.setpoints=nope.csv {T}", 2, "nope.csv", "no such file"),
     _case("train-bad-schedule", "psvrl.train", f"task.setpoints=bad.csv {T}", 2, "bad.csv", "row 3"),
+    _case("train-init-policy-missing", "psvrl.train", f"init_policy=gone.pt {T}", 2, "init_policy='gone.pt'",
+          "no such checkpoint file"),  # fmt: skip
+    _case("train-init-policy-other-model", "psvrl.train", f"init_policy=runs/done/best.pt {T}", 2,
+          "other model settings", "head="),  # fmt: skip
+    _case("train-init-policy-and-bc", "psvrl.train", f"init_policy=pretrained algo.bc_expert=pi {T}", 2,
+          "give one of them"),  # fmt: skip
     # --- train: where it writes
     _case("train-into-finished-run", "psvrl.train", f"hydra.run.dir=runs/done {T}", 2, "already holds a training run"),
     _case("train-into-nonempty-dir", "psvrl.train", f"hydra.run.dir=. {T}", 2, "already holds", "untouched"),

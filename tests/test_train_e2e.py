@@ -159,3 +159,17 @@ def test_train_log_and_file_modes(tiny_run: Path) -> None:
     os.umask(mask)
     for name in ("best.pt", "last.pt", "metrics.csv", "eval.json"):
         assert (tiny_run / name).stat().st_mode & 0o777 == 0o666 & ~mask, name
+
+
+def test_train_starts_from_a_checkpoints_actor(tiny_run: Path, tmp_path: Path) -> None:
+    # init_policy=PATH: the first validation (frames 0) is the loaded actor's, so it scores
+    # exactly what the checkpoint scored on the same validation schedules
+    import torch
+
+    saved = torch.load(tiny_run / "best.pt", weights_only=True)
+    run_dir = tmp_path / "fine_tune"
+    proc = _run("psvrl.train", *TINY, f"init_policy={tiny_run / 'best.pt'}", f"hydra.run.dir={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first = json.loads((run_dir / "validation.json").read_text())[0]
+    assert first["frames"] == 0 and first["episode_return"] == saved["validation"]["episode_return"]
+    assert "actor initialised from" in (run_dir / "train.log").read_text()
