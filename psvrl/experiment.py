@@ -427,6 +427,7 @@ class Experiment:
                 f"resume: {str(csv_path)!r} does not hold the {self.episodes} episodes up to batch {self.batches} "
                 f"that the checkpoint {state['path']!r} counted: they do not belong together"
             )
+        self._kept_metrics = (data[:size], kept)  # what _take_up_files writes back, read once
 
     def _take_up_files(self, state: dict) -> list[dict]:
         """On resume: cut metrics.csv, validation.json and best.pt back to the checkpoint's moment.
@@ -435,12 +436,8 @@ class Experiment:
         replaced by what this run writes when it gets there again. Returns the validation
         rows so far.
         """
-
-        csv_path = self.run_dir / "metrics.csv"
-        data = csv_path.read_bytes()
-        size = int(state["metrics_bytes"])
-        kept = list(csv.DictReader(data[:size].decode().splitlines()))
-        atomic_write(csv_path, data[:size])
+        head, kept = self._kept_metrics  # checked against the checkpoint in __init__
+        atomic_write(self.run_dir / "metrics.csv", head)
         self.returns = [float(r["return"]) for r in kept]
         eval_rows = json.loads(state["eval_rows"])
         atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 from collections.abc import Sequence
+from typing import Any
 
 import gymnasium
 import numpy as np
@@ -97,18 +98,25 @@ class BatchedVectorEnv(gymnasium.vector.VectorEnv):
     batched reset), ``reset_copy(i, seed)`` (copy ``i`` on its own seed), ``advance(actions)``
     (normalised actions ``[N, *action_shape]`` -> ``(reward [N], truncated [N])``),
     ``observation()`` ``[N, D]``, ``info()`` (arrays ``[N, ...]``) and ``draw(i)`` (an RGB image).
-    Subclasses document the task; this class is gymnasium's contract.
+    Subclasses document the task, set ``action_shape`` and build the copies in
+    ``_make_copies(task, num_envs, seed)``; this class is gymnasium's contract and its
+    constructor (``num_envs``, ``task``, ``seed``, ``render_mode``, ``autoreset_mode``,
+    ``max_episode_steps``).
     """
+
+    action_shape: tuple[int, ...] = ()  # of one copy's normalised action; set by the subclass
 
     def __init__(
         self,
-        copies,
-        action_shape: tuple[int, ...],
+        num_envs: int = 1,
+        task: Any = None,
         *,
+        seed: int = 0,
         render_mode: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         max_episode_steps: int | None = None,
     ) -> None:
+        self._check_num_envs(num_envs)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
         try:
@@ -117,19 +125,23 @@ class BatchedVectorEnv(gymnasium.vector.VectorEnv):
             allowed = [m.value for m in AutoresetMode]
             raise ValueError(f"autoreset_mode={autoreset_mode!r}; allowed: {allowed}") from None
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
-        self._copies = copies
+        self._copies = copies = self._make_copies(task, int(num_envs), int(seed))
         self.num_envs, self.render_mode = int(copies.n), render_mode
         if max_episode_steps is not None:  # what gymnasium's TimeLimit does for the single env
             if not (isinstance(max_episode_steps, (int, np.integer)) and max_episode_steps >= 1):
                 raise ValueError(f"max_episode_steps={max_episode_steps!r}; allowed: an integer >= 1 or None")
             copies.max_steps = min(copies.max_steps, int(max_episode_steps))
-        self._action_shape = tuple(action_shape)
+        self._action_shape = tuple(self.action_shape)
         self.single_observation_space = spaces.Box(copies.low, copies.high, dtype=np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=self._action_shape, dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._ended = np.zeros(self.num_envs, bool)
         self._was_reset = False
+
+    def _make_copies(self, task: Any, num_envs: int, seed: int):
+        """The batched task copies (the contract of the class docstring) for ``task`` overrides."""
+        raise NotImplementedError
 
     @staticmethod
     def _check_num_envs(num_envs) -> None:

@@ -234,18 +234,7 @@ class PSVInterfaceVectorEnv(BatchedVectorEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        task: Mapping | Any | None = None,
-        *,
-        seed: int = 0,
-        render_mode: str | None = None,
-        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-        max_episode_steps: int | None = None,
-    ) -> None:
-        self._check_num_envs(num_envs)
-        copies = _PSVCopies(task_dict(PSVTaskConfig(), task), int(num_envs), int(seed))
-        super().__init__(
-            copies, (1,), render_mode=render_mode, autoreset_mode=autoreset_mode, max_episode_steps=max_episode_steps
-        )
+    action_shape = (1,)
+
+    def _make_copies(self, task: Mapping | Any | None, num_envs: int, seed: int) -> _PSVCopies:
+        return _PSVCopies(task_dict(PSVTaskConfig(), task), num_envs, seed)

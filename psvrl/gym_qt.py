@@ -490,18 +490,7 @@ class QuadrupleTankVectorEnv(BatchedVectorEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(
-        self,
-        num_envs: int = 1,
-        task: Mapping | Any | None = None,
-        *,
-        seed: int = 0,
-        render_mode: str | None = None,
-        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-        max_episode_steps: int | None = None,
-    ) -> None:
-        self._check_num_envs(num_envs)
-        copies = _QTCopies(task_dict(QTTaskConfig(), task), int(num_envs), int(seed))
-        super().__init__(
-            copies, (2,), render_mode=render_mode, autoreset_mode=autoreset_mode, max_episode_steps=max_episode_steps
-        )
+    action_shape = (2,)
+
+    def _make_copies(self, task: Mapping | Any | None, num_envs: int, seed: int) -> _QTCopies:
+        return _QTCopies(task_dict(QTTaskConfig(), task), num_envs, seed)

@@ -34,8 +34,6 @@ from psvrl.files import atomic_write
 
 __all__ = ["RunDirGuard", "RunPlan", "current_plan", "discard_created", "open_train_log", "write_record"]
 
-log = logging.getLogger(__name__)
-
 try:  # Hydra >= 1.1
     from hydra.experimental.callback import Callback
 except ImportError:  # pragma: no cover - Hydra is pinned >= 1.3
@@ -49,7 +47,6 @@ class RunPlan:
     run_dir: Path
     record_subdir: str
     created: list[Path] = field(default_factory=list)  # folders that did not exist, deepest first
-    resume: bool = False
 
 
 _PLAN: RunPlan | None = None
@@ -117,7 +114,7 @@ class RunDirGuard(Callback):
                     f"run directory {str(run_dir)!r} already holds {what} ({shown}); it is left untouched: choose "
                     "a new hydra.run.dir, or continue a run there with resume=RUN_DIR"
                 )
-        _PLAN = RunPlan(run_dir, str(subdir or ".hydra"), _missing_folders(run_dir), resume=bool(resume))
+        _PLAN = RunPlan(run_dir, str(subdir or ".hydra"), _missing_folders(run_dir))
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         if OmegaConf.select(config, "resume", default=""):

@@ -25,6 +25,13 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 # 1.3 s with one thread). Subprocesses set their own (num_threads=1 in the train config).
 torch.set_num_threads(1)
 
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Every test starts on one thread, whatever an earlier one (or an entry point's ``main``) set."""
+    torch.set_num_threads(1)
+    yield
+
 # Hypothesis keeps an example database and a constants cache under ./.hypothesis; no test may
 # write into the working tree, so both go to a temporary folder removed at exit. Examples are
 # derandomized: a property test draws the same cases on every run (seeds are fixed).

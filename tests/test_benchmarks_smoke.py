@@ -25,14 +25,6 @@ from benchmarks.qt_throughput import (
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
 
 
-@pytest.fixture
-def restore_threads():
-    """``main`` sets torch's thread count for its process; give the test process its own back."""
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
-
-
 def test_numpy_step_is_the_plant_of_the_package(thesis_params: QuadrupleTankParams) -> None:
     # Baseline and torch rows must integrate the same equations: float64 on both sides, so
     # only the order of a few roundings differs (1e-9 cm is far below that of any real error).
@@ -103,7 +95,7 @@ def test_table_says_whether_the_target_is_met() -> None:
     assert "task env 5 M/s (not met), plant env 25 M/s (met)" in text
 
 
-def test_main_quick_prints_table_and_writes_json(tmp_path, capsys, restore_threads) -> None:
+def test_main_quick_prints_table_and_writes_json(tmp_path, capsys) -> None:
     path = tmp_path / "out" / "bench.json"
     argv = ["--quick", "--sizes", "1,2", "--repeats", "1", "--no-compile", "--no-train", "--json", str(path)]
     assert main(argv) == 0

@@ -4,8 +4,6 @@ measurements run at toy durations and the report keeps its structure. No speed i
 from __future__ import annotations
 
 import gymnasium
-import pytest
-import torch
 
 from benchmarks.gym_clients import (
     PSV,
@@ -20,15 +18,7 @@ from psvrl.config import QTTaskConfig
 from psvrl.envs.factory import make_qt_env
 
 
-@pytest.fixture
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def test_measurements_run_and_the_report_has_every_row(one_thread):
+def test_measurements_run_and_the_report_has_every_row():
     single = bench_single(lambda: gymnasium.make(QT, task={"episode_steps": 5}), 0.02)  # resets included
     vector, reset_s = bench_vector(PSV, 2, 0.01, task={"episode_hours": 2})
     one = bench_one_copy(0.01)

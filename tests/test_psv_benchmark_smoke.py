@@ -4,17 +4,8 @@ from __future__ import annotations
 
 import json
 
-import pytest
-import torch
 
 from benchmarks.psv_throughput import bench_torch, format_table, main, run_benchmarks
-
-
-@pytest.fixture
-def restore_threads():
-    threads = torch.get_num_threads()
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_rates_and_table():
@@ -28,7 +19,7 @@ def test_rates_and_table():
     assert not any("Targets" in line for line in lines)  # N = 1024 not measured
 
 
-def test_main_quick_writes_json(tmp_path, capsys, restore_threads):
+def test_main_quick_writes_json(tmp_path, capsys):
     path = tmp_path / "b.json"
     assert main(["--quick", "--sizes", "1,2", "--no-compile", "--json", str(path)]) == 0
     assert capsys.readouterr().out.startswith("| PSV plant |")

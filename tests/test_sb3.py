@@ -8,7 +8,6 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
-import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import make_vec_env
@@ -25,16 +24,7 @@ def test_sb3_env_checker_passes_without_warnings():
     assert not caught, [str(w.message) for w in caught]
 
 
-@pytest.fixture
-def one_thread():
-    """PPO's 320 minibatch updates of 64: one thread is faster than two on a shared machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def test_ppo_on_the_string_id_runs_as_written(one_thread):
+def test_ppo_on_the_string_id_runs_as_written():
     # the issue's line: SB3 asks for render_mode="rgb_array" and a single env behind DummyVecEnv
     model = PPO("MlpPolicy", QT).learn(2048)
     assert model.num_timesteps == 2048

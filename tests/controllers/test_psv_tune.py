@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 
-import pytest
 import torch
 
 from psvrl.controllers.psv_pi import PSVPIGains
@@ -12,14 +11,6 @@ from psvrl.controllers.psv_tune import main, overshoot, search, simulate, traini
 from psvrl.envs.plants.psv import PSVParams
 
 P = PSVParams()
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()  # many small ops: torch's default threads oversubscribe 2 cores
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def test_training_schedules_are_the_envs_random_moves():

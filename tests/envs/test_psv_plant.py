@@ -31,7 +31,6 @@ from psvrl.envs.plants.psv import (
     PSVState,
     derivatives,
     from_thesis_level,
-    inputs_like,
     nominal_inputs,
     ore_fractions,
     outputs,
@@ -318,17 +317,7 @@ def test_states_stay_physical_under_admissible_inputs(thickness, fm, ft, grade, 
             assert P.rho_water - 1e-6 <= float(rho) <= P.rho_solids
 
 
-@pytest.fixture
-def one_thread():
-    # ~1 s on one thread; with torch's default intra-op threads on a loaded 2-core machine the
-    # same loop of small ops took 45 s (oversubscription)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-def test_a_million_random_admissible_steps_stay_within_fractions_and_packing(one_thread):
+def test_a_million_random_admissible_steps_stay_within_fractions_and_packing():
     # 2048 copies x 512 one-minute iterations = 1,048,576 plant steps, batched. Each copy starts
     # from the nominal compositions at a random froth thickness (floor to 3 m) and draws new
     # inputs every 8 minutes anywhere in the admissible box: F_m and F_t +-20 % (eqs 4.33,
