@@ -1,4 +1,12 @@
-"""Checkpoints: plain state dicts and config, written atomically, loaded with ``weights_only=True``."""
+"""Checkpoints: plain state dicts and config, written atomically, loaded with ``weights_only=True``.
+
+Layout: every agent group (psvrl.groups) has its entry ``groups.<name>`` with its
+``actor``, ``critic``, ``obs_dim`` and, if it trains, ``optimizer``; beside them the
+``model`` and ``task`` configs and the counters (``frames``, ``batches``, ...). A
+single-agent run has the one group ``agent``. Checkpoints written before groups existed
+hold ``actor``, ``critic``, ``optimizer`` and ``obs_dim`` at the top level:
+:func:`checkpoint_groups` reads both layouts as groups.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +18,7 @@ import torch
 
 from psvrl.files import atomic_path
 
-__all__ = ["CheckpointError", "load_checkpoint", "save_checkpoint"]
+__all__ = ["DEFAULT_GROUP", "CheckpointError", "checkpoint_groups", "group_entry", "load_checkpoint", "save_checkpoint"]
 
 FORMAT = "psvrl-checkpoint-1"
 
@@ -65,17 +73,52 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return data
 
 
-POLICY_KEYS = ("actor", "model", "task", "obs_dim", "frames", "batches", "validation")
+# the group of a single-agent run, and the group a checkpoint from before groups holds
+DEFAULT_GROUP = "agent"
+_LEGACY_GROUP_KEYS = ("actor", "critic", "optimizer", "obs_dim")
+
+
+def checkpoint_groups(checkpoint: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{group name: {"actor": ..., "critic": ..., "optimizer": ..., "obs_dim": ...}}`` of a
+    checkpoint; one written before agent groups (top-level ``actor``) is the group ``agent``."""
+    if "groups" in checkpoint:
+        return checkpoint["groups"]
+    if "actor" in checkpoint:
+        return {DEFAULT_GROUP: {k: checkpoint[k] for k in _LEGACY_GROUP_KEYS if k in checkpoint}}
+    raise CheckpointError("the checkpoint holds no actor (neither 'groups' nor a top-level 'actor')")
+
+
+def group_entry(checkpoint: dict[str, Any], name: str | None = None) -> dict[str, Any]:
+    """One group's entry; ``name`` None: the checkpoint's only group (an error if it holds several)."""
+    groups = checkpoint_groups(checkpoint)
+    if name is None:
+        if len(groups) != 1:
+            raise CheckpointError(f"the checkpoint holds the agent groups {sorted(groups)}: name the one to load")
+        return next(iter(groups.values()))
+    if name not in groups:
+        raise CheckpointError(f"the checkpoint holds no agent group {name!r}; it has {sorted(groups)}")
+    return groups[name]
+
+
+POLICY_KEYS = ("model", "task", "obs_dim", "frames", "batches", "validation")
 
 
 def export_policy(src: str | Path, dst: str | Path) -> Path:
-    """Copy only what acting needs (actor weights, model and task config) into ``dst``.
+    """Copy only what acting needs (each group's actor, model and task config) into ``dst``.
 
     This is how the shipped ``psvrl/pretrained/*.pt`` files are made: no optimiser or critic
-    state, so the file stays small.
+    state, so the file stays small. A checkpoint from before groups is exported as it was
+    (top-level ``actor``).
     """
     data = load_checkpoint(src)
-    return save_checkpoint(dst, {k: data[k] for k in POLICY_KEYS if k in data})
+    out = {k: data[k] for k in POLICY_KEYS if k in data}
+    if "groups" in data:
+        out["groups"] = {
+            name: {k: entry[k] for k in ("actor", "obs_dim") if k in entry} for name, entry in data["groups"].items()
+        }
+    else:
+        out["actor"] = data["actor"]
+    return save_checkpoint(dst, out)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -14,6 +14,7 @@ from omegaconf import MISSING
 
 __all__ = [
     "AlgoConfig",
+    "BCTermConfig",
     "CheckpointConfig",
     "CohortConfig",
     "CollectorConfig",
@@ -90,8 +91,19 @@ class ModelConfig:
 
 
 @dataclass
+class BCTermConfig:
+    """The behavioural-cloning term ``loss_bc`` (``algo.terms=[bc]``; psvrl.objectives.bc)."""
+
+    weight: float = 1.0  # the weight at frame 0
+    schedule: str = "constant"  # constant | linear (to 0 at decay_frames: coerced learning's phase 1)
+    decay_frames: int = 0  # frames of the linear decay
+    loss: str = "nll"  # nll (-log pi(a_expert|s)) | mse (deterministic action to the expert's)
+    expert_key: str = "expert.action"  # where the expert's action is, beside the group's own keys
+
+
+@dataclass
 class AlgoConfig:
-    """A2C with entropy bonus (eqs 3.6-3.7, 4.27)."""
+    """A2C with entropy bonus (eqs 3.6-3.7, 4.27), plus the loss terms ``terms`` names."""
 
     name: str = "a2c"
     optimizer: str = "rmsprop"  # rmsprop (thesis §3.2.2) | adam
@@ -115,6 +127,11 @@ class AlgoConfig:
     # truncated_is (advantage x min(is_rho_max, pi/mu), IMPALA's policy-gradient weight)
     stale_correction: str = "truncated_is"
     is_rho_max: float = 1.0
+    terms: list[str] = field(default_factory=list)  # loss terms beside a2c (psvrl.objectives.LOSS_TERMS): bc
+    bc: BCTermConfig = field(default_factory=BCTermConfig)
+    # agent groups that learn (psvrl.groups); the others act frozen or by their controller.
+    # Empty: every group with an actor
+    train_groups: list[str] = field(default_factory=list)
 
 
 @dataclass

@@ -2,6 +2,12 @@
 
 Set-up order: seed -> task -> models -> loss -> collector -> logger and callbacks. Side
 effects (metrics CSV, checkpoints, evaluation) hang on callbacks, never inside the env.
+
+The task's agents are groups (:mod:`psvrl.groups`): each trained group has its own actor,
+critic, objective and optimiser, and a batch is learnt group by group
+(``for learner in trained: learner.optimise(batch)``); the collector acts with every
+group's actor (or controller) in turn. A single-agent task is the one group ``agent`` on
+root keys, computed exactly as before groups.
 """
 
 from __future__ import annotations
@@ -22,12 +28,12 @@ import torch
 from omegaconf import OmegaConf
 
 from psvrl.callbacks import Callback, make_callbacks
-from psvrl.checkpoint import save_checkpoint
+from psvrl.checkpoint import checkpoint_groups, save_checkpoint
 from psvrl.collectors import make_collector
 from psvrl.config import ModelConfig, cfg_value
 from psvrl.files import atomic_write, check_output_path
+from psvrl.groups import AgentGroup, GroupLearner, compose_policy, rekey_actor, rekey_critic, task_groups, trained_group_names
 from psvrl.modules import make_actor, make_state_value_critic
-from psvrl.objectives import make_objective, make_optimizer
 from psvrl.policies import pi_gains_for
 from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
 from psvrl.tasks import TASKS, get_task
@@ -39,8 +45,10 @@ __all__ = ["HELDOUT_SEED", "VALIDATION_SEED", "Experiment", "evaluate_policy"]
 
 CSV_FIELDS = [
     "episode", "frames", "batch", "return", "loss_objective", "loss_critic", "loss_entropy",
-    "entropy", "frames_per_s", "wall_s", "staleness",
+    "entropy", "frames_per_s", "wall_s", "staleness", "loss_bc", "bc_weight",
 ]  # fmt: skip
+# the loss columns; a task with several agent groups logs them per group as "<group>/<name>"
+LOSS_FIELDS = ["loss_objective", "loss_critic", "loss_entropy", "entropy", "loss_bc", "bc_weight"]
 
 
 def make_task_env(task: dict, **kwargs):
@@ -93,31 +101,40 @@ class Experiment:
             )
         self.make_env = functools.partial(make_task_env, self.task)
         probe = self.make_env(num_envs=1, seed=int(cfg.seed))
-        self.obs_dim = probe.observation_spec["observation"].shape[-1]
-        self.action_spec = probe.action_spec_unbatched
-        self.actuator_spec = probe.observation_spec_unbatched["plant", "v"]
-        # the critic's input: the actor's observation, or that plus privileged features
-        self.critic_key = "critic_observation" if "critic_observation" in probe.observation_spec.keys() else "observation"
-        self.critic_dim = probe.observation_spec[self.critic_key].shape[-1]
+        # the agent groups (psvrl.groups): which keys each actor reads and writes
+        self.groups: tuple[AgentGroup, ...] = task_groups(self.task["name"], probe)
+        train_names = trained_group_names(self.groups, list(cfg_value(cfg.algo, "train_groups", []) or []))
         self.validation_env = self.make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
-        # 3. models
-        self.actor = make_actor(
-            cfg.model,
-            self.obs_dim,
-            self.action_spec,
-            actuator_spec=self.actuator_spec,
-            pi_gains=pi_gains_for(probe),
-            dt=float(probe.base_env.dt),
-        )
-        self.critic = make_state_value_critic(cfg.model, self.critic_dim, in_key=self.critic_key)
-        # 3b. loss and optimiser (before any expensive work: their settings are checked here)
-        self.objective = make_objective(cfg.algo, self.actor, self.critic)
-        self.optimizer = make_optimizer(cfg.algo, self.objective.parameters())
-        self.param_groups = self.objective.parameter_groups()
+        # 3. models, 3b. loss and optimiser per group (before any expensive work: their settings are checked here)
+        self.learners: dict[str, GroupLearner] = {}
+        acting: list[torch.nn.Module] = []
+        for group in self.groups:
+            if group.controller is not None:  # the group acts by a controller (PI, loaded policy)
+                acting.append(group.controller(probe))
+                continue
+            obs_dim = probe.observation_spec[group.observation_key].shape[-1]
+            actor = rekey_actor(self._build_actor(group, probe, obs_dim), group)
+            critic_dim = probe.observation_spec[group.critic_in_key].shape[-1]
+            critic = rekey_critic(make_state_value_critic(cfg.model, critic_dim, in_key=group.critic_in_key), group)
+            self.learners[group.name] = GroupLearner.create(
+                cfg.algo, group, actor, critic, obs_dim, trains=group.name in train_names
+            )
+            acting.append(actor)
+        if not self.learners:
+            raise ValueError(f"task={self.task['name']!r}: every agent group runs by a controller; nothing to train")
+        self.trained = [learner for learner in self.learners.values() if learner.trains]
+        self.obs_dim = next(iter(self.learners.values())).obs_dim  # the first group's (checkpoint "obs_dim")
+        # the collector's policy: every group's actor or controller, one after the other
+        self.policy = compose_policy(acting)
         # 4a. optional start from a trained actor (init_policy=PATH), e.g. A2C fine-tuning of a
         # DAgger or BC policy; checked against this run's model and observation before any work
         self.init_report: dict | None = None
         init_policy = str(cfg_value(cfg, "init_policy", "") or "")
+        if cfg.algo.bc_expert and len(self.learners) != 1:
+            raise ValueError(
+                f"algo.bc_expert={cfg.algo.bc_expert!r} warm-starts the one actor of a single-agent task; this task "
+                f"has the agent groups {sorted(self.learners)}: use algo.terms=[bc] per group instead"
+            )
         if init_policy and cfg.algo.bc_expert:
             raise ValueError(
                 f"init_policy={init_policy!r} and algo.bc_expert={cfg.algo.bc_expert!r} both set the starting actor: "
@@ -151,7 +168,7 @@ class Experiment:
 
             seed += RESUME_SEED_STRIDE * (int(self.resumed["resumes"]) + 1)
             total = int(cfg.collector.total_frames) - int(self.resumed["frames"])
-        self.collector = make_collector(cfg.collector, self.make_env, self.actor, seed=seed, total_frames=total)
+        self.collector = make_collector(cfg.collector, self.make_env, self.policy, seed=seed, total_frames=total)
         # 6. logger and bookkeeping
         self.frames = 0
         self.batches = 0
@@ -172,6 +189,42 @@ class Experiment:
                 os.replace(rrd, rrd.with_name(f"training.until-resume-{self.resumes}.rrd"))
         self.callbacks = list(callbacks) if callbacks is not None else make_callbacks(cfg, self.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+
+    def _build_actor(self, group: AgentGroup, probe: Any, obs_dim: int) -> torch.nn.Module:
+        """The actor of ``group`` on root keys (``rekey_actor`` moves it to the group's keys).
+
+        The one place where the task's actor is built: model settings, action bounds, and the
+        task facts some heads need (the actuator's range, the expert PI's gains, the sample time).
+        """
+        return make_actor(
+            self.cfg.model,
+            obs_dim,
+            probe.full_action_spec_unbatched[group.action_key],
+            actuator_spec=probe.observation_spec_unbatched["plant", "v"],
+            pi_gains=pi_gains_for(probe),
+            dt=float(probe.base_env.dt),
+        )
+
+    @property
+    def _first(self) -> GroupLearner:
+        """The first trained group (the only one of a single-agent task)."""
+        return self.trained[0] if self.trained else next(iter(self.learners.values()))
+
+    @property
+    def actor(self) -> torch.nn.Module:
+        return self._first.actor
+
+    @property
+    def critic(self) -> torch.nn.Module:
+        return self._first.critic
+
+    @property
+    def objective(self):
+        return self._first.objective
+
+    @property
+    def optimizer(self) -> torch.optim.Optimizer | None:
+        return self._first.optimizer
 
     def _load_initial_actor(self, spec: str) -> dict:
         """Load the actor of checkpoint ``spec`` into this run's actor; its model and observation must match."""
@@ -196,16 +249,24 @@ class Experiment:
                 f"(task.observation={checkpoint['task'].get('observation')!r}), this run's is {self.obs_dim}-value: "
                 f"set task.observation={checkpoint['task'].get('observation')}"
             )
-        self.actor.load_state_dict(checkpoint["actor"])
+        entries = checkpoint_groups(checkpoint)
+        if len(entries) == 1 and len(self.learners) == 1:  # one agent: whatever its group is called
+            pairs = [(next(iter(self.learners.values())), next(iter(entries.values())))]
+        else:  # each group takes the entry of its name (a group's checkpoint loads alone)
+            pairs = [(self.learners[name], entry) for name, entry in entries.items() if name in self.learners]
+            if not pairs:
+                raise ValueError(
+                    f"init_policy={spec!r} holds the agent groups {sorted(entries)}; this run's are {sorted(self.learners)}"
+                )
+        for learner, entry in pairs:
+            learner.actor.load_state_dict(entry["actor"])
         return {"init_policy": spec, "frames": checkpoint.get("frames")}
 
     # ------------------------------------------------------------------ callbacks
     def _payload(self) -> dict:
         """What every checkpoint holds: the networks, the optimiser, the configs and the counters."""
         return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
+            "groups": {name: learner.state() for name, learner in self.learners.items()},
             "model": dict(self.config["model"]),
             "task": dict(self.task),
             "obs_dim": int(self.obs_dim),
@@ -237,11 +298,18 @@ class Experiment:
 
     def _restore(self, state: dict) -> None:
         """Take up a resumable checkpoint (after set-up, which it overrides)."""
-        from psvrl.resume import restore_collector_state
+        from psvrl.resume import CheckpointError, restore_collector_state
 
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        entries = checkpoint_groups(state)  # a run started before agent groups: the one group "agent"
+        if sorted(entries) != sorted(self.learners):
+            raise CheckpointError(
+                f"checkpoint {state['path']!r} holds the agent groups {sorted(entries)}, this run has {sorted(self.learners)}"
+            )
+        for name, learner in self.learners.items():
+            learner.actor.load_state_dict(entries[name]["actor"])
+            learner.critic.load_state_dict(entries[name]["critic"])
+            if learner.optimizer is not None:
+                learner.optimizer.load_state_dict(entries[name]["optimizer"])
         self.frames, self.batches, self.episodes = int(state["frames"]), int(state["batches"]), int(state["episodes"])
         self.best_return = float(state["best_return"])
         if "stale" in state:  # checkpoints from before the staleness totals start them at zero
@@ -276,10 +344,10 @@ class Experiment:
         }
 
     def _validate(self) -> dict:
-        self.actor.eval()
+        self.policy.eval()
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
-        metrics, rollout = evaluate_policy(self.validation_env, self.actor)
-        self.actor.train()
+        metrics, rollout = evaluate_policy(self.validation_env, self.policy)
+        self.policy.train()
         improved = metrics["episode_return"] > self.best_return
         if improved:
             self.best_return = metrics["episode_return"]
@@ -313,6 +381,7 @@ class Experiment:
         csv_path = self.run_dir / "metrics.csv"
         minibatches = int(cfg.algo.num_minibatches)
         max_norm = float(cfg.algo.max_grad_norm)
+        stale: dict = {}
         lr0 = float(cfg.algo.lr)
         progress = None
         if cfg.progress:
@@ -333,10 +402,10 @@ class Experiment:
             # the cloned policy is the first candidate for best.pt
             atomic_write(self.run_dir / "bc.json", json.dumps(self.bc_report, indent=1))
             eval_rows.append({"frames": 0, **self._validate()})
-        fields = CSV_FIELDS
+        fields = self.csv_fields()
         if self.resumed is not None:  # keep the header of the file being continued
             with csv_path.open(newline="") as existing:
-                fields = next(csv.reader(existing), None) or CSV_FIELDS
+                fields = next(csv.reader(existing), None) or self.csv_fields()
         with csv_path.open("a" if self.resumed is not None else "w", newline="") as handle:
             writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
             if self.resumed is None:
@@ -346,31 +415,23 @@ class Experiment:
                 n = batch.numel()
                 self.frames += n
                 self.batches += 1
-                # --- learn
-                if cfg.algo.anneal_lr:
-                    for group in self.optimizer.param_groups:
-                        group["lr"] = lr0 * max(0.0, 1.0 - self.frames / total)
-                stale = self.objective.estimate(batch, policy_version=self.weight_updates)
-                self._count_stale(n, stale)
-                flat = batch.reshape(-1)
-                order = torch.randperm(flat.numel()) if minibatches > 1 else torch.arange(flat.numel())
+                # --- learn, group by group (the frozen ones and the controllers act only)
+                lr = lr0 * max(0.0, 1.0 - self.frames / total) if cfg.algo.anneal_lr else None
                 warmup = self.batches <= int(cfg.algo.critic_warmup_batches)
-                for chunk in order.chunk(minibatches):
-                    losses = self.objective(flat[chunk])
-                    loss = self.objective.total(losses, critic_only=warmup)
-                    self.optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    for params in self.param_groups.values():
-                        torch.nn.utils.clip_grad_norm_(params, max_norm)
-                    self.optimizer.step()
+                group_losses = {}
+                for learner in self.trained:
+                    group_losses[learner.group.name], stale = learner.optimise(
+                        batch, policy_version=self.weight_updates, frames=self.frames, lr=lr,
+                        minibatches=minibatches, max_norm=max_norm, critic_only=warmup,
+                    )  # fmt: skip
+                self._count_stale(n, stale)  # the same for every group: one policy version
                 self.collector.update_policy_weights_()
                 self.weight_updates += 1
                 # --- log finished episodes
                 wall = time.perf_counter() - start
                 fps = self.frames / wall
-                done = batch["next", "done"].squeeze(-1)
-                finished = batch["next", "episode_reward"][done].flatten().tolist()
-                logged = {k: float(losses[k].detach()) for k in CSV_FIELDS if k in losses.keys()}
+                finished = self._finished_returns(batch)
+                logged = self._logged_losses(group_losses)
                 logged["staleness"] = round(stale["staleness"], 3)
                 for ret in finished:
                     self.episodes += 1
@@ -410,6 +471,33 @@ class Experiment:
         for callback in self.callbacks:
             callback.on_end(self, result)
         return result
+
+    def csv_fields(self) -> list[str]:
+        """metrics.csv's columns: :data:`CSV_FIELDS`, and with several groups each group's losses."""
+        if len(self.trained) <= 1:
+            return list(CSV_FIELDS)
+        return CSV_FIELDS + [f"{learner.group.name}/{k}" for learner in self.trained for k in LOSS_FIELDS]
+
+    def _logged_losses(self, group_losses: dict) -> dict[str, float]:
+        """The loss columns of a batch: plain names for one trained group, ``<group>/<name>`` for several."""
+        single = len(group_losses) == 1
+        logged = {}
+        for name, losses in group_losses.items():
+            for k in LOSS_FIELDS:
+                if k in losses.keys():
+                    logged[k if single else f"{name}/{k}"] = float(losses[k].detach())
+        return logged
+
+    def _finished_returns(self, batch) -> list[float]:
+        """The returns of the episodes that ended in ``batch``: each group's episode reward, summed
+        over groups with a reward of their own (one group: its ``episode_reward``)."""
+        first = self.groups[0]
+        done = batch["next", first.done_key].squeeze(-1)
+        keys = list(dict.fromkeys(learner.group.episode_reward_key for learner in self.learners.values()))
+        total = batch["next", keys[0]]
+        for key in keys[1:]:
+            total = total + batch["next", key]
+        return total[done].flatten().tolist()
 
     def _check_run_files(self, state: dict) -> None:
         """On resume, before anything is written: metrics.csv must hold what the checkpoint counted."""

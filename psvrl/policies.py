@@ -9,7 +9,7 @@ from typing import Any
 from torch import nn
 from torchrl.envs import TransformedEnv
 
-from psvrl.checkpoint import CheckpointError, load_checkpoint
+from psvrl.checkpoint import CheckpointError, group_entry, load_checkpoint
 from psvrl.config import ModelConfig
 from psvrl.controllers.pi import PIGains, attach_pi
 from psvrl.modules import make_actor
@@ -61,7 +61,7 @@ def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
         pi_gains=pi_gains_for(env),
         dt=float(env.base_env.dt),
     )
-    actor.load_state_dict(checkpoint["actor"])
+    actor.load_state_dict(group_entry(checkpoint)["actor"])  # either layout (psvrl.checkpoint)
     return actor.eval()
 
 

@@ -5,7 +5,9 @@
 (atomically; the last ``checkpoint.keep`` kept). Each holds, as tensors and plain
 containers only (so it loads with ``weights_only=True``):
 
-* actor, critic and optimiser state; counters (frames, batches, episodes, best validation
+* each agent group's actor, critic and optimiser state (``groups.<name>``; a checkpoint
+  written before agent groups holds them at the top level and resumes as the group
+  ``agent``, psvrl.checkpoint); counters (frames, batches, episodes, best validation
   return, wall time); the validation rows so far; the bytes of ``best.pt`` at that moment;
 * the torch global RNG state (policy sampling, minibatch order);
 * for the in-process ``single`` collector, the collector's state: its frame and iteration
@@ -52,6 +54,10 @@ CHECKPOINT_DIR = "checkpoints"
 KIND = "psvrl-resumable-1"
 # Keys a resume may change: they do not touch what is computed.
 RESUME_FREE_KEYS = ("progress", "out", "resume")
+# Settings added after format 1 whose defaults compute what the code before them did: a run
+# started before them resumes with them at their defaults (an override of one on resume is
+# refused by resume_config, so their values here are the defaults)
+ADDED_KEYS = ("algo.terms", "algo.bc", "algo.train_groups")
 # Multi-process collectors restart their workers on resume with base seed
 # seed + RESUME_SEED_STRIDE * (resume number): far from the first run's seed + 1000 i.
 RESUME_SEED_STRIDE = 1_000_000
@@ -72,12 +78,17 @@ def _flat(config: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: config}
 
 
-def config_differences(a: dict, b: dict, free: tuple[str, ...] = RESUME_FREE_KEYS) -> list[str]:
-    """``"key: A -> B"`` for each leaf where two plain configs differ (``free`` keys ignored)."""
+def config_differences(
+    a: dict, b: dict, free: tuple[str, ...] = RESUME_FREE_KEYS, added: tuple[str, ...] = ()
+) -> list[str]:
+    """``"key: A -> B"`` for each leaf where two plain configs differ (``free`` keys ignored,
+    and keys under ``added`` prefixes where ``a`` lacks them)."""
     fa, fb = _flat(a), _flat(b)
     diffs = []
     for key in sorted(set(fa) | set(fb)):
         if key.split(".")[0] in free:
+            continue
+        if key not in fa and any(key == p or key.startswith(p + ".") for p in added):
             continue
         va, vb = fa.get(key, "<absent>"), fb.get(key, "<absent>")
         if va != vb:
@@ -157,7 +168,7 @@ def load_resumable(run_dir: str | Path, config: dict) -> dict[str, Any]:
         ) from None
     if data.get("kind") != KIND:
         raise CheckpointError(f"checkpoint {str(newest)!r} is not a resumable checkpoint ({KIND!r} expected)")
-    diffs = config_differences(json.loads(data["config"]), config)
+    diffs = config_differences(json.loads(data["config"]), config, added=ADDED_KEYS)
     if diffs:
         raise CheckpointError(
             f"checkpoint {str(newest)!r} was written under another config than {str(Path(run_dir) / 'config.yaml')!r}: "

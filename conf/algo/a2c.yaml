@@ -24,3 +24,11 @@ bc_envs: 64
 bc_epochs: 30
 stale_correction: truncated_is  # frames of older weights (multi_async): weight min(1, pi/mu); none: as A3C
 is_rho_max: 1.0
+terms: []             # loss terms beside a2c: [bc] adds loss_bc (psvrl.objectives.bc)
+bc:
+  weight: 1.0
+  schedule: constant  # constant | linear (to 0 at decay_frames)
+  decay_frames: 0
+  loss: nll           # nll: -log pi(expert action | s); mse: deterministic action to the expert's
+  expert_key: expert.action
+train_groups: []      # agent groups that learn (psvrl.groups); empty: all with an actor

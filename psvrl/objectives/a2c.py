@@ -16,6 +16,7 @@ current version keep weight 1 exactly, so synchronous runs are unchanged.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -30,7 +31,6 @@ __all__ = ["LOSS_TERMS", "Objective", "make_a2c_loss", "make_objective", "make_o
 
 ESTIMATORS = {"gae": ValueEstimators.GAE, "td_lambda": ValueEstimators.TDLambda, "td0": ValueEstimators.TD0}
 STALE_CORRECTIONS = ("none", "truncated_is")
-
 
 
 def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> A2CLoss:
@@ -119,13 +119,14 @@ class Objective(nn.Module):
         ``staleness`` (mean versions behind over the batch's frames), ``stale_frac`` and,
         with ``truncated_is``, ``is_weight`` (mean weight over the stale frames).
         """
+        keys = self.a2c.tensor_keys
         if self.reward_scale != 1.0:
             # The critic regresses scaled returns; the logged episode rewards stay unscaled.
-            batch.set(("next", "reward"), batch["next", "reward"] * self.reward_scale)
+            batch.set(("next", keys.reward), batch["next", keys.reward] * self.reward_scale)
         self.a2c.value_estimator(batch)
         if self.normalize_advantage:
-            adv = batch["advantage"]
-            batch.set("advantage", (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+            adv = batch[keys.advantage]
+            batch.set(keys.advantage, (adv - adv.mean()) / adv.std().clamp_min(1e-8))
         stats = {"staleness": 0.0, "stale_frac": 0.0}
         if policy_version is None or "policy_version" not in batch.keys():
             return stats
@@ -136,7 +137,7 @@ class Objective(nn.Module):
         if self.stale_correction == "truncated_is" and bool(stale.any()):
             rho = self.importance_weights(batch).clamp(max=self.rho_max)
             rho = torch.where(stale, rho, torch.ones_like(rho))  # fresh frames: weight 1 exactly
-            batch.set("advantage", batch["advantage"] * rho.unsqueeze(-1))
+            batch.set(keys.advantage, batch[keys.advantage] * rho.unsqueeze(-1))
             stats["is_weight"] = float(rho[stale].mean())
         return stats
 
@@ -146,9 +147,15 @@ class Objective(nn.Module):
         actor = self.a2c.actor_network
         with self.a2c.actor_network_params.to_module(actor):
             dist = actor.get_dist(batch.select(*actor.in_keys, strict=False))
-        log_prob = dist.log_prob(batch["action"])
+        log_prob = dist.log_prob(batch[self.a2c.tensor_keys.action])
         old = batch[self.a2c.tensor_keys.sample_log_prob]
         return (log_prob.reshape(old.shape) - old).clamp(max=20.0).exp()
+
+    def set_progress(self, frames: int) -> None:
+        """Tell scheduled terms (a decaying ``loss_bc`` weight) how many frames the run has seen."""
+        for term in self.terms.values():
+            if hasattr(term, "set_progress"):
+                term.set_progress(frames)
 
     def forward(self, batch: TensorDictBase) -> TensorDictBase:
         out = TensorDict({}, batch_size=[])
@@ -179,13 +186,28 @@ class Objective(nn.Module):
         return sum(v for k, v in losses.items() if k.startswith("loss_"))
 
 
-def make_objective(algo: Any, actor: nn.Module, critic: nn.Module, extra_terms: tuple[str, ...] = ()) -> Objective:
-    """The A2C objective plus any registered ``extra_terms``."""
+def make_objective(
+    algo: Any, actor: nn.Module, critic: nn.Module, extra_terms: tuple[str, ...] = (), keys: dict | None = None
+) -> Objective:
+    """The A2C objective plus any registered ``extra_terms`` (``algo.terms``).
+
+    ``keys``: the terms' ``set_keys`` (TorchRL ``_AcceptedKeys`` names: ``action``,
+    ``reward``, ``advantage``, ...) for an agent group on nested keys
+    (:meth:`psvrl.groups.AgentGroup.loss_keys`); each term takes the keys it knows.
+    """
     terms = {"a2c": LOSS_TERMS["a2c"](algo, actor, critic)}
     for name in extra_terms:
         if name not in LOSS_TERMS:
-            raise ValueError(f"loss term {name!r} is not registered; known: {sorted(LOSS_TERMS)}")
+            raise ValueError(f"algo.terms: loss term {name!r} is not registered; known: {sorted(LOSS_TERMS)}")
+        if name in terms:
+            raise ValueError(f"algo.terms names {name!r} twice (a2c is always there)")
         terms[name] = LOSS_TERMS[name](algo, actor, critic)
+    if keys:
+        for term in terms.values():
+            current = dataclasses.asdict(term.tensor_keys) if hasattr(term, "tensor_keys") else {}
+            given = {k: v for k, v in keys.items() if k in current and current[k] != v}
+            if given:
+                term.set_keys(**given)
     return Objective(
         terms,
         normalize_advantage=bool(cfg_value(algo, "normalize_advantage")),
