@@ -65,6 +65,8 @@ class AgentGroup:
         episode_reward_key: the running episode return a ``RewardSum`` writes for it.
         controller: ``controller(env) -> module`` writing ``action_key``: the group acts by
             it (a PI, a loaded policy) and is never trained; None: the group has an actor.
+        terms: its loss terms beside A2C (names in ``psvrl.objectives.LOSS_TERMS``); None:
+            those of ``algo.terms`` (e.g. only the group that has an expert takes ``bc``).
     """
 
     name: str = "agent"
@@ -76,6 +78,7 @@ class AgentGroup:
     terminated_key: NestedKey = "terminated"
     episode_reward_key: NestedKey = "episode_reward"
     controller: Callable[[Any], nn.Module] | None = field(default=None, compare=False)
+    terms: tuple[str, ...] | None = None
 
     @property
     def namespace(self) -> tuple[str, ...]:
@@ -183,7 +186,7 @@ class GroupLearner:
         """Build the objective (A2C plus ``algo.terms``) and optimiser of a trained group."""
         learner = cls(group, actor, critic, int(obs_dim))
         if trains:
-            terms = tuple(cfg_value(algo, "terms", ()) or ())
+            terms = tuple(cfg_value(algo, "terms", ()) or ()) if group.terms is None else tuple(group.terms)
             keys = group.loss_keys()
             if "bc" in terms:  # the expert's action beside the group's own keys
                 keys["expert_action"] = group.key(*expert_key(algo))

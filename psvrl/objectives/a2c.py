@@ -33,8 +33,17 @@ ESTIMATORS = {"gae": ValueEstimators.GAE, "td_lambda": ValueEstimators.TDLambda,
 STALE_CORRECTIONS = ("none", "truncated_is")
 
 
-def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> A2CLoss:
-    """A2CLoss with entropy bonus and the configured value estimator."""
+def apply_keys(term: LossModule, keys: dict | None) -> LossModule:
+    """``term.set_keys`` with those of ``keys`` that ``term`` accepts and that differ from its own."""
+    current = dataclasses.asdict(term.tensor_keys) if hasattr(term, "tensor_keys") else {}
+    given = {k: v for k, v in (keys or {}).items() if k in current and current[k] != v}
+    if given:
+        term.set_keys(**given)
+    return term
+
+
+def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | None = None) -> A2CLoss:
+    """A2CLoss with entropy bonus and the configured value estimator (``keys``: its ``set_keys``)."""
     if cfg_value(algo, "loss_critic_type") not in ("l2", "smooth_l1", "l1"):
         raise ValueError(f"algo.loss_critic_type={cfg_value(algo, 'loss_critic_type')!r}; allowed: l2, smooth_l1, l1")
     estimator = cfg_value(algo, "estimator")
@@ -51,6 +60,7 @@ def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> A2CLoss:
         critic_coeff=float(cfg_value(algo, "critic_coeff")),
         loss_critic_type=cfg_value(algo, "loss_critic_type"),
     )
+    apply_keys(loss, keys)  # before the value estimator, which takes them from the loss
     hyper: dict[str, float] = {"gamma": gamma}
     if estimator in ("gae", "td_lambda"):
         lmbda = float(cfg_value(algo, "gae_lambda"))
@@ -61,7 +71,8 @@ def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> A2CLoss:
     return loss
 
 
-# name -> factory(algo_cfg, actor, critic) -> LossModule; one entry per loss term.
+# name -> factory(algo_cfg, actor, critic, keys=None) -> LossModule; one entry per loss term.
+# ``keys``: TorchRL ``_AcceptedKeys`` names -> the agent group's nested keys (apply_keys).
 LOSS_TERMS: dict[str, Callable[..., LossModule]] = {}
 
 
@@ -193,21 +204,15 @@ def make_objective(
 
     ``keys``: the terms' ``set_keys`` (TorchRL ``_AcceptedKeys`` names: ``action``,
     ``reward``, ``advantage``, ...) for an agent group on nested keys
-    (:meth:`psvrl.groups.AgentGroup.loss_keys`); each term takes the keys it knows.
+    (:meth:`psvrl.groups.AgentGroup.loss_keys`); each term takes the keys it accepts.
     """
-    terms = {"a2c": LOSS_TERMS["a2c"](algo, actor, critic)}
+    terms = {"a2c": LOSS_TERMS["a2c"](algo, actor, critic, keys=keys)}
     for name in extra_terms:
         if name not in LOSS_TERMS:
             raise ValueError(f"algo.terms: loss term {name!r} is not registered; known: {sorted(LOSS_TERMS)}")
         if name in terms:
             raise ValueError(f"algo.terms names {name!r} twice (a2c is always there)")
-        terms[name] = LOSS_TERMS[name](algo, actor, critic)
-    if keys:
-        for term in terms.values():
-            current = dataclasses.asdict(term.tensor_keys) if hasattr(term, "tensor_keys") else {}
-            given = {k: v for k, v in keys.items() if k in current and current[k] != v}
-            if given:
-                term.set_keys(**given)
+        terms[name] = LOSS_TERMS[name](algo, actor, critic, keys=keys)
     return Objective(
         terms,
         normalize_advantage=bool(cfg_value(algo, "normalize_advantage")),

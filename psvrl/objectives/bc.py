@@ -29,7 +29,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 
 from psvrl.config import cfg_value
-from psvrl.objectives.a2c import register_loss_term
+from psvrl.objectives.a2c import apply_keys, register_loss_term
 
 __all__ = ["BC_LOSSES", "BC_SCHEDULES", "BehaviourCloningLoss", "collect_expert", "expert_key", "make_bc_loss", "pretrain_actor"]
 
@@ -123,8 +123,8 @@ def expert_key(algo: Any) -> tuple[str, ...]:
     return parts
 
 
-def make_bc_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> BehaviourCloningLoss:
-    """The ``bc`` term of ``algo.terms`` from ``algo.bc``."""
+def make_bc_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | None = None) -> BehaviourCloningLoss:
+    """The ``bc`` term of ``algo.terms`` from ``algo.bc`` (``keys``: its ``set_keys``, e.g. a group's)."""
     bc = cfg_value(algo, "bc", {})
     term = BehaviourCloningLoss(
         actor,
@@ -135,7 +135,7 @@ def make_bc_loss(algo: Any, actor: nn.Module, critic: nn.Module) -> BehaviourClo
     )
     parts = expert_key(algo)
     term.set_keys(expert_action=parts[0] if len(parts) == 1 else parts)
-    return term
+    return apply_keys(term, keys)
 
 
 register_loss_term("bc", make_bc_loss)

@@ -80,7 +80,7 @@ def test_extra_loss_terms_are_added_not_edited(setup) -> None:
     _, actor, critic, batch = setup
     name = "action_l2_test"
     if name not in LOSS_TERMS:
-        register_loss_term(name, lambda algo, a, c: ActionL2(a))
+        register_loss_term(name, lambda algo, a, c, keys=None: ActionL2(a))
     objective = make_objective(AlgoConfig(), actor, critic, extra_terms=(name,))
     objective.estimate(batch)
     losses = objective(batch.reshape(-1))
@@ -90,7 +90,7 @@ def test_extra_loss_terms_are_added_not_edited(setup) -> None:
         total, losses["loss_objective"] + losses["loss_critic"] + losses["loss_entropy"] + losses["loss_action_l2"]
     )
     with pytest.raises(KeyError, match="already registered"):
-        register_loss_term(name, lambda algo, a, c: ActionL2(a))
+        register_loss_term(name, lambda algo, a, c, keys=None: ActionL2(a))
     with pytest.raises(ValueError, match="not registered"):
         make_objective(AlgoConfig(), actor, critic, extra_terms=("nope",))
 
