@@ -126,6 +126,7 @@ class Experiment:
         self.obs_dim = next(iter(self.learners.values())).obs_dim  # the first group's (checkpoint "obs_dim")
         # the collector's policy: every group's actor or controller, one after the other
         self.policy = compose_policy(acting)
+        self._check_expert_keys(probe, acting)
         # 4a. optional start from a trained actor (init_policy=PATH), e.g. A2C fine-tuning of a
         # DAgger or BC policy; checked against this run's model and observation before any work
         self.init_report: dict | None = None
@@ -204,6 +205,21 @@ class Experiment:
             pi_gains=pi_gains_for(probe),
             dt=float(probe.base_env.dt),
         )
+
+    def _check_expert_keys(self, probe: Any, acting: list[torch.nn.Module]) -> None:
+        """A group with ``loss_bc`` needs its expert's action in every batch: from the env or a module."""
+        written = set(probe.observation_spec.keys(True)) | {k for m in acting for k in getattr(m, "out_keys", ())}
+        for learner in self.trained:
+            if "bc" not in learner.objective.terms:
+                continue
+            key = learner.objective.terms["bc"].tensor_keys.expert_action
+            if key not in written:
+                raise ValueError(
+                    f"algo.terms=[bc] for agent group {learner.group.name!r} needs the expert's action at {key!r} "
+                    f"(algo.bc.expert_key={cfg_value(self.cfg.algo.bc, 'expert_key', '')!r}), which neither task="
+                    f"{self.task['name']!r}'s env nor a group's module writes; the algo.bc_expert warm start clones "
+                    "an expert before training instead"
+                )
 
     @property
     def _first(self) -> GroupLearner:

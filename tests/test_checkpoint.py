@@ -5,7 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from psvrl.checkpoint import CheckpointError, export_policy, load_checkpoint, save_checkpoint
+from psvrl.checkpoint import (
+    CheckpointError,
+    checkpoint_groups,
+    export_policy,
+    group_entry,
+    load_checkpoint,
+    save_checkpoint,
+)
 
 
 def test_round_trip_and_export(tmp_path) -> None:
@@ -40,3 +47,42 @@ def test_corrupt_or_foreign_files_are_clear_errors(tmp_path) -> None:
         load_checkpoint(foreign)
     with pytest.raises(CheckpointError, match="no such file"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_export_keeps_each_groups_actor_only(tmp_path) -> None:
+    groups = {
+        "agent": {"actor": {"w": torch.ones(2)}, "critic": {"w": torch.zeros(3)}, "optimizer": {"state": {}}, "obs_dim": 10},
+        "other": {"actor": {"w": torch.full((2,), 2.0)}, "critic": {"w": torch.zeros(3)}, "obs_dim": 4},
+    }
+    src = save_checkpoint(tmp_path / "best.pt", {"groups": groups, "model": {}, "task": {"name": "qt_servo"}, "obs_dim": 10})
+    small = load_checkpoint(export_policy(src, tmp_path / "policy.pt"))
+    assert set(small["groups"]) == {"agent", "other"} and "actor" not in small
+    assert all(set(entry) == {"actor", "obs_dim"} for entry in small["groups"].values())
+    assert torch.equal(group_entry(small, "other")["actor"]["w"], torch.full((2,), 2.0))
+    with pytest.raises(CheckpointError, match=r"agent groups \['agent', 'other'\]: name the one"):
+        group_entry(small)
+    with pytest.raises(CheckpointError, match="no agent group 'nope'"):
+        group_entry(small, "nope")
+
+
+def test_checkpoints_from_before_groups_read_as_the_group_agent(tmp_path) -> None:
+    legacy = {"actor": {"w": torch.ones(2)}, "critic": {"w": torch.zeros(3)}, "optimizer": {"state": {}}, "obs_dim": 10}
+    data = load_checkpoint(save_checkpoint(tmp_path / "old.pt", {**legacy, "model": {}, "task": {"name": "qt_servo"}}))
+    groups = checkpoint_groups(data)
+    assert list(groups) == ["agent"] and set(groups["agent"]) == {"actor", "critic", "optimizer", "obs_dim"}
+    assert torch.equal(group_entry(data)["actor"]["w"], torch.ones(2))
+    with pytest.raises(CheckpointError, match="holds no actor"):
+        checkpoint_groups({"model": {}})
+
+
+def test_shipped_policy_from_before_groups_still_loads() -> None:
+    """psvrl/pretrained/qt_servo.pt has the top-level layout: its actor is rebuilt with its weights."""
+    from psvrl.policies import actor_from_checkpoint, load_task_checkpoint
+    from psvrl.tasks import get_task
+
+    checkpoint = load_task_checkpoint("pretrained", "qt_servo")
+    assert "actor" in checkpoint and "groups" not in checkpoint  # the layout this test is about
+    env = get_task("qt_servo").make_env(dict(checkpoint["task"]), num_envs=2, seed=0)
+    state = actor_from_checkpoint(checkpoint, env).state_dict()
+    assert state.keys() == checkpoint["actor"].keys()
+    assert all(torch.equal(state[k], v) for k, v in checkpoint["actor"].items())

@@ -22,8 +22,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from psvrl.checkpoint import CheckpointError, load_checkpoint
-from psvrl.resume import checkpoint_paths, load_resumable
+from psvrl.checkpoint import CheckpointError, checkpoint_groups, load_checkpoint, save_checkpoint
+from psvrl.resume import ADDED_KEYS, checkpoint_paths, load_resumable
 
 REPO = Path(__file__).resolve().parents[1]
 # 2048 frames / 128 a batch = 16 batches; a checkpoint every 4, the newest 2 kept.
@@ -88,11 +88,13 @@ def _eval(run_dir: Path) -> dict:
 
 def _assert_same_state(a: Path, b: Path) -> None:
     last_a, last_b = load_checkpoint(a / "last.pt"), load_checkpoint(b / "last.pt")
+    assert list(last_a["groups"]) == list(last_b["groups"]) == ["agent"]  # the one agent group
+    group_a, group_b = last_a["groups"]["agent"], last_b["groups"]["agent"]
     for part in ("actor", "critic"):
-        assert last_a[part].keys() == last_b[part].keys()
-        for name in last_a[part]:
-            assert torch.equal(last_a[part][name], last_b[part][name]), f"{part}.{name} differs"
-    opt_a, opt_b = last_a["optimizer"]["state"], last_b["optimizer"]["state"]
+        assert group_a[part].keys() == group_b[part].keys()
+        for name in group_a[part]:
+            assert torch.equal(group_a[part][name], group_b[part][name]), f"{part}.{name} differs"
+    opt_a, opt_b = group_a["optimizer"]["state"], group_b["optimizer"]["state"]
     assert opt_a.keys() == opt_b.keys()
     for index in opt_a:
         for key in opt_a[index]:
@@ -112,10 +114,46 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     dirs = {name: root / name for name in ("reference", "again", "killed")}
     procs = {name: _train(*RUN, f"hydra.run.dir={path}") for name, path in dirs.items()}
     _kill_after(procs["killed"], dirs["killed"] / "checkpoints" / "batch_00000008.pt")
+    dirs["legacy"] = root / "legacy"
+    shutil.copytree(dirs["killed"], dirs["legacy"])
+    _to_layout_before_groups(dirs["legacy"])
     for name in ("reference", "again"):
         done = _finish(procs[name])
         assert done.returncode == 0, done.stderr[-3000:]
     return dirs
+
+
+def _drop_added(config: dict) -> dict:
+    """The config as the code before ``ADDED_KEYS`` existed wrote it."""
+    for key in ADDED_KEYS:
+        section, name = key.split(".")
+        config[section].pop(name, None)
+    return config
+
+
+def _to_layout_before_groups(run_dir: Path) -> None:
+    """Rewrite a killed run's resumable checkpoints and config.yaml as the code before agent
+    groups wrote them: actor, critic and optimiser at the top level, no ADDED_KEYS settings."""
+    import yaml
+
+    for path in checkpoint_paths(run_dir):
+        data = load_checkpoint(path)
+        data.update({k: v for k, v in data.pop("groups")["agent"].items() if k != "obs_dim"})
+        data["config"] = json.dumps(_drop_added(json.loads(data["config"])))
+        save_checkpoint(path, {k: v for k, v in data.items() if k != "format"})
+    config = run_dir / "config.yaml"
+    config.write_text(yaml.safe_dump(_drop_added(yaml.safe_load(config.read_text())), sort_keys=False))
+
+
+def test_run_started_before_agent_groups_resumes(runs: dict[str, Path]) -> None:
+    """A run whose checkpoints and config.yaml have the layout from before agent groups resumes
+    to the uninterrupted run's end state (the new settings take their defaults)."""
+    legacy = runs["legacy"]
+    newest = load_checkpoint(checkpoint_paths(legacy)[-1])
+    assert "groups" not in newest and "actor" in newest and "terms" not in json.loads(newest["config"])["algo"]
+    proc = _finish(_train(f"resume={legacy}", "progress=false"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _assert_same_state(runs["reference"], legacy)
 
 
 def test_same_seed_gives_the_same_run(runs: dict[str, Path]) -> None:
