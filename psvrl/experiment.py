@@ -32,7 +32,15 @@ from psvrl.checkpoint import checkpoint_groups, save_checkpoint
 from psvrl.collectors import make_collector
 from psvrl.config import ModelConfig, cfg_value
 from psvrl.files import atomic_write, check_output_path
-from psvrl.groups import AgentGroup, GroupLearner, compose_policy, rekey_actor, rekey_critic, task_groups, trained_group_names
+from psvrl.groups import (
+    AgentGroup,
+    GroupLearner,
+    compose_policy,
+    rekey_actor,
+    rekey_critic,
+    task_groups,
+    trained_group_names,
+)
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.policies import pi_gains_for
 from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
@@ -259,12 +267,6 @@ class Experiment:
                 f"init_policy={spec!r}: its actor was built with other model settings ({'; '.join(differs)}); "
                 "pass the checkpoint's model settings (model=NAME, model.KEY=VALUE)"
             )
-        if int(checkpoint.get("obs_dim", -1)) != int(self.obs_dim):
-            raise ValueError(
-                f"init_policy={spec!r}: its actor reads a {checkpoint.get('obs_dim')}-value observation "
-                f"(task.observation={checkpoint['task'].get('observation')!r}), this run's is {self.obs_dim}-value: "
-                f"set task.observation={checkpoint['task'].get('observation')}"
-            )
         entries = checkpoint_groups(checkpoint)
         if len(entries) == 1 and len(self.learners) == 1:  # one agent: whatever its group is called
             pairs = [(next(iter(self.learners.values())), next(iter(entries.values())))]
@@ -273,6 +275,13 @@ class Experiment:
             if not pairs:
                 raise ValueError(
                     f"init_policy={spec!r} holds the agent groups {sorted(entries)}; this run's are {sorted(self.learners)}"
+                )
+        for learner, entry in pairs:  # every size checked before any weight is loaded
+            if int(entry.get("obs_dim", -1)) != int(learner.obs_dim):
+                raise ValueError(
+                    f"init_policy={spec!r}: its actor reads a {entry.get('obs_dim')}-value observation "
+                    f"(task.observation={checkpoint['task'].get('observation')!r}), this run's is {learner.obs_dim}-value: "
+                    f"set task.observation={checkpoint['task'].get('observation')}"
                 )
         for learner, entry in pairs:
             learner.actor.load_state_dict(entry["actor"])

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from psvrl.checkpoint import CheckpointError, checkpoint_groups, load_checkpoint, save_checkpoint
+from psvrl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from psvrl.resume import ADDED_KEYS, checkpoint_paths, load_resumable
 
 REPO = Path(__file__).resolve().parents[1]

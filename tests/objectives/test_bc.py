@@ -102,11 +102,11 @@ def test_bc_term_from_algo_config_and_bad_settings() -> None:
     with pytest.raises(KeyError, match=r"no expert action at \('teacher', 'move'\)"):
         objective.terms["bc"](batch)
     for bad, match in [
-        (dict(loss="l7"), "algo.bc.loss='l7'"),
-        (dict(schedule="cosine"), "algo.bc.schedule='cosine'"),
-        (dict(schedule="linear", decay_frames=0), "decay_frames > 0"),
-        (dict(weight=-1.0), "algo.bc.weight=-1.0"),
-        (dict(expert_key="expert..action"), "algo.bc.expert_key"),
+        ({"loss": "l7"}, "algo.bc.loss='l7'"),
+        ({"schedule": "cosine"}, "algo.bc.schedule='cosine'"),
+        ({"schedule": "linear", "decay_frames": 0}, "decay_frames > 0"),
+        ({"weight": -1.0}, "algo.bc.weight=-1.0"),
+        ({"expert_key": "expert..action"}, "algo.bc.expert_key"),
     ]:
         with pytest.raises(ValueError, match=match):
             make_bc_loss(AlgoConfig(bc=BCTermConfig(**bad)), actor, None)
