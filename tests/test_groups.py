@@ -109,6 +109,8 @@ def learners(algo: AlgoConfig, train: list[str], groups: list[AgentGroup] | None
     names = trained_group_names(groups, train)
     out = {}
     for g in groups:
+        if g.controller is not None:
+            continue
         actor = rekey_actor(make_actor(MODEL, 2, env.full_action_spec_unbatched[g.action_key]), g)
         critic = rekey_critic(make_state_value_critic(MODEL, 2, in_key=g.critic_in_key), g)
         out[g.name] = GroupLearner.create(algo, g, actor, critic, 2, trains=g.name in names)
@@ -204,3 +206,20 @@ def test_groups_train_together_and_loss_bc_pulls_toward_the_expert() -> None:
     # a group given bc without an expert in the batch: a clear error naming the key
     with pytest.raises(KeyError, match=r"no expert action at \('b', 'expert', 'action'\)"):
         train(learners(algo, train=["b"]), batches=1)
+
+
+def test_a_group_replaced_by_a_controller_acts_and_the_other_learns() -> None:
+    """Group b is held by a proportional controller on its own keys (as the PSV's interface by
+    its PI); only a has an actor, critic and optimiser."""
+    torch.manual_seed(2)
+
+    def proportional(env):
+        return TensorDictModule(lambda obs: (-2.0 * obs[..., :1]).clamp(-1, 1), [("b", "observation")], [("b", "action")])
+
+    groups = [group("a"), group("b", controller=proportional)]
+    assert trained_group_names(groups, []) == ["a"]
+    team = learners(ALGO, train=[], groups=groups)
+    assert list(team) == ["a"]
+    log = train(team, batches=10, extra=[proportional(None)])
+    assert max(r["b"] for r in log[1:]) > -0.05  # the controller drives b's x to 0 at once
+    assert log[-1]["a"] > 0.3 * log[0]["a"], log
