@@ -7,7 +7,13 @@
   hour by hour with the inputs held (the control step);
 * (b) :func:`psvrl.envs.plants.psv.step_from_coefficients`, the implicit 60 s iteration of the
   thesis (§4.3.5), eager torch, float32, ``N`` copies at once, N = 1, 64, 1024;
-* (c) the same step under ``torch.compile`` (``--no-compile`` skips it).
+* (c) the same step under ``torch.compile`` (``--no-compile`` skips it);
+* (d) the task env of :func:`psvrl.envs.psv_factory.make_psv_env` (the plant env at its
+  1-minute rate, the hour, the sanding PI and the expert as transforms) stepped by
+  ``env.rollout`` with the interface PI policy in the loop, in agent-hours (control steps of
+  every copy) per second, at batch size ``()`` (``N = 0``) and ``N`` copies
+  (``--env-sizes``); ``--env-only`` prints only these rows (the before/after check of an
+  env change, run on both trees in one session).
 
 Each torch row is also given in plant steps per second and in "equivalent 5 s explicit
 sub-steps" per second (the review's explicit-Euler step, 12 per minute), which is the unit of
@@ -44,7 +50,7 @@ from psvrl.envs.plants.psv import (
     step_from_coefficients,
 )
 
-__all__ = ["bench_scipy", "bench_torch", "format_table", "main", "run_benchmarks"]
+__all__ = ["bench_env", "bench_scipy", "bench_torch", "format_env_table", "format_table", "main", "run_benchmarks"]
 
 EXPLICIT_SUBSTEPS_PER_STEP = 12  # 5 s explicit sub-steps in one 60 s iteration
 
@@ -122,6 +128,37 @@ def bench_scipy(hours: int = 2) -> dict:
     return {"plant_hours_per_s": hours / elapsed, "rhs_evaluations_per_hour": nfev / hours, "finite": bool(np.isfinite(y).all())}
 
 
+def bench_env(n: int, hours: int = 20, repeats: int = 3) -> dict:
+    """Best-of-``repeats`` agent-hours per second of the PSV task env under the interface PI.
+
+    ``n = 0`` is batch size ``()``. One repeat is one ``env.rollout`` of ``hours`` control steps
+    (each 60 one-minute plant iterations) after a reset, without autograd, as a collector runs it.
+    """
+    from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+    from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+
+    env = make_psv_env(PSVTaskConfig(episode_hours=hours + 1), num_envs=n, seed=0)
+    policy = PSVInterfacePIPolicy()
+    best = float("inf")
+    with torch.no_grad():
+        env.rollout(2, policy, break_when_any_done=False)  # warm-up
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            td = env.rollout(hours, policy, break_when_any_done=False)
+            best = min(best, time.perf_counter() - t0)
+    finite = bool(torch.isfinite(td["next", "measurement", "interface"]).all())
+    return {"agent_hours_per_s": max(n, 1) * hours / best, "hour_ms": best / hours * 1e3, "finite": finite}
+
+
+def format_env_table(rows: dict) -> str:
+    sizes = list(rows)
+    lines = ["| PSV task env (PI policy) | " + " | ".join("N = ()" if n == "0" else f"N = {n}" for n in sizes) + " |"]
+    lines.append("|---|" + "---:|" * len(sizes))
+    lines.append("| (d) agent-hours/s | " + " | ".join(_si(rows[n]["agent_hours_per_s"]) for n in sizes) + " |")
+    lines.append("| (d) ms per control step | " + " | ".join(f"{rows[n]['hour_ms']:.3g}" for n in sizes) + " |")
+    return "\n".join(lines)
+
+
 def run_benchmarks(
     sizes=(1, 64, 1024), hours: float = 2.0, scipy_hours: int = 2, repeats: int = 3, compiled: bool = True
 ) -> dict:
@@ -181,13 +218,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-compile", action="store_true", help="skip the torch.compile rows")
+    ap.add_argument("--env-sizes", default="0,64", help="copies of the task env rows (0: batch size ())")
+    ap.add_argument("--env-hours", type=int, default=20, help="control steps per timed env rollout")
+    ap.add_argument("--env-only", action="store_true", help="only the task env rows (d)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
+    env_sizes = tuple(int(x) for x in args.env_sizes.split(",")) if args.env_sizes else ()
+    env_hours, env_repeats = (2, 1) if args.quick else (args.env_hours, args.repeats)
+    env_rows = {str(n): bench_env(n, env_hours, env_repeats) for n in env_sizes}
+    if args.env_only:
+        print(format_env_table(env_rows))
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({"env": env_rows, "settings": {"env_hours": env_hours, "quick": args.quick}}, indent=2))
+        return 0
     sizes = tuple(int(x) for x in args.sizes.split(","))
     hours, scipy_hours, repeats = (0.1, 1, 1) if args.quick else (args.hours, 2, args.repeats)
     results = run_benchmarks(sizes, hours, scipy_hours, repeats, compiled=not args.no_compile)
     results["settings"]["quick"] = args.quick
+    results["env"] = env_rows
     print(format_table(results))
+    if env_rows:
+        print()
+        print(format_env_table(env_rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))
