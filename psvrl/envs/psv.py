@@ -589,14 +589,15 @@ class PSVInterfaceEnv(EnvBase):
             f_t = tensordict["plant", "F_t"].reshape(numel, 1).clone()
             t = tensordict["time_step"].reshape(numel, 1).clone()
             density_error = tensordict["controller", "density_error"].reshape(numel, 1).clone()
-            schedule = self.schedule.reshape(numel, -1).clone()
         else:
             state = PSVState(*(torch.zeros(numel, *x.shape[1:], dtype=dt, device=dev) for x in fresh))
             f_m = torch.zeros(numel, 1, dtype=dt, device=dev)
             f_t = torch.zeros_like(f_m)
             t = torch.zeros(numel, 1, dtype=torch.int64, device=dev)
             density_error = torch.zeros_like(f_m)
-            schedule = torch.zeros(numel, self.episode_hours, dtype=dt, device=dev)
+        # the schedules live here, not in the tensordict: a partial reset keeps the other rows'
+        # (TorchRL's reset hands `_reset` without the observations, so has_state is False then)
+        schedule = self.schedule.reshape(numel, -1).clone()
         for old, new in zip(state, fresh):
             old[flat_mask] = new
         f_m[flat_mask] = self.nominal_middlings_flow
