@@ -1,0 +1,666 @@
+"""Generic TorchRL transforms of psvrl's envs: rates, controllers in the loop, tracking terms.
+
+Nothing here names a plant's variables; the task factories (:mod:`psvrl.envs.factory`,
+:mod:`psvrl.envs.psv_factory`) compose them with key names. Every transform works at batch
+size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
+
+* :class:`MultiRateHold`: one step of the transformed env is ``steps`` steps of the env below
+  it, with the input (the action and every held command) held, and declared per-key
+  aggregations of what the inner steps produce (``sum``, ``mean``, ``max``, ``min``,
+  ``last``, ``any``). It is TorchRL's :class:`~torchrl.envs.FrameSkipTransform` (action repeat)
+  for stateless envs and with more than a reward sum: FrameSkip steps ``parent._step`` again
+  from the *same* input tensordict, which for an env that keeps its state in the tensordict
+  (every psvrl env) repeats the first step instead of continuing. Where the env below is the
+  base env itself and implements :class:`InnerStepper` (``advance`` / ``observe`` on plain
+  dicts), the inner steps run on dicts of tensors, without TorchRL's per-step TensorDict
+  bookkeeping, and the observation is measured once, at the end of the block.
+* :class:`ControllerInLoop`: runs a TensorDict module (a PI on its keys, a frozen policy)
+  inside the env, before each step (on the step's input: its out_keys become inputs of the
+  env below, e.g. a command, and its declared ``memory`` is carried in the observation) or
+  after each step and reset (on the new observation, e.g. an expert's action). The keys it
+  supplies leave the action spec; the ones it writes join the observation spec.
+* :class:`IncrementalAction`: an action that moves a held command (``u <- clip(u + a s)``),
+  the incremental actions of thesis eqs 3.13 and 4.31-4.33.
+* :class:`StepChange`: the change of a key over the step (zero at reset).
+* The tracking terms of the quadruple-tank task: :class:`TrackingError`, :class:`PreviousError`,
+  :class:`ErrorIntegral`, :class:`SquaredErrorReward`, :class:`SchedulePreview`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, MutableMapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import torch
+from tensordict import TensorDictBase, unravel_key
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import Transform
+
+__all__ = [
+    "AGGREGATIONS",
+    "Aggregate",
+    "ControllerInLoop",
+    "ErrorIntegral",
+    "IncrementalAction",
+    "InnerStepper",
+    "MultiRateHold",
+    "PreviousError",
+    "SchedulePreview",
+    "SquaredErrorReward",
+    "StepChange",
+    "TrackingError",
+    "kept_on_partial_reset",
+]
+
+
+def kept_on_partial_reset(tensordict: TensorDictBase | None, key, fresh: torch.Tensor) -> torch.Tensor:
+    """``fresh`` for the rows a partial reset names, the present value of ``key`` for the others.
+
+    Where the present value is not in ``tensordict`` (TorchRL's ``reset`` hands a transform
+    only the reset signal and the state keys) every row gets ``fresh``; ``EnvBase.reset`` then
+    puts the kept rows' observations back itself.
+    """
+    if tensordict is None or "_reset" not in tensordict.keys() or key not in tensordict.keys(True):
+        return fresh
+    keep = ~tensordict["_reset"].reshape(fresh.shape[:-1]).unsqueeze(-1)
+    return torch.where(keep, tensordict[key], fresh)
+
+
+def _key(key) -> tuple:
+    key = unravel_key(key)
+    return key if isinstance(key, tuple) else (key,)
+
+
+def _leaf_spec_like(spec):
+    """An unbounded spec with ``spec``'s shape, dtype and device."""
+    return Unbounded(shape=spec.shape, dtype=spec.dtype, device=spec.device)
+
+
+# ----------------------------------------------------------------------------- multi-rate
+AGGREGATIONS = ("sum", "mean", "max", "min", "last", "any")
+
+_FOLD: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
+    "sum": torch.add,
+    "mean": torch.add,
+    "max": torch.maximum,
+    "min": torch.minimum,
+    "any": torch.logical_or,
+}
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """How one output key of a :class:`MultiRateHold` block comes from the inner steps.
+
+    Args:
+        how: one of :data:`AGGREGATIONS`; ``mean`` is the sum over the steps divided by their
+            number; ``last`` the value after the last inner step.
+        source: the inner env's key folded (default: the output key itself, which then holds
+            the block's aggregate in place of the last inner value).
+        include_start: also fold the value of ``source`` at the block's start (the step's
+            input): a ``max`` is then the highest value at any instant of the block, its
+            start included.
+    """
+
+    how: str
+    source: tuple | str | None = None
+    include_start: bool = False
+
+    def __post_init__(self) -> None:
+        if self.how not in AGGREGATIONS:
+            raise ValueError(f"Aggregate: how={self.how!r}; allowed: {list(AGGREGATIONS)}")
+        if self.include_start and self.how in ("last", "mean"):
+            raise ValueError(f"Aggregate: include_start is not defined for how={self.how!r}")
+
+
+@runtime_checkable
+class InnerStepper(Protocol):
+    """The fast path of a base env under :class:`MultiRateHold`: one step on plain dicts.
+
+    ``values`` maps nested keys (tuples) to tensors: every leaf of the previous step's output
+    with the held input (action, commands) written over it. ``advance`` returns the next
+    step's values except what ``observe`` completes (it may keep private entries under string
+    keys that start with ``"_"``, e.g. a state object); ``observe`` completes the observation,
+    reward and done of the state ``values`` holds. The env's own ``_step(td)`` must equal
+    ``observe(advance(leaves of td))``; the block runs ``advance`` on each inner step and
+    ``observe`` once, at its end, so an observation costlier than the step is paid once.
+    """
+
+    def advance(self, values: dict) -> dict: ...
+
+    def observe(self, values: dict) -> dict: ...
+
+
+class MultiRateHold(Transform):
+    """One env step = ``steps`` steps of the env below, the input held, outputs aggregated.
+
+    The input of the step (the action and every state-spec entry of the env below, after the
+    inverse transforms outside this one: e.g. a command a controller or an incremental action
+    wrote) is applied at each of the ``steps`` inner steps. Each inner step continues from the
+    previous one's output. Keys named in ``aggregate`` are folded over the inner steps
+    (:class:`Aggregate`); every other output is the last inner step's. The done flags are
+    ``any`` over the block: an inner env must not end an episode inside a block, since its
+    rows go on stepping to the block's end (psvrl's plant envs never terminate).
+
+    ``step_hook(k, values)``, if given, is called before inner step ``k`` (``0 <= k < steps``)
+    with that step's input (a tensordict for ``k = 0``, a dict of the same keys after), and
+    may edit it in place (a per-step override, a disturbance entered at the inner rate).
+
+    Place it first in the Compose (next to the base env) to take the fast path of
+    :class:`InnerStepper`; anywhere else (e.g. a supervisor's block of low-level steps over a
+    transformed env) each inner step is the parent's ``_step``.
+
+    Args:
+        steps: inner steps per step (>= 1).
+        aggregate: ``{output key: how}`` with ``how`` a string of :data:`AGGREGATIONS` or an
+            :class:`Aggregate`. An output key that is not the inner env's is added to the
+            observation spec (like its source) and set from its source at reset.
+        step_hook: see above.
+
+    Example:
+        >>> env = TransformedEnv(plant_env, MultiRateHold(60, {("measurement", "inflow"): "sum"}))
+    """
+
+    def __init__(
+        self,
+        steps: int,
+        aggregate: Mapping | None = None,
+        step_hook: Callable[[int, MutableMapping], None] | None = None,
+    ) -> None:
+        if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 1):
+            raise ValueError(f"MultiRateHold: steps={steps!r} must be an integer >= 1")
+        super().__init__(in_keys=[], out_keys=[])
+        self.steps = steps
+        self.step_hook = step_hook
+        self.aggregations: dict[tuple, tuple[str, tuple, bool]] = {}
+        for out_key, how in (aggregate or {}).items():
+            agg = how if isinstance(how, Aggregate) else Aggregate(str(how))
+            source = _key(out_key if agg.source is None else agg.source)
+            self.aggregations[_key(out_key)] = (agg.how, source, agg.include_start)
+        self._held_keys: list | None = None
+
+    # -- keys
+    def _held(self) -> list:
+        if self._held_keys is None:
+            parent = self.parent
+            keys = list(parent.full_action_spec.keys(True, True)) + list(parent.full_state_spec.keys(True, True))
+            self._held_keys = [_key(k) for k in keys]
+        return self._held_keys
+
+    def _fast_base(self):
+        parent = self.parent
+        base = parent.base_env
+        if len(parent.transform) == 0 and isinstance(base, InnerStepper):
+            return base
+        return None
+
+    # -- step
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.step_hook is not None:
+            self.step_hook(0, tensordict)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        acc = {}
+        for out_key, (how, source, include_start) in self.aggregations.items():
+            value = next_tensordict.get(source)
+            if include_start:
+                value = _FOLD[how](tensordict.get(source), value)
+            acc[out_key] = value
+        done_keys = [_key(k) for k in self.parent.done_keys]
+        done = {k: next_tensordict.get(k) for k in done_keys}
+        if self.steps > 1:
+            held = {k: tensordict.get(k) for k in self._held() if k in tensordict.keys(True)}
+            base = self._fast_base()
+            if base is not None:
+                next_tensordict = self._fast_block(base, held, next_tensordict, acc, done)
+            else:
+                next_tensordict = self._parent_block(held, next_tensordict, acc, done)
+        for out_key, (how, _, _) in self.aggregations.items():
+            value = acc[out_key]
+            next_tensordict.set(out_key, value / self.steps if how == "mean" else value)
+        for key, value in done.items():
+            next_tensordict.set(key, value)
+        return next_tensordict
+
+    def _fold(self, acc: dict, done: dict, values) -> None:
+        for out_key, (how, source, _) in self.aggregations.items():
+            if how == "last":
+                acc[out_key] = values[source]
+            else:
+                acc[out_key] = _FOLD[how](acc[out_key], values[source])
+        for key in done:
+            done[key] = done[key] | values[key]
+
+    def _fast_block(self, base, held: dict, next_tensordict: TensorDictBase, acc: dict, done: dict) -> TensorDictBase:
+        keys = [_key(k) for k in next_tensordict.keys(True, True)]
+        values = {k: next_tensordict.get(k) for k in keys}
+        hook = self.step_hook
+        for k in range(1, self.steps):
+            values.update(held)
+            if hook is not None:
+                hook(k, values)
+            values = base.advance(values)
+            self._fold(acc, done, values)
+        values = base.observe(values)
+        for k in keys:
+            next_tensordict.set(k, values[k])
+        return next_tensordict
+
+    def _parent_block(self, held: dict, next_tensordict: TensorDictBase, acc: dict, done: dict) -> TensorDictBase:
+        parent = self.parent
+        for k in range(1, self.steps):
+            step_input = next_tensordict.clone(False)
+            for key, value in held.items():
+                step_input.set(key, value)
+            if self.step_hook is not None:
+                self.step_hook(k, step_input)
+            next_tensordict = parent._step(step_input)
+            self._fold(acc, done, next_tensordict)
+        return next_tensordict
+
+    # -- reset and specs
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        for out_key, (_, source, _) in self.aggregations.items():
+            if out_key != source:
+                fresh = tensordict_reset.get(source).clone()
+                tensordict_reset.set(out_key, kept_on_partial_reset(tensordict, out_key, fresh))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for out_key, (how, source, _) in self.aggregations.items():
+            if out_key != source and out_key not in observation_spec.keys(True, True):
+                spec = observation_spec[source]
+                observation_spec[out_key] = spec.clone() if how in ("max", "min", "last") else _leaf_spec_like(spec)
+        return observation_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        raise RuntimeError("MultiRateHold steps its parent env: use it inside a TransformedEnv")
+
+
+# ----------------------------------------------------------------------------- controllers
+class ControllerInLoop(Transform):
+    """Runs a TensorDict module inside the env, on the env's own keys, at every step.
+
+    ``when="before_step"``: the module runs on the step's input (after the inverse transforms
+    outside this one), so what it writes is what the env below receives, e.g. a flow command
+    computed from the present measurement. Its out_keys that are actions of the env below
+    leave the action spec (the controller supplies them). ``memory`` names out_keys that are
+    the controller's state (e.g. its previous error): they are copied into the step's output,
+    so they travel with the observation to the next step, and ``init`` (a module run on the
+    reset output) sets them at reset, for the reset rows only.
+
+    ``when="after_step"``: the module runs on each step's output and on each reset's, e.g. an
+    expert's action for the coming step; its out_keys join the observation spec. ``previous``
+    names keys of the step's input the module may read as ``("previous", *key)`` (at reset,
+    the reset values themselves); they are removed again after the module has run.
+
+    The module runs without autograd (a frozen policy or a controller is not trained through
+    the env). New observation keys get unbounded specs with the shapes and dtypes a dry run
+    of the module on the spec's zeros gives, unless ``specs`` gives them.
+
+    Args:
+        module: a :class:`~tensordict.nn.TensorDictModuleBase` with ``in_keys``/``out_keys``.
+        when: ``"before_step"`` or ``"after_step"``.
+        memory: out_keys carried to the next step (``before_step`` only).
+        init: writes the ``memory`` keys on a reset output (``before_step`` with memory).
+        previous: keys of the step's input offered as ``("previous", *key)`` (``after_step``).
+        specs: ``{key: spec}`` for new observation keys.
+    """
+
+    def __init__(
+        self,
+        module: TensorDictModuleBase,
+        *,
+        when: str = "before_step",
+        memory: Sequence = (),
+        init: TensorDictModuleBase | None = None,
+        previous: Sequence = (),
+        specs: Mapping | None = None,
+    ) -> None:
+        if when not in ("before_step", "after_step"):
+            raise ValueError(f"ControllerInLoop: when={when!r}; allowed: 'before_step', 'after_step'")
+        out_keys = [_key(k) for k in module.out_keys]
+        memory = [_key(k) for k in memory]
+        if not set(memory) <= set(out_keys):
+            raise ValueError(f"ControllerInLoop: memory {memory} must be among the module's out_keys {out_keys}")
+        if memory and when != "before_step":
+            raise ValueError("ControllerInLoop: memory is for before_step controllers (after_step ones see the output)")
+        if bool(memory) != (init is not None):
+            raise ValueError("ControllerInLoop: memory and init go together (init sets the memory at reset)")
+        if previous and when != "after_step":
+            raise ValueError("ControllerInLoop: previous is for after_step controllers")
+        super().__init__(in_keys=[], out_keys=[])
+        self.module, self.init_module, self.when = module, init, when
+        self.memory = memory
+        self.controller_out_keys = out_keys
+        self.previous = [_key(k) for k in previous]
+        self.specs = {_key(k): v for k, v in (specs or {}).items()}
+
+    def _run(self, tensordict: TensorDictBase, module: TensorDictModuleBase) -> TensorDictBase:
+        with torch.no_grad():
+            return module(tensordict)
+
+    def _with_previous(self, current: TensorDictBase, source: TensorDictBase) -> TensorDictBase:
+        if not self.previous:
+            return self._run(current, self.module)
+        for key in self.previous:
+            current.set(("previous", *key), source.get(key))
+        out = self._run(current, self.module)
+        del out["previous"]
+        return out
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.when == "before_step":
+            tensordict = self._run(tensordict, self.module)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.when == "before_step":
+            for key in self.memory:
+                next_tensordict.set(key, tensordict.get(key))
+            return next_tensordict
+        return self._with_previous(next_tensordict, tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if self.when == "after_step":
+            return self._with_previous(tensordict_reset, tensordict_reset)
+        if self.memory:
+            fresh = self._run(tensordict_reset.select(*self.init_module.in_keys, strict=False), self.init_module)
+            for key in self.memory:
+                tensordict_reset.set(key, kept_on_partial_reset(tensordict, key, fresh.get(key)))
+        return tensordict_reset
+
+    # -- specs
+    def _observed_keys(self) -> list:
+        return self.memory if self.when == "before_step" else self.controller_out_keys
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        missing = [k for k in self._observed_keys() if k not in observation_spec.keys(True, True)]
+        if not missing:
+            return observation_spec
+        dry = None
+        for key in missing:
+            if key in self.specs:
+                observation_spec[key] = self.specs[key].clone()
+                continue
+            if dry is None:
+                dry = self._dry_run(observation_spec)
+            value = dry.get(key)
+            observation_spec[key] = Unbounded(shape=value.shape, dtype=value.dtype, device=value.device)
+        return observation_spec
+
+    def _dry_run(self, observation_spec: Composite) -> TensorDictBase:
+        """The module on zeros of every spec entry (inputs and observations) it may read."""
+        parent = self.parent
+        td = observation_spec.zero()
+        td.update(parent.full_action_spec.zero())
+        td.update(parent.full_state_spec.zero())
+        module = self.init_module if self.when == "before_step" and self.memory else self.module
+        if self.previous:
+            for key in self.previous:
+                td.set(("previous", *key), td.get(key))
+        return self._run(td, module)
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        if self.when != "before_step":
+            return input_spec
+        actions = input_spec["full_action_spec"]
+        supplied = [k for k in self.controller_out_keys if k in actions.keys(True, True)]
+        if supplied:
+            actions = actions.clone()
+            for key in supplied:
+                del actions[key]
+            _drop_empty(actions)
+            input_spec["full_action_spec"] = actions
+        return input_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._run(tensordict, self.module)
+
+
+def _drop_empty(spec: Composite) -> None:
+    for key in list(spec.keys()):
+        sub = spec[key]
+        if isinstance(sub, Composite):
+            _drop_empty(sub)
+            if not list(sub.keys()):
+                del spec[key]
+
+
+class IncrementalAction(Transform):
+    """An action that moves a held command: ``command = clip(held + clip(a, -1, 1) scale, low, high)``.
+
+    The agent acts on ``action_key`` (normalised to [-1, 1]); the env below receives
+    ``command_key`` (its action), computed from the held value ``held_key`` (an observation of
+    the env below: the command now in force). ``command_key`` leaves the action spec and
+    ``action_key`` joins it. Thesis eqs 4.31-4.33 (the PSV's dF_m) and 4.47-4.49 (dF_t).
+
+    Args:
+        action_key, command_key, held_key: the keys.
+        scale: the command's change at ``|a| = 1``.
+        low, high: the command's bounds.
+    """
+
+    def __init__(self, action_key, command_key, held_key, *, scale: float, low: float, high: float) -> None:
+        if not scale > 0 or not low < high:
+            raise ValueError(f"IncrementalAction: need scale > 0 and low < high, got {scale!r}, {low!r}, {high!r}")
+        super().__init__(in_keys=[], out_keys=[])
+        self.action_key, self.command_key, self.held_key = _key(action_key), _key(command_key), _key(held_key)
+        self.scale, self.low, self.high = float(scale), float(low), float(high)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        move = tensordict.get(self.action_key).clamp(-1.0, 1.0)
+        command = (tensordict.get(self.held_key) + move * self.scale).clamp(self.low, self.high)
+        tensordict.set(self.command_key, command)
+        return tensordict
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        actions = input_spec["full_action_spec"].clone()
+        command = actions[self.command_key]
+        del actions[self.command_key]
+        _drop_empty(actions)
+        actions[self.action_key] = Bounded(-1.0, 1.0, shape=command.shape, dtype=command.dtype, device=command.device)
+        input_spec["full_action_spec"] = actions
+        return input_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+
+class StepChange(Transform):
+    """``out = in(t + 1) - in(t)`` for each pair of keys: the change over the step; zero at reset."""
+
+    def __init__(self, in_keys: Sequence, out_keys: Sequence) -> None:
+        super().__init__(in_keys=list(in_keys), out_keys=list(out_keys))
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for in_key, out_key in zip(self.in_keys, self.out_keys):
+            next_tensordict.set(out_key, next_tensordict.get(in_key) - tensordict.get(in_key))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        for in_key, out_key in zip(self.in_keys, self.out_keys):
+            fresh = torch.zeros_like(tensordict_reset.get(in_key))
+            tensordict_reset.set(out_key, kept_on_partial_reset(tensordict, out_key, fresh))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for in_key, out_key in zip(self.in_keys, self.out_keys):
+            observation_spec[out_key] = _leaf_spec_like(observation_spec[in_key])
+        return observation_spec
+
+
+# ----------------------------------------------------------------------------- tracking terms
+class TrackingError(Transform):
+    """Writes ``out_key = setpoint - measured[..., :components]`` (or its negative).
+
+    Defaults are the quadruple tank's: ``("setpoint", "error") = ("setpoint", "h") -
+    ("measurement", "h")[..., :2]`` (cm). ``measured_minus_setpoint=True`` gives eq 4.35's
+    sign (``I - I_SP``); ``components=None`` takes the whole measurement.
+    """
+
+    def __init__(
+        self,
+        setpoint_key=("setpoint", "h"),
+        measured_key=("measurement", "h"),
+        out_key=("setpoint", "error"),
+        components: int | None = 2,
+        measured_minus_setpoint: bool = False,
+    ) -> None:
+        super().__init__(in_keys=[setpoint_key, measured_key], out_keys=[out_key])
+        self.setpoint_key, self.measured_key, self.out_key = _key(setpoint_key), _key(measured_key), _key(out_key)
+        self.components, self.flip = components, bool(measured_minus_setpoint)
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        measured = next_tensordict[self.measured_key]
+        if self.components is not None:
+            measured = measured[..., : self.components]
+        setpoint = next_tensordict[self.setpoint_key]
+        error = measured - setpoint if self.flip else setpoint - measured
+        next_tensordict.set(self.out_key, error)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        setpoint = observation_spec[self.setpoint_key]
+        observation_spec[self.out_key] = Unbounded(shape=setpoint.shape, dtype=setpoint.dtype, device=setpoint.device)
+        return observation_spec
+
+
+class PreviousError(Transform):
+    """``("setpoint", "error_previous")``: the tracking error one step earlier (cm).
+
+    Equal to the present error at reset (so a velocity-form PI is not kicked by the jump from
+    zero), kept across partial resets for the rows that go on. It is the state of the
+    velocity-form PI (``psvrl/controllers/pi.py``) that ``model.head=residual_pi`` builds
+    into the actor.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[("setpoint", "error")], out_keys=[("setpoint", "error_previous")])
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        # TrackingError writes a new tensor every step and nothing edits it in place: no copy needed
+        next_tensordict.set(("setpoint", "error_previous"), tensordict["setpoint", "error"])
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        fresh = tensordict_reset["setpoint", "error"]
+        key = ("setpoint", "error_previous")
+        tensordict_reset.set(key, kept_on_partial_reset(tensordict, key, fresh))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        error = observation_spec["setpoint", "error"]
+        observation_spec["setpoint", "error_previous"] = Unbounded(shape=error.shape, device=error.device)
+        return observation_spec
+
+
+class ErrorIntegral(Transform):
+    """Clamped running integral of the tracking error, ``("setpoint", "error_integral")``.
+
+    ``I_{k+1} = clip(I_k + e_{k+1} dt / tau, -limit, limit)``, zero at reset. It gives a
+    static policy what a PI's integrator gives the PI: a state that keeps moving until the
+    error is zero, so the steady state needs no exact inverse of the plant. The clamp is the
+    anti-windup. Units: cm (an error of 1 cm held for ``tau`` seconds adds 1).
+    """
+
+    def __init__(self, dt: float, tau: float = 100.0, limit: float = 5.0) -> None:
+        super().__init__(in_keys=[("setpoint", "error")], out_keys=[("setpoint", "error_integral")])
+        self.dt, self.tau, self.limit = float(dt), float(tau), float(limit)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        previous = tensordict.get(("setpoint", "error_integral"))
+        error = next_tensordict["setpoint", "error"]
+        next_tensordict.set(
+            ("setpoint", "error_integral"), (previous + error * self.dt / self.tau).clamp(-self.limit, self.limit)
+        )
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        fresh = torch.zeros_like(tensordict_reset["setpoint", "error"])
+        key = ("setpoint", "error_integral")
+        tensordict_reset.set(key, kept_on_partial_reset(tensordict, key, fresh))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        error = observation_spec["setpoint", "error"]
+        observation_spec["setpoint", "error_integral"] = Bounded(
+            -self.limit, self.limit, shape=error.shape, device=error.device
+        )
+        return observation_spec
+
+
+class SquaredErrorReward(Transform):
+    """Replaces eq 3.18's absolute tracking error by its square: ``-(sum e^2 + lambda sum |dv|)``.
+
+    ``e = h_sp(t) - h(t + 1)`` and ``dv`` (clipped to the action bound) are exactly the terms
+    the plant env's eq 3.18 reward uses, so with ``|e|`` in place of ``e^2`` this transform
+    would give the env's reward bit for bit (tested). Squaring weighs the large errors of a
+    setpoint transient over the small persistent ones, which is what the thesis's own figure
+    of merit (Tables 3.3-3.4, MSE) measures; see docs/design.md.
+    """
+
+    def __init__(self, reward_lambda: float, dv_max: float, power: float = 2.0) -> None:
+        super().__init__(in_keys=["reward"], out_keys=["reward"])
+        self.reward_lambda, self.dv_max, self.power = float(reward_lambda), float(dv_max), float(power)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        error = tensordict["setpoint", "h"] - next_tensordict["plant", "h"][..., :2]
+        move = tensordict["action"].clamp(-self.dv_max, self.dv_max)
+        tracking = error.abs().pow(self.power).sum(-1, keepdim=True)
+        effort = move.abs().sum(-1, keepdim=True)
+        next_tensordict.set("reward", -(tracking + self.reward_lambda * effort))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+
+PREVIEW_STEPS = (6, 24, 60, 120, 240)  # 30 s .. 20 min ahead (5 s steps of the quadruple tank)
+
+
+class SchedulePreview(Transform):
+    """Privileged critic input: the setpoints ``PREVIEW_STEPS`` ahead and the time left.
+
+    Writes ``("critic", "preview")`` = ``[(h_sp(t + k) - loc) / scale for k in steps]`` (two
+    values per offset, normalised like the levels of the actor's observation) followed by
+    ``1 - t / episode_steps``. The actor never sees it; it only lets the critic know when the
+    schedule will jump and when the episode is truncated, which a baseline V(s) may depend
+    on without biasing the policy gradient (asymmetric actor-critic, Pinto et al. 2018).
+    The plant env is only read (its ``_setpoint_at(time_step)`` and ``episode_steps``), never
+    changed; ``width`` is the number of setpoints (2 for the quadruple tank).
+    """
+
+    def __init__(self, loc: float, scale: float, steps: tuple[int, ...] = PREVIEW_STEPS, width: int = 2) -> None:
+        super().__init__(in_keys=["time_step"], out_keys=[("critic", "preview")])
+        self.loc, self.scale = float(loc), float(scale)
+        self.offsets = tuple(int(k) for k in steps)
+        self.width = int(width)
+
+    def _preview(self, out: TensorDictBase) -> TensorDictBase:
+        base = self.parent.base_env
+        t = out["time_step"]  # index of the coming step, [..., 1]
+        ahead = [base._setpoint_at(t + k) for k in self.offsets]
+        ahead = [a.reshape(*t.shape[:-1], self.width) for a in ahead]
+        left = 1.0 - t.to(ahead[0].dtype) / float(base.episode_steps)
+        out.set(("critic", "preview"), torch.cat([(a - self.loc) / self.scale for a in ahead] + [left], dim=-1))
+        return out
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._preview(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._preview(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        t = observation_spec["time_step"]
+        observation_spec["critic", "preview"] = Unbounded(
+            shape=(*t.shape[:-1], self.width * len(self.offsets) + 1), device=t.device
+        )
+        return observation_spec
