@@ -1,15 +1,14 @@
 """``psvrl/PSVInterface-v0`` for gymnasium users: one env and a vector env on one batched plant.
 
 A thin layer over the TorchRL task env that :func:`psvrl.envs.psv_factory.make_psv_env`
-builds: each step calls the plant env's own ``_step`` (the hour of 60 one-minute plant
-iterations, the sanding PI, the ore) and each reset its ``_reset``, directly, without
-TorchRL's per-step bookkeeping (spec checks, ``"next"`` nesting, the transforms); the task's
-transforms (step counting, the flat observation and its normalisation) are computed here in
-numpy from their constants, read off the built env. The same seed and actions therefore give
-the TorchRL env's trajectory (tested). The vector env steps all copies as one batched plant
-env, so its per-copy cost falls with N; the single env's speed is that of the plant step at
-batch size ``()`` (about 60 x 100 small torch operations an hour; see the README's
-benchmark section).
+builds: each step calls that env's own ``_step`` (the hour of 60 one-minute plant
+iterations, the sanding PI and the expert as transforms, the ore) and each reset its
+``reset``, without TorchRL's per-step bookkeeping (spec checks, ``"next"`` nesting, the
+``step_mdp`` copy); the flat observation and its normalisation are computed here in numpy from
+their constants, read off the built env. The same seed and actions therefore give the TorchRL
+env's trajectory (tested). The vector env steps all copies as one batched plant env, so its
+per-copy cost falls with N; the single env's speed is that of the plant step at batch size
+``()`` (about 60 x 100 small torch operations an hour; see the README's benchmark section).
 """
 
 from __future__ import annotations
@@ -44,11 +43,11 @@ INFO_KEYS = (
 
 
 class _PSVCopies:
-    """``N`` PSV task copies (or one at batch size ``()``) behind the plant env's ``_reset``/``_step``."""
+    """``N`` PSV task copies (or one at batch size ``()``) behind the task env's ``reset``/``_step``."""
 
     def __init__(self, task: dict, num_envs: int, seed: int) -> None:
         env = make_psv_env(task, num_envs=num_envs, seed=seed)
-        self.base = env.base_env
+        self.env, self.base = env, env.base_env
         self.n, self.batched = max(num_envs, 1), num_envs > 0
         counter = [t for t in env.transform if isinstance(t, StepCounter)][0]
         cat = [t for t in env.transform if isinstance(t, CatTensors) and t.out_keys[0] == "observation"][0]
@@ -100,7 +99,8 @@ class _PSVCopies:
             td_in = self.td.clone(recurse=False)
             td_in.set("_reset", torch.from_numpy(mask.copy()).reshape(self.n, 1))
         with torch.inference_mode():
-            self.td = self.base._reset(td_in)
+            # the public reset: it keeps the other copies' values on a partial reset
+            self.td = self.env.reset(td_in)
         self.count[mask] = 0
 
     def reset_copy(self, i: int, seed: int | None) -> None:
@@ -112,11 +112,11 @@ class _PSVCopies:
     def advance(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         action = torch.from_numpy(np.clip(a, -1.0, 1.0).reshape(self.n, 1))
         td = self.td.set("action", action if self.batched else action.reshape(1))
-        # the hour: the plant env's own step, without TorchRL's bookkeeping; no autograd
+        # the hour: the task env's own step, without TorchRL's bookkeeping; no autograd
         # records (inference mode: about 20 % faster at batch size (), where each of the
         # hour's ~9000 small tensor operations costs its dispatch)
         with torch.inference_mode():
-            self.td = self.base._step(td)
+            self.td = self.env._step(td)
         self.count += 1
         return self.td["reward"].numpy().reshape(self.n).astype(np.float32), self.count >= self.max_steps
 

@@ -77,8 +77,9 @@ def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> t
         return _make_mpc(task, env, mpc)
     if spec == "pi" and (task or {}).get("name") == "psv_interface":
         from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+        from psvrl.envs.psv_factory import psv_pi_gains
 
-        return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(env.base_env.gains)}
+        return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(psv_pi_gains(env))}
     if spec == "pi":
         gains = pi_gains_for(env)
         env, policy = attach_pi(env, gains)

@@ -2,7 +2,7 @@
 
 :func:`psv_metrics` is the ``metrics`` of the ``psv_interface`` task in :mod:`psvrl.tasks`
 (``python -m psvrl.evaluate task=psv_interface`` calls it); :func:`format_psv_table` prints it.
-It reads only keys that :class:`psvrl.envs.psv.PSVInterfaceEnv` writes every hour.
+It reads only keys that the task env of :func:`psvrl.envs.psv_factory.make_psv_env` writes every hour.
 """
 
 from __future__ import annotations

@@ -55,6 +55,9 @@ from psvrl.envs.plants.psv import (
 
 __all__ = [
     "ClosedLoopTrace",
+    "PSVDensityLoop",
+    "PSVDensityLoopInit",
+    "PSVInterfaceExpert",
     "PSVInterfacePIPolicy",
     "PSVPIController",
     "PSVPIGains",
@@ -168,15 +171,20 @@ class PSVPIController:
             g.interface_kp, g.interface_ti, g.interface_setpoint_weight,
             interface_level, prev_level, interface_setpoint, prev_setpoint, self.dt_hours,
         )  # fmt: skip
-        d_ft = g.density_kp * ((e_d - prev_d) + self.dt_hours / g.density_ti * e_d)
         f_m = (middlings_flow + d_fm).clamp(*self.middlings_bounds)
+        f_t = self.tailings_flow(e_d, prev_d, tailings_flow) if density_loop else tailings_flow
+        return f_m, f_t, PSVPIState(interface_level, interface_setpoint, e_d, torch.ones_like(memory.started))
+
+    def tailings_flow(self, error: torch.Tensor, previous_error: torch.Tensor, tailings_flow: torch.Tensor) -> torch.Tensor:
+        """The density loop alone: new F_t from the density error ``rho_t - rho_SP`` and the previous one."""
+        g = self.gains
+        d_ft = g.density_kp * ((error - previous_error) + self.dt_hours / g.density_ti * error)
         low, high = self.tailings_bounds
         if g.density_mode == "limit":
             low = self.nominal_tailings_flow  # only ever raised above nominal, to prevent sanding
             # under the setpoint (and not rising across it) the flow only walks back to nominal
-            d_ft = torch.where(e_d > 0, d_ft, d_ft.clamp_max(0.0))
-        f_t = (tailings_flow + d_ft).clamp(low, high) if density_loop else tailings_flow
-        return f_m, f_t, PSVPIState(interface_level, interface_setpoint, e_d, torch.ones_like(memory.started))
+            d_ft = torch.where(error > 0, d_ft, d_ft.clamp_max(0.0))
+        return (tailings_flow + d_ft).clamp(low, high)
 
 
 class ClosedLoopTrace(NamedTuple):
@@ -278,15 +286,109 @@ def closed_loop(
     )
 
 
-class PSVInterfacePIPolicy(TensorDictModuleBase):
-    """The interface PI of the PSV env as a TensorDict policy (writes ``"action"``).
+class PSVDensityLoop(TensorDictModuleBase):
+    """The sanding loop on F_t as a TensorDict module (§4.4.4): the PSV task env runs it inside the env.
 
-    :class:`psvrl.envs.psv.PSVInterfaceEnv` computes the conventional interface controller's
-    move (velocity form, eq 4.54's error, bounded like the agent's action) into
-    ``("expert", "action")`` at every step, from its own gains and the previous error it
-    keeps; this policy plays it, so the conventional controller runs wherever an agent does
+    Reads the tailings density, its setpoint, the loop's previous error (its memory) and the
+    F_t in force; writes the F_t command for the coming control step and the present error as
+    the new memory. ``active=False`` holds F_t (``task.density_control=off``) and still keeps
+    the error. The factory puts it in a :class:`~psvrl.envs.transforms.ControllerInLoop`
+    before the plant's hour, with :class:`PSVDensityLoopInit` at reset.
+
+    Args:
+        nominal_tailings_flow: F_t-bar (m^3/s), the centre of the eq 4.49 bounds.
+        gains: the density gains and mode of :class:`PSVPIGains`.
+        active: run the PI (True) or hold F_t.
+        dt_hours: control sample time (1 h, §4.3.5).
+    """
+
+    in_keys = [
+        ("measurement", "tailings_density"),
+        ("setpoint", "tailings_density"),
+        ("controller", "density_error"),
+        ("plant", "F_t"),
+    ]
+    out_keys = [("command", "F_t"), ("controller", "density_error")]
+
+    def __init__(
+        self, nominal_tailings_flow: float, gains: PSVPIGains | None = None, active: bool = True, dt_hours: float = 1.0
+    ) -> None:
+        super().__init__()
+        self.gains = gains or PSVPIGains()
+        # only the density loop of the controller is used (its F_m bounds do not matter here)
+        self.controller = PSVPIController(1.0, nominal_tailings_flow, self.gains, dt_hours=dt_hours)
+        self.active = bool(active)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        error = tensordict.get(("measurement", "tailings_density")) - tensordict.get(("setpoint", "tailings_density"))
+        f_t = tensordict.get(("plant", "F_t"))
+        if self.active:
+            f_t = self.controller.tailings_flow(error, tensordict.get(("controller", "density_error")), f_t)
+        tensordict.set(("command", "F_t"), f_t)
+        tensordict.set(("controller", "density_error"), error)
+        return tensordict
+
+
+class PSVDensityLoopInit(TensorDictModuleBase):
+    """The density loop's memory at reset: the present error (so its first move has no kick)."""
+
+    in_keys = [("measurement", "tailings_density"), ("setpoint", "tailings_density")]
+    out_keys = [("controller", "density_error")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        error = tensordict.get(("measurement", "tailings_density")) - tensordict.get(("setpoint", "tailings_density"))
+        tensordict.set(("controller", "density_error"), error)
+        return tensordict
+
+
+class PSVInterfaceExpert(TensorDictModuleBase):
+    """The interface PI's move, normalised like the agent's action: ``("expert", "action")``.
+
+    The "conventional controller" of Table 4.2 (:func:`interface_move`, error of eq 4.54) on
+    the new observation and the previous one (``("previous", ...)``, which
+    :class:`~psvrl.envs.transforms.ControllerInLoop` offers; at reset the present values, so
+    there is no kick): what coerced learning (eq 4.52) compares the agent's move with, and
+    what :class:`PSVInterfacePIPolicy` plays. Levels are thesis m; the gains are per model
+    metre, hence ``thesis_level_per_metre``.
+
+    Args:
+        gains: the interface gains of :class:`PSVPIGains`.
+        thesis_level_per_metre: thesis m per model m (docs/psv_model.md).
+        action_flow: |dF_m| (m^3/s) of a move ``|a| = 1``.
+    """
+
+    in_keys = [
+        ("measurement", "interface"),
+        ("setpoint", "interface"),
+        ("previous", "measurement", "interface"),
+        ("previous", "setpoint", "interface"),
+    ]
+    out_keys = [("expert", "action")]
+
+    def __init__(self, gains: PSVPIGains, thesis_level_per_metre: float, action_flow: float) -> None:
+        super().__init__()
+        self.gains, self.per_metre, self.action_flow = gains, float(thesis_level_per_metre), float(action_flow)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        g, per_metre = self.gains, self.per_metre
+        level, setpoint, previous_level, previous_setpoint = (tensordict.get(k) for k in self.in_keys)
+        move = interface_move(
+            g.interface_kp, g.interface_ti, g.interface_setpoint_weight,
+            level / per_metre, previous_level / per_metre, setpoint / per_metre, previous_setpoint / per_metre,
+        )  # fmt: skip
+        tensordict.set(("expert", "action"), (move / self.action_flow).clamp(-1.0, 1.0))
+        return tensordict
+
+
+class PSVInterfacePIPolicy(TensorDictModuleBase):
+    """The interface PI of the PSV task env as a TensorDict policy (writes ``"action"``).
+
+    The task env (:func:`psvrl.envs.psv_factory.make_psv_env`) writes the conventional
+    interface controller's move into ``("expert", "action")`` at every step
+    (:class:`PSVInterfaceExpert`, velocity form, eq 4.54's error, bounded like the agent's
+    action); this policy plays it, so the conventional controller runs wherever an agent does
     (rollouts, evaluation, the coerced-learning bound of §4.3.4). The sanding PI runs inside
-    the env (``density_control=pi``).
+    the env (``density_control=pi``, :class:`PSVDensityLoop`).
     """
 
     in_keys = [("expert", "action")]

@@ -7,7 +7,7 @@ The procedure (docs/psv_model.md, "Tuning the interface PI"):
    range), from training seeds only, with a move every ``period`` hours instead of 400 so that
    a short run holds many moves.
 2. Run every candidate (Kp, Ti, beta) of a grid on all of them at once, batched, with the plant,
-   the sanding loop and the flow cut exactly as in :class:`psvrl.envs.psv.PSVInterfaceEnv`
+   the sanding loop and the flow cut exactly as in :func:`psvrl.envs.psv_factory.make_psv_env`
    (one move per hour, 60 one-minute iterations, the move clipped like the agent's action).
 3. Keep the candidates whose interface never passes the setpoint it is moving to by more than
    ``tolerance`` thesis m at any minute (an overshoot at the end of the range is an excursion
@@ -49,11 +49,11 @@ TRAINING_SEEDS = tuple(range(8))  # the tuner's schedules; evaluation seeds (700
 
 def training_schedules(params: PSVParams, seeds, hours: int, period: int) -> torch.Tensor:
     """``[len(seeds), hours]`` setpoints (thesis m) drawn by the env's own random schedule."""
-    from psvrl.envs.psv import PSVInterfaceEnv
+    from psvrl.envs.psv import PSVPlantEnv
 
     rows = []
     for seed in seeds:
-        env = PSVInterfaceEnv(params, episode_hours=hours, setpoint_period_hours=period, initial="random", seed=seed)
+        env = PSVPlantEnv(params, episode_hours=hours, setpoint_period_hours=period, initial="random", seed=seed)
         env.reset()
         rows.append(env.schedule.clone())
     return torch.stack(rows).to(torch.float64)

@@ -1,4 +1,12 @@
-"""Batched TorchRL environment of the PSV's interface-level agent (thesis §4.3.5, §4.4.2)."""
+"""The PSV as a batched TorchRL env at its own rate, and the PSV-specific parts of its hour.
+
+:class:`PSVPlantEnv` steps the plant one 1-minute iteration at a time (§4.3.5) with the ore
+disturbance and the interface setpoint schedule; :class:`FeedCut` and :class:`RecoveryWindow`
+are the two hour-level transforms that need the PSV's physics (the feed a withdrawal cannot
+exceed, §4.2.5; the recovery over the 2 h supervisory window, §4.3.6). The task env of the
+interface agent composes them with the generic transforms of :mod:`psvrl.envs.transforms`
+and the controllers in :func:`psvrl.envs.psv_factory.make_psv_env`.
+"""
 
 from __future__ import annotations
 
@@ -11,9 +19,10 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, Transform
 
-from psvrl.controllers.psv_pi import PSVPIController, PSVPIGains, PSVPIState, interface_move
+from psvrl.envs.transforms import kept_on_partial_reset
+
 from psvrl.envs.plants.psv import (
     BITUMEN,
     CLASSES,
@@ -33,7 +42,9 @@ from psvrl.files import check_input_size
 __all__ = [
     "PSV_STANDARD_SCHEDULE",
     "SPREAD_FIELDS",
-    "PSVInterfaceEnv",
+    "FeedCut",
+    "PSVPlantEnv",
+    "RecoveryWindow",
     "expand_level_schedule",
     "read_level_schedule_csv",
 ]
@@ -113,80 +124,63 @@ def _move_ok(move_max: float | None, width: float) -> bool:
     return move_max is None or 0 < move_max <= width / 2  # mirroring needs a move under half the range
 
 
-class PSVInterfaceEnv(EnvBase):
-    """Froth-middlings interface tracking with the middlings withdrawal F_m (thesis §4.3.5).
+class PSVPlantEnv(EnvBase):
+    """The PSV at its own rate: one step is one plant iteration (1 minute, §4.3.5).
 
     Description:
         The Primary Separation Vessel of :mod:`psvrl.envs.plants.psv` (eqs 4.1-4.13 as
-        corrected in ``docs/psv_model.md``). Every control step is one hour made of
-        ``steps_per_hour`` plant iterations of one minute (§4.3.5). The agent moves F_m to make
-        the interface level (eq 4.28, reported on the thesis's 18.8-28.2 m scale) follow a
-        setpoint schedule. Unless ``density_control="off"``, the tailings-density PI of
-        :mod:`psvrl.controllers.psv_pi` runs inside the env as the conventional sanding loop
-        on F_t (§4.4.4: active above its setpoint), once per control step, before the hour's
-        plant iterations, as in :func:`psvrl.controllers.psv_pi.closed_loop`. The ore is a
-        disturbance: constant, ±30 % white noise of the bitumen content (§4.4.2) or a CSV profile.
+        corrected in ``docs/psv_model.md``) with its exogenous signals: the ore disturbance
+        (constant, ±30 % white noise of the bitumen content, §4.4.2, or a CSV profile) and
+        the interface setpoint schedule of the interface task (one value per control step of
+        ``steps_per_hour`` plant steps). Nothing here is a controller: the flows are commands
+        from outside. The task env of :func:`psvrl.envs.psv_factory.make_psv_env` holds them
+        for an hour (:class:`~psvrl.envs.transforms.MultiRateHold`, which runs this env's
+        :meth:`advance` 60 times and :meth:`observe` once), moves F_m by the agent's action
+        and runs the sanding PI and the expert as transforms (``docs/psv_model.md``, "The
+        task env: an hour of transforms").
 
     Action Space:
-        ``"action"``: the normalised move ``a`` in [-1, 1] (eq 4.31's "normalized action");
-        the env scales it, ``dF_m = a * action_scale * F_m_bar`` (m^3/s per hour), updates
-        ``F_m <- F_m + dF_m`` (eq 4.32) and clips F_m to ``(1 ± middlings_bound) F_m_bar``
-        (eq 4.33, ±20 %). The thesis does not state the scale; the default 0.2 lets one move
-        cross half the eq 4.33 range. The vessel cannot deliver more than its feed (§4.2.5):
-        where F_m + F_t would exceed the least feed flow of the hour, F_m is cut (then F_t),
-        and the effective flows are what ``("plant", "F_m")``, ``("plant", "F_t")`` hold (and
-        what the next move starts from); the cut is ``("measurement", "flow_cut")``.
+        ``("command", "F_m")``, ``("command", "F_t")``: the middlings and tailings withdrawals
+        (m^3/s) for the coming step, applied as given (the plant itself starves a withdrawal
+        the feed cannot supply, §4.2.5). The spec bounds are eq 4.33's ±``middlings_bound`` and
+        eq 4.49's ±``tailings_bound`` around the nominal flows.
 
     Observation Space (named keys; scalars are ``[..., 1]``):
-        ``("plant", ...)``: the whole plant state (``froth_volume``, ``middlings_volume`` in
-        m^3; ``froth``, ``middlings``, ``tailings``, ``mixer`` volume fractions ``[..., 6]``)
-        and the held flows ``F_m``, ``F_t`` (m^3/s).
-        ``("measurement", ...)``: ``interface`` (thesis m, eq 4.28 mapped), ``interface_change``
-        (thesis m over the last hour), ``tailings_density`` (kg/m^3, eq 4.6),
-        ``recovery_rate`` (eq 4.13, at the end of the hour), ``froth_flow`` (m^3/s),
-        ``ore_bitumen`` (the ore's bitumen volume fraction, mean over the hour). Over the
-        hour just run: ``bitumen_in`` (m^3 of bitumen in with the ore), ``bitumen_froth``
-        (m^3 out with the froth), ``froth_water_solids`` (m^3 of water and solids out with the
-        froth: the froth-treatment load of the economic objective), ``froth_bitumen_change`` (change of the froth's bitumen
-        holdup, m^3), ``bitumen_held_change`` (the same for the whole plant, mixer included:
-        in - froth out - held change is what the middlings and tailings draws took),
-        ``tailings_density_max`` (kg/m^3, highest of any minute), ``interface_min`` /
-        ``interface_max`` (thesis m, any minute), ``flow_cut`` (m^3/s by which the commanded
-        F_m + F_t were cut to keep F_f >= 0). Over the 2 h supervisory step (this hour and
-        the previous one; after a reset the first hour only, and eq 4.13 at the reset itself):
-        ``recovery_rate_window`` (bitumen out with the froth / bitumen in with the ore) and
-        ``recovery_rate_corrected`` (the same with the froth holdup change added to the
-        froth's output, so a drawdown shows as what it is).
-        ``("setpoint", ...)``: ``interface`` (thesis m) for the coming hour,
-        ``interface_error`` = interface - setpoint (eq 4.35, thesis m), ``tailings_density``.
-        ``("controller", "density_error")``: the density PI's previous error (its memory).
-        ``("expert", "action")``: the move the interface PI (the "conventional controller" of
-        Table 4.2, error of eq 4.54) would take now, normalised like ``"action"``: what
-        coerced learning (eq 4.52) compares the agent's move with.
-        ``"time_step"``: the index of the coming hour.
-        The thesis's actor state is eq 4.29, ``[I, I_SP]``: not Markov, because the
-        interface integrates F_m and the action is a move of F_m; the factory's default
-        observation adds F_m and the last hour's interface change (docs/psv_model.md).
+        ``("plant", ...)``: the plant state (``froth_volume``, ``middlings_volume`` in m^3;
+        ``froth``, ``middlings``, ``tailings``, ``mixer`` volume fractions ``[..., 6]``) and the
+        flows ``F_m``, ``F_t`` applied in the last step (m^3/s).
+        ``("measurement", ...)``: ``interface`` (thesis m, eq 4.28 mapped), ``tailings_density``
+        (kg/m^3, eq 4.6), ``recovery_rate`` (eq 4.13), ``froth_flow`` (m^3/s), ``ore_bitumen``
+        (the ore's bitumen volume fraction in the last step); over the last step:
+        ``bitumen_in`` (m^3 of bitumen in with the ore), ``bitumen_froth`` (out with the
+        froth), ``froth_volume_out`` (m^3 of froth overflow); the bitumen holdups
+        ``froth_bitumen_holdup`` (froth) and ``bitumen_holdup`` (the whole plant, mixer
+        included), m^3. ``("setpoint", ...)``: ``interface`` (thesis m) of the control step
+        the coming plant step belongs to, ``tailings_density`` (kg/m^3, the sanding loop's).
+        ``"time_step"``: that control step's index; ``("clock", "plant_step")``: plant steps
+        since the reset.
 
     Rewards:
-        eq 4.37 as printed: ``-|I(t+1) - I_SP(t)|`` in thesis metres, with the level at the end
-        of the hour and the setpoint the hour was run for, minus ``reward_lambda * |a|``
-        (0 by default; §4.4.2 suggests such a term for a smoother policy).
+        eq 4.37 at the plant rate: ``-|I(k+1) - I_SP(k)|`` in thesis m, the setpoint the step
+        was run for. The task env's hourly reward is the last minute's (eq 4.37 as printed).
 
     Starting State:
         The nominal steady state (``psvrl.envs.plants.psv.nominal_inputs``), F_m = F_m_bar,
         F_t = F_t_bar. ``initial="nominal"``: the interface at 23.5 m; ``"random"``: the froth
         volume moved so the interface is uniform in the setpoint range (the steady
-        compositions do not depend on the interface, so F_m_bar still holds it).
+        compositions do not depend on the interface, so F_m_bar still holds it). A reset draws
+        no ore noise. The schedules are the env's only per-row memory outside the tensordict:
+        a partial reset draws new ones for the reset rows and keeps the others'.
 
     Episode End:
-        Never terminates; the factory's :class:`~torchrl.envs.StepCounter` truncates after
-        ``episode_hours`` (4000 h, §4.4.2). Past the schedule's end the last setpoint holds.
+        Never terminates; the task env's :class:`~torchrl.envs.StepCounter` truncates after
+        ``episode_hours`` control steps. Past the schedule's end the last setpoint holds.
 
     Arguments:
         params: the plant (one for every copy).
         batch_size: ``()`` or ``(N,)``.
-        episode_hours: length of a setpoint schedule (4000 h, §4.4.2).
+        episode_hours: length of a setpoint schedule in control steps (4000 h, §4.4.2);
+            ``episode_steps`` is the same number (the task env's steps).
         steps_per_hour: plant iterations per control step (60, §4.3.5); substeps: plant
             sub-steps per iteration.
         schedule: ``"random"``, ``"constant"`` (the nominal 23.5 m: the regulated-interface
@@ -202,19 +196,15 @@ class PSVInterfaceEnv(EnvBase):
         ore_noise: relative amplitude of the white noise of the ore's bitumen volume fraction
             (0.3, §4.4.2); ore_hold: how long a draw holds, ``"minute"`` (each plant iteration),
             ``"hour"`` (each control step, the default) or ``"2h"`` (each lab sample, §4.3.6).
-        density_control: ``"pi"`` (the sanding PI on F_t) or ``"off"`` (F_t held at F_t_bar).
-        density_setpoint: kg/m^3 (1460: 20 under the 1480 threshold of §4.4.4).
-        pi_gains: gains of both PI loops (the density loop and the expert's interface loop).
-        action_scale: |dF_m| per hour at |a| = 1, as a fraction of F_m_bar.
-        middlings_bound: eq 4.33's ±20 %.
-        reward_lambda: weight of the move penalty (0: eq 4.37 as printed).
+        density_setpoint: the sanding loop's setpoint, kg/m^3 (1460: 20 under the 1480
+            threshold of §4.4.4), observed as ``("setpoint", "tailings_density")``.
+        middlings_bound: eq 4.33's ±20 % (the F_m bounds); tailings_bound: eq 4.49's ±20 %.
         seed: seeds setpoint draws, random starts and the ore noise.
         dtype: of every floating tensor (float32 by default; the plant conserves species to
             round-off in either).
         plant_copies: one PSVParams per copy (batched envs only), differing from ``params`` in
             :data:`SPREAD_FIELDS` only: each copy settles by its own physics, while F_m-bar, the
-            bounds, the PI and the start state are ``params``' (robustness studies,
-            ``task.param_spread``).
+            bounds and the start state are ``params``' (robustness studies, ``task.param_spread``).
     """
 
     batch_locked = True
@@ -235,12 +225,9 @@ class PSVInterfaceEnv(EnvBase):
         ore: str | Path | OreProfile = "constant",
         ore_noise: float = 0.3,
         ore_hold: str = "hour",
-        density_control: str = "pi",
         density_setpoint: float = 1460.0,
-        pi_gains: PSVPIGains | None = None,
-        action_scale: float = 0.2,
         middlings_bound: float = 0.2,
-        reward_lambda: float = 0.0,
+        tailings_bound: float = 0.2,
         seed: int | None = None,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
@@ -258,24 +245,22 @@ class PSVInterfaceEnv(EnvBase):
             ("initial", initial, initial in ("nominal", "random")),
             ("ore_noise", ore_noise, 0 <= ore_noise < 1),
             ("ore_hold", ore_hold, ore_hold in ORE_HOLDS),
-            ("density_control", density_control, density_control in ("pi", "off")),
-            ("action_scale", action_scale, action_scale > 0),
+            ("density_setpoint", density_setpoint, math.isfinite(float(density_setpoint))),
             ("middlings_bound", middlings_bound, 0 < middlings_bound < 1),
-            ("reward_lambda", reward_lambda, reward_lambda >= 0),
+            ("tailings_bound", tailings_bound, 0 < tailings_bound < 1),
         ):
             if not ok:
-                raise ValueError(f"PSVInterfaceEnv: {name}={value!r} is not allowed")
+                raise ValueError(f"PSVPlantEnv: {name}={value!r} is not allowed")
         if dtype not in (torch.float32, torch.float64):
-            raise ValueError(f"PSVInterfaceEnv: dtype={dtype!r}; allowed: torch.float32, torch.float64")
+            raise ValueError(f"PSVPlantEnv: dtype={dtype!r}; allowed: torch.float32, torch.float64")
         self.plant = params or PSVParams()
         self.dtype_ = dtype
         self.episode_hours, self.steps_per_hour, self.substeps = episode_hours, steps_per_hour, substeps
         self.plant_dt = SECONDS_PER_HOUR / steps_per_hour
         self.setpoint_period_hours = setpoint_period_hours
         self.setpoint_range, self.setpoint_move_max = (low, high), setpoint_move_max
-        self.initial, self.density_control = initial, density_control
-        self.density_setpoint, self.reward_lambda = float(density_setpoint), float(reward_lambda)
-        self.gains = pi_gains or PSVPIGains()
+        self.initial = initial
+        self.density_setpoint = float(density_setpoint)
 
         p = self.plant
         if plant_copies is None:
@@ -283,14 +268,14 @@ class PSVInterfaceEnv(EnvBase):
         else:
             plant_td = self._copies_tensordict(p, plant_copies, dtype)
         self._coeffs = plant_coefficients(plant_td.to(self.device))
+        self._excess_tailings = self._coeffs.species_excess[..., 0, :]
         nominal_state, nominal = nominal_inputs(p)  # F_m_bar of eq 4.33 holds the nominal interface
         self.nominal_middlings_flow = float(nominal.middlings_flow)
         self.nominal_tailings_flow = p.tailings_flow
         f_m_bar = self.nominal_middlings_flow
         self.middlings_bounds = ((1 - middlings_bound) * f_m_bar, (1 + middlings_bound) * f_m_bar)  # eq 4.33
-        self.action_flow = action_scale * self.nominal_middlings_flow  # m^3/s at |a| = 1
+        self.tailings_bounds = ((1 - tailings_bound) * p.tailings_flow, (1 + tailings_bound) * p.tailings_flow)  # eq 4.49
         self._nominal_state = PSVState(*(x.to(self.device, dtype) for x in nominal_state))
-        self._density_pi = PSVPIController(self.nominal_middlings_flow, p.tailings_flow, self.gains, dt_hours=1.0)
 
         self._generator = torch.Generator()
         self._generator.manual_seed(0 if seed is None else int(seed))
@@ -300,7 +285,7 @@ class PSVInterfaceEnv(EnvBase):
         # ore disturbance (§4.4.2); the profile is looked up per copy, by each copy's own clock
         self._profile: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
         self._noise: WhiteNoiseOre | None = None
-        self._hours_stepped = 0  # the noise's "hour" counter (held draws change every env step)
+        self._steps_taken = 0  # plant steps of the env, all copies together: the noise's clock
         if isinstance(ore, OreProfile) or (isinstance(ore, (str, Path)) and str(ore) not in ("constant", "noise")):
             profile = ore if isinstance(ore, OreProfile) else load_ore_profile(ore)
             ProfileOre(p, profile)  # its checks (bitumen + connate water < 1)
@@ -323,25 +308,16 @@ class PSVInterfaceEnv(EnvBase):
         copies = list(copies)
         if len(copies) != self.batch_size.numel() or not self.batch_size:
             raise ValueError(
-                f"PSVInterfaceEnv: plant_copies has {len(copies)} plants; batch_size={tuple(self.batch_size)} needs one per copy"
+                f"PSVPlantEnv: plant_copies has {len(copies)} plants; batch_size={tuple(self.batch_size)} needs one per copy"
             )
         for i, q in enumerate(copies):
             other = {f.name for f in dataclasses.fields(PSVParams) if getattr(q, f.name) != getattr(base, f.name)}
             if other - set(SPREAD_FIELDS):
                 raise ValueError(
-                    f"PSVInterfaceEnv: plant_copies[{i}] differs from params in {sorted(other - set(SPREAD_FIELDS))};"
+                    f"PSVPlantEnv: plant_copies[{i}] differs from params in {sorted(other - set(SPREAD_FIELDS))};"
                     f" only {list(SPREAD_FIELDS)} may vary per copy (the operating point is params')"
                 )
         return torch.stack([q.to_tensordict(dtype=dtype) for q in copies]).reshape(self.batch_size)
-
-    @property
-    def episode_steps(self) -> int:
-        """Control steps (hours) of an episode, the name the evaluation reads (as the QT env's)."""
-        return self.episode_hours
-
-    @staticmethod
-    def _noise_seed(seed: int | None) -> int:
-        return (0 if seed is None else int(seed)) + 104_729  # its own stream, apart from the setpoint draws
 
     def _parse_schedule(self, schedule) -> torch.Tensor | None:
         hours = self.episode_hours
@@ -350,7 +326,7 @@ class PSVInterfaceEnv(EnvBase):
                 return None
             if schedule != "constant":
                 raise ValueError(
-                    f"PSVInterfaceEnv: schedule={schedule!r}; allowed: 'random', 'constant', a number, rows or a tensor"
+                    f"PSVPlantEnv: schedule={schedule!r}; allowed: 'random', 'constant', a number, rows or a tensor"
                 )
             schedule = self.plant.thesis_level_nominal
         if isinstance(schedule, (int, float)):
@@ -364,8 +340,18 @@ class PSVInterfaceEnv(EnvBase):
         else:
             values = expand_level_schedule(schedule, hours)
         if not bool(torch.isfinite(values).all()):
-            raise ValueError("PSVInterfaceEnv: schedule values must be finite")
+            raise ValueError("PSVPlantEnv: schedule values must be finite")
         return values.to(self.device, self.dtype_).expand(*self.batch_size, hours).clone()
+
+
+    @property
+    def episode_steps(self) -> int:
+        """Control steps (hours) of an episode: the task env's steps, the name the evaluation reads."""
+        return self.episode_hours
+
+    @staticmethod
+    def _noise_seed(seed: int | None) -> int:
+        return (0 if seed is None else int(seed)) + 104_729  # its own stream, apart from the setpoint draws
 
     # ---------------------------------------------------------------- specs
     def _make_specs(self) -> None:
@@ -380,7 +366,9 @@ class PSVInterfaceEnv(EnvBase):
         def fractions():
             return Bounded(0.0, 1.0, shape=(*shape, N_CLASSES), dtype=dt, device=dev)
 
-        f_t_lo, f_t_hi = ((1 + s * self.gains.bound) * p.tailings_flow for s in (-1, 1))  # eq 4.49
+        def count():
+            return Unbounded(shape=(*shape, 1), dtype=torch.int64, device=dev)
+
         self.observation_spec = Composite(
             plant=Composite(
                 froth_volume=scalar(0.0, p.settling_volume),
@@ -390,36 +378,22 @@ class PSVInterfaceEnv(EnvBase):
                 tailings=fractions(),
                 mixer=fractions(),
                 F_m=scalar(*self.middlings_bounds),
-                F_t=scalar(f_t_lo, f_t_hi),
+                F_t=scalar(*self.tailings_bounds),
                 shape=shape,
             ),
             measurement=Composite(
-                interface=scalar(),
-                interface_change=scalar(),
-                tailings_density=scalar(),
-                recovery_rate=scalar(),
-                froth_flow=scalar(),
-                ore_bitumen=scalar(),
-                bitumen_in=scalar(),
-                bitumen_froth=scalar(),
-                froth_water_solids=scalar(),
-                bitumen_held_change=scalar(),
-                froth_bitumen_change=scalar(),
-                recovery_rate_window=scalar(),
-                recovery_rate_corrected=scalar(),
-                tailings_density_max=scalar(),
-                interface_min=scalar(),
-                interface_max=scalar(),
-                flow_cut=scalar(),
+                **{key: scalar() for key in _MEASUREMENTS},
                 shape=shape,
             ),
-            setpoint=Composite(interface=scalar(), interface_error=scalar(), tailings_density=scalar(), shape=shape),
-            controller=Composite(density_error=scalar(), shape=shape),
-            expert=Composite(action=scalar(-1.0, 1.0), shape=shape),
-            time_step=Unbounded(shape=(*shape, 1), dtype=torch.int64, device=dev),
+            setpoint=Composite(interface=scalar(), tailings_density=scalar(), shape=shape),
+            time_step=count(),
+            clock=Composite(plant_step=count(), shape=shape),
             shape=shape,
         )
-        self.action_spec = Bounded(-1.0, 1.0, shape=(*shape, 1), dtype=dt, device=dev)
+        self.action_spec = Composite(
+            command=Composite(F_m=scalar(*self.middlings_bounds), F_t=scalar(*self.tailings_bounds), shape=shape),
+            shape=shape,
+        )
         self.reward_spec = Unbounded(shape=(*shape, 1), dtype=dt, device=dev)
         self.done_spec = Composite(
             done=Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=dev),
@@ -455,200 +429,49 @@ class PSVInterfaceEnv(EnvBase):
             levels = torch.stack(columns, dim=-1)
         return levels.repeat_interleave(period, dim=-1)[:, :hours].to(self.device, self.dtype_)
 
-    def _ore_at(self, time_step: torch.Tensor, minute: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Ore fractions ``[*B, 6]`` and flow ``[*B]`` at minute ``minute`` of each copy's hour."""
+    def _ore_at(self, time_step: torch.Tensor, minute) -> tuple[torch.Tensor, torch.Tensor]:
+        """Ore fractions ``[*B, 6]`` and flow ``[*B]`` at plant step ``minute`` of control step ``time_step``.
+
+        ``minute``: an int or a tensor like ``time_step``. White noise draws from its own
+        stream, once per call, on the env's clock (``_steps_taken``), not the copy's.
+        """
         shape = self.batch_size
         flow = self._coeffs.area.new_full(shape, self.plant.ore_flow)
         if self._noise is not None:
-            fractions, _ = self._noise(self._hours_stepped, minute)
+            fractions, _ = self._noise(self._steps_taken // self.steps_per_hour, 0)
             return fractions.to(self.device, self.dtype_), flow
         if self._profile is None:
             return self._constant_ore, flow
         times, bitumen, flows = self._profile
-        t = time_step.reshape(shape).to(torch.float64) + minute / self.steps_per_hour
-        idx = torch.searchsorted(times, t.reshape(-1), right=True).reshape(shape) - 1  # zero-order hold
+        idx = self._profile_index(time_step, minute)
         fractions = ore_fractions(self.plant, bitumen[idx], dtype=torch.float64).to(self.dtype_)
         if flows is not None:
             flow = flows[idx]
         return fractions, flow
 
-    def _expert_move(
-        self, level: torch.Tensor, setpoint: torch.Tensor, previous_level: torch.Tensor, previous_setpoint: torch.Tensor
-    ) -> torch.Tensor:
-        """The interface PI's normalised move (:func:`~psvrl.controllers.psv_pi.interface_move`).
+    def _profile_index(self, time_step: torch.Tensor, minute) -> torch.Tensor:
+        shape = self.batch_size
+        if isinstance(minute, torch.Tensor):
+            minute = minute.reshape(shape).to(torch.float64)
+        t = time_step.reshape(shape).to(torch.float64) + minute / self.steps_per_hour
+        return torch.searchsorted(self._profile[0], t.reshape(-1), right=True).reshape(shape) - 1  # zero-order hold
 
-        Levels are in thesis m; the gains of :class:`PSVPIGains` are per model metre.
+    def least_feed(self, tensordict, steps: int) -> torch.Tensor:
+        """The least feed flow F_fd = F_ore + F_fl (m^3/s, ``[*B, 1]``) over the coming ``steps`` plant steps.
+
+        Known ahead: the ore flow is constant or a profile's (the noise moves the grade only).
         """
-        g, per_metre = self.gains, self.plant.thesis_level_per_metre
-        move = interface_move(
-            g.interface_kp, g.interface_ti, g.interface_setpoint_weight,
-            level / per_metre, previous_level / per_metre, setpoint / per_metre, previous_setpoint / per_metre,
-        )  # fmt: skip
-        return (move / self.action_flow).clamp(-1.0, 1.0)
-
-    def _observe(
-        self,
-        state: PSVState,
-        inputs: PSVInputs,
-        time_step: torch.Tensor,
-        previous_level: torch.Tensor | None,
-        previous_error: torch.Tensor | None,
-        ore_bitumen: torch.Tensor,
-    ) -> dict:
-        o = outputs(state, inputs, self._coeffs)
-        level = self._thesis_level(state.froth_volume.unsqueeze(-1))
-        setpoint = self._setpoint_at(time_step)
-        error = level - setpoint  # eq 4.35
-        return {
-            ("measurement", "interface"): level,
-            ("measurement", "interface_change"): (
-                torch.zeros_like(level) if previous_level is None else level - previous_level
-            ),
-            ("measurement", "tailings_density"): o.tailings_density.unsqueeze(-1),
-            ("measurement", "recovery_rate"): o.recovery_rate.unsqueeze(-1),
-            ("measurement", "froth_flow"): o.froth_flow.unsqueeze(-1),
-            ("measurement", "ore_bitumen"): ore_bitumen,
-            ("setpoint", "interface"): setpoint,
-            ("setpoint", "interface_error"): error,
-            ("setpoint", "tailings_density"): torch.full_like(level, self.density_setpoint),
-            ("expert", "action"): self._expert_move(
-                level,
-                setpoint,
-                level if previous_level is None else previous_level,
-                # the setpoint the previous hour ran for: I_prev - e_prev (eq 4.35)
-                setpoint if previous_error is None else previous_level - previous_error,
-            ),
-        }
-
-    def _setpoint_at(self, time_step: torch.Tensor) -> torch.Tensor:
-        idx = time_step.clamp_max(self.episode_hours - 1)  # past the schedule's end the last value holds
-        return torch.gather(self.schedule, -1, idx)
-
-    @staticmethod
-    def _plant_entries(state: PSVState, f_m: torch.Tensor, f_t: torch.Tensor) -> dict:
-        return {
-            ("plant", "froth_volume"): state.froth_volume.unsqueeze(-1),
-            ("plant", "middlings_volume"): state.middlings_volume.unsqueeze(-1),
-            ("plant", "froth"): state.froth,
-            ("plant", "middlings"): state.middlings,
-            ("plant", "tailings"): state.tailings,
-            ("plant", "mixer"): state.mixer,
-            ("plant", "F_m"): f_m,
-            ("plant", "F_t"): f_t,
-        }
-
-    @staticmethod
-    def _state_of(td: TensorDictBase) -> PSVState:
-        plant = td.get("plant")
-        return PSVState(
-            plant.get("froth_volume").squeeze(-1),
-            plant.get("middlings_volume").squeeze(-1),
-            plant.get("froth"),
-            plant.get("middlings"),
-            plant.get("tailings"),
-            plant.get("mixer"),
-        )
-
-    # ---------------------------------------------------------------- EnvBase API
-    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
-        shape, dev, dt = self.batch_size, self.device, self.dtype_
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict["_reset"].reshape(shape)
+        shape = self.batch_size
+        if self._profile is None or self._profile[2] is None:
+            least = self._coeffs.area.new_full(shape, self.plant.ore_flow)
         else:
-            mask = torch.ones(shape, dtype=torch.bool, device=dev)
-        flat_mask = mask.reshape(-1)
-        n = int(flat_mask.sum())
-        numel = shape.numel()
-
-        # fresh rows: nominal steady state, the froth volume at the start level
-        nominal_level = torch.full((n,), self.plant.thesis_level_nominal, dtype=torch.float64)
-        if self.initial == "random":
-            low, high = self.setpoint_range
-            start_level = low + (high - low) * torch.rand(n, generator=self._generator, dtype=torch.float64)
-        else:
-            start_level = nominal_level
-        if self._fixed_schedule is not None:
-            new_schedule = self._fixed_schedule.reshape(numel, -1)[flat_mask]
-        else:
-            new_schedule = self._random_schedules(start_level)
-        p = self.plant
-        froth_thickness = p.froth_thickness + (start_level - p.thesis_level_nominal) / p.thesis_level_per_metre
-        froth_volume = (froth_thickness * self.plant.area).to(dev, dt)
-        fresh = PSVState(
-            froth_volume,
-            self._nominal_state.middlings_volume + self._nominal_state.froth_volume - froth_volume,
-            *(x.expand(n, N_CLASSES) for x in self._nominal_state[2:]),
-        )
-
-        has_state = tensordict is not None and ("plant", "froth_volume") in tensordict.keys(True)
-        keep_old = has_state and not bool(mask.all())
-        if keep_old:
-            state = self._state_of(tensordict)
-            state = PSVState(*(x.reshape(numel, *x.shape[len(shape):]).clone() for x in state))
-            f_m = tensordict["plant", "F_m"].reshape(numel, 1).clone()
-            f_t = tensordict["plant", "F_t"].reshape(numel, 1).clone()
-            t = tensordict["time_step"].reshape(numel, 1).clone()
-            density_error = tensordict["controller", "density_error"].reshape(numel, 1).clone()
-        else:
-            state = PSVState(*(torch.zeros(numel, *x.shape[1:], dtype=dt, device=dev) for x in fresh))
-            f_m = torch.zeros(numel, 1, dtype=dt, device=dev)
-            f_t = torch.zeros_like(f_m)
-            t = torch.zeros(numel, 1, dtype=torch.int64, device=dev)
-            density_error = torch.zeros_like(f_m)
-        # the schedules live here, not in the tensordict: a partial reset keeps the other rows'
-        # (TorchRL's reset hands `_reset` without the observations, so has_state is False then)
-        schedule = self.schedule.reshape(numel, -1).clone()
-        for old, new in zip(state, fresh):
-            old[flat_mask] = new
-        f_m[flat_mask] = self.nominal_middlings_flow
-        f_t[flat_mask] = self.nominal_tailings_flow
-        t[flat_mask] = 0
-        schedule[flat_mask] = new_schedule
-        self.schedule = schedule.reshape(*shape, self.episode_hours)
-        state = PSVState(*(x.reshape(torch.Size([*shape, *x.shape[1:]])) for x in state))
-        f_m, f_t, t = f_m.reshape(*shape, 1), f_t.reshape(*shape, 1), t.reshape(*shape, 1)
-        density_error = density_error.reshape(*shape, 1)
-
-        if self._noise is None:
-            fractions, flow = self._ore_at(t, 0)
-        else:  # the nominal grade: a reset draws no noise, so kept rows see the same noise stream
-            fractions, flow = self._constant_ore, self._coeffs.area.new_full(shape, self.plant.ore_flow)
-        inputs = self._inputs(f_m, f_t, flow, fractions)
-        obs = self._observe(state, inputs, t, None, None, fractions[..., BITUMEN].sum(-1, keepdim=True))
-        # no hour run yet: empty integrals; the window RRs start at eq 4.13, the rest at the state
-        zero = torch.zeros_like(obs["measurement", "interface"])
-        rr = obs["measurement", "recovery_rate"]
-        obs.update(
-            {
-                ("measurement", "bitumen_in"): zero,
-                ("measurement", "bitumen_froth"): zero.clone(),
-                ("measurement", "froth_water_solids"): zero.clone(),
-                ("measurement", "bitumen_held_change"): zero.clone(),
-                ("measurement", "froth_bitumen_change"): zero.clone(),
-                ("measurement", "recovery_rate_window"): rr.clone(),
-                ("measurement", "recovery_rate_corrected"): rr.clone(),
-                ("measurement", "tailings_density_max"): obs["measurement", "tailings_density"].clone(),
-                ("measurement", "interface_min"): obs["measurement", "interface"].clone(),
-                ("measurement", "interface_max"): obs["measurement", "interface"].clone(),
-                ("measurement", "flow_cut"): zero.clone(),
-            }
-        )
-        # a fresh row's PI memory is its present error (no kick on its first move)
-        fresh_density_error = obs["measurement", "tailings_density"] - self.density_setpoint
-        density_error = torch.where(mask.unsqueeze(-1), fresh_density_error, density_error)
-        if keep_old:  # kept rows: every observed value exactly as it was
-            keep = ~mask.unsqueeze(-1)
-            for key in obs:
-                obs[key] = torch.where(keep, tensordict[key], obs[key])
-        out = {
-            **self._plant_entries(state, f_m, f_t),
-            **obs,
-            ("controller", "density_error"): density_error,
-            "time_step": t,
-            "done": torch.zeros(*shape, 1, dtype=torch.bool, device=dev),
-            "terminated": torch.zeros(*shape, 1, dtype=torch.bool, device=dev),
-        }
-        return TensorDict(out, batch_size=shape, device=dev)
+            n = tensordict.get(("clock", "plant_step")).reshape(shape)
+            ahead = n.unsqueeze(0) + torch.arange(steps, device=n.device).reshape(steps, *([1] * len(shape)))
+            hour, minute = ahead // self.steps_per_hour, ahead % self.steps_per_hour
+            t = hour.to(torch.float64) + minute.to(torch.float64) / self.steps_per_hour
+            idx = torch.searchsorted(self._profile[0], t.reshape(-1), right=True).reshape(ahead.shape) - 1
+            least = self._profile[2][idx].amin(0)
+        return least.unsqueeze(-1) + self.plant.flood_flow
 
     def _inputs(self, f_m: torch.Tensor, f_t: torch.Tensor, ore_flow: torch.Tensor, ore: torch.Tensor) -> PSVInputs:
         flood = torch.full_like(ore_flow, self.plant.flood_flow)
@@ -671,108 +494,299 @@ class PSVInterfaceEnv(EnvBase):
         )
         return froth.unsqueeze(-1), plant.unsqueeze(-1)
 
-    def _cut_to_feed(
-        self, f_m: torch.Tensor, f_t: torch.Tensor, feed: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Effective (F_m, F_t) with F_f = F_fd - F_m - F_t >= 0 (§4.2.5), and the flow cut (m^3/s).
+    def _tailings_density(self, state: PSVState) -> torch.Tensor:
+        """eq 4.6 for the tailings (kg/m^3, ``[*B, 1]``), as :func:`outputs` gives it, without the rates."""
+        return self._coeffs.rho_water.unsqueeze(-1) + (state.tailings * self._excess_tailings).sum(-1, keepdim=True)
 
-        The vessel cannot deliver more than its feed: F_t (the sanding loop, §4.4.4) is kept
-        first, F_m gives way. ``feed`` is the least feed flow of the coming hour, so the cut
-        holds for every minute of it (the plant's own starving never acts then).
+    def _setpoint_at(self, time_step: torch.Tensor) -> torch.Tensor:
+        idx = time_step.clamp_max(self.episode_hours - 1)  # past the schedule's end the last value holds
+        return torch.gather(self.schedule, -1, idx)
+
+    @staticmethod
+    def _state_of(values) -> PSVState:
+        return PSVState(
+            values[_PLANT_FROTH_VOLUME].squeeze(-1),
+            values[_PLANT_MIDDLINGS_VOLUME].squeeze(-1),
+            values[("plant", "froth")],
+            values[("plant", "middlings")],
+            values[("plant", "tailings")],
+            values[("plant", "mixer")],
+        )
+
+    @staticmethod
+    def _write_state(values: dict, state: PSVState) -> None:
+        values[_PLANT_FROTH_VOLUME] = state.froth_volume.unsqueeze(-1)
+        values[_PLANT_MIDDLINGS_VOLUME] = state.middlings_volume.unsqueeze(-1)
+        values["plant", "froth"] = state.froth
+        values["plant", "middlings"] = state.middlings
+        values["plant", "tailings"] = state.tailings
+        values["plant", "mixer"] = state.mixer
+
+    # ---------------------------------------------------------------- the step, on dicts
+    def advance(self, values: dict) -> dict:
+        """One plant step from ``values`` (see :class:`~psvrl.envs.transforms.InnerStepper`).
+
+        Writes the state (privately, ``"_state"``), the step's inputs (``"_inputs"``), the
+        clock and what every plant step measures cheaply (interface, tailings density, the
+        step's bitumen and froth volumes, the ore grade); :meth:`observe` the rest.
         """
-        f_t_eff = torch.minimum(f_t, feed)
-        f_m_eff = torch.minimum(f_m, feed - f_t_eff)
-        return f_m_eff, f_t_eff, (f_m - f_m_eff) + (f_t - f_t_eff)
+        state = values.get("_state")
+        if state is None:
+            state = self._state_of(values)
+        clock = values[_CLOCK]
+        if self._profile is None:
+            fractions, flow = self._ore_at(None, 0)
+        else:
+            fractions, flow = self._ore_at(clock // self.steps_per_hour, clock % self.steps_per_hour)
+        inputs = self._inputs(values[_COMMAND_F_M], values[_COMMAND_F_T], flow, fractions)
+        state, flows = step_from_coefficients(state, inputs, self._coeffs, self.plant_dt, self.substeps)
+        self._steps_taken += 1
+        values["_state"], values["_inputs"] = state, inputs
+        values[_CLOCK] = clock + 1
+        values["measurement", "ore_bitumen"] = fractions[..., BITUMEN].sum(-1, keepdim=True)
+        values["measurement", "bitumen_in"] = flows.ore_in[..., BITUMEN].sum(-1, keepdim=True)
+        values["measurement", "bitumen_froth"] = flows.froth_out[..., BITUMEN].sum(-1, keepdim=True)
+        values["measurement", "froth_volume_out"] = flows.froth_volume_out.unsqueeze(-1)
+        values[_TAILINGS_DENSITY] = self._tailings_density(state)
+        values[_INTERFACE] = self._thesis_level(state.froth_volume.unsqueeze(-1))
+        return values
+
+    def observe(self, values: dict) -> dict:
+        """The rest of the observation after :meth:`advance`: rates, holdups, setpoints, reward."""
+        state, inputs = values.pop("_state"), values.pop("_inputs")
+        self._write_state(values, state)
+        values["plant", "F_m"] = values[_COMMAND_F_M]
+        values["plant", "F_t"] = values[_COMMAND_F_T]
+        time_step = values[_CLOCK] // self.steps_per_hour
+        # eq 4.37 with the setpoint the step was run for (the input's)
+        values["reward"] = -(values[_INTERFACE] - values[_SETPOINT]).abs()
+        self._measure(values, state, inputs, time_step)
+        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        values["done"], values["terminated"] = done, done.clone()
+        return values
+
+    def _measure(self, values: dict, state: PSVState, inputs: PSVInputs, time_step: torch.Tensor) -> None:
+        o = outputs(state, inputs, self._coeffs)
+        values["measurement", "recovery_rate"] = o.recovery_rate.unsqueeze(-1)
+        values["measurement", "froth_flow"] = o.froth_flow.unsqueeze(-1)
+        froth, plant = self._bitumen_held(state)
+        values["measurement", "froth_bitumen_holdup"], values["measurement", "bitumen_holdup"] = froth, plant
+        values["time_step"] = time_step
+        values[_SETPOINT] = self._setpoint_at(time_step)
+        values["setpoint", "tailings_density"] = torch.full_like(values[_INTERFACE], self.density_setpoint)
+
+    # ---------------------------------------------------------------- EnvBase API
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        shape, dev, dt = self.batch_size, self.device, self.dtype_
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict["_reset"].reshape(shape)
+        else:
+            mask = torch.ones(shape, dtype=torch.bool, device=dev)
+        flat_mask = mask.reshape(-1)
+        n = int(flat_mask.sum())
+        numel = shape.numel()
+
+        # reset rows: nominal steady state, the froth volume at the start level. Every other row
+        # comes back nominal too: TorchRL's reset keeps their observations (the env keeps none)
+        nominal_level = torch.full((n,), self.plant.thesis_level_nominal, dtype=torch.float64)
+        if self.initial == "random":
+            low, high = self.setpoint_range
+            start_level = low + (high - low) * torch.rand(n, generator=self._generator, dtype=torch.float64)
+        else:
+            start_level = nominal_level
+        if self._fixed_schedule is not None:
+            new_schedule = self._fixed_schedule.reshape(numel, -1)[flat_mask]
+        else:
+            new_schedule = self._random_schedules(start_level)
+        p = self.plant
+        froth_thickness = p.froth_thickness + (start_level - p.thesis_level_nominal) / p.thesis_level_per_metre
+        froth_volume = self._nominal_state.froth_volume.expand(numel).clone()
+        froth_volume[flat_mask] = (froth_thickness * self.plant.area).to(dev, dt)
+        state = PSVState(
+            froth_volume,
+            self._nominal_state.middlings_volume + self._nominal_state.froth_volume - froth_volume,
+            *(x.expand(numel, N_CLASSES).clone() for x in self._nominal_state[2:]),
+        )
+        # the schedules live here, not in the tensordict: a partial reset keeps the other rows'
+        schedule = self.schedule.reshape(numel, -1).clone()
+        schedule[flat_mask] = new_schedule
+        self.schedule = schedule.reshape(*shape, self.episode_hours)
+        state = PSVState(*(x.reshape(torch.Size([*shape, *x.shape[1:]])) for x in state))
+        f_m = torch.full((*shape, 1), self.nominal_middlings_flow, dtype=dt, device=dev)
+        f_t = torch.full((*shape, 1), self.nominal_tailings_flow, dtype=dt, device=dev)
+        clock = torch.zeros(*shape, 1, dtype=torch.int64, device=dev)
+
+        if self._noise is None:
+            fractions, flow = self._ore_at(clock, 0)
+        else:  # the nominal grade: a reset draws no noise, so kept rows see the same noise stream
+            fractions, flow = self._constant_ore, self._coeffs.area.new_full(shape, self.plant.ore_flow)
+        inputs = self._inputs(f_m, f_t, flow, fractions)
+        zero = torch.zeros(*shape, 1, dtype=dt, device=dev)
+        values = {
+            _CLOCK: clock,
+            ("plant", "F_m"): f_m,
+            ("plant", "F_t"): f_t,
+            ("measurement", "ore_bitumen"): fractions[..., BITUMEN].sum(-1, keepdim=True),
+            # no step run yet: nothing in or out
+            ("measurement", "bitumen_in"): zero,
+            ("measurement", "bitumen_froth"): zero.clone(),
+            ("measurement", "froth_volume_out"): zero.clone(),
+            _TAILINGS_DENSITY: self._tailings_density(state),
+            _INTERFACE: self._thesis_level(state.froth_volume.unsqueeze(-1)),
+        }
+        self._write_state(values, state)
+        self._measure(values, state, inputs, clock // self.steps_per_hour)
+        values["done"] = torch.zeros(*shape, 1, dtype=torch.bool, device=dev)
+        values["terminated"] = values["done"].clone()
+        return TensorDict(_nested(values), batch_size=shape, device=dev)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = self._state_of(tensordict)
-        t = tensordict.get("time_step")
-        action = tensordict.get("action").clamp(-1.0, 1.0)
-        f_m = (tensordict["plant", "F_m"] + action * self.action_flow).clamp(*self.middlings_bounds)  # eqs 4.32-4.33
-
-        density = tensordict["measurement", "tailings_density"]
-        density_error = density - self.density_setpoint
-        f_t = tensordict["plant", "F_t"]
-        if self.density_control == "pi":
-            zero = torch.zeros_like(density)
-            started = torch.ones(density.shape, dtype=torch.bool, device=self.device)
-            memory = PSVPIState(zero, zero, tensordict["controller", "density_error"], started)
-            setpoint = torch.full_like(density, self.density_setpoint)
-            _, f_t, _ = self._density_pi(memory, zero, zero, density, setpoint, f_m, f_t)  # only its F_t is used
-
-        # the hour's ore, drawn in minute order (the same stream as drawing it minute by minute)
-        ore = [self._ore_at(t, minute) for minute in range(self.steps_per_hour)]
-        least_feed = torch.stack([flow for _, flow in ore]).amin(0).unsqueeze(-1) + self.plant.flood_flow
-        f_m, f_t, flow_cut = self._cut_to_feed(f_m, f_t, least_feed)
-
-        c = self._coeffs
-        froth_before, held_before = self._bitumen_held(state)
-        ore_bitumen = torch.zeros_like(f_m)
-        bitumen_in = torch.zeros_like(f_m)
-        bitumen_froth = torch.zeros_like(f_m)
-        froth_out = torch.zeros_like(f_m)
-        excess_t = c.species_excess[..., 0, :]
-        rho_t_max = tensordict["measurement", "tailings_density"]
-        level_min = level_max = tensordict["measurement", "interface"]
-        for fractions, flow in ore:
-            inputs = self._inputs(f_m, f_t, flow, fractions)
-            ore_bitumen = ore_bitumen + fractions[..., BITUMEN].sum(-1, keepdim=True)
-            state, flows = step_from_coefficients(state, inputs, c, self.plant_dt, self.substeps)
-            bitumen_in = bitumen_in + flows.ore_in[..., BITUMEN].sum(-1, keepdim=True)
-            bitumen_froth = bitumen_froth + flows.froth_out[..., BITUMEN].sum(-1, keepdim=True)
-            froth_out = froth_out + flows.froth_volume_out.unsqueeze(-1)
-            rho_t = c.rho_water.unsqueeze(-1) + (state.tailings * excess_t).sum(-1, keepdim=True)  # eq 4.6
-            level = self._thesis_level(state.froth_volume.unsqueeze(-1))
-            rho_t_max = torch.maximum(rho_t_max, rho_t)
-            level_min, level_max = torch.minimum(level_min, level), torch.maximum(level_max, level)
-        self._hours_stepped += 1
-        froth_after, held_after = self._bitumen_held(state)
-        froth_change, held_change = froth_after - froth_before, held_after - held_before
-
-        t_next = t + 1
-        obs = self._observe(
-            state,
-            inputs,
-            t_next,
-            tensordict["measurement", "interface"],
-            tensordict["setpoint", "interface_error"],
-            ore_bitumen / self.steps_per_hour,
-        )
-        # RR over the 2 h supervisory step (§4.3.6 lab sample): this hour and the previous one
-        window_in = bitumen_in + tensordict["measurement", "bitumen_in"]
-        window_froth = bitumen_froth + tensordict["measurement", "bitumen_froth"]
-        window_froth_change = froth_change + tensordict["measurement", "froth_bitumen_change"]
-        obs.update(
-            {
-                ("measurement", "bitumen_in"): bitumen_in,
-                ("measurement", "bitumen_froth"): bitumen_froth,
-                ("measurement", "froth_water_solids"): froth_out - bitumen_froth,
-                ("measurement", "bitumen_held_change"): held_change,
-                ("measurement", "froth_bitumen_change"): froth_change,
-                ("measurement", "recovery_rate_window"): window_froth / window_in,
-                ("measurement", "recovery_rate_corrected"): (window_froth + window_froth_change) / window_in,
-                ("measurement", "tailings_density_max"): rho_t_max,
-                ("measurement", "interface_min"): level_min,
-                ("measurement", "interface_max"): level_max,
-                ("measurement", "flow_cut"): flow_cut,
-            }
-        )
-        # eq 4.37 with the setpoint this hour was run for
-        tracking = (obs["measurement", "interface"] - tensordict["setpoint", "interface"]).abs()
-        reward = -(tracking + self.reward_lambda * action.abs())
-        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
-        out = {
-            **self._plant_entries(state, f_m, f_t),
-            **obs,
-            ("controller", "density_error"): density_error,
-            "time_step": t_next,
-            "reward": reward,
-            "done": done,
-            "terminated": done.clone(),
-        }
-        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+        values = {k: tensordict.get(k) for k in _STEP_INPUTS}
+        values = self.observe(self.advance(values))
+        del values[_COMMAND_F_M], values[_COMMAND_F_T]  # inputs, not observations
+        return TensorDict(_nested(values), batch_size=self.batch_size, device=self.device)
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
         if self._noise is not None:
             self._noise.generator.manual_seed(self._noise_seed(seed))
+
+
+def _nested(values: dict) -> dict:
+    """``{("a", "b"): x}`` -> ``{"a": {"b": x}}`` (TensorDict builds faster from nested dicts)."""
+    out: dict = {}
+    for key, value in values.items():
+        if isinstance(key, tuple):
+            node = out
+            for part in key[:-1]:
+                node = node.setdefault(part, {})
+            node[key[-1]] = value
+        else:
+            out[key] = value
+    return out
+
+
+_PLANT_FROTH_VOLUME = ("plant", "froth_volume")
+_PLANT_MIDDLINGS_VOLUME = ("plant", "middlings_volume")
+_COMMAND_F_M, _COMMAND_F_T = ("command", "F_m"), ("command", "F_t")
+_CLOCK = ("clock", "plant_step")
+_INTERFACE = ("measurement", "interface")
+_TAILINGS_DENSITY = ("measurement", "tailings_density")
+_SETPOINT = ("setpoint", "interface")
+_MEASUREMENTS = (
+    "interface",
+    "tailings_density",
+    "recovery_rate",
+    "froth_flow",
+    "ore_bitumen",
+    "bitumen_in",
+    "bitumen_froth",
+    "froth_volume_out",
+    "froth_bitumen_holdup",
+    "bitumen_holdup",
+)
+# what a step reads: the state, the clock, the commands and the setpoint it runs for
+_STEP_INPUTS = (
+    _PLANT_FROTH_VOLUME,
+    _PLANT_MIDDLINGS_VOLUME,
+    ("plant", "froth"),
+    ("plant", "middlings"),
+    ("plant", "tailings"),
+    ("plant", "mixer"),
+    _CLOCK,
+    _COMMAND_F_M,
+    _COMMAND_F_T,
+    _SETPOINT,
+)
+
+
+# ----------------------------------------------------------------------------- the hour's PSV parts
+class FeedCut(Transform):
+    """Cuts the held F_m and F_t commands so that F_f = F_fd - F_m - F_t >= 0 over a whole block (§4.2.5).
+
+    The vessel cannot deliver more than its feed: F_t (the sanding loop, §4.4.4) is kept
+    first, F_m gives way. The feed is the least of the coming ``steps`` plant steps
+    (:meth:`PSVPlantEnv.least_feed`), so the cut flows hold for the whole block (the plant's
+    own starving never acts then) and the effective flows are what the env applies and
+    observes (and what the next move starts from). The cut is ``("measurement", "flow_cut")``
+    (m^3/s, 0 at reset). Place it after the transforms that write the commands' producers
+    (an incremental action, the sanding PI) in the Compose, i.e. nearer the plant.
+    """
+
+    def __init__(self, steps: int, commands=(_COMMAND_F_M, _COMMAND_F_T), out_key=("measurement", "flow_cut")) -> None:
+        super().__init__(in_keys=[], out_keys=[out_key])
+        self.steps, self.commands, self.out_key = int(steps), tuple(commands), out_key
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        feed = self.parent.base_env.least_feed(tensordict, self.steps)
+        f_m, f_t = (tensordict.get(k) for k in self.commands)
+        f_t_eff = torch.minimum(f_t, feed)
+        f_m_eff = torch.minimum(f_m, feed - f_t_eff)
+        tensordict.set(self.commands[0], f_m_eff)
+        tensordict.set(self.commands[1], f_t_eff)
+        tensordict.set("_flow_cut", (f_m - f_m_eff) + (f_t - f_t_eff))  # read back in _step
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(self.out_key, tensordict.get("_flow_cut"))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        fresh = torch.zeros_like(tensordict_reset.get(_INTERFACE))
+        tensordict_reset.set(self.out_key, kept_on_partial_reset(tensordict, self.out_key, fresh))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec):
+        observation_spec[self.out_key] = observation_spec[_INTERFACE].clone()
+        return observation_spec
+
+
+class RecoveryWindow(Transform):
+    """Recovery over the 2 h supervisory step (§4.3.6 lab sample) and the froth's load, per control step.
+
+    From the hour's sums (:class:`~psvrl.envs.transforms.MultiRateHold`) and holdup changes
+    (:class:`~psvrl.envs.transforms.StepChange`) of this step and the previous one:
+    ``recovery_rate_window`` = bitumen out with the froth / bitumen in with the ore, and
+    ``recovery_rate_corrected`` = the same with the froth holdup change added to the froth's
+    output, so a drawdown shows as what it is; after a reset the first hour only, and eq 4.13
+    at the reset itself. ``froth_water_solids``: m^3 of water and solids out with the froth
+    over the step (the froth-treatment load of the economic objective; 0 at reset).
+    """
+
+    _M = "measurement"
+
+    def __init__(self) -> None:
+        m = self._M
+        super().__init__(
+            in_keys=[(m, "bitumen_in"), (m, "bitumen_froth"), (m, "froth_bitumen_change"), (m, "froth_volume_out")],
+            out_keys=[(m, "froth_water_solids"), (m, "recovery_rate_window"), (m, "recovery_rate_corrected")],
+        )
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        m = self._M
+        bitumen_froth = next_tensordict[m, "bitumen_froth"]
+        window_in = next_tensordict[m, "bitumen_in"] + tensordict[m, "bitumen_in"]
+        window_froth = bitumen_froth + tensordict[m, "bitumen_froth"]
+        window_froth_change = next_tensordict[m, "froth_bitumen_change"] + tensordict[m, "froth_bitumen_change"]
+        next_tensordict.set((m, "froth_water_solids"), next_tensordict[m, "froth_volume_out"] - bitumen_froth)
+        next_tensordict.set((m, "recovery_rate_window"), window_froth / window_in)
+        next_tensordict.set((m, "recovery_rate_corrected"), (window_froth + window_froth_change) / window_in)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        m = self._M
+        rr = tensordict_reset[m, "recovery_rate"]
+        fresh = {
+            (m, "froth_water_solids"): torch.zeros_like(rr),
+            (m, "recovery_rate_window"): rr.clone(),
+            (m, "recovery_rate_corrected"): rr.clone(),
+        }
+        for key, value in fresh.items():
+            tensordict_reset.set(key, kept_on_partial_reset(tensordict, key, value))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec):
+        like = observation_spec[_INTERFACE]
+        for key in self.out_keys:
+            observation_spec[key] = like.clone()
+        return observation_spec

@@ -1,9 +1,15 @@
 """The PSV interface-level task (thesis §4.3.5): its config schema and its env factory.
 
-:func:`make_psv_env` builds :class:`~psvrl.envs.psv.PSVInterfaceEnv` and the transforms the
-task needs (step counting with truncation at the episode length, the flat actor input, a
-fixed normalisation, reward sums), as :func:`psvrl.envs.factory.make_qt_env` does for the
-quadruple tank. :class:`PSVTaskConfig` is the task's typed schema.
+:func:`make_psv_env` builds the plant env at its own rate (:class:`~psvrl.envs.psv.PSVPlantEnv`,
+one step = one 1-minute iteration), the transforms that make its hour
+(:func:`psv_hour_transforms`: the hold of the hour's flows with the hour's aggregates, the
+agent's incremental F_m move, the sanding PI and the expert's move as controllers in the
+loop, the flow cut, the hour's balances) and the transforms the task needs (step counting
+with truncation at the episode length, the flat actor input, a fixed normalisation, reward
+sums), as :func:`psvrl.envs.factory.make_qt_env` does for the quadruple tank.
+:func:`make_psv_hour_env` is the hour alone (the env's keyword arguments, for scripts and
+tests). :class:`PSVTaskConfig` is the task's typed schema. The layout is drawn in
+``docs/psv_model.md`` ("The task env: an hour of transforms").
 """
 
 from __future__ import annotations
@@ -17,10 +23,21 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
+from torchrl.data import Bounded, Unbounded
+from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, Transform, TransformedEnv
 
+from psvrl.controllers.psv_pi import PSVDensityLoop, PSVDensityLoopInit, PSVInterfaceExpert, PSVPIGains
 from psvrl.envs.plants.psv import PSVParams
-from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, SPREAD_FIELDS, PSVInterfaceEnv, read_level_schedule_csv
+from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, SPREAD_FIELDS, FeedCut, PSVPlantEnv, RecoveryWindow, read_level_schedule_csv
+from psvrl.envs.transforms import (
+    ActionPenalty,
+    Aggregate,
+    ControllerInLoop,
+    IncrementalAction,
+    MultiRateHold,
+    StepChange,
+    TrackingError,
+)
 
 __all__ = [
     "PSV_CRITIC_OBSERVATIONS",
@@ -28,6 +45,9 @@ __all__ = [
     "PSVPlantConfig",
     "PSVTaskConfig",
     "make_psv_env",
+    "make_psv_hour_env",
+    "psv_hour_transforms",
+    "psv_pi_gains",
     "psv_observation_norm",
     "psv_plant_params",
     "psv_spread_params",
@@ -200,7 +220,7 @@ def make_psv_env(
     if not 0.0 <= spread < 1.0:
         raise ValueError(f"task.param_spread={spread!r} must lie in [0, 1)")
     copies = psv_spread_params(params, num_envs, spread, seed) if spread > 0 and num_envs else None
-    env = PSVInterfaceEnv(
+    base = PSVPlantEnv(
         params,
         batch_size=(num_envs,) if num_envs else (),
         episode_hours=int(task["episode_hours"]),
@@ -214,25 +234,29 @@ def make_psv_env(
         ore=task["ore"],
         ore_noise=float(task["ore_noise"]),
         ore_hold=task["ore_hold"],
-        density_control=task["density_control"],
         density_setpoint=float(task["density_setpoint"]),
-        action_scale=float(task["action_scale"]),
         middlings_bound=float(task["middlings_bound"]),
-        reward_lambda=float(task["reward_lambda"]),
         seed=seed,
         device=device,
         plant_copies=copies,
     )
+    hour = psv_hour_transforms(
+        base,
+        density_control=task["density_control"],
+        action_scale=float(task["action_scale"]),
+        reward_lambda=float(task["reward_lambda"]),
+    )
     keys = PSV_OBSERVATIONS[task["observation"]]
-    loc, scale = psv_observation_norm(keys, task, env.nominal_middlings_flow)
+    loc, scale = psv_observation_norm(keys, task, base.nominal_middlings_flow)
     transforms = [
+        *hour,
         StepCounter(max_steps=int(task["episode_hours"])),  # truncation at 4000 h (§4.4.2)
         CatTensors(in_keys=keys, out_key="observation", del_keys=False, sort=False),
         ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
     ]
     critic_keys = PSV_CRITIC_OBSERVATIONS[task["critic_observation"]]
     if critic_keys is not None:
-        c_loc, c_scale = psv_observation_norm(critic_keys, task, env.nominal_middlings_flow)
+        c_loc, c_scale = psv_observation_norm(critic_keys, task, base.nominal_middlings_flow)
         transforms += [
             CatTensors(in_keys=critic_keys, out_key="critic_observation", del_keys=False, sort=False),
             ObservationNorm(
@@ -240,4 +264,129 @@ def make_psv_env(
             ),
         ]
     transforms.append(RewardSum())
-    return TransformedEnv(env, Compose(*transforms))
+    return TransformedEnv(base, Compose(*transforms))
+
+
+# The hour's aggregates of the plant's 1-minute outputs (what the hourly observation says
+# about the 60 minutes under it): the in/out volumes summed, the ore grade averaged, the
+# extremes of the tailings density and the interface over every minute, the start included.
+PSV_HOUR_AGGREGATES = {
+    ("measurement", "bitumen_in"): "sum",
+    ("measurement", "bitumen_froth"): "sum",
+    ("measurement", "froth_volume_out"): "sum",
+    ("measurement", "ore_bitumen"): "mean",
+    ("measurement", "tailings_density_max"): Aggregate("max", ("measurement", "tailings_density"), include_start=True),
+    ("measurement", "interface_min"): Aggregate("min", ("measurement", "interface"), include_start=True),
+    ("measurement", "interface_max"): Aggregate("max", ("measurement", "interface"), include_start=True),
+}
+
+
+def psv_hour_transforms(
+    base: PSVPlantEnv,
+    *,
+    density_control: str = "pi",
+    pi_gains: PSVPIGains | None = None,
+    action_scale: float = 0.2,
+    reward_lambda: float = 0.0,
+) -> list[Transform]:
+    """The transforms that make one control step (1 h, §4.3.5) of the plant env ``base``.
+
+    In Compose order (the inverse transforms, which act on the step's input, run from the
+    last to the first):
+
+    1. :class:`~psvrl.envs.transforms.MultiRateHold`: ``base.steps_per_hour`` plant steps with
+       the flows held, :data:`PSV_HOUR_AGGREGATES`; the hourly reward is the last minute's
+       eq 4.37.
+    2. :class:`~psvrl.envs.psv.FeedCut`: the held flows cut to the hour's least feed (§4.2.5).
+    3. The sanding loop (:class:`~psvrl.controllers.psv_pi.PSVDensityLoop`) in a
+       :class:`~psvrl.envs.transforms.ControllerInLoop` before the hour: the F_t command from
+       the density at the hour's start (``density_control="off"``: F_t held), its previous
+       error carried as ``("controller", "density_error")``.
+    4. :class:`~psvrl.envs.transforms.IncrementalAction`: the agent's ``"action"`` moves F_m
+       (eqs 4.31-4.33: ``F_m <- clip(F_m + a action_scale F_m_bar, (1 ± bound) F_m_bar)``).
+    5. :class:`~psvrl.envs.transforms.StepChange` and :class:`~psvrl.envs.psv.RecoveryWindow`:
+       the hour's interface and holdup changes, the 2 h window recovery, the froth's load.
+    6. :class:`~psvrl.envs.transforms.TrackingError`: ``("setpoint", "interface_error")`` =
+       I - I_SP (eq 4.35).
+    7. The expert (:class:`~psvrl.controllers.psv_pi.PSVInterfaceExpert`) after each step and
+       reset: ``("expert", "action")``.
+    8. With ``reward_lambda > 0``, :class:`~psvrl.envs.transforms.ActionPenalty`:
+       ``- reward_lambda |a|`` (§4.4.2's smoother policy).
+
+    Args:
+        base: the plant env.
+        density_control: ``"pi"`` (the sanding PI on F_t) or ``"off"`` (F_t held at F_t_bar).
+        pi_gains: gains of both PI loops (the density loop and the expert's interface loop).
+        action_scale: |dF_m| per hour at |a| = 1, as a fraction of F_m_bar (the thesis does
+            not state it; 0.2 lets one move cross half the eq 4.33 range).
+        reward_lambda: weight of the move penalty (0: eq 4.37 as printed).
+    """
+    for name, value, ok in (
+        ("density_control", density_control, density_control in ("pi", "off")),
+        ("action_scale", action_scale, action_scale > 0),
+        ("reward_lambda", reward_lambda, reward_lambda >= 0),
+    ):
+        if not ok:
+            raise ValueError(f"PSV hour: {name}={value!r} is not allowed")
+    gains = pi_gains or PSVPIGains()
+    steps = base.steps_per_hour
+    action_flow = float(action_scale) * base.nominal_middlings_flow  # m^3/s at |a| = 1
+    shape, dtype, device = (*base.batch_size, 1), base.dtype_, base.device
+    m = "measurement"
+    transforms: list[Transform] = [
+        MultiRateHold(steps, PSV_HOUR_AGGREGATES),
+        FeedCut(steps),
+        ControllerInLoop(
+            PSVDensityLoop(base.nominal_tailings_flow, gains, active=density_control == "pi"),
+            when="before_step",
+            memory=[("controller", "density_error")],
+            init=PSVDensityLoopInit(),
+            specs={("controller", "density_error"): Unbounded(shape=shape, dtype=dtype, device=device)},
+        ),
+        IncrementalAction("action", ("command", "F_m"), ("plant", "F_m"), scale=action_flow, low=base.middlings_bounds[0], high=base.middlings_bounds[1]),
+        StepChange(
+            [(m, "interface"), (m, "froth_bitumen_holdup"), (m, "bitumen_holdup")],
+            [(m, "interface_change"), (m, "froth_bitumen_change"), (m, "bitumen_held_change")],
+        ),
+        RecoveryWindow(),
+        TrackingError(("setpoint", "interface"), (m, "interface"), ("setpoint", "interface_error"), components=None, measured_minus_setpoint=True),
+        ControllerInLoop(
+            PSVInterfaceExpert(gains, base.plant.thesis_level_per_metre, action_flow),
+            when="after_step",
+            previous=[(m, "interface"), ("setpoint", "interface")],
+            specs={("expert", "action"): Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device)},
+        ),
+    ]
+    if reward_lambda > 0:
+        transforms.append(ActionPenalty(reward_lambda))
+    return transforms
+
+
+def make_psv_hour_env(
+    params: PSVParams | None = None,
+    *,
+    density_control: str = "pi",
+    pi_gains: PSVPIGains | None = None,
+    action_scale: float = 0.2,
+    reward_lambda: float = 0.0,
+    **plant_env: Any,
+) -> TransformedEnv:
+    """The plant env with its hour (:func:`psv_hour_transforms`) and nothing of the task's.
+
+    ``plant_env``: the keyword arguments of :class:`~psvrl.envs.psv.PSVPlantEnv`. One step is
+    one control step (1 h); the keys are those of the task env without its flat observation,
+    step count and reward sum.
+    """
+    base = PSVPlantEnv(params, **plant_env)
+    hour = psv_hour_transforms(
+        base, density_control=density_control, pi_gains=pi_gains, action_scale=action_scale, reward_lambda=reward_lambda
+    )
+    return TransformedEnv(base, Compose(*hour))
+
+
+def psv_pi_gains(env: TransformedEnv) -> PSVPIGains:
+    """The gains of the PI loops that run in ``env`` (its expert's)."""
+    for t in env.transform:
+        if isinstance(t, ControllerInLoop) and isinstance(t.module, PSVInterfaceExpert):
+            return t.module.gains
+    raise ValueError("psv_pi_gains: the env has no PSV interface expert (is it a PSV task env?)")

@@ -21,7 +21,8 @@ size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
   supplies leave the action spec; the ones it writes join the observation spec.
 * :class:`IncrementalAction`: an action that moves a held command (``u <- clip(u + a s)``),
   the incremental actions of thesis eqs 3.13 and 4.31-4.33.
-* :class:`StepChange`: the change of a key over the step (zero at reset).
+* :class:`StepChange`: the change of a key over the step (zero at reset);
+  :class:`ActionPenalty`: a move penalty on the reward.
 * The tracking terms of the quadruple-tank task: :class:`TrackingError`, :class:`PreviousError`,
   :class:`ErrorIntegral`, :class:`SquaredErrorReward`, :class:`SchedulePreview`.
 """
@@ -40,6 +41,7 @@ from torchrl.envs import Transform
 
 __all__ = [
     "AGGREGATIONS",
+    "ActionPenalty",
     "Aggregate",
     "ControllerInLoop",
     "ErrorIntegral",
@@ -68,9 +70,13 @@ def kept_on_partial_reset(tensordict: TensorDictBase | None, key, fresh: torch.T
     return torch.where(keep, tensordict[key], fresh)
 
 
-def _key(key) -> tuple:
-    key = unravel_key(key)
-    return key if isinstance(key, tuple) else (key,)
+def _key(key):
+    """The canonical form of a nested key (TensorDict's): a string at the root, else a tuple."""
+    return unravel_key(key)
+
+
+def _prefixed(prefix: str, key) -> tuple:
+    return (prefix, *key) if isinstance(key, tuple) else (prefix, key)
 
 
 def _leaf_spec_like(spec):
@@ -347,7 +353,7 @@ class ControllerInLoop(Transform):
         if not self.previous:
             return self._run(current, self.module)
         for key in self.previous:
-            current.set(("previous", *key), source.get(key))
+            current.set(_prefixed("previous", key), source.get(key))
         out = self._run(current, self.module)
         del out["previous"]
         return out
@@ -401,7 +407,7 @@ class ControllerInLoop(Transform):
         module = self.init_module if self.when == "before_step" and self.memory else self.module
         if self.previous:
             for key in self.previous:
-                td.set(("previous", *key), td.get(key))
+                td.set(_prefixed("previous", key), td.get(key))
         return self._run(td, module)
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
@@ -468,6 +474,24 @@ class IncrementalAction(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict
+
+
+class ActionPenalty(Transform):
+    """``reward <- reward - weight |clip(a, -1, 1)|`` (summed over the action's last dimension)."""
+
+    def __init__(self, weight: float, action_key="action") -> None:
+        if not weight >= 0:
+            raise ValueError(f"ActionPenalty: weight={weight!r} must be >= 0")
+        super().__init__(in_keys=["reward"], out_keys=["reward"])
+        self.weight, self.action_key = float(weight), _key(action_key)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        move = tensordict.get(self.action_key).clamp(-1.0, 1.0).abs().sum(-1, keepdim=True)
+        next_tensordict.set("reward", next_tensordict.get("reward") - self.weight * move)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
 
 
 class StepChange(Transform):

@@ -123,12 +123,12 @@ def test_no_admissible_setpoint_move_takes_the_interface_outside_its_range():
     # in the tuner's training schedules. (The old gains, Kp 0.06, Ti 3 h, beta 1, undershot
     # 18.8 m by 2.85 m after the 28.2 -> 18.8 m jump.)
     from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
-    from psvrl.envs.psv import PSVInterfaceEnv
+    from psvrl.envs.psv_factory import make_psv_hour_env
 
     hours = 30
     moves = [(20.0, 18.8), (27.0, 28.2), (28.2, 18.8), (18.8, 28.2), (19.0, 18.8), (28.0, 28.2)]
     schedule = torch.tensor([[a] * 3 + [b] * (hours - 3) for a, b in moves], dtype=F64)
-    env = PSVInterfaceEnv(
+    env = make_psv_hour_env(
         batch_size=(len(moves),), episode_hours=hours, schedule=schedule, initial="nominal", dtype=F64
     )
     td = env.reset()

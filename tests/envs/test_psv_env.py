@@ -15,8 +15,8 @@ from torchrl.envs.utils import check_env_specs, step_mdp
 
 from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, closed_loop
 from psvrl.envs.plants.psv import BITUMEN, PSVParams, from_thesis_level, nominal_inputs, ore_fractions
-from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, PSVInterfaceEnv, expand_level_schedule, read_level_schedule_csv
-from psvrl.envs.psv_factory import PSV_OBSERVATIONS, PSVPlantConfig, PSVTaskConfig, make_psv_env
+from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, expand_level_schedule, read_level_schedule_csv
+from psvrl.envs.psv_factory import PSV_OBSERVATIONS, PSVPlantConfig, PSVTaskConfig, make_psv_env, make_psv_hour_env
 from psvrl.psv_metrics import psv_metrics
 
 HOURS = 12  # short schedules keep resets cheap; a step is 60 plant iterations (~10-30 ms)
@@ -62,7 +62,7 @@ def profile_csv(tmp_path):
 def test_base_env_passes_check_env_specs(batch, kwargs, profile_csv):
     if kwargs.get("ore") == "profile":
         kwargs = {**kwargs, "ore": profile_csv}
-    env = PSVInterfaceEnv(batch_size=batch, episode_hours=HOURS, seed=0, **kwargs)
+    env = make_psv_hour_env(batch_size=batch, episode_hours=HOURS, seed=0, **kwargs)
     check_env_specs(env, seed=0)
     assert env.reset()["measurement", "interface"].shape == (*batch, 1)
 
@@ -106,7 +106,7 @@ def test_task_schema_is_typed_and_reaches_the_plant():
 # --------------------------------------------------------------------------- partial resets
 def test_partial_reset_keeps_other_rows():
     def make():
-        return PSVInterfaceEnv(batch_size=(4,), episode_hours=HOURS, seed=3, ore="noise", initial="random")
+        return make_psv_hour_env(batch_size=(4,), episode_hours=HOURS, seed=3, ore="noise", initial="random")
 
     env_a, env_b = make(), make()  # env_b is never partially reset: the reference
     actions = _actions(6, (4,))
@@ -136,7 +136,7 @@ def test_partial_reset_keeps_other_rows():
 
 
 def test_partial_reset_with_profile_gives_each_copy_its_own_clock(profile_csv):
-    env = PSVInterfaceEnv(batch_size=(2,), episode_hours=HOURS, seed=0, ore=profile_csv)
+    env = make_psv_hour_env(batch_size=(2,), episode_hours=HOURS, seed=0, ore=profile_csv)
     zero = [torch.zeros(2, 1)] * 2
     steps, td = _drive(env, zero)
     low = ore_fractions(P, 0.09)[BITUMEN].sum()
@@ -174,7 +174,7 @@ def test_same_seed_same_rollout_different_seed_differs():
 
 
 def test_set_seed_reproduces_and_env_survives_pickling():
-    env = PSVInterfaceEnv(batch_size=(2,), episode_hours=HOURS, ore="noise", initial="random")
+    env = make_psv_hour_env(batch_size=(2,), episode_hours=HOURS, ore="noise", initial="random")
     actions = _actions(2, (2,))
     env.set_seed(11)
     first, _ = _drive(env, actions)
@@ -188,13 +188,13 @@ def test_set_seed_reproduces_and_env_survives_pickling():
 
 # --------------------------------------------------------------------------- action, reward, schedule
 def test_action_moves_f_m_by_its_scale_and_eq_4_33_clips_it():
-    env = PSVInterfaceEnv(batch_size=(2,), episode_hours=HOURS, seed=0, schedule="constant")
+    env = make_psv_hour_env(batch_size=(2,), episode_hours=HOURS, seed=0, schedule="constant")
     steps, _ = _drive(env, [torch.tensor([[1.0], [-3.0]])] * 3)  # row 1 beyond the action bound
     f_m = steps["next", "plant", "F_m"][:, :, 0].double() / F_M_BAR
     # eq 4.32 with dF_m = 0.2 F_m-bar per unit action: one move reaches the eq 4.33 bound, which holds
     expected = torch.tensor([[1.2] * 3, [0.8] * 3], dtype=torch.float64)
     torch.testing.assert_close(f_m, expected, rtol=1e-6, atol=0)
-    half = PSVInterfaceEnv(batch_size=(1,), episode_hours=HOURS, seed=0)
+    half = make_psv_hour_env(batch_size=(1,), episode_hours=HOURS, seed=0)
     out = half.step(half.reset().set("action", torch.tensor([[0.5]])))
     assert float(out["next", "plant", "F_m"]) / F_M_BAR == pytest.approx(1.1, rel=1e-6)
     # more middlings withdrawal, less froth overflow: the froth (interface) rises (docs/psv_model.md)
@@ -209,7 +209,7 @@ def test_reward_is_eq_4_37_and_lambda_adds_the_move():
     rewards = []
     for lam in (0.0, 0.5):
         schedule = [(0.0, 25.9), (1.0, 22.0)]  # the setpoint moves when the first hour ends
-        env = PSVInterfaceEnv(batch_size=(2,), episode_hours=HOURS, seed=0, reward_lambda=lam, schedule=schedule)
+        env = make_psv_hour_env(batch_size=(2,), episode_hours=HOURS, seed=0, reward_lambda=lam, schedule=schedule)
         td = env.reset()
         out = env.step(td.set("action", torch.tensor([[0.4], [-0.2]])))
         by_hand = -(out["next", "measurement", "interface"] - 25.9).abs()  # the setpoint the hour was run for
@@ -237,7 +237,7 @@ def test_thesis_state_eq_4_29_is_not_markov_and_the_held_f_m_tells_apart():
 
 
 def test_random_schedule_moves_every_400_h_within_range_and_eq_4_41():
-    env = PSVInterfaceEnv(batch_size=(64,), episode_hours=4000, seed=5)
+    env = make_psv_hour_env(batch_size=(64,), episode_hours=4000, seed=5)
     env.reset()
     sp = env.schedule.double()
     assert float(sp.min()) >= 18.8 - 1e-5 and float(sp.max()) <= 28.2 + 1e-5  # §4.3.5
@@ -245,7 +245,7 @@ def test_random_schedule_moves_every_400_h_within_range_and_eq_4_41():
     assert set(changes.tolist()) <= set(range(400, 4000, 400))  # §4.4.2
     moves = torch.cat([sp[:, :1] - 23.5, sp[:, 400::400] - sp[:, 399:-1:400]], dim=-1)
     assert float(moves.abs().max()) <= 1.2 + 1e-5 and float(moves.abs().max()) > 1.0  # eq 4.41
-    uniform = PSVInterfaceEnv(batch_size=(64,), episode_hours=800, seed=5, setpoint_move_max=None)
+    uniform = make_psv_hour_env(batch_size=(64,), episode_hours=800, seed=5, setpoint_move_max=None)
     uniform.reset()
     first = uniform.schedule[:, 0].double()
     assert float(first.max() - first.min()) > 7.0  # spread over the 9.4 m range
@@ -253,7 +253,7 @@ def test_random_schedule_moves_every_400_h_within_range_and_eq_4_41():
 
 def test_fixed_schedules_hold_and_csv_is_checked(tmp_path):
     rows = [(0.0, 23.5), (2.0, 25.0)]
-    env = PSVInterfaceEnv(episode_hours=4, schedule=rows, seed=0)
+    env = make_psv_hour_env(episode_hours=4, schedule=rows, seed=0)
     td, seen = env.reset(), []
     for _ in range(6):
         seen.append(float(td["setpoint", "interface"]))
@@ -285,7 +285,7 @@ def test_truncation_after_episode_hours():
 def test_expert_action_reproduces_the_conventional_closed_loop():
     """Driven by its ("expert", "action"), the env is psv_pi.closed_loop: both PI loops, same plant."""
     hours, sp = 8, torch.tensor([23.5] * 2 + [25.9] * 6, dtype=torch.float64)
-    env = PSVInterfaceEnv(episode_hours=hours, schedule=sp, density_setpoint=1445.0, dtype=torch.float64)
+    env = make_psv_hour_env(episode_hours=hours, schedule=sp, density_setpoint=1445.0, dtype=torch.float64)
     td, levels, densities, f_t = env.reset(), [], [], []
     for _ in range(hours):
         td = step_mdp(env.step(td.set("action", td["expert", "action"])))
@@ -304,7 +304,7 @@ def test_expert_action_reproduces_the_conventional_closed_loop():
 def test_density_loop_raises_f_t_only_when_on():
     f_t = {}
     for mode in ("pi", "off"):
-        env = PSVInterfaceEnv(episode_hours=HOURS, density_control=mode, density_setpoint=1400.0, seed=0)
+        env = make_psv_hour_env(episode_hours=HOURS, density_control=mode, density_setpoint=1400.0, seed=0)
         steps, _ = _drive(env, [torch.zeros(1)] * 3)
         f_t[mode] = steps["next", "plant", "F_t"]
     assert (f_t["off"] == P.tailings_flow).all()
@@ -313,7 +313,7 @@ def test_density_loop_raises_f_t_only_when_on():
 
 @pytest.mark.parametrize("hold", ["minute", "hour", "2h"])
 def test_ore_noise_stays_within_30_percent_of_the_bitumen_volume_fraction(hold):
-    env = PSVInterfaceEnv(batch_size=(8,), episode_hours=HOURS, seed=0, ore="noise", ore_hold=hold)
+    env = make_psv_hour_env(batch_size=(8,), episode_hours=HOURS, seed=0, ore="noise", ore_hold=hold)
     steps, _ = _drive(env, [torch.zeros(8, 1)] * 4)
     b = steps["next", "measurement", "ore_bitumen"][..., 0]  # hourly means of the draws, [8, 4]
     nominal = P.ore_volume_fractions[0]  # alpha_b^ore of eq 4.12
@@ -342,7 +342,7 @@ def test_ore_noise_stays_within_30_percent_of_the_bitumen_volume_fraction(hold):
 )
 def test_bad_arguments_are_rejected(kwargs):
     with pytest.raises(ValueError):
-        PSVInterfaceEnv(**kwargs)
+        make_psv_hour_env(**kwargs)
 
 
 # --------------------------------------------------------------------------- recovery over a window
@@ -353,7 +353,7 @@ def test_drawdown_raises_window_rr_but_not_the_inventory_corrected_rr():
     hours, move = 60, 36  # the PI needs ~30 h to bring the interface from its 23.5 m start to 28.2 m
     schedule = torch.full((hours,), 28.2)
     schedule[move:] = 18.8
-    env = PSVInterfaceEnv(episode_hours=hours, schedule=schedule, dtype=torch.float64)
+    env = make_psv_hour_env(episode_hours=hours, schedule=schedule, dtype=torch.float64)
     rollout = env.rollout(hours, PSVInterfacePIPolicy(), break_when_any_done=False)
     m = rollout["next", "measurement"]
     regulated = float(m["recovery_rate_window"][move - 1])
@@ -385,7 +385,7 @@ def test_flows_are_cut_to_the_feed_and_the_cut_is_recorded(tmp_path):
     # env cuts F_m explicitly, holds the effective flow and records the cut
     path = tmp_path / "lean.csv"
     path.write_text("time_h,bitumen_fraction,ore_flow\n0,0.11,0.66\n2,0.11,0.30\n")
-    env = PSVInterfaceEnv(episode_hours=6, schedule=23.5, ore=path, density_control="off", dtype=torch.float64)
+    env = make_psv_hour_env(episode_hours=6, schedule=23.5, ore=path, density_control="off", dtype=torch.float64)
     td, _ = _drive(env, [torch.ones(1)] * 6)
     nxt = td["next"]
     feed = 0.30 + P.flood_flow
@@ -397,7 +397,7 @@ def test_flows_are_cut_to_the_feed_and_the_cut_is_recorded(tmp_path):
     assert float(nxt["measurement", "froth_flow"].min()) >= 0.0
     # the cut is the commanded flow (the move on the held, effective F_m, clipped by eq 4.33)
     # minus the effective one
-    commanded = (td["plant", "F_m"][..., 0] + env.action_flow).clamp(*env.middlings_bounds)
+    commanded = (td["plant", "F_m"][..., 0] + 0.2 * F_M_BAR).clamp(*env.middlings_bounds)  # action_scale 0.2
     torch.testing.assert_close(cut, commanded - f_m)
     assert psv_metrics(td.unsqueeze(0))["flow_cut_hours"] == 4.0
 
@@ -417,7 +417,7 @@ def test_param_spread_gives_each_copy_its_own_settling_physics():
     with pytest.raises(ValueError, match="param_spread"):
         make_psv_env(PSVTaskConfig(param_spread=1.5), num_envs=2)
     with pytest.raises(ValueError, match="only"):
-        PSVInterfaceEnv(batch_size=(2,), episode_hours=4, plant_copies=[P, P.replace(vessel_diameter=30.0)])
+        make_psv_hour_env(batch_size=(2,), episode_hours=4, plant_copies=[P, P.replace(vessel_diameter=30.0)])
 
 
 def test_extended_task_yaml_is_the_extended_variant():

@@ -10,7 +10,7 @@ the model page comes from here):
 5. step responses: interface to F_m, tailings density to F_t;
 6. a 4000 h episode under the two PI loops with ±30 % white ore noise (``--hours``);
 7. recovery over 2 h windows, raw and froth-inventory corrected, after a 28.2 -> 18.8 m move
-   (the env, :class:`psvrl.envs.psv.PSVInterfaceEnv`, under its PI policy);
+   (the env, :func:`psvrl.envs.psv_factory.make_psv_hour_env`, under its PI policy);
 8. the ore noise's hold time (minute, hour, 2 h lab sample) and what the PI loops make of it.
 
 Figures (matplotlib, Agg backend, into ``--figures DIR``, default ``docs/img`` relative to the
@@ -186,11 +186,11 @@ def envelope_episode(params: PSVParams, hours: int, dt: float = 60.0, seed: int 
 def window_rr_drawdown(params: PSVParams, hours: int = 40, move_at: int = 4, start: float = 28.2, end: float = 18.8):
     """The env under its PI policy (float64), setpoint ``start`` -> ``end`` thesis m at ``move_at``."""
     from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
-    from psvrl.envs.psv import PSVInterfaceEnv
+    from psvrl.envs.psv_factory import make_psv_hour_env
 
     schedule = torch.full((hours,), start, dtype=torch.float64)
     schedule[move_at:] = end
-    env = PSVInterfaceEnv(params, episode_hours=hours, schedule=schedule, dtype=torch.float64)
+    env = make_psv_hour_env(params, episode_hours=hours, schedule=schedule, dtype=torch.float64)
     td = env.reset()
     # start in the steady state at ``start`` (the env's own start is the nominal 23.5 m)
     state, held = steady_state(params, froth_thickness=float(from_thesis_level(start, params)))
@@ -206,12 +206,12 @@ def window_rr_drawdown(params: PSVParams, hours: int = 40, move_at: int = 4, sta
 def ore_hold_episodes(params: PSVParams, hours: int = 400, copies: int = 4, seed: int = 0) -> dict[str, dict]:
     """The env's PI policy at the nominal 23.5 m under ±30 % ore noise held per minute / hour / 2 h."""
     from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
-    from psvrl.envs.psv import PSVInterfaceEnv
+    from psvrl.envs.psv_factory import make_psv_hour_env
     from psvrl.psv_metrics import psv_metrics
 
     out = {}
     for hold in ("minute", "hour", "2h"):
-        env = PSVInterfaceEnv(
+        env = make_psv_hour_env(
             params, batch_size=(copies,), episode_hours=hours, schedule="constant", ore="noise", ore_hold=hold, seed=seed
         )
         rollout = env.rollout(hours, PSVInterfacePIPolicy(), break_when_any_done=False)
