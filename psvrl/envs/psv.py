@@ -261,6 +261,7 @@ class PSVPlantEnv(EnvBase):
         self.setpoint_range, self.setpoint_move_max = (low, high), setpoint_move_max
         self.initial = initial
         self.density_setpoint = float(density_setpoint)
+        self._ore_flow, self._flood_flow = float(self.plant.ore_flow), float(self.plant.flood_flow)  # properties, read every step
 
         p = self.plant
         if plant_copies is None:
@@ -285,7 +286,9 @@ class PSVPlantEnv(EnvBase):
         # ore disturbance (§4.4.2); the profile is looked up per copy, by each copy's own clock
         self._profile: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
         self._noise: WhiteNoiseOre | None = None
-        self._steps_taken = 0  # plant steps of the env, all copies together: the noise's clock
+        # plant steps of the env, all copies together: the noise's clock (a list, so that
+        # counting is not an EnvBase attribute assignment, which costs microseconds a step)
+        self._steps_taken = [0]
         if isinstance(ore, OreProfile) or (isinstance(ore, (str, Path)) and str(ore) not in ("constant", "noise")):
             profile = ore if isinstance(ore, OreProfile) else load_ore_profile(ore)
             ProfileOre(p, profile)  # its checks (bitumen + connate water < 1)
@@ -433,12 +436,12 @@ class PSVPlantEnv(EnvBase):
         """Ore fractions ``[*B, 6]`` and flow ``[*B]`` at plant step ``minute`` of control step ``time_step``.
 
         ``minute``: an int or a tensor like ``time_step``. White noise draws from its own
-        stream, once per call, on the env's clock (``_steps_taken``), not the copy's.
+        stream, once per call, on the env's clock (``_steps_taken[0]``), not the copy's.
         """
         shape = self.batch_size
-        flow = self._coeffs.area.new_full(shape, self.plant.ore_flow)
+        flow = self._coeffs.area.new_full(shape, self._ore_flow)
         if self._noise is not None:
-            fractions, _ = self._noise(self._steps_taken // self.steps_per_hour, 0)
+            fractions, _ = self._noise(self._steps_taken[0] // self.steps_per_hour, 0)
             return fractions.to(self.device, self.dtype_), flow
         if self._profile is None:
             return self._constant_ore, flow
@@ -474,7 +477,7 @@ class PSVPlantEnv(EnvBase):
         return least.unsqueeze(-1) + self.plant.flood_flow
 
     def _inputs(self, f_m: torch.Tensor, f_t: torch.Tensor, ore_flow: torch.Tensor, ore: torch.Tensor) -> PSVInputs:
-        flood = torch.full_like(ore_flow, self.plant.flood_flow)
+        flood = torch.full_like(ore_flow, self._flood_flow)
         return PSVInputs(f_m.squeeze(-1), f_t.squeeze(-1), ore_flow, flood, ore)
 
     def _bitumen_held(self, state: PSVState) -> tuple[torch.Tensor, torch.Tensor]:
@@ -540,7 +543,7 @@ class PSVPlantEnv(EnvBase):
             fractions, flow = self._ore_at(clock // self.steps_per_hour, clock % self.steps_per_hour)
         inputs = self._inputs(values[_COMMAND_F_M], values[_COMMAND_F_T], flow, fractions)
         state, flows = step_from_coefficients(state, inputs, self._coeffs, self.plant_dt, self.substeps)
-        self._steps_taken += 1
+        self._steps_taken[0] += 1
         values["_state"], values["_inputs"] = state, inputs
         values[_CLOCK] = clock + 1
         values["measurement", "ore_bitumen"] = fractions[..., BITUMEN].sum(-1, keepdim=True)

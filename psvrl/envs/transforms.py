@@ -185,6 +185,8 @@ class MultiRateHold(Transform):
             agg = how if isinstance(how, Aggregate) else Aggregate(str(how))
             source = _key(out_key if agg.source is None else agg.source)
             self.aggregations[_key(out_key)] = (agg.how, source, agg.include_start)
+        # (out key, fold or None for "last", source), read once per inner step
+        self._folds = [(k, _FOLD.get(how), source) for k, (how, source, _) in self.aggregations.items()]
         self._held_keys: list | None = None
 
     # -- keys
@@ -231,26 +233,27 @@ class MultiRateHold(Transform):
             next_tensordict.set(key, value)
         return next_tensordict
 
-    def _fold(self, acc: dict, done: dict, values) -> None:
-        for out_key, (how, source, _) in self.aggregations.items():
-            if how == "last":
-                acc[out_key] = values[source]
-            else:
-                acc[out_key] = _FOLD[how](acc[out_key], values[source])
+    def _fold(self, acc: dict, values) -> None:
+        for out_key, fold, source in self._folds:
+            acc[out_key] = values[source] if fold is None else fold(acc[out_key], values[source])
+
+    @staticmethod
+    def _fold_done(done: dict, values) -> None:
         for key in done:
             done[key] = done[key] | values[key]
 
     def _fast_block(self, base, held: dict, next_tensordict: TensorDictBase, acc: dict, done: dict) -> TensorDictBase:
-        keys = [_key(k) for k in next_tensordict.keys(True, True)]
-        values = {k: next_tensordict.get(k) for k in keys}
-        hook = self.step_hook
+        values = dict(next_tensordict.items(True, True))
+        keys = list(values)
+        hook, advance, fold = self.step_hook, base.advance, self._fold
         for k in range(1, self.steps):
             values.update(held)
             if hook is not None:
                 hook(k, values)
-            values = base.advance(values)
-            self._fold(acc, done, values)
+            values = advance(values)
+            fold(acc, values)
         values = base.observe(values)
+        self._fold_done(done, values)  # the fast path observes done at the block's end
         for k in keys:
             next_tensordict.set(k, values[k])
         return next_tensordict
@@ -264,7 +267,8 @@ class MultiRateHold(Transform):
             if self.step_hook is not None:
                 self.step_hook(k, step_input)
             next_tensordict = parent._step(step_input)
-            self._fold(acc, done, next_tensordict)
+            self._fold(acc, next_tensordict)
+            self._fold_done(done, next_tensordict)
         return next_tensordict
 
     # -- reset and specs
