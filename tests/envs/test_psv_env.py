@@ -448,3 +448,18 @@ def test_setpoint_csv_with_a_byte_order_mark_and_one_too_large(tmp_path) -> None
         handle.truncate(65 * 2**20)
     with pytest.raises(ValueError, match=r"huge.csv.* the limit is 64 MiB"):
         read_level_schedule_csv(huge)
+
+
+def test_partial_reset_through_torchrl_keeps_the_other_copies_schedules():
+    # TorchRL's reset hands the env only "_reset": the schedules, the env's own per-copy memory,
+    # must survive for the copies that go on (they were zeroed once: setpoint 0 m after a reset)
+    env = make_psv_env(PSVTaskConfig(episode_hours=HOURS, setpoint_period_hours=2), num_envs=3, seed=4)
+    td = env.reset()
+    before = env.base_env.schedule.clone()
+    for _ in range(2):
+        td = step_mdp(env.step(td.set("action", torch.zeros(3, 1))))
+    td.set("_reset", torch.tensor([[True], [False], [False]]))
+    td = env.reset(td)
+    assert torch.equal(env.base_env.schedule[1:], before[1:])
+    td = env.step(td.set("action", torch.zeros(3, 1)))
+    torch.testing.assert_close(td["next", "setpoint", "interface"][1:, 0], before[1:, 3])

@@ -1,4 +1,4 @@
-"""The task's own transforms: tracking error and its clamped integral."""
+"""psvrl.envs.transforms: the QT task's tracking terms, and the generic rate and controller transforms."""
 
 from __future__ import annotations
 
@@ -139,3 +139,230 @@ def test_previous_error_lags_the_error_by_one_step_and_survives_partial_resets()
     after = env.reset(td)
     torch.testing.assert_close(after["setpoint", "error_previous"][1], kept)
     torch.testing.assert_close(after["setpoint", "error_previous"][0], after["setpoint", "error"][0])
+
+
+# --------------------------------------------------------------------------- generic transforms
+# A toy stateless env at its own rate: x <- x + u + w with a disturbance w drawn from the env's
+# generator, observed as x, "doubled" = 2 x (observe-only), the step's "inflow" u + w.
+import pytest  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from tensordict.nn import TensorDictModuleBase  # noqa: E402
+from torchrl.data import Bounded, Categorical, Composite, Unbounded  # noqa: E402
+from torchrl.envs import Compose, EnvBase, TransformedEnv  # noqa: E402
+
+from psvrl.envs.transforms import (  # noqa: E402
+    Aggregate,
+    ControllerInLoop,
+    IncrementalAction,
+    InnerStepper,
+    MultiRateHold,
+    StepChange,
+)
+
+
+class _Toy(EnvBase):
+    batch_locked = True
+
+    def __init__(self, batch_size=()) -> None:
+        super().__init__(batch_size=torch.Size(batch_size))
+        scalar = lambda: Unbounded(shape=(*self.batch_size, 1))  # noqa: E731
+        self.observation_spec = Composite(x=scalar(), doubled=scalar(), inflow=scalar(), shape=self.batch_size)
+        self.action_spec = Composite(command=Composite(u=Bounded(-1.0, 1.0, shape=(*self.batch_size, 1)), shape=self.batch_size), shape=self.batch_size)
+        self.reward_spec = scalar()
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(*self.batch_size, 1), dtype=torch.bool),
+            terminated=Categorical(2, shape=(*self.batch_size, 1), dtype=torch.bool),
+            shape=self.batch_size,
+        )
+        self.gen = torch.Generator().manual_seed(0)
+        self.observed = 0  # how often observe ran
+
+    def _noise(self):
+        return 0.1 * torch.rand(*self.batch_size, 1, generator=self.gen)
+
+    def advance(self, values: dict) -> dict:
+        inflow = values["command", "u"] + self._noise()
+        values["x"] = values["x"] + inflow
+        values["inflow"] = inflow
+        return values
+
+    def observe(self, values: dict) -> dict:
+        self.observed += 1
+        values["doubled"] = 2 * values["x"]
+        values["reward"] = -values["x"].abs()
+        values["done"] = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        values["terminated"] = values["done"].clone()
+        return values
+
+    def _step(self, td):
+        values = self.observe(self.advance({"x": td["x"], ("command", "u"): td["command", "u"]}))
+        del values["command", "u"]
+        return TensorDict({k: v for k, v in values.items() if not isinstance(k, tuple)}, batch_size=self.batch_size)
+
+    def _reset(self, td, **kwargs):
+        x = torch.zeros(*self.batch_size, 1)
+        zero = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return TensorDict(
+            {"x": x, "doubled": 2 * x, "inflow": torch.zeros_like(x), "done": zero, "terminated": zero.clone()},
+            batch_size=self.batch_size,
+        )
+
+    def _set_seed(self, seed):
+        self.gen.manual_seed(int(seed or 0))
+
+
+class _ToyPlain(_Toy):
+    """The same env without the fast path (no InnerStepper)."""
+
+    advance = observe = None
+
+    def _step(self, td):
+        inflow = td["command", "u"] + self._noise()
+        x = td["x"] + inflow
+        zero = torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        return TensorDict(
+            {"x": x, "doubled": 2 * x, "inflow": inflow, "reward": -x.abs(), "done": zero, "terminated": zero.clone()},
+            batch_size=self.batch_size,
+        )
+
+
+AGG = {
+    "inflow": "sum",
+    ("block", "inflow_mean"): Aggregate("mean", "inflow"),
+    ("block", "x_max"): Aggregate("max", "x", include_start=True),
+    ("block", "x_min"): Aggregate("min", "x"),
+}
+
+
+def _held(env_cls, batch, steps=4, hook=None):
+    return TransformedEnv(
+        env_cls(batch),
+        Compose(
+            MultiRateHold(steps, AGG, step_hook=hook),
+            IncrementalAction("action", ("command", "u"), "x", scale=0.5, low=-1.0, high=1.0),
+        ),
+    )
+
+
+@pytest.mark.parametrize("batch", [(), (3,)], ids=["unbatched", "n3"])
+def test_multi_rate_hold_aggregates_and_matches_the_parent_path(batch) -> None:
+    fast, plain = _held(_Toy, batch), _held(_ToyPlain, batch)
+    assert isinstance(fast.base_env, InnerStepper) and not isinstance(plain.base_env, InnerStepper)
+    check_env_specs(fast)
+    gen = torch.Generator().manual_seed(3)
+    actions = [2 * torch.rand(*batch, 1, generator=gen) - 1 for _ in range(5)]
+    runs = []
+    for env in (fast, plain):
+        env.set_seed(0)
+        td, out = env.reset(), []
+        for a in actions:
+            td = env.step(td.set("action", a))
+            out.append(td["next"].clone())
+            td = step_mdp(td)
+        runs.append(torch.stack(out))
+    assert (runs[0] == runs[1]).all()  # the dict path is the TensorDict path, bit for bit
+    # by hand: the command u = clip(x + 0.5 a) is held for 4 inner steps with their noise
+    env = _ToyPlain(batch)
+    env.set_seed(0)
+    x = torch.zeros(*batch, 1)
+    for k, a in enumerate(actions):
+        u = (x + 0.5 * a.clamp(-1, 1)).clamp(-1, 1)
+        xs, inflows = [], []
+        for _ in range(4):
+            inflow = u + env._noise()
+            x = x + inflow
+            xs.append(x)
+            inflows.append(inflow)
+        step = runs[0][k]
+        torch.testing.assert_close(step["inflow"], sum(inflows[1:], inflows[0]))
+        torch.testing.assert_close(step["block", "inflow_mean"], sum(inflows[1:], inflows[0]) / 4)
+        start = runs[0][k - 1]["x"] if k else torch.zeros(*batch, 1)
+        torch.testing.assert_close(step["block", "x_max"], torch.stack([start, *xs]).amax(0))
+        torch.testing.assert_close(step["block", "x_min"], torch.stack(xs).amin(0))
+        torch.testing.assert_close(step["x"], x)
+        torch.testing.assert_close(step["doubled"], 2 * x)
+        torch.testing.assert_close(step["reward"], -x.abs())  # "last": the last inner step's
+
+
+def test_multi_rate_hold_observes_once_per_block_and_calls_the_hook_every_inner_step() -> None:
+    calls = []
+    env = _held(_Toy, (2,), steps=5, hook=lambda k, values: calls.append((k, type(values).__name__)))
+    env.reset()
+    env.base_env.observed = 0
+    env.rollout(3, break_when_any_done=False, auto_reset=False, tensordict=env.reset())
+    assert env.base_env.observed == 2 * 3  # the first inner step's (TorchRL's) and the block's end
+    assert [k for k, _ in calls[-5:]] == [0, 1, 2, 3, 4]
+    assert calls[-5][1] != "dict" and calls[-1][1] == "dict"  # a tensordict first, then dicts
+
+
+def test_multi_rate_hold_nests_and_keeps_rows_on_partial_reset() -> None:
+    # a "supervisor" block of 2 over blocks of 3 inner steps: 6 plant steps per outer step
+    base = _Toy((2,))
+    inner = Compose(MultiRateHold(3, {"inflow": "sum"}), IncrementalAction("action", ("command", "u"), "x", scale=0.5, low=-1.0, high=1.0))
+    # (TorchRL flattens the nesting into one Compose: the outer hold then steps its parent)
+    env = TransformedEnv(
+        TransformedEnv(base, inner, auto_unwrap=True),
+        MultiRateHold(2, {"inflow": "sum", ("outer", "x_max"): Aggregate("max", "x")}),
+        auto_unwrap=True,
+    )
+    check_env_specs(env)
+    td = env.reset()
+    td = step_mdp(env.step(td.set("action", torch.ones(2, 1))))
+    held = torch.ones(2, 1) * 0.5  # u = clip(0 + 0.5)
+    assert float(td["x"].min()) >= float(6 * held.min())  # six inner steps of u plus noise >= 0
+    assert (td["inflow"] - td["x"]).abs().max() < 1e-5  # the sum of all six inflows from x = 0
+    td.set("_reset", torch.tensor([[True], [False]]))
+    kept = td["outer", "x_max"][1].clone()
+    out = env.reset(td)
+    assert float(out["x"][0]) == 0.0 and float(out["outer", "x_max"][0]) == 0.0
+    assert torch.equal(out["outer", "x_max"][1], kept)
+
+
+class _Hold(TensorDictModuleBase):
+    """A 'controller' that commands u = -0.5 x and remembers how often it acted."""
+
+    in_keys = ["x", ("memory", "count")]
+    out_keys = [("command", "u"), ("memory", "count")]
+
+    def forward(self, td):
+        td.set(("command", "u"), -0.5 * td["x"])
+        td.set(("memory", "count"), td["memory", "count"] + 1)
+        return td
+
+
+class _Zero(TensorDictModuleBase):
+    in_keys = ["x"]
+    out_keys = [("memory", "count")]
+
+    def forward(self, td):
+        td.set(("memory", "count"), torch.zeros_like(td["x"]))
+        return td
+
+
+class _Change(TensorDictModuleBase):
+    in_keys = ["x", ("previous", "x")]
+    out_keys = [("expert", "change")]
+
+    def forward(self, td):
+        td.set(("expert", "change"), td["x"] - td["previous", "x"])
+        return td
+
+
+@pytest.mark.parametrize("batch", [(), (2,)], ids=["unbatched", "n2"])
+def test_controller_in_loop_supplies_the_action_and_carries_its_memory(batch) -> None:
+    env = TransformedEnv(
+        _Toy(batch),
+        Compose(
+            MultiRateHold(2),
+            ControllerInLoop(_Hold(), memory=[("memory", "count")], init=_Zero()),
+            ControllerInLoop(_Change(), when="after_step", previous=["x"]),
+            StepChange(["x"], [("change", "x")]),
+        ),
+    )
+    assert list(env.full_action_spec.keys(True, True)) == []  # the controller supplies u
+    check_env_specs(env)
+    rollout = env.rollout(4, break_when_any_done=False)
+    assert rollout["next", "memory", "count"].flatten().tolist()[-1] == 4.0
+    torch.testing.assert_close(rollout["next", "expert", "change"], rollout["next", "change", "x"])
+    assert float(rollout["expert", "change"][..., 0, :].abs().max()) == 0.0  # at reset: previous = present
+    assert "previous" not in rollout["next"].keys()
