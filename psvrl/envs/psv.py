@@ -554,6 +554,12 @@ class PSVPlantEnv(EnvBase):
         values[_INTERFACE] = self._thesis_level(state.froth_volume.unsqueeze(-1))
         return values
 
+    def sync(self, values: dict) -> dict:
+        """The state :meth:`advance` keeps privately, written into the plant keys ``_step`` reads."""
+        self._write_state(values, values.pop("_state"))
+        del values["_inputs"]
+        return values
+
     def observe(self, values: dict) -> dict:
         """The rest of the observation after :meth:`advance`: rates, holdups, setpoints, reward."""
         state, inputs = values.pop("_state"), values.pop("_inputs")

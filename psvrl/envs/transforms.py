@@ -125,16 +125,24 @@ class Aggregate:
 class InnerStepper(Protocol):
     """The fast path of a base env under :class:`MultiRateHold`: one step on plain dicts.
 
-    ``values`` maps nested keys (tuples) to tensors: every leaf of the previous step's output
-    with the held input (action, commands) written over it. ``advance`` returns the next
-    step's values except what ``observe`` completes (it may keep private entries under string
-    keys that start with ``"_"``, e.g. a state object); ``observe`` completes the observation,
-    reward and done of the state ``values`` holds. The env's own ``_step(td)`` must equal
-    ``observe(advance(leaves of td))``; the block runs ``advance`` on each inner step and
-    ``observe`` once, at its end, so an observation costlier than the step is paid once.
+    ``values`` maps nested keys (TensorDict's form: a string at the root, else a tuple) to
+    tensors: every leaf of the step's input, with the held input (action, commands) written
+    over it. ``advance`` returns the next step's values except what ``observe`` completes; it
+    may keep private entries under string keys that start with ``"_"`` (e.g. a state object)
+    and need not write the public state keys. ``sync`` writes such private entries into the
+    public keys the env's ``_step`` reads and drops them, so that ``_step`` can continue from
+    the values. ``observe`` completes the observation, reward and done of the state ``values``
+    holds (after ``advance``). The env's own ``_step(td)`` must equal
+    ``observe(advance(leaves of td))``.
+
+    A block of ``n`` steps runs ``advance`` ``n - 1`` times on dicts, ``sync`` once, and then
+    the env's own ``_step`` (TorchRL calls it) for the last step, which observes: the
+    observation, however costly, is paid once per block.
     """
 
     def advance(self, values: dict) -> dict: ...
+
+    def sync(self, values: dict) -> dict: ...
 
     def observe(self, values: dict) -> dict: ...
 
@@ -151,12 +159,16 @@ class MultiRateHold(Transform):
     rows go on stepping to the block's end (psvrl's plant envs never terminate).
 
     ``step_hook(k, values)``, if given, is called before inner step ``k`` (``0 <= k < steps``)
-    with that step's input (a tensordict for ``k = 0``, a dict of the same keys after), and
-    may edit it in place (a per-step override, a disturbance entered at the inner rate).
+    with that step's input (a dict of nested keys on the fast path, a tensordict otherwise)
+    and may edit the held input in it (a per-step override, a disturbance entered at the
+    inner rate).
 
     Place it first in the Compose (next to the base env) to take the fast path of
-    :class:`InnerStepper`; anywhere else (e.g. a supervisor's block of low-level steps over a
-    transformed env) each inner step is the parent's ``_step``.
+    :class:`InnerStepper`: the first ``steps - 1`` inner steps run on dicts before TorchRL
+    calls the base env's ``_step``, which runs the last one (and so observes once); the
+    step's input is put back as it was before the other transforms see it. Anywhere else
+    (e.g. a supervisor's block of low-level steps over a transformed env) each inner step
+    after the first is the parent's ``_step``.
 
     Args:
         steps: inner steps per step (>= 1).
@@ -206,25 +218,59 @@ class MultiRateHold(Transform):
 
     # -- step
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.step_hook is not None:
-            self.step_hook(0, tensordict)
+        base = self._fast_base() if self.steps > 1 else None
+        if base is None:
+            if self.step_hook is not None:
+                self.step_hook(0, tensordict)
+            return tensordict
+        # the fast path: inner steps 0 .. steps - 2 here, the last one by TorchRL's base._step
+        start = dict(tensordict.items(True, True))
+        held = {k: start[k] for k in self._held() if k in start}
+        values = dict(start)
+        acc: dict = {}
+        hook, advance = self.step_hook, base.advance
+        for k in range(self.steps - 1):
+            values.update(held)
+            if hook is not None:
+                hook(k, values)
+            values = advance(values)
+            if k == 0:
+                self._first(acc, values, start)
+            else:
+                self._fold(acc, values)
+        values = base.sync(values)
+        values.update(held)
+        if hook is not None:
+            hook(self.steps - 1, values)
+        changed = [k for k, v in values.items() if start.get(k) is not v]
+        for k in changed:
+            tensordict.set(k, values[k])
+        # read back (and undone) in _step; a plain attribute write keeps nn.Module's __setattr__ out
+        self.__dict__["_pending"] = (start, acc, changed)
         return tensordict
 
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        acc = {}
+    def _first(self, acc: dict, values, start) -> None:
         for out_key, (how, source, include_start) in self.aggregations.items():
-            value = next_tensordict.get(source)
-            if include_start:
-                value = _FOLD[how](tensordict.get(source), value)
-            acc[out_key] = value
+            value = values[source]
+            acc[out_key] = _FOLD[how](start[source], value) if include_start else value
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        pending = self.__dict__.pop("_pending", None)
         done_keys = [_key(k) for k in self.parent.done_keys]
         done = {k: next_tensordict.get(k) for k in done_keys}
-        if self.steps > 1:
-            held = {k: tensordict.get(k) for k in self._held() if k in tensordict.keys(True)}
-            base = self._fast_base()
-            if base is not None:
-                next_tensordict = self._fast_block(base, held, next_tensordict, acc, done)
-            else:
+        if pending is not None:  # the fast path: fold the last inner step, put the input back
+            start, acc, changed = pending
+            self._fold(acc, next_tensordict)
+            for k in changed:
+                if k in start:
+                    tensordict.set(k, start[k])
+                else:
+                    del tensordict[k]
+        else:
+            acc = {}
+            self._first(acc, next_tensordict, tensordict)
+            if self.steps > 1:
+                held = {k: tensordict.get(k) for k in self._held() if k in tensordict.keys(True)}
                 next_tensordict = self._parent_block(held, next_tensordict, acc, done)
         for out_key, (how, _, _) in self.aggregations.items():
             value = acc[out_key]
@@ -241,22 +287,6 @@ class MultiRateHold(Transform):
     def _fold_done(done: dict, values) -> None:
         for key in done:
             done[key] = done[key] | values[key]
-
-    def _fast_block(self, base, held: dict, next_tensordict: TensorDictBase, acc: dict, done: dict) -> TensorDictBase:
-        values = dict(next_tensordict.items(True, True))
-        keys = list(values)
-        hook, advance, fold = self.step_hook, base.advance, self._fold
-        for k in range(1, self.steps):
-            values.update(held)
-            if hook is not None:
-                hook(k, values)
-            values = advance(values)
-            fold(acc, values)
-        values = base.observe(values)
-        self._fold_done(done, values)  # the fast path observes done at the block's end
-        for k in keys:
-            next_tensordict.set(k, values[k])
-        return next_tensordict
 
     def _parent_block(self, held: dict, next_tensordict: TensorDictBase, acc: dict, done: dict) -> TensorDictBase:
         parent = self.parent

@@ -186,6 +186,9 @@ class _Toy(EnvBase):
         values["inflow"] = inflow
         return values
 
+    def sync(self, values: dict) -> dict:
+        return values  # advance keeps nothing private
+
     def observe(self, values: dict) -> dict:
         self.observed += 1
         values["doubled"] = 2 * values["x"]
@@ -214,7 +217,7 @@ class _Toy(EnvBase):
 class _ToyPlain(_Toy):
     """The same env without the fast path (no InnerStepper)."""
 
-    advance = observe = None
+    advance = sync = observe = None
 
     def _step(self, td):
         inflow = td["command", "u"] + self._noise()
@@ -290,9 +293,13 @@ def test_multi_rate_hold_observes_once_per_block_and_calls_the_hook_every_inner_
     env.reset()
     env.base_env.observed = 0
     env.rollout(3, break_when_any_done=False, auto_reset=False, tensordict=env.reset())
-    assert env.base_env.observed == 2 * 3  # the first inner step's (TorchRL's) and the block's end
+    assert env.base_env.observed == 3  # the last inner step, by TorchRL's base._step: once a block
     assert [k for k, _ in calls[-5:]] == [0, 1, 2, 3, 4]
-    assert calls[-5][1] != "dict" and calls[-1][1] == "dict"  # a tensordict first, then dicts
+    assert all(kind == "dict" for _, kind in calls)
+    td = env.reset().set("action", torch.ones(2, 1))
+    x = td["x"].clone()
+    out = env.step(td)
+    assert torch.equal(td["x"], x) and (out["next", "x"] > x).all()  # the input is the block's start
 
 
 def test_multi_rate_hold_nests_and_keeps_rows_on_partial_reset() -> None:
