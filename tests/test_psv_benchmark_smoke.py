@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import json
 
-
-from benchmarks.psv_throughput import bench_torch, format_table, main, run_benchmarks
+from benchmarks.psv_throughput import bench_env, bench_torch, format_env_table, format_table, main, run_benchmarks
 
 
 def test_rates_and_table():
@@ -32,3 +31,12 @@ def test_compiled_row_is_measured_apart_from_its_compile_time():
     eager = run_benchmarks((2,), hours=0.02, scipy_hours=1, repeats=1, compiled=False)
     table = format_table({**eager, "compiled": {"2": row}})
     assert "| (c) same, `torch.compile`" in table and "| (c) compiling call" in table
+
+
+def test_env_rows_measure_the_task_env(capsys):
+    row = bench_env(0, hours=1, repeats=1)
+    assert row["finite"] and row["agent_hours_per_s"] > 0
+    table = format_env_table({"0": row, "2": bench_env(2, hours=1, repeats=1)})
+    assert table.splitlines()[0] == "| PSV task env (PI policy) | N = () | N = 2 |"
+    assert main(["--env-only", "--quick", "--env-sizes", "0"]) == 0
+    assert capsys.readouterr().out.startswith("| PSV task env")

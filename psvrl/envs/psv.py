@@ -21,8 +21,6 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, Transform
 
-from psvrl.envs.transforms import kept_on_partial_reset
-
 from psvrl.envs.plants.psv import (
     BITUMEN,
     CLASSES,
@@ -37,6 +35,7 @@ from psvrl.envs.plants.psv import (
     step_from_coefficients,
 )
 from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
+from psvrl.envs.transforms import kept_on_partial_reset
 from psvrl.files import check_input_size
 
 __all__ = [
@@ -445,7 +444,7 @@ class PSVPlantEnv(EnvBase):
             return fractions.to(self.device, self.dtype_), flow
         if self._profile is None:
             return self._constant_ore, flow
-        times, bitumen, flows = self._profile
+        _, bitumen, flows = self._profile
         idx = self._profile_index(time_step, minute)
         fractions = ore_fractions(self.plant, bitumen[idx], dtype=torch.float64).to(self.dtype_)
         if flows is not None:

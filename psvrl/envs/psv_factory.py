@@ -28,7 +28,14 @@ from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCo
 
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVDensityLoopInit, PSVInterfaceExpert, PSVPIGains
 from psvrl.envs.plants.psv import PSVParams
-from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, SPREAD_FIELDS, FeedCut, PSVPlantEnv, RecoveryWindow, read_level_schedule_csv
+from psvrl.envs.psv import (
+    PSV_STANDARD_SCHEDULE,
+    SPREAD_FIELDS,
+    FeedCut,
+    PSVPlantEnv,
+    RecoveryWindow,
+    read_level_schedule_csv,
+)
 from psvrl.envs.transforms import (
     ActionPenalty,
     Aggregate,
@@ -47,8 +54,8 @@ __all__ = [
     "make_psv_env",
     "make_psv_hour_env",
     "psv_hour_transforms",
-    "psv_pi_gains",
     "psv_observation_norm",
+    "psv_pi_gains",
     "psv_plant_params",
     "psv_spread_params",
 ]

@@ -64,7 +64,7 @@ def kept_on_partial_reset(tensordict: TensorDictBase | None, key, fresh: torch.T
     only the reset signal and the state keys) every row gets ``fresh``; ``EnvBase.reset`` then
     puts the kept rows' observations back itself.
     """
-    if tensordict is None or "_reset" not in tensordict.keys() or key not in tensordict.keys(True):
+    if tensordict is None or "_reset" not in tensordict or key not in tensordict.keys(True):
         return fresh
     keep = ~tensordict["_reset"].reshape(fresh.shape[:-1]).unsqueeze(-1)
     return torch.where(keep, tensordict[key], fresh)

@@ -22,7 +22,7 @@ import torch
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 sys.path.insert(0, str(DATA))
-import make_psv_env_reference as ref  # noqa: E402
+import make_psv_env_reference as ref
 
 STORED = torch.load(DATA / "psv_env_reference.pt", weights_only=False)
 

@@ -144,13 +144,13 @@ def test_previous_error_lags_the_error_by_one_step_and_survives_partial_resets()
 # --------------------------------------------------------------------------- generic transforms
 # A toy stateless env at its own rate: x <- x + u + w with a disturbance w drawn from the env's
 # generator, observed as x, "doubled" = 2 x (observe-only), the step's "inflow" u + w.
-import pytest  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
-from tensordict.nn import TensorDictModuleBase  # noqa: E402
-from torchrl.data import Bounded, Categorical, Composite, Unbounded  # noqa: E402
-from torchrl.envs import Compose, EnvBase, TransformedEnv  # noqa: E402
+import pytest
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 
-from psvrl.envs.transforms import (  # noqa: E402
+from psvrl.envs.transforms import (
     Aggregate,
     ControllerInLoop,
     IncrementalAction,
@@ -165,7 +165,7 @@ class _Toy(EnvBase):
 
     def __init__(self, batch_size=()) -> None:
         super().__init__(batch_size=torch.Size(batch_size))
-        scalar = lambda: Unbounded(shape=(*self.batch_size, 1))  # noqa: E731
+        scalar = lambda: Unbounded(shape=(*self.batch_size, 1))
         self.observation_spec = Composite(x=scalar(), doubled=scalar(), inflow=scalar(), shape=self.batch_size)
         self.action_spec = Composite(command=Composite(u=Bounded(-1.0, 1.0, shape=(*self.batch_size, 1)), shape=self.batch_size), shape=self.batch_size)
         self.reward_spec = scalar()
@@ -372,4 +372,4 @@ def test_controller_in_loop_supplies_the_action_and_carries_its_memory(batch) ->
     assert rollout["next", "memory", "count"].flatten().tolist()[-1] == 4.0
     torch.testing.assert_close(rollout["next", "expert", "change"], rollout["next", "change", "x"])
     assert float(rollout["expert", "change"][..., 0, :].abs().max()) == 0.0  # at reset: previous = present
-    assert "previous" not in rollout["next"].keys()
+    assert "previous" not in rollout["next"]
