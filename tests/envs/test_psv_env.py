@@ -463,3 +463,13 @@ def test_partial_reset_through_torchrl_keeps_the_other_copies_schedules():
     assert torch.equal(env.base_env.schedule[1:], before[1:])
     td = env.step(td.set("action", torch.zeros(3, 1)))
     torch.testing.assert_close(td["next", "setpoint", "interface"][1:, 0], before[1:, 3])
+
+
+def test_the_plant_env_imports_no_controller():
+    # the sanding PI and the expert are modules the factory wires in (psv_hour_transforms)
+    import subprocess
+    import sys
+
+    code = "import sys, psvrl.envs.psv; print(any(m.startswith('psvrl.controllers') for m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
