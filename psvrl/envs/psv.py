@@ -750,15 +750,18 @@ class FeedCut(Transform):
 
 
 class RecoveryWindow(Transform):
-    """Recovery over the 2 h supervisory step (§4.3.6 lab sample) and the froth's load, per control step.
+    """The bitumen balance of a control step: holdup changes, the froth's load, the 2 h window recovery.
 
-    From the hour's sums (:class:`~psvrl.envs.transforms.MultiRateHold`) and holdup changes
-    (:class:`~psvrl.envs.transforms.StepChange`) of this step and the previous one:
-    ``recovery_rate_window`` = bitumen out with the froth / bitumen in with the ore, and
-    ``recovery_rate_corrected`` = the same with the froth holdup change added to the froth's
-    output, so a drawdown shows as what it is; after a reset the first hour only, and eq 4.13
-    at the reset itself. ``froth_water_solids``: m^3 of water and solids out with the froth
-    over the step (the froth-treatment load of the economic objective; 0 at reset).
+    ``froth_bitumen_change`` and ``bitumen_held_change``: the change of the froth's and the
+    whole plant's bitumen holdup (m^3) from the step's input state to its output (the input's
+    holdups are computed from its plant state, so a state set by hand counts as it is);
+    ``froth_water_solids``: m^3 of water and solids out with the froth over the step (the
+    froth-treatment load of the economic objective). Over the 2 h supervisory step (§4.3.6 lab
+    sample), this control step and the previous one, from the hour's sums of
+    :class:`~psvrl.envs.transforms.MultiRateHold`: ``recovery_rate_window`` = bitumen out with
+    the froth / bitumen in with the ore, and ``recovery_rate_corrected`` = the same with the
+    froth holdup change added to the froth's output, so a drawdown shows as what it is; after
+    a reset the first hour only, and eq 4.13 at the reset itself (the changes and the load 0).
     """
 
     _M = "measurement"
@@ -766,16 +769,27 @@ class RecoveryWindow(Transform):
     def __init__(self) -> None:
         m = self._M
         super().__init__(
-            in_keys=[(m, "bitumen_in"), (m, "bitumen_froth"), (m, "froth_bitumen_change"), (m, "froth_volume_out")],
-            out_keys=[(m, "froth_water_solids"), (m, "recovery_rate_window"), (m, "recovery_rate_corrected")],
+            in_keys=[(m, "bitumen_in"), (m, "bitumen_froth"), (m, "froth_volume_out"), (m, "froth_bitumen_holdup")],
+            out_keys=[
+                (m, "froth_bitumen_change"),
+                (m, "bitumen_held_change"),
+                (m, "froth_water_solids"),
+                (m, "recovery_rate_window"),
+                (m, "recovery_rate_corrected"),
+            ],
         )
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         m = self._M
+        base = self.parent.base_env
+        froth_before, held_before = base._bitumen_held(base._state_of(tensordict))
+        froth_change = next_tensordict[m, "froth_bitumen_holdup"] - froth_before
+        next_tensordict.set((m, "froth_bitumen_change"), froth_change)
+        next_tensordict.set((m, "bitumen_held_change"), next_tensordict[m, "bitumen_holdup"] - held_before)
         bitumen_froth = next_tensordict[m, "bitumen_froth"]
         window_in = next_tensordict[m, "bitumen_in"] + tensordict[m, "bitumen_in"]
         window_froth = bitumen_froth + tensordict[m, "bitumen_froth"]
-        window_froth_change = next_tensordict[m, "froth_bitumen_change"] + tensordict[m, "froth_bitumen_change"]
+        window_froth_change = froth_change + tensordict[m, "froth_bitumen_change"]
         next_tensordict.set((m, "froth_water_solids"), next_tensordict[m, "froth_volume_out"] - bitumen_froth)
         next_tensordict.set((m, "recovery_rate_window"), window_froth / window_in)
         next_tensordict.set((m, "recovery_rate_corrected"), (window_froth + window_froth_change) / window_in)
@@ -785,6 +799,8 @@ class RecoveryWindow(Transform):
         m = self._M
         rr = tensordict_reset[m, "recovery_rate"]
         fresh = {
+            (m, "froth_bitumen_change"): torch.zeros_like(rr),
+            (m, "bitumen_held_change"): torch.zeros_like(rr),
             (m, "froth_water_solids"): torch.zeros_like(rr),
             (m, "recovery_rate_window"): rr.clone(),
             (m, "recovery_rate_corrected"): rr.clone(),

@@ -311,8 +311,9 @@ def psv_hour_transforms(
        error carried as ``("controller", "density_error")``.
     4. :class:`~psvrl.envs.transforms.IncrementalAction`: the agent's ``"action"`` moves F_m
        (eqs 4.31-4.33: ``F_m <- clip(F_m + a action_scale F_m_bar, (1 ± bound) F_m_bar)``).
-    5. :class:`~psvrl.envs.transforms.StepChange` and :class:`~psvrl.envs.psv.RecoveryWindow`:
-       the hour's interface and holdup changes, the 2 h window recovery, the froth's load.
+    5. :class:`~psvrl.envs.transforms.StepChange` (the hour's interface change) and
+       :class:`~psvrl.envs.psv.RecoveryWindow` (the holdup changes, the froth's load, the 2 h
+       window recovery).
     6. :class:`~psvrl.envs.transforms.TrackingError`: ``("setpoint", "interface_error")`` =
        I - I_SP (eq 4.35).
     7. The expert (:class:`~psvrl.controllers.psv_pi.PSVInterfaceExpert`) after each step and
@@ -351,10 +352,7 @@ def psv_hour_transforms(
             specs={("controller", "density_error"): Unbounded(shape=shape, dtype=dtype, device=device)},
         ),
         IncrementalAction("action", ("command", "F_m"), ("plant", "F_m"), scale=action_flow, low=base.middlings_bounds[0], high=base.middlings_bounds[1]),
-        StepChange(
-            [(m, "interface"), (m, "froth_bitumen_holdup"), (m, "bitumen_holdup")],
-            [(m, "interface_change"), (m, "froth_bitumen_change"), (m, "bitumen_held_change")],
-        ),
+        StepChange([(m, "interface")], [(m, "interface_change")]),
         RecoveryWindow(),
         TrackingError(("setpoint", "interface"), (m, "interface"), ("setpoint", "interface_error"), components=None, measured_minus_setpoint=True),
         ControllerInLoop(
