@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 import psvrl.gym  # noqa: F401  (registers the ids)
-from psvrl.config import QTTaskConfig
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.envs.quadruple_tank import _step_core
 from psvrl.gym_qt import _QTCopies, _QTOne, task_dict
@@ -284,7 +284,8 @@ def psv_compiled_minutes(minutes: int, calls: int = 200) -> dict:
     it, beside eager. An hour is 60 iterations; 500 hours/s needs about 33 µs an iteration.
     """
     from psvrl.envs.plants.psv import step_from_coefficients
-    from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+    from psvrl.envs.psv_factory import make_psv_env
+    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
     base = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=0, seed=0).base_env
     td = base._reset(None)
@@ -321,7 +322,8 @@ def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frame
     out["single"][QT] = bench_single(lambda: gymnasium.make(QT), seconds)
     out["single"][PSV] = bench_single(lambda: gymnasium.make(PSV), 3 * seconds)  # ~25 ms a step: time more
     out["one_copy"] = bench_one_copy(seconds / 2)
-    from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+    from psvrl.envs.psv_factory import make_psv_env
+    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
     out["torchrl"] = {
         QT: bench_torchrl_step(lambda: make_qt_env(QTTaskConfig(), num_envs=0, seed=0), seconds / 2),

@@ -50,7 +50,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 
-from psvrl.config import QTTaskConfig
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv

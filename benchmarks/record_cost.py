@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 
-from psvrl.config import QTTaskConfig
 from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.policies import checkpoint_task_overrides, make_policy
-from psvrl.record import record_episodes
+from psvrl.recording import record_episodes
 from psvrl.tasks import get_task
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["format_table", "main", "measure"]
 

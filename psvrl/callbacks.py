@@ -85,7 +85,7 @@ class RecordingCallback(Callback):
         return self._baseline
 
     def on_validation(self, experiment: Any, metrics: Mapping[str, Any], rollout: TensorDictBase) -> None:
-        from psvrl.record import record_episodes
+        from psvrl.recording import record_episodes
 
         self.validations += 1
         if self.validations % self.every:

@@ -39,14 +39,12 @@ import yaml
 
 from psvrl.files import atomic_write, check_output_path
 from psvrl.metrics import convergence_episode
+from psvrl.tasks.qt_servo import LEVELS, THESIS_COHORT_TRACKING
 
-__all__ = ["THESIS_TABLE_3_2", "THESIS_TABLE_3_3", "THESIS_TABLE_3_4", "Job", "build_tables", "main", "read_jobs"]
+__all__ = ["THESIS_TABLE_3_2", "Job", "build_tables", "main", "read_jobs"]
 
 # Table 3.2 (A3C, 15,000 episodes a cohort): workers -> highest reward, convergence episode, variance.
 THESIS_TABLE_3_2 = {1: (-878.9, 5291, 32341), 4: (-949.9, 5394, 37680), 8: (-917.8, 8349, 54854), 16: (-1016.9, 8559, 230400)}
-# Tables 3.3 (tank 1) and 3.4 (tank 2): workers -> MSE, IAE, VC of each cohort's best policy.
-THESIS_TABLE_3_3 = {1: (0.2133, 326.4506, 0.2413), 4: (0.2280, 391.3606, 0.2849), 8: (0.2091, 389.3436, 0.2207), 16: (0.2175, 362.5388, 0.2268)}
-THESIS_TABLE_3_4 = {1: (0.1485, 388.8634, 0.2343), 4: (0.1558, 319.5568, 0.2847), 8: (0.1792, 504.7661, 0.2209), 16: (0.1435, 351.7604, 0.2160)}
 KIND_LABELS = {"single": "A2C (sync)", "multi_sync": "A2C (sync)", "multi_async": "A3C-like (async)"}
 
 
@@ -164,7 +162,9 @@ def summary_table(jobs: list[Job]) -> list[str]:
     """One row per study and cohort: updates, both level MSEs, highest reward, staleness."""
     done = [j for j in jobs if j.eval is not None]
     lines = [
-        "| study | batch | workers | jobs | updates | h1 MSE [cm²] | h2 MSE [cm²] | highest reward | versions behind |",
+        "| study | batch | workers | jobs | updates | "
+        + "".join(f"{level} MSE [cm²] | " for level in LEVELS)
+        + "highest reward | versions behind |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, batch in sorted({j.study for j in done}):
@@ -174,9 +174,8 @@ def summary_table(jobs: list[Job]) -> list[str]:
             behind = [float((j.eval.get("staleness") or {}).get("mean_versions_behind", 0.0)) for j in cohort]
             lines.append(
                 f"| {label} | {batch} | {workers} | {len(cohort)} | {_spread(updates, 0)} "
-                f"| {_spread([float(j.eval['h1']['mse']) for j in cohort], 2)} "
-                f"| {_spread([float(j.eval['h2']['mse']) for j in cohort], 2)} "
-                f"| {_spread([max(j.returns) for j in cohort], 0)} | {_spread(behind, 2)} |"
+                + "".join(f"| {_spread([float(j.eval[level]['mse']) for j in cohort], 2)} " for level in LEVELS)
+                + f"| {_spread([max(j.returns) for j in cohort], 0)} | {_spread(behind, 2)} |"
             )
     return lines
 
@@ -226,8 +225,7 @@ def build_tables(jobs: list[Job]) -> str:
                 f"| {_spread(conv_w, 0)} | {_thesis(THESIS_TABLE_3_2, workers, 1, 0)} "
                 f"| {_spread(var, 0)} | {_thesis(THESIS_TABLE_3_2, workers, 2, 0)} |"
             )
-        for level, number, table in (("h1", "3.3", THESIS_TABLE_3_3), ("h2", "3.4", THESIS_TABLE_3_4)):
-            tank = level[1]
+        for level, (number, tank, table) in THESIS_COHORT_TRACKING.items():
             lines += [
                 "",
                 f"**Table {number} (tank {tank} level, best policy, standard schedule)**",

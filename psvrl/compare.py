@@ -26,15 +26,16 @@ from pathlib import Path
 
 import torch
 
-from psvrl.config import QTTaskConfig
 from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.files import atomic_write, check_output_path
-from psvrl.metrics import transient_split
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.tasks import get_task
+from psvrl.tasks.qt_servo import LEVELS, THESIS_TRACKING, transient_split
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
-# Tables 3.3-3.4, 1-worker cohort (the thesis's own schedule, not ours).
-THESIS = {"h1": {"mse": 0.2133, "iae": 326.4506, "vc": 0.2413}, "h2": {"mse": 0.1485, "iae": 388.8634, "vc": 0.2343}}
+# The quadruple tank's facts are its task's (psvrl.tasks.qt_servo); this command compares
+# policies of that task only (Tables 3.3-3.4).
+THESIS = THESIS_TRACKING
 
 
 DEFAULT_SHIFT = {"gamma1": 0.40, "gamma2": 0.30}  # Table 3.1's 0.35, 0.35 moved by +-0.05
@@ -51,12 +52,14 @@ def compare(
     """Metrics of each policy on the standard schedule and on ``heldout`` random ones.
 
     Each set's metrics also carry ``"split"``: the level MSE within ``window`` steps of a
-    setpoint change and outside them (:func:`psvrl.metrics.transient_split`). ``mpc`` holds
+    setpoint change and outside them (:func:`psvrl.tasks.qt_servo.transient_split`). ``mpc`` holds
     the options of the ``mpc`` policy; its sets carry the solver counts under ``"mpc"``.
     With ``shift`` (plant parameters, e.g. :data:`DEFAULT_SHIFT`), a set ``"shift"``: the
     same held-out schedules on the shifted plant, the policies built for ``task.plant``.
     """
     results = {}
+    if task is not None and task.get("name") != QTTaskConfig.name:
+        raise ValueError(f"psvrl.compare compares quadruple-tank policies; task {task.get('name')!r} is not {QTTaskConfig.name!r}")
     for spec in policies:
         t = dict(task or vars(QTTaskConfig()))
         t["plant"] = dict(vars(t["plant"])) if not isinstance(t["plant"], dict) else t["plant"]
@@ -107,9 +110,9 @@ def gap_to_oracle(results: dict, oracle: str = "mpc", baseline: str = "pi") -> d
             if label not in results[oracle] or label not in results[baseline]:
                 continue
             entry = {}
-            for part in ("h1", "h2", "sum"):
+            for part in (*LEVELS, "sum"):
                 def mse(m: dict) -> float:
-                    return m["h1"]["mse"] + m["h2"]["mse"] if part == "sum" else m[part]["mse"]
+                    return sum(m[level]["mse"] for level in LEVELS) if part == "sum" else m[part]["mse"]
 
                 own, best, base = mse(metrics), mse(results[oracle][label]), mse(results[baseline][label])
                 gap = base - best

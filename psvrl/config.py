@@ -1,4 +1,7 @@
-"""Typed config schemas for every Hydra group, registered in Hydra's ConfigStore.
+"""Typed config schemas for every Hydra group but the tasks', registered in Hydra's ConfigStore.
+
+A task's schema is its own (``TaskSpec.schema``, beside the task in ``psvrl/tasks/``);
+:func:`register_configs` stores every registered task's.
 
 Each YAML under ``conf/`` is validated against the dataclass of its group: a wrong type or
 an unknown key fails at start-up with Hydra's message and exit code 1, before any work.
@@ -12,6 +15,8 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from psvrl.tasks import TASKS
+
 __all__ = [
     "AlgoConfig",
     "CheckpointConfig",
@@ -20,59 +25,12 @@ __all__ = [
     "EvaluateConfig",
     "MPCConfig",
     "ModelConfig",
-    "QTPlantConfig",
-    "QTTaskConfig",
     "RecordConfig",
     "RecordingConfig",
     "TrainConfig",
     "cfg_value",
     "register_configs",
 ]
-
-
-@dataclass
-class QTPlantConfig:
-    """Quadruple-tank parameters (Table 3.1; see :class:`psvrl.envs.plants.QuadrupleTankParams`)."""
-
-    A1: float = 28.0
-    A2: float = 32.0
-    A3: float = 28.0
-    A4: float = 32.0
-    a1: float = 0.071
-    a2: float = 0.057
-    a3: float = 0.071
-    a4: float = 0.057
-    k1: float = 3.14
-    k2: float = 3.29
-    gamma1: float = 0.35
-    gamma2: float = 0.35
-    g: float = 981.0
-    tank_height: float = 20.0
-    v_min: float = 0.0
-    v_max: float = 6.0
-
-
-@dataclass
-class QTTaskConfig:
-    """The quadruple-tank servo task (thesis chapter 3)."""
-
-    name: str = "qt_servo"
-    plant: QTPlantConfig = field(default_factory=QTPlantConfig)
-    episode_steps: int = 1800  # 2.5 h at 5 s (§3.4)
-    dt: float = 5.0  # s, sample time (§3.4)
-    substeps: int = 1  # Euler sub-steps per sample; 1 is the thesis's scheme
-    dv_max: float = 0.5  # V per step, action bound
-    reward_lambda: float = 0.25  # eq 3.18
-    noise_std: float = 0.0  # cm, level measurement noise
-    initial: str = "random"  # nominal | random
-    setpoints: str = "random"  # random | standard | path to a CSV file (training)
-    eval_setpoints: str = "standard"  # standard | random | path to a CSV file (evaluation)
-    # the defaults are conf/task/qt_servo.yaml's, so code that builds QTTaskConfig() (or
-    # gymnasium.make("psvrl/QuadrupleTank-v0")) gets the task the shipped policy was trained on
-    observation: str = "voltages_integral"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h) | voltages_integral (+ e, its integral)
-    reward: str = "thesis"  # thesis (eq 3.18, |e|) | squared (e^2 in place of |e|)
-    critic_observation: str = "preview"  # actor (the critic sees the actor's input) | preview (+ schedule preview)
-    param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
 
 
 @dataclass
@@ -303,6 +261,7 @@ def cohort_every(every_frames: int, frames_per_batch: int, kind: str, workers: i
 def register_configs() -> None:
     """Register the schemas under the names the YAML files' ``defaults`` refer to.
 
+    The task schemas are the registered tasks' (``schema/task/NAME``, ``TaskSpec.schema``).
     Also registers the resolvers ``conf/config.yaml`` uses to run a resumed job in the
     directory it resumes (``psvrl_run_dir``, ``psvrl_output_subdir``) and those the cohort
     sweep preset sizes its batches with (``psvrl_cohort_*``).
@@ -323,10 +282,8 @@ def register_configs() -> None:
     cs.store(name="train_schema", node=TrainConfig)
     cs.store(name="evaluate_schema", node=EvaluateConfig)
     cs.store(name="record_schema", node=RecordConfig)
-    cs.store(group="schema/task", name="qt", node=QTTaskConfig)
-    from psvrl.envs.psv_factory import PSVTaskConfig  # local: keeps torch out of this module's import
-
-    cs.store(group="schema/task", name="psv", node=PSVTaskConfig)
+    for task in TASKS.values():  # each task's schema, under the name its YAML's defaults give
+        cs.store(group="schema/task", name=task.name, node=task.schema)
     cs.store(group="schema/algo", name="a2c", node=AlgoConfig)
     cs.store(group="schema/model", name="model", node=ModelConfig)
     cs.store(group="schema/collector", name="collector", node=CollectorConfig)

@@ -35,12 +35,13 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.checkpoint import load_checkpoint, save_checkpoint
-from psvrl.config import ModelConfig, QTTaskConfig
+from psvrl.config import ModelConfig
 from psvrl.experiment import VALIDATION_SEED, evaluate_policy
 from psvrl.modules import make_actor
 from psvrl.objectives.bc import pretrain_actor
-from psvrl.policies import make_policy, pi_gains_for
+from psvrl.policies import make_policy
 from psvrl.tasks import get_task
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["dagger"]
 
@@ -107,8 +108,7 @@ def dagger(
 
     probe = make_env(num_envs=1, seed=seed)
     obs_dim = probe.observation_spec["observation"].shape[-1]
-    actor = make_actor(model, obs_dim, probe.action_spec_unbatched, actuator_spec=probe.observation_spec_unbatched["plant", "v"],
-                       pi_gains=pi_gains_for(probe), dt=float(probe.base_env.dt))  # fmt: skip
+    actor = make_actor(model, obs_dim, probe.action_spec_unbatched, **spec.actor_kwargs(probe))
     out.mkdir(parents=True, exist_ok=True)
     settings = {"task": task, "model": dataclasses.asdict(model), "envs": envs, "seed": seed, "mpc": mpc or {}, "epochs": epochs}
     datasets, rows, best = [], [], None

@@ -7,9 +7,12 @@ Examples:
     python -m psvrl.evaluate task=psv_interface policy=pi task.ore=ore.csv out=psv.json
 
 Writes the task's metrics (``psvrl.tasks.TaskSpec.metrics``) to ``out`` (atomically) and prints
-them as the task's table: for the quadruple tank ``{"h1": {"mse", "iae", "vc"}, "h2": {...},
-"episode_return", ...}``, for ``task=psv_interface`` those of :func:`psvrl.psv_metrics.psv_metrics`. Bad input (unknown policy, unreadable checkpoint, malformed schedule)
-exits with status 2 and a message naming the value; an existing ``out`` is left untouched.
+them as the task's table (``TaskSpec.format_table``): for the quadruple tank the level
+tracking figures of Tables 3.3-3.4 (:func:`psvrl.tasks.qt_servo.tracking_metrics`), for
+``task=psv_interface`` those of :func:`psvrl.psv_metrics.psv_metrics`. ``policy`` is
+``pretrained``, a baseline of the task (``TaskSpec.baselines``) or a checkpoint. Bad input
+(unknown policy, unreadable checkpoint, malformed schedule) exits with status 2 and a message
+naming the value; an existing ``out`` is left untouched.
 """
 
 from __future__ import annotations
@@ -22,23 +25,20 @@ from omegaconf import DictConfig, OmegaConf
 
 from psvrl.config import register_configs
 from psvrl.files import atomic_write, check_output_path
+from psvrl.policies import checkpoint_task_overrides, make_policy
+from psvrl.rollouts import evaluate_policy
+from psvrl.tasks import get_task
 
 register_configs()
 
 
-def format_table(result: dict, task: str = "qt_servo") -> str:
+def format_table(result: dict, task: str) -> str:
     """The result as the task's table (``psvrl.tasks.TaskSpec.format_table``)."""
-    from psvrl.tasks import get_task
-
     return get_task(task).format_table(result)
 
 
 def evaluate(cfg: DictConfig) -> dict:
     """Run the evaluation described by ``cfg`` (an ``EvaluateConfig``) and return the result."""
-    from psvrl.experiment import evaluate_policy
-    from psvrl.policies import checkpoint_task_overrides, make_policy
-    from psvrl.tasks import get_task
-
     if cfg.out:
         check_output_path(str(cfg.out))  # before the episode, not after it
     task = OmegaConf.to_container(cfg.task, resolve=True)
@@ -47,7 +47,8 @@ def evaluate(cfg: DictConfig) -> dict:
     env = spec.make_env(task, num_envs=0, seed=int(cfg.seed), setpoints=task["setpoints"])
     env, policy, info = make_policy(cfg.policy, task, env, mpc=cfg.get("mpc"))
     metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics)
-    return {**metrics, **info, "schedule": task["setpoints"], "observation": task["observation"]}
+    layout = {"observation": task["observation"]} if "observation" in task else {}
+    return {**metrics, **info, "schedule": task["setpoints"], **layout}
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")

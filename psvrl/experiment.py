@@ -28,7 +28,6 @@ from psvrl.config import ModelConfig, cfg_value
 from psvrl.files import atomic_write, check_output_path
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective, make_optimizer
-from psvrl.policies import pi_gains_for
 from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
 from psvrl.tasks import TASKS, get_task
 
@@ -91,24 +90,17 @@ class Experiment:
                 f"task={self.task['name']!r} has an env but no trainer yet; trainable tasks: "
                 f"{sorted(n for n, t in TASKS.items() if t.trainable)}"
             )
+        self.task_spec = get_task(self.task["name"])
         self.make_env = functools.partial(make_task_env, self.task)
         probe = self.make_env(num_envs=1, seed=int(cfg.seed))
         self.obs_dim = probe.observation_spec["observation"].shape[-1]
         self.action_spec = probe.action_spec_unbatched
-        self.actuator_spec = probe.observation_spec_unbatched["plant", "v"]
         # the critic's input: the actor's observation, or that plus privileged features
         self.critic_key = "critic_observation" if "critic_observation" in probe.observation_spec.keys() else "observation"
         self.critic_dim = probe.observation_spec[self.critic_key].shape[-1]
         self.validation_env = self.make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
         # 3. models
-        self.actor = make_actor(
-            cfg.model,
-            self.obs_dim,
-            self.action_spec,
-            actuator_spec=self.actuator_spec,
-            pi_gains=pi_gains_for(probe),
-            dt=float(probe.base_env.dt),
-        )
+        self.actor = make_actor(cfg.model, self.obs_dim, self.action_spec, **self.task_spec.actor_kwargs(probe))
         self.critic = make_state_value_critic(cfg.model, self.critic_dim, in_key=self.critic_key)
         # 3b. loss and optimiser (before any expensive work: their settings are checked here)
         self.objective = make_objective(cfg.algo, self.actor, self.critic)
@@ -278,7 +270,7 @@ class Experiment:
     def _validate(self) -> dict:
         self.actor.eval()
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
-        metrics, rollout = evaluate_policy(self.validation_env, self.actor)
+        metrics, rollout = evaluate_policy(self.validation_env, self.actor, metrics=self.task_spec.metrics)
         self.actor.train()
         improved = metrics["episode_return"] > self.best_return
         if improved:
@@ -455,9 +447,9 @@ class Experiment:
         checkpoint = load_checkpoint(best_path)
         eval_env = self.make_env(num_envs=0, seed=HELDOUT_SEED, setpoints=self.task["eval_setpoints"])
         actor = actor_from_checkpoint(checkpoint, eval_env)
-        metrics, _ = evaluate_policy(eval_env, actor)
+        metrics, _ = evaluate_policy(eval_env, actor, metrics=self.task_spec.metrics)
         heldout_env = self.make_env(num_envs=16, seed=HELDOUT_SEED, setpoints="random")
-        heldout, _ = evaluate_policy(heldout_env, actor)
+        heldout, _ = evaluate_policy(heldout_env, actor, metrics=self.task_spec.metrics)
         result = {
             **metrics,
             "schedule": self.task["eval_setpoints"],

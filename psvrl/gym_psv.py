@@ -25,7 +25,8 @@ from gymnasium.vector import AutoresetMode
 
 from psvrl.gym_common import BatchedVectorEnv, Canvas, check_action  # noqa: I001  (imports torchrl first)
 from psvrl.envs.plants.psv import to_thesis_level
-from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+from psvrl.envs.psv_factory import make_psv_env
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 from psvrl.gym_qt import task_dict
 from torchrl.envs import CatTensors, ObservationNorm, StepCounter
 

@@ -33,7 +33,7 @@ from gymnasium.vector import AutoresetMode
 from tensordict import TensorDict
 
 from psvrl.gym_common import BatchedVectorEnv, Canvas, check_action  # noqa: I001  (imports torchrl first)
-from psvrl.config import QTTaskConfig
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import ErrorIntegral, SquaredErrorReward, make_qt_env
 from psvrl.envs.plants.quadruple_tank import plant_coefficients
 from torchrl.envs import CatTensors, ObservationNorm, StepCounter

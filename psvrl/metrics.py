@@ -1,86 +1,16 @@
-"""Control-quality and learning metrics of Tables 3.2-3.4."""
+"""Learning metrics of Table 3.2 (convergence, variance after it), the same for every task.
+
+A task's control metrics are its own (``TaskSpec.metrics``; the quadruple tank's Tables
+3.3-3.4 in :mod:`psvrl.tasks.qt_servo`).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
 
-__all__ = [
-    "convergence_episode",
-    "format_tracking_table",
-    "tracking_metrics",
-    "transient_split",
-    "variance_after_convergence",
-]
-
-# Table 3.3/3.4 pairing for VC: tank 1 with pump 2, tank 2 with pump 1 (§3.4.4).
-PAIRED_PUMP = {"h1": 1, "h2": 0}
-
-
-def tracking_metrics(rollout: TensorDictBase) -> dict:
-    """MSE, IAE and VC per bottom tank of one or more episodes (Tables 3.3-3.4).
-
-    Args:
-        rollout: a TorchRL rollout ``[..., T]`` with ``("setpoint", "h")``,
-            ``("next", "plant", "h")``, ``("next", "plant", "v")`` and ``("next", "reward")``.
-
-    Returns:
-        ``{"h1": {"mse", "iae", "vc"}, "h2": {...}, "episode_return"}``. MSE is the mean of the
-        squared level error per sample (cm^2); IAE the sum of absolute errors over samples
-        (cm; the thesis's Table 3.3 scale, ~1800 samples of ~0.2 cm); VC the variance of the
-        paired pump's voltage over the episode (V^2). Means are taken over leading episodes.
-    """
-    error = rollout["setpoint", "h"] - rollout["next", "plant", "h"][..., :2]
-    voltage = rollout["next", "plant", "v"]
-    out: dict = {}
-    for i, name in enumerate(("h1", "h2")):
-        e = error[..., i]
-        out[name] = {
-            "mse": float((e**2).mean()),
-            "iae": float(e.abs().sum(-1).mean()),
-            "vc": float(voltage[..., PAIRED_PUMP[name]].var(dim=-1).mean()),
-        }
-    out["episode_return"] = float(rollout["next", "reward"].sum(dim=(-2, -1)).mean())
-    return out
-
-
-def format_tracking_table(result: dict) -> str:
-    """The figures of :func:`tracking_metrics` as a Markdown table (Tables 3.3-3.4)."""
-    lines = ["| level | MSE [cm^2] | IAE [cm] | VC [V^2] |", "|---|---|---|---|"]
-    for name in ("h1", "h2"):
-        m = result[name]
-        lines.append(f"| {name} | {m['mse']:.4f} | {m['iae']:.2f} | {m['vc']:.4f} |")
-    lines.append(f"episode return: {result['episode_return']:.2f}")
-    return "\n".join(lines)
-
-
-def transient_split(rollout: TensorDictBase, window: int = 150) -> dict:
-    """Level MSE split into the ``window`` steps after each setpoint change and the rest.
-
-    A change is a step whose setpoint differs from the previous step's; the episode's first
-    step counts as one. ``{"h1": {"transient", "steady"}, "h2": {...}}`` in cm², means over all
-    samples of each part (and over leading episodes). It tells how much of a controller's MSE
-    is settling after a move and how much a steady offset.
-    """
-    if window < 1:
-        raise ValueError(f"window={window!r} must be >= 1 step")
-    setpoint = rollout["setpoint", "h"]  # [..., T, 2]
-    error = setpoint - rollout["next", "plant", "h"][..., :2]
-    changed = torch.ones(setpoint.shape[:-1], dtype=torch.bool)
-    changed[..., 1:] = (setpoint[..., 1:, :] != setpoint[..., :-1, :]).any(-1)
-    steps = torch.arange(changed.shape[-1])
-    last_change = torch.where(changed, steps, torch.zeros_like(steps)).cummax(-1).values
-    transient = (steps - last_change) < window  # [..., T]
-    out: dict = {}
-    for i, name in enumerate(("h1", "h2")):
-        sq = error[..., i] ** 2
-        out[name] = {
-            "transient": float(sq[transient].mean()) if transient.any() else float("nan"),
-            "steady": float(sq[~transient].mean()) if (~transient).any() else float("nan"),
-        }
-    return out
+__all__ = ["convergence_episode", "variance_after_convergence"]
 
 
 def convergence_episode(returns: Sequence[float] | torch.Tensor, tolerance: float = 0.10) -> int:

@@ -1,4 +1,7 @@
-"""Build any policy the entry points accept: ``pretrained``, ``pi`` or a checkpoint path."""
+"""Build any policy the entry points accept: ``pretrained``, a baseline of the task (``pi``, ``mpc``) or a checkpoint path.
+
+The baselines and the actor's task-specific arguments are the task's (:class:`psvrl.tasks.TaskSpec`).
+"""
 
 from __future__ import annotations
 
@@ -11,30 +14,17 @@ from torchrl.envs import TransformedEnv
 
 from psvrl.checkpoint import CheckpointError, load_checkpoint
 from psvrl.config import ModelConfig
-from psvrl.controllers.pi import PIGains, attach_pi
 from psvrl.modules import make_actor
-from psvrl.tasks import get_task
+from psvrl.tasks import TASKS, TaskSpec, get_task, task_of_env
 
 __all__ = [
     "actor_from_checkpoint",
     "checkpoint_task_overrides",
     "load_task_checkpoint",
     "make_policy",
-    "pi_gains_for",
     "policy_path",
     "pretrained_path",
 ]
-
-
-def pi_gains_for(env: TransformedEnv) -> PIGains:
-    """The tuned PI's gains with the pairing of ``env``'s plant (crossed for gamma1 + gamma2 < 1, §3.3).
-
-    With per-copy plants the first copy decides; the gains are those tuned for the thesis's
-    plant (``psvrl.controllers.tune`` re-tunes them).
-    """
-    plant = getattr(env.base_env, "plant", None)
-    plant = plant[0] if isinstance(plant, (list, tuple)) else plant
-    return PIGains(crossed=not plant.minimum_phase) if plant is not None else PIGains()
 
 
 def pretrained_path(task_name: str) -> Path:
@@ -53,49 +43,46 @@ def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
             f"checkpoint was trained with a {checkpoint['obs_dim']}-dim observation "
             f"(task.observation={checkpoint['task'].get('observation')!r}), the env gives {obs_dim}"
         )
-    actor = make_actor(
-        model,
-        obs_dim,
-        env.action_spec_unbatched,
-        actuator_spec=env.observation_spec_unbatched["plant", "v"],
-        pi_gains=pi_gains_for(env),
-        dt=float(env.base_env.dt),
-    )
+    task_spec = get_task(checkpoint["task"]["name"])
+    actor = make_actor(model, obs_dim, env.action_spec_unbatched, **task_spec.actor_kwargs(env))
     actor.load_state_dict(checkpoint["actor"])
     return actor.eval()
 
 
 def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> tuple[TransformedEnv, nn.Module, dict]:
-    """``(env, policy, info)`` for ``spec`` = ``pretrained`` | ``pi`` | ``mpc`` | PATH of a checkpoint.
+    """``(env, policy, info)`` for ``spec`` = ``pretrained`` | a baseline of the task | PATH of a checkpoint.
 
-    For a checkpoint, ``task.observation`` is taken from the checkpoint, so a policy is
-    always fed the observation it was trained on; the caller builds ``env`` for it.
-    ``mpc`` holds the options of ``spec="mpc"`` (:class:`psvrl.config.MPCConfig`); its
-    ``info["mpc"]`` is the policy's live :attr:`~psvrl.controllers.mpc.MPCPolicy.stats`.
+    The baselines are the task's (``TaskSpec.baselines``: ``pi`` for every task so far, ``mpc``
+    for the quadruple tank). For a checkpoint, ``task.observation`` is taken from the
+    checkpoint, so a policy is always fed the observation it was trained on; the caller
+    builds ``env`` for it. ``task`` without a ``name`` (a BC expert's env) is looked up by
+    its env's class. ``mpc`` holds the baseline options of the root configs (their ``mpc``
+    node, :class:`psvrl.config.MPCConfig`, which only the MPC reads); the MPC's
+    ``info["mpc"]`` is its live solver stats.
     """
-    if spec == "mpc":
-        return _make_mpc(task, env, mpc)
-    if spec == "pi" and (task or {}).get("name") == "psv_interface":
-        from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
-
-        return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(env.base_env.gains)}
-    if spec == "pi":
-        gains = pi_gains_for(env)
-        env, policy = attach_pi(env, gains)
-        return env, policy, {"policy": "pi", "gains": str(gains)}
-    checkpoint = load_task_checkpoint(spec, task["name"])
+    task = dict(task or {})
+    task_spec = get_task(task["name"]) if "name" in task else task_of_env(env)
+    if _is_baseline(task_spec, spec):
+        return task_spec.baselines[spec](task, env, mpc)
+    checkpoint = load_task_checkpoint(spec, task_spec.name)
     return env, actor_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
+
+
+def _is_baseline(task_spec: TaskSpec, spec: str) -> bool:
+    """Whether ``spec`` is a baseline of the task; another task's baseline raises, naming this task's."""
+    if spec in task_spec.baselines:
+        return True
+    if any(spec in t.baselines for t in TASKS.values()):
+        task_spec.baseline(spec)  # raises
+    return False
 
 
 def policy_path(spec: str, task_name: str, what: str = "policy") -> Path:
     """The checkpoint file ``spec`` names (``pretrained``: the task's shipped policy); errors say what is wrong."""
     if spec == "pretrained":
         return pretrained_path(task_name)
-    allowed = (
-        "'pretrained', 'pi', 'mpc' or the path of a checkpoint file"
-        if what == "policy"
-        else "'pretrained' or the path of a checkpoint file"
-    )
+    baselines = "".join(f"{name!r}, " for name in get_task(task_name).baselines) if what == "policy" else ""
+    allowed = f"'pretrained', {baselines}or the path of a checkpoint file"
     path = Path(spec)
     if path.exists():
         if path.is_dir():
@@ -121,26 +108,9 @@ def load_task_checkpoint(spec: str, task_name: str, what: str = "policy") -> dic
     return checkpoint
 
 
-def _make_mpc(task: Any, env: TransformedEnv, options: Any) -> tuple[TransformedEnv, nn.Module, dict]:
-    """The NMPC of ``psvrl.controllers.mpc`` with the model of ``task.plant`` (else the env's plant)."""
-    from psvrl.controllers.mpc import MPCPolicy
-    from psvrl.envs.factory import plant_params
-
-    task = task or {}
-    base = env.base_env
-    if task.get("name", "qt_servo") != "qt_servo" or not hasattr(base, "substeps"):
-        raise ValueError(f"policy='mpc' is a quadruple-tank controller; task {task.get('name')!r} has none")
-    if "plant" in task:
-        plant = plant_params(task)
-    else:  # no task given (a BC expert): the env's plant, its first copy's where copies differ
-        plant = base.plant[0] if isinstance(base.plant, (list, tuple)) else base.plant
-    policy = MPCPolicy(plant, options, dt=base.dt, substeps=base.substeps, dv_max=base.dv_max, schedule_source=base)
-    return env, policy, {"policy": "mpc", "mpc": policy.stats}
-
-
 def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
-    """The task keys a checkpoint fixes (its observation layout), or {} for ``pi`` and ``mpc``."""
-    if spec in ("pi", "mpc"):
+    """The task keys a checkpoint fixes (its observation layout), or {} for a baseline of the task."""
+    if _is_baseline(get_task(task_name), spec):
         return {}
     return {"observation": load_task_checkpoint(spec, task_name)["task"]["observation"]}
 

@@ -42,6 +42,9 @@ from typing import Any
 import numpy as np
 
 from psvrl.files import atomic_path, atomic_write, check_output_path
+from psvrl.recording import SHARED_ROOT, RecordingError, read_recording
+from psvrl.tasks.qt_servo import ACTUATOR_KEY, LEVELS, LEVELS_KEY, PAIRED_PUMP, SETPOINT_KEY
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["ReportError", "Trajectory", "load_metrics_csv", "main", "report"]
 
@@ -64,12 +67,10 @@ class Trajectory:
     rewards: np.ndarray  # [T]
 
     def metrics(self) -> dict:
-        """MSE, IAE, VC per bottom tank and the return, by the formulas of :func:`psvrl.metrics.tracking_metrics`."""
-        from psvrl.metrics import PAIRED_PUMP
-
+        """MSE, IAE, VC per bottom tank and the return, by the formulas of :func:`psvrl.tasks.qt_servo.tracking_metrics`."""
         error = self.setpoints - self.levels[1:, :2]
         out: dict = {}
-        for i, name in enumerate(("h1", "h2")):
+        for i, name in enumerate(LEVELS):
             e = error[:, i]
             v = self.voltages[1:, PAIRED_PUMP[name]]
             out[name] = {"mse": float(np.mean(e**2)), "iae": float(np.abs(e).sum()), "vc": float(np.var(v, ddof=1))}
@@ -135,17 +136,15 @@ def trajectory_from_rollout(rollout: Any, dt: float, label: str) -> Trajectory:
     return Trajectory(
         label=label,
         time=np.arange(steps + 1) * dt,
-        levels=states(("plant", "h")),
-        voltages=states(("plant", "v")),
-        setpoints=rollout["setpoint", "h"].numpy().astype(np.float64),
+        levels=states(LEVELS_KEY),
+        voltages=states(ACTUATOR_KEY),
+        setpoints=rollout[SETPOINT_KEY].numpy().astype(np.float64),
         rewards=rollout["next", "reward"].reshape(-1).numpy().astype(np.float64),
     )
 
 
 def trajectories_from_recording(path: Path) -> list[Trajectory]:
     """The first episode of every controller in a recording of :mod:`psvrl.record` (QT layout)."""
-    from psvrl.record import SHARED_ROOT, read_recording
-
     rec = read_recording(path)
     agents = sorted({e.split("/")[1] for e in rec.scalars if e.endswith("/episode_0/level/h1")})
     if not agents:
@@ -185,6 +184,8 @@ def _servo_from_run(run_dir: Path, schedule: str, baseline: bool) -> tuple[list[
     except CheckpointError as exc:
         raise ReportError(f"run directory {str(run_dir)!r}: {exc}") from None
     task = dict(checkpoint["task"])
+    if task.get("name") != QTTaskConfig.name:  # the figures and tables are the quadruple tank's (chapter 3)
+        raise ReportError(f"run directory {str(run_dir)!r} trained task {task.get('name')!r}; psvrl.report reads {QTTaskConfig.name!r} runs")
     make_env = get_task(task["name"]).make_env
     env = make_env(task, num_envs=0, seed=HELDOUT_SEED, setpoints=schedule)
     actor = actor_from_checkpoint(checkpoint, env)
@@ -206,8 +207,6 @@ def load_entry(path: Path, name: str, schedule: str, baseline: bool) -> Entry:
     if path.is_file():
         if path.suffix != ".rrd":
             raise ReportError(f"{str(path)!r}: allowed are run directories and .rrd recordings")
-        from psvrl.record import RecordingError
-
         try:
             entry.trajectories = trajectories_from_recording(path)
         except RecordingError as exc:
@@ -267,7 +266,7 @@ def plot_servo(entry: Entry, path: Path, v_range: tuple[float, float] = (0.0, 6.
     fig, axes = plt.subplots(2, 2, figsize=(11, 6.5), sharex=True)
     styles = {0: {"linestyle": "-", "linewidth": 1.4}, 1: {"linestyle": "--", "linewidth": 1.1}}
     reference = entry.trajectories[0]
-    for col, name in enumerate(("h1", "h2")):
+    for col, name in enumerate(LEVELS):
         ax = axes[0, col]
         ax.step(reference.time[:-1], reference.setpoints[:, col], where="post", color="k", linewidth=1.0,
                 label="setpoint")  # fmt: skip

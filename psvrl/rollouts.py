@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from psvrl.metrics import tracking_metrics
+from psvrl.tasks import task_of_env
 
 __all__ = ["HELDOUT_SEED", "VALIDATION_SEED", "evaluate_policy"]
 
@@ -25,12 +25,14 @@ HELDOUT_SEED = 700_001
 
 @torch.no_grad()
 def evaluate_policy(
-    env, policy, steps: int | None = None, metrics: Callable[[TensorDictBase], dict] = tracking_metrics
+    env, policy, steps: int | None = None, metrics: Callable[[TensorDictBase], dict] | None = None
 ) -> tuple[dict, TensorDictBase]:
     """One deterministic episode per env copy; returns ``metrics(rollout)`` and the rollout.
 
-    ``metrics`` is the task's (``psvrl.tasks.TaskSpec.metrics``; the quadruple tank's by default).
+    ``metrics`` defaults to the metrics of the env's task (``psvrl.tasks.TaskSpec.metrics``,
+    found by :func:`psvrl.tasks.task_of_env`).
     """
+    metrics = metrics or task_of_env(env).metrics
     steps = steps or env.base_env.episode_steps
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(steps, policy, break_when_any_done=False)

@@ -27,6 +27,7 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from psvrl.config import register_configs
+from psvrl.tasks import get_task
 
 register_configs()
 
@@ -81,7 +82,8 @@ def main(cfg: DictConfig) -> None:
     except (ValueError, CheckpointError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
-    print(json.dumps({k: result[k] for k in ("h1", "h2", "episode_return", "train_wall_s")}, indent=1))
+    keys = (*get_task(experiment.task["name"]).summary_keys, "train_wall_s")
+    print(json.dumps({k: result[k] for k in keys}, indent=1))
     print(f"run directory: {run_dir}")
 
 

@@ -15,8 +15,8 @@ import torch
 from hypothesis import settings
 from hypothesis.configuration import set_hypothesis_home_dir
 
-from psvrl.config import QTTaskConfig
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 DATA_DIR = Path(__file__).resolve().parent / "data"
 

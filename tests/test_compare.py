@@ -51,8 +51,8 @@ def test_compare_with_the_mpc_and_a_process_shift() -> None:
     """Short episodes: the gap table, the shifted set on the nominal schedules, the solver counts."""
     pytest.importorskip("casadi")
     from psvrl.compare import DEFAULT_SHIFT, _heldout_schedules, gap_markdown
-    from psvrl.config import QTTaskConfig
     from psvrl.tasks import get_task
+    from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
     task = dataclasses.asdict(QTTaskConfig(episode_steps=40))
     results = compare(["pi", "mpc"], heldout=2, task=task, shift=DEFAULT_SHIFT)

@@ -14,8 +14,8 @@ from benchmarks.gym_clients import (
     bench_vector,
     format_report,
 )
-from psvrl.config import QTTaskConfig
 from psvrl.envs.factory import make_qt_env
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 
 def test_measurements_run_and_the_report_has_every_row():

@@ -12,10 +12,11 @@ import torch
 from gymnasium.utils.env_checker import check_env
 from torchrl.envs.utils import step_mdp
 
-import psvrl.gym  # noqa: F401  (registers the ids)
-from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+import psvrl.gym
+from psvrl.envs.psv_factory import make_psv_env
 from psvrl.gym_psv import PSVInterfaceGymEnv, PSVInterfaceVectorEnv
 from psvrl.gym_qt import task_dict
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
 PSV = "psvrl/PSVInterface-v0"
 SHORT = {"episode_hours": 5, "ore": "noise", "initial": "random"}

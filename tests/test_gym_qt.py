@@ -20,10 +20,10 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 from torchrl.envs.utils import step_mdp
 
-import psvrl.gym  # noqa: F401  (registers the ids)
-from psvrl.config import QTTaskConfig
+import psvrl.gym
 from psvrl.envs.factory import make_qt_env
 from psvrl.gym_qt import QuadrupleTankGymEnv, QuadrupleTankVectorEnv, task_dict
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 QT = "psvrl/QuadrupleTank-v0"
 # float32 (TorchRL) against float64 (the single env's scalar path) and float32 numpy: after

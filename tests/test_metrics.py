@@ -6,7 +6,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from psvrl.metrics import PAIRED_PUMP, convergence_episode, tracking_metrics, variance_after_convergence
+from psvrl.metrics import convergence_episode, variance_after_convergence
+from psvrl.tasks.qt_servo import PAIRED_PUMP, tracking_metrics
 
 
 def _rollout(setpoint, levels, voltages, reward) -> TensorDict:
@@ -128,7 +129,7 @@ def test_variance_after_convergence():
 
 
 def test_transient_split_counts_the_window_after_each_change() -> None:
-    from psvrl.metrics import transient_split
+    from psvrl.tasks.qt_servo import transient_split
 
     T = 20
     setpoint = torch.full((T, 2), 10.0)

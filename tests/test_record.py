@@ -14,12 +14,15 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from psvrl.config import QTTaskConfig, register_configs
+from psvrl.config import register_configs
 from psvrl.envs.factory import make_qt_env
 from psvrl.experiment import evaluate_policy
 from psvrl.loggers import RerunLogger
 from psvrl.policies import make_policy
-from psvrl.record import QT_RECORDING, RecordingError, read_recording, record, record_episodes
+from psvrl.record import record
+from psvrl.recording import RecordingError, read_recording, record_episodes
+from psvrl.tasks.qt_servo import QT_RECORDING
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 REPO = Path(__file__).resolve().parents[1]
 CONF = REPO / "conf"
@@ -143,7 +146,7 @@ def test_controllers_on_different_schedules_are_refused(tmp_path: Path) -> None:
         ("compare=mpc", "compare='mpc': allowed are ''"),
         ("out=episode.txt", "out='episode.txt': allowed is the path of a .rrd file"),
         ("policy=nowhere.pt", "policy='nowhere.pt': no such checkpoint file (allowed: 'pretrained', 'pi'"),
-        ("task.name=psv", "task 'psv' has no recording spec"),
+        ("task.name=psv", "task 'psv' is not known; registered tasks: "),
     ],
 )
 def test_bad_settings_name_the_value(override: str, message: str) -> None:

@@ -11,8 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
-from psvrl.record import PSV_RECORDING, read_recording, record
+from psvrl.envs.psv_factory import make_psv_env
+from psvrl.record import record
+from psvrl.recording import read_recording
+from psvrl.tasks.psv_interface import PSV_RECORDING
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 from tests.test_record import _compose
 
 REPO = Path(__file__).resolve().parents[1]

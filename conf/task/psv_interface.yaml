@@ -1,7 +1,8 @@
 # PSV interface-level tracking (thesis §4.3.5, §4.4.2). Every key is typed by PSVTaskConfig
-# (psvrl/envs/psv_factory.py). The env and its gymnasium id exist; its trainer does not yet.
+# (psvrl/tasks/psv_interface_schema.py; the task: psvrl/tasks/psv_interface.py). The env and
+# its gymnasium id exist; its trainer does not yet.
 defaults:
-  - /schema/task/psv@_here_
+  - /schema/task/psv_interface@_here_
 
 name: psv_interface
 episode_hours: 4000        # §4.4.2: training episodes of 4000 h

@@ -1,6 +1,7 @@
-# Quadruple-tank servo-tracking (thesis chapter 3). Every key is typed by QTTaskConfig.
+# Quadruple-tank servo-tracking (thesis chapter 3). Every key is typed by QTTaskConfig
+# (psvrl/tasks/qt_servo_schema.py; the task: psvrl/tasks/qt_servo.py).
 defaults:
-  - /schema/task/qt@_here_
+  - /schema/task/qt_servo@_here_
 
 name: qt_servo
 episode_steps: 1800   # 2.5 h at 5 s (§3.4)

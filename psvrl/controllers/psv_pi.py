@@ -29,7 +29,7 @@ fixed setpoint: :func:`closed_loop` with a constant setpoint.
 
 The interface gains are chosen by :mod:`psvrl.controllers.psv_tune` (a grid search on training
 schedules only; integrator gain of the interface: 3600 / A = 7.3 m per m^3/s per hour). The
-density gains were chosen by the step tests of ``python -m psvrl.envs.plants.psv_report``
+density gains were chosen by the step tests of ``python -m psvrl.psv_report``
 (tailings-density gain about -150 kg/m^3 per m^3/s), not on the 4000 h evaluation run.
 """
 

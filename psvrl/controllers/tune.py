@@ -13,10 +13,10 @@ import itertools
 
 import torch
 
-from psvrl.config import QTTaskConfig
 from psvrl.controllers.pi import PIGains, PIPolicy
 from psvrl.envs.factory import make_qt_env, plant_params
 from psvrl.envs.schedules import ReachableRegion, random_schedules
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["evaluate_gains", "tune_pi"]
 

@@ -3,15 +3,14 @@
 :func:`make_psv_env` builds :class:`~psvrl.envs.psv.PSVInterfaceEnv` and the transforms the
 task needs (step counting with truncation at the episode length, the flat actor input, a
 fixed normalisation, reward sums), as :func:`psvrl.envs.factory.make_qt_env` does for the
-quadruple tank. :class:`PSVTaskConfig` is the task's typed schema.
+quadruple tank. The task's typed schema is
+:class:`psvrl.tasks.psv_interface_schema.PSVTaskConfig`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +20,11 @@ from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCo
 
 from psvrl.envs.plants.psv import PSVParams
 from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, SPREAD_FIELDS, PSVInterfaceEnv, read_level_schedule_csv
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
 __all__ = [
     "PSV_CRITIC_OBSERVATIONS",
     "PSV_OBSERVATIONS",
-    "PSVPlantConfig",
-    "PSVTaskConfig",
     "make_psv_env",
     "psv_observation_norm",
     "psv_plant_params",
@@ -51,52 +49,6 @@ PSV_CRITIC_OBSERVATIONS: dict[str, list | None] = {
     "actor": None,
     "thesis": [("setpoint", "interface_error")],  # eq 4.34-4.35
 }
-
-
-def _plant_config_fields() -> list[tuple]:
-    fields = []
-    for f in dataclasses.fields(PSVParams):
-        if isinstance(f.default, tuple):
-            fields.append((f.name, list[float], field(default_factory=functools.partial(list, f.default))))
-        else:
-            fields.append((f.name, type(f.default), f.default))
-    return fields
-
-
-# The plant's fields as a typed Hydra node (tuples as lists): generated from PSVParams so the
-# two cannot drift apart; units, sources and checks are those of PSVParams.
-PSVPlantConfig = dataclasses.make_dataclass("PSVPlantConfig", _plant_config_fields())
-PSVPlantConfig.__module__ = __name__
-PSVPlantConfig.__doc__ = "PSV parameters (see :class:`psvrl.envs.plants.psv.PSVParams`, which validates them)."
-
-
-@dataclass
-class PSVTaskConfig:
-    """The PSV interface-level task (thesis §4.3.5, §4.4.2). Levels in thesis metres."""
-
-    name: str = "psv_interface"
-    plant: PSVPlantConfig = field(default_factory=PSVPlantConfig)  # task.plant.stratified_draw=true etc.
-    episode_hours: int = 4000  # §4.4.2: training episodes of 4000 h
-    steps_per_hour: int = 60  # §4.3.5: 1-minute iterations in a 1 h control step
-    substeps: int = 1  # plant sub-steps per iteration
-    setpoints: str = "random"  # random | constant | standard | FILE.csv (time_h,interface_setpoint)
-    eval_setpoints: str = "standard"  # the same choices, for evaluation
-    setpoint_period_hours: int = 400  # §4.4.2: a setpoint change every 400 h
-    setpoint_low: float = 18.8  # m, §4.3.5
-    setpoint_high: float = 28.2  # m, §4.3.5
-    setpoint_move_max: float | None = 1.2  # m, eq 4.41; null: each setpoint uniform in the range
-    initial: str = "nominal"  # nominal (23.5 m) | random (uniform in the setpoint range)
-    ore: str = "constant"  # constant | noise (±ore_noise white noise, §4.4.2) | FILE.csv profile
-    ore_noise: float = 0.3  # §4.4.2: ±30 % of the ore's nominal bitumen volume fraction (eq 4.12's alpha_b^ore)
-    ore_hold: str = "hour"  # minute | hour | 2h: how long a noise draw holds (docs/psv_model.md)
-    density_control: str = "pi"  # pi (the sanding PI on F_t inside the env) | off (F_t held)
-    density_setpoint: float = 1460.0  # kg/m^3, under the 1480 threshold of §4.4.4
-    action_scale: float = 0.2  # |dF_m| per hour at |action| = 1, fraction of F_m-bar
-    middlings_bound: float = 0.2  # eq 4.33: ±20 % of F_m-bar
-    reward_lambda: float = 0.0  # move penalty; 0 = eq 4.37 as printed
-    observation: str = "markov"  # thesis (eq 4.29) | markov (+ F_m, interface change)
-    critic_observation: str = "actor"  # actor | thesis (eq 4.34: the interface error alone)
-    param_spread: float = 0.0  # per-copy settling parameters (sizes, viscosity) x (1 ± spread), batched envs
 
 
 def _as_dict(cfg: Any) -> dict:

@@ -21,9 +21,10 @@ import pytest
 import torch
 
 from psvrl.collectors.factory import make_collector, ray_missing_message
-from psvrl.config import CollectorConfig, ModelConfig, QTTaskConfig
+from psvrl.config import CollectorConfig, ModelConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.modules import make_actor
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from tests.test_train_e2e import TINY, _run
 
 HAS_RAY = importlib.util.find_spec("ray") is not None

@@ -14,12 +14,13 @@ import torch
 
 pytest.importorskip("casadi")  # the optional extra `mpc`; `make test` installs it
 
-from psvrl.config import MPCConfig, QTTaskConfig  # noqa: E402
-from psvrl.controllers.mpc import MPCPolicy, check_options  # noqa: E402
-from psvrl.envs.factory import make_qt_env  # noqa: E402
-from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step  # noqa: E402
-from psvrl.experiment import HELDOUT_SEED, evaluate_policy  # noqa: E402
-from psvrl.policies import make_policy  # noqa: E402
+from psvrl.config import MPCConfig
+from psvrl.controllers.mpc import MPCPolicy, check_options
+from psvrl.envs.factory import make_qt_env
+from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
+from psvrl.experiment import HELDOUT_SEED, evaluate_policy
+from psvrl.policies import make_policy
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -180,7 +181,7 @@ def test_defaults_are_the_schema() -> None:
 
 
 def test_mpc_is_refused_for_another_task() -> None:
-    with pytest.raises(ValueError, match="quadruple-tank controller"):
+    with pytest.raises(ValueError, match="not a baseline of task 'psv_interface'; its baselines: \\['pi'\\]"):
         make_policy("mpc", {"name": "psv_interface"}, make_qt_env(_task(4)))
 
 

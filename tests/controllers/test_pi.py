@@ -5,12 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-from psvrl.config import QTPlantConfig, QTTaskConfig
 from psvrl.controllers.pi import PIGains, PIPolicy, attach_pi
 from psvrl.controllers.tune import evaluate_gains
 from psvrl.envs.factory import make_qt_env
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule
-from psvrl.metrics import tracking_metrics
+from psvrl.tasks.qt_servo import tracking_metrics
+from psvrl.tasks.qt_servo_schema import QTPlantConfig, QTTaskConfig
 
 SEGMENT = 360  # steps per standard-schedule point: 1800 s at 5 s
 # What `python -m psvrl.controllers.tune` printed (seed 12345, 8 random training schedules,

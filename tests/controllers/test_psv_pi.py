@@ -26,7 +26,7 @@ def _ctrl(nominal, **gains):
 
 
 def _call(ctrl, memory, level, sp, rho, rho_sp, fm, ft):
-    t = lambda x: torch.tensor(x, dtype=F64)  # noqa: E731
+    t = lambda x: torch.tensor(x, dtype=F64)
     return ctrl(memory, t(level), t(sp), t(rho), t(rho_sp), t(fm), t(ft))
 
 
@@ -97,8 +97,9 @@ def test_long_noisy_episode_stays_in_envelope(nominal):
 
 def test_interface_pi_is_usable_as_a_policy(tmp_path) -> None:
     """make_policy("pi") on the PSV task plays the env's conventional controller and tracks a move."""
-    from psvrl.envs.psv_factory import PSVTaskConfig, make_psv_env
+    from psvrl.envs.psv_factory import make_psv_env
     from psvrl.policies import make_policy
+    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
     schedule = tmp_path / "move.csv"
     schedule.write_text("time_h,interface_setpoint\n0,23.5\n4,24.7\n")  # a +1.2 m move (eq 4.41)

@@ -405,7 +405,7 @@ def _row(s: PSVState) -> list[float]:
 
 
 def write_golden(path: Path) -> None:
-    from psvrl.envs.plants.psv_report import solve_reference
+    from psvrl.psv_report import solve_reference
 
     state, inputs = nominal_inputs(P)
     c = plant_coefficients(P.to_tensordict())

@@ -14,7 +14,6 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from psvrl.config import QTTaskConfig
 from psvrl.envs.factory import OBSERVATIONS, make_qt_env, observation_norm
 from psvrl.envs.plants.quadruple_tank import (
     QuadrupleTankParams,
@@ -24,6 +23,7 @@ from psvrl.envs.plants.quadruple_tank import (
 )
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 STEPS = 50  # a short episode keeps the random schedules small and the tests fast
 
@@ -168,7 +168,7 @@ def test_set_seed_reproduces(action_generator):
 # --------------------------------------------------------------------------- episode end
 def test_truncation_after_episode_steps(small_task):
     env = make_qt_env(small_task, num_envs=2, seed=0)
-    zero = lambda td: td.set("action", torch.zeros(2, 2))  # noqa: E731
+    zero = lambda td: td.set("action", torch.zeros(2, 2))
     rollout = env.rollout(100, zero, break_when_any_done=True)
     assert rollout.shape == (2, 20)
     truncated = rollout["next", "truncated"].squeeze(-1)

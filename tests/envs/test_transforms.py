@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from psvrl.config import QTTaskConfig
 from psvrl.envs.factory import OBSERVATIONS, make_qt_env
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 TASK = QTTaskConfig(observation="voltages_integral", episode_steps=50)
 

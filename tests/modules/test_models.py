@@ -7,9 +7,10 @@ import torch
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from psvrl.config import ModelConfig, QTTaskConfig
+from psvrl.config import ModelConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.modules import make_action_value_critic, make_actor, make_state_value_critic
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +97,7 @@ def test_target_head_needs_the_pump_range(env) -> None:
 def test_pi_heads_start_as_the_pi(distribution: str, head: str) -> None:
     """Untrained, ``head=residual_pi|scheduled_pi`` acts exactly as the velocity-form PI."""
     from psvrl.controllers.pi import attach_pi
-    from psvrl.policies import pi_gains_for
+    from psvrl.tasks.qt_servo import pi_gains_for
 
     task = QTTaskConfig(observation="voltages_integral", episode_steps=200)
     env = make_qt_env(task, num_envs=4, seed=11)

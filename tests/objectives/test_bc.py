@@ -7,10 +7,11 @@ import functools
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from psvrl.config import ModelConfig, QTTaskConfig
+from psvrl.config import ModelConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.modules import make_actor
 from psvrl.objectives.bc import collect_expert, pretrain_actor
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 TASK = QTTaskConfig(observation="voltages_integral", episode_steps=300)
 

@@ -51,6 +51,8 @@ from typing import NamedTuple
 import torch
 from tensordict import TensorDict
 
+from psvrl.envs.plants import PlantSpec, register_plant
+
 __all__ = [
     "BITUMEN",
     "CLASSES",
@@ -809,3 +811,6 @@ def to_thesis_level(interface_level, params: PSVParams):
 def from_thesis_level(thesis_level, params: PSVParams):
     """Thesis interface scale (m) -> model froth thickness (m); 18.8-28.2 m -> 0.5-1.5 m by default."""
     return params.froth_thickness + (thesis_level - params.thesis_level_nominal) / params.thesis_level_per_metre
+
+
+register_plant(PlantSpec("psv", PSVParams, derivatives=derivatives, step=step))

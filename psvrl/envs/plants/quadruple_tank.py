@@ -24,6 +24,8 @@ from typing import NamedTuple
 import torch
 from tensordict import TensorDict
 
+from psvrl.envs.plants import PlantSpec, register_plant
+
 __all__ = [
     "PlantCoefficients",
     "QuadrupleTankParams",
@@ -235,3 +237,6 @@ def steady_state_voltages(h12: torch.Tensor, params: TensorDict) -> torch.Tensor
     q1 = (g2 * out1 - (1 - g2) * out2) / det
     q2 = (g1 * out2 - (1 - g1) * out1) / det
     return torch.stack([q1 / k1, q2 / k2], dim=-1)
+
+
+register_plant(PlantSpec("quadruple_tank", QuadrupleTankParams, derivatives=derivatives, step=euler_step))

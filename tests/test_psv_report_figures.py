@@ -1,4 +1,4 @@
-"""The PSV report's figures (``python -m psvrl.envs.plants.psv_report --figures DIR``).
+"""The PSV report's figures (``python -m psvrl.psv_report --figures DIR``).
 
 Runs the figure writer on short horizons (the full report takes minutes) and checks that the
 four PNGs exist and read back, and that a bad ``--figures`` path fails before any simulation.
@@ -10,10 +10,10 @@ import pytest
 import torch
 
 pytest.importorskip("matplotlib")
-import matplotlib.image as mpimg  # noqa: E402
+import matplotlib.image as mpimg
 
-from psvrl.envs.plants import psv_report  # noqa: E402
-from psvrl.envs.plants.psv import PSVParams  # noqa: E402
+from psvrl import psv_report
+from psvrl.envs.plants.psv import PSVParams
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,6 @@
-"""Tables and figures of the PSV model for ``docs/psv_model.md``: ``python -m psvrl.envs.plants.psv_report``.
+"""Tables and figures of the PSV model for ``docs/psv_model.md``: ``python -m psvrl.psv_report``.
+
+A docs script, not physics: it lives beside the other commands, not in the plants package.
 
 Prints Markdown tables and writes PNG figures from the same data (every number and figure of
 the model page comes from here):
@@ -20,10 +22,10 @@ working directory; each PNG is written to a temporary file in DIR and renamed in
 ``4000h`` whatever ``--hours`` is, the title gives the length).
 
 Examples:
-    python -m psvrl.envs.plants.psv_report             # run from the repository root
-    python -m psvrl.envs.plants.psv_report --quick     # 400 h episode instead of 4000 h
-    python -m psvrl.envs.plants.psv_report --figures /tmp/psv_img
-    python -m psvrl.envs.plants.psv_report --no-figures
+    python -m psvrl.psv_report             # run from the repository root
+    python -m psvrl.psv_report --quick     # 400 h episode instead of 4000 h
+    python -m psvrl.psv_report --figures /tmp/psv_img
+    python -m psvrl.psv_report --no-figures
 """
 
 from __future__ import annotations
@@ -31,7 +33,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +56,7 @@ from psvrl.envs.plants.psv import (
     to_thesis_level,
 )
 from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
+from psvrl.files import atomic_path
 
 __all__ = [
     "FIGURE_NAMES",
@@ -309,15 +311,8 @@ class FigureData:
 
 
 def _atomic_savefig(fig, path: Path, dpi: int = 100) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _thesis(level, p: PSVParams) -> np.ndarray:

@@ -1,0 +1,113 @@
+"""Tasks: each owns everything task-specific, in one module of this package.
+
+A task module (``qt_servo.py``, ``psv_interface.py``) defines its config schema, env
+factory, metrics and their table, baseline controllers, actor-construction extras,
+recording spec and shipped policy, and ends with one ``register_task(TaskSpec(...))``.
+The entry points (train, evaluate, compare, record, report, cohort) and the experiment
+read a task's facts from its :class:`TaskSpec` (``get_task(cfg.task.name)``), never by
+naming its variables. :data:`TASKS` imports the modules of :data:`TASK_MODULES` on its
+first lookup: importing this package (or a task's schema module, which the env factories
+do) imports no task.
+
+Adding a task is a new module here, its ``conf/task/NAME.yaml`` and one line in
+:data:`TASK_MODULES` (``docs/adding_a_plant.md``).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from psvrl.registry import Registry
+
+__all__ = ["TASKS", "TASK_MODULES", "TaskSpec", "get_task", "register_task", "task_of_env"]
+
+# The modules that register a task, one line each.
+TASK_MODULES = (
+    "psvrl.tasks.qt_servo",
+    "psvrl.tasks.psv_interface",
+)
+
+Baseline = Callable[[Mapping[str, Any], Any, Any], tuple]
+
+
+def _no_actor_kwargs(env: Any) -> dict:
+    return {}
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """What the entry points and the experiment know of a task.
+
+    Attributes:
+        name: the Hydra ``task.name``; also the schema's ConfigStore name
+            (``schema/task/NAME``, what ``conf/task/NAME.yaml``'s defaults name).
+        schema: the task's config dataclass (every key of its YAML, typed).
+        make_env: ``make_env(task_cfg, num_envs=, seed=, setpoints=)`` -> transformed env.
+        metrics: ``metrics(rollout) -> dict``, the task's evaluation figures; the dict holds
+            ``"episode_return"`` (validation picks ``best.pt`` by it).
+        format_table: ``format_table(metrics_dict) -> str``, how ``psvrl.evaluate`` prints them.
+        summary_keys: the keys of a result that ``psvrl.train`` prints at the end.
+        baselines: controllers by name (``policy=pi``, ``policy=mpc``):
+            ``fn(task_cfg, env, options) -> (env, policy, info)``, ``options`` the root
+            config's options of that baseline (``mpc``) or None.
+        actor_kwargs: ``actor_kwargs(env) -> dict``, the task's extra arguments of
+            :func:`psvrl.modules.make_actor` (actuator key and spec, PI gains, dt).
+        recording: what ``psvrl.record`` logs (a :class:`psvrl.recording.RecordingSpec`) or None.
+        pretrained: file name of the shipped policy under ``psvrl/pretrained/`` (or None).
+        trainable: whether ``psvrl.train`` can train it yet.
+        base_env_type: the class of its envs' base env (:func:`task_of_env` finds a task
+            from an env built without a task config, e.g. a BC expert's).
+    """
+
+    name: str
+    schema: type
+    make_env: Callable[..., Any]
+    metrics: Callable[[Any], dict]
+    format_table: Callable[[dict], str]
+    summary_keys: tuple[str, ...] = ("episode_return",)
+    baselines: Mapping[str, Baseline] = field(default_factory=dict)
+    actor_kwargs: Callable[[Any], dict] = _no_actor_kwargs
+    recording: Any = None
+    pretrained: str | None = None
+    trainable: bool = True
+    base_env_type: type | None = None
+
+    def baseline(self, name: str) -> Baseline:
+        """The baseline controller ``name``; a ValueError names this task's baselines."""
+        if name not in self.baselines:
+            raise ValueError(
+                f"policy={name!r} is not a baseline of task {self.name!r}; its baselines: {sorted(self.baselines)}"
+            )
+        return self.baselines[name]
+
+
+def _import_task_modules() -> None:
+    for module in TASK_MODULES:
+        importlib.import_module(module)
+
+
+TASKS: Registry[TaskSpec] = Registry("task", _import_task_modules)
+
+
+def register_task(spec: TaskSpec) -> None:
+    """Add ``spec`` to :data:`TASKS`; a name already taken raises ``KeyError``."""
+    TASKS.register(spec.name, spec)
+
+
+def get_task(name: str) -> TaskSpec:
+    """The task ``name``; a ValueError names the registered tasks."""
+    return TASKS.get_entry(name)
+
+
+def task_of_env(env: Any) -> TaskSpec:
+    """The task whose envs have ``env``'s base env class, exactly (an env built without its task config)."""
+    base = getattr(env, "base_env", env)
+    found = [spec for spec in TASKS.values() if spec.base_env_type is type(base)]
+    if len(found) != 1:
+        raise ValueError(
+            f"no single task has envs of type {type(base).__name__} (tasks: {sorted(TASKS)}); pass the task config"
+        )
+    return found[0]

@@ -1,0 +1,249 @@
+"""The PSV interface-level task ``psv_interface`` (thesis §4.3.5, §4.4.2): everything task-specific in one place.
+
+* schema: :class:`~psvrl.tasks.psv_interface_schema.PSVTaskConfig` (``conf/task/psv_interface.yaml``);
+* env: :func:`psvrl.envs.psv_factory.make_psv_env`;
+* metrics: :func:`psvrl.psv_metrics.psv_metrics` (Tables 4.2-4.3, §4.4.4) and its table;
+* baselines: ``pi``, the env's conventional interface PI played as a policy
+  (:class:`~psvrl.controllers.psv_pi.PSVInterfacePIPolicy`);
+* recording: interface, tailings density, recovery rate, F_m, F_t and the vessel drawing
+  (figures 4.8-4.12).
+
+Its env (and gymnasium id) exist; the interface agent's trainer (coerced learning,
+Tables 4.2-4.3) does not yet (``trainable=False``), and it ships no policy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, PSVPIGains
+from psvrl.envs.plants.psv import nominal_inputs
+from psvrl.envs.psv import PSVInterfaceEnv
+from psvrl.envs.psv_factory import make_psv_env, psv_plant_params
+from psvrl.psv_metrics import format_psv_table, psv_metrics
+from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
+from psvrl.tasks import TaskSpec, register_task
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+
+__all__ = ["PSV_ENVELOPE", "PSV_RECORDING", "PSV_SANDING_THRESHOLD"]
+
+
+def _pi(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
+    """The env's interface PI (its gains: ``env.base_env.gains``) as the policy."""
+    return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(env.base_env.gains)}
+
+
+# ---------------------------------------------------------------------- recording
+PSV_SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4: tailings denser than this sand the vessel
+PSV_SECONDS_PER_STEP = 3600.0  # one env step is the 1 h control step of §4.3.5
+# the interface limits of §4.3.5 drawn in the recording (18.8 / 28.2 m, the default setpoint range)
+PSV_ENVELOPE = {"interface_low": 18.8, "interface_high": 28.2}
+
+
+def _psv_params(task: Mapping[str, Any]) -> Any:
+    return psv_plant_params(task)
+
+
+def _psv_middlings_flow(task: Mapping[str, Any]) -> float:
+    """F_m-bar (m^3/s), the centre of eq 4.33's bounds."""
+    return float(nominal_inputs(_psv_params(task))[1].middlings_flow)
+
+
+def _psv_tailings_bound() -> float:
+    return float(PSVPIGains().bound)  # eq 4.49 (make_psv_env runs the env with the default gains)
+
+
+def _psv_summary(rollout: Any) -> dict:
+    """Per agent, mean over episodes: interface tracking, sanding, recovery, time outside the envelope."""
+    interface = rollout["next", "measurement", "interface"][..., 0].double()
+    setpoint = rollout["setpoint", "interface"][..., 0].double()
+    density = rollout["next", "measurement", "tailings_density"][..., 0].double()
+    low = float(PSV_ENVELOPE["interface_low"])
+    high = float(PSV_ENVELOPE["interface_high"])
+    outside_level = (interface < low) | (interface > high)
+    sanding = density > PSV_SANDING_THRESHOLD
+    return {
+        "interface_mae": float((interface - setpoint).abs().mean()),
+        "max_tailings_density": float(density.amax(-1).mean()),
+        # bitumen out over bitumen in over the episode (psv_metrics.rr_mean), not the mean of the
+        # hourly eq 4.13 ratios, which a noisy ore biases upward (0.781 against 0.758 seen)
+        "mean_recovery_rate": float(psv_metrics(rollout)["rr_mean"]),
+        "hours_outside_interface_limits": float(outside_level.double().sum(-1).mean()),
+        "hours_over_sanding_threshold": float(sanding.double().sum(-1).mean()),
+        "hours_outside_envelope": float((outside_level | sanding).double().sum(-1).mean()),
+        "episode_return": float(rollout["next", "reward"].double().sum(dim=(-2, -1)).mean()),
+        "hours": int(interface.shape[-1]),
+    }
+
+
+def _psv_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:
+    """The ``/summary`` table of :func:`_psv_summary` results, one row per agent."""
+    lines = [
+        "| controller | mean abs interface error [m] | max tailings density [kg/m³] | mean recovery rate | "
+        f"h outside {PSV_ENVELOPE['interface_low']:g}–{PSV_ENVELOPE['interface_high']:g} m | "
+        f"h over {PSV_SANDING_THRESHOLD:g} kg/m³ | h outside envelope | return |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for agent, m in metrics.items():
+        lines.append(
+            f"| {labels[agent]} | {m['interface_mae']:.3f} | {m['max_tailings_density']:.1f} | "
+            f"{m['mean_recovery_rate']:.4f} | {m['hours_outside_interface_limits']:.0f} | "
+            f"{m['hours_over_sanding_threshold']:.0f} | {m['hours_outside_envelope']:.0f} of {m['hours']} | "
+            f"{m['episode_return']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+PSV_VESSEL_WIDTH = 12.0  # drawing units: metres of height are drawn 1:1, the width is schematic
+
+
+def _psv_layers(task: Mapping[str, Any]) -> tuple[float, float, float]:
+    """(area m^2, settling height m, tailings height m) of the vessel drawing."""
+    p = _psv_params(task)
+    return float(p.area), float(p.settling_height), float(p.tailings_volume / p.area)
+
+
+def _density_colors(density: np.ndarray) -> np.ndarray:
+    """Tailings colour per sample: sand-yellow at the density setpoint's side, red at the 1480 threshold."""
+    t = np.clip((density - 1400.0) / (PSV_SANDING_THRESHOLD - 1400.0), 0.0, 1.0)[:, None]
+    light, dark = np.array([230.0, 200.0, 120.0]), np.array([200.0, 30.0, 30.0])
+    return np.round(light + (dark - light) * t).astype(np.uint8)
+
+
+def _psv_log_vessel(rec: Any, entity: str, episode: Any, task: Mapping[str, Any], indexes: list) -> None:
+    """Froth over middlings in the settling zone, tailings below coloured by their density; y grows down."""
+    import rerun as rr  # here: a recording is rare, and rerun takes ~0.5 s to import
+
+    area, height, tail = _psv_layers(task)
+    w = PSV_VESSEL_WIDTH
+    rec.log(
+        f"{entity}/walls",
+        rr.Boxes2D(
+            centers=[(w / 2, height / 2), (w / 2, height + tail / 2)],
+            half_sizes=[(w / 2, height / 2), (w / 2, tail / 2)],
+            colors=[(120, 120, 120)],
+            labels=["settling zone", "tailings"],
+        ),
+        static=True,
+    )
+    froth = np.clip(state_values(episode, ("plant", "froth_volume"))[:, 0] / area, 0.0, height)
+    density = state_values(episode, ("measurement", "tailings_density"))[:, 0]
+    steps = froth.shape[0]
+    inner = w / 2 - 0.3
+    centers = np.empty((steps, 3, 2))
+    half = np.empty((steps, 3, 2))
+    centers[:, :, 0], half[:, :, 0] = w / 2, inner
+    centers[:, 0, 1], half[:, 0, 1] = froth / 2, np.maximum(froth / 2, 1e-3)  # froth on top
+    centers[:, 1, 1], half[:, 1, 1] = (froth + height) / 2, np.maximum((height - froth) / 2, 1e-3)  # middlings
+    centers[:, 2, 1], half[:, 2, 1] = height + tail / 2, tail / 2 - 0.15  # tailings
+    colors = np.empty((steps, 3, 4), dtype=np.uint8)
+    colors[:, 0] = (60, 40, 20, 255)  # bitumen froth
+    colors[:, 1] = (150, 130, 100, 255)  # middlings
+    colors[:, 2, :3], colors[:, 2, 3] = _density_colors(density), 255
+    rec.send_columns(
+        f"{entity}/layers",
+        indexes=indexes,
+        columns=rr.Boxes2D.columns(
+            centers=centers.reshape(-1, 2), half_sizes=half.reshape(-1, 2), colors=colors.reshape(-1, 4)
+        ).partition([3] * steps),
+    )
+    # the interface setpoint, mapped from the thesis scale onto the drawn froth thickness
+    p = _psv_params(task)
+    sp = episode["setpoint", "interface"].reshape(-1).numpy().astype(np.float64)
+    sp = np.concatenate([sp, sp[-1:]])  # the last state keeps the last setpoint
+    y = np.clip(p.froth_thickness + (sp - p.thesis_level_nominal) / p.thesis_level_per_metre, 0.0, height)
+    strips = np.empty((steps, 2, 2))
+    strips[:, 0, 0], strips[:, 1, 0], strips[:, :, 1] = -1.0, w + 1.0, y[:, None]
+    rec.log(f"{entity}/setpoint", rr.LineStrips2D.from_fields(colors=[SHARED_COLOR], radii=[0.08]), static=True)
+    rec.send_columns(
+        f"{entity}/setpoint", indexes=indexes, columns=rr.LineStrips2D.columns(strips=list(strips)).partition([1] * steps)
+    )
+
+
+def _psv_vessel_view(entity: str, name: str, task: Mapping[str, Any]) -> Any:
+    import rerun.blueprint as rrb  # here: a recording is rare, and rerun takes ~0.5 s to import
+
+    _, height, tail = _psv_layers(task)
+    return rrb.Spatial2DView(
+        origin=entity,
+        name=name,
+        visual_bounds=rrb.VisualBounds2D(x_range=[-2.0, PSV_VESSEL_WIDTH + 2.0], y_range=[-1.0, height + tail + 1.0]),
+    )
+
+
+PSV_RECORDING = RecordingSpec(
+    task="psv_interface",
+    series=(
+        Series("interface", ("measurement", "interface"), 0, "state", "interface"),
+        Series("tailings_density", ("measurement", "tailings_density"), 0, "state", "tailings density"),
+        Series("recovery_rate", ("measurement", "recovery_rate"), 0, "state", "recovery rate"),
+        Series("flow/F_m", ("plant", "F_m"), 0, "state", "F_m"),
+        Series("flow/F_t", ("plant", "F_t"), 0, "state", "F_t"),
+        Series("action", ("action",), 0, "input", "ΔF_m (normalised)", step_after=True),
+        Series("reward", ("reward",), 0, "outcome", "reward"),
+        Series(
+            "setpoint/interface", ("setpoint", "interface"), 0, "input", "interface setpoint",
+            shared=True, step_after=True,
+        ),  # fmt: skip
+        Series(
+            "setpoint/tailings_density", ("setpoint", "tailings_density"), 0, "input", "density setpoint",
+            shared=True, step_after=True,
+        ),  # fmt: skip
+        Series("ore/bitumen", ("measurement", "ore_bitumen"), 0, "state", "ore bitumen fraction", shared=True),
+    ),
+    constraints=(
+        Constraint("interface_low", "interface low limit", lambda task: PSV_ENVELOPE["interface_low"]),
+        Constraint("interface_high", "interface high limit", lambda task: PSV_ENVELOPE["interface_high"]),
+        Constraint("sanding", "sanding threshold", lambda task: PSV_SANDING_THRESHOLD),
+        Constraint(
+            "F_m_min", "F_m −20 % (eq 4.33)", lambda task: (1 - float(task["middlings_bound"])) * _psv_middlings_flow(task)
+        ),
+        Constraint(
+            "F_m_max", "F_m +20 % (eq 4.33)", lambda task: (1 + float(task["middlings_bound"])) * _psv_middlings_flow(task)
+        ),
+        Constraint(
+            "F_t_min", "F_t −20 % (eq 4.49)", lambda task: (1 - _psv_tailings_bound()) * _psv_params(task).tailings_flow
+        ),
+        Constraint(
+            "F_t_max", "F_t +20 % (eq 4.49)", lambda task: (1 + _psv_tailings_bound()) * _psv_params(task).tailings_flow
+        ),
+    ),
+    columns=(
+        (  # figures 4.9-4.12: interface against its setpoint, tailings density, recovery rate
+            Plot("interface against setpoint [m]", ("setpoint/interface", "interface"), ("interface_low", "interface_high")),
+            Plot("tailings density [kg/m³]", ("setpoint/tailings_density", "tailings_density"), ("sanding",)),
+            Plot("recovery rate (eq 4.13)", ("recovery_rate",)),
+            Plot("ore bitumen (volume fraction)", ("ore/bitumen",)),
+        ),
+        (
+            Plot("F_m, middlings [m³/s]", ("flow/F_m",), ("F_m_min", "F_m_max")),
+            Plot("F_t, tailings [m³/s]", ("flow/F_t",), ("F_t_min", "F_t_max")),
+            Plot("move ΔF_m (normalised action)", ("action",)),
+            Plot("reward per hour (eq 4.37)", ("reward",)),
+        ),
+    ),
+    drawing=Drawing("vessel", _psv_log_vessel, _psv_vessel_view),
+    summary=_psv_summary,
+    markdown=_psv_markdown,
+    dt=lambda task: PSV_SECONDS_PER_STEP,
+    episode_steps=lambda task: int(task["episode_hours"]),
+)
+
+
+register_task(
+    TaskSpec(
+        name="psv_interface",
+        schema=PSVTaskConfig,
+        make_env=make_psv_env,
+        metrics=psv_metrics,
+        format_table=format_psv_table,
+        summary_keys=("interface", "rr_mean", "episode_return"),
+        baselines={"pi": _pi},
+        recording=PSV_RECORDING,
+        trainable=False,
+        base_env_type=PSVInterfaceEnv,
+    )
+)

@@ -1,0 +1,113 @@
+"""The task registry (psvrl.tasks): each task owns its facts, and the entry points find them through it.
+
+The last test plays a third task (a toy, registered for the test only) through the generic
+paths of ``psvrl.policies``, ``psvrl.rollouts`` and ``psvrl.evaluate``: what a new task
+module must provide, and nothing the generic modules would have to learn of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from dataclasses import dataclass
+
+import pytest
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
+from tensordict.nn import TensorDictModuleBase
+
+from psvrl.config import register_configs
+from psvrl.envs.factory import make_qt_env
+from psvrl.policies import make_policy, policy_path
+from psvrl.rollouts import evaluate_policy
+from psvrl.tasks import TASK_MODULES, TASKS, TaskSpec, get_task, register_task, task_of_env
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
+
+
+def test_every_task_module_registers_one_task_with_its_schema_in_the_config_store():
+    assert len(TASKS) == len(TASK_MODULES) and {"qt_servo", "psv_interface"} <= set(TASKS)
+    register_configs()
+    stored = ConfigStore.instance().repo["schema"]["task"]
+    for name, spec in TASKS.items():
+        assert spec.name == name and dataclasses.is_dataclass(spec.schema)
+        assert spec.schema().name == name  # the schema's default name is the task's
+        assert f"{name}.yaml" in stored
+        assert "episode_return" in spec.summary_keys and "pi" in spec.baselines
+        assert spec.recording is None or spec.recording.task == name
+
+
+def test_a_duplicate_task_is_an_error_and_an_unknown_one_names_the_registered():
+    with pytest.raises(KeyError, match="task 'qt_servo' is already registered"):
+        register_task(get_task("qt_servo"))
+    with pytest.raises(ValueError, match=re.escape(f"task 'no_such_task' is not known; registered tasks: {sorted(TASKS)}")):
+        get_task("no_such_task")
+
+
+def test_baselines_are_the_tasks_own():
+    qt, psv = get_task("qt_servo"), get_task("psv_interface")
+    assert list(qt.baselines) == ["pi", "mpc"] and list(psv.baselines) == ["pi"]
+    with pytest.raises(ValueError, match=r"policy='lqr' is not a baseline of task 'qt_servo'; its baselines: \['mpc', 'pi'\]"):
+        qt.baseline("lqr")
+    env = make_qt_env(QTTaskConfig(episode_steps=4))
+    assert task_of_env(env) is qt
+    kwargs = qt.actor_kwargs(env)
+    assert kwargs["actuator_key"] == ("plant", "v") and kwargs["dt"] == 5.0 and kwargs["pi_gains"].crossed
+
+
+# ---------------------------------------------------------------------- a third task
+@dataclass
+class ToyTaskConfig:
+    name: str = "toy_servo"
+    setpoints: str = "standard"
+
+
+class _Hold(TensorDictModuleBase):
+    """A baseline that never moves the actuator."""
+
+    in_keys = ["observation"]
+    out_keys = ["action"]
+
+    def forward(self, td):
+        td.set("action", torch.zeros(*td.batch_size, 2))
+        return td
+
+
+def _toy_env(task, *, num_envs=0, seed=0, setpoints=None):
+    return make_qt_env(QTTaskConfig(episode_steps=6, initial="nominal"), num_envs=num_envs, seed=seed, setpoints=setpoints)
+
+
+def _toy_metrics(rollout):
+    return {"episode_return": float(rollout["next", "reward"].sum()), "steps": int(rollout.shape[-1])}
+
+
+def test_a_third_task_runs_through_the_generic_entry_points(monkeypatch):
+    toy = TaskSpec(
+        name="toy_servo",
+        schema=ToyTaskConfig,
+        make_env=_toy_env,
+        metrics=_toy_metrics,
+        format_table=lambda m: f"return {m['episode_return']:.2f}",
+        baselines={"hold": lambda task, env, options: (env, _Hold(), {"policy": "hold"})},
+    )
+    monkeypatch.setitem(TASKS._entries, "toy_servo", toy)
+    task = dataclasses.asdict(ToyTaskConfig())
+    env = toy.make_env(task)
+    env, policy, info = make_policy("hold", task, env)
+    assert info == {"policy": "hold"}
+    metrics, rollout = evaluate_policy(env, policy, metrics=toy.metrics)
+    assert metrics["steps"] == 6 and (rollout["action"] == 0).all()
+    with pytest.raises(ValueError, match=r"policy='pi' is not a baseline of task 'toy_servo'; its baselines: \['hold'\]"):
+        make_policy("pi", task, env)
+    with pytest.raises(ValueError, match=r"allowed are 'pretrained', 'hold', or the path of a checkpoint file"):
+        policy_path("bogus", "toy_servo")
+
+    from psvrl.evaluate import evaluate
+
+    result = evaluate(OmegaConf.create({"task": task, "policy": "hold", "out": "", "seed": 0}))
+    assert result["steps"] == 6 and result["policy"] == "hold" and "observation" not in result
+
+    from psvrl.recording import get_recording_spec
+
+    with pytest.raises(ValueError, match=r"task 'toy_servo' has no recording spec; tasks with one: \[.*'qt_servo'"):
+        get_recording_spec("toy_servo")
