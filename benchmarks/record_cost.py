@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.record_cost`` runs the shipped policy (and the PI baseline) on the
 standard schedule, 1800 steps, and for each layout (the policy alone or with its PI, with or
-without the tank drawing) prints the ``.rrd`` size and the time :func:`psvrl.record.record_episodes`
+without the tank drawing) prints the ``.rrd`` size and the time :func:`psvrl.recording.record_episodes`
 takes, as a ratio to the time of simulating the same episode(s) unrecorded in this run
 (:func:`psvrl.experiment.evaluate_policy`, deterministic policy). Times are medians of
 ``--repeats``; on a shared 2-core machine compare the ratios, not the seconds.

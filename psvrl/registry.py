@@ -42,7 +42,11 @@ class Registry(Mapping[str, T], Generic[T]):
     def _load(self) -> None:
         if not self._loaded:
             self._loaded = True  # first: a module being loaded may look entries up
-            self._loader()
+            try:
+                self._loader()
+            except BaseException:
+                self._loaded = False  # a failed import is raised again at the next lookup
+                raise
 
     def register(self, name: str, entry: T) -> None:
         if name in self._entries:

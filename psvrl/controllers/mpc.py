@@ -9,7 +9,7 @@ The cost, over ``horizon`` steps, is
     sum_k  track_weight * sum_i tank_weights_i (h_i,k+1 - sp_i,k)^2  +  move_weight * |v_k - v_{k-1}|^2
 
 with ``sp_k`` the setpoint in force during step ``k``, the error convention of
-:func:`psvrl.metrics.tracking_metrics` (the level *after* a step against the setpoint the
+:func:`psvrl.tasks.qt_servo.tracking_metrics` (the level *after* a step against the setpoint the
 step was taken for).
 
 Options (:class:`psvrl.config.MPCConfig`, the ``mpc.*`` keys of ``psvrl.evaluate`` and
