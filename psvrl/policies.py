@@ -81,8 +81,8 @@ def policy_path(spec: str, task_name: str, what: str = "policy") -> Path:
     """The checkpoint file ``spec`` names (``pretrained``: the task's shipped policy); errors say what is wrong."""
     if spec == "pretrained":
         return pretrained_path(task_name)
-    baselines = "".join(f"{name!r}, " for name in get_task(task_name).baselines) if what == "policy" else ""
-    allowed = f"'pretrained', {baselines}or the path of a checkpoint file"
+    names = ["pretrained", *(get_task(task_name).baselines if what == "policy" else ())]
+    allowed = ", ".join(repr(name) for name in names) + " or the path of a checkpoint file"
     path = Path(spec)
     if path.exists():
         if path.is_dir():

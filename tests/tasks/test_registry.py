@@ -99,7 +99,7 @@ def test_a_third_task_runs_through_the_generic_entry_points(monkeypatch):
     assert metrics["steps"] == 6 and (rollout["action"] == 0).all()
     with pytest.raises(ValueError, match=r"policy='pi' is not a baseline of task 'toy_servo'; its baselines: \['hold'\]"):
         make_policy("pi", task, env)
-    with pytest.raises(ValueError, match=r"allowed are 'pretrained', 'hold', or the path of a checkpoint file"):
+    with pytest.raises(ValueError, match=r"allowed are 'pretrained', 'hold' or the path of a checkpoint file"):
         policy_path("bogus", "toy_servo")
 
     from psvrl.evaluate import evaluate
