@@ -11,11 +11,11 @@ import torch
 
 pytest.importorskip("casadi")
 
-from psvrl.dagger import dagger
-from psvrl.envs.factory import make_qt_env
-from psvrl.experiment import evaluate_policy
-from psvrl.policies import make_policy
-from psvrl.tasks.qt_servo_schema import QTTaskConfig
+from psvrl.dagger import dagger  # noqa: E402
+from psvrl.envs.factory import make_qt_env  # noqa: E402
+from psvrl.experiment import evaluate_policy  # noqa: E402
+from psvrl.policies import make_policy  # noqa: E402
+from psvrl.tasks.qt_servo_schema import QTTaskConfig  # noqa: E402
 
 
 def test_dagger_labels_are_cached_and_the_policy_loads(tmp_path: Path) -> None:

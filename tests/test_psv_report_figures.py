@@ -10,10 +10,10 @@ import pytest
 import torch
 
 pytest.importorskip("matplotlib")
-import matplotlib.image as mpimg
+import matplotlib.image as mpimg  # noqa: E402
 
-from psvrl import psv_report
-from psvrl.envs.plants.psv import PSVParams
+from psvrl import psv_report  # noqa: E402
+from psvrl.envs.plants.psv import PSVParams  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -14,13 +14,13 @@ import torch
 
 pytest.importorskip("casadi")  # the optional extra `mpc`; `make test` installs it
 
-from psvrl.config import MPCConfig
-from psvrl.controllers.mpc import MPCPolicy, check_options
-from psvrl.envs.factory import make_qt_env
-from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
-from psvrl.experiment import HELDOUT_SEED, evaluate_policy
-from psvrl.policies import make_policy
-from psvrl.tasks.qt_servo_schema import QTTaskConfig
+from psvrl.config import MPCConfig  # noqa: E402
+from psvrl.controllers.mpc import MPCPolicy, check_options  # noqa: E402
+from psvrl.envs.factory import make_qt_env  # noqa: E402
+from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step  # noqa: E402
+from psvrl.experiment import HELDOUT_SEED, evaluate_policy  # noqa: E402
+from psvrl.policies import make_policy  # noqa: E402
+from psvrl.tasks.qt_servo_schema import QTTaskConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
