@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.record_cost`` runs the shipped policy (and the PI baseline) on the
 standard schedule, 1800 steps, and for each layout (the policy alone or with its PI, with or
-without the tank drawing) prints the ``.rrd`` size and the time :func:`psvrl.record.record_episodes`
+without the tank drawing) prints the ``.rrd`` size and the time :func:`psvrl.recording.record_episodes`
 takes, as a ratio to the time of simulating the same episode(s) unrecorded in this run
 (:func:`psvrl.experiment.evaluate_policy`, deterministic policy). Times are medians of
 ``--repeats``; on a shared 2-core machine compare the ratios, not the seconds.
@@ -23,11 +23,11 @@ from pathlib import Path
 
 import torch
 
-from psvrl.config import QTTaskConfig
 from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.policies import checkpoint_task_overrides, make_policy
-from psvrl.record import record_episodes
+from psvrl.recording import record_episodes
 from psvrl.tasks import get_task
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["format_table", "main", "measure"]
 

@@ -42,7 +42,6 @@ from psvrl.groups import (
     trained_group_names,
 )
 from psvrl.modules import make_actor, make_state_value_critic
-from psvrl.policies import pi_gains_for
 from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
 from psvrl.tasks import TASKS, get_task
 
@@ -107,6 +106,7 @@ class Experiment:
                 f"task={self.task['name']!r} has an env but no trainer yet; trainable tasks: "
                 f"{sorted(n for n, t in TASKS.items() if t.trainable)}"
             )
+        self.task_spec = get_task(self.task["name"])
         self.make_env = functools.partial(make_task_env, self.task)
         probe = self.make_env(num_envs=1, seed=int(cfg.seed))
         # the agent groups (psvrl.groups): which keys each actor reads and writes
@@ -209,9 +209,7 @@ class Experiment:
             self.cfg.model,
             obs_dim,
             probe.full_action_spec_unbatched[group.action_key],
-            actuator_spec=probe.observation_spec_unbatched["plant", "v"],
-            pi_gains=pi_gains_for(probe),
-            dt=float(probe.base_env.dt),
+            **self.task_spec.actor_kwargs(probe),
         )
 
     def _check_expert_keys(self, probe: Any, acting: list[torch.nn.Module]) -> None:
@@ -371,7 +369,7 @@ class Experiment:
     def _validate(self) -> dict:
         self.policy.eval()
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
-        metrics, rollout = evaluate_policy(self.validation_env, self.policy)
+        metrics, rollout = evaluate_policy(self.validation_env, self.policy, metrics=self.task_spec.metrics)
         self.policy.train()
         improved = metrics["episode_return"] > self.best_return
         if improved:
@@ -568,9 +566,9 @@ class Experiment:
         checkpoint = load_checkpoint(best_path)
         eval_env = self.make_env(num_envs=0, seed=HELDOUT_SEED, setpoints=self.task["eval_setpoints"])
         actor = actor_from_checkpoint(checkpoint, eval_env)
-        metrics, _ = evaluate_policy(eval_env, actor)
+        metrics, _ = evaluate_policy(eval_env, actor, metrics=self.task_spec.metrics)
         heldout_env = self.make_env(num_envs=16, seed=HELDOUT_SEED, setpoints="random")
-        heldout, _ = evaluate_policy(heldout_env, actor)
+        heldout, _ = evaluate_policy(heldout_env, actor, metrics=self.task_spec.metrics)
         result = {
             **metrics,
             "schedule": self.task["eval_setpoints"],

@@ -10,11 +10,12 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from psvrl.config import AlgoConfig, BCTermConfig, ModelConfig, QTTaskConfig
+from psvrl.config import AlgoConfig, BCTermConfig, ModelConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective
 from psvrl.objectives.bc import BehaviourCloningLoss, collect_expert, make_bc_loss, pretrain_actor
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 TASK = QTTaskConfig(observation="voltages_integral", episode_steps=300)
 
