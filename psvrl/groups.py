@@ -37,6 +37,7 @@ from torchrl.modules import ProbabilisticActor, ValueOperator
 from psvrl.config import cfg_value
 from psvrl.objectives import Objective, make_objective, make_optimizer
 from psvrl.objectives.bc import expert_key
+from psvrl.tasks import get_task
 
 __all__ = [
     "ROOT_GROUP",
@@ -119,9 +120,10 @@ def default_groups(env: Any) -> tuple[AgentGroup, ...]:
 
 
 def task_groups(task_name: str, env: Any) -> tuple[AgentGroup, ...]:
-    """The agent groups of task ``task_name`` on ``env``: for now every task is single-agent
-    (:func:`default_groups`); a task with several agents will supply its own."""
-    return default_groups(env)
+    """The agent groups of task ``task_name`` on ``env``: its ``TaskSpec.groups`` (None: the
+    single-agent case, :func:`default_groups`)."""
+    spec = get_task(task_name)
+    return tuple(spec.groups(env)) if spec.groups is not None else default_groups(env)
 
 
 def trained_group_names(groups: Sequence[AgentGroup], train_groups: Sequence[str]) -> list[str]:

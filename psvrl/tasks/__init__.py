@@ -60,6 +60,9 @@ class TaskSpec:
         trainable: whether ``psvrl.train`` can train it yet.
         base_env_type: the class of its envs' base env (:func:`task_of_env` finds a task
             from an env built without a task config, e.g. a BC expert's).
+        groups: ``groups(env) -> tuple[psvrl.groups.AgentGroup, ...]``, its agents: which keys
+            each actor reads and writes, which run by a controller; None: one root-keyed
+            group (:func:`psvrl.groups.default_groups`), the single-agent case.
     """
 
     name: str
@@ -74,6 +77,7 @@ class TaskSpec:
     pretrained: str | None = None
     trainable: bool = True
     base_env_type: type | None = None
+    groups: Callable[[Any], tuple] | None = None
 
     def baseline(self, name: str) -> Baseline:
         """The baseline controller ``name``; a ValueError names this task's baselines."""
