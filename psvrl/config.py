@@ -9,11 +9,12 @@ an unknown key fails at start-up with Hydra's message and exit code 1, before an
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 from psvrl.tasks import TASKS
 
@@ -29,6 +30,7 @@ __all__ = [
     "RecordConfig",
     "RecordingConfig",
     "TrainConfig",
+    "as_dict",
     "cfg_value",
     "register_configs",
 ]
@@ -222,6 +224,15 @@ def cfg_value(cfg: Any, key: str, default: Any = _REQUIRED) -> Any:
     if default is _REQUIRED:
         return cfg[key] if isinstance(cfg, dict) else getattr(cfg, key)
     return cfg.get(key, default) if isinstance(cfg, dict) else getattr(cfg, key, default)
+
+
+def as_dict(cfg: Any) -> dict:
+    """A config node as a plain dict: a DictConfig resolved, a dataclass by its fields, a mapping copied."""
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    if dataclasses.is_dataclass(cfg):
+        return dataclasses.asdict(cfg)
+    return dict(cfg)
 
 
 def _resume_run_dir(resume: str, default: str) -> str:

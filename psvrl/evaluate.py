@@ -18,11 +18,11 @@ naming the value; an existing ``out`` is left untouched.
 from __future__ import annotations
 
 import json
-import sys
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from psvrl.cli import refusing
 from psvrl.config import register_configs
 from psvrl.files import atomic_write, check_output_path
 from psvrl.policies import checkpoint_task_overrides, make_policy
@@ -53,14 +53,7 @@ def evaluate(cfg: DictConfig) -> dict:
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
-    from psvrl.checkpoint import CheckpointError
-    from psvrl.envs.schedules import ScheduleError
-
-    try:
-        result = evaluate(cfg)
-    except (ValueError, ScheduleError, CheckpointError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    result = refusing(evaluate, cfg)
     print(format_table(result, cfg.task.name))
     if cfg.out:
         print(f"wrote {atomic_write(cfg.out, json.dumps(result, indent=2))}")

@@ -20,7 +20,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-__all__ = ["BatchedVectorEnv", "Canvas", "check_action", "final_info", "import_torchrl", "seeds_for"]
+__all__ = ["BatchedVectorEnv", "Canvas", "OneCopyEnv", "check_action", "final_info", "import_torchrl", "seeds_for"]
 
 
 def import_torchrl() -> None:
@@ -88,6 +88,31 @@ def final_info(ended: np.ndarray, final_obs: np.ndarray, infos: dict) -> dict:
         obs[i] = final_obs[i].copy()  # copies: the caller overwrites these rows with the reset's
         info[i] = {k: np.copy(v[i]) for k, v in infos.items() if not k.startswith("_")}
     return {"final_obs": obs, "_final_obs": ended.copy(), "final_info": info, "_final_info": ended.copy()}
+
+
+class OneCopyEnv(gymnasium.Env):
+    """What the single gymnasium envs share: the render-mode check, the step-after-end guard, ``render``.
+
+    A subclass calls :meth:`_start` in ``__init__``, sets ``self._state = "running"`` in
+    ``reset``, calls :meth:`_check_running` first in ``step`` and ``"ended"`` at truncation;
+    ``self._copies.draw(0)`` is its frame.
+    """
+
+    def _start(self, render_mode: str | None) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
+        self.render_mode = render_mode
+        self._state = "new"  # new | running | ended
+
+    def _check_running(self) -> None:
+        if self._state != "running":
+            why = "the episode ended" if self._state == "ended" else "the env was never reset"
+            raise RuntimeError(f"step() called but {why}: call reset() first")
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return self._copies.draw(0)
 
 
 class BatchedVectorEnv(gymnasium.vector.VectorEnv):

@@ -16,13 +16,12 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
-from psvrl.gym_common import BatchedVectorEnv, Canvas, check_action  # noqa: I001  (imports torchrl first)
+from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action  # noqa: I001  (imports torchrl first)
 from psvrl.envs.plants.psv import to_thesis_level
 from psvrl.envs.psv_factory import make_psv_env
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
@@ -139,7 +138,7 @@ class _PSVCopies:
         return canvas.image
 
 
-class PSVInterfaceGymEnv(gymnasium.Env):
+class PSVInterfaceGymEnv(OneCopyEnv):
     """``psvrl/PSVInterface-v0``: the PSV interface-level task (thesis §4.3.5), one env.
 
     Description:
@@ -180,13 +179,10 @@ class PSVInterfaceGymEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
     def __init__(self, task: Mapping | Any | None = None, *, seed: int = 0, render_mode: str | None = None) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
-        self.render_mode = render_mode
+        self._start(render_mode)
         self._copies = _PSVCopies(task_dict(PSVTaskConfig(), task), 0, int(seed))
         self.observation_space = spaces.Box(self._copies.low, self._copies.high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
-        self._state = "new"
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
@@ -197,20 +193,13 @@ class PSVInterfaceGymEnv(gymnasium.Env):
         return self._copies.observation()[0], {k: v[0] for k, v in self._copies.info().items()}
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if self._state != "running":
-            why = "the episode ended" if self._state == "ended" else "the env was never reset"
-            raise RuntimeError(f"step() called but {why}: call reset() first")
+        self._check_running()
         a = check_action(action, (1,))
         reward, truncated = self._copies.advance(a[None])
         if truncated[0]:
             self._state = "ended"
         info = {k: v[0] for k, v in self._copies.info().items()}
         return self._copies.observation()[0], float(reward[0]), False, bool(truncated[0]), info
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
-        return self._copies.draw(0)
 
 
 class PSVInterfaceVectorEnv(BatchedVectorEnv):

@@ -25,14 +25,13 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from tensordict import TensorDict
 
-from psvrl.gym_common import BatchedVectorEnv, Canvas, check_action  # noqa: I001  (imports torchrl first)
+from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action  # noqa: I001  (imports torchrl first)
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import ErrorIntegral, SquaredErrorReward, make_qt_env
 from psvrl.envs.plants.quadruple_tank import plant_coefficients
@@ -382,7 +381,7 @@ class _QTOne(_QTCopies):
         return super().draw(0)
 
 
-class QuadrupleTankGymEnv(gymnasium.Env):
+class QuadrupleTankGymEnv(OneCopyEnv):
     """``psvrl/QuadrupleTank-v0``: the quadruple-tank servo task (thesis chapter 3), one env.
 
     Description:
@@ -424,14 +423,11 @@ class QuadrupleTankGymEnv(gymnasium.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": RENDER_FPS}
 
     def __init__(self, task: Mapping | Any | None = None, *, seed: int = 0, render_mode: str | None = None) -> None:
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode={render_mode!r}; allowed: None, 'rgb_array'")
-        self.render_mode = render_mode
+        self._start(render_mode)
         self._copies = _QTOne(task_dict(QTTaskConfig(), task), int(seed))
         self.observation_space = spaces.Box(self._copies.low, self._copies.high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self._dv_max = self._copies.dv_max
-        self._state = "new"  # new | running | ended
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
@@ -440,9 +436,7 @@ class QuadrupleTankGymEnv(gymnasium.Env):
         return self._copies.observation_one(), self._copies.info_one()
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
-        if self._state != "running":
-            why = "the episode ended" if self._state == "ended" else "the env was never reset"
-            raise RuntimeError(f"step() called but {why}: call reset() first")
+        self._check_running()
         a0, a1 = check_action(action, (2,)).tolist()
         copies = self._copies
         noise = None
@@ -453,11 +447,6 @@ class QuadrupleTankGymEnv(gymnasium.Env):
         if truncated:
             self._state = "ended"
         return copies.observation_one(), reward, False, truncated, copies.info_one()
-
-    def render(self) -> np.ndarray | None:
-        if self.render_mode != "rgb_array":
-            return None
-        return self._copies.draw(0)
 
 
 class QuadrupleTankVectorEnv(BatchedVectorEnv):

@@ -20,7 +20,6 @@ naming the value and what is allowed.
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -31,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.checkpoint import load_checkpoint
+from psvrl.cli import refusing
 from psvrl.config import register_configs
 from psvrl.files import check_output_path
 from psvrl.policies import checkpoint_task_overrides, make_policy
@@ -108,14 +108,7 @@ def _deterministic_rollout(env: Any, policy: Any, steps: int) -> Any:
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="record")
 def main(cfg: DictConfig) -> None:
-    from psvrl.checkpoint import CheckpointError
-    from psvrl.envs.schedules import ScheduleError
-
-    try:
-        result = record(cfg)
-    except (ValueError, ScheduleError, CheckpointError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    result = refusing(record, cfg)
     path = result["path"]
     markdown = get_recording_spec(str(cfg.task.name)).markdown or table_markdown
     print(markdown(result["metrics"], result["labels"]))

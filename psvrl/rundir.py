@@ -23,13 +23,13 @@ gets a new directory and a failed job's record is what ``psvrl.cohort`` reports 
 from __future__ import annotations
 
 import logging
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
+from psvrl.cli import refuse
 from psvrl.files import atomic_write
 
 __all__ = ["RunDirGuard", "RunPlan", "current_plan", "discard_created", "open_train_log", "write_record"]
@@ -55,11 +55,6 @@ _PLAN: RunPlan | None = None
 def current_plan() -> RunPlan | None:
     """The plan of the current single run, or None (multirun, or the guard is not configured)."""
     return _PLAN
-
-
-def _refuse(message: str) -> None:
-    print(f"error: {message}", file=sys.stderr)
-    sys.exit(2)
 
 
 def _missing_folders(path: Path) -> list[Path]:
@@ -95,22 +90,22 @@ class RunDirGuard(Callback):
             from psvrl.resume import resume_config
 
             if not run_dir.exists():
-                _refuse(f"resume={resume!r}: no such directory; give the directory of a training run")
+                refuse(f"resume={resume!r}: no such directory; give the directory of a training run")
             if not run_dir.is_dir():
-                _refuse(f"resume={resume!r} is a file; give the directory of a training run")
+                refuse(f"resume={resume!r} is a file; give the directory of a training run")
             overrides = list(OmegaConf.select(config, "hydra.overrides.task", default=[]) or [])
             try:
                 resume_config(run_dir, _job_config(config), overrides)
             except (CheckpointError, ValueError) as exc:
-                _refuse(str(exc))
+                refuse(str(exc))
         elif run_dir.exists():
             if not run_dir.is_dir():
-                _refuse(f"hydra.run.dir={str(run_dir)!r} is a file; give a new directory for the run")
+                refuse(f"hydra.run.dir={str(run_dir)!r} is a file; give a new directory for the run")
             entries = sorted(p.name for p in run_dir.iterdir())
             if entries:
                 shown = ", ".join(entries[:6]) + (", ..." if len(entries) > 6 else "")
                 what = "a training run" if {"config.yaml", "metrics.csv", "checkpoints"} & set(entries) else "files"
-                _refuse(
+                refuse(
                     f"run directory {str(run_dir)!r} already holds {what} ({shown}); it is left untouched: choose "
                     "a new hydra.run.dir, or continue a run there with resume=RUN_DIR"
                 )
@@ -118,7 +113,7 @@ class RunDirGuard(Callback):
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
         if OmegaConf.select(config, "resume", default=""):
-            _refuse(
+            refuse(
                 f"resume={OmegaConf.select(config, 'resume')!r} continues one run; it cannot be part of a "
                 "--multirun sweep (run python -m psvrl.train resume=RUN_DIR for each run)"
             )

@@ -17,7 +17,6 @@ failed jobs and their errors.
 from __future__ import annotations
 
 import json
-import sys
 import traceback
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
+from psvrl.cli import refusing
 from psvrl.config import register_configs
 from psvrl.tasks import get_task
 
@@ -34,7 +34,6 @@ register_configs()
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    from psvrl.checkpoint import CheckpointError
     from psvrl.experiment import Experiment
     from psvrl.rundir import current_plan, discard_created, open_train_log, write_record
 
@@ -60,31 +59,31 @@ def main(cfg: DictConfig) -> None:
     # (RunDirGuard checked the directory itself before Hydra created it)
     plan = current_plan()
     job_cfg = cfg
-    try:
-        if cfg.resume:
-            from psvrl.resume import resume_config
-
-            run_dir = Path(cfg.resume).resolve()
-            cfg = resume_config(run_dir, cfg, list(hydra_cfg.overrides.task))
-        experiment = Experiment(cfg, run_dir, resume=bool(cfg.resume))
-    except (ValueError, CheckpointError) as exc:  # bad configuration or checkpoint: say which, exit non-zero
-        discard_created(plan)
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    try:  # a bad configuration or checkpoint is refused (psvrl.cli); either way Hydra's folders go
+        experiment = refusing(_build_experiment, cfg, run_dir, list(hydra_cfg.overrides.task))
     except BaseException:
         discard_created(plan)
         raise
+    run_dir = experiment.run_dir  # a resumed run's own directory
     if plan is not None:
         write_record(plan, job_cfg)
     open_train_log(run_dir)
-    try:
-        result = experiment.run()
-    except (ValueError, CheckpointError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+    result = refusing(experiment.run)
     keys = (*get_task(experiment.task["name"]).summary_keys, "train_wall_s")
     print(json.dumps({k: result[k] for k in keys}, indent=1))
     print(f"run directory: {run_dir}")
+
+
+def _build_experiment(cfg: DictConfig, run_dir: Path, overrides: list[str]):
+    """The run's :class:`~psvrl.experiment.Experiment`; with ``resume=RUN_DIR``, that run's, continued."""
+    from psvrl.experiment import Experiment
+
+    if cfg.resume:
+        from psvrl.resume import resume_config
+
+        run_dir = Path(cfg.resume).resolve()
+        cfg = resume_config(run_dir, cfg, overrides)
+    return Experiment(cfg, run_dir, resume=bool(cfg.resume))
 
 
 if __name__ == "__main__":

@@ -7,15 +7,14 @@ in :mod:`psvrl.envs.transforms`).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
 
+from psvrl.config import as_dict
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule, read_schedule_csv
@@ -64,17 +63,9 @@ CRITIC_OBSERVATIONS = ("actor", "preview")
 REWARDS = ("thesis", "squared")
 
 
-def _as_dict(cfg: Any) -> dict:
-    if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)
-    if dataclasses.is_dataclass(cfg):
-        return dataclasses.asdict(cfg)
-    return dict(cfg)
-
-
 def plant_params(task: Any) -> QuadrupleTankParams:
     """The plant of ``task.plant``, validated (raises ValueError naming the bad value)."""
-    return QuadrupleTankParams(**_as_dict(task["plant"] if isinstance(task, Mapping) else task.plant))
+    return QuadrupleTankParams(**as_dict(task["plant"] if isinstance(task, Mapping) else task.plant))
 
 
 def resolve_schedule(spec: str, task: Any, params: QuadrupleTankParams) -> str | torch.Tensor:
@@ -141,7 +132,7 @@ def make_qt_env(
         setpoints: overrides ``task.setpoints`` (``"random"``, ``"standard"`` or a CSV path).
         device: where the env's tensors live.
     """
-    task = _as_dict(task)
+    task = as_dict(task)
     if task["observation"] not in OBSERVATIONS:
         raise ValueError(f"task.observation={task['observation']!r}; allowed: {sorted(OBSERVATIONS)}")
     if task["initial"] not in ("nominal", "random"):  # checked on every schedule, not only where it is used

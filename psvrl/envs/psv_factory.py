@@ -21,10 +21,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 from torchrl.data import Bounded, Unbounded
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, Transform, TransformedEnv
 
+from psvrl.config import as_dict
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVDensityLoopInit, PSVInterfaceExpert, PSVPIGains
 from psvrl.envs.plants.psv import PSVParams
 from psvrl.envs.psv import (
@@ -78,18 +78,10 @@ PSV_CRITIC_OBSERVATIONS: dict[str, list | None] = {
 }
 
 
-def _as_dict(cfg: Any) -> dict:
-    if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)
-    if dataclasses.is_dataclass(cfg):
-        return dataclasses.asdict(cfg)
-    return dict(cfg)
-
-
 def psv_plant_params(task: Mapping) -> PSVParams:
     """The plant of ``task["plant"]`` (all or some PSVParams fields), validated by PSVParams."""
     plant = task.get("plant") or {}
-    plant = _as_dict(plant) if not isinstance(plant, Mapping) else dict(plant)
+    plant = as_dict(plant) if not isinstance(plant, Mapping) else dict(plant)
     known = {f.name for f in dataclasses.fields(PSVParams)}
     unknown = sorted(set(plant) - known)
     if unknown:
@@ -168,7 +160,7 @@ def make_psv_env(
         >>> env.rollout(3)["next", "observation"].shape
         torch.Size([2, 3, 4])
     """
-    task = {**_as_dict(PSVTaskConfig()), **_as_dict(task)}
+    task = {**as_dict(PSVTaskConfig()), **as_dict(task)}
     if task["observation"] not in PSV_OBSERVATIONS:
         raise ValueError(f"task.observation={task['observation']!r}; allowed: {sorted(PSV_OBSERVATIONS)}")
     if task["critic_observation"] not in PSV_CRITIC_OBSERVATIONS:
