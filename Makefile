@@ -25,9 +25,11 @@ $(STAMP): pyproject.toml
 train: $(STAMP)
 	$(PY) -m psvrl.train $(ARGS)
 
-# Run the whole test suite.
+# Run the whole test suite, on every core (pytest-xdist; the tests that start a local Ray
+# run one after the other, tests/conftest.py). PYTEST_WORKERS=0 runs it in one process.
+PYTEST_WORKERS ?= auto
 test: $(STAMP)
-	$(PY) -m pytest $(ARGS)
+	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadgroup $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.qt_throughput $(ARGS)

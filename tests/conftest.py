@@ -42,6 +42,15 @@ settings.register_profile("psvrl", database=None, derandomize=True, deadline=Non
 settings.load_profile("psvrl")
 
 
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under pytest-xdist (``make test`` runs ``-n auto --dist loadgroup``), the tests that start a
+    local Ray run one after the other on one worker: two Ray clusters at once on a small machine
+    starve each other past the tests' time limits."""
+    for item in items:
+        if "ray" in item.nodeid.lower().replace("array", ""):
+            item.add_marker(pytest.mark.xdist_group("ray"))
+
+
 @pytest.fixture
 def data_dir() -> Path:
     """Folder of the small stored reference data (read-only at test time)."""
