@@ -70,18 +70,22 @@ def measure(steps: int = 1800, repeats: int = 3) -> list[dict]:
     return rows
 
 
+HEADER = (
+    "| controllers | tank drawing | steps | .rrd size | bytes/step | episode(s) unrecorded | recording | recording / episode |",
+    "|---|---|---:|---:|---:|---:|---:|---:|",
+)
+
+
+def _row(r: dict) -> str:
+    return (
+        f"| {r['controllers']} | {'yes' if r['drawing'] else 'no'} | {r['steps']} | {r['bytes'] / 1024:.0f} KiB | "
+        f"{r['bytes_per_step']:.0f} | {r['episode_s'] * 1000:.0f} ms | {r['record_s'] * 1000:.0f} ms | "
+        f"{r['ratio']:.3f} |"
+    )
+
+
 def format_table(rows: list[dict]) -> str:
-    lines = [
-        "| controllers | tank drawing | steps | .rrd size | bytes/step | episode(s) unrecorded | recording | recording / episode |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['controllers']} | {'yes' if r['drawing'] else 'no'} | {r['steps']} | {r['bytes'] / 1024:.0f} KiB | "
-            f"{r['bytes_per_step']:.0f} | {r['episode_s'] * 1000:.0f} ms | {r['record_s'] * 1000:.0f} ms | "
-            f"{r['ratio']:.3f} |"
-        )
-    return "\n".join(lines)
+    return "\n".join([*HEADER, *map(_row, rows)])
 
 
 def main(argv: list[str] | None = None) -> int:

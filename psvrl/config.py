@@ -32,6 +32,8 @@ __all__ = [
     "TrainConfig",
     "as_dict",
     "cfg_value",
+    "check_choice",
+    "check_spread",
     "register_configs",
 ]
 
@@ -233,6 +235,22 @@ def as_dict(cfg: Any) -> dict:
     if dataclasses.is_dataclass(cfg):
         return dataclasses.asdict(cfg)
     return dict(cfg)
+
+
+def check_choice(node: Any, key: str, allowed: Any, where: str = "task") -> Any:
+    """``node[key]``, which must be one of ``allowed``; else a ValueError naming the value and the choices."""
+    value = node[key]
+    if value not in allowed:
+        raise ValueError(f"{where}.{key}={value!r}; allowed: {sorted(allowed)}")
+    return value
+
+
+def check_spread(node: Any, where: str = "task") -> float:
+    """``node["param_spread"]`` (0 if absent): the relative spread of per-copy plants, in [0, 1)."""
+    spread = float(node.get("param_spread", 0.0))
+    if not 0.0 <= spread < 1.0:
+        raise ValueError(f"{where}.param_spread={spread!r} must lie in [0, 1)")
+    return spread
 
 
 def _resume_run_dir(resume: str, default: str) -> str:

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
 
-from psvrl.config import as_dict
+from psvrl.config import as_dict, check_choice, check_spread
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule, read_schedule_csv
@@ -116,31 +116,19 @@ def observation_norm(task: Any, params: QuadrupleTankParams) -> tuple[torch.Tens
 
 
 def make_qt_env(
-    task: Any,
-    *,
-    num_envs: int = 0,
-    seed: int = 0,
-    setpoints: str | None = None,
-    device: str | torch.device = "cpu",
+    task: Any, *, num_envs: int = 0, seed: int = 0, setpoints: str | None = None, device: str | torch.device = "cpu"
 ) -> TransformedEnv:
-    """The quadruple-tank env of ``task`` with its transforms.
+    """The quadruple-tank env of ``task`` (a ``QTTaskConfig``, DictConfig or mapping) with its transforms.
 
-    Args:
-        task: a ``QTTaskConfig`` (dataclass, DictConfig or mapping).
-        num_envs: env copies batched in the env; 0 gives batch size ``()``.
-        seed: seeds the setpoint draws, the noise and the per-copy plant spread.
-        setpoints: overrides ``task.setpoints`` (``"random"``, ``"standard"`` or a CSV path).
-        device: where the env's tensors live.
+    The arguments are those of every task's env factory (:attr:`psvrl.tasks.TaskSpec.make_env`);
+    ``seed`` seeds the setpoint draws, the measurement noise and the per-copy plant spread,
+    ``setpoints`` is ``"random"``, ``"standard"`` or a CSV path.
     """
     task = as_dict(task)
-    if task["observation"] not in OBSERVATIONS:
-        raise ValueError(f"task.observation={task['observation']!r}; allowed: {sorted(OBSERVATIONS)}")
-    if task["initial"] not in ("nominal", "random"):  # checked on every schedule, not only where it is used
-        raise ValueError(f"task.initial={task['initial']!r}; allowed: 'nominal', 'random'")
+    check_choice(task, "observation", OBSERVATIONS)
+    check_choice(task, "initial", ("nominal", "random"))  # checked on every schedule, not only where it is used
     params = plant_params(task)
-    spread = float(task.get("param_spread", 0.0))
-    if not 0.0 <= spread < 1.0:
-        raise ValueError(f"task.param_spread={spread!r} must lie in [0, 1)")
+    spread = check_spread(task)
     batch = (num_envs,) if num_envs else ()
     plants: Any = params
     if spread > 0 and num_envs:

@@ -24,7 +24,7 @@ import torch
 from torchrl.data import Bounded, Unbounded
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, Transform, TransformedEnv
 
-from psvrl.config import as_dict
+from psvrl.config import as_dict, check_choice, check_spread
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVDensityLoopInit, PSVInterfaceExpert, PSVPIGains
 from psvrl.envs.plants.psv import PSVParams
 from psvrl.envs.psv import (
@@ -139,21 +139,12 @@ def psv_observation_norm(keys: list, task: Mapping, nominal_middlings_flow: floa
 
 
 def make_psv_env(
-    task: Any,
-    *,
-    num_envs: int = 0,
-    seed: int = 0,
-    setpoints: str | None = None,
-    device: str | torch.device = "cpu",
+    task: Any, *, num_envs: int = 0, seed: int = 0, setpoints: str | None = None, device: str | torch.device = "cpu"
 ) -> TransformedEnv:
-    """The PSV interface-level env of ``task`` with its transforms.
+    """The PSV interface-level env of ``task`` (a :class:`PSVTaskConfig`, DictConfig or mapping) with its transforms.
 
-    Args:
-        task: a :class:`PSVTaskConfig` (dataclass, DictConfig or mapping).
-        num_envs: env copies batched in the env; 0 gives batch size ``()``.
-        seed: seeds setpoint draws, random starts and ore noise.
-        setpoints: overrides ``task.setpoints``.
-        device: where the env's tensors live.
+    The arguments are those of every task's env factory (:attr:`psvrl.tasks.TaskSpec.make_env`);
+    ``seed`` seeds the setpoint draws, the random starts and the ore noise.
 
     Example:
         >>> env = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=2)
@@ -161,15 +152,10 @@ def make_psv_env(
         torch.Size([2, 3, 4])
     """
     task = {**as_dict(PSVTaskConfig()), **as_dict(task)}
-    if task["observation"] not in PSV_OBSERVATIONS:
-        raise ValueError(f"task.observation={task['observation']!r}; allowed: {sorted(PSV_OBSERVATIONS)}")
-    if task["critic_observation"] not in PSV_CRITIC_OBSERVATIONS:
-        allowed = sorted(PSV_CRITIC_OBSERVATIONS)
-        raise ValueError(f"task.critic_observation={task['critic_observation']!r}; allowed: {allowed}")
+    check_choice(task, "observation", PSV_OBSERVATIONS)
+    check_choice(task, "critic_observation", PSV_CRITIC_OBSERVATIONS)
     params = psv_plant_params(task)
-    spread = float(task["param_spread"])
-    if not 0.0 <= spread < 1.0:
-        raise ValueError(f"task.param_spread={spread!r} must lie in [0, 1)")
+    spread = check_spread(task)
     copies = psv_spread_params(params, num_envs, spread, seed) if spread > 0 and num_envs else None
     base = PSVPlantEnv(
         params,

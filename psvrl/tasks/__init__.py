@@ -45,7 +45,11 @@ class TaskSpec:
         name: the Hydra ``task.name``; also the schema's ConfigStore name
             (``schema/task/NAME``, what ``conf/task/NAME.yaml``'s defaults name).
         schema: the task's config dataclass (every key of its YAML, typed).
-        make_env: ``make_env(task_cfg, num_envs=, seed=, setpoints=)`` -> transformed env.
+        make_env: ``make_env(task_cfg, *, num_envs=0, seed=0, setpoints=None, device="cpu")``
+            -> ``TransformedEnv``: ``task_cfg`` the task's schema (dataclass, DictConfig or
+            mapping); ``num_envs`` env copies batched in the env (0: batch size ``()``);
+            ``seed`` seeds everything random in the env; ``setpoints`` overrides
+            ``task.setpoints``; ``device`` is where its tensors live.
         metrics: ``metrics(rollout) -> dict``, the task's evaluation figures; the dict holds
             ``"episode_return"`` (validation picks ``best.pt`` by it).
         format_table: ``format_table(metrics_dict) -> str``, how ``psvrl.evaluate`` prints them.
