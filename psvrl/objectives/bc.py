@@ -149,7 +149,8 @@ def collect_expert(make_env: Callable[..., object], expert: str, num_envs: int, 
     env = make_env(num_envs=num_envs, seed=seed, setpoints="random")
     env, policy, _ = make_policy(expert, {}, env)
     rollout = env.rollout(steps, policy, break_when_any_done=False)
-    return rollout.select("observation", "action", ("plant", "v")).reshape(-1)
+    # every key of the steps (the actor's inputs are the task's: its observation, an actuator's state)
+    return rollout.exclude("next").reshape(-1)
 
 
 def pretrain_actor(

@@ -128,3 +128,26 @@ def test_a_tiny_training_run_goes_through_the_experiment(model, tmp_path):
     result = Experiment(cfg, tmp_path / "run", callbacks=[]).run()
     assert result["frames"] == 384 and set(get_task("cstr_servo").summary_keys) <= set(result)
     assert (tmp_path / "run" / "eval.json").exists()
+
+
+def test_the_pi_warm_start_clones_the_cstr_pi():
+    """``algo.bc_expert=pi`` on a task whose actuator is not the quadruple tank's pumps: the
+    expert's rollout keeps every key the task's actor reads, and cloning brings the actor's
+    deterministic move toward the PI's."""
+    import functools
+
+    from psvrl.config import ModelConfig
+    from psvrl.modules import make_actor
+    from psvrl.objectives.bc import collect_expert, pretrain_actor
+
+    task = dataclasses.asdict(CSTRTaskConfig(episode_steps=40))
+    make_env = functools.partial(make_cstr_env, task)
+    data = collect_expert(make_env, "pi", num_envs=4, steps=40, seed=5)
+    env = make_env(num_envs=1)
+    spec = get_task("cstr_servo")
+    torch.manual_seed(0)
+    actor = make_actor(ModelConfig(head="target", init_std=0.05), env.observation_spec["observation"].shape[-1],
+                       env.action_spec_unbatched, **spec.actor_kwargs(env))  # fmt: skip
+    first = pretrain_actor(actor, data, epochs=1, seed=0)
+    last = pretrain_actor(actor, data, epochs=40, seed=0)
+    assert last < 0.5 * first, (first, last)
