@@ -58,9 +58,13 @@ CSV_FIELDS = [
 LOSS_FIELDS = ["loss_objective", "loss_critic", "loss_entropy", "entropy", "loss_bc", "bc_weight"]
 
 
-def make_task_env(task: dict, **kwargs):
-    """Module-level (picklable) env constructor for collectors."""
-    return get_task(task["name"]).make_env(task, **kwargs)
+def make_task_env(task: dict, role: str = "evaluate", **kwargs):
+    """Module-level (picklable) env constructor for collectors. ``role``: ``"train"`` (the
+    task's ``train_env``, e.g. coerced), ``"validate"`` (its ``validation_env``) or
+    ``"evaluate"`` (``make_env``); a role the task has no env for gets ``make_env``."""
+    spec = get_task(task["name"])
+    make = {"train": spec.train_env, "validate": spec.validation_env}.get(role) or spec.make_env
+    return make(task, **kwargs)
 
 
 class Experiment:
@@ -112,7 +116,7 @@ class Experiment:
         # the agent groups (psvrl.groups): which keys each actor reads and writes
         self.groups: tuple[AgentGroup, ...] = task_groups(self.task["name"], probe)
         train_names = trained_group_names(self.groups, list(cfg_value(cfg.algo, "train_groups", []) or []))
-        self.validation_env = self.make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
+        self.validation_env = make_task_env(self.task, "validate", num_envs=16, seed=VALIDATION_SEED, setpoints="random")
         # 3. models, 3b. loss and optimiser per group (before any expensive work: their settings are checked here)
         self.learners: dict[str, GroupLearner] = {}
         acting: list[torch.nn.Module] = []
@@ -177,7 +181,8 @@ class Experiment:
 
             seed += RESUME_SEED_STRIDE * (int(self.resumed["resumes"]) + 1)
             total = int(cfg.collector.total_frames) - int(self.resumed["frames"])
-        self.collector = make_collector(cfg.collector, self.make_env, self.policy, seed=seed, total_frames=total)
+        train_env = functools.partial(make_task_env, self.task, "train")  # the task's training env
+        self.collector = make_collector(cfg.collector, train_env, self.policy, seed=seed, total_frames=total)
         # 6. logger and bookkeeping
         self.frames = 0
         self.batches = 0

@@ -87,5 +87,41 @@ def main(cfg: DictConfig) -> None:
     print(f"run directory: {run_dir}")
 
 
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+
+
+def _task_name(choice: str, depth: int = 0) -> str:
+    """The ``name`` of ``conf/task/CHOICE.yaml``, following its defaults (e.g. a plant variant's yaml)."""
+    from omegaconf import OmegaConf
+
+    node = OmegaConf.load(CONF_DIR / "task" / f"{choice}.yaml")
+    if "name" in node or depth > 4:
+        return str(node.get("name", choice))
+    for entry in node.get("defaults", []):
+        if isinstance(entry, str) and entry != "_self_" and not entry.startswith("/"):
+            return _task_name(entry, depth + 1)
+    return choice
+
+
+def with_task_overrides(argv: list[str]) -> list[str]:
+    """``argv`` plus the task's ``TaskSpec.train_overrides`` for the keys it does not set.
+
+    ``python -m psvrl.train task=psv_interface`` then trains with that task's model, algo,
+    collector and validation interval (``model=psv algo=coerced ...``) while ``model=NAME``
+    or ``eval_every=N`` on the command line still wins. Only a plain ``task=NAME`` override is
+    read; without one (the root's default task) nothing is added.
+    """
+    tasks = [a.split("=", 1)[1] for a in argv[1:] if a.startswith("task=")]
+    if len(tasks) != 1:
+        return argv
+    try:
+        overrides = get_task(_task_name(tasks[0])).train_overrides
+    except (ValueError, OSError):
+        return argv  # an unknown task or config: Hydra reports it
+    given = {a.split("=", 1)[0].lstrip("+~").split("@", 1)[0] for a in argv[1:] if "=" in a}
+    return [*argv, *(f"{key}={value}" for key, value in overrides.items() if key not in given)]
+
+
 if __name__ == "__main__":
+    sys.argv = with_task_overrides(sys.argv)
     main()

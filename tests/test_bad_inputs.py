@@ -70,8 +70,9 @@ CASES = [
     _case("train-recording-every", "psvrl.train", f"recording.every=-1 {T}", 2, "recording.every", "allowed"),
     _case("train-bc-expert", "psvrl.train", f"algo.bc_expert=bogus {T}", 2, "algo.bc_expert", "allowed"),
     _case(
-        "train-untrainable-task", "psvrl.train", "task=psv_interface progress=false", 2, "psv_interface", "trainable"
-    ),
+        "train-psv-coerce-band", "psvrl.train", "task=psv_interface task.coerce.band=bogus progress=false", 2,
+        "band='bogus'", "expert",
+    ),  # fmt: skip
     _case("train-missing-schedule", "psvrl.train", f"task.setpoints=nope.csv {T}", 2, "nope.csv", "no such file"),
     _case("train-bad-schedule", "psvrl.train", f"task.setpoints=bad.csv {T}", 2, "bad.csv", "row 3"),
     _case("train-init-policy-missing", "psvrl.train", f"init_policy=gone.pt {T}", 2, "init_policy='gone.pt'",

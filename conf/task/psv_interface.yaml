@@ -1,11 +1,13 @@
 # PSV interface-level tracking (thesis §4.3.5, §4.4.2). Every key is typed by PSVTaskConfig
-# (psvrl/tasks/psv_interface_schema.py; the task: psvrl/tasks/psv_interface.py). The env and
-# its gymnasium id exist; its trainer does not yet.
+# (psvrl/tasks/psv_interface_schema.py; the task: psvrl/tasks/psv_interface.py).
+# `python -m psvrl.train task=psv_interface` trains with model=psv algo=coerced (the task's
+# train_choices) and the training keys at the end (docs/psv_model.md, "Training").
 defaults:
   - /schema/task/psv_interface@_here_
 
 name: psv_interface
-episode_hours: 4000        # §4.4.2: training episodes of 4000 h
+episode_hours: 4000        # §4.4.2: episodes of 4000 h (evaluation)
+train_episode_hours: 800   # training and validation episodes (null: episode_hours); docs/psv_model.md
 steps_per_hour: 60         # §4.3.5: 1-min iterations in a 1 h control step
 substeps: 1
 setpoints: random          # random | constant | standard | FILE.csv (time_h,interface_setpoint)
@@ -26,3 +28,9 @@ reward_lambda: 0.0         # 0 = eq 4.37
 observation: markov        # thesis (eq 4.29) | markov
 critic_observation: actor  # actor | thesis (eq 4.34)
 param_spread: 0.0          # per-copy settling parameters (sizes, viscosity) x (1 ± spread)
+coerce:                    # coerced learning (§4.3.5, eqs 4.52-4.53), training envs only
+  hours: 1000              # phase 1, per training env copy (x 64 copies = algo.bc.decay_frames)
+  fraction: 0.05           # eq 4.52's ±5 %
+  band: expert             # expert: |a - a_C| < 0.05 |a_C| | range: < 0.05 A
+  outside: agent           # agent: eq 4.52 as printed | clip: clipped into the band
+  cc: -2.0                 # eq 4.53: reward cc / (A - |a_C - a|), A = 2 (the action range)

@@ -38,25 +38,31 @@ from psvrl.envs.psv import (
 from psvrl.envs.transforms import (
     ActionPenalty,
     Aggregate,
+    CoercedAction,
     ControllerInLoop,
     IncrementalAction,
     MultiRateHold,
     StepChange,
     TrackingError,
 )
-from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVTaskConfig
 
 __all__ = [
     "PSV_CRITIC_OBSERVATIONS",
+    "PSV_ENV_ROLES",
     "PSV_OBSERVATIONS",
     "make_psv_env",
     "make_psv_hour_env",
+    "make_psv_train_env",
+    "make_psv_validation_env",
     "psv_hour_transforms",
     "psv_observation_norm",
     "psv_pi_gains",
     "psv_plant_params",
     "psv_spread_params",
 ]
+
+PSV_ENV_ROLES = ("evaluate", "validate", "train")  # make_psv_env(role=...)
 
 # Which named keys make up the flat actor input "observation".
 PSV_OBSERVATIONS: dict[str, list] = {
@@ -153,6 +159,7 @@ def make_psv_env(
     seed: int = 0,
     setpoints: str | None = None,
     device: str | torch.device = "cpu",
+    role: str = "evaluate",
 ) -> TransformedEnv:
     """The PSV interface-level env of ``task`` with its transforms.
 
@@ -162,6 +169,11 @@ def make_psv_env(
         seed: seeds setpoint draws, random starts and ore noise.
         setpoints: overrides ``task.setpoints``.
         device: where the env's tensors live.
+        role: ``"evaluate"`` (``task.episode_hours`` long episodes, never coerced),
+            ``"validate"`` (``task.train_episode_hours`` long, never coerced) or ``"train"``
+            (``task.train_episode_hours`` long, and its
+            :class:`~psvrl.envs.transforms.CoercedAction` coerces for ``task.coerce.hours``
+            hours). Every role has the same keys and specs.
 
     Example:
         >>> env = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=2)
@@ -169,6 +181,13 @@ def make_psv_env(
         torch.Size([2, 3, 4])
     """
     task = {**_as_dict(PSVTaskConfig()), **_as_dict(task)}
+    if role not in PSV_ENV_ROLES:
+        raise ValueError(f"make_psv_env: role={role!r}; allowed: {list(PSV_ENV_ROLES)}")
+    hours = int(task["episode_hours"])
+    if role != "evaluate" and task["train_episode_hours"] is not None:
+        hours = int(task["train_episode_hours"])
+    if hours < 1:
+        raise ValueError(f"task.episode_hours / task.train_episode_hours={hours!r} must be >= 1")
     if task["observation"] not in PSV_OBSERVATIONS:
         raise ValueError(f"task.observation={task['observation']!r}; allowed: {sorted(PSV_OBSERVATIONS)}")
     if task["critic_observation"] not in PSV_CRITIC_OBSERVATIONS:
@@ -182,7 +201,7 @@ def make_psv_env(
     base = PSVPlantEnv(
         params,
         batch_size=(num_envs,) if num_envs else (),
-        episode_hours=int(task["episode_hours"]),
+        episode_hours=hours,
         steps_per_hour=int(task["steps_per_hour"]),
         substeps=int(task["substeps"]),
         schedule=_resolve_setpoints(setpoints or task["setpoints"]),
@@ -204,12 +223,14 @@ def make_psv_env(
         density_control=task["density_control"],
         action_scale=float(task["action_scale"]),
         reward_lambda=float(task["reward_lambda"]),
+        coerce=_as_dict(task.get("coerce") or {}),
+        training=role == "train",
     )
     keys = PSV_OBSERVATIONS[task["observation"]]
     loc, scale = psv_observation_norm(keys, task, base.nominal_middlings_flow)
     transforms = [
         *hour,
-        StepCounter(max_steps=int(task["episode_hours"])),  # truncation at 4000 h (§4.4.2)
+        StepCounter(max_steps=hours),  # truncation at 4000 h (§4.4.2)
         CatTensors(in_keys=keys, out_key="observation", del_keys=False, sort=False),
         ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
     ]
@@ -224,6 +245,18 @@ def make_psv_env(
         ]
     transforms.append(RewardSum())
     return TransformedEnv(base, Compose(*transforms))
+
+
+def make_psv_train_env(task: Any, **kwargs: Any) -> TransformedEnv:
+    """:func:`make_psv_env` for the collector (``TaskSpec.train_env``): episodes of
+    ``task.train_episode_hours``, coerced for ``task.coerce.hours`` hours of each env copy."""
+    return make_psv_env(task, role="train", **kwargs)
+
+
+def make_psv_validation_env(task: Any, **kwargs: Any) -> TransformedEnv:
+    """:func:`make_psv_env` for a run's validations (``TaskSpec.validation_env``): episodes of
+    ``task.train_episode_hours``, never coerced."""
+    return make_psv_env(task, role="validate", **kwargs)
 
 
 # The hour's aggregates of the plant's 1-minute outputs (what the hourly observation says
@@ -247,6 +280,8 @@ def psv_hour_transforms(
     pi_gains: PSVPIGains | None = None,
     action_scale: float = 0.2,
     reward_lambda: float = 0.0,
+    coerce: Mapping | None = None,
+    training: bool = False,
 ) -> list[Transform]:
     """The transforms that make one control step (1 h, §4.3.5) of the plant env ``base``.
 
@@ -272,6 +307,10 @@ def psv_hour_transforms(
        reset: ``("expert", "action")``.
     8. With ``reward_lambda > 0``, :class:`~psvrl.envs.transforms.ActionPenalty`:
        ``- reward_lambda |a|`` (§4.4.2's smoother policy).
+    9. :class:`~psvrl.envs.transforms.CoercedAction` (coerced learning, eqs 4.52-4.53) on
+       ``"action"`` and ``("expert", "action")``: its inverse runs first, so the incremental
+       action moves F_m by the demultiplexed action; it replaces the reward outside the band.
+       Active for ``coerce["hours"]`` steps where ``training``, else never.
 
     Args:
         base: the plant env.
@@ -280,6 +319,8 @@ def psv_hour_transforms(
         action_scale: |dF_m| per hour at |a| = 1, as a fraction of F_m_bar (the thesis does
             not state it; 0.2 lets one move cross half the eq 4.33 range).
         reward_lambda: weight of the move penalty (0: eq 4.37 as printed).
+        coerce: the ``task.coerce`` settings (:class:`~psvrl.tasks.psv_interface_schema.PSVCoerceConfig`).
+        training: whether the coercion is active for its ``hours`` (only training envs).
     """
     for name, value, ok in (
         ("density_control", density_control, density_control in ("pi", "off")),
@@ -316,7 +357,26 @@ def psv_hour_transforms(
     ]
     if reward_lambda > 0:
         transforms.append(ActionPenalty(reward_lambda))
+    transforms.append(psv_coercion(coerce, training))
     return transforms
+
+
+def psv_coercion(coerce: Mapping | None, training: bool) -> CoercedAction:
+    """The :class:`~psvrl.envs.transforms.CoercedAction` of ``task.coerce`` (inactive unless ``training``)."""
+    c = {**_as_dict(PSVCoerceConfig()), **dict(coerce or {})}
+    unknown = sorted(set(c) - {f.name for f in dataclasses.fields(PSVCoerceConfig)})
+    if unknown:
+        raise ValueError(f"task.coerce: unknown key(s) {unknown}; allowed: {[f.name for f in dataclasses.fields(PSVCoerceConfig)]}")
+    hours = c["hours"]
+    if not (isinstance(hours, int) and not isinstance(hours, bool) and hours >= 0):
+        raise ValueError(f"task.coerce.hours={hours!r} must be an integer >= 0")
+    return CoercedAction(
+        hours if training else 0,
+        fraction=float(c["fraction"]),
+        cc=float(c["cc"]),
+        band=str(c["band"]),
+        outside=str(c["outside"]),
+    )
 
 
 def make_psv_hour_env(

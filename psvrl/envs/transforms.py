@@ -23,6 +23,10 @@ size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
   the incremental actions of thesis eqs 3.13 and 4.31-4.33.
 * :class:`StepChange`: the change of a key over the step (zero at reset);
   :class:`ActionPenalty`: a move penalty on the reward.
+* :class:`CoercedAction`: the demultiplexer of coerced learning (thesis eqs 4.52-4.53): for
+  its first ``steps`` steps the env applies an expert's action where the agent's lies in a
+  band around it and the agent's otherwise, and replaces the reward outside the band by a
+  penalty growing with the distance to the expert's action; off after them.
 * The tracking terms of the quadruple-tank task: :class:`TrackingError`, :class:`PreviousError`,
   :class:`ErrorIntegral`, :class:`SquaredErrorReward`, :class:`SchedulePreview`.
 """
@@ -41,8 +45,11 @@ from torchrl.envs import Transform
 
 __all__ = [
     "AGGREGATIONS",
+    "COERCE_BANDS",
+    "COERCE_OUTSIDE",
     "ActionPenalty",
     "Aggregate",
+    "CoercedAction",
     "ControllerInLoop",
     "ErrorIntegral",
     "IncrementalAction",
@@ -526,6 +533,154 @@ class ActionPenalty(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         return tensordict_reset
+
+
+COERCE_BANDS = ("expert", "range")  # the band's half-width: a fraction of |a_expert| or of the range A
+COERCE_OUTSIDE = ("agent", "clip")  # the action applied outside the band
+
+
+class CoercedAction(Transform):
+    """Coerced learning's demultiplexer (thesis §4.3.5, eqs 4.52-4.53), for a first phase of steps.
+
+    While active, with ``a`` the agent's action (clipped to ``[low, high]``), ``c`` the
+    expert's (read from the step's input at ``expert_key``, e.g. an expert module's
+    ``("expert", "action")`` in the observation) and the band's half-width ``b``:
+
+    * inside the band, ``|a - c| < b``: the env applies ``c`` (eq 4.52's first case) and the
+      reward is the env's own (eq 4.53's first case, eq 4.37 for the PSV);
+    * outside: the env applies ``a`` (``outside="agent"``, eq 4.52 as printed) or ``a``
+      clipped into ``[c - b, c + b]`` (``outside="clip"``: "the action ... is limited subject
+      to a defined bound of the expert demonstrator's action", §4.3.5), and the reward is
+      eq 4.53's second case, ``cc / (A - |c - a|)``, with ``A = high - low`` the whole action
+      range (``|c - a| <= A``; it is clamped to ``(1 - 1e-2) A`` so the penalty stays finite,
+      at ``100 cc / A``). ``cc < 0`` makes it a penalty that grows with the distance.
+
+    ``band="expert"`` reads eq 4.52's ``0.95 c < a < 1.05 c`` as ``|a - c| < 0.05 |c|``
+    (``b = fraction |c|``, which is the printed interval for ``c > 0`` and its mirror for
+    ``c < 0``, where the printed one is empty); ``band="range"`` takes ``b = fraction A``.
+
+    What the env writes under ``"action"`` is replaced only in the input of the transforms
+    below (TorchRL's inverse transforms work on a copy), so the collected step keeps the
+    agent's own sample and its log-probability: the policy gradient scores the agent's action
+    with the reward the demultiplexer gave, and the next state is the one the applied action
+    led to. ``(namespace, "in_band")`` (bool) and ``(namespace, "active")`` (bool) are written
+    into every step's output (False at reset), so a rollout shows when the expert acted.
+
+    The phase is counted by the transform itself, in its env's steps (every copy of a batched
+    env steps together): active for the first ``steps`` steps of this env instance, then
+    off for good. So it works in every collector kind (each worker's env counts its own
+    steps, at the rate it collects) without a message from the learner; the run's phase 1 is
+    ``steps`` steps of every env copy. ``steps=0``: never active (the same keys and specs,
+    e.g. in evaluation envs). The count lives in a buffer (``steps_taken``) of the transform.
+
+    Args:
+        steps: env steps of the first phase (>= 0).
+        fraction: the band's relative half-width (eq 4.52: 0.05).
+        cc: eq 4.53's coerced-learning factor (< 0 for a penalty; the thesis gives no value).
+        band: ``"expert"`` or ``"range"`` (above).
+        outside: ``"agent"`` or ``"clip"`` (above).
+        action_key, expert_key: the agent's and the expert's actions.
+        low, high: the action's bounds (A = high - low).
+        namespace: where ``in_band`` and ``active`` go.
+    """
+
+    def __init__(
+        self,
+        steps: int,
+        *,
+        fraction: float = 0.05,
+        cc: float = -2.0,
+        band: str = "expert",
+        outside: str = "agent",
+        action_key="action",
+        expert_key=("expert", "action"),
+        low: float = -1.0,
+        high: float = 1.0,
+        namespace: str = "coerce",
+    ) -> None:
+        for name, value, ok in (
+            ("steps", steps, isinstance(steps, int) and not isinstance(steps, bool) and steps >= 0),
+            ("fraction", fraction, fraction > 0),
+            ("cc", cc, cc == cc and abs(cc) != float("inf")),
+            ("band", band, band in COERCE_BANDS),
+            ("outside", outside, outside in COERCE_OUTSIDE),
+            ("low/high", (low, high), low < high),
+        ):
+            if not ok:
+                raise ValueError(f"CoercedAction: {name}={value!r} is not allowed (band: {list(COERCE_BANDS)}, "
+                                 f"outside: {list(COERCE_OUTSIDE)}, steps >= 0, fraction > 0, cc finite, low < high)")
+        super().__init__(in_keys=[], out_keys=[])
+        self.steps, self.fraction, self.cc = int(steps), float(fraction), float(cc)
+        self.band, self.outside = band, outside
+        self.action_key, self.expert_key = _key(action_key), _key(expert_key)
+        self.low, self.high = float(low), float(high)
+        self.in_band_key, self.active_key = (namespace, "in_band"), (namespace, "active")
+        self.register_buffer("steps_taken", torch.zeros((), dtype=torch.long))
+
+    @property
+    def active(self) -> bool:
+        """Whether the coming step is in the first phase."""
+        return int(self.steps_taken) < self.steps
+
+    def half_width(self, expert: torch.Tensor) -> torch.Tensor:
+        """The band's half-width ``b`` for the expert's action ``expert``."""
+        if self.band == "expert":
+            return self.fraction * expert.abs()
+        return torch.full_like(expert, self.fraction * (self.high - self.low))
+
+    def demultiplex(self, agent: torch.Tensor, expert: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(applied action, in band ``[..., 1]`` bool, eq 4.53's penalty ``[..., 1]``) of one active step."""
+        agent = agent.clamp(self.low, self.high)
+        distance = (agent - expert).abs()
+        b = self.half_width(expert)
+        in_band = (distance < b).all(-1, keepdim=True)
+        if self.outside == "agent":
+            free = agent
+        else:
+            free = torch.maximum(torch.minimum(agent, expert + b), expert - b)
+        applied = torch.where(in_band, expert, free)
+        span = self.high - self.low
+        gap = distance.sum(-1, keepdim=True).clamp_max((1.0 - 1e-2) * span)
+        return applied, in_band, self.cc / (span - gap)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self.active:
+            return tensordict
+        agent, expert = tensordict.get(self.action_key), tensordict.get(self.expert_key)
+        applied, in_band, penalty = self.demultiplex(agent, expert)
+        tensordict.set(self.action_key, applied)  # the input of the transforms below only
+        self.__dict__["_pending"] = (in_band, penalty)  # read in _step (a plain write: no nn.Module hook)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        pending = self.__dict__.pop("_pending", None)
+        reward = next_tensordict.get("reward")
+        if pending is None:
+            in_band = torch.zeros(reward.shape, dtype=torch.bool, device=reward.device)
+            active = torch.zeros_like(in_band)
+        else:
+            in_band, penalty = pending
+            next_tensordict.set("reward", torch.where(in_band, reward, penalty.to(reward.dtype)))
+            active = torch.ones_like(in_band)
+        self.steps_taken += 1
+        next_tensordict.set(self.in_band_key, in_band)
+        next_tensordict.set(self.active_key, active)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        shape = (*tensordict_reset.batch_size, 1)
+        for key in (self.in_band_key, self.active_key):
+            tensordict_reset.set(key, torch.zeros(shape, dtype=torch.bool, device=tensordict_reset.device))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape = (*observation_spec.shape, 1)
+        for key in (self.in_band_key, self.active_key):
+            observation_spec[key] = Unbounded(shape=shape, dtype=torch.bool, device=observation_spec.device)
+        return observation_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
 
 
 class StepChange(Transform):

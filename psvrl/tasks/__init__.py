@@ -60,6 +60,16 @@ class TaskSpec:
         trainable: whether ``psvrl.train`` can train it yet.
         base_env_type: the class of its envs' base env (:func:`task_of_env` finds a task
             from an env built without a task config, e.g. a BC expert's).
+        train_env: the env the collector trains on, called like ``make_env`` (picklable: a
+            module-level function), e.g. one with coerced learning's first phase; None:
+            ``make_env``.
+        validation_env: the env of the run's validations (every ``eval_every`` batches), called
+            like ``make_env``, e.g. one with shorter episodes; None: ``make_env``. The final
+            evaluation and ``psvrl.evaluate`` always use ``make_env``.
+        train_overrides: the Hydra overrides ``python -m psvrl.train task=NAME`` adds for
+            the keys the command line does not set (config-group choices such as
+            ``{"model": "psv"}`` or values such as ``{"eval_every": "10"}``); the root
+            config's defaults otherwise.
         groups: ``groups(env) -> tuple[psvrl.groups.AgentGroup, ...]``, its agents: which keys
             each actor reads and writes, which run by a controller; None: one root-keyed
             group (:func:`psvrl.groups.default_groups`), the single-agent case.
@@ -78,6 +88,9 @@ class TaskSpec:
     trainable: bool = True
     base_env_type: type | None = None
     groups: Callable[[Any], tuple] | None = None
+    train_env: Callable[..., Any] | None = None
+    validation_env: Callable[..., Any] | None = None
+    train_overrides: Mapping[str, str] = field(default_factory=dict)
 
     def baseline(self, name: str) -> Baseline:
         """The baseline controller ``name``; a ValueError names this task's baselines."""

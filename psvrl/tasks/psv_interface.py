@@ -8,8 +8,15 @@
 * recording: interface, tailings density, recovery rate, F_m, F_t and the vessel drawing
   (figures 4.8-4.12).
 
-Its env (and gymnasium id) exist; the interface agent's trainer (coerced learning,
-Tables 4.2-4.3) does not yet (``trainable=False``), and it ships no policy.
+* training: ``python -m psvrl.train task=psv_interface`` trains the interface agent with
+  ``model=psv`` (§4.4.1's networks), ``algo=coerced`` (A2C plus ``loss_bc`` toward the
+  expert PI's move, its weight decaying over phase 1), ``collector=psv`` and
+  ``eval_every=10`` unless the command line sets them (``TaskSpec.train_overrides``);
+  the collector's env coerces (eqs 4.52-4.53, ``task.coerce``) for its first hours
+  (:func:`~psvrl.envs.psv_factory.make_psv_train_env`), validations run uncoerced episodes
+  of ``task.train_episode_hours``, the final evaluation the 4000 h standard schedule.
+
+It ships no policy yet.
 """
 
 from __future__ import annotations
@@ -22,7 +29,13 @@ import numpy as np
 from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, PSVPIGains
 from psvrl.envs.plants.psv import nominal_inputs
 from psvrl.envs.psv import PSVPlantEnv
-from psvrl.envs.psv_factory import make_psv_env, psv_pi_gains, psv_plant_params
+from psvrl.envs.psv_factory import (
+    make_psv_env,
+    make_psv_train_env,
+    make_psv_validation_env,
+    psv_pi_gains,
+    psv_plant_params,
+)
 from psvrl.psv_metrics import format_psv_table, psv_metrics
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
 from psvrl.tasks import TaskSpec, register_task
@@ -240,10 +253,14 @@ register_task(
         make_env=make_psv_env,
         metrics=psv_metrics,
         format_table=format_psv_table,
-        summary_keys=("interface", "rr_mean", "episode_return"),
+        summary_keys=("interface", "violations", "rho_t_max", "rr_mean", "episode_return"),
         baselines={"pi": _pi},
         recording=PSV_RECORDING,
-        trainable=False,
+        trainable=True,
         base_env_type=PSVPlantEnv,
+        train_env=make_psv_train_env,
+        validation_env=make_psv_validation_env,
+        # what `python -m psvrl.train task=psv_interface` trains with (docs/psv_model.md, "Training")
+        train_overrides={"model": "psv", "algo": "coerced", "collector": "psv", "eval_every": "10"},
     )
 )

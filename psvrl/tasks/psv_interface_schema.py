@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from psvrl.envs.plants.psv import PSVParams
 
-__all__ = ["PSVPlantConfig", "PSVTaskConfig"]
+__all__ = ["PSVCoerceConfig", "PSVPlantConfig", "PSVTaskConfig"]
 
 
 def _plant_config_fields() -> list[tuple]:
@@ -34,12 +34,32 @@ PSVPlantConfig.__doc__ = "PSV parameters (see :class:`psvrl.envs.plants.psv.PSVP
 
 
 @dataclass
+class PSVCoerceConfig:
+    """Coerced learning's first phase (thesis §4.3.5, eqs 4.52-4.53) in the training env only.
+
+    :class:`psvrl.envs.transforms.CoercedAction` on the agent's move and the expert PI's;
+    ``hours``: its length in hours of each training env copy (0: no coercion), so the run's
+    first phase is ``hours`` x the collector's env copies frames. Validation and evaluation
+    envs never coerce. See docs/psv_model.md ("Coerced learning").
+    """
+
+    hours: int = 0  # phase 1 per training env copy (the thesis: 1500 of 20,000 episodes of 4000 h)
+    fraction: float = 0.05  # eq 4.52's ±5 %
+    band: str = "expert"  # expert: |a - a_C| < fraction |a_C| (eq 4.52) | range: < fraction A
+    outside: str = "agent"  # agent: eq 4.52 as printed | clip: clipped into the band
+    cc: float = -2.0  # eq 4.53's factor (not given in the thesis): reward cc / (A - |a_C - a|), A = 2
+
+
+@dataclass
 class PSVTaskConfig:
     """The PSV interface-level task (thesis §4.3.5, §4.4.2). Levels in thesis metres."""
 
     name: str = "psv_interface"
     plant: PSVPlantConfig = field(default_factory=PSVPlantConfig)  # task.plant.stratified_draw=true etc.
-    episode_hours: int = 4000  # §4.4.2: training episodes of 4000 h
+    episode_hours: int = 4000  # §4.4.2: training episodes of 4000 h (evaluation episodes here)
+    # training and validation episodes (psvrl.train); null: episode_hours. Shorter ones give
+    # more episodes (and validations) per hour of compute; docs/psv_model.md ("Training")
+    train_episode_hours: int | None = None
     steps_per_hour: int = 60  # §4.3.5: 1-minute iterations in a 1 h control step
     substeps: int = 1  # plant sub-steps per iteration
     setpoints: str = "random"  # random | constant | standard | FILE.csv (time_h,interface_setpoint)
@@ -60,3 +80,4 @@ class PSVTaskConfig:
     observation: str = "markov"  # thesis (eq 4.29) | markov (+ F_m, interface change)
     critic_observation: str = "actor"  # actor | thesis (eq 4.34: the interface error alone)
     param_spread: float = 0.0  # per-copy settling parameters (sizes, viscosity) x (1 ± spread), batched envs
+    coerce: PSVCoerceConfig = field(default_factory=PSVCoerceConfig)  # coerced learning, training envs only
