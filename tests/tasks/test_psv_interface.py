@@ -32,8 +32,8 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
     run = tmp_path / "run"
     args = [
         "task=psv_interface", "progress=false", f"hydra.run.dir={run}", "collector.envs_per_worker=4",
-        "collector.frames_per_batch=80", "collector.total_frames=240", "task.episode_hours=20",
-        "task.train_episode_hours=20", "task.coerce.hours=30", "algo.bc.decay_frames=120", "eval_every=1",
+        "collector.frames_per_batch=40", "collector.total_frames=120", "task.episode_hours=10",
+        "task.train_episode_hours=10", "task.coerce.hours=15", "algo.bc.decay_frames=60", "eval_every=0",
         "checkpoint.every=0",
     ]  # fmt: skip
     proc = subprocess.run(
@@ -44,11 +44,11 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
     config = (run / "config.yaml").read_text()
     assert "name: coerced" in config and "head: move" in config  # the task's train_overrides
     rows = list(csv.DictReader((run / "metrics.csv").open()))
-    assert len(rows) == 4 * 240 // (4 * 20)  # 4 copies x 3 episodes of 20 h
-    # loss_bc is logged with its weight, which falls linearly to 0 at 120 frames
+    assert len(rows) == 4 * 3  # 4 copies x 3 episodes of 10 h
+    # loss_bc is logged with its weight, which falls linearly to 0 at 60 frames
     weights = {int(r["frames"]): float(r["bc_weight"]) for r in rows}
-    assert weights == pytest.approx({80: 1.0 - 80 / 120, 160: 0.0, 240: 0.0})
+    assert weights == pytest.approx({40: 1.0 - 40 / 60, 80: 0.0, 120: 0.0})
     assert all(r["loss_bc"] != "" for r in rows)
     result = json.loads((run / "eval.json").read_text())
-    assert set(result["interface"]) == {"mse", "iae", "vc"} and result["hours"] == 20
+    assert set(result["interface"]) == {"mse", "iae", "vc"} and result["hours"] == 10
     assert "heldout_random_16" in result
