@@ -4,8 +4,9 @@ defaults:
   - /schema/task/cstr_servo@_here_
 
 name: cstr_servo
-# Train with model=tanh (the target head) or model=thesis (the move head): the default
-# model=scheduled_pi is the quadruple tank's 2 x 2 scheduled PI and needs two loops.
+# psvrl.train task=cstr_servo trains model=tanh (the target head; TaskSpec.train_overrides) unless
+# model= is given (model=thesis: the move head); the root default model=scheduled_pi is the
+# quadruple tank's 2 x 2 scheduled PI and needs two loops.
 episode_steps: 240     # 60 min at 15 s
 dt: 15.0               # s per control step (0.25 min)
 substeps: 2            # RK4 sub-steps per control step (error against solve_ivp: tests/envs/test_cstr_plant.py)

@@ -460,5 +460,7 @@ register_task(
         actor_kwargs=actor_kwargs,
         recording=CSTR_RECORDING,
         base_env_type=CSTREnv,
+        # the root default model=scheduled_pi is the quadruple tank's two-loop PI head
+        train_overrides={"model": "tanh"},
     )
 )
