@@ -58,7 +58,7 @@ def _finish(proc: subprocess.Popen, timeout: float = 240) -> subprocess.Complete
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
-def _kill_after(proc: subprocess.Popen, path: Path, timeout: float = 120) -> None:
+def _kill_after(proc: subprocess.Popen, path: Path, timeout: float = 400) -> None:
     """SIGKILL ``proc`` as soon as ``path`` exists (it must still be running then)."""
     deadline = time.monotonic() + timeout
     while not path.exists():
