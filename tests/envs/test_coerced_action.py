@@ -10,7 +10,8 @@ from torchrl.envs.utils import check_env_specs
 from psvrl.envs.psv_factory import make_psv_env, make_psv_train_env, make_psv_validation_env
 from psvrl.envs.transforms import CoercedAction
 
-TASK = {"episode_hours": 30, "train_episode_hours": 12, "coerce": {"hours": 5}}
+# 5-min plant iterations (the thesis: 1 min) keep the tests fast; the transform does not depend on them
+TASK = {"episode_hours": 30, "train_episode_hours": 12, "steps_per_hour": 12, "coerce": {"hours": 5}}
 
 
 class _Policy(TensorDictModuleBase):
@@ -102,7 +103,7 @@ def test_outside_the_band_the_penalty_replaces_the_reward_and_the_agent_acts() -
 
 
 def test_validation_and_evaluation_envs_never_coerce() -> None:
-    task = {"episode_hours": 6, "train_episode_hours": 3, "coerce": {"hours": 5}}
+    task = {**TASK, "episode_hours": 6, "train_episode_hours": 3}
     for make, hours in ((make_psv_validation_env, 3), (make_psv_env, 6)):
         env = make(task, num_envs=1, seed=0)
         rollout = env.rollout(10, break_when_any_done=True)

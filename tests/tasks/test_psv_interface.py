@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -29,18 +26,25 @@ def test_the_task_picks_its_training_defaults_and_the_command_line_wins() -> Non
 
 
 def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
+    """What `python -m psvrl.train task=psv_interface ...` runs, in process (the CLI itself is
+    exercised by tests/test_bad_inputs.py's psv case): its overrides, Hydra's config, the run."""
+    from hydra import compose, initialize_config_dir
+
+    from psvrl.config import register_configs
+    from psvrl.experiment import Experiment
+
     run = tmp_path / "run"
     args = [
-        "task=psv_interface", "progress=false", f"hydra.run.dir={run}", "collector.envs_per_worker=4",
+        "task=psv_interface", "progress=false", "collector.envs_per_worker=4",
         "collector.frames_per_batch=40", "collector.total_frames=120", "task.episode_hours=10",
         "task.train_episode_hours=10", "task.coerce.hours=15", "algo.bc.decay_frames=60", "eval_every=0",
+        "task.steps_per_hour=12",  # 5-min plant iterations: a fifth of the cost of the thesis's 1-min ones
         "checkpoint.every=0",
     ]  # fmt: skip
-    proc = subprocess.run(
-        [sys.executable, "-m", "psvrl.train", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=300, env={**os.environ, "PYTHONWARNINGS": "ignore"},
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    register_configs()
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
+    Experiment(cfg, run, callbacks=[]).run()
     config = (run / "config.yaml").read_text()
     assert "name: coerced" in config and "head: move" in config  # the task's train_overrides
     rows = list(csv.DictReader((run / "metrics.csv").open()))
