@@ -116,7 +116,9 @@ class Experiment:
         # the agent groups (psvrl.groups): which keys each actor reads and writes
         self.groups: tuple[AgentGroup, ...] = task_groups(self.task["name"], probe)
         train_names = trained_group_names(self.groups, list(cfg_value(cfg.algo, "train_groups", []) or []))
-        self.validation_env = make_task_env(self.task, "validate", num_envs=16, seed=VALIDATION_SEED, setpoints="random")
+        self.validation_env = make_task_env(
+            self.task, "validate", num_envs=16, seed=VALIDATION_SEED, setpoints="random"
+        )
         # 3. models, 3b. loss and optimiser per group (before any expensive work: their settings are checked here)
         self.learners: dict[str, GroupLearner] = {}
         acting: list[torch.nn.Module] = []

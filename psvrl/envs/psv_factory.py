@@ -366,7 +366,8 @@ def psv_coercion(coerce: Mapping | None, training: bool) -> CoercedAction:
     c = {**_as_dict(PSVCoerceConfig()), **dict(coerce or {})}
     unknown = sorted(set(c) - {f.name for f in dataclasses.fields(PSVCoerceConfig)})
     if unknown:
-        raise ValueError(f"task.coerce: unknown key(s) {unknown}; allowed: {[f.name for f in dataclasses.fields(PSVCoerceConfig)]}")
+        allowed = [f.name for f in dataclasses.fields(PSVCoerceConfig)]
+        raise ValueError(f"task.coerce: unknown key(s) {unknown}; allowed: {allowed}")
     hours = c["hours"]
     if not (isinstance(hours, int) and not isinstance(hours, bool) and hours >= 0):
         raise ValueError(f"task.coerce.hours={hours!r} must be an integer >= 0")

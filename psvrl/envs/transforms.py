@@ -33,6 +33,7 @@ size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -601,14 +602,16 @@ class CoercedAction(Transform):
         for name, value, ok in (
             ("steps", steps, isinstance(steps, int) and not isinstance(steps, bool) and steps >= 0),
             ("fraction", fraction, fraction > 0),
-            ("cc", cc, cc == cc and abs(cc) != float("inf")),
+            ("cc", cc, math.isfinite(cc)),
             ("band", band, band in COERCE_BANDS),
             ("outside", outside, outside in COERCE_OUTSIDE),
             ("low/high", (low, high), low < high),
         ):
             if not ok:
-                raise ValueError(f"CoercedAction: {name}={value!r} is not allowed (band: {list(COERCE_BANDS)}, "
-                                 f"outside: {list(COERCE_OUTSIDE)}, steps >= 0, fraction > 0, cc finite, low < high)")
+                raise ValueError(
+                    f"CoercedAction: {name}={value!r} is not allowed (band: {list(COERCE_BANDS)}, "
+                    f"outside: {list(COERCE_OUTSIDE)}, steps >= 0, fraction > 0, cc finite, low < high)"
+                )
         super().__init__(in_keys=[], out_keys=[])
         self.steps, self.fraction, self.cc = int(steps), float(fraction), float(cc)
         self.band, self.outside = band, outside
