@@ -166,7 +166,8 @@ class Experiment:
                 "would clone the PI on top of it: set algo.bc_expert=''"
             )
         if cfg.algo.bc_expert and self.resumed is None:  # a resumed actor comes from its checkpoint
-            from psvrl.objectives.bc import collect_expert, pretrain_actor
+            from psvrl.objectives.bc import pretrain_actor
+            from psvrl.policies import collect_expert
 
             if cfg.algo.bc_expert not in ("pi", "mpc"):
                 raise ValueError(f"algo.bc_expert={cfg.algo.bc_expert!r}; allowed: '' (none), 'pi' or 'mpc'")
@@ -567,12 +568,12 @@ class Experiment:
     def final_evaluation(self, train_wall: float) -> dict:
         """Evaluate the best checkpoint on the task's evaluation and held-out schedules."""
         from psvrl.checkpoint import load_checkpoint
-        from psvrl.policies import actor_from_checkpoint
+        from psvrl.policies import policy_from_checkpoint
 
         best_path = self.run_dir / "best.pt"
         checkpoint = load_checkpoint(best_path)
         eval_env = self.make_env(num_envs=0, seed=HELDOUT_SEED, setpoints=self.task["eval_setpoints"])
-        actor = actor_from_checkpoint(checkpoint, eval_env)
+        actor = policy_from_checkpoint(checkpoint, eval_env)  # every agent group's
         metrics, _ = evaluate_policy(eval_env, actor, metrics=self.task_spec.metrics)
         heldout_env = self.make_env(num_envs=16, seed=HELDOUT_SEED, setpoints="random")
         heldout, _ = evaluate_policy(heldout_env, actor, metrics=self.task_spec.metrics)

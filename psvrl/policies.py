@@ -5,23 +5,29 @@ The baselines and the actor's task-specific arguments are the task's (:class:`ps
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import torch
+from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import TransformedEnv
 
-from psvrl.checkpoint import CheckpointError, group_entry, load_checkpoint
+from psvrl.checkpoint import CheckpointError, checkpoint_groups, group_entry, load_checkpoint
 from psvrl.config import ModelConfig
+from psvrl.groups import compose_policy, rekey_actor, task_groups
 from psvrl.modules import make_actor
 from psvrl.tasks import TASKS, TaskSpec, get_task, task_of_env
 
 __all__ = [
     "actor_from_checkpoint",
+    "collect_expert",
     "checkpoint_task_overrides",
     "load_task_checkpoint",
     "make_policy",
+    "policy_from_checkpoint",
     "policy_path",
     "pretrained_path",
 ]
@@ -49,6 +55,40 @@ def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
     return actor.eval()
 
 
+def policy_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
+    """The acting policy of ``checkpoint`` on ``env``: every agent group of its task, each actor
+    with its stored weights, the groups a controller runs by their controller.
+
+    A single-agent task's policy is :func:`actor_from_checkpoint`'s actor itself (as before
+    agent groups); with several groups, their modules one after the other
+    (:func:`psvrl.groups.compose_policy`).
+    """
+    task_spec = get_task(checkpoint["task"]["name"])
+    groups = task_groups(task_spec.name, env)
+    if len(groups) == 1 and groups[0].controller is None:
+        return actor_from_checkpoint(checkpoint, env)
+    model = ModelConfig(**checkpoint["model"])
+    entries = checkpoint_groups(checkpoint)
+    acting = []
+    for group in groups:
+        if group.controller is not None:
+            acting.append(group.controller(env))
+            continue
+        if group.name not in entries:
+            raise CheckpointError(f"the checkpoint holds no agent group {group.name!r}; it has {sorted(entries)}")
+        obs_dim = env.observation_spec[group.observation_key].shape[-1]
+        if int(entries[group.name].get("obs_dim", obs_dim)) != obs_dim:
+            raise CheckpointError(
+                f"agent group {group.name!r} was trained with a {entries[group.name]['obs_dim']}-value "
+                f"observation, the env gives {obs_dim}"
+            )
+        action_spec = env.full_action_spec_unbatched[group.action_key]
+        actor = rekey_actor(make_actor(model, obs_dim, action_spec, **task_spec.actor_kwargs(env)), group)
+        actor.load_state_dict(entries[group.name]["actor"])
+        acting.append(actor.eval())
+    return compose_policy(acting).eval()
+
+
 def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> tuple[TransformedEnv, nn.Module, dict]:
     """``(env, policy, info)`` for ``spec`` = ``pretrained`` | a baseline of the task | PATH of a checkpoint.
 
@@ -65,7 +105,7 @@ def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> t
     if _is_baseline(task_spec, spec):
         return task_spec.baselines[spec](task, env, mpc)
     checkpoint = load_task_checkpoint(spec, task_spec.name)
-    return env, actor_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
+    return env, policy_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
 
 
 def _is_baseline(task_spec: TaskSpec, spec: str) -> bool:
@@ -75,6 +115,17 @@ def _is_baseline(task_spec: TaskSpec, spec: str) -> bool:
     if any(spec in t.baselines for t in TASKS.values()):
         task_spec.baseline(spec)  # raises
     return False
+
+
+@torch.no_grad()
+def collect_expert(make_env: Callable[..., Any], expert: str, num_envs: int, steps: int, seed: int) -> TensorDictBase:
+    """Roll the expert ``expert`` (a baseline of the task, e.g. ``pi``) out on ``num_envs`` random
+    schedules for ``steps`` steps each: the data of the BC warm start (``algo.bc_expert``)."""
+    env = make_env(num_envs=num_envs, seed=seed, setpoints="random")
+    env, policy, _ = make_policy(expert, {}, env)
+    rollout = env.rollout(steps, policy, break_when_any_done=False)
+    # every key of the steps (the actor's inputs are the task's: its observation, an actuator's state)
+    return rollout.exclude("next").reshape(-1)
 
 
 def policy_path(spec: str, task_name: str, what: str = "policy") -> Path:

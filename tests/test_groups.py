@@ -7,6 +7,9 @@ few batches, so the tests can check that what is trained learns and what is froz
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -46,6 +49,7 @@ class TwoIntegrators(EnvBase):
         )
         self.reward_spec = Composite({g: Composite(reward=Unbounded((*n, 1)), shape=n) for g in AGENTS}, shape=n)
         self.x = torch.zeros(num_envs, 2)
+        self.episode_steps = STEPS  # what an evaluation rolls out (psvrl.rollouts)
         self._set_seed(seed)
 
     def _set_seed(self, seed: int | None) -> None:
@@ -223,3 +227,63 @@ def test_a_group_replaced_by_a_controller_acts_and_the_other_learns() -> None:
     log = train(team, batches=10, extra=[proportional(None)])
     assert max(r["b"] for r in log[1:]) > -0.05  # the controller drives b's x to 0 at once
     assert log[-1]["a"] > 0.3 * log[0]["a"], log
+
+
+# ---------------------------------------------------------------------- through the experiment
+@dataclasses.dataclass
+class ToyGroupsConfig:
+    """The schema of the two-agent test task (registered for the test only)."""
+
+    name: str = "toy_groups"
+    setpoints: str = "random"
+    eval_setpoints: str = "random"
+    observation: str = "x"
+    dt: float = 1.0
+    episode_steps: int = STEPS
+
+
+def _toy_env(task, *, num_envs: int = 0, seed: int = 0, setpoints=None, device="cpu") -> TransformedEnv:
+    return make_env(max(1, num_envs), seed)  # the toy env is always batched
+
+
+def _toy_metrics(rollout) -> dict:
+    returns = sum(rollout["next", g, "reward"].sum(dim=(-2, -1)) for g in AGENTS)
+    return {"episode_return": float(returns.mean())}
+
+
+def test_the_experiment_trains_one_group_of_two_and_evaluates_both(monkeypatch, tmp_path) -> None:
+    """``psvrl.experiment.Experiment`` on a task with two agent groups: only the group
+    ``algo.train_groups`` names learns, the checkpoint holds both, and the final evaluation
+    acts with both groups' stored actors (``psvrl.policies.policy_from_checkpoint``)."""
+    from omegaconf import OmegaConf
+
+    from psvrl.checkpoint import load_checkpoint
+    from psvrl.experiment import Experiment
+    from psvrl.policies import policy_from_checkpoint
+    from psvrl.tasks import TASKS, TaskSpec
+
+    spec = TaskSpec(
+        name="toy_groups", schema=ToyGroupsConfig, make_env=_toy_env, metrics=_toy_metrics, format_table=str,
+        groups=lambda env: (group("a"), group("b")), base_env_type=TwoIntegrators,
+    )  # fmt: skip
+    monkeypatch.setitem(TASKS._entries, "toy_groups", spec)
+    cfg = {
+        "seed": 0, "device": "cpu", "num_threads": 1, "eval_every": 2, "progress": False, "out": "",
+        "init_policy": "", "resume": "", "task": dataclasses.asdict(ToyGroupsConfig()),
+        "checkpoint": {"every": 0, "keep": 1}, "logger": "none", "recording": {"every": 0},
+        "model": dataclasses.asdict(MODEL),
+        "algo": {**dataclasses.asdict(ALGO), "train_groups": ["a"], "critic_warmup_batches": 0},
+        "collector": {"kind": "single", "num_workers": 1, "envs_per_worker": 8, "frames_per_batch": 256,
+                      "total_frames": 256 * 12},
+    }  # fmt: skip
+    experiment = Experiment(OmegaConf.create(cfg), tmp_path / "run", callbacks=[])
+    start = {g: {k: v.clone() for k, v in experiment.learners[g].actor.state_dict().items()} for g in AGENTS}
+    result = experiment.run()
+    last = load_checkpoint(tmp_path / "run" / "last.pt")
+    assert sorted(last["groups"]) == ["a", "b"]
+    assert all(torch.equal(v, start["b"][k]) for k, v in last["groups"]["b"]["actor"].items())  # frozen
+    assert any(not torch.equal(v, start["a"][k]) for k, v in last["groups"]["a"]["actor"].items())  # learnt
+    policy = policy_from_checkpoint(load_checkpoint(tmp_path / "run" / "best.pt"), _toy_env({}, num_envs=4))
+    td = policy(_toy_env({}, num_envs=4).reset())
+    assert td["a", "action"].shape == td["b", "action"].shape == (4, 1)
+    assert "heldout_random_16" in result and math.isfinite(result["episode_return"])

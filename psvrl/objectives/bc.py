@@ -17,7 +17,6 @@ expert's (the ``mse`` form, in volts squared).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,7 +30,7 @@ from torchrl.objectives import LossModule
 from psvrl.config import cfg_value
 from psvrl.objectives.a2c import apply_keys, register_loss_term
 
-__all__ = ["BC_LOSSES", "BC_SCHEDULES", "BehaviourCloningLoss", "collect_expert", "expert_key", "make_bc_loss", "pretrain_actor"]
+__all__ = ["BC_LOSSES", "BC_SCHEDULES", "BehaviourCloningLoss", "expert_key", "make_bc_loss", "pretrain_actor"]
 
 BC_LOSSES = ("nll", "mse")
 BC_SCHEDULES = ("constant", "linear")
@@ -139,18 +138,6 @@ def make_bc_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | No
 
 
 register_loss_term("bc", make_bc_loss)
-
-
-@torch.no_grad()
-def collect_expert(make_env: Callable[..., object], expert: str, num_envs: int, steps: int, seed: int) -> TensorDictBase:
-    """Roll the expert out on ``num_envs`` random schedules for ``steps`` steps each."""
-    from psvrl.policies import make_policy
-
-    env = make_env(num_envs=num_envs, seed=seed, setpoints="random")
-    env, policy, _ = make_policy(expert, {}, env)
-    rollout = env.rollout(steps, policy, break_when_any_done=False)
-    # every key of the steps (the actor's inputs are the task's: its observation, an actuator's state)
-    return rollout.exclude("next").reshape(-1)
 
 
 def pretrain_actor(

@@ -209,7 +209,7 @@ def test_mpc_as_the_expert_of_behavioural_cloning() -> None:
     """``algo.bc_expert=mpc``: collect_expert builds the MPC from the env's own plant."""
     import functools
 
-    from psvrl.objectives.bc import collect_expert
+    from psvrl.policies import collect_expert
 
     task = _task(12)
     data = collect_expert(functools.partial(make_qt_env, task), "mpc", num_envs=2, steps=12, seed=5)

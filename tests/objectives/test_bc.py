@@ -14,7 +14,8 @@ from psvrl.config import AlgoConfig, BCTermConfig, ModelConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective
-from psvrl.objectives.bc import BehaviourCloningLoss, collect_expert, make_bc_loss, pretrain_actor
+from psvrl.objectives.bc import BehaviourCloningLoss, make_bc_loss, pretrain_actor
+from psvrl.policies import collect_expert
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 TASK = QTTaskConfig(observation="voltages_integral", episode_steps=300)

@@ -138,7 +138,8 @@ def test_the_pi_warm_start_clones_the_cstr_pi():
 
     from psvrl.config import ModelConfig
     from psvrl.modules import make_actor
-    from psvrl.objectives.bc import collect_expert, pretrain_actor
+    from psvrl.objectives.bc import pretrain_actor
+    from psvrl.policies import collect_expert
 
     task = dataclasses.asdict(CSTRTaskConfig(episode_steps=40))
     make_env = functools.partial(make_cstr_env, task)
