@@ -1,8 +1,10 @@
 """Continuous stirred-tank reactor (CSTR): the exothermic first-order irreversible A -> B with a cooling jacket.
 
-The textbook example of Seborg, Edgar, Mellichamp & Doyle, *Process Dynamics and Control*
-(Wiley; the exothermic CSTR example of its chapter on dynamic models, parameters in its
-table); pc-gym's ``cstr`` model and APMonitor's CSTR benchmark use the same values. State
+The textbook exothermic CSTR of Seborg, Edgar, Mellichamp & Doyle, *Process Dynamics and
+Control* (Wiley), with the parameter values pc-gym's ``cstr`` model and APMonitor's CSTR
+benchmark reproduce (the section is not cited here because it was not checked against the
+book; the check is the documented steady state C_A = 0.5 mol/L, T = 350 K at T_c = 300 K,
+which these values give to 1e-4, ``tests/envs/test_cstr_plant.py``). State
 ``x = (C_A, T)``: the concentration of A (mol/L) and the reactor temperature (K); the input is
 the coolant (jacket) temperature ``T_c`` (K). Time is in minutes. Both carry a leading batch
 shape; no TorchRL here.
