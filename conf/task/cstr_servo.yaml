@@ -4,9 +4,8 @@ defaults:
   - /schema/task/cstr_servo@_here_
 
 name: cstr_servo
-# psvrl.train task=cstr_servo trains model=tanh (the target head; TaskSpec.train_overrides) unless
-# model= is given (model=thesis: the move head); the root default model=scheduled_pi is the
-# quadruple tank's 2 x 2 scheduled PI and needs two loops.
+# psvrl.train task=cstr_servo trains the root default model=scheduled_pi: a PI whose gains the
+# network schedules, starting as the task's SIMC PI (its one loop on T_c, actor_kwargs).
 episode_steps: 240     # 60 min at 15 s
 dt: 15.0               # s per control step (0.25 min)
 substeps: 2            # RK4 sub-steps per control step (error against solve_ivp: tests/envs/test_cstr_plant.py)

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -22,7 +23,7 @@ from torchrl.modules import MLP, IndependentNormal, NormalParamExtractor, Probab
 
 from psvrl.config import cfg_value
 
-__all__ = ["ACTIVATIONS", "make_action_value_critic", "make_actor", "make_state_value_critic"]
+__all__ = ["ACTIVATIONS", "LoopGains", "make_action_value_critic", "make_actor", "make_state_value_critic"]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "sigmoid": nn.Sigmoid,  # §3.4.1
@@ -38,14 +39,63 @@ def _activation(name: str) -> type[nn.Module]:
     return ACTIVATIONS[name]
 
 
+@dataclass(frozen=True)
+class LoopGains:
+    """A task's velocity-form PI, as the PI heads (``residual_pi``, ``scheduled_pi``) start from it.
+
+    Loop ``i`` moves actuator ``actuator_of_loop[i]`` by ``kp[i] (e_i - e_i_prev) + kp[i] dt /
+    ti[i] e_i`` per step, ``e`` the task's ``("setpoint", "error")``. Each task says its own
+    loops in :attr:`psvrl.tasks.TaskSpec.actor_kwargs` (the quadruple tank: two loops on two
+    pumps, crossed for its non-minimum-phase plant; the CSTR: one loop on the coolant).
+
+    Attributes:
+        kp: proportional gain of each loop (actuator units per error unit; any sign).
+        ti: integral time of each loop in s (> 0).
+        actuator_of_loop: the actuator index each loop drives, each actuator at most once.
+    """
+
+    kp: tuple[float, ...]
+    ti: tuple[float, ...]
+    actuator_of_loop: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        n = len(self.kp)
+        if n == 0 or len(self.ti) != n or len(self.actuator_of_loop) != n:
+            raise ValueError(
+                f"LoopGains: kp={self.kp!r}, ti={self.ti!r}, actuator_of_loop={self.actuator_of_loop!r} "
+                "must have the same non-zero length (one entry per loop)"
+            )
+        if not all(float(t) > 0 for t in self.ti):
+            raise ValueError(f"LoopGains.ti={self.ti!r}: every integral time must be > 0 s")
+        if len(set(self.actuator_of_loop)) != n or min(self.actuator_of_loop) < 0:
+            raise ValueError(
+                f"LoopGains.actuator_of_loop={self.actuator_of_loop!r}: distinct actuator indices >= 0, one per loop"
+            )
+
+    def pairing(self, actuators: int) -> torch.Tensor:
+        """``[actuator, loop]`` 0/1 matrix: which actuator each loop's move goes to."""
+        if max(self.actuator_of_loop) >= actuators:
+            raise ValueError(
+                f"LoopGains.actuator_of_loop={self.actuator_of_loop!r} names an actuator the action "
+                f"does not have (it has {actuators}: 0..{actuators - 1})"
+            )
+        matrix = torch.zeros(actuators, len(self.kp))
+        for loop, actuator in enumerate(self.actuator_of_loop):
+            matrix[actuator, loop] = 1.0
+        return matrix
+
+    def integral(self, dt: float) -> torch.Tensor:
+        """Per-step integral gains ``kp dt / ti`` of the loops."""
+        return torch.tensor([float(k) * float(dt) / float(t) for k, t in zip(self.kp, self.ti)])
+
 
 def make_actor(
     model: Any,
     obs_dim: int,
     action_spec: Bounded,
-    actuator_key: Any = ("plant", "v"),
+    actuator_key: Any = None,
     actuator_spec: Bounded | None = None,
-    pi_gains: Any = None,
+    loop_gains: LoopGains | None = None,
     dt: float = 5.0,
 ) -> ProbabilisticActor:
     """The Gaussian actor of eqs 3.12-3.15.
@@ -61,11 +111,15 @@ def make_actor(
         action_spec: the env's (unbatched) bounded action spec.
         actuator_key: where the env keeps the actuator value the moves act on (``head="target"``).
         actuator_spec: its bounded spec (the pump range), needed for ``head="target"``.
-        pi_gains: the ``PIGains`` of the expert for ``head="residual_pi"`` (default: the tuned
-            PI with the crossed pairing). ``head="residual_pi"``: the mean move is the
-            velocity-form PI's move plus the network's correction, which starts at zero, so
-            the untrained actor *is* the PI (coerced learning, §4.3.4; see docs/design.md).
+        loop_gains: the task's PI (:class:`LoopGains`), needed for ``head="residual_pi"`` and
+            ``"scheduled_pi"``. ``head="residual_pi"``: the mean move is the velocity-form
+            PI's move plus the network's correction, which starts at zero, so the untrained
+            actor *is* the PI (coerced learning, §4.3.4; see docs/design.md).
+            ``head="scheduled_pi"``: the network schedules the PI's gain matrices.
         dt: sample time in s (the PI's integral gain).
+
+    The task supplies ``actuator_key``, ``actuator_spec``, ``loop_gains`` and ``dt``
+    (:attr:`psvrl.tasks.TaskSpec.actor_kwargs`).
     """
     act_dim = action_spec.shape[-1]
     hidden = list(cfg_value(model, "actor_hidden"))
@@ -73,10 +127,14 @@ def make_actor(
         raise ValueError(f"model.actor_hidden={hidden!r} must be a non-empty list of positive sizes")
     head = cfg_value(model, "head")
     scheduled = head == "scheduled_pi"
+    if head in ("residual_pi", "scheduled_pi") and loop_gains is None:
+        raise ValueError(f"model.head={head!r} needs the task's PI loops (loop_gains); this task gives none")
+    # scheduled_pi: a proportional and an integral gain matrix [actuator, loop]
+    gain_outputs = 2 * act_dim * len(loop_gains.kp) if scheduled else 0
     net = MLP(
         in_features=obs_dim,
-        # eq 3.13: mu and sigma per action (scheduled_pi: 8 gain changes first, then mu and sigma)
-        out_features=2 * act_dim + (_GAINS if scheduled else 0),
+        # eq 3.13: mu and sigma per action (scheduled_pi: the gain changes first, then mu and sigma)
+        out_features=2 * act_dim + gain_outputs,
         num_cells=hidden,
         activation_class=_activation(cfg_value(model, "actor_activation")),
     )
@@ -96,29 +154,25 @@ def make_actor(
     half = (high - low) / 2
     in_keys: list = ["observation"]
     if head == "target":
-        if actuator_spec is None:
-            raise ValueError("model.head='target' needs the actuator's bounded spec (the pump range)")
+        if actuator_spec is None or actuator_key is None:
+            raise ValueError("model.head='target' needs the actuator's key and bounded spec (the pump range)")
         with torch.no_grad():
             last.bias[:act_dim] = 0.0  # target starts mid-range
         module = _TargetHead(module, actuator_spec.space.low, actuator_spec.space.high, half)
         in_keys = ["observation", actuator_key]
     elif head == "residual_pi":
-        from psvrl.controllers.pi import PIGains
-
         with torch.no_grad():
             last.weight[:act_dim] = 0.0  # the correction starts at exactly zero
             last.bias[:act_dim] = 0.0
         squashed = cfg_value(model, "distribution") == "tanh_normal"
-        module = _ResidualPIHead(module, pi_gains or PIGains(), float(dt), half, squashed)
+        module = _ResidualPIHead(module, loop_gains, float(dt), half, squashed)
         in_keys = ["observation", ("setpoint", "error"), ("setpoint", "error_previous")]
     elif scheduled:
-        from psvrl.controllers.pi import PIGains
-
         with torch.no_grad():
             last.weight[:-act_dim] = 0.0  # gain changes and the unused mu start at exactly zero
             last.bias[:-act_dim] = 0.0
         squashed = cfg_value(model, "distribution") == "tanh_normal"
-        module = _ScheduledPIHead(net, pi_gains or PIGains(), float(dt), half, squashed)
+        module = _ScheduledPIHead(net, loop_gains, float(dt), half, squashed)
         in_keys = ["observation", ("setpoint", "error"), ("setpoint", "error_previous")]
     elif head != "move":
         raise ValueError(f"model.head={head!r}; allowed: 'move', 'target', 'residual_pi', 'scheduled_pi'")
@@ -166,40 +220,45 @@ class _TargetHead(nn.Module):
 class _ResidualPIHead(nn.Module):
     """(observation, e, e_prev) -> (loc, scale) of the PI's move plus a learned correction.
 
-    The PI is the velocity form of ``psvrl.controllers.pi.PIPolicy``,
-    ``dv = Kp (e - e_prev) + Kp dt / Ti e`` with its pairing, written in the units of ``loc``:
+    The PI is the task's velocity-form PI (:class:`LoopGains`),
+    ``dv = P (Kp (e - e_prev) + Kp dt / Ti e)`` with its pairing ``P``, written in the units of ``loc``:
     pre-tanh (``atanh(dv / bound)``) for the tanh-squashed Gaussian, so that its deterministic
     action ``bound tanh(loc)`` is the PI's move exactly, or ``dv / bound`` for the plain one.
     """
 
-    def __init__(self, body: nn.Module, gains: Any, dt: float, bound: torch.Tensor, squashed: bool) -> None:
+    def __init__(self, body: nn.Module, gains: LoopGains, dt: float, bound: torch.Tensor, squashed: bool) -> None:
         super().__init__()
         self.body, self.squashed = body, bool(squashed)
-        self.register_buffer("kp", torch.tensor([gains.kp1, gains.kp2]))
-        self.register_buffer("ki", torch.tensor([gains.kp1 * dt / gains.ti1, gains.kp2 * dt / gains.ti2]))
-        self.register_buffer("crossed", torch.tensor([bool(gains.crossed)]))
+        self.register_buffer("kp", torch.tensor([float(k) for k in gains.kp]))
+        self.register_buffer("ki", gains.integral(dt))
+        self.register_buffer("pairing", gains.pairing(bound.shape[-1]))  # [actuator, loop]
         self.register_buffer("bound", bound.clone())
+
+    def _load_from_state_dict(self, state_dict: dict, prefix: str, *args: Any, **kwargs: Any) -> None:
+        # checkpoints before LoopGains stored the two-loop pairing as a flag, "crossed"
+        crossed = state_dict.pop(prefix + "crossed", None)
+        if crossed is not None and prefix + "pairing" not in state_dict:
+            eye = torch.eye(2, dtype=self.pairing.dtype)
+            state_dict[prefix + "pairing"] = eye.flip(-1) if bool(crossed.reshape(-1)[0]) else eye
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(
         self, observation: torch.Tensor, error: torch.Tensor, error_previous: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         raw, scale = self.body(observation)
-        move = self.kp * (error - error_previous) + self.ki * error  # [loop 1, loop 2]
-        move = torch.where(self.crossed, move.flip(-1), move)  # crossed: loop 1 drives pump 2
+        move = self.kp * (error - error_previous) + self.ki * error  # per loop
+        move = (self.pairing @ move.unsqueeze(-1)).squeeze(-1)  # per actuator
         unit = move / self.bound
         base = torch.atanh(unit.clamp(-0.999, 0.999)) if self.squashed else unit.clamp(-1.0, 1.0)
         return base + raw, scale
 
 
-_GAINS = 8  # scheduled_pi: a 2 x 2 proportional and a 2 x 2 integral gain matrix
-
-
 class _ScheduledPIHead(nn.Module):
     """(observation, e, e_prev) -> (loc, scale) of a PI whose gains the network schedules.
 
-    The mean move is ``dv = Kp(s) (e - e_prev) + Ki(s) e`` with 2 x 2 gain matrices (pump x
-    loop) that start at the tuned PI's (its pairing on the anti-diagonal when crossed, zero
-    cross terms) and change by the network's outputs: ``Kp(s) = Kp0 + kp_scale D_p(s)``,
+    The mean move is ``dv = Kp(s) (e - e_prev) + Ki(s) e`` with gain matrices (actuator x
+    loop) that start at the task's PI (:class:`LoopGains`: its gains where its pairing puts
+    them, zero cross terms) and change by the network's outputs: ``Kp(s) = Kp0 + kp_scale D_p(s)``,
     ``Ki(s) = Ki0 + ki_scale D_i(s)``. The off-pairing terms make it a decoupling MIMO PI.
     Because the move is linear in the error and its change, it is zero wherever the error is
     steady at zero: whatever the network learns, the closed loop keeps the PI's integral
@@ -207,24 +266,25 @@ class _ScheduledPIHead(nn.Module):
     (``residual_pi``) does not guarantee (docs/design.md).
     """
 
-    def __init__(self, net: nn.Module, gains: Any, dt: float, bound: torch.Tensor, squashed: bool) -> None:
+    def __init__(self, net: nn.Module, gains: LoopGains, dt: float, bound: torch.Tensor, squashed: bool) -> None:
         super().__init__()
         self.net, self.squashed = net, bool(squashed)
         self.extract = NormalParamExtractor(scale_mapping="softplus", scale_lb=1e-3)
-        kp = torch.tensor([gains.kp1, gains.kp2])  # per loop
-        ki = torch.tensor([gains.kp1 * dt / gains.ti1, gains.kp2 * dt / gains.ti2])
-        # rows: pumps, columns: loops. crossed: loop 1 (h1) -> pump 2, loop 2 (h2) -> pump 1
-        pairing = torch.tensor([[0.0, 1.0], [1.0, 0.0]]) if gains.crossed else torch.eye(2)
+        kp = torch.tensor([float(k) for k in gains.kp])  # per loop
+        ki = gains.integral(dt)
+        pairing = gains.pairing(bound.shape[-1])  # rows: actuators, columns: loops
+        self.shape = tuple(pairing.shape)
         self.register_buffer("kp0", pairing * kp)
         self.register_buffer("ki0", pairing * ki)
-        self.register_buffer("kp_scale", kp.mean())
-        self.register_buffer("ki_scale", ki.mean())
+        self.register_buffer("kp_scale", kp.abs().mean())
+        self.register_buffer("ki_scale", ki.abs().mean())
         self.register_buffer("bound", bound.clone())
 
     def gains(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(Kp, Ki, raw)``: the scheduled gain matrices ``[..., pump, loop]`` and the net's output."""
+        """``(Kp, Ki, raw)``: the scheduled gain matrices ``[..., actuator, loop]`` and the net's output."""
         raw = self.net(observation)
-        d = raw[..., :_GAINS].unflatten(-1, (2, 2, 2))
+        count = 2 * self.shape[0] * self.shape[1]
+        d = raw[..., :count].unflatten(-1, (2, *self.shape))
         return self.kp0 + self.kp_scale * d[..., 0, :, :], self.ki0 + self.ki_scale * d[..., 1, :, :], raw
 
     def forward(
@@ -232,7 +292,7 @@ class _ScheduledPIHead(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         kp, ki, raw = self.gains(observation)
         move = (kp @ (error - error_previous).unsqueeze(-1) + ki @ error.unsqueeze(-1)).squeeze(-1)
-        _, scale = self.extract(raw[..., _GAINS:])
+        _, scale = self.extract(raw[..., 2 * self.shape[0] * self.shape[1] :])
         unit = move / self.bound
         loc = torch.atanh(unit.clamp(-0.999, 0.999)) if self.squashed else unit.clamp(-1.0, 1.0)
         return loc, scale

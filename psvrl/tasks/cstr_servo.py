@@ -12,7 +12,7 @@ setpoint schedule on the low-conversion branch, ``C_A`` in 0.85-0.92 mol/L (``T_
 * metrics: MSE and IAE of ``C_A`` and the variance of ``T_c``, :func:`cstr_metrics`;
 * baselines: ``pi``, a velocity-form PI tuned by the SIMC rules from a step response of the
   plant at the nominal point (:func:`simc_gains`);
-* actor extras: ``T_c`` as the actuator (``model.head=target``);
+* actor extras: ``T_c`` as the actuator (``model.head=target``) and the PI's one loop (``residual_pi``, ``scheduled_pi``);
 * recording: ``C_A`` against its setpoint, ``T``, ``T_c``, moves and rewards.
 
 It ships no policy.
@@ -34,6 +34,7 @@ from torchrl.envs import CatTensors, Compose, EnvBase, ObservationNorm, RewardSu
 
 from psvrl.envs.plants.cstr import CSTRParams, rk4_step, steady_state_of_concentration
 from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError
+from psvrl.modules.models import LoopGains
 from psvrl.recording import Constraint, Plot, RecordingSpec, Series
 from psvrl.tasks import TaskSpec, register_task
 
@@ -404,11 +405,14 @@ def _pi(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
 
 
 def actor_kwargs(env: Any) -> dict:
-    """:func:`psvrl.modules.make_actor`'s task arguments: the coolant temperature as the actuator, dt."""
+    """:func:`psvrl.modules.make_actor`'s task arguments: the coolant temperature as the actuator, the PI's loop, dt."""
+    base = env.base_env
+    kc, ti = simc_gains(base.plant, dt=base.dt)
     return {
         "actuator_key": ("plant", "tc"),
         "actuator_spec": env.observation_spec_unbatched["plant", "tc"],
-        "dt": float(env.base_env.dt),
+        "loop_gains": LoopGains(kp=(kc,), ti=(ti,), actuator_of_loop=(0,)),
+        "dt": float(base.dt),
     }
 
 
@@ -460,7 +464,5 @@ register_task(
         actor_kwargs=actor_kwargs,
         recording=CSTR_RECORDING,
         base_env_type=CSTREnv,
-        # the root default model=scheduled_pi is the quadruple tank's two-loop PI head
-        train_overrides={"model": "tanh"},
     )
 )

@@ -26,6 +26,7 @@ from psvrl.controllers.mpc import MPCPolicy
 from psvrl.controllers.pi import PIGains, attach_pi
 from psvrl.envs.factory import make_qt_env, plant_params
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
+from psvrl.modules.models import LoopGains
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
@@ -183,12 +184,19 @@ def _mpc(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
     return env, policy, {"policy": "mpc", "mpc": policy.stats}
 
 
+def loop_gains(gains: PIGains) -> LoopGains:
+    """The two-loop PI as the PI heads take it: loop 1 (h1) on pump 2 and loop 2 (h2) on pump 1 when crossed."""
+    return LoopGains(
+        kp=(gains.kp1, gains.kp2), ti=(gains.ti1, gains.ti2), actuator_of_loop=(1, 0) if gains.crossed else (0, 1)
+    )
+
+
 def actor_kwargs(env: Any) -> dict:
-    """:func:`psvrl.modules.make_actor`'s task arguments: the pumps as actuator, the PI's gains, dt."""
+    """:func:`psvrl.modules.make_actor`'s task arguments: the pumps as actuator, the PI's loops, dt."""
     return {
         "actuator_key": ACTUATOR_KEY,
         "actuator_spec": env.observation_spec_unbatched[ACTUATOR_KEY],
-        "pi_gains": pi_gains_for(env),
+        "loop_gains": loop_gains(pi_gains_for(env)),
         "dt": float(env.base_env.dt),
     }
 

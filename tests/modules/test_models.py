@@ -10,6 +10,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from psvrl.config import ModelConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.modules import make_action_value_critic, make_actor, make_state_value_critic
+from psvrl.tasks.qt_servo import actor_kwargs
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 
@@ -71,7 +72,7 @@ def test_bad_model_config(env, field: str, value, match: str) -> None:
 @pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
 def test_target_head_moves_toward_its_target(env, distribution: str) -> None:
     actuator = env.observation_spec_unbatched["plant", "v"]
-    actor = make_actor(ModelConfig(head="target", distribution=distribution), 8, env.action_spec_unbatched, actuator_spec=actuator)
+    actor = make_actor(ModelConfig(head="target", distribution=distribution), 8, env.action_spec_unbatched, actuator_key=("plant", "v"), actuator_spec=actuator)
     td = env.reset()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         low = td.clone()
@@ -97,7 +98,7 @@ def test_target_head_needs_the_pump_range(env) -> None:
 def test_pi_heads_start_as_the_pi(distribution: str, head: str) -> None:
     """Untrained, ``head=residual_pi|scheduled_pi`` acts exactly as the velocity-form PI."""
     from psvrl.controllers.pi import attach_pi
-    from psvrl.tasks.qt_servo import pi_gains_for
+    from psvrl.tasks.qt_servo import loop_gains, pi_gains_for
 
     task = QTTaskConfig(observation="voltages_integral", episode_steps=200)
     env = make_qt_env(task, num_envs=4, seed=11)
@@ -107,7 +108,7 @@ def test_pi_heads_start_as_the_pi(distribution: str, head: str) -> None:
         ModelConfig(head=head, distribution=distribution, init_std=0.1),
         env.observation_spec["observation"].shape[-1],
         env.action_spec_unbatched,
-        pi_gains=gains,
+        loop_gains=loop_gains(gains),
     )
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         rollout = env.rollout(200, pi, break_when_any_done=False)  # the PI drives the plant
@@ -122,7 +123,10 @@ def test_pi_heads_start_as_the_pi(distribution: str, head: str) -> None:
 def test_residual_pi_head_is_trainable() -> None:
     task = QTTaskConfig(observation="voltages_integral", episode_steps=50)
     env = make_qt_env(task, num_envs=4, seed=1)
-    actor = make_actor(ModelConfig(head="residual_pi"), env.observation_spec["observation"].shape[-1], env.action_spec_unbatched)
+    actor = make_actor(
+        ModelConfig(head="residual_pi"), env.observation_spec["observation"].shape[-1], env.action_spec_unbatched,
+        **actor_kwargs(env),
+    )
     td = env.rollout(20, actor, break_when_any_done=False)
     dist = actor.get_dist(td)
     dist.log_prob(td["action"]).sum().backward()
@@ -135,7 +139,7 @@ def test_scheduled_pi_head_has_no_move_at_zero_error_whatever_its_weights() -> N
     task = QTTaskConfig(observation="voltages_integral", episode_steps=50)
     env = make_qt_env(task, num_envs=6, seed=2)
     obs_dim = env.observation_spec["observation"].shape[-1]
-    actor = make_actor(ModelConfig(head="scheduled_pi"), obs_dim, env.action_spec_unbatched)
+    actor = make_actor(ModelConfig(head="scheduled_pi"), obs_dim, env.action_spec_unbatched, **actor_kwargs(env))
     torch.manual_seed(0)
     with torch.no_grad():
         for p in actor.parameters():
@@ -148,3 +152,58 @@ def test_scheduled_pi_head_has_no_move_at_zero_error_whatever_its_weights() -> N
         td["setpoint", "error"] = torch.full((6, 2), 0.5)
         td["setpoint", "error_previous"] = torch.full((6, 2), 0.5)
         assert actor(td.clone())["action"].abs().max() > 1e-3  # but it does act on an error
+
+
+def test_pi_heads_need_the_tasks_loops(env) -> None:
+    for head in ("residual_pi", "scheduled_pi"):
+        with pytest.raises(ValueError, match=f"model.head='{head}' needs the task's PI loops"):
+            make_actor(ModelConfig(head=head), 8, env.action_spec_unbatched)
+
+
+def test_loop_gains_refuse_inconsistent_loops() -> None:
+    from psvrl.modules.models import LoopGains
+
+    with pytest.raises(ValueError, match="same non-zero length"):
+        LoopGains(kp=(1.0, 2.0), ti=(10.0,), actuator_of_loop=(0, 1))
+    with pytest.raises(ValueError, match=r"ti=\(10.0, -1.0\)"):
+        LoopGains(kp=(1.0, 2.0), ti=(10.0, -1.0), actuator_of_loop=(0, 1))
+    with pytest.raises(ValueError, match="distinct actuator indices"):
+        LoopGains(kp=(1.0, 2.0), ti=(10.0, 20.0), actuator_of_loop=(0, 0))
+    with pytest.raises(ValueError, match="it has 1: 0..0"):
+        LoopGains(kp=(1.0,), ti=(10.0,), actuator_of_loop=(1,)).pairing(1)
+    pairing = LoopGains(kp=(1.0, 2.0), ti=(10.0, 20.0), actuator_of_loop=(1, 0)).pairing(2)
+    assert pairing.tolist() == [[0.0, 1.0], [1.0, 0.0]]
+
+
+def test_a_residual_pi_checkpoint_of_the_crossed_flag_loads(env) -> None:
+    """Checkpoints written before LoopGains hold the pairing as a ``crossed`` flag."""
+    kwargs = actor_kwargs(env)
+    actor = make_actor(ModelConfig(head="residual_pi"), 8, env.action_spec_unbatched, **kwargs)
+    state = actor.state_dict()
+    key = next(k for k in state if k.endswith("pairing"))
+    legacy = {k: v for k, v in state.items() if k != key}
+    legacy[key.replace("pairing", "crossed")] = torch.tensor([False])
+    actor.load_state_dict(legacy)
+    assert torch.equal(dict(actor.state_dict())[key], torch.eye(2))  # uncrossed: loop i on pump i
+
+
+@pytest.mark.parametrize("head", ["residual_pi", "scheduled_pi"])
+def test_pi_heads_start_as_the_cstr_pi(head: str) -> None:
+    """The PI heads are the task's: on the CSTR's one loop the untrained actor is its SIMC PI."""
+    from psvrl.tasks import get_task
+
+    spec = get_task("cstr_servo")
+    task = spec.schema(episode_steps=120)
+    env = spec.make_env(task, num_envs=4, seed=3)
+    env, pi, _ = spec.baseline("pi")(task, env, None)
+    actor = make_actor(
+        ModelConfig(head=head, init_std=0.1), env.observation_spec["observation"].shape[-1], env.action_spec_unbatched,
+        **spec.actor_kwargs(env),
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        rollout = env.rollout(120, pi, break_when_any_done=False)
+        replay = actor(rollout.exclude("action", "loc", "scale", "sample_log_prob").clone())
+    bound = env.action_spec_unbatched.space.high
+    moving = rollout["action"].abs() < 0.999 * bound
+    assert moving.float().mean() > 0.5 and rollout["action"].abs().max() > 0.05
+    torch.testing.assert_close(replay["action"][moving], rollout["action"][moving], atol=2e-5, rtol=1e-4)

@@ -99,7 +99,7 @@ def test_bad_task_values_are_named():
         make_cstr_env({**TASK, "plant": {**TASK["plant"], "V": 0.0}})
 
 
-@pytest.mark.parametrize("model", ["tanh", "thesis"])
+@pytest.mark.parametrize("model", ["tanh", "thesis", "scheduled_pi"])
 def test_a_tiny_training_run_goes_through_the_experiment(model, tmp_path):
     """``python -m psvrl.train task=cstr_servo model=...`` in small: 3 batches of 128 frames, then the final evaluation."""
     from pathlib import Path

@@ -52,7 +52,7 @@ def test_baselines_are_the_tasks_own():
     env = make_qt_env(QTTaskConfig(episode_steps=4))
     assert task_of_env(env) is qt
     kwargs = qt.actor_kwargs(env)
-    assert kwargs["actuator_key"] == ("plant", "v") and kwargs["dt"] == 5.0 and kwargs["pi_gains"].crossed
+    assert kwargs["actuator_key"] == ("plant", "v") and kwargs["dt"] == 5.0 and kwargs["loop_gains"].actuator_of_loop == (1, 0)
 
 
 # ---------------------------------------------------------------------- a third task
