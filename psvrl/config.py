@@ -304,13 +304,19 @@ def cohort_every(every_frames: int, frames_per_batch: int, kind: str, workers: i
     return max(1, int(every_frames) // max(1, update))
 
 
+def phase_frames(hours: Any, workers: Any, envs_per_worker: Any) -> int:
+    """Frames of a first phase of ``hours`` env steps in every env copy (``conf/algo/coerced.yaml``)."""
+    return int(hours) * int(workers) * int(envs_per_worker)
+
+
 def register_configs() -> None:
     """Register the schemas under the names the YAML files' ``defaults`` refer to.
 
     The task schemas are the registered tasks' (``schema/task/NAME``, ``TaskSpec.schema``).
     Also registers the resolvers ``conf/config.yaml`` uses to run a resumed job in the
     directory it resumes (``psvrl_run_dir``, ``psvrl_output_subdir``) and those the cohort
-    sweep preset sizes its batches with (``psvrl_cohort_*``).
+    sweep preset sizes its batches with (``psvrl_cohort_*``) and the one coerced learning's
+    ``algo.bc.decay_frames`` follows its first phase with (``psvrl_phase_frames``).
     """
     from omegaconf import OmegaConf
 
@@ -320,6 +326,7 @@ def register_configs() -> None:
         ("psvrl_cohort_envs_per_worker", cohort_envs_per_worker),
         ("psvrl_cohort_frames_per_batch", cohort_frames_per_batch),
         ("psvrl_cohort_every", cohort_every),
+        ("psvrl_phase_frames", phase_frames),
     )
     for name, resolver in resolvers:
         if not OmegaConf.has_resolver(name):

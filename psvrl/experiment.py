@@ -464,6 +464,8 @@ class Experiment:
                 finished = self._finished_returns(batch)
                 logged = self._logged_losses(group_losses)
                 logged["staleness"] = round(stale["staleness"], 3)
+                for name, stat in self.task_spec.train_stats:
+                    logged[name] = round(float(stat(batch)), 6)
                 for ret in finished:
                     self.episodes += 1
                     self.returns.append(ret)
@@ -504,10 +506,11 @@ class Experiment:
         return result
 
     def csv_fields(self) -> list[str]:
-        """metrics.csv's columns: :data:`CSV_FIELDS`, and with several groups each group's losses."""
+        """metrics.csv's columns: :data:`CSV_FIELDS`, with several groups each group's losses, then the task's ``train_stats``."""
+        stats = [name for name, _ in self.task_spec.train_stats]
         if len(self.trained) <= 1:
-            return list(CSV_FIELDS)
-        return CSV_FIELDS + [f"{learner.group.name}/{k}" for learner in self.trained for k in LOSS_FIELDS]
+            return CSV_FIELDS + stats
+        return CSV_FIELDS + [f"{learner.group.name}/{k}" for learner in self.trained for k in LOSS_FIELDS] + stats
 
     def _logged_losses(self, group_losses: dict) -> dict[str, float]:
         """The loss columns of a batch: plain names for one trained group, ``<group>/<name>`` for several."""

@@ -14,6 +14,7 @@ terms: [bc]
 bc:
   weight: 1.0
   schedule: linear
-  decay_frames: 64000  # phase 1's frames: task.coerce.hours (1000) x the collector's 64 env copies
+  # phase 1's frames: task.coerce.hours x the collector's env copies (num_workers x envs_per_worker); 0 for a task without task.coerce
+  decay_frames: ${psvrl_phase_frames:${oc.select:task.coerce.hours,0},${collector.num_workers},${collector.envs_per_worker}}
   loss: nll
   expert_key: expert.action

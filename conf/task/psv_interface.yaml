@@ -29,7 +29,7 @@ observation: markov        # thesis (eq 4.29) | markov
 critic_observation: actor  # actor | thesis (eq 4.34)
 param_spread: 0.0          # per-copy settling parameters (sizes, viscosity) x (1 ± spread)
 coerce:                    # coerced learning (§4.3.5, eqs 4.52-4.53), training envs only
-  hours: 1000              # phase 1, per training env copy (x 64 copies = algo.bc.decay_frames)
+  hours: 1000              # phase 1, per training env copy (x the copies = algo.bc.decay_frames, computed)
   fraction: 0.05           # eq 4.52's ±5 %
   band: expert             # expert: |a - a_C| < 0.05 |a_C| | range: < 0.05 A
   outside: agent           # agent: eq 4.52 as printed | clip: clipped into the band

@@ -73,7 +73,10 @@ class BehaviourCloningLoss(LossModule):
         if not weight >= 0:
             raise ValueError(f"algo.bc.weight={weight!r} must be >= 0")
         if schedule == "linear" and not int(decay_frames) > 0:
-            raise ValueError(f"algo.bc.schedule=linear needs algo.bc.decay_frames > 0, got {decay_frames!r}")
+            raise ValueError(
+                f"algo.bc.schedule=linear needs algo.bc.decay_frames > 0, got {decay_frames!r} (algo=coerced "
+                "computes it from task.coerce.hours x the env copies: a task with coerced learning and hours > 0)"
+            )
         self.actor = actor  # the A2C term's actor: its parameters are the same objects
         self.weight, self.schedule, self.decay_frames, self.loss = float(weight), schedule, int(decay_frames), loss
         self.frames = 0

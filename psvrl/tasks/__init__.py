@@ -78,6 +78,9 @@ class TaskSpec:
         groups: ``groups(env) -> tuple[psvrl.groups.AgentGroup, ...]``, its agents: which keys
             each actor reads and writes, which run by a controller; None: one root-keyed
             group (:func:`psvrl.groups.default_groups`), the single-agent case.
+        train_stats: extra columns of ``metrics.csv``, ``(name, fn)`` pairs with
+            ``fn(batch) -> float`` of each collected batch (e.g. the share of its steps in
+            coerced learning's first phase); written on every row of the batch's episodes.
     """
 
     name: str
@@ -96,6 +99,7 @@ class TaskSpec:
     train_env: Callable[..., Any] | None = None
     validation_env: Callable[..., Any] | None = None
     train_overrides: Mapping[str, str] = field(default_factory=dict)
+    train_stats: tuple[tuple[str, Callable[[Any], float]], ...] = ()
 
     def baseline(self, name: str) -> Baseline:
         """The baseline controller ``name``; a ValueError names this task's baselines."""

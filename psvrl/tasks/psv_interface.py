@@ -69,6 +69,24 @@ def _psv_tailings_bound() -> float:
     return float(PSVPIGains().bound)  # eq 4.49 (make_psv_env runs the env with the default gains)
 
 
+def _coerce_share(batch: Any, expert: bool) -> float:
+    """Share of a batch's steps in coerced learning's first phase, or (``expert``) where the
+    demultiplexer applied the expert's move (eq 4.52's first case); NaN without the keys."""
+    active = batch.get(("next", "coerce", "active"), None)
+    if active is None:
+        return float("nan")
+    if expert:
+        active = active & batch["next", "coerce", "in_band"]
+    return float(active.float().mean())
+
+
+# metrics.csv's columns of coerced learning (TaskSpec.train_stats)
+PSV_TRAIN_STATS = (
+    ("coerce_active", lambda batch: _coerce_share(batch, expert=False)),
+    ("coerce_expert", lambda batch: _coerce_share(batch, expert=True)),
+)
+
+
 def _psv_summary(rollout: Any) -> dict:
     """Per agent, mean over episodes: interface tracking, sanding, recovery, time outside the envelope."""
     interface = rollout["next", "measurement", "interface"][..., 0].double()
@@ -262,5 +280,6 @@ register_task(
         validation_env=make_psv_validation_env,
         # what `python -m psvrl.train task=psv_interface` trains with (docs/psv_model.md, "Training")
         train_overrides={"model": "psv", "algo": "coerced", "collector": "psv", "eval_every": "10"},
+        train_stats=PSV_TRAIN_STATS,
     )
 )

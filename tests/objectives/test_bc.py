@@ -29,7 +29,7 @@ def test_cloning_brings_the_actor_to_the_expert() -> None:
     env = make_env(num_envs=1)
     actor = make_actor(
         ModelConfig(actor_activation="tanh", head="target"), 12, env.action_spec_unbatched,
-        actuator_spec=env.observation_spec_unbatched["plant", "v"],
+        actuator_key=("plant", "v"), actuator_spec=env.observation_spec_unbatched["plant", "v"],
     )  # fmt: skip
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         before = float(((actor(data.exclude("action").clone())["action"] - data["action"]) ** 2).mean())
@@ -46,7 +46,7 @@ def test_warm_start_is_the_loss_bc_mse_and_matches_the_code_before() -> None:
     env = make_env(num_envs=1)
     actor = make_actor(
         ModelConfig(actor_activation="tanh", head="target"), 12, env.action_spec_unbatched,
-        actuator_spec=env.observation_spec_unbatched["plant", "v"],
+        actuator_key=("plant", "v"), actuator_spec=env.observation_spec_unbatched["plant", "v"],
     )  # fmt: skip
     assert pretrain_actor(actor, data, epochs=3, batch_size=32, seed=2) == 0.08786537498235703
     assert float(sum(p.sum() for p in actor.parameters())) == 2.1560211181640625

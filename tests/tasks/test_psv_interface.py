@@ -37,7 +37,7 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
     args = [
         "task=psv_interface", "progress=false", "collector.envs_per_worker=4",
         "collector.frames_per_batch=40", "collector.total_frames=120", "task.episode_hours=10",
-        "task.train_episode_hours=10", "task.coerce.hours=15", "algo.bc.decay_frames=60", "eval_every=0",
+        "task.train_episode_hours=10", "task.coerce.hours=15", "eval_every=0",
         "task.steps_per_hour=12",  # 5-min plant iterations: a fifth of the cost of the thesis's 1-min ones
         "checkpoint.every=0",
     ]  # fmt: skip
@@ -49,9 +49,14 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
     assert "name: coerced" in config and "head: move" in config  # the task's train_overrides
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 4 * 3  # 4 copies x 3 episodes of 10 h
-    # loss_bc is logged with its weight, which falls linearly to 0 at 60 frames
+    # loss_bc is logged with its weight, which falls linearly to 0 at the end of phase 1:
+    # 15 coerced hours x 4 copies = 60 frames (algo.bc.decay_frames follows task.coerce.hours)
     weights = {int(r["frames"]): float(r["bc_weight"]) for r in rows}
     assert weights == pytest.approx({40: 1.0 - 40 / 60, 80: 0.0, 120: 0.0})
+    # the share of each batch's steps in phase 1 (10 of 10, 5 of 10, 0 hours of each copy)
+    active = {int(r["frames"]): float(r["coerce_active"]) for r in rows}
+    assert active == {40: 1.0, 80: 0.5, 120: 0.0}
+    assert all(0.0 <= float(r["coerce_expert"]) <= float(r["coerce_active"]) for r in rows)
     assert all(r["loss_bc"] != "" for r in rows)
     result = json.loads((run / "eval.json").read_text())
     assert set(result["interface"]) == {"mse", "iae", "vc"} and result["hours"] == 10
