@@ -52,6 +52,7 @@ from psvrl.envs.plants.psv import (
     plant_coefficients,
     step_from_coefficients,
 )
+from psvrl.modules.models import LoopGains
 
 __all__ = [
     "ClosedLoopTrace",
@@ -363,7 +364,7 @@ class PSVInterfaceExpert(TensorDictModuleBase):
         ("previous", "measurement", "interface"),
         ("previous", "setpoint", "interface"),
     ]
-    out_keys = [("expert", "action")]
+    out_keys = [("expert", "action"), ("expert", "error"), ("expert", "error_previous")]
 
     def __init__(self, gains: PSVPIGains, thesis_level_per_metre: float, action_flow: float) -> None:
         super().__init__()
@@ -377,7 +378,21 @@ class PSVInterfaceExpert(TensorDictModuleBase):
             level / per_metre, previous_level / per_metre, setpoint / per_metre, previous_setpoint / per_metre,
         )  # fmt: skip
         tensordict.set(("expert", "action"), (move / self.action_flow).clamp(-1.0, 1.0))
+        # the same PI in the generic velocity form kp (e - e_prev) + kp dt / Ti e of the PI heads
+        # (psvrl.modules.models.LoopGains), thesis m: e = I_SP - I, and e - e_prev the change of
+        # the proportional error beta I_SP - I, so e_prev = (1 - beta) I_SP + beta I_SP,prev - I_prev
+        beta = g.interface_setpoint_weight
+        tensordict.set(("expert", "error"), setpoint - level)
+        tensordict.set(("expert", "error_previous"), (1 - beta) * setpoint + beta * previous_setpoint - previous_level)
         return tensordict
+
+    def loop_gains(self) -> LoopGains:
+        """This PI as :class:`psvrl.modules.models.LoopGains` on the normalised action (a step of 1 h)."""
+        kp = self.gains.interface_kp / (self.per_metre * self.action_flow)  # action units per thesis m
+        return LoopGains(
+            kp=(kp,), ti=(self.gains.interface_ti,), actuator_of_loop=(0,),
+            error_key=("expert", "error"), error_previous_key=("expert", "error_previous"),
+        )  # fmt: skip
 
 
 class PSVInterfacePIPolicy(TensorDictModuleBase):

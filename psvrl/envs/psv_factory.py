@@ -57,6 +57,7 @@ __all__ = [
     "make_psv_validation_env",
     "psv_hour_transforms",
     "psv_observation_norm",
+    "psv_expert",
     "psv_pi_gains",
     "psv_plant_params",
     "psv_spread_params",
@@ -286,7 +287,8 @@ def psv_hour_transforms(
     6. :class:`~psvrl.envs.transforms.TrackingError`: ``("setpoint", "interface_error")`` =
        I - I_SP (eq 4.35).
     7. The expert (:class:`~psvrl.controllers.psv_pi.PSVInterfaceExpert`) after each step and
-       reset: ``("expert", "action")``.
+       reset: ``("expert", "action")``, and its errors in the PI heads' form,
+       ``("expert", "error")``, ``("expert", "error_previous")``.
     8. With ``reward_lambda > 0``, :class:`~psvrl.envs.transforms.ActionPenalty`:
        ``- reward_lambda |a|`` (§4.4.2's smoother policy).
     9. :class:`~psvrl.envs.transforms.CoercedAction` (coerced learning, eqs 4.52-4.53) on
@@ -334,7 +336,11 @@ def psv_hour_transforms(
             PSVInterfaceExpert(gains, base.plant.thesis_level_per_metre, action_flow),
             when="after_step",
             previous=[(m, "interface"), ("setpoint", "interface")],
-            specs={("expert", "action"): Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device)},
+            specs={
+                ("expert", "action"): Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device),
+                ("expert", "error"): Unbounded(shape=shape, dtype=dtype, device=device),
+                ("expert", "error_previous"): Unbounded(shape=shape, dtype=dtype, device=device),
+            },
         ),
     ]
     if reward_lambda > 0:
@@ -384,9 +390,14 @@ def make_psv_hour_env(
     return TransformedEnv(base, Compose(*hour))
 
 
-def psv_pi_gains(env: TransformedEnv) -> PSVPIGains:
-    """The gains of the PI loops that run in ``env`` (its expert's)."""
+def psv_expert(env: TransformedEnv) -> PSVInterfaceExpert:
+    """The interface expert (the conventional interface PI) that runs in ``env``."""
     for t in env.transform:
         if isinstance(t, ControllerInLoop) and isinstance(t.module, PSVInterfaceExpert):
-            return t.module.gains
-    raise ValueError("psv_pi_gains: the env has no PSV interface expert (is it a PSV task env?)")
+            return t.module
+    raise ValueError("the env has no PSV interface expert (is it a PSV task env?)")
+
+
+def psv_pi_gains(env: TransformedEnv) -> PSVPIGains:
+    """The gains of the PI loops that run in ``env`` (its expert's)."""
+    return psv_expert(env).gains

@@ -44,19 +44,26 @@ class LoopGains:
     """A task's velocity-form PI, as the PI heads (``residual_pi``, ``scheduled_pi``) start from it.
 
     Loop ``i`` moves actuator ``actuator_of_loop[i]`` by ``kp[i] (e_i - e_i_prev) + kp[i] dt /
-    ti[i] e_i`` per step, ``e`` the task's ``("setpoint", "error")``. Each task says its own
-    loops in :attr:`psvrl.tasks.TaskSpec.actor_kwargs` (the quadruple tank: two loops on two
-    pumps, crossed for its non-minimum-phase plant; the CSTR: one loop on the coolant).
+    ti[i] e_i`` per step, ``e`` and ``e_prev`` read at ``error_key`` and ``error_previous_key``
+    (by default the tracking transforms' ``("setpoint", "error")`` and ``("setpoint",
+    "error_previous")``; a PI with setpoint weighting gives an ``e_prev`` whose difference to
+    ``e`` is its proportional term's change). Each task says its own loops in
+    :attr:`psvrl.tasks.TaskSpec.actor_kwargs` (the quadruple tank: two loops on two pumps,
+    crossed for its non-minimum-phase plant; the CSTR: one loop on the coolant; the PSV: the
+    interface loop on F_m, its errors from the expert).
 
     Attributes:
         kp: proportional gain of each loop (actuator units per error unit; any sign).
         ti: integral time of each loop in s (> 0).
         actuator_of_loop: the actuator index each loop drives, each actuator at most once.
+        error_key, error_previous_key: where the env writes ``e`` and ``e_prev`` (one entry per loop).
     """
 
     kp: tuple[float, ...]
     ti: tuple[float, ...]
     actuator_of_loop: tuple[int, ...]
+    error_key: Any = ("setpoint", "error")
+    error_previous_key: Any = ("setpoint", "error_previous")
 
     def __post_init__(self) -> None:
         n = len(self.kp)
@@ -166,14 +173,14 @@ def make_actor(
             last.bias[:act_dim] = 0.0
         squashed = cfg_value(model, "distribution") == "tanh_normal"
         module = _ResidualPIHead(module, loop_gains, float(dt), half, squashed)
-        in_keys = ["observation", ("setpoint", "error"), ("setpoint", "error_previous")]
+        in_keys = ["observation", loop_gains.error_key, loop_gains.error_previous_key]
     elif scheduled:
         with torch.no_grad():
             last.weight[:-act_dim] = 0.0  # gain changes and the unused mu start at exactly zero
             last.bias[:-act_dim] = 0.0
         squashed = cfg_value(model, "distribution") == "tanh_normal"
         module = _ScheduledPIHead(net, loop_gains, float(dt), half, squashed)
-        in_keys = ["observation", ("setpoint", "error"), ("setpoint", "error_previous")]
+        in_keys = ["observation", loop_gains.error_key, loop_gains.error_previous_key]
     elif head != "move":
         raise ValueError(f"model.head={head!r}; allowed: 'move', 'target', 'residual_pi', 'scheduled_pi'")
     distribution = cfg_value(model, "distribution")

@@ -33,6 +33,7 @@ from psvrl.envs.psv_factory import (
     make_psv_env,
     make_psv_train_env,
     make_psv_validation_env,
+    psv_expert,
     psv_pi_gains,
     psv_plant_params,
 )
@@ -47,6 +48,12 @@ __all__ = ["PSV_ENVELOPE", "PSV_RECORDING", "PSV_SANDING_THRESHOLD"]
 def _pi(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
     """The env's interface PI (its gains: those of the env's expert) as the policy."""
     return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(psv_pi_gains(env))}
+
+
+def actor_kwargs(env: Any) -> dict:
+    """:func:`psvrl.modules.make_actor`'s task arguments: the interface PI's loop (``model.head=
+    residual_pi`` or ``scheduled_pi`` start as the expert), a control step of 1 h."""
+    return {"loop_gains": psv_expert(env).loop_gains(), "dt": 1.0}
 
 
 # ---------------------------------------------------------------------- recording
@@ -273,6 +280,7 @@ register_task(
         format_table=format_psv_table,
         summary_keys=("interface", "violations", "rho_t_max", "rr_mean", "episode_return"),
         baselines={"pi": _pi},
+        actor_kwargs=actor_kwargs,
         recording=PSV_RECORDING,
         trainable=True,
         base_env_type=PSVPlantEnv,

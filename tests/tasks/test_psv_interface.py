@@ -61,3 +61,30 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
     result = json.loads((run / "eval.json").read_text())
     assert set(result["interface"]) == {"mse", "iae", "vc"} and result["hours"] == 10
     assert "heldout_random_16" in result
+
+
+@pytest.mark.parametrize("head", ["residual_pi", "scheduled_pi"])
+def test_the_pi_heads_start_as_the_interface_expert(head: str) -> None:
+    """``model.head=residual_pi|scheduled_pi`` on the PSV: the untrained actor plays the
+    conventional interface PI (setpoint weighting included) from the expert's error terms."""
+    import torch
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from psvrl.config import ModelConfig
+    from psvrl.modules import make_actor
+
+    spec = get_task("psv_interface")
+    # setpoint moves every 10 h: the setpoint weighting acts (e_prev holds beta I_SP,prev)
+    task = spec.schema(episode_hours=40, steps_per_hour=6, setpoints="random", ore="noise", setpoint_period_hours=10)
+    env = spec.make_env(task, num_envs=3, seed=3)
+    env, pi, _ = spec.baseline("pi")(task, env, None)
+    actor = make_actor(
+        ModelConfig(head=head, actor_hidden=[200], actor_activation="tanh", init_std=0.1),
+        env.observation_spec["observation"].shape[-1], env.action_spec_unbatched, **spec.actor_kwargs(env),
+    )  # fmt: skip
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        rollout = env.rollout(40, pi, break_when_any_done=False)
+        replay = actor(rollout.exclude("action", "loc", "scale", "sample_log_prob").clone())
+    moving = rollout["action"].abs() < 0.99
+    assert moving.float().mean() > 0.9 and rollout["action"].abs().max() > 0.1  # the PI acts
+    torch.testing.assert_close(replay["action"][moving], rollout["action"][moving], atol=1e-5, rtol=1e-4)
