@@ -13,7 +13,13 @@
   ``env.rollout`` with the interface PI policy in the loop, in agent-hours (control steps of
   every copy) per second, at batch size ``()`` (``N = 0``) and ``N`` copies
   (``--env-sizes``); ``--env-only`` prints only these rows (the before/after check of an
-  env change, run on both trees in one session).
+  env change, run on both trees in one session);
+* (e) with ``--train``: the training loop of ``python -m psvrl.train task=psv_interface`` (its
+  default settings: 64 coerced env copies, 100 h rollouts, the actor in the loop, an A2C +
+  ``loss_bc`` update per batch), in agent-hours per second over ``--train-batches`` batches
+  after a first one, for the default head (``move``) and ``model.head=scheduled_pi``; as a
+  fraction of (d) at the same 64 copies (what the actor and the learning cost), and the
+  projection of the thesis's 20,000 episodes of 4000 h (8 x 10^7 agent-hours) at that rate.
 
 Each torch row is also given in plant steps per second and in "equivalent 5 s explicit
 sub-steps" per second (the review's explicit-Euler step, 12 per minute), which is the unit of
@@ -150,6 +156,68 @@ def bench_env(n: int, hours: int = 20, repeats: int = 3) -> dict:
     return {"agent_hours_per_s": max(n, 1) * hours / best, "hour_ms": best / hours * 1e3, "finite": finite}
 
 
+THESIS_AGENT_HOURS = 20_000 * 4000  # §4.4.2: 20,000 training episodes of 4000 h
+
+
+def bench_training(head: str = "move", batches: int = 2, overrides: tuple[str, ...] = ()) -> dict:
+    """Agent-hours per second of the PSV training loop (collection with the actor, then the update).
+
+    The config is ``python -m psvrl.train task=psv_interface model.head=HEAD *overrides``'s; one
+    untimed batch first (the collector's start), then ``batches`` timed ones, each collected
+    and learnt from exactly as :meth:`psvrl.experiment.Experiment.run` does.
+    """
+    import tempfile
+
+    from hydra import compose, initialize_config_dir
+
+    from psvrl.config import register_configs
+    from psvrl.experiment import Experiment
+    from psvrl.train import with_task_overrides
+
+    register_configs()
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    args = ["task=psv_interface", f"model.head={head}", "progress=false", "checkpoint.every=0", *overrides]
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
+    with tempfile.TemporaryDirectory() as tmp:
+        exp = Experiment(cfg, Path(tmp) / "run", callbacks=[])
+        frames, t0 = 0, None
+        for i, batch in enumerate(exp.collector):
+            for learner in exp.trained:
+                learner.optimise(
+                    batch, policy_version=i, frames=frames + batch.numel(), lr=None,
+                    minibatches=int(cfg.algo.num_minibatches), max_norm=float(cfg.algo.max_grad_norm), critic_only=False,
+                )  # fmt: skip
+            exp.collector.update_policy_weights_()
+            if t0 is None:  # the first batch starts the collector: not timed
+                t0 = time.perf_counter()
+                continue
+            frames += batch.numel()
+            if i >= batches:
+                break
+        wall = time.perf_counter() - t0
+        exp.collector.shutdown()
+    rate = frames / wall
+    return {"head": head, "agent_hours_per_s": rate, "frames": frames, "wall_s": wall,
+            "thesis_projection_h": THESIS_AGENT_HOURS / rate / 3600}  # fmt: skip
+
+
+def format_training_table(rows: list[dict], env_rows: dict) -> str:
+    base = env_rows.get("64", {}).get("agent_hours_per_s")
+    lines = [
+        "| PSV training loop (64 copies, `python -m psvrl.train task=psv_interface`) | agent-hours/s | of (d) at N = 64 | "
+        "20,000 × 4000 h would take |",
+        "|---|---:|---:|---:|",
+    ]
+    for row in rows:
+        share = f"{row['agent_hours_per_s'] / base:.2f}" if base else "-"
+        lines.append(
+            f"| (e) `model.head={row['head']}` | {_si(row['agent_hours_per_s'])} | {share} | "
+            f"{row['thesis_projection_h']:.0f} h |"
+        )
+    return "\n".join(lines)
+
+
 def format_env_table(rows: dict) -> str:
     sizes = list(rows)
     lines = ["| PSV task env (PI policy) | " + " | ".join("N = ()" if n == "0" else f"N = {n}" for n in sizes) + " |"]
@@ -221,11 +289,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--env-sizes", default="0,64", help="copies of the task env rows (0: batch size ())")
     ap.add_argument("--env-hours", type=int, default=20, help="control steps per timed env rollout")
     ap.add_argument("--env-only", action="store_true", help="only the task env rows (d)")
+    ap.add_argument("--train", action="store_true", help="also the training-loop rows (e)")
+    ap.add_argument("--train-batches", type=int, default=2, help="timed batches of the training-loop rows")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     env_sizes = tuple(int(x) for x in args.env_sizes.split(",")) if args.env_sizes else ()
     env_hours, env_repeats = (2, 1) if args.quick else (args.env_hours, args.repeats)
     env_rows = {str(n): bench_env(n, env_hours, env_repeats) for n in env_sizes}
+    train_rows = []
+    if args.train:
+        small = ("collector.envs_per_worker=4", "collector.frames_per_batch=8", "task.steps_per_hour=6") if args.quick else ()
+        train_rows = [bench_training(head, 1 if args.quick else args.train_batches, small) for head in ("move", "scheduled_pi")]
     if args.env_only:
         print(format_env_table(env_rows))
         if args.json is not None:
@@ -237,10 +311,14 @@ def main(argv: list[str] | None = None) -> int:
     results = run_benchmarks(sizes, hours, scipy_hours, repeats, compiled=not args.no_compile)
     results["settings"]["quick"] = args.quick
     results["env"] = env_rows
+    results["train"] = train_rows
     print(format_table(results))
     if env_rows:
         print()
         print(format_env_table(env_rows))
+    if train_rows:
+        print()
+        print(format_training_table(train_rows, env_rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))

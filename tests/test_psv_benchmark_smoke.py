@@ -40,3 +40,15 @@ def test_env_rows_measure_the_task_env(capsys):
     assert table.splitlines()[0] == "| PSV task env (PI policy) | N = () | N = 2 |"
     assert main(["--env-only", "--quick", "--env-sizes", "0"]) == 0
     assert capsys.readouterr().out.startswith("| PSV task env")
+
+
+def test_training_rows_run_the_training_loop():
+    """Row (e): the default PSV training's collect-and-learn loop, at toy size."""
+    from benchmarks.psv_throughput import bench_training, format_training_table
+
+    small = ("collector.envs_per_worker=2", "collector.frames_per_batch=4", "task.steps_per_hour=6")
+    row = bench_training("scheduled_pi", batches=1, overrides=small)
+    assert row["frames"] == 4 and row["agent_hours_per_s"] > 0
+    assert row["thesis_projection_h"] == 20_000 * 4000 / row["agent_hours_per_s"] / 3600
+    table = format_training_table([row], {"64": {"agent_hours_per_s": 2 * row["agent_hours_per_s"]}})
+    assert table.splitlines()[2].startswith("| (e) `model.head=scheduled_pi` |") and "| 0.50 |" in table
