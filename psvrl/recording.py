@@ -51,6 +51,7 @@ __all__ = [
     "get_recording_spec",
     "read_recording",
     "record_episodes",
+    "series_values",
     "state_values",
     "table_markdown",
 ]
@@ -205,8 +206,8 @@ def state_values(episode: Any, key: tuple[str, ...]) -> np.ndarray:
     return np.concatenate([first.numpy(), rest.numpy()], 0).astype(np.float64)
 
 
-def _series_values(episode: Any, series: Series) -> tuple[np.ndarray, int]:
-    """``(values, first_step)`` of ``series`` in a ``[T]`` rollout."""
+def series_values(episode: Any, series: Series) -> tuple[np.ndarray, int]:
+    """``(values, first_step)`` of ``series`` in a ``[T]`` rollout: float64, as recorded (``psvrl.report`` reads run episodes by it)."""
     if series.timing == "state":
         values, first = state_values(episode, series.key), 0
     elif series.timing == "input":
@@ -373,7 +374,7 @@ def _write_recording(
             owners = agents[:1] if series.shared else agents
             reference = None
             for agent in agents:
-                values, first = _series_values(per_agent[agent][k], series)
+                values, first = series_values(per_agent[agent][k], series)
                 if series.shared:
                     if reference is None:
                         reference = values

@@ -11,17 +11,23 @@ atomically):
 
 * ``reward_per_episode.png``: accumulated reward per training episode of every run, raw
   and as a moving average (like thesis figure 3.5, one line per run);
-* ``servo_<name>.png`` per input: h1 and h2 against their setpoints and the manipulated
-  variables v1, v2 (like figure 3.7): a run's ``best.pt`` on the standard schedule (or
-  ``schedule=FILE.csv``), beside the PI baseline on the same schedule unless
-  ``baseline=none``; for a recording, the controllers it holds (its first episode);
-* ``metrics.md``: level MSE, IAE and the VC of the paired pump per input, as
-  ``psvrl.evaluate`` computes them, plus the PI baseline; ``report.json`` the same numbers;
+* ``servo_<name>.png`` per input: the task's servo figure (``TaskSpec.report``; for
+  ``qt_servo`` h1 and h2 against their setpoints and the manipulated variables v1, v2, like
+  figure 3.7): a run's ``best.pt`` on the standard schedule (or ``schedule=FILE.csv``),
+  beside the PI baseline on the same schedule unless ``baseline=none``; for a recording,
+  the controllers it holds (its first episode);
+* ``metrics.md``: the task's metrics (``qt_servo``: level MSE, IAE and the VC of the paired
+  pump) per input, as ``psvrl.evaluate`` computes them, plus the PI baseline;
+  ``report.json`` the same numbers;
 * ``compare.md`` with ``heldout=N`` (N > 0): the tables of ``psvrl.compare`` for the runs'
   ``best.pt`` and the PI, on the standard schedule and on N held-out schedules, with the
-  MSE split into setpoint transients and the rest (the README's results tables); with
-  ``oracle=mpc`` also the no-preview MPC, the process-shift set and the gap-to-oracle table
-  (``psvrl.compare``'s third table; the MPC takes minutes per set).
+  task's extra analyses (``qt_servo``: the MSE split into setpoint transients and the rest;
+  the README's results tables); with ``oracle=mpc`` also the no-preview MPC, the
+  process-shift set and the gap-to-oracle table (``psvrl.compare``'s third table; the MPC
+  takes minutes per set).
+
+The task of a run directory is its checkpoint's, of a recording the one it was recorded
+from; the inputs of one report are of one task.
 
 A missing or damaged input stops the command with status 2 and a message naming it.
 """
@@ -34,7 +40,7 @@ import json
 import math
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,9 +48,9 @@ from typing import Any
 import numpy as np
 
 from psvrl.files import atomic_path, atomic_write, check_output_path
-from psvrl.recording import SHARED_ROOT, RecordingError, read_recording
-from psvrl.tasks.qt_servo import ACTUATOR_KEY, LEVELS, LEVELS_KEY, PAIRED_PUMP, SETPOINT_KEY
-from psvrl.tasks.qt_servo_schema import QTTaskConfig
+from psvrl.recording import SHARED_ROOT, RecordingError, read_recording, series_values
+from psvrl.tables import ReportSpec
+from psvrl.tasks import TASKS, TaskSpec, get_task
 
 __all__ = ["ReportError", "Trajectory", "load_metrics_csv", "main", "report"]
 
@@ -57,25 +63,17 @@ class ReportError(ValueError):
 
 @dataclass
 class Trajectory:
-    """One controller's episode: states at ``T + 1`` times, setpoints and rewards at ``T`` steps."""
+    """One controller's episode: the series of its task's recording spec, at ``T + 1`` state times.
+
+    ``series`` holds float64 arrays by series path: ``T + 1`` samples of state series, ``T`` of
+    input and outcome series; ``limits`` the value of each constraint of the spec.
+    """
 
     label: str
     time: np.ndarray  # [T + 1] s
-    levels: np.ndarray  # [T + 1, 4] cm
-    voltages: np.ndarray  # [T + 1, 2] V
-    setpoints: np.ndarray  # [T, 2] cm, in force during step k
-    rewards: np.ndarray  # [T]
-
-    def metrics(self) -> dict:
-        """MSE, IAE, VC per bottom tank and the return, by the formulas of :func:`psvrl.tasks.qt_servo.tracking_metrics`."""
-        error = self.setpoints - self.levels[1:, :2]
-        out: dict = {}
-        for i, name in enumerate(LEVELS):
-            e = error[:, i]
-            v = self.voltages[1:, PAIRED_PUMP[name]]
-            out[name] = {"mse": float(np.mean(e**2)), "iae": float(np.abs(e).sum()), "vc": float(np.var(v, ddof=1))}
-        out["episode_return"] = float(self.rewards.sum())
-        return out
+    series: dict[str, np.ndarray]
+    limits: dict[str, float] = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -84,10 +82,23 @@ class Entry:
 
     name: str
     source: Path
+    task: str = ""
     returns: list[float] = field(default_factory=list)
     frames: int | None = None
     trajectories: list[Trajectory] = field(default_factory=list)
     metrics: dict[str, dict] = field(default_factory=dict)  # label -> metrics
+
+
+def report_spec(task_name: str) -> ReportSpec:
+    """The report spec of task ``task_name``; a ReportError names the tasks that have one."""
+    try:
+        spec = get_task(task_name)
+    except ValueError as exc:
+        raise ReportError(str(exc)) from None
+    if spec.report is None or spec.recording is None:
+        with_one = sorted(name for name, t in TASKS.items() if t.report is not None and t.recording is not None)
+        raise ReportError(f"task {task_name!r} declares no report (TaskSpec.report, .recording); tasks with one: {with_one}")
+    return spec.report
 
 
 # ---------------------------------------------------------------------- inputs
@@ -124,31 +135,51 @@ def load_metrics_csv(run_dir: Path) -> tuple[list[float], int | None]:
     return returns, frames
 
 
-def trajectory_from_rollout(rollout: Any, dt: float, label: str) -> Trajectory:
-    """The :class:`Trajectory` of a ``[T]`` rollout (or the first episode of ``[N, T]``)."""
+def trajectory_from_rollout(rollout: Any, task: Mapping[str, Any], label: str) -> Trajectory:
+    """The :class:`Trajectory` of a ``[T]`` rollout (or the first episode of ``[N, T]``) of task ``task``.
+
+    Its metrics are the task's ``ReportSpec.series_metrics`` of the series, else ``TaskSpec.metrics`` of the rollout.
+    """
     if rollout.ndim == 2:
         rollout = rollout[0]
-
-    def states(key: tuple[str, ...]) -> np.ndarray:
-        return np.concatenate([rollout[key][:1].numpy(), rollout[("next", *key)].numpy()], 0).astype(np.float64)
-
+    task_spec = get_task(str(task["name"]))
+    spec, recording = report_spec(task_spec.name), task_spec.recording
+    dt = float(recording.dt(task)) if recording.dt is not None else float(task["dt"])
     steps = rollout.shape[0]
-    return Trajectory(
+    series = {s.path: series_values(rollout, s)[0] for s in recording.series}
+    trajectory = Trajectory(
         label=label,
         time=np.arange(steps + 1) * dt,
-        levels=states(LEVELS_KEY),
-        voltages=states(ACTUATOR_KEY),
-        setpoints=rollout[SETPOINT_KEY].numpy().astype(np.float64),
-        rewards=rollout["next", "reward"].reshape(-1).numpy().astype(np.float64),
+        series=series,
+        limits={c.path: float(c.value(task)) for c in recording.constraints},
     )
+    trajectory.metrics = spec.series_metrics(series) if spec.series_metrics is not None else task_spec.metrics(rollout)
+    return trajectory
 
 
-def trajectories_from_recording(path: Path) -> list[Trajectory]:
-    """The first episode of every controller in a recording of :mod:`psvrl.record` (QT layout)."""
+def _probe(task_spec: TaskSpec) -> str:
+    """The first per-controller state series of a task's recording: what marks an agent's episode."""
+    for series in task_spec.recording.series:
+        if series.timing == "state" and not series.shared:
+            return series.path
+    raise ReportError(f"task {task_spec.name!r}: its recording spec has no per-controller state series")
+
+
+def trajectories_from_recording(path: Path) -> tuple[str, list[Trajectory]]:
+    """The task and the first episode of every controller in a recording of :mod:`psvrl.record`."""
     rec = read_recording(path)
-    agents = sorted({e.split("/")[1] for e in rec.scalars if e.endswith("/episode_0/level/h1")})
+    task_name = rec.application_id.removeprefix("psvrl_")
+    spec = report_spec(task_name)
+    task_spec = get_task(task_name)
+    if spec.series_metrics is None:
+        raise ReportError(
+            f"recording {str(path)!r}: task {task_name!r} measures no recorded series (ReportSpec.series_metrics); "
+            "report its run directory instead"
+        )
+    probe = _probe(task_spec)
+    agents = sorted({e.split("/")[1] for e in rec.scalars if e.endswith(f"/episode_0/{probe}")})
     if not agents:
-        raise ReportError(f"recording {str(path)!r} holds no quadruple-tank episode (no /*/episode_0/level/h1)")
+        raise ReportError(f"recording {str(path)!r} holds no {task_name} episode (no /*/episode_0/{probe})")
 
     def series(entity: str) -> tuple[np.ndarray, np.ndarray]:
         if entity not in rec.scalars:
@@ -156,27 +187,31 @@ def trajectories_from_recording(path: Path) -> list[Trajectory]:
         s = rec.scalars[entity]
         return s.time, s.values
 
-    setpoints = np.stack([series(f"/{SHARED_ROOT}/episode_0/setpoint/h{i}")[1] for i in (1, 2)], -1)
+    shared = {s.path: series(f"/{SHARED_ROOT}/episode_0/{s.path}")[1] for s in task_spec.recording.series if s.shared}
+    limits = {c.path: float(series(f"/constraints/{c.path}")[1][0]) for c in task_spec.recording.constraints}
     out = []
     for agent in ("policy", "pi"):  # the policy first, then its baseline
         if agent not in agents:
             continue
         prefix = f"/{agent}/episode_0"
-        time, _ = series(f"{prefix}/level/h1")
-        levels = np.stack([series(f"{prefix}/level/h{i}")[1] for i in range(1, 5)], -1)
-        voltages = np.stack([series(f"{prefix}/pump/v{i}")[1] for i in (1, 2)], -1)
-        rewards = series(f"{prefix}/reward")[1]
-        if not (len(levels) == len(voltages) == len(setpoints) + 1 == len(rewards) + 1):
-            raise ReportError(f"recording {str(path)!r}: the series of {agent!r} have inconsistent lengths")
-        out.append(Trajectory("PI" if agent == "pi" else agent, time, levels, voltages, setpoints, rewards))
-    return out
+        time, _ = series(f"{prefix}/{probe}")
+        values = dict(shared)
+        for s in task_spec.recording.series:
+            if not s.shared:
+                values[s.path] = series(f"{prefix}/{s.path}")[1]
+        for s in task_spec.recording.series:
+            if len(values[s.path]) != len(time) - (s.timing != "state"):
+                raise ReportError(f"recording {str(path)!r}: the series of {agent!r} have inconsistent lengths")
+        trajectory = Trajectory("PI" if agent == "pi" else agent, time, values, limits)
+        trajectory.metrics = spec.series_metrics(values)
+        out.append(trajectory)
+    return task_name, out
 
 
-def _servo_from_run(run_dir: Path, schedule: str, baseline: bool) -> tuple[list[Trajectory], int | None]:
+def _servo_from_run(run_dir: Path, schedule: str, baseline: bool) -> tuple[str, list[Trajectory], int | None]:
     from psvrl.checkpoint import CheckpointError, load_checkpoint
     from psvrl.experiment import HELDOUT_SEED, evaluate_policy
-    from psvrl.policies import actor_from_checkpoint, make_policy
-    from psvrl.tasks import get_task
+    from psvrl.policies import make_policy, policy_from_checkpoint
 
     best = run_dir / "best.pt"
     try:
@@ -184,19 +219,21 @@ def _servo_from_run(run_dir: Path, schedule: str, baseline: bool) -> tuple[list[
     except CheckpointError as exc:
         raise ReportError(f"run directory {str(run_dir)!r}: {exc}") from None
     task = dict(checkpoint["task"])
-    if task.get("name") != QTTaskConfig.name:  # the figures and tables are the quadruple tank's (chapter 3)
-        raise ReportError(f"run directory {str(run_dir)!r} trained task {task.get('name')!r}; psvrl.report reads {QTTaskConfig.name!r} runs")
+    try:
+        report_spec(str(task.get("name")))
+    except ReportError as exc:
+        raise ReportError(f"run directory {str(run_dir)!r}: {exc}") from None
     make_env = get_task(task["name"]).make_env
     env = make_env(task, num_envs=0, seed=HELDOUT_SEED, setpoints=schedule)
-    actor = actor_from_checkpoint(checkpoint, env)
-    _, rollout = evaluate_policy(env, actor)
-    trajectories = [trajectory_from_rollout(rollout, float(task["dt"]), "best.pt")]
+    policy = policy_from_checkpoint(checkpoint, env)
+    _, rollout = evaluate_policy(env, policy)
+    trajectories = [trajectory_from_rollout(rollout, task, "best.pt")]
     if baseline:
         env = make_env(task, num_envs=0, seed=HELDOUT_SEED, setpoints=schedule)
         env, pi, _ = make_policy("pi", task, env)
         _, rollout = evaluate_policy(env, pi)
-        trajectories.append(trajectory_from_rollout(rollout, float(task["dt"]), "PI"))
-    return trajectories, checkpoint.get("frames")
+        trajectories.append(trajectory_from_rollout(rollout, task, "PI"))
+    return str(task["name"]), trajectories, checkpoint.get("frames")
 
 
 def load_entry(path: Path, name: str, schedule: str, baseline: bool) -> Entry:
@@ -208,16 +245,16 @@ def load_entry(path: Path, name: str, schedule: str, baseline: bool) -> Entry:
         if path.suffix != ".rrd":
             raise ReportError(f"{str(path)!r}: allowed are run directories and .rrd recordings")
         try:
-            entry.trajectories = trajectories_from_recording(path)
+            entry.task, entry.trajectories = trajectories_from_recording(path)
         except RecordingError as exc:
             raise ReportError(str(exc)) from None
         if not baseline:
             entry.trajectories = [t for t in entry.trajectories if t.label != "PI"]
     else:
         entry.returns, entry.frames = load_metrics_csv(path)
-        entry.trajectories, frames = _servo_from_run(path, schedule, baseline)
+        entry.task, entry.trajectories, frames = _servo_from_run(path, schedule, baseline)
         entry.frames = entry.frames if entry.frames is not None else frames
-    entry.metrics = {t.label: t.metrics() for t in entry.trajectories}
+    entry.metrics = {t.label: t.metrics for t in entry.trajectories}
     return entry
 
 
@@ -259,34 +296,54 @@ def plot_rewards(entries: Sequence[Entry], path: Path) -> Path:
     return path
 
 
-def plot_servo(entry: Entry, path: Path, v_range: tuple[float, float] = (0.0, 6.0)) -> Path:
-    """Figure 3.7: h1, h2 against setpoints (top), manipulated variables v1, v2 (bottom)."""
+def plot_servo(entry: Entry, path: Path) -> Path:
+    """The task's servo figure (``ReportSpec.plots``; ``qt_servo``: figure 3.7), every controller of ``entry`` in each panel."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 6.5), sharex=True)
+    task_spec = get_task(entry.task)
+    spec, recording = report_spec(entry.task), task_spec.recording
+    plots = spec.plots if spec.plots is not None else recording.columns[0]
+    by_path = {s.path: s for s in recording.series}
+    limits = {c.path: c for c in recording.constraints}
+    ncols = max(1, min(spec.grid_columns, len(plots)))
+    nrows = -(-len(plots) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.5 * ncols, 3.25 * nrows), sharex=True, squeeze=False)
     styles = {0: {"linestyle": "-", "linewidth": 1.4}, 1: {"linestyle": "--", "linewidth": 1.1}}
+    unit, seconds = spec.time_unit
     reference = entry.trajectories[0]
-    for col, name in enumerate(LEVELS):
-        ax = axes[0, col]
-        ax.step(reference.time[:-1], reference.setpoints[:, col], where="post", color="k", linewidth=1.0,
-                label="setpoint")  # fmt: skip
-        for i, traj in enumerate(entry.trajectories):
-            ax.plot(traj.time, traj.levels[:, col], color=f"C{i}", label=traj.label, **styles[min(i, 1)])
-        ax.set_ylabel(f"{name} [cm]")
-        ax.set_title(f"{name} against setpoint")
+
+    def times(traj: Trajectory, timing: str) -> np.ndarray:
+        time = traj.time / seconds
+        return {"state": time, "input": time[:-1], "outcome": time[1:]}[timing]
+
+    for k, plot in enumerate(plots):
+        ax = axes.flat[k]
+        own = [p for p in plot.series if not by_path[p].shared]
+        for p in plot.series:
+            series = by_path[p]
+            if series.shared:
+                ax.step(times(reference, series.timing), reference.series[p], where="post", color="k", linewidth=1.0,
+                        label=series.name)  # fmt: skip
+                continue
+            for i, traj in enumerate(entry.trajectories):
+                label = traj.label if len(own) == 1 else f"{series.name} ({traj.label})"
+                x, y = times(traj, series.timing), traj.series[p]
+                if series.step_after:
+                    ax.step(x, y, where="post", color=f"C{i}", label=label, **styles[min(i, 1)])
+                else:
+                    ax.plot(x, y, color=f"C{i}", label=label, **styles[min(i, 1)])
+        for c in plot.constraints:
+            value = reference.limits[c]
+            ax.axhline(value, color="C3", linewidth=0.8, linestyle=":", label=f"{limits[c].name} ({value:g})")
+        ax.set_title(plot.name)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    for col in range(2):
-        ax = axes[1, col]
-        for i, traj in enumerate(entry.trajectories):
-            ax.plot(traj.time, traj.voltages[:, col], color=f"C{i}", label=traj.label, **styles[min(i, 1)])
-        for bound in v_range:
-            ax.axhline(bound, color="C3", linewidth=0.8, linestyle=":")
-        ax.set_ylabel(f"v{col + 1} [V]")
-        ax.set_title(f"manipulated variable v{col + 1} (pump range {v_range[0]:g}-{v_range[1]:g} V)")
-        ax.set_xlabel("time [s]")
-        ax.grid(alpha=0.3)
-    fig.suptitle(f"Servo tracking: {entry.name} (cf. thesis fig. 3.7)")
+        if k + ncols >= len(plots):  # the lowest panel of its column
+            ax.set_xlabel(f"time [{unit}]")
+            ax.xaxis.set_tick_params(labelbottom=True)
+    for ax in axes.flat[len(plots) :]:
+        ax.set_visible(False)
+    fig.suptitle(spec.title.format(name=entry.name))
     fig.tight_layout()
     _atomic_savefig(fig, path)
     plt.close(fig)
@@ -295,11 +352,14 @@ def plot_servo(entry: Entry, path: Path, v_range: tuple[float, float] = (0.0, 6.
 
 # ---------------------------------------------------------------------- table
 def metrics_table(entries: Sequence[Entry]) -> str:
-    """Markdown: one row per controller of each input, the PI baseline once per distinct result."""
+    """Markdown: one row per controller of each input, the PI baseline once per distinct result.
+
+    The number columns are the task's (``ReportSpec.columns``); the inputs are of one task.
+    """
+    columns = report_spec(entries[0].task).columns
     lines = [
-        "| input | controller | frames | episodes | last-10 % mean return | h1 MSE [cm²] | h2 MSE [cm²] | "
-        "h1 IAE [cm] | h2 IAE [cm] | VC h1↔v2 [V²] | VC h2↔v1 [V²] | return |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| input | controller | frames | episodes | last-10 % mean return | " + " | ".join(c.header for c in columns) + " |",
+        "|---" * (5 + len(columns)) + "|",
     ]
     seen_pi: list[dict] = []
     for entry in entries:
@@ -313,8 +373,8 @@ def metrics_table(entries: Sequence[Entry]) -> str:
             lines.append(
                 f"| {entry.name} | {label} | {entry.frames if learnt and entry.frames is not None else '-'} | "
                 f"{len(entry.returns) if learnt else '-'} | {(sum(tail) / len(tail)) if tail else float('nan'):.1f} | "
-                f"{m['h1']['mse']:.4f} | {m['h2']['mse']:.4f} | {m['h1']['iae']:.1f} | {m['h2']['iae']:.1f} | "
-                f"{m['h1']['vc']:.4f} | {m['h2']['vc']:.4f} | {m['episode_return']:.1f} |"
+                + " | ".join(c.cell(m) for c in columns)
+                + " |"
             )
     return "\n".join(lines).replace("| nan |", "| - |")
 
@@ -346,6 +406,11 @@ def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", bas
     # a folder that can be written, or a new one in an existing folder: checked before any work
     check_output_path(out / "metrics.md" if out.is_dir() else out)
     entries = [load_entry(path, name, schedule, baseline) for path, name in zip(inputs, _names(inputs))]
+    tasks = sorted({e.task for e in entries})
+    if len(tasks) > 1:
+        raise ReportError(f"the inputs are of tasks {tasks}; a report reads inputs of one task")
+    if oracle and heldout > 0 and oracle not in get_task(tasks[0]).baselines:
+        raise ReportError(f"oracle={oracle!r} is not a baseline of task {tasks[0]!r}; its baselines: {sorted(get_task(tasks[0]).baselines)}")
     out.mkdir(exist_ok=True)
     files = []
     runs = [e for e in entries if e.returns]
@@ -364,29 +429,31 @@ def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", bas
     atomic_write(out / "report.json", json.dumps(summary, indent=2))
     files.append(out / "report.json")
     if heldout > 0:
-        files.append(_write_compare(entries, out / "compare.md", heldout, baseline, oracle))
+        files.append(_write_compare(entries, out / "compare.md", heldout, baseline, oracle, tasks[0]))
     for path in files:
         log(f"wrote {path}")
     return {"files": files, "metrics": summary, "table": table}
 
 
-def _write_compare(entries: Sequence[Entry], path: Path, heldout: int, baseline: bool, oracle: str = "") -> Path:
+def _write_compare(entries: Sequence[Entry], path: Path, heldout: int, baseline: bool, oracle: str,
+                   task_name: str) -> Path:  # fmt: skip
     """``psvrl.compare``'s tables for the runs' ``best.pt`` (and the PI, and the MPC) into ``path``."""
-    from psvrl.compare import DEFAULT_SHIFT, compare, gap_markdown, split_markdown, to_markdown
+    from psvrl.compare import analysis_markdown, compare, comparison_of, gap_markdown, to_markdown
 
     policies = {e.name: str(Path(e.source) / "best.pt") for e in entries if (Path(e.source) / "best.pt").is_file()}
     if not policies:
         raise ReportError("heldout=N compares the runs' best.pt, and no input is a run directory with one")
-    shift = DEFAULT_SHIFT if oracle else None
-    results = compare(list(policies.values()), heldout, shift=shift)
+    shift = dict(comparison_of(task_name).shift) if oracle else None
+    results = compare(list(policies.values()), heldout, shift=shift, task_name=task_name)
     results = {name: results[spec] for name, spec in policies.items()}
     if baseline or oracle:
-        results.update(compare(["pi"], heldout, shift=shift))
+        results.update(compare(["pi"], heldout, shift=shift, task_name=task_name))
     if oracle:
-        results.update(compare(["mpc"], heldout, shift=shift))
-    gaps = gap_markdown(results, heldout) if oracle else ""
+        results.update(compare([oracle], heldout, shift=shift, task_name=task_name))
+    gaps = gap_markdown(results, heldout, oracle, task_name) if oracle else ""
     text = (
-        f"{to_markdown(results, heldout)}\n\n{split_markdown(results, heldout, 150)}\n\n"
+        f"{to_markdown(results, heldout, task_name)}\n\n"
+        + "".join(f"{table}\n\n" for table in analysis_markdown(results, heldout, None, task_name))
         + (f"{gaps}\n\n" if gaps else "")
         + f"Generated by `python -m psvrl.report ... heldout={heldout}{' oracle=mpc' if oracle else ''}` "
         "(rows: each run's best.pt, then the PI" + (", then the MPC)" if oracle else ").") + "\n"

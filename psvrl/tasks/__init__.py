@@ -78,6 +78,14 @@ class TaskSpec:
         groups: ``groups(env) -> tuple[psvrl.groups.AgentGroup, ...]``, its agents: which keys
             each actor reads and writes, which run by a controller; None: one root-keyed
             group (:func:`psvrl.groups.default_groups`), the single-agent case.
+        comparison: what ``psvrl.compare`` tabulates (a :class:`psvrl.tables.ComparisonSpec`:
+            its columns, tracked outputs, published rows, default process shift, extra
+            per-rollout analyses); None: the task cannot be compared.
+        report: what ``psvrl.report`` draws and tabulates (a :class:`psvrl.tables.ReportSpec`:
+            the servo figure's panels of ``recording``, the metrics table's columns, the
+            metrics of recorded series); None: the task cannot be reported.
+        cohort: what ``psvrl.cohort`` tabulates besides the training figures (a
+            :class:`psvrl.tables.CohortSpec`); None: the training figures alone.
     """
 
     name: str
@@ -96,6 +104,9 @@ class TaskSpec:
     train_env: Callable[..., Any] | None = None
     validation_env: Callable[..., Any] | None = None
     train_overrides: Mapping[str, str] = field(default_factory=dict)
+    comparison: Any = None
+    report: Any = None
+    cohort: Any = None
 
     def baseline(self, name: str) -> Baseline:
         """The baseline controller ``name``; a ValueError names this task's baselines."""

@@ -13,7 +13,9 @@ setpoint schedule on the low-conversion branch, ``C_A`` in 0.85-0.92 mol/L (``T_
 * baselines: ``pi``, a velocity-form PI tuned by the SIMC rules from a step response of the
   plant at the nominal point (:func:`simc_gains`);
 * actor extras: ``T_c`` as the actuator (``model.head=target``);
-* recording: ``C_A`` against its setpoint, ``T``, ``T_c``, moves and rewards.
+* recording: ``C_A`` against its setpoint, ``T``, ``T_c``, moves and rewards;
+* tables: the columns of ``psvrl.compare`` and ``psvrl.report`` (:data:`CSTR_COMPARISON`,
+  :data:`CSTR_REPORT`), no published numbers, no default process shift.
 
 It ships no policy.
 """
@@ -25,6 +27,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
@@ -35,10 +38,13 @@ from torchrl.envs import CatTensors, Compose, EnvBase, ObservationNorm, RewardSu
 from psvrl.envs.plants.cstr import CSTRParams, rk4_step, steady_state_of_concentration
 from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError
 from psvrl.recording import Constraint, Plot, RecordingSpec, Series
+from psvrl.tables import Column, ComparisonSpec, ReportSpec, TrackedOutput
 from psvrl.tasks import TaskSpec, register_task
 
 __all__ = [
+    "CSTR_COMPARISON",
     "CSTR_RECORDING",
+    "CSTR_REPORT",
     "STANDARD_CSTR_SCHEDULE",
     "CSTREnv",
     "CSTRPIPolicy",
@@ -448,6 +454,29 @@ CSTR_RECORDING = RecordingSpec(
 )
 
 
+# ---------------------------------------------------------------------- tables (compare, report)
+def cstr_series_metrics(series: Mapping[str, np.ndarray]) -> dict:
+    """:func:`cstr_metrics` of one episode's recorded series (float64, by :data:`CSTR_RECORDING`'s paths)."""
+    error = series["setpoint/c_a"] - series["concentration/c_a"][1:]
+    return {
+        "mse": float(np.mean(error**2)),
+        "iae": float(np.abs(error).sum()),
+        "tc_var": float(np.var(series["coolant/tc"][1:], ddof=1)),
+        "episode_return": float(series["reward"].sum()),
+    }
+
+
+_CSTR_COLUMNS = (
+    Column("C_A MSE [mol²/L²]", ("mse",), ".3e"),
+    Column("C_A IAE [mol/L]", ("iae",), ".4f"),
+    Column("T_c variance [K²]", ("tc_var",), ".4f"),
+    Column("return", ("episode_return",), ".1f"),
+)
+CSTR_COMPARISON = ComparisonSpec(columns=_CSTR_COLUMNS, outputs=(TrackedOutput("C_A", ("mse",), "mol²/L²", ".3e"),))
+# the first recording column: C_A against its setpoint, T_c and its limits, T
+CSTR_REPORT = ReportSpec(columns=_CSTR_COLUMNS, series_metrics=cstr_series_metrics, grid_columns=3)
+
+
 register_task(
     TaskSpec(
         name="cstr_servo",
@@ -462,5 +491,7 @@ register_task(
         base_env_type=CSTREnv,
         # the root default model=scheduled_pi is the quadruple tank's two-loop PI head
         train_overrides={"model": "tanh"},
+        comparison=CSTR_COMPARISON,
+        report=CSTR_REPORT,
     )
 )

@@ -40,6 +40,7 @@ from psvrl.psv_metrics import format_psv_table, psv_metrics
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+from psvrl.tasks.psv_interface_tables import PSV_COMPARISON, PSV_REPORT
 
 __all__ = ["PSV_ENVELOPE", "PSV_RECORDING", "PSV_SANDING_THRESHOLD"]
 
@@ -262,5 +263,7 @@ register_task(
         validation_env=make_psv_validation_env,
         # what `python -m psvrl.train task=psv_interface` trains with (docs/psv_model.md, "Training")
         train_overrides={"model": "psv", "algo": "coerced", "collector": "psv", "eval_every": "10"},
+        comparison=PSV_COMPARISON,  # psvrl.compare's and psvrl.report's tables (psv_interface_tables.py)
+        report=PSV_REPORT,
     )
 )

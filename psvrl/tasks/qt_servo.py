@@ -3,7 +3,10 @@
 * schema: :class:`~psvrl.tasks.qt_servo_schema.QTTaskConfig` (``conf/task/qt_servo.yaml``);
 * env: :func:`psvrl.envs.factory.make_qt_env`;
 * metrics: MSE, IAE and VC per bottom tank (Tables 3.3-3.4), :func:`tracking_metrics`, and
-  their table; :func:`transient_split` (``psvrl.compare``);
+  their table;
+* tables: what ``psvrl.compare`` (with the thesis's row, the process shift and
+  :func:`transient_split`), ``psvrl.report`` (figure 3.7) and ``psvrl.cohort`` (Tables
+  3.2-3.4) show of this task (:data:`QT_COMPARISON`, :data:`QT_REPORT`, :data:`QT_COHORT`);
 * baselines: ``pi`` (the tuned decentralised PI, :mod:`psvrl.controllers.pi`) and ``mpc``
   (the nonlinear MPC of :mod:`psvrl.controllers.mpc`);
 * actor extras: the pump voltages as the actuator (``model.head=target``) and the PI's gains
@@ -27,6 +30,16 @@ from psvrl.controllers.pi import PIGains, attach_pi
 from psvrl.envs.factory import make_qt_env, plant_params
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
+from psvrl.tables import (
+    CohortSpec,
+    CohortTable,
+    Column,
+    ComparisonSpec,
+    ReferenceRow,
+    ReportSpec,
+    RolloutAnalysis,
+    TrackedOutput,
+)
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
@@ -35,12 +48,20 @@ __all__ = [
     "LEVELS",
     "LEVELS_KEY",
     "PAIRED_PUMP",
+    "QT_COHORT",
+    "QT_COMPARISON",
+    "QT_PROCESS_SHIFT",
     "QT_RECORDING",
+    "QT_REPORT",
     "SETPOINT_KEY",
     "THESIS_COHORT_TRACKING",
+    "THESIS_TABLE_3_2",
     "THESIS_TRACKING",
+    "env_schedules",
     "format_tracking_table",
     "pi_gains_for",
+    "series_metrics",
+    "split_markdown",
     "summary_markdown",
     "tracking_metrics",
     "transient_split",
@@ -69,6 +90,10 @@ THESIS_COHORT_TRACKING = {
         {1: (0.1485, 388.8634, 0.2343), 4: (0.1558, 319.5568, 0.2847), 8: (0.1792, 504.7661, 0.2209), 16: (0.1435, 351.7604, 0.2160)},
     ),
 }
+# Table 3.2 (A3C, 15,000 episodes a cohort): workers -> highest reward, convergence episode, variance.
+THESIS_TABLE_3_2 = {1: (-878.9, 5291, 32341), 4: (-949.9, 5394, 37680), 8: (-917.8, 8349, 54854), 16: (-1016.9, 8559, 230400)}
+# psvrl.compare's process shift: Table 3.1's valve ratios 0.35, 0.35 moved by +-0.05
+QT_PROCESS_SHIFT = {"gamma1": 0.40, "gamma2": 0.30}
 
 
 # ---------------------------------------------------------------------- metrics
@@ -152,6 +177,53 @@ def summary_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) 
             f"{m['h2']['iae']:.1f} | {m['h1']['vc']:.4f} | {m['h2']['vc']:.4f} | {m['episode_return']:.1f} |"
         )
     return "\n".join(lines)
+
+
+def split_markdown(results: Mapping[str, Mapping], heldout: int, window: int) -> str:
+    """``psvrl.compare``'s second table: the MSE within ``window`` steps of a setpoint change, and the rest."""
+    minutes = window * 5 / 60
+    lines = [
+        f"| policy | schedule | h1 MSE, {window} steps after a change [cm²] | h2 MSE, after a change | "
+        "h1 MSE, the rest | h2 MSE, the rest |",
+        "|---|---|---|---|---|---|",
+    ]
+    for spec, row in results.items():
+        for label in ("standard", "heldout"):
+            m = row[label]["split"]
+            name = "standard" if label == "standard" else f"{heldout} held-out (mean)"
+            lines.append(
+                f"| {spec} | {name} | {m['h1']['transient']:.4f} | {m['h2']['transient']:.4f} | "
+                f"{m['h1']['steady']:.2e} | {m['h2']['steady']:.2e} |"
+            )
+    lines.append(f"\n({window} steps = {minutes:.1f} min of 5 s samples.)")
+    return "\n".join(lines)
+
+
+def series_metrics(series: Mapping[str, np.ndarray]) -> dict:
+    """:func:`tracking_metrics` of one episode's recorded series (``psvrl.report``: a run's episode or a recording's).
+
+    ``series``: float64 arrays by the paths of :data:`QT_RECORDING` (levels and voltages ``T + 1``
+    states, setpoints and rewards ``T`` steps); VC with ``ddof=1``, as ``torch.var``.
+    """
+    out: dict = {}
+    for i, name in enumerate(LEVELS):
+        e = series[f"setpoint/{name}"] - series[f"level/{name}"][1:]
+        v = series[f"pump/v{PAIRED_PUMP[name] + 1}"][1:]
+        out[name] = {"mse": float(np.mean(e**2)), "iae": float(np.abs(e).sum()), "vc": float(np.var(v, ddof=1))}
+    out["episode_return"] = float(series["reward"].sum())
+    return out
+
+
+def env_schedules(env: Any) -> torch.Tensor:
+    """The setpoint schedules ``env`` draws on its first reset (``[N, T, 2]`` cm)."""
+    env.reset()
+    return env.base_env.schedule.clone()
+
+
+def pin_schedules(env: Any, nominal: Any) -> None:
+    """Make ``env`` (a shifted plant's) run ``nominal``'s held-out schedules: the draws keep only
+    setpoints a plant's steady state can reach, so a shifted plant would draw others."""
+    env.base_env._fixed_schedule = env_schedules(nominal)
 
 
 # ---------------------------------------------------------------------- baselines and actor extras
@@ -316,6 +388,52 @@ QT_RECORDING = RecordingSpec(
 )
 
 
+# ---------------------------------------------------------------------- tables (compare, report, cohort)
+def _per_level(header: str, metric: str, fmt: str) -> tuple[Column, ...]:
+    return tuple(Column(header.format(level=level, pump=f"v{PAIRED_PUMP[level] + 1}"), (level, metric), fmt) for level in LEVELS)
+
+
+QT_COMPARISON = ComparisonSpec(  # Tables 3.3-3.4 on our schedules, the thesis's 1-worker row beside
+    columns=(
+        *_per_level("{level} MSE [cm²]", "mse", ".4f"),
+        *_per_level("{level} IAE", "iae", ".0f"),
+        *_per_level("VC ({level}↔{pump})", "vc", ".3f"),
+    ),
+    outputs=tuple(TrackedOutput(level, (level, "mse"), "cm²") for level in LEVELS),
+    references=(ReferenceRow("thesis A3C, 1 worker (Tables 3.3-3.4)", "the thesis's own", THESIS_TRACKING),),
+    shift=QT_PROCESS_SHIFT,
+    pin_schedules=pin_schedules,
+    analyses=(RolloutAnalysis("split", transient_split, split_markdown, window=150),),
+)
+
+QT_REPORT = ReportSpec(  # figure 3.7: h1, h2 against their setpoints, the manipulated variables v1, v2
+    plots=QT_RECORDING.columns[0],  # (the default; named as figure 3.7's panels)
+    columns=(
+        *_per_level("{level} MSE [cm²]", "mse", ".4f"),
+        *_per_level("{level} IAE [cm]", "iae", ".1f"),
+        *_per_level("VC {level}↔{pump} [V²]", "vc", ".4f"),
+        Column("return", ("episode_return",), ".1f"),
+    ),
+    series_metrics=series_metrics,
+    title="Servo tracking: {name} (cf. thesis fig. 3.7)",
+)
+
+QT_COHORT = CohortSpec(  # §3.4.2-3.4.4
+    summary=_per_level("{level} MSE [cm²]", "mse", ".2f"),
+    training_title="Table 3.2 (training)",
+    training_reference=THESIS_TABLE_3_2,
+    reference_note="thesis (A3C, 15,000 episodes) beside. ",
+    tables=tuple(
+        CohortTable(
+            f"Table {number} (tank {tank} level, best policy, standard schedule)",
+            (Column("MSE [cm²]", (level, "mse"), ".4f"), Column("IAE", (level, "iae"), ".1f"), Column("VC", (level, "vc"), ".4f")),
+            table,
+        )
+        for level, (number, tank, table) in THESIS_COHORT_TRACKING.items()
+    ),
+)
+
+
 register_task(
     TaskSpec(
         name="qt_servo",
@@ -329,5 +447,8 @@ register_task(
         recording=QT_RECORDING,
         pretrained="qt_servo.pt",
         base_env_type=QuadrupleTankEnv,
+        comparison=QT_COMPARISON,
+        report=QT_REPORT,
+        cohort=QT_COHORT,
     )
 )
