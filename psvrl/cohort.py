@@ -2,15 +2,18 @@
 
 Reads every job directory of a ``python -m psvrl.train --multirun sweep=cohort`` sweep and
 builds, per cohort (collector kind x batch treatment x number of workers), as median and
-range across its seeds, beside the thesis's numbers:
+range across its seeds, beside the published numbers the sweep's task gives
+(``TaskSpec.cohort``; for ``qt_servo`` the thesis's Tables 3.2-3.4):
 
-* Table 3.2 from each job's ``metrics.csv`` (one row per finished training episode):
-  highest accumulated reward, convergence episode (first episode within 10 % of the best,
-  :func:`psvrl.metrics.convergence_episode`) and the variance of accumulated reward after
-  convergence. As in the thesis, the variance of every job of a study is taken over the
-  same number of episodes, set by the slowest-converging job (the episodes it has left).
-* Tables 3.3-3.4 from each job's ``eval.json``: MSE, IAE and VC of the job's best policy
-  (``best.pt``, chosen on the validation schedules) on the standard schedule.
+* the training table (``qt_servo``: Table 3.2) from each job's ``metrics.csv`` (one row per
+  finished training episode): highest accumulated reward, convergence episode (first
+  episode within 10 % of the best, :func:`psvrl.metrics.convergence_episode`) and the
+  variance of accumulated reward after convergence. As in the thesis, the variance of every
+  job of a study is taken over the same number of episodes, set by the slowest-converging
+  job (the episodes it has left).
+* the task's tables of each job's ``eval.json`` (``qt_servo``: Tables 3.3-3.4, MSE, IAE and
+  VC of the job's best policy, ``best.pt`` chosen on the validation schedules, on the
+  standard schedule).
 * A collection table (not in the thesis): training wall time, frames per second, gradient
   updates, and for asynchronous jobs how stale their frames were (mean weight versions
   behind the learner, the stale share, the mean truncated-IS weight of stale frames).
@@ -39,12 +42,11 @@ import yaml
 
 from psvrl.files import atomic_write, check_output_path
 from psvrl.metrics import convergence_episode
-from psvrl.tasks.qt_servo import LEVELS, THESIS_COHORT_TRACKING
+from psvrl.tables import CohortSpec, metric_at
+from psvrl.tasks import get_task
 
-__all__ = ["THESIS_TABLE_3_2", "Job", "build_tables", "main", "read_jobs"]
+__all__ = ["Job", "build_tables", "cohort_spec", "main", "read_jobs"]
 
-# Table 3.2 (A3C, 15,000 episodes a cohort): workers -> highest reward, convergence episode, variance.
-THESIS_TABLE_3_2 = {1: (-878.9, 5291, 32341), 4: (-949.9, 5394, 37680), 8: (-917.8, 8349, 54854), 16: (-1016.9, 8559, 230400)}
 KIND_LABELS = {"single": "A2C (sync)", "multi_sync": "A2C (sync)", "multi_async": "A3C-like (async)"}
 
 
@@ -57,6 +59,7 @@ class Job:
     batch: str = "?"
     workers: int = 0
     seed: int = 0
+    task: str = "?"
     correction: str = "none"
     batches: int = 0
     returns: list[float] = field(default_factory=list)
@@ -122,6 +125,7 @@ def read_jobs(multirun_dir: str | Path) -> list[Job]:
             batch=str(cohort.get("batch", "")),
             workers=int(collector.get("num_workers", 0) or 0),
             seed=int(cfg.get("seed", 0) or 0),
+            task=str((cfg.get("task") or {}).get("name", "?")),
             # runs from before the option existed had no stale-frame correction
             correction=str((cfg.get("algo") or {}).get("stale_correction", "none")),
         )
@@ -140,13 +144,13 @@ def read_jobs(multirun_dir: str | Path) -> list[Job]:
     return jobs
 
 
-def _spread(values: list[float], digits: int) -> str:
+def _spread(values: list[float], fmt: str) -> str:
     if not values:
         return "–"
     med = statistics.median(values)
     if len(values) == 1:
-        return f"{med:.{digits}f}"
-    return f"{med:.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]"
+        return f"{med:{fmt}}"
+    return f"{med:{fmt}} [{min(values):{fmt}}, {max(values):{fmt}}]"
 
 
 def _cohorts(group: list[Job]) -> list[tuple[int, list[Job]]]:
@@ -154,18 +158,32 @@ def _cohorts(group: list[Job]) -> list[tuple[int, list[Job]]]:
     return [(w, [j for j in group if j.workers == w]) for w in sorted({j.workers for j in group})]
 
 
-def _thesis(table: dict, workers: int, index: int, digits: int) -> str:
-    return f"{table[workers][index]:.{digits}f}" if workers in table else "–"
+def _thesis(table: dict, workers: int, index: int, fmt: str) -> str:
+    return f"{table[workers][index]:{fmt}}" if workers in table else "–"
+
+
+def cohort_spec(jobs: list[Job]) -> CohortSpec:
+    """The cohort spec of the finished jobs' task (``TaskSpec.cohort``, else the training figures alone).
+
+    A ValueError where the finished jobs trained several tasks or an unknown one.
+    """
+    tasks = sorted({j.task for j in jobs if j.eval is not None})
+    if len(tasks) > 1:
+        raise ValueError(f"the sweep's jobs trained tasks {tasks}; the cohort tables compare jobs of one task")
+    if not tasks:
+        return CohortSpec()
+    return get_task(tasks[0]).cohort or CohortSpec()
 
 
 def summary_table(jobs: list[Job]) -> list[str]:
-    """One row per study and cohort: updates, both level MSEs, highest reward, staleness."""
+    """One row per study and cohort: updates, the task's summary figures, highest reward, staleness."""
     done = [j for j in jobs if j.eval is not None]
+    columns = cohort_spec(jobs).summary
     lines = [
         "| study | batch | workers | jobs | updates | "
-        + "".join(f"{level} MSE [cm²] | " for level in LEVELS)
+        + "".join(f"{c.header} | " for c in columns)
         + "highest reward | versions behind |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---" * (7 + len(columns)) + "|",
     ]
     for label, batch in sorted({j.study for j in done}):
         group = [j for j in done if j.study == (label, batch)]
@@ -173,17 +191,19 @@ def summary_table(jobs: list[Job]) -> list[str]:
             updates = [float(j.eval.get("updates", j.batches)) for j in cohort]
             behind = [float((j.eval.get("staleness") or {}).get("mean_versions_behind", 0.0)) for j in cohort]
             lines.append(
-                f"| {label} | {batch} | {workers} | {len(cohort)} | {_spread(updates, 0)} "
-                + "".join(f"| {_spread([float(j.eval[level]['mse']) for j in cohort], 2)} " for level in LEVELS)
-                + f"| {_spread([max(j.returns) for j in cohort], 0)} | {_spread(behind, 2)} |"
+                f"| {label} | {batch} | {workers} | {len(cohort)} | {_spread(updates, '.0f')} "
+                + "".join(f"| {_spread([float(metric_at(j.eval, c.path)) for j in cohort], c.fmt)} " for c in columns)
+                + f"| {_spread([max(j.returns) for j in cohort], '.0f')} | {_spread(behind, '.2f')} |"
             )
     return lines
 
 
 def build_tables(jobs: list[Job]) -> str:
-    """The Markdown report: a summary over every study, one block of Tables 3.2-3.4 and the
-    collection table per study, then the failed jobs."""
+    """The Markdown report: a summary over every study, one block of the training table, the
+    task's tables (``qt_servo``: Tables 3.2-3.4) and the collection table per study, then the
+    failed jobs."""
     lines: list[str] = []
+    spec = cohort_spec(jobs)
     done = [j for j in jobs if j.eval is not None]
     studies = sorted({j.study for j in done})
     if done:
@@ -204,13 +224,14 @@ def build_tables(jobs: list[Job]) -> str:
         window = min(len(j.returns) - conv[id(j)] for j in group)  # episodes the slowest one has left
         label, batch = study
         seeds = sorted({j.seed for j in group})
+        reference = spec.training_reference
         lines += [
             f"### {label}, batch treatment: {batch}",
             "",
-            f"Median [min, max] over seeds {seeds}; thesis (A3C, 15,000 episodes) beside. "
+            f"Median [min, max] over seeds {seeds}; {spec.reference_note}"
             f"Variance over the {window} episodes after convergence (set by the slowest job).",
             "",
-            "**Table 3.2 (training)**",
+            f"**{spec.training_title}**",
             "",
             "| workers | jobs | episodes | highest reward | thesis | convergence episode | thesis | variance after convergence | thesis |",
             "|---|---|---|---|---|---|---|---|---|",
@@ -219,25 +240,25 @@ def build_tables(jobs: list[Job]) -> str:
             best = [max(j.returns) for j in cohort]
             conv_w = [float(conv[id(j)]) for j in cohort]
             var = [_variance(j.returns[conv[id(j)] : conv[id(j)] + window]) for j in cohort]
-            episodes = _spread([float(len(j.returns)) for j in cohort], 0)
+            episodes = _spread([float(len(j.returns)) for j in cohort], ".0f")
             lines.append(
-                f"| {workers} | {len(cohort)} | {episodes} | {_spread(best, 1)} | {_thesis(THESIS_TABLE_3_2, workers, 0, 1)} "
-                f"| {_spread(conv_w, 0)} | {_thesis(THESIS_TABLE_3_2, workers, 1, 0)} "
-                f"| {_spread(var, 0)} | {_thesis(THESIS_TABLE_3_2, workers, 2, 0)} |"
+                f"| {workers} | {len(cohort)} | {episodes} | {_spread(best, '.1f')} | {_thesis(reference, workers, 0, '.1f')} "
+                f"| {_spread(conv_w, '.0f')} | {_thesis(reference, workers, 1, '.0f')} "
+                f"| {_spread(var, '.0f')} | {_thesis(reference, workers, 2, '.0f')} |"
             )
-        for level, (number, tank, table) in THESIS_COHORT_TRACKING.items():
+        for table in spec.tables:
             lines += [
                 "",
-                f"**Table {number} (tank {tank} level, best policy, standard schedule)**",
+                f"**{table.title}**",
                 "",
-                "| workers | MSE [cm²] | thesis | IAE | thesis | VC | thesis |",
-                "|---|---|---|---|---|---|---|",
+                "| workers | " + " | ".join(f"{c.header} | thesis" for c in table.columns) + " |",
+                "|---" * (1 + 2 * len(table.columns)) + "|",
             ]
             for workers, cohort in _cohorts(group):
                 cells = []
-                for index, (name, digits) in enumerate((("mse", 4), ("iae", 1), ("vc", 4))):
-                    values = [float(j.eval[level][name]) for j in cohort]
-                    cells += [_spread(values, digits), _thesis(table, workers, index, digits)]
+                for index, column in enumerate(table.columns):
+                    values = [float(metric_at(j.eval, column.path)) for j in cohort]
+                    cells += [_spread(values, column.fmt), _thesis(table.reference, workers, index, column.fmt)]
                 lines.append(f"| {workers} | " + " | ".join(cells) + " |")
         lines += _collection_table(group)
         lines.append("")
@@ -275,8 +296,8 @@ def _collection_table(group: list[Job]) -> list[str]:
             if s.get("mean_is_weight") is not None and j.correction == "truncated_is"  # none: never weighed
         ]
         lines.append(
-            f"| {workers} | {_spread(wall, 0)} | {_spread(fps, 0)} | {_spread(updates, 0)} "
-            f"| {_spread(behind, 2)} | {_spread(share, 3)} | {_spread(weight, 3)} |"
+            f"| {workers} | {_spread(wall, '.0f')} | {_spread(fps, '.0f')} | {_spread(updates, '.0f')} "
+            f"| {_spread(behind, '.2f')} | {_spread(share, '.3f')} | {_spread(weight, '.3f')} |"
         )
     return lines
 
@@ -311,7 +332,11 @@ def main(argv: list[str] | None = None) -> int:
     if not jobs:
         print(f"error: no Hydra job directory (with .hydra/config.yaml) under {rest[0]!r}", file=sys.stderr)
         return 2
-    text = build_tables(jobs)
+    try:
+        text = build_tables(jobs)
+    except ValueError as exc:  # jobs of several tasks, an unknown task
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(text)
     if out:
         atomic_write(out, text)

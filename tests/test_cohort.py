@@ -13,8 +13,9 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from psvrl.cohort import THESIS_TABLE_3_2, build_tables, read_jobs
+from psvrl.cohort import build_tables, read_jobs
 from psvrl.config import register_configs
+from psvrl.tasks.qt_servo import THESIS_TABLE_3_2
 
 REPO = Path(__file__).resolve().parents[1]
 # 2 env copies shared by the workers (batch held fixed), 16 steps a batch, 32-step episodes.

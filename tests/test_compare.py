@@ -7,7 +7,8 @@ import dataclasses
 import pytest
 import torch
 
-from psvrl.compare import THESIS, compare, to_markdown
+from psvrl.compare import compare, to_markdown
+from psvrl.tasks.qt_servo import THESIS_TRACKING as THESIS
 
 
 def test_compare_pi_and_pretrained_table() -> None:
@@ -50,9 +51,15 @@ def test_gap_to_oracle_shares() -> None:
 def test_compare_with_the_mpc_and_a_process_shift() -> None:
     """Short episodes: the gap table, the shifted set on the nominal schedules, the solver counts."""
     pytest.importorskip("casadi")
-    from psvrl.compare import DEFAULT_SHIFT, _heldout_schedules, gap_markdown
+    from psvrl.compare import gap_markdown
+    from psvrl.experiment import HELDOUT_SEED
     from psvrl.tasks import get_task
+    from psvrl.tasks.qt_servo import QT_PROCESS_SHIFT as DEFAULT_SHIFT
+    from psvrl.tasks.qt_servo import env_schedules
     from psvrl.tasks.qt_servo_schema import QTTaskConfig
+
+    def _heldout_schedules(make_env, task: dict, heldout: int) -> torch.Tensor:
+        return env_schedules(make_env(task, num_envs=heldout, seed=HELDOUT_SEED, setpoints="random"))
 
     task = dataclasses.asdict(QTTaskConfig(episode_steps=40))
     results = compare(["pi", "mpc"], heldout=2, task=task, shift=DEFAULT_SHIFT)
