@@ -131,12 +131,10 @@ def gap_to_oracle(results: dict, oracle: str = "mpc", baseline: str = "pi", task
                 continue
             entry = {}
             for part in (*outputs, "sum"):
-                def mse(m: dict) -> float:
-                    if part == "sum":
-                        return sum(metric_at(m, output.mse) for output in outputs.values())
-                    return metric_at(m, outputs[part].mse)
-
-                own, best, base = mse(metrics), mse(results[oracle][label]), mse(results[baseline][label])
+                paths = [o.mse for o in outputs.values()] if part == "sum" else [outputs[part].mse]
+                own, best, base = (
+                    sum(metric_at(m, path) for path in paths) for m in (metrics, results[oracle][label], results[baseline][label])
+                )
                 gap = base - best
                 entry[part] = {
                     "mse": own,

@@ -122,3 +122,37 @@ def tiny_recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return run_dir
+
+
+# A tiny CSTR training run (32-step episodes): a run directory of a task other than the
+# quadruple tank, for the commands that read a run's task from its checkpoint (report, compare).
+TINY_CSTR_RUN = [
+    "task=cstr_servo",
+    "collector.total_frames=256",
+    "collector.envs_per_worker=2",
+    "collector.frames_per_batch=64",
+    "task.episode_steps=32",
+    "eval_every=2",
+    "progress=false",
+    "num_threads=1",
+]
+
+
+@pytest.fixture(scope="session")
+def tiny_cstr_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Run directory of ``python -m psvrl.train`` with :data:`TINY_CSTR_RUN`."""
+    import os
+    import subprocess
+    import sys
+
+    run_dir = tmp_path_factory.mktemp("cstr_run")
+    proc = subprocess.run(
+        [sys.executable, "-m", "psvrl.train", *TINY_CSTR_RUN, f"hydra.run.dir={run_dir}"],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return run_dir

@@ -124,3 +124,20 @@ def test_unfinished_job_is_reported_and_the_rest_kept(sweep: Path, tmp_path: Pat
     assert "Failed jobs (3 of 6)" in text and "did not finish" in text
     assert any(line.startswith("| 2 | 1 |") for line in text.splitlines())  # one seed left of 2 workers
     assert any(line.startswith("| 1 | 2 |") for line in text.splitlines())
+
+
+def test_the_tables_are_those_of_the_jobs_task(tmp_path: Path) -> None:
+    """A CSTR sweep gets the CSTR's summary column and no thesis tables; jobs of two tasks are refused."""
+    from psvrl.cohort import Job
+
+    def job(task: str, seed: int, evaluation: dict) -> Job:
+        return Job(path=tmp_path / f"{task}_{seed}", kind="single", batch="total", workers=1, seed=seed, task=task,
+                   returns=[-5.0, -3.0, -2.0, -2.1], eval={"frames": 256, "train_wall_s": 1.0, **evaluation})  # fmt: skip
+
+    cstr = [job("cstr_servo", seed, {"mse": 1e-4 * (seed + 1), "iae": 0.5, "tc_var": 0.1}) for seed in (0, 1)]
+    text = build_tables(cstr)
+    assert "| study | batch | workers | jobs | updates | C_A MSE [mol²/L²] | highest reward | versions behind |" in text
+    assert "| 1.50e-04 [1.00e-04, 2.00e-04] |" in text and "**Training**" in text and "Table 3." not in text
+    level = {"mse": 0.2, "iae": 300.0, "vc": 0.2}
+    with pytest.raises(ValueError, match="one task"):
+        build_tables([*cstr, job("qt_servo", 2, {"h1": level, "h2": level})])

@@ -75,3 +75,74 @@ def test_compare_with_the_mpc_and_a_process_shift() -> None:
     assert "| mpc | 2 held-out (mean) |" in table and "| pi | 2 held-out, shifted plant |" in table
     assert "loss against nominal" in table
     assert table.count("| 100 % |") >= 1
+
+
+def _main(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str, str]:
+    """``python -m psvrl.compare ARGV`` in this process: (exit status, stdout, stderr)."""
+    from psvrl.compare import main
+
+    monkeypatch.setattr("sys.argv", ["psvrl.compare", *argv])
+    code = 0
+    try:
+        main()
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_compare_cstr_reads_its_columns_from_the_task() -> None:
+    """Another task's table: its columns, no thesis row, no analysis, no gap table without an MPC."""
+    from psvrl.compare import analysis_markdown, gap_markdown
+
+    results = compare(["pi"], heldout=2, task_name="cstr_servo")
+    for label in ("standard", "heldout"):
+        m = results["pi"][label]
+        assert 0 < m["mse"] < 1e-3 and m["episode_return"] < 0 and set(m) == {"mse", "iae", "tc_var", "episode_return"}
+    table = to_markdown(results, 2, "cstr_servo").splitlines()
+    assert table[0] == "| policy | schedule | C_A MSE [mol²/L²] | C_A IAE [mol/L] | T_c variance [K²] | return |"
+    assert len(table) == 4  # header, rule, 2 rows: no published row
+    assert table[3].startswith(f"| pi | 2 held-out (mean) | {results['pi']['heldout']['mse']:.3e} |")
+    assert analysis_markdown(results, 2, None, "cstr_servo") == [] and gap_markdown(results, 2, task_name="cstr_servo") == ""
+
+
+def test_compare_psv_on_short_episodes() -> None:
+    """The PSV's table on 12 h episodes (its standard schedule's first hours); 4000 h take minutes."""
+    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+
+    task = dataclasses.asdict(PSVTaskConfig(episode_hours=12))
+    results = compare(["pi"], heldout=2, task=task)
+    assert results["pi"]["standard"]["hours"] == 12 and results["pi"]["heldout"]["interface"]["mse"] >= 0
+    table = to_markdown(results, 2, "psv_interface")
+    assert table.splitlines()[0].startswith("| policy | schedule | interface MSE [m²] | interface IAE [m h] |")
+    assert "| pi | 2 held-out (mean) |" in table
+
+
+def test_cli_takes_the_task_from_a_checkpoint_and_names_bad_tasks(
+    tiny_cstr_run, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, tmp_path
+) -> None:
+    import json
+
+    best = str(tiny_cstr_run / "best.pt")
+    out = tmp_path / "c.json"
+    code, stdout, err = _main(monkeypatch, capsys, "--policies", best, "pi", "--heldout", "1", "--json", str(out))
+    assert code == 0, err
+    assert stdout.startswith("| policy | schedule | C_A MSE [mol²/L²] |") and f"| {best} | standard |" in stdout
+    assert set(json.loads(out.read_text())) == {best, "pi"}
+
+    code, _, err = _main(monkeypatch, capsys, "--task", "no_such_task", "--policies", "pi", "--heldout", "1")
+    assert code == 2 and "no_such_task" in err and "cstr_servo" in err and "qt_servo" in err  # the tasks there are
+    code, _, err = _main(monkeypatch, capsys, "--task", "qt_servo", "--policies", best, "--heldout", "1")
+    assert code == 2 and "cstr_servo" in err  # a CSTR checkpoint is not a quadruple-tank policy
+    code, _, err = _main(monkeypatch, capsys, "--task", "cstr_servo", "--policies", "pi", "--window", "10")
+    assert code == 2 and "no analysis with a window" in err
+    code, _, err = _main(monkeypatch, capsys, "--task", "cstr_servo", "--policies", "pi", "--set", "episode_stepz=8")
+    assert code == 2 and "episode_stepz" in err
+    code, _, err = _main(monkeypatch, capsys, "--task", "cstr_servo", "--policies", "pi", "--shift", "gamma1=0.4")
+    assert code == 2 and "not plant parameters of task 'cstr_servo'" in err and "UA" in err
+    code, stdout, err = _main(
+        monkeypatch, capsys, "--task", "cstr_servo", "--policies", "pi", "--heldout", "1", "--set", "episode_steps=8",
+        "--shift", "UA=45000",
+    )  # fmt: skip
+    assert code == 0, err
+    assert "| pi | 1 held-out, shifted plant |" in stdout

@@ -148,3 +148,51 @@ def test_heldout_writes_the_compare_tables(tiny_recorded_run: Path, tmp_path: Pa
     assert f"| {name} | 2 held-out (mean) | {direct['heldout']['h1']['mse']:.4f} |" in text
     _fails(capsys, [str(tiny_recorded_run), f"out={tmp_path / 'x'}", "heldout=two"], "heldout='two'")
     _fails(capsys, [str(tiny_recorded_run), f"out={tmp_path / 'x'}", "heldout=2", "oracle=lqr"], "oracle='lqr'")
+
+
+def test_report_of_a_cstr_run_and_recording(tiny_cstr_run: Path, tmp_path: Path) -> None:
+    """Another task's run directory and recording: its figure and columns, read from the task."""
+    torch.set_num_threads(1)
+    rec = record(_compose(
+        "record", "task=cstr_servo", f"policy={tiny_cstr_run / 'best.pt'}", "compare=pi", "task.episode_steps=40",
+        f"out={tmp_path / 'cstr.rrd'}",
+    ))  # fmt: skip
+    out = tmp_path / "report"
+    result = report([tiny_cstr_run, rec["path"]], out, heldout=1, log=lambda _: None)
+    run = tiny_cstr_run.name
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        ["reward_per_episode.png", f"servo_{run}.png", "servo_cstr.png", "metrics.md", "report.json", "compare.md"]
+    )
+    for png in out.glob("servo_*.png"):
+        assert png.read_bytes().startswith(PNG) and png.stat().st_size > 20_000, png.name
+    table = (out / "metrics.md").read_text()
+    assert table.splitlines()[0].endswith("| C_A MSE [mol²/L²] | C_A IAE [mol/L] | T_c variance [K²] | return |")
+    # the run's row: the task's metrics of best.pt on the standard schedule (float32 there, float64 here)
+    expected = evaluate(_compose("evaluate", "task=cstr_servo", f"policy={tiny_cstr_run / 'best.pt'}", "task.episode_steps=32"))
+    got = result["metrics"][run]["metrics"]["best.pt"]
+    for name in ("mse", "iae", "tc_var", "episode_return"):
+        assert got[name] == pytest.approx(expected[name], rel=1e-4, abs=1e-9), name
+    # the recording's rows are recomputed from its series: the metrics psvrl.record computed
+    for agent, label in (("policy", "policy"), ("pi", "PI")):
+        for name in ("mse", "iae", "tc_var", "episode_return"):
+            want = rec["metrics"][agent][name]
+            assert result["metrics"]["cstr"]["metrics"][label][name] == pytest.approx(want, rel=1e-4, abs=1e-9)
+    compared = (out / "compare.md").read_text()
+    assert f"| {run} | 1 held-out (mean) |" in compared and "| pi | standard |" in compared
+    assert "C_A MSE [mol²/L²]" in compared and "after a change" not in compared  # no transient split for this task
+
+
+def test_inputs_of_two_tasks_and_a_missing_oracle_are_refused(
+    tiny_recorded_run: Path, tiny_cstr_run: Path, tmp_path: Path, capsys
+) -> None:
+    out = f"out={tmp_path / 'r'}"
+    _fails(capsys, [str(tiny_recorded_run), str(tiny_cstr_run), out], "a report reads inputs of one task")
+    _fails(capsys, [str(tiny_cstr_run), out, "heldout=1", "oracle=mpc"], "oracle='mpc' is not a baseline of task 'cstr_servo'")
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_recording_of_a_task_without_series_metrics_is_named(tmp_path: Path, capsys) -> None:
+    """The PSV's recording holds hourly samples only: the report asks for its run directory instead."""
+    rec = record(_compose("record", "task=psv_interface", "policy=pi", "task.episode_hours=4", f"out={tmp_path / 'psv.rrd'}"))
+    _fails(capsys, [str(rec["path"]), f"out={tmp_path / 'r'}"], "task 'psv_interface' measures no recorded series")
+    assert not (tmp_path / "r").exists()

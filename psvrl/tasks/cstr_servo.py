@@ -14,8 +14,9 @@ setpoint schedule on the low-conversion branch, ``C_A`` in 0.85-0.92 mol/L (``T_
   plant at the nominal point (:func:`simc_gains`);
 * actor extras: ``T_c`` as the actuator (``model.head=target``);
 * recording: ``C_A`` against its setpoint, ``T``, ``T_c``, moves and rewards;
-* tables: the columns of ``psvrl.compare`` and ``psvrl.report`` (:data:`CSTR_COMPARISON`,
-  :data:`CSTR_REPORT`), no published numbers, no default process shift.
+* tables: the columns of ``psvrl.compare``, ``psvrl.report`` and ``psvrl.cohort``
+  (:data:`CSTR_COMPARISON`, :data:`CSTR_REPORT`, :data:`CSTR_COHORT`), no published
+  numbers, no default process shift.
 
 It ships no policy.
 """
@@ -38,10 +39,11 @@ from torchrl.envs import CatTensors, Compose, EnvBase, ObservationNorm, RewardSu
 from psvrl.envs.plants.cstr import CSTRParams, rk4_step, steady_state_of_concentration
 from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError
 from psvrl.recording import Constraint, Plot, RecordingSpec, Series
-from psvrl.tables import Column, ComparisonSpec, ReportSpec, TrackedOutput
+from psvrl.tables import CohortSpec, Column, ComparisonSpec, ReportSpec, TrackedOutput
 from psvrl.tasks import TaskSpec, register_task
 
 __all__ = [
+    "CSTR_COHORT",
     "CSTR_COMPARISON",
     "CSTR_RECORDING",
     "CSTR_REPORT",
@@ -474,7 +476,10 @@ _CSTR_COLUMNS = (
 )
 CSTR_COMPARISON = ComparisonSpec(columns=_CSTR_COLUMNS, outputs=(TrackedOutput("C_A", ("mse",), "mol²/L²", ".3e"),))
 # the first recording column: C_A against its setpoint, T_c and its limits, T
-CSTR_REPORT = ReportSpec(columns=_CSTR_COLUMNS, series_metrics=cstr_series_metrics, grid_columns=3)
+CSTR_REPORT = ReportSpec(
+    columns=_CSTR_COLUMNS, series_metrics=cstr_series_metrics, grid_columns=3, time_unit=("min", 60.0)
+)
+CSTR_COHORT = CohortSpec(summary=(Column("C_A MSE [mol²/L²]", ("mse",), ".2e"),))  # no published cohort study
 
 
 register_task(
@@ -493,5 +498,6 @@ register_task(
         train_overrides={"model": "tanh"},
         comparison=CSTR_COMPARISON,
         report=CSTR_REPORT,
+        cohort=CSTR_COHORT,
     )
 )
