@@ -55,6 +55,48 @@ def test_baselines_are_the_tasks_own():
     assert kwargs["actuator_key"] == ("plant", "v") and kwargs["dt"] == 5.0 and kwargs["pi_gains"].crossed
 
 
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_every_tasks_tables_read_numbers_its_metrics_have(name):
+    """The columns of compare, report and cohort name keys of the task's metrics; the report's
+    figure names series of its recording; the report's series metrics agree with the task's."""
+    import numpy as np
+
+    from psvrl.recording import series_values
+    from psvrl.tables import metric_at
+
+    spec = get_task(name)
+    task = vars(spec.schema())
+    env = spec.make_env(spec.schema(), seed=0, setpoints="random")
+    env, policy, _ = make_policy("pi", task, env)
+    rollout = env.rollout(4, policy, break_when_any_done=False)  # a few steps: the keys, not the figures
+    metrics = spec.metrics(rollout)
+    columns = []
+    if spec.comparison is not None:
+        columns += spec.comparison.columns
+        for output in spec.comparison.outputs:
+            assert isinstance(metric_at(metrics, output.mse), float)
+        for row in spec.comparison.references:
+            assert all(c.cell(row.metrics) for c in spec.comparison.columns)
+        for analysis in spec.comparison.analyses:
+            assert isinstance(analysis.compute(rollout, analysis.window), dict)
+        for key in spec.comparison.shift:
+            assert key in task["plant"].__dataclass_fields__
+    if spec.cohort is not None:
+        columns += [*spec.cohort.summary, *(c for table in spec.cohort.tables for c in table.columns)]
+    if spec.report is not None:
+        columns += list(spec.report.columns)
+        recording = spec.recording
+        known = {s.path for s in recording.series}
+        for plot in spec.report.plots or recording.columns[0]:
+            assert set(plot.series) <= known, plot
+        if spec.report.series_metrics is not None:
+            recorded = spec.report.series_metrics({s.path: series_values(rollout, s)[0] for s in recording.series})
+            for column in spec.report.columns:
+                np.testing.assert_allclose(metric_at(recorded, column.path), metric_at(metrics, column.path), rtol=1e-4, atol=1e-9)
+    for column in columns:
+        column.cell(metrics)  # the path exists and its value takes the format
+
+
 # ---------------------------------------------------------------------- a third task
 @dataclass
 class ToyTaskConfig:
