@@ -41,18 +41,14 @@ from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.files import atomic_write, check_output_path
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.tables import ComparisonSpec, metric_at
-from psvrl.tasks import TASKS, get_task
+from psvrl.tasks import TASKS, get_task, task_part
 
 DEFAULT_TASK = "qt_servo"  # without --task and without a checkpoint among the policies
 
 
 def comparison_of(task_name: str) -> ComparisonSpec:
     """The comparison spec of task ``task_name``; a ValueError names the tasks that have one."""
-    spec = get_task(task_name).comparison
-    if spec is None:
-        with_one = sorted(name for name, t in TASKS.items() if t.comparison is not None)
-        raise ValueError(f"task {task_name!r} declares no comparison (TaskSpec.comparison); tasks with one: {with_one}")
-    return spec
+    return task_part(task_name, "comparison", "comparison (TaskSpec.comparison)")
 
 
 def compare(

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from psvrl.files import atomic_path
-from psvrl.tasks import TASKS, get_task
+from psvrl.tasks import task_part
 
 __all__ = [
     "SHARED_COLOR",
@@ -172,11 +172,7 @@ class RecordingSpec:
 
 def get_recording_spec(task_name: str) -> RecordingSpec:
     """The recording spec of task ``task_name`` (its ``TaskSpec.recording``)."""
-    spec = get_task(task_name).recording
-    if spec is None:
-        with_one = sorted(name for name, t in TASKS.items() if t.recording is not None)
-        raise ValueError(f"task {task_name!r} has no recording spec; tasks with one: {with_one}")
-    return spec
+    return task_part(task_name, "recording", "recording spec")
 
 
 def table_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:

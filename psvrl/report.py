@@ -50,7 +50,7 @@ import numpy as np
 from psvrl.files import atomic_path, atomic_write, check_output_path
 from psvrl.recording import SHARED_ROOT, RecordingError, read_recording, series_values
 from psvrl.tables import ReportSpec
-from psvrl.tasks import TASKS, TaskSpec, get_task
+from psvrl.tasks import TaskSpec, get_task, task_part
 
 __all__ = ["ReportError", "Trajectory", "load_metrics_csv", "main", "report"]
 
@@ -90,15 +90,12 @@ class Entry:
 
 
 def report_spec(task_name: str) -> ReportSpec:
-    """The report spec of task ``task_name``; a ReportError names the tasks that have one."""
+    """The report spec of task ``task_name``; a ReportError names what it lacks (a report, a recording spec)."""
     try:
-        spec = get_task(task_name)
+        task_part(task_name, "recording", "recording spec (TaskSpec.recording)")
+        return task_part(task_name, "report", "report (TaskSpec.report)")
     except ValueError as exc:
         raise ReportError(str(exc)) from None
-    if spec.report is None or spec.recording is None:
-        with_one = sorted(name for name, t in TASKS.items() if t.report is not None and t.recording is not None)
-        raise ReportError(f"task {task_name!r} declares no report (TaskSpec.report, .recording); tasks with one: {with_one}")
-    return spec.report
 
 
 # ---------------------------------------------------------------------- inputs

@@ -104,16 +104,14 @@ TINY_RECORDED_RUN = [
 ]
 
 
-@pytest.fixture(scope="session")
-def tiny_recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Run directory of ``python -m psvrl.train`` with :data:`TINY_RECORDED_RUN`."""
+def _train_run(overrides: list[str], run_dir: Path) -> Path:
+    """``python -m psvrl.train OVERRIDES`` into ``run_dir`` (a subprocess, as a user runs it)."""
     import os
     import subprocess
     import sys
 
-    run_dir = tmp_path_factory.mktemp("recorded_run")
     proc = subprocess.run(
-        [sys.executable, "-m", "psvrl.train", *TINY_RECORDED_RUN, f"hydra.run.dir={run_dir}"],
+        [sys.executable, "-m", "psvrl.train", *overrides, f"hydra.run.dir={run_dir}"],
         cwd=Path(__file__).resolve().parents[1],
         capture_output=True,
         text=True,
@@ -122,6 +120,12 @@ def tiny_recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return run_dir
+
+
+@pytest.fixture(scope="session")
+def tiny_recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Run directory of ``python -m psvrl.train`` with :data:`TINY_RECORDED_RUN`."""
+    return _train_run(TINY_RECORDED_RUN, tmp_path_factory.mktemp("recorded_run"))
 
 
 # A tiny CSTR training run (32-step episodes): a run directory of a task other than the
@@ -141,18 +145,4 @@ TINY_CSTR_RUN = [
 @pytest.fixture(scope="session")
 def tiny_cstr_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Run directory of ``python -m psvrl.train`` with :data:`TINY_CSTR_RUN`."""
-    import os
-    import subprocess
-    import sys
-
-    run_dir = tmp_path_factory.mktemp("cstr_run")
-    proc = subprocess.run(
-        [sys.executable, "-m", "psvrl.train", *TINY_CSTR_RUN, f"hydra.run.dir={run_dir}"],
-        cwd=Path(__file__).resolve().parents[1],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**os.environ, "PYTHONWARNINGS": "ignore"},
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return run_dir
+    return _train_run(TINY_CSTR_RUN, tmp_path_factory.mktemp("cstr_run"))

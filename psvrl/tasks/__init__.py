@@ -22,7 +22,7 @@ from typing import Any
 
 from psvrl.registry import Registry
 
-__all__ = ["TASKS", "TASK_MODULES", "TaskSpec", "get_task", "register_task", "task_of_env"]
+__all__ = ["TASKS", "TASK_MODULES", "TaskSpec", "get_task", "register_task", "task_of_env", "task_part"]
 
 # The modules that register a task, one line each.
 TASK_MODULES = (
@@ -133,6 +133,16 @@ def register_task(spec: TaskSpec) -> None:
 def get_task(name: str) -> TaskSpec:
     """The task ``name``; a ValueError names the registered tasks."""
     return TASKS.get_entry(name)
+
+
+def task_part(task_name: str, part: str, what: str) -> Any:
+    """``get_task(task_name).<part>`` (``"recording"``, ``"comparison"``, ...); where the task
+    declares none, a ValueError names ``what`` it lacks and the tasks that have one."""
+    value = getattr(get_task(task_name), part)
+    if value is None:
+        with_one = sorted(name for name, t in TASKS.items() if getattr(t, part) is not None)
+        raise ValueError(f"task {task_name!r} has no {what}; tasks with one: {with_one}")
+    return value
 
 
 def task_of_env(env: Any) -> TaskSpec:
