@@ -166,6 +166,8 @@ CASES = [
     _case("compare-unknown-policy", "psvrl.compare", "--policies bogus --heldout 1", 2, "policy='bogus'"),
     _case("compare-heldout", "psvrl.compare", "--heldout 0", 2, "--heldout=0"),
     _case("compare-json-missing-folder", "psvrl.compare", "--policies pi --json nodir/x.json", 2, "does not exist"),
+    _case("compare-unknown-task", "psvrl.compare", "--task cstr --policies pi", 2, "task 'cstr' is not known", "cstr_servo"),
+    _case("compare-set-unknown-key", "psvrl.compare", "--task cstr_servo --policies pi --set foo=1", 2, "--set", "foo"),
     _case("report-no-out", "psvrl.report", "runs/done", 2, "out=DIR"),
     _case("report-missing-input", "psvrl.report", "runs/nope out=rep", 2, "runs/nope"),
     _case("report-out-is-file", "psvrl.report", "runs/done out=plain.txt", 2, "plain.txt", "is a file"),
