@@ -318,9 +318,12 @@ def plot_servo(entry: Entry, path: Path) -> Path:
         own = [p for p in plot.series if not by_path[p].shared]
         for p in plot.series:
             series = by_path[p]
-            if series.shared:
-                ax.step(times(reference, series.timing), reference.series[p], where="post", color="k", linewidth=1.0,
-                        label=series.name)  # fmt: skip
+            if series.shared:  # once, in black (setpoints: a staircase)
+                x, y = times(reference, series.timing), reference.series[p]
+                if series.step_after:
+                    ax.step(x, y, where="post", color="k", linewidth=1.0, label=series.name)
+                else:
+                    ax.plot(x, y, color="k", linewidth=1.0, label=series.name)
                 continue
             for i, traj in enumerate(entry.trajectories):
                 label = traj.label if len(own) == 1 else f"{series.name} ({traj.label})"
