@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from psvrl.files import atomic_path
-from psvrl.tasks import TASKS, get_task
+from psvrl.tasks import task_part
 
 __all__ = [
     "SHARED_COLOR",
@@ -51,6 +51,7 @@ __all__ = [
     "get_recording_spec",
     "read_recording",
     "record_episodes",
+    "series_values",
     "state_values",
     "table_markdown",
 ]
@@ -171,11 +172,7 @@ class RecordingSpec:
 
 def get_recording_spec(task_name: str) -> RecordingSpec:
     """The recording spec of task ``task_name`` (its ``TaskSpec.recording``)."""
-    spec = get_task(task_name).recording
-    if spec is None:
-        with_one = sorted(name for name, t in TASKS.items() if t.recording is not None)
-        raise ValueError(f"task {task_name!r} has no recording spec; tasks with one: {with_one}")
-    return spec
+    return task_part(task_name, "recording", "recording spec")
 
 
 def table_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:
@@ -205,8 +202,8 @@ def state_values(episode: Any, key: tuple[str, ...]) -> np.ndarray:
     return np.concatenate([first.numpy(), rest.numpy()], 0).astype(np.float64)
 
 
-def _series_values(episode: Any, series: Series) -> tuple[np.ndarray, int]:
-    """``(values, first_step)`` of ``series`` in a ``[T]`` rollout."""
+def series_values(episode: Any, series: Series) -> tuple[np.ndarray, int]:
+    """``(values, first_step)`` of ``series`` in a ``[T]`` rollout: float64, as recorded (``psvrl.report`` reads run episodes by it)."""
     if series.timing == "state":
         values, first = state_values(episode, series.key), 0
     elif series.timing == "input":
@@ -373,7 +370,7 @@ def _write_recording(
             owners = agents[:1] if series.shared else agents
             reference = None
             for agent in agents:
-                values, first = _series_values(per_agent[agent][k], series)
+                values, first = series_values(per_agent[agent][k], series)
                 if series.shared:
                     if reference is None:
                         reference = values

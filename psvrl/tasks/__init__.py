@@ -22,7 +22,7 @@ from typing import Any
 
 from psvrl.registry import Registry
 
-__all__ = ["TASKS", "TASK_MODULES", "TaskSpec", "get_task", "register_task", "task_of_env"]
+__all__ = ["TASKS", "TASK_MODULES", "TaskSpec", "get_task", "register_task", "task_of_env", "task_part"]
 
 # The modules that register a task, one line each.
 TASK_MODULES = (
@@ -81,6 +81,14 @@ class TaskSpec:
         train_stats: extra columns of ``metrics.csv``, ``(name, fn)`` pairs with
             ``fn(batch) -> float`` of each collected batch (e.g. the share of its steps in
             coerced learning's first phase); written on every row of the batch's episodes.
+        comparison: what ``psvrl.compare`` tabulates (a :class:`psvrl.tables.ComparisonSpec`:
+            its columns, tracked outputs, published rows, default process shift, extra
+            per-rollout analyses); None: the task cannot be compared.
+        report: what ``psvrl.report`` draws and tabulates (a :class:`psvrl.tables.ReportSpec`:
+            the servo figure's panels of ``recording``, the metrics table's columns, the
+            metrics of recorded series); None: the task cannot be reported.
+        cohort: what ``psvrl.cohort`` tabulates besides the training figures (a
+            :class:`psvrl.tables.CohortSpec`); None: the training figures alone.
     """
 
     name: str
@@ -100,6 +108,9 @@ class TaskSpec:
     validation_env: Callable[..., Any] | None = None
     train_overrides: Mapping[str, str] = field(default_factory=dict)
     train_stats: tuple[tuple[str, Callable[[Any], float]], ...] = ()
+    comparison: Any = None
+    report: Any = None
+    cohort: Any = None
 
     def baseline(self, name: str) -> Baseline:
         """The baseline controller ``name``; a ValueError names this task's baselines."""
@@ -126,6 +137,16 @@ def register_task(spec: TaskSpec) -> None:
 def get_task(name: str) -> TaskSpec:
     """The task ``name``; a ValueError names the registered tasks."""
     return TASKS.get_entry(name)
+
+
+def task_part(task_name: str, part: str, what: str) -> Any:
+    """``get_task(task_name).<part>`` (``"recording"``, ``"comparison"``, ...); where the task
+    declares none, a ValueError names ``what`` it lacks and the tasks that have one."""
+    value = getattr(get_task(task_name), part)
+    if value is None:
+        with_one = sorted(name for name, t in TASKS.items() if getattr(t, part) is not None)
+        raise ValueError(f"task {task_name!r} has no {what}; tasks with one: {with_one}")
+    return value
 
 
 def task_of_env(env: Any) -> TaskSpec:

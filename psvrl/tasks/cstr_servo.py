@@ -13,7 +13,10 @@ setpoint schedule on the low-conversion branch, ``C_A`` in 0.85-0.92 mol/L (``T_
 * baselines: ``pi``, a velocity-form PI tuned by the SIMC rules from a step response of the
   plant at the nominal point (:func:`simc_gains`);
 * actor extras: ``T_c`` as the actuator (``model.head=target``) and the PI's one loop (``residual_pi``, ``scheduled_pi``);
-* recording: ``C_A`` against its setpoint, ``T``, ``T_c``, moves and rewards.
+* recording: ``C_A`` against its setpoint, ``T``, ``T_c``, moves and rewards;
+* tables: the columns of ``psvrl.compare``, ``psvrl.report`` and ``psvrl.cohort``
+  (:data:`CSTR_COMPARISON`, :data:`CSTR_REPORT`, :data:`CSTR_COHORT`), no published
+  numbers, no default process shift.
 
 It ships no policy.
 """
@@ -25,6 +28,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
@@ -36,10 +40,14 @@ from psvrl.envs.plants.cstr import CSTRParams, rk4_step, steady_state_of_concent
 from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError
 from psvrl.modules.models import LoopGains
 from psvrl.recording import Constraint, Plot, RecordingSpec, Series
+from psvrl.tables import CohortSpec, Column, ComparisonSpec, ReportSpec, TrackedOutput
 from psvrl.tasks import TaskSpec, register_task
 
 __all__ = [
+    "CSTR_COHORT",
+    "CSTR_COMPARISON",
     "CSTR_RECORDING",
+    "CSTR_REPORT",
     "STANDARD_CSTR_SCHEDULE",
     "CSTREnv",
     "CSTRPIPolicy",
@@ -452,6 +460,32 @@ CSTR_RECORDING = RecordingSpec(
 )
 
 
+# ---------------------------------------------------------------------- tables (compare, report)
+def cstr_series_metrics(series: Mapping[str, np.ndarray]) -> dict:
+    """:func:`cstr_metrics` of one episode's recorded series (float64, by :data:`CSTR_RECORDING`'s paths)."""
+    error = series["setpoint/c_a"] - series["concentration/c_a"][1:]
+    return {
+        "mse": float(np.mean(error**2)),
+        "iae": float(np.abs(error).sum()),
+        "tc_var": float(np.var(series["coolant/tc"][1:], ddof=1)),
+        "episode_return": float(series["reward"].sum()),
+    }
+
+
+_CSTR_COLUMNS = (
+    Column("C_A MSE [mol²/L²]", ("mse",), ".3e"),
+    Column("C_A IAE [mol/L]", ("iae",), ".4f"),
+    Column("T_c variance [K²]", ("tc_var",), ".4f"),
+    Column("return", ("episode_return",), ".1f"),
+)
+CSTR_COMPARISON = ComparisonSpec(columns=_CSTR_COLUMNS, outputs=(TrackedOutput("C_A", ("mse",), "mol²/L²", ".3e"),))
+# the first recording column: C_A against its setpoint, T_c and its limits, T
+CSTR_REPORT = ReportSpec(
+    columns=_CSTR_COLUMNS, series_metrics=cstr_series_metrics, grid_columns=3, time_unit=("min", 60.0)
+)
+CSTR_COHORT = CohortSpec(summary=(Column("C_A MSE [mol²/L²]", ("mse",), ".2e"),))  # no published cohort study
+
+
 register_task(
     TaskSpec(
         name="cstr_servo",
@@ -464,5 +498,8 @@ register_task(
         actor_kwargs=actor_kwargs,
         recording=CSTR_RECORDING,
         base_env_type=CSTREnv,
+        comparison=CSTR_COMPARISON,
+        report=CSTR_REPORT,
+        cohort=CSTR_COHORT,
     )
 )
