@@ -46,7 +46,7 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
         cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
     Experiment(cfg, run, callbacks=[]).run()
     config = (run / "config.yaml").read_text()
-    assert "name: coerced" in config and "head: move" in config  # the task's train_overrides
+    assert "name: coerced" in config and "head: scheduled_pi" in config  # the task's train_overrides
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 4 * 3  # 4 copies x 3 episodes of 10 h
     # loss_bc is logged with its weight, which falls linearly to 0 at the end of phase 1:
