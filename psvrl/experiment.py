@@ -274,7 +274,10 @@ class Experiment:
                 "pass the checkpoint's model settings (model=NAME, model.KEY=VALUE)"
             )
         entries = checkpoint_groups(checkpoint)
-        if len(entries) == 1 and len(self.learners) == 1:  # one agent: whatever its group is called
+        # one agent of a one-group task: whatever its group is called; where the task has several
+        # groups (some acting by a controller), by name only, or the interface agent of a PSV
+        # checkpoint would load into the sanding agent
+        if len(entries) == 1 and len(self.learners) == 1 and len(self.groups) == 1:
             pairs = [(next(iter(self.learners.values())), next(iter(entries.values())))]
         else:  # each group takes the entry of its name (a group's checkpoint loads alone)
             pairs = [(self.learners[name], entry) for name, entry in entries.items() if name in self.learners]

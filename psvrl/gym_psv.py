@@ -47,6 +47,13 @@ class _PSVCopies:
 
     def __init__(self, task: dict, num_envs: int, seed: int) -> None:
         env = make_psv_env(task, num_envs=num_envs, seed=seed)
+        if env.psv_controls["interface"] != "agent" or env.psv_controls["density"] == "agent":
+            raise ValueError(
+                f"the gymnasium PSV env is the interface agent's alone; task.density_control="
+                f"{env.psv_controls['density']!r}, task.interface_control={env.psv_controls['interface']!r} "
+                "make other agent groups (use the TorchRL env, psvrl.envs.psv_factory.make_psv_env): allowed here "
+                "are density_control=pi|off with interface_control=agent"
+            )
         self.env, self.base = env, env.base_env
         self.n, self.batched = max(num_envs, 1), num_envs > 0
         counter = [t for t in env.transform if isinstance(t, StepCounter)][0]

@@ -15,7 +15,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import TransformedEnv
 
-from psvrl.checkpoint import CheckpointError, checkpoint_groups, group_entry, load_checkpoint
+from psvrl.checkpoint import DEFAULT_GROUP, CheckpointError, checkpoint_groups, group_entry, load_checkpoint
 from psvrl.config import ModelConfig
 from psvrl.groups import compose_policy, rekey_actor, task_groups
 from psvrl.modules import make_actor
@@ -160,8 +160,16 @@ def load_task_checkpoint(spec: str, task_name: str, what: str = "policy") -> dic
 
 
 def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
-    """The task keys a checkpoint fixes (its observation layout), or {} for a baseline of the task."""
-    if _is_baseline(get_task(task_name), spec):
+    """The task keys a checkpoint fixes, or {} for a baseline of the task: its observation
+    layout and, where its agent groups are not the single default one, the task's
+    ``TaskSpec.group_keys`` (which decide the groups, e.g. the PSV's ``density_control``)."""
+    task_spec = get_task(task_name)
+    if _is_baseline(task_spec, spec):
         return {}
-    return {"observation": load_task_checkpoint(spec, task_name)["task"]["observation"]}
+    checkpoint = load_task_checkpoint(spec, task_name)
+    saved = checkpoint["task"]
+    overrides = {"observation": saved["observation"]}
+    if sorted(checkpoint_groups(checkpoint)) != [DEFAULT_GROUP]:
+        overrides.update({key: saved[key] for key in task_spec.group_keys if key in saved})
+    return overrides
 

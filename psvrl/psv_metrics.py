@@ -97,7 +97,14 @@ def psv_metrics(
           cut so that F_f >= 0.
         * ``violations``: hours with the interface below / above its limits (by more than
           ``resolution``) at any minute, and with the tailings density above the sanding threshold at any minute.
-        * ``episode_return``, ``hours``.
+        * ``episode_return``, ``hours``. With the sanding agent (``task.density_control=agent``)
+          ``episode_return`` is the sum of both agents' returns (validation picks ``best.pt``
+          by it, as the training log's ``return`` sums the groups), and ``sanding`` holds the
+          sanding agent's own figures: ``episode_return`` (eq 4.51's rewards summed),
+          ``active_hours`` (hours in which its move applied: the density above its setpoint at
+          the hour's start), ``mean_abs_density_error`` (kg/m^3, |rho_t - rho_tSP| at the end
+          of each hour) and ``ft_max`` (m^3/s, the highest effective F_t); ``interface_return``
+          is the interface agent's.
     """
     m, nxt = rollout["next", "measurement"], rollout["next"]
     error = (m["interface"] - rollout["setpoint", "interface"])[..., 0].double()
@@ -119,7 +126,7 @@ def psv_metrics(
     def hours_where(mask: torch.Tensor) -> float:
         return mean(mask[..., 0].double().sum(-1))
 
-    return {
+    result = {
         "interface": {
             "mse": mean((error**2).mean(-1)),
             "iae": mean(error.abs().sum(-1)),
@@ -152,6 +159,17 @@ def psv_metrics(
         "episode_return": mean(nxt["reward"][..., 0].sum(-1)),
         "hours": int(hours),
     }
+    if ("sanding", "reward") in nxt.keys(True):  # the sanding agent group (density_control=agent)
+        sanding_return = _per_episode(nxt["sanding", "reward"])
+        result["interface_return"] = result["episode_return"]
+        result["episode_return"] = mean(nxt["reward"][..., 0].double().sum(-1) + sanding_return)
+        result["sanding"] = {
+            "episode_return": mean(sanding_return),
+            "active_hours": hours_where(rollout["sanding", "active"]),
+            "mean_abs_density_error": mean(nxt["sanding", "density_error"][..., 0].abs().mean(-1)),
+            "ft_max": float(nxt["plant", "F_t"].double().amax()),
+        }
+    return result
 
 
 def format_psv_table(result: dict) -> str:
@@ -171,6 +189,15 @@ def format_psv_table(result: dict) -> str:
         ("hours interface low / high", f"{v['interface_low']:g} / {v['interface_high']:g}"),
         ("hours over the sanding threshold", f"{v['sanding']:g}"),
     ]
+    if "sanding" in result:
+        sd = result["sanding"]
+        rows += [
+            ("sanding agent: hours active", f"{sd['active_hours']:g}"),
+            ("sanding agent: mean abs density error [kg/m^3]", f"{sd['mean_abs_density_error']:.2f}"),
+            ("sanding agent: max F_t [m^3/s]", f"{sd['ft_max']:.4f}"),
+            ("sanding agent: return (eq 4.51)", f"{sd['episode_return']:.2f}"),
+            ("interface agent: return (eq 4.37)", f"{result['interface_return']:.2f}"),
+        ]
     lines = ["| quantity | value |", "|---|---:|", *(f"| {name} | {value} |" for name, value in rows)]
     lines.append(f"episode return: {result['episode_return']:.2f} over {result['hours']} h")
     return "\n".join(lines)

@@ -20,7 +20,7 @@ initial: nominal           # nominal | random
 ore: constant              # constant | noise (§4.4.2) | FILE.csv
 ore_noise: 0.3             # ±30 % of the ore's bitumen volume fraction (eq 4.12, §4.4.2)
 ore_hold: hour             # minute | hour | 2h (lab sample): how long a noise draw holds
-density_control: pi        # pi (sanding PI on F_t inside the env) | off
+density_control: pi        # pi (sanding PI on F_t inside the env) | agent (agent group psv_sanding) | off
 density_setpoint: 1460.0   # kg/m^3, under the 1480 threshold of §4.4.4
 action_scale: 0.2          # |dF_m| per hour at |action| = 1, fraction of F_m-bar
 middlings_bound: 0.2       # eq 4.33
@@ -34,3 +34,7 @@ coerce:                    # coerced learning (§4.3.5, eqs 4.52-4.53), training
   band: expert             # expert: |a - a_C| < 0.05 |a_C| | range: < 0.05 A
   outside: agent           # agent: eq 4.52 as printed | clip: clipped into the band
   cc: -2.0                 # eq 4.53: reward cc / (A - |a_C - a|), A = 2 (the action range)
+interface_control: agent   # agent (the interface agent moves F_m) | pi (the interface PI: train the sanding agent alone)
+sanding:                   # the sanding agent, density_control=agent (§4.4.4, eqs 4.45-4.51)
+  action_scale: 0.1        # |dF_t| per hour at |action| = 1, fraction of F_t-bar (eq 4.49 bounds ±20 %)
+  observation: markov      # thesis (eq 4.45) | markov (+ the held F_t, the hour's density change)

@@ -55,6 +55,8 @@ from psvrl.envs.plants.psv import (
 
 __all__ = [
     "ClosedLoopTrace",
+    "SANDING_EXPERT_KEY",
+    "PSVDensityExpert",
     "PSVDensityLoop",
     "PSVDensityLoopInit",
     "PSVInterfaceExpert",
@@ -62,6 +64,7 @@ __all__ = [
     "PSVPIController",
     "PSVPIGains",
     "PSVPIState",
+    "PSVSandingPIPolicy",
     "closed_loop",
     "interface_move",
 ]
@@ -396,4 +399,60 @@ class PSVInterfacePIPolicy(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set("action", tensordict.get(("expert", "action")).clone())
+        return tensordict
+
+
+# where the sanding agent group's expert move lives: beside its action ("sanding", "action"),
+# at the group's ``algo.bc.expert_key`` ("expert.action"), so algo=coerced's loss_bc finds it
+SANDING_EXPERT_KEY = ("sanding", "expert", "action")
+
+
+class PSVDensityExpert(TensorDictModuleBase):
+    """The density PI's move, normalised like the sanding agent's action: ``("sanding", "expert", "action")``.
+
+    :meth:`PSVPIController.tailings_flow` (the loop of :class:`PSVDensityLoop`, limit mode by
+    default) on the new observation and the previous one (``("previous", ...)`` from
+    :class:`~psvrl.envs.transforms.ControllerInLoop`; at reset the present values, so there is
+    no kick, as :class:`PSVDensityLoopInit` does), as the move ``(F_t,new - F_t) / action_flow``
+    clipped to [-1, 1]. Played through the sanding agent's gate
+    (:class:`~psvrl.envs.transforms.LimitingAction`, open above the density setpoint) it is
+    the density loop of ``density_control=pi`` again, to round-off, as long as the loop's
+    moves stay within ``action_flow`` per hour (``tests/envs/test_psv_sanding.py``).
+
+    Args:
+        nominal_tailings_flow: F_t-bar (m^3/s).
+        gains: the density gains and mode of :class:`PSVPIGains`.
+        action_flow: |dF_t| (m^3/s) of a move ``|a| = 1``.
+    """
+
+    in_keys = [
+        ("measurement", "tailings_density"),
+        ("setpoint", "tailings_density"),
+        ("previous", "measurement", "tailings_density"),
+        ("previous", "setpoint", "tailings_density"),
+        ("plant", "F_t"),
+    ]
+    out_keys = [SANDING_EXPERT_KEY]
+
+    def __init__(self, nominal_tailings_flow: float, gains: PSVPIGains, action_flow: float) -> None:
+        super().__init__()
+        self.controller = PSVPIController(1.0, nominal_tailings_flow, gains)
+        self.action_flow = float(action_flow)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        density, setpoint, previous_density, previous_setpoint, f_t = (tensordict.get(k) for k in self.in_keys)
+        f_new = self.controller.tailings_flow(density - setpoint, previous_density - previous_setpoint, f_t)
+        tensordict.set(SANDING_EXPERT_KEY, ((f_new - f_t) / self.action_flow).clamp(-1.0, 1.0))
+        return tensordict
+
+
+class PSVSandingPIPolicy(TensorDictModuleBase):
+    """The density PI as the sanding agent group's policy: plays ``("sanding", "expert", "action")``
+    (:class:`PSVDensityExpert`) as ``("sanding", "action")`` (``task.density_control=agent``)."""
+
+    in_keys = [SANDING_EXPERT_KEY]
+    out_keys = [("sanding", "action")]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(("sanding", "action"), tensordict.get(SANDING_EXPERT_KEY).clone())
         return tensordict

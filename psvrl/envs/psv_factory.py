@@ -25,7 +25,14 @@ from torchrl.data import Bounded, Unbounded
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, Transform, TransformedEnv
 
 from psvrl.config import as_dict, check_choice, check_spread
-from psvrl.controllers.psv_pi import PSVDensityLoop, PSVDensityLoopInit, PSVInterfaceExpert, PSVPIGains
+from psvrl.controllers.psv_pi import (
+    SANDING_EXPERT_KEY,
+    PSVDensityExpert,
+    PSVDensityLoop,
+    PSVDensityLoopInit,
+    PSVInterfaceExpert,
+    PSVPIGains,
+)
 from psvrl.envs.plants.psv import PSVParams
 from psvrl.envs.psv import (
     PSV_STANDARD_SCHEDULE,
@@ -36,21 +43,26 @@ from psvrl.envs.psv import (
     read_level_schedule_csv,
 )
 from psvrl.envs.transforms import (
+    AbsErrorReward,
     ActionPenalty,
     Aggregate,
     CoercedAction,
     ControllerInLoop,
     IncrementalAction,
+    LimitingAction,
     MultiRateHold,
     StepChange,
     TrackingError,
 )
-from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVTaskConfig
+from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVSandingConfig, PSVTaskConfig
 
 __all__ = [
+    "DENSITY_CONTROLS",
+    "INTERFACE_CONTROLS",
     "PSV_CRITIC_OBSERVATIONS",
     "PSV_ENV_ROLES",
     "PSV_OBSERVATIONS",
+    "SANDING_OBSERVATIONS",
     "make_psv_env",
     "make_psv_hour_env",
     "make_psv_train_env",
@@ -63,6 +75,9 @@ __all__ = [
 ]
 
 PSV_ENV_ROLES = ("evaluate", "validate", "train")  # make_psv_env(role=...)
+# who moves F_t (task.density_control) and F_m (task.interface_control)
+DENSITY_CONTROLS = ("pi", "agent", "off")
+INTERFACE_CONTROLS = ("agent", "pi")
 
 # Which named keys make up the flat actor input "observation".
 PSV_OBSERVATIONS: dict[str, list] = {
@@ -75,6 +90,18 @@ PSV_OBSERVATIONS: dict[str, list] = {
         ("setpoint", "interface"),
         ("plant", "F_m"),
         ("measurement", "interface_change"),
+    ],
+}
+# The sanding agent's flat input ("sanding", "observation"), task.sanding.observation.
+SANDING_OBSERVATIONS: dict[str, list] = {
+    "thesis": [("measurement", "tailings_density"), ("setpoint", "tailings_density")],  # eq 4.45
+    # eq 4.45 + the held F_t and the last hour's density change: the action moves F_t, so, as
+    # for the interface agent, [rho_t, rho_tSP] alone does not fix the next density
+    "markov": [
+        ("measurement", "tailings_density"),
+        ("setpoint", "tailings_density"),
+        ("plant", "F_t"),
+        ("measurement", "tailings_density_change"),
     ],
 }
 # The critic's input: the actor's, or eq 4.34's [dI] alone (written as "critic_observation").
@@ -125,6 +152,9 @@ def _resolve_setpoints(spec: str) -> str | tuple:
     return tuple(read_level_schedule_csv(path))
 
 
+SANDING_DENSITY_SCALE = 20.0  # kg/m^3 of density per unit of the sanding agent's normalised input
+
+
 def psv_observation_norm(keys: list, task: Mapping, nominal_middlings_flow: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Fixed loc/scale from the physical ranges: the setpoint range and the eq 4.33 F_m range map to ±2."""
     low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
@@ -135,6 +165,15 @@ def psv_observation_norm(keys: list, task: Mapping, nominal_middlings_flow: floa
             bound = float(task["middlings_bound"])  # eq 4.33
             loc.append(nominal_middlings_flow)
             scale.append(2 * bound * nominal_middlings_flow / 4)
+        elif key == ("plant", "F_t"):  # eq 4.49's ±20 % range -> ±2
+            loc.append(float(psv_plant_params(task).tailings_flow))
+            scale.append(2 * float(PSVPIGains().bound) * float(psv_plant_params(task).tailings_flow) / 4)
+        elif key[-1] == "tailings_density":  # density and its setpoint: 20 kg/m^3 (the setpoint's margin) -> 1
+            loc.append(float(task["density_setpoint"]))
+            scale.append(SANDING_DENSITY_SCALE)
+        elif key[-1] == "tailings_density_change":
+            loc.append(0.0)
+            scale.append(SANDING_DENSITY_SCALE)
         elif key[-1] in ("interface_change", "interface_error"):
             loc.append(0.0)
             scale.append(half)  # a quarter of the range -> 1
@@ -177,6 +216,9 @@ def make_psv_env(
         raise ValueError(f"task.episode_hours / task.train_episode_hours={hours!r} must be >= 1")
     check_choice(task, "observation", PSV_OBSERVATIONS)
     check_choice(task, "critic_observation", PSV_CRITIC_OBSERVATIONS)
+    check_choice(task, "density_control", DENSITY_CONTROLS)
+    check_choice(task, "interface_control", INTERFACE_CONTROLS)
+    sanding = psv_sanding_config(task)
     params = psv_plant_params(task)
     spread = check_spread(task)
     copies = psv_spread_params(params, num_envs, spread, seed) if spread > 0 and num_envs else None
@@ -205,8 +247,10 @@ def make_psv_env(
         density_control=task["density_control"],
         action_scale=float(task["action_scale"]),
         reward_lambda=float(task["reward_lambda"]),
-        coerce=as_dict(task.get("coerce") or {}),
+        # the interface PI in the interface's place (interface_control=pi) is never coerced
+        coerce=as_dict(task.get("coerce") or {}) if task["interface_control"] == "agent" else {"hours": 0},
         training=role == "train",
+        sanding_scale=float(sanding["action_scale"]),
     )
     keys = PSV_OBSERVATIONS[task["observation"]]
     loc, scale = psv_observation_norm(keys, task, base.nominal_middlings_flow)
@@ -225,8 +269,43 @@ def make_psv_env(
                 loc=c_loc.to(device), scale=c_scale.to(device), in_keys=["critic_observation"], standard_normal=True
             ),
         ]
-    transforms.append(RewardSum())
-    return TransformedEnv(base, Compose(*transforms))
+    if task["density_control"] != "agent":
+        transforms.append(RewardSum())
+        return _with_controls(TransformedEnv(base, Compose(*transforms)), task)
+    # the sanding agent group's input and its own episode return (docs/psv_model.md, "The sanding agent")
+    s_keys = SANDING_OBSERVATIONS[sanding["observation"]]
+    s_loc, s_scale = psv_observation_norm(s_keys, task, base.nominal_middlings_flow)
+    transforms += [
+        CatTensors(in_keys=s_keys, out_key=SANDING_OBSERVATION, del_keys=False, sort=False),
+        ObservationNorm(loc=s_loc.to(device), scale=s_scale.to(device), in_keys=[SANDING_OBSERVATION], standard_normal=True),
+        RewardSum(in_keys=["reward"], out_keys=["episode_reward"]),
+        RewardSum(in_keys=[SANDING_REWARD], out_keys=[("sanding", "episode_reward")]),
+    ]
+    return _with_controls(TransformedEnv(base, Compose(*transforms)), task)
+
+
+def _with_controls(env: TransformedEnv, task: Mapping) -> TransformedEnv:
+    """``env.psv_controls``: who moves F_m and F_t (``task.interface_control``, ``task.density_control``),
+    which the task's agent groups are read from (:func:`psvrl.tasks.psv_interface.psv_groups`)."""
+    env.psv_controls = {"interface": task["interface_control"], "density": task["density_control"]}
+    return env
+
+
+SANDING_OBSERVATION = ("sanding", "observation")
+SANDING_REWARD = ("sanding", "reward")
+
+
+def psv_sanding_config(task: Mapping) -> dict:
+    """``task["sanding"]`` filled from :class:`PSVSandingConfig` and checked."""
+    c = {**as_dict(PSVSandingConfig()), **as_dict(task.get("sanding") or {})}
+    unknown = sorted(set(c) - {f.name for f in dataclasses.fields(PSVSandingConfig)})
+    if unknown:
+        raise ValueError(f"task.sanding: unknown key(s) {unknown}; allowed: {[f.name for f in dataclasses.fields(PSVSandingConfig)]}")
+    check_choice(c, "observation", SANDING_OBSERVATIONS, where="task.sanding")
+    scale = c["action_scale"]
+    if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0 < scale <= 0.4):
+        raise ValueError(f"task.sanding.action_scale={scale!r} must be a number in (0, 0.4] (fraction of F_t-bar per hour)")
+    return c
 
 
 def make_psv_train_env(task: Any, **kwargs: Any) -> TransformedEnv:
@@ -264,6 +343,7 @@ def psv_hour_transforms(
     reward_lambda: float = 0.0,
     coerce: Mapping | None = None,
     training: bool = False,
+    sanding_scale: float = 0.1,
 ) -> list[Transform]:
     """The transforms that make one control step (1 h, §4.3.5) of the plant env ``base``.
 
@@ -277,7 +357,13 @@ def psv_hour_transforms(
     3. The sanding loop (:class:`~psvrl.controllers.psv_pi.PSVDensityLoop`) in a
        :class:`~psvrl.envs.transforms.ControllerInLoop` before the hour: the F_t command from
        the density at the hour's start (``density_control="off"``: F_t held), its previous
-       error carried as ``("controller", "density_error")``.
+       error carried as ``("controller", "density_error")``. With ``density_control="agent"``
+       the sanding agent's move instead (:class:`~psvrl.envs.transforms.LimitingAction` on
+       ``("sanding", "action")``, eqs 4.47-4.49, applied only while the density is above its
+       setpoint, §4.4.4), and after the step its density change, error ``("sanding",
+       "density_error")`` (eq 4.51's Δρ_t), reward ``("sanding", "reward")`` (eq 4.51) and the
+       density PI's move ``("sanding", "expert", "action")``
+       (:class:`~psvrl.controllers.psv_pi.PSVDensityExpert`).
     4. :class:`~psvrl.envs.transforms.IncrementalAction`: the agent's ``"action"`` moves F_m
        (eqs 4.31-4.33: ``F_m <- clip(F_m + a action_scale F_m_bar, (1 ± bound) F_m_bar)``).
     5. :class:`~psvrl.envs.transforms.StepChange` (the hour's interface change) and
@@ -296,16 +382,19 @@ def psv_hour_transforms(
 
     Args:
         base: the plant env.
-        density_control: ``"pi"`` (the sanding PI on F_t) or ``"off"`` (F_t held at F_t_bar).
+        density_control: ``"pi"`` (the sanding PI on F_t), ``"agent"`` (the sanding agent's
+            move, step 3) or ``"off"`` (F_t held at F_t_bar).
         pi_gains: gains of both PI loops (the density loop and the expert's interface loop).
         action_scale: |dF_m| per hour at |a| = 1, as a fraction of F_m_bar (the thesis does
             not state it; 0.2 lets one move cross half the eq 4.33 range).
         reward_lambda: weight of the move penalty (0: eq 4.37 as printed).
         coerce: the ``task.coerce`` settings (:class:`~psvrl.tasks.psv_interface_schema.PSVCoerceConfig`).
         training: whether the coercion is active for its ``hours`` (only training envs).
+        sanding_scale: |dF_t| per hour at |a| = 1 of the sanding agent, fraction of F_t_bar.
     """
     for name, value, ok in (
-        ("density_control", density_control, density_control in ("pi", "off")),
+        ("density_control", density_control, density_control in DENSITY_CONTROLS),
+        ("sanding_scale", sanding_scale, sanding_scale > 0),
         ("action_scale", action_scale, action_scale > 0),
         ("reward_lambda", reward_lambda, reward_lambda >= 0),
     ):
@@ -316,16 +405,26 @@ def psv_hour_transforms(
     action_flow = float(action_scale) * base.nominal_middlings_flow  # m^3/s at |a| = 1
     shape, dtype, device = (*base.batch_size, 1), base.dtype_, base.device
     m = "measurement"
-    transforms: list[Transform] = [
-        MultiRateHold(steps, PSV_HOUR_AGGREGATES),
-        FeedCut(steps),
-        ControllerInLoop(
+    sanding_flow = float(sanding_scale) * base.nominal_tailings_flow  # m^3/s at |a| = 1
+    if density_control == "agent":  # the sanding agent, eqs 4.47-4.49, active above its setpoint (§4.4.4)
+        density_loop: Transform = LimitingAction(
+            ("sanding", "action"), ("command", "F_t"), ("plant", "F_t"),
+            scale=sanding_flow, low=base.tailings_bounds[0], high=base.tailings_bounds[1],
+            measured_key=(m, "tailings_density"), limit_key=("setpoint", "tailings_density"),
+            rest=base.nominal_tailings_flow, active_key=("sanding", "active"),
+        )  # fmt: skip
+    else:
+        density_loop = ControllerInLoop(
             PSVDensityLoop(base.nominal_tailings_flow, gains, active=density_control == "pi"),
             when="before_step",
             memory=[("controller", "density_error")],
             init=PSVDensityLoopInit(),
             specs={("controller", "density_error"): Unbounded(shape=shape, dtype=dtype, device=device)},
-        ),
+        )
+    transforms: list[Transform] = [
+        MultiRateHold(steps, PSV_HOUR_AGGREGATES),
+        FeedCut(steps),
+        density_loop,
         IncrementalAction("action", ("command", "F_m"), ("plant", "F_m"), scale=action_flow, low=base.middlings_bounds[0], high=base.middlings_bounds[1]),
         StepChange([(m, "interface")], [(m, "interface_change")]),
         RecoveryWindow(),
@@ -337,6 +436,18 @@ def psv_hour_transforms(
             specs={("expert", "action"): Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device)},
         ),
     ]
+    if density_control == "agent":
+        transforms += [
+            StepChange([(m, "tailings_density")], [(m, "tailings_density_change")]),
+            TrackingError(("setpoint", "tailings_density"), (m, "tailings_density"), ("sanding", "density_error"), components=None, measured_minus_setpoint=True),
+            AbsErrorReward(("sanding", "density_error"), ("sanding", "reward")),  # eq 4.51
+            ControllerInLoop(
+                PSVDensityExpert(base.nominal_tailings_flow, gains, sanding_flow),
+                when="after_step",
+                previous=[(m, "tailings_density"), ("setpoint", "tailings_density")],
+                specs={SANDING_EXPERT_KEY: Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device)},
+            ),
+        ]
     if reward_lambda > 0:
         transforms.append(ActionPenalty(reward_lambda))
     transforms.append(psv_coercion(coerce, training))

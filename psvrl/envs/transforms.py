@@ -20,7 +20,10 @@ size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
   after each step and reset (on the new observation, e.g. an expert's action). The keys it
   supplies leave the action spec; the ones it writes join the observation spec.
 * :class:`IncrementalAction`: an action that moves a held command (``u <- clip(u + a s)``),
-  the incremental actions of thesis eqs 3.13 and 4.31-4.33.
+  the incremental actions of thesis eqs 3.13 and 4.31-4.33; :class:`LimitingAction`: one that
+  acts only while a measurement is above its limit and otherwise may only return the command
+  to its rest value (the sanding agent's eqs 4.47-4.49 with §4.4.4's activation);
+  :class:`AbsErrorReward`: ``-|error|`` as a reward entry of its own (a second agent's).
 * :class:`StepChange`: the change of a key over the step (zero at reset);
   :class:`ActionPenalty`: a move penalty on the reward.
 * :class:`CoercedAction`: the demultiplexer of coerced learning (thesis eqs 4.52-4.53): for
@@ -41,12 +44,13 @@ from typing import Protocol, runtime_checkable
 import torch
 from tensordict import TensorDictBase, unravel_key
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
 __all__ = [
     "AGGREGATIONS",
     "COERCE_BANDS",
+    "AbsErrorReward",
     "COERCE_OUTSIDE",
     "ActionPenalty",
     "Aggregate",
@@ -55,6 +59,7 @@ __all__ = [
     "ErrorIntegral",
     "IncrementalAction",
     "InnerStepper",
+    "LimitingAction",
     "MultiRateHold",
     "PreviousError",
     "SchedulePreview",
@@ -516,6 +521,86 @@ class IncrementalAction(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return tensordict
+
+
+class LimitingAction(IncrementalAction):
+    """An incremental action that acts only while ``measured > limit``; otherwise the command returns.
+
+    The gate is read from the step's input (the state the agent decided on). Where it is open,
+    ``command = clip(held + clip(a, -1, 1) scale, low, high)`` (:class:`IncrementalAction`);
+    where it is shut, the command may only move toward ``rest`` and not past it:
+    ``command = clip(held + clip(a, -1, 1) scale, min(held, rest), max(held, rest))``, so an
+    agent that has raised it can bring it back, and a command at rest stays there whatever the
+    action. ``active_key`` (bool) is written into every step's output and every reset: whether
+    the gate is open for the coming step (so the agent sees it, and a rollout shows, step by
+    step, where its moves applied).
+
+    Args:
+        action_key, command_key, held_key, scale, low, high: as :class:`IncrementalAction`.
+        measured_key, limit_key: observation keys; the gate is open where measured > limit.
+        rest: the command's value while the gate is shut and the agent has let it return.
+        active_key: where the gate is written.
+    """
+
+    def __init__(
+        self, action_key, command_key, held_key, *, scale: float, low: float, high: float,
+        measured_key, limit_key, rest: float, active_key,
+    ) -> None:  # fmt: skip
+        super().__init__(action_key, command_key, held_key, scale=scale, low=low, high=high)
+        if not low <= rest <= high:
+            raise ValueError(f"LimitingAction: rest={rest!r} must lie in [{low!r}, {high!r}]")
+        self.measured_key, self.limit_key = _key(measured_key), _key(limit_key)
+        self.rest, self.active_key = float(rest), _key(active_key)
+
+    def gate(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """Where the action applies: ``measured > limit`` (bool, shaped like the measurement)."""
+        return tensordict.get(self.measured_key) > tensordict.get(self.limit_key)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        held = tensordict.get(self.held_key)
+        moved = held + tensordict.get(self.action_key).clamp(-1.0, 1.0) * self.scale
+        rest = torch.full_like(held, self.rest)
+        returning = torch.minimum(torch.maximum(moved, torch.minimum(held, rest)), torch.maximum(held, rest))
+        command = torch.where(self.gate(tensordict), moved.clamp(self.low, self.high), returning)
+        tensordict.set(self.command_key, command)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(self.active_key, self.gate(next_tensordict))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        tensordict_reset.set(self.active_key, self.gate(tensordict_reset))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        measured = observation_spec[self.measured_key]
+        observation_spec[self.active_key] = Categorical(2, shape=measured.shape, dtype=torch.bool, device=measured.device)
+        return observation_spec
+
+
+class AbsErrorReward(Transform):
+    """``reward_key = -|error_key|`` (summed over the last dimension), a reward entry of its own.
+
+    The reward of an agent group other than the root one (e.g. ``("sanding", "reward")``, eq
+    4.51): it joins the reward spec beside the env's ``"reward"``, which it leaves as it is.
+    """
+
+    def __init__(self, error_key, reward_key) -> None:
+        super().__init__(in_keys=[], out_keys=[])
+        self.error_key, self.reward_key = _key(error_key), _key(reward_key)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(self.reward_key, -next_tensordict.get(self.error_key).abs().sum(-1, keepdim=True))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        like = reward_spec[next(iter(reward_spec.keys(True, True)))]  # the env's own reward: shape, dtype
+        reward_spec[self.reward_key] = Unbounded(shape=like.shape, dtype=like.dtype, device=like.device)
+        return reward_spec
 
 
 class ActionPenalty(Transform):

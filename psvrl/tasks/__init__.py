@@ -78,6 +78,10 @@ class TaskSpec:
         groups: ``groups(env) -> tuple[psvrl.groups.AgentGroup, ...]``, its agents: which keys
             each actor reads and writes, which run by a controller; None: one root-keyed
             group (:func:`psvrl.groups.default_groups`), the single-agent case.
+        group_keys: the task keys that decide its agent groups (e.g. who moves which input);
+            a checkpoint whose groups are not the single default one fixes them when it is
+            evaluated (:func:`psvrl.policies.checkpoint_task_overrides`), as it fixes
+            ``task.observation``.
     """
 
     name: str
@@ -93,6 +97,7 @@ class TaskSpec:
     trainable: bool = True
     base_env_type: type | None = None
     groups: Callable[[Any], tuple] | None = None
+    group_keys: tuple[str, ...] = ()
     train_env: Callable[..., Any] | None = None
     validation_env: Callable[..., Any] | None = None
     train_overrides: Mapping[str, str] = field(default_factory=dict)

@@ -8,6 +8,12 @@
 * recording: interface, tailings density, recovery rate, F_m, F_t and the vessel drawing
   (figures 4.8-4.12).
 
+* agent groups (:func:`psv_groups`): the interface agent, the root group ``agent`` (``"action"``,
+  ``"reward"``), alone by default; with ``task.density_control=agent`` also the sanding agent
+  ``psv_sanding`` on ``("sanding", ...)`` keys (§4.4.4, eqs 4.45-4.51), and with
+  ``task.interface_control=pi`` the interface group acts by the interface PI, so the sanding
+  agent trains alone (docs/psv_model.md, "The sanding agent").
+
 * training: ``python -m psvrl.train task=psv_interface`` trains the interface agent with
   ``model=psv`` (§4.4.1's networks), ``algo=coerced`` (A2C plus ``loss_bc`` toward the
   expert PI's move, its weight decaying over phase 1), ``collector=psv`` and
@@ -21,32 +27,78 @@ It ships no policy yet.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+from tensordict.nn import TensorDictSequential
 
-from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, PSVPIGains
+from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, PSVPIGains, PSVSandingPIPolicy
 from psvrl.envs.plants.psv import nominal_inputs
 from psvrl.envs.psv import PSVPlantEnv
 from psvrl.envs.psv_factory import (
+    SANDING_OBSERVATION,
+    SANDING_REWARD,
     make_psv_env,
     make_psv_train_env,
     make_psv_validation_env,
     psv_pi_gains,
     psv_plant_params,
 )
+from psvrl.groups import AgentGroup, default_groups
 from psvrl.psv_metrics import format_psv_table, psv_metrics
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
-__all__ = ["PSV_ENVELOPE", "PSV_RECORDING", "PSV_SANDING_THRESHOLD"]
+__all__ = ["PSV_ENVELOPE", "PSV_RECORDING", "PSV_SANDING_GROUP", "PSV_SANDING_THRESHOLD", "psv_groups"]
 
 
 def _pi(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
-    """The env's interface PI (its gains: those of the env's expert) as the policy."""
-    return env, PSVInterfacePIPolicy(), {"policy": "pi", "gains": str(psv_pi_gains(env))}
+    """The env's interface PI (its gains: those of the env's expert) as the policy; with the
+    sanding agent's keys (``task.density_control=agent``) the density PI plays its move too."""
+    info = {"policy": "pi", "gains": str(psv_pi_gains(env))}
+    if SANDING_GROUP_ACTION in env.full_action_spec.keys(True, True):
+        return env, TensorDictSequential(PSVInterfacePIPolicy(), PSVSandingPIPolicy()), info
+    return env, PSVInterfacePIPolicy(), info
+
+
+# ---------------------------------------------------------------------- agent groups
+SANDING_GROUP_ACTION = ("sanding", "action")
+# the sanding agent (§4.3.5 "Sanding Prevention", §4.4.4): actor input eq 4.45 (+ the held F_t and
+# the density change, task.sanding.observation), its critic reads the same, reward eq 4.51;
+# the done entries are the env's (one episode clock for both agents)
+PSV_SANDING_GROUP = AgentGroup(
+    "psv_sanding",
+    observation_key=SANDING_OBSERVATION,
+    action_key=SANDING_GROUP_ACTION,
+    critic_key=SANDING_OBSERVATION,
+    reward_key=SANDING_REWARD,
+    episode_reward_key=("sanding", "episode_reward"),
+)
+
+
+def psv_groups(env: Any) -> tuple[AgentGroup, ...]:
+    """The PSV task's agent groups on ``env`` (``TaskSpec.groups``).
+
+    The interface agent is the root group ``agent`` (the single-agent case of every other
+    task, so a checkpoint of the interface agent alone loads into it by name); it acts by the
+    interface PI where ``task.interface_control=pi``. ``task.density_control=agent`` adds the
+    sanding agent ``psv_sanding`` after it: the collector's policy moves F_m first, then F_t,
+    and the env applies them in that order (docs/psv_model.md, "The sanding agent").
+    """
+    controls = getattr(env, "psv_controls", {"interface": "agent", "density": "pi"})
+    (interface,) = default_groups(env)
+    if controls["interface"] == "pi":
+        interface = dataclasses.replace(interface, controller=_interface_pi)
+    if controls["density"] != "agent":
+        return (interface,)
+    return interface, PSV_SANDING_GROUP
+
+
+def _interface_pi(env: Any) -> PSVInterfacePIPolicy:
+    return PSVInterfacePIPolicy()
 
 
 # ---------------------------------------------------------------------- recording
@@ -258,6 +310,8 @@ register_task(
         recording=PSV_RECORDING,
         trainable=True,
         base_env_type=PSVPlantEnv,
+        groups=psv_groups,
+        group_keys=("density_control", "interface_control", "sanding"),
         train_env=make_psv_train_env,
         validation_env=make_psv_validation_env,
         # what `python -m psvrl.train task=psv_interface` trains with (docs/psv_model.md, "Training")

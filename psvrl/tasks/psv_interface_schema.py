@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from psvrl.envs.plants.psv import PSVParams
 
-__all__ = ["PSVCoerceConfig", "PSVPlantConfig", "PSVTaskConfig"]
+__all__ = ["PSVCoerceConfig", "PSVPlantConfig", "PSVSandingConfig", "PSVTaskConfig"]
 
 
 def _plant_config_fields() -> list[tuple]:
@@ -51,6 +51,15 @@ class PSVCoerceConfig:
 
 
 @dataclass
+class PSVSandingConfig:
+    """The sanding agent (thesis §4.3.5 "Sanding Prevention", §4.4.4, eqs 4.45-4.51), the agent
+    group ``psv_sanding`` of ``task.density_control=agent``. See docs/psv_model.md ("The sanding agent")."""
+
+    action_scale: float = 0.1  # |dF_t| per hour at |action| = 1, fraction of F_t-bar (the thesis gives none)
+    observation: str = "markov"  # thesis (eq 4.45: rho_t, rho_tSP) | markov (+ the held F_t, the hour's density change)
+
+
+@dataclass
 class PSVTaskConfig:
     """The PSV interface-level task (thesis §4.3.5, §4.4.2). Levels in thesis metres."""
 
@@ -72,7 +81,8 @@ class PSVTaskConfig:
     ore: str = "constant"  # constant | noise (±ore_noise white noise, §4.4.2) | FILE.csv profile
     ore_noise: float = 0.3  # §4.4.2: ±30 % of the ore's nominal bitumen volume fraction (eq 4.12's alpha_b^ore)
     ore_hold: str = "hour"  # minute | hour | 2h: how long a noise draw holds (docs/psv_model.md)
-    density_control: str = "pi"  # pi (the sanding PI on F_t inside the env) | off (F_t held)
+    # pi (the sanding PI on F_t inside the env) | agent (the sanding agent group psv_sanding moves F_t) | off (F_t held)
+    density_control: str = "pi"
     density_setpoint: float = 1460.0  # kg/m^3, under the 1480 threshold of §4.4.4
     action_scale: float = 0.2  # |dF_m| per hour at |action| = 1, fraction of F_m-bar
     middlings_bound: float = 0.2  # eq 4.33: ±20 % of F_m-bar
@@ -81,3 +91,7 @@ class PSVTaskConfig:
     critic_observation: str = "actor"  # actor | thesis (eq 4.34: the interface error alone)
     param_spread: float = 0.0  # per-copy settling parameters (sizes, viscosity) x (1 ± spread), batched envs
     coerce: PSVCoerceConfig = field(default_factory=PSVCoerceConfig)  # coerced learning, training envs only
+    # who moves F_m: agent (the interface agent, the root agent group) | pi (the interface PI, as
+    # the group's controller: the sanding agent trains alone); with pi nothing is coerced
+    interface_control: str = "agent"
+    sanding: PSVSandingConfig = field(default_factory=PSVSandingConfig)  # density_control=agent
