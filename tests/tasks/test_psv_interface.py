@@ -56,3 +56,71 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
     result = json.loads((run / "eval.json").read_text())
     assert set(result["interface"]) == {"mse", "iae", "vc"} and result["hours"] == 10
     assert "heldout_random_16" in result
+
+
+def _compose(args: list[str]):
+    from hydra import compose, initialize_config_dir
+
+    from psvrl.config import register_configs
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+        return compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
+
+
+TINY = [
+    "task=psv_interface", "progress=false", "collector.envs_per_worker=4", "collector.frames_per_batch=40",
+    "collector.total_frames=80", "task.episode_hours=10", "task.train_episode_hours=10", "eval_every=0",
+    "task.steps_per_hour=12", "checkpoint.every=0", "task.density_control=agent", "task.ore=noise",
+    "task.density_setpoint=1440",  # under the tailings' 1450 kg/m^3: the sanding agent acts from the start
+]  # fmt: skip
+
+
+def test_the_sanding_agent_trains_alone_then_jointly_and_evaluates_from_its_checkpoint(tmp_path: Path) -> None:
+    """`python -m psvrl.train task=psv_interface task.density_control=agent task.interface_control=pi`
+    trains the group psv_sanding with the interface PI in the interface's place; a joint run
+    starts from that checkpoint and trains both groups; `psvrl.evaluate policy=PATH` acts with
+    both stored groups and reports the sanding agent's figures."""
+    import torch
+    from omegaconf import OmegaConf
+
+    from psvrl.checkpoint import load_checkpoint
+    from psvrl.evaluate import evaluate
+    from psvrl.experiment import Experiment
+
+    alone = tmp_path / "alone"
+    experiment = Experiment(_compose([*TINY, "task.interface_control=pi"]), alone, callbacks=[])
+    assert [g.name for g in experiment.groups] == ["agent", "psv_sanding"] and list(experiment.learners) == ["psv_sanding"]
+    start = {k: v.clone() for k, v in experiment.learners["psv_sanding"].actor.state_dict().items()}
+    experiment.run()
+    last = load_checkpoint(alone / "last.pt")
+    assert sorted(last["groups"]) == ["psv_sanding"]  # the interface PI has no weights
+    assert any(not torch.equal(v, start[k]) for k, v in last["groups"]["psv_sanding"]["actor"].items())
+    rows = list(csv.DictReader((alone / "metrics.csv").open()))
+    assert rows and all(r["loss_bc"] != "" for r in rows)  # algo=coerced: loss_bc toward the density PI's move
+    result = json.loads((alone / "eval.json").read_text())
+    assert result["sanding"]["active_hours"] > 0 and "interface_return" in result
+
+    joint = tmp_path / "joint"
+    cfg = _compose([*TINY, "algo.train_groups=[agent,psv_sanding]", f"init_policy={alone / 'best.pt'}"])
+    experiment = Experiment(cfg, joint, callbacks=[])
+    assert [learner.group.name for learner in experiment.trained] == ["agent", "psv_sanding"]
+    loaded = experiment.learners["psv_sanding"].actor.state_dict()
+    best = load_checkpoint(alone / "best.pt")["groups"]["psv_sanding"]["actor"]
+    assert all(torch.equal(loaded[k], v) for k, v in best.items())  # the sanding agent starts where it left
+    experiment.run()
+    header = (joint / "metrics.csv").read_text().splitlines()[0]
+    assert "agent/loss_objective" in header and "psv_sanding/loss_objective" in header
+    both = load_checkpoint(joint / "best.pt")
+    assert sorted(both["groups"]) == ["agent", "psv_sanding"]
+
+    # evaluate the checkpoint of both groups without naming the task's group keys: the checkpoint fixes them
+    out = tmp_path / "eval.json"
+    evaluated = evaluate(OmegaConf.create({
+        "task": {**dict(cfg.task), "density_control": "pi"}, "policy": str(joint / "best.pt"), "seed": 0,
+        "out": str(out),
+    }))  # fmt: skip
+    assert evaluated["hours"] == 10 and "sanding" in evaluated
+    assert evaluated["episode_return"] == pytest.approx(
+        evaluated["interface_return"] + evaluated["sanding"]["episode_return"], rel=1e-9
+    )
