@@ -8,6 +8,7 @@ defaults:
 policy: pretrained
 out: ""
 seed: 700001
+episodes: 1             # episodes batched (figures averaged); task.setpoints=random episodes=16: a run's heldout_random_16
 task:
   setpoints: standard   # the schedule evaluated: standard | random | FILE.csv
 

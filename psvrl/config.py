@@ -199,6 +199,9 @@ class EvaluateConfig:
     out: str = ""  # JSON file to write (atomically); empty: print only
     mpc: MPCConfig = field(default_factory=MPCConfig)  # options of policy=mpc
     seed: int = 700_001  # seeds random schedules (task.setpoints=random): the held-out seed
+    # episodes batched in one env, figures averaged over them (1: batch size (), as always);
+    # task.setpoints=random episodes=16 is a training run's final "heldout_random_16"
+    episodes: int = 1
 
 
 @dataclass

@@ -5,6 +5,7 @@ Examples:
     python -m psvrl.evaluate policy=pi task.setpoints=my_schedule.csv
     python -m psvrl.evaluate policy=outputs/2026-12-13/10-00-00/best.pt task.setpoints=random seed=3
     python -m psvrl.evaluate task=psv_interface policy=pi task.ore=ore.csv out=psv.json
+    python -m psvrl.evaluate policy=pi task.setpoints=random episodes=16   # a run's heldout_random_16
 
 Writes the task's metrics (``psvrl.tasks.TaskSpec.metrics``) to ``out`` (atomically) and prints
 them as the task's table (``TaskSpec.format_table``): for the quadruple tank the level
@@ -44,11 +45,15 @@ def evaluate(cfg: DictConfig) -> dict:
     task = OmegaConf.to_container(cfg.task, resolve=True)
     task.update(checkpoint_task_overrides(cfg.policy, task["name"]))
     spec = get_task(task["name"])
-    env = spec.make_env(task, num_envs=0, seed=int(cfg.seed), setpoints=task["setpoints"])
+    episodes = cfg.get("episodes", 1)
+    if not (isinstance(episodes, int) and not isinstance(episodes, bool) and episodes >= 1):
+        raise ValueError(f"episodes={episodes!r} must be an integer >= 1 (episodes batched in one env)")
+    env = spec.make_env(task, num_envs=episodes if episodes > 1 else 0, seed=int(cfg.seed), setpoints=task["setpoints"])
     env, policy, info = make_policy(cfg.policy, task, env, mpc=cfg.get("mpc"))
     metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics)
     layout = {"observation": task["observation"]} if "observation" in task else {}
-    return {**metrics, **info, "schedule": task["setpoints"], **layout}
+    batched = {"episodes": episodes} if episodes > 1 else {}
+    return {**metrics, **info, "schedule": task["setpoints"], **layout, **batched}
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")

@@ -173,3 +173,27 @@ def test_train_starts_from_a_checkpoints_actor(tiny_run: Path, tmp_path: Path) -
     first = json.loads((run_dir / "validation.json").read_text())[0]
     assert first["frames"] == 0 and first["episode_return"] == saved["validation"]["episode_return"]
     assert "actor initialised from" in (run_dir / "train.log").read_text()
+
+
+def test_evaluate_episodes_is_the_final_evaluations_heldout_set() -> None:
+    """``episodes=N`` batches N episodes in one env (figures averaged): with ``task.setpoints=random``
+    and the default seed, what a run's final evaluation writes as ``heldout_random_16``."""
+    import dataclasses
+
+    import pytest
+    from omegaconf import OmegaConf
+
+    from psvrl.evaluate import evaluate
+    from psvrl.experiment import HELDOUT_SEED, evaluate_policy
+    from psvrl.policies import make_policy
+    from psvrl.tasks import get_task
+    from psvrl.tasks.qt_servo_schema import QTTaskConfig
+
+    task = {**dataclasses.asdict(QTTaskConfig()), "episode_steps": 60, "setpoints": "random"}
+    result = evaluate(OmegaConf.create({"task": task, "policy": "pi", "seed": HELDOUT_SEED, "out": "", "episodes": 3}))
+    env = get_task("qt_servo").make_env(task, num_envs=3, seed=HELDOUT_SEED, setpoints="random")
+    env, policy, _ = make_policy("pi", task, env)
+    expected, _ = evaluate_policy(env, policy, metrics=get_task("qt_servo").metrics)
+    assert result["episodes"] == 3 and result["h1"] == expected["h1"] and result["h2"] == expected["h2"]
+    with pytest.raises(ValueError, match="episodes=0"):
+        evaluate(OmegaConf.create({"task": task, "policy": "pi", "seed": 0, "out": "", "episodes": 0}))
