@@ -38,3 +38,4 @@ interface_control: agent   # agent (the interface agent moves F_m) | pi (the int
 sanding:                   # the sanding agent, density_control=agent (§4.4.4, eqs 4.45-4.51)
   action_scale: 0.1        # |dF_t| per hour at |action| = 1, fraction of F_t-bar (eq 4.49 bounds ±20 %)
   observation: markov      # thesis (eq 4.45) | markov (+ the held F_t, the hour's density change)
+  threshold_penalty: 0.0   # reward - w x max(hour's highest rho_t - 1480, 0); 0 = eq 4.51 as printed

@@ -16,6 +16,7 @@ tests). The task's typed schema is
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -52,8 +53,10 @@ from psvrl.envs.transforms import (
     LimitingAction,
     MultiRateHold,
     StepChange,
+    ThresholdPenalty,
     TrackingError,
 )
+from psvrl.psv_metrics import PSV_SANDING_THRESHOLD
 from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVSandingConfig, PSVTaskConfig
 
 __all__ = [
@@ -251,6 +254,7 @@ def make_psv_env(
         coerce=as_dict(task.get("coerce") or {}) if task["interface_control"] == "agent" else {"hours": 0},
         training=role == "train",
         sanding_scale=float(sanding["action_scale"]),
+        sanding_threshold_penalty=float(sanding["threshold_penalty"]),
     )
     keys = PSV_OBSERVATIONS[task["observation"]]
     loc, scale = psv_observation_norm(keys, task, base.nominal_middlings_flow)
@@ -305,6 +309,9 @@ def psv_sanding_config(task: Mapping) -> dict:
     scale = c["action_scale"]
     if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0 < scale <= 0.4):
         raise ValueError(f"task.sanding.action_scale={scale!r} must be a number in (0, 0.4] (fraction of F_t-bar per hour)")
+    penalty = c["threshold_penalty"]
+    if not (isinstance(penalty, (int, float)) and not isinstance(penalty, bool) and math.isfinite(penalty) and penalty >= 0):
+        raise ValueError(f"task.sanding.threshold_penalty={penalty!r} must be a finite number >= 0")
     return c
 
 
@@ -344,6 +351,7 @@ def psv_hour_transforms(
     coerce: Mapping | None = None,
     training: bool = False,
     sanding_scale: float = 0.1,
+    sanding_threshold_penalty: float = 0.0,
 ) -> list[Transform]:
     """The transforms that make one control step (1 h, §4.3.5) of the plant env ``base``.
 
@@ -391,6 +399,8 @@ def psv_hour_transforms(
         coerce: the ``task.coerce`` settings (:class:`~psvrl.tasks.psv_interface_schema.PSVCoerceConfig`).
         training: whether the coercion is active for its ``hours`` (only training envs).
         sanding_scale: |dF_t| per hour at |a| = 1 of the sanding agent, fraction of F_t_bar.
+        sanding_threshold_penalty: weight of the sanding reward's penalty per kg/m^3 by which
+            the hour's highest tailings density passed 1480 (0: eq 4.51 as printed).
     """
     for name, value, ok in (
         ("density_control", density_control, density_control in DENSITY_CONTROLS),
@@ -441,6 +451,7 @@ def psv_hour_transforms(
             StepChange([(m, "tailings_density")], [(m, "tailings_density_change")]),
             TrackingError(("setpoint", "tailings_density"), (m, "tailings_density"), ("sanding", "density_error"), components=None, measured_minus_setpoint=True),
             AbsErrorReward(("sanding", "density_error"), ("sanding", "reward")),  # eq 4.51
+            ThresholdPenalty((m, "tailings_density_max"), PSV_SANDING_THRESHOLD, sanding_threshold_penalty, ("sanding", "reward")),
             ControllerInLoop(
                 PSVDensityExpert(base.nominal_tailings_flow, gains, sanding_flow),
                 when="after_step",

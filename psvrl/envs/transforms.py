@@ -65,6 +65,7 @@ __all__ = [
     "SchedulePreview",
     "SquaredErrorReward",
     "StepChange",
+    "ThresholdPenalty",
     "TrackingError",
     "kept_on_partial_reset",
 ]
@@ -577,6 +578,29 @@ class LimitingAction(IncrementalAction):
         measured = observation_spec[self.measured_key]
         observation_spec[self.active_key] = Categorical(2, shape=measured.shape, dtype=torch.bool, device=measured.device)
         return observation_spec
+
+
+class ThresholdPenalty(Transform):
+    """``reward_key <- reward_key - weight max(measured - threshold, 0)``: a penalty for passing a limit.
+
+    An addition to a tracking reward where the limit, not the setpoint, is what must hold
+    (the PSV sanding agent's ``task.sanding.threshold_penalty``, docs/psv_model.md).
+    """
+
+    def __init__(self, measured_key, threshold: float, weight: float, reward_key) -> None:
+        if not weight >= 0:
+            raise ValueError(f"ThresholdPenalty: weight={weight!r} must be >= 0")
+        super().__init__(in_keys=[], out_keys=[])
+        self.measured_key, self.reward_key = _key(measured_key), _key(reward_key)
+        self.threshold, self.weight = float(threshold), float(weight)
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        excess = (next_tensordict.get(self.measured_key) - self.threshold).clamp_min(0.0).sum(-1, keepdim=True)
+        next_tensordict.set(self.reward_key, next_tensordict.get(self.reward_key) - self.weight * excess)
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return tensordict_reset
 
 
 class AbsErrorReward(Transform):

@@ -57,6 +57,8 @@ class PSVSandingConfig:
 
     action_scale: float = 0.1  # |dF_t| per hour at |action| = 1, fraction of F_t-bar (the thesis gives none)
     observation: str = "markov"  # thesis (eq 4.45: rho_t, rho_tSP) | markov (+ the held F_t, the hour's density change)
+    # reward - weight x (kg/m^3 by which the hour's highest density passed 1480); 0: eq 4.51 as printed
+    threshold_penalty: float = 0.0
 
 
 @dataclass

@@ -131,6 +131,21 @@ def test_the_density_pi_played_through_the_gate_is_density_control_pi() -> None:
         torch.testing.assert_close(agent["next", key], pi["next", key], rtol=0, atol=1e-4)
 
 
+def test_the_threshold_penalty_adds_what_the_hour_passed_1480_by() -> None:
+    # random moves of both agents with the gate open from the start: the density passes 1480
+    task = {**FAST, "ore": "noise", "density_setpoint": 1440.0, "episode_hours": 30}
+    rewards = {}
+    for weight in (0.0, 10.0):
+        env = make_psv_env({**task, "sanding": {"threshold_penalty": weight}}, num_envs=4, seed=3)
+        torch.manual_seed(0)
+        rollout = env.rollout(30, break_when_any_done=False)
+        nxt = rollout["next"]
+        over = (nxt["measurement", "tailings_density_max"] - 1480.0).clamp_min(0.0)
+        torch.testing.assert_close(nxt["sanding", "reward"], -nxt["sanding", "density_error"].abs() - weight * over)
+        rewards[weight] = nxt["sanding", "reward"]
+    assert float(over.sum()) > 0 and bool((rewards[10.0] < rewards[0.0]).any())
+
+
 def test_bad_sanding_settings_are_refused() -> None:
     for task, named in (
         ({"density_control": "agents"}, "density_control"),
@@ -138,6 +153,7 @@ def test_bad_sanding_settings_are_refused() -> None:
         ({"sanding": {"action_scale": 0.0}}, "action_scale"),
         ({"sanding": {"observation": "all"}}, "observation"),
         ({"sanding": {"gain": 1}}, "gain"),
+        ({"sanding": {"threshold_penalty": -1.0}}, "threshold_penalty"),
     ):
         with pytest.raises(ValueError, match=named):
             make_psv_env({**FAST, **task}, num_envs=0, seed=0)
