@@ -54,8 +54,8 @@ from psvrl.envs.plants.psv import (
 )
 
 __all__ = [
-    "ClosedLoopTrace",
     "SANDING_EXPERT_KEY",
+    "ClosedLoopTrace",
     "PSVDensityExpert",
     "PSVDensityLoop",
     "PSVDensityLoopInit",

@@ -281,7 +281,9 @@ def make_psv_env(
     s_loc, s_scale = psv_observation_norm(s_keys, task, base.nominal_middlings_flow)
     transforms += [
         CatTensors(in_keys=s_keys, out_key=SANDING_OBSERVATION, del_keys=False, sort=False),
-        ObservationNorm(loc=s_loc.to(device), scale=s_scale.to(device), in_keys=[SANDING_OBSERVATION], standard_normal=True),
+        ObservationNorm(
+            loc=s_loc.to(device), scale=s_scale.to(device), in_keys=[SANDING_OBSERVATION], standard_normal=True
+        ),
         RewardSum(in_keys=["reward"], out_keys=["episode_reward"]),
         RewardSum(in_keys=[SANDING_REWARD], out_keys=[("sanding", "episode_reward")]),
     ]
@@ -299,18 +301,22 @@ SANDING_OBSERVATION = ("sanding", "observation")
 SANDING_REWARD = ("sanding", "reward")
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def psv_sanding_config(task: Mapping) -> dict:
     """``task["sanding"]`` filled from :class:`PSVSandingConfig` and checked."""
     c = {**as_dict(PSVSandingConfig()), **as_dict(task.get("sanding") or {})}
-    unknown = sorted(set(c) - {f.name for f in dataclasses.fields(PSVSandingConfig)})
+    allowed = [f.name for f in dataclasses.fields(PSVSandingConfig)]
+    unknown = sorted(set(c) - set(allowed))
     if unknown:
-        raise ValueError(f"task.sanding: unknown key(s) {unknown}; allowed: {[f.name for f in dataclasses.fields(PSVSandingConfig)]}")
+        raise ValueError(f"task.sanding: unknown key(s) {unknown}; allowed: {allowed}")
     check_choice(c, "observation", SANDING_OBSERVATIONS, where="task.sanding")
-    scale = c["action_scale"]
-    if not (isinstance(scale, (int, float)) and not isinstance(scale, bool) and 0 < scale <= 0.4):
-        raise ValueError(f"task.sanding.action_scale={scale!r} must be a number in (0, 0.4] (fraction of F_t-bar per hour)")
-    penalty = c["threshold_penalty"]
-    if not (isinstance(penalty, (int, float)) and not isinstance(penalty, bool) and math.isfinite(penalty) and penalty >= 0):
+    scale, penalty = c["action_scale"], c["threshold_penalty"]
+    if not (_is_number(scale) and 0 < scale <= 0.4):
+        raise ValueError(f"task.sanding.action_scale={scale!r} must be a number in (0, 0.4] (of F_t-bar per hour)")
+    if not (_is_number(penalty) and math.isfinite(penalty) and penalty >= 0):
         raise ValueError(f"task.sanding.threshold_penalty={penalty!r} must be a finite number >= 0")
     return c
 
@@ -449,9 +455,17 @@ def psv_hour_transforms(
     if density_control == "agent":
         transforms += [
             StepChange([(m, "tailings_density")], [(m, "tailings_density_change")]),
-            TrackingError(("setpoint", "tailings_density"), (m, "tailings_density"), ("sanding", "density_error"), components=None, measured_minus_setpoint=True),
+            TrackingError(
+                ("setpoint", "tailings_density"),
+                (m, "tailings_density"),
+                ("sanding", "density_error"),
+                components=None,
+                measured_minus_setpoint=True,
+            ),
             AbsErrorReward(("sanding", "density_error"), ("sanding", "reward")),  # eq 4.51
-            ThresholdPenalty((m, "tailings_density_max"), PSV_SANDING_THRESHOLD, sanding_threshold_penalty, ("sanding", "reward")),
+            ThresholdPenalty(
+                (m, "tailings_density_max"), PSV_SANDING_THRESHOLD, sanding_threshold_penalty, ("sanding", "reward")
+            ),
             ControllerInLoop(
                 PSVDensityExpert(base.nominal_tailings_flow, gains, sanding_flow),
                 when="after_step",

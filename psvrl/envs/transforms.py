@@ -50,8 +50,8 @@ from torchrl.envs import Transform
 __all__ = [
     "AGGREGATIONS",
     "COERCE_BANDS",
-    "AbsErrorReward",
     "COERCE_OUTSIDE",
+    "AbsErrorReward",
     "ActionPenalty",
     "Aggregate",
     "CoercedAction",
@@ -576,7 +576,9 @@ class LimitingAction(IncrementalAction):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         measured = observation_spec[self.measured_key]
-        observation_spec[self.active_key] = Categorical(2, shape=measured.shape, dtype=torch.bool, device=measured.device)
+        observation_spec[self.active_key] = Categorical(
+            2, shape=measured.shape, dtype=torch.bool, device=measured.device
+        )
         return observation_spec
 
 

@@ -31,7 +31,8 @@ def test_specs_pass_at_batch_sizes_one_and_n_with_the_sanding_keys(interface_con
         check_env_specs(env)
         batch = (n,) if n else ()
         action = env.full_action_spec[("sanding", "action")]
-        assert action.shape == (*batch, 1) and float(action.space.low.min()) == -1.0 and float(action.space.high.max()) == 1.0
+        assert action.shape == (*batch, 1)
+        assert float(action.space.low.min()) == -1.0 and float(action.space.high.max()) == 1.0
         assert env.observation_spec[("sanding", "observation")].shape == (*batch, 4)  # markov: rho, rho_SP, F_t, d rho
         assert set(env.reward_keys) == {"reward", ("sanding", "reward")}
         names = [g.name for g in task_groups("psv_interface", env)]
@@ -44,7 +45,7 @@ def test_the_default_task_has_the_one_interface_group_and_no_sanding_keys() -> N
     env = make_psv_env({"steps_per_hour": 12, "episode_hours": 4}, num_envs=2, seed=0)
     (group,) = task_groups("psv_interface", env)
     assert group.name == "agent" and group.controller is None
-    assert env.reward_keys == ["reward"] and "sanding" not in env.observation_spec.keys()
+    assert env.reward_keys == ["reward"] and "sanding" not in env.observation_spec
 
 
 def test_thesis_observation_is_eq_4_45() -> None:
@@ -65,13 +66,13 @@ def _run(task: dict, sanding_action: float, hours: int, n: int = 2):
         td = env.step(td)
         rows.append(td.clone())
         td = step_mdp(td)
-    return env, rows
+    return rows
 
 
 @pytest.mark.parametrize("move", [1.0, -1.0, 7.0])
 def test_the_sanding_action_stays_within_eq_4_49_and_moves_at_most_its_scale(move: float) -> None:
     # density setpoint far under the tailings' 1450 kg/m^3: the gate is open every hour
-    env, rows = _run({**FAST, "density_setpoint": 1300.0}, move, hours=5)
+    rows = _run({**FAST, "density_setpoint": 1300.0}, move, hours=5)
     f_t = torch.stack([r["next", "plant", "F_t"] for r in rows])
     assert all(bool(r["sanding", "active"].all()) for r in rows)
     assert float(f_t.max()) <= 1.2 * F_T_BAR + 1e-6 and float(f_t.min()) >= 0.8 * F_T_BAR - 1e-6
@@ -83,7 +84,7 @@ def test_the_sanding_action_stays_within_eq_4_49_and_moves_at_most_its_scale(mov
 
 def test_below_the_density_setpoint_the_agent_cannot_move_f_t_away_from_nominal() -> None:
     # the nominal tailings (1450 kg/m^3) under a 1500 setpoint: the gate stays shut
-    env, rows = _run({**FAST, "density_setpoint": 1500.0}, 1.0, hours=4)
+    rows = _run({**FAST, "density_setpoint": 1500.0}, 1.0, hours=4)
     for r in rows:
         assert not bool(r["sanding", "active"].any()) and not bool(r["next", "sanding", "active"].any())
         torch.testing.assert_close(r["next", "plant", "F_t"], torch.full((2, 1), F_T_BAR))
@@ -119,7 +120,8 @@ def test_the_density_pi_played_through_the_gate_is_density_control_pi() -> None:
     trajectory of the density PI inside the env, on ore noise that takes the loop into action."""
     runs = {}
     for mode in ("pi", "agent"):
-        task = {"name": "psv_interface", "density_control": mode, "ore": "noise", "steps_per_hour": 12, "episode_hours": 40}
+        task = {"name": "psv_interface", "density_control": mode, "ore": "noise", "steps_per_hour": 12}
+        task["episode_hours"] = 40
         env = make_psv_env(task, num_envs=2, seed=3, setpoints="random")
         env, policy, _ = make_policy("pi", task, env)
         with torch.no_grad():

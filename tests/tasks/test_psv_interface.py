@@ -90,7 +90,8 @@ def test_the_sanding_agent_trains_alone_then_jointly_and_evaluates_from_its_chec
 
     alone = tmp_path / "alone"
     experiment = Experiment(_compose([*TINY, "task.interface_control=pi"]), alone, callbacks=[])
-    assert [g.name for g in experiment.groups] == ["agent", "psv_sanding"] and list(experiment.learners) == ["psv_sanding"]
+    assert [g.name for g in experiment.groups] == ["agent", "psv_sanding"]
+    assert list(experiment.learners) == ["psv_sanding"]
     start = {k: v.clone() for k, v in experiment.learners["psv_sanding"].actor.state_dict().items()}
     experiment.run()
     last = load_checkpoint(alone / "last.pt")
