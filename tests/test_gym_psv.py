@@ -107,3 +107,11 @@ def test_render_bounds_bad_actions_and_order():
     assert all(o in space for o in seen) and truncated
     with pytest.raises(RuntimeError, match="episode ended"):
         unwrapped.step(np.array([0.0], np.float32))
+
+
+@pytest.mark.parametrize("task", [{"density_control": "agent"}, {"interface_control": "pi"}])
+def test_the_gymnasium_env_refuses_other_agent_groups(task: dict) -> None:
+    """The gymnasium env is the interface agent's alone: the sanding agent's groups (two
+    actions, two rewards) or an interface held by its PI are the TorchRL env's, refused clearly."""
+    with pytest.raises(ValueError, match="interface agent's alone"):
+        PSVInterfaceGymEnv({**SHORT, **task})
