@@ -159,3 +159,34 @@ def test_bad_sanding_settings_are_refused() -> None:
     ):
         with pytest.raises(ValueError, match=named):
             make_psv_env({**FAST, **task}, num_envs=0, seed=0)
+
+
+def test_a_partial_reset_keeps_the_other_rows_sanding_keys_and_their_future() -> None:
+    task = {**FAST, "ore": "noise", "density_setpoint": 1440.0}
+
+    def drive(env, td, hours: int, seed: int):
+        gen = torch.Generator().manual_seed(seed)
+        rows = []
+        for _ in range(hours):
+            td["action"] = torch.rand(3, 1, generator=gen) * 2 - 1
+            td["sanding", "action"] = torch.rand(3, 1, generator=gen) * 2 - 1
+            td = env.step(td)
+            rows.append(td["next"].clone())
+            td = step_mdp(td)
+        return td, rows
+
+    env_a, env_b = (make_psv_env(task, num_envs=3, seed=5) for _ in range(2))  # env_b: the reference
+    td_a, _ = drive(env_a, env_a.reset(), 3, seed=1)
+    td_b, _ = drive(env_b, env_b.reset(), 3, seed=1)
+    td_a["_reset"] = torch.tensor([[False], [True], [False]])
+    td_a = env_a.reset(td_a)
+    kept = torch.tensor([0, 2])
+    for key in td_b["sanding"].keys(True, True):
+        assert torch.equal(td_a["sanding", key][kept], td_b["sanding", key][kept]), key
+    torch.testing.assert_close(td_a["plant", "F_t"][1], torch.tensor([F_T_BAR]))  # the fresh row: nominal F_t
+    assert float(td_a["measurement", "tailings_density_change"][1]) == 0.0
+    _, rows_a = drive(env_a, td_a, 3, seed=2)
+    _, rows_b = drive(env_b, td_b, 3, seed=2)
+    for row_a, row_b in zip(rows_a, rows_b):
+        for key in (("sanding", "reward"), ("sanding", "observation"), ("plant", "F_t")):
+            assert torch.equal(row_a[key][kept], row_b[key][kept]), key
