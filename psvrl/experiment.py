@@ -41,7 +41,7 @@ from psvrl.groups import (
     task_groups,
     trained_group_names,
 )
-from psvrl.modules import make_actor, make_state_value_critic
+from psvrl.modules import make_state_value_critic
 from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
 from psvrl.tasks import TASKS, get_task
 
@@ -213,12 +213,7 @@ class Experiment:
         The one place where the task's actor is built: model settings, action bounds, and the
         task facts some heads need (the actuator's range, the expert PI's gains, the sample time).
         """
-        return make_actor(
-            self.cfg.model,
-            obs_dim,
-            probe.full_action_spec_unbatched[group.action_key],
-            **self.task_spec.actor_kwargs(probe),
-        )
+        return group.build_actor(self.cfg.model, probe, obs_dim, self.task_spec.actor_kwargs)
 
     def _check_expert_keys(self, probe: Any, acting: list[torch.nn.Module]) -> None:
         """A group with ``loss_bc`` needs its expert's action in every batch: from the env or a module."""
@@ -274,7 +269,10 @@ class Experiment:
                 "pass the checkpoint's model settings (model=NAME, model.KEY=VALUE)"
             )
         entries = checkpoint_groups(checkpoint)
-        if len(entries) == 1 and len(self.learners) == 1:  # one agent: whatever its group is called
+        # one agent of a one-group task: whatever its group is called; where the task has several
+        # groups (some acting by a controller), by name only, or the interface agent of a PSV
+        # checkpoint would load into the sanding agent
+        if len(entries) == 1 and len(self.learners) == 1 and len(self.groups) == 1:
             pairs = [(next(iter(self.learners.values())), next(iter(entries.values())))]
         else:  # each group takes the entry of its name (a group's checkpoint loads alone)
             pairs = [(self.learners[name], entry) for name, entry in entries.items() if name in self.learners]

@@ -68,6 +68,10 @@ class AgentGroup:
             it (a PI, a loaded policy) and is never trained; None: the group has an actor.
         terms: its loss terms beside A2C (names in ``psvrl.objectives.LOSS_TERMS``); None:
             those of ``algo.terms`` (e.g. only the group that has an expert takes ``bc``).
+        model: ``model`` settings of this group's actor that replace the run's (e.g.
+            ``{"head": "move"}`` for a group without a PI in the PI heads' form).
+        actor_kwargs: ``actor_kwargs(env) -> dict``, this group's task arguments of
+            :func:`psvrl.modules.make_actor`; None: the task's (``TaskSpec.actor_kwargs``).
     """
 
     name: str = "agent"
@@ -80,6 +84,24 @@ class AgentGroup:
     episode_reward_key: NestedKey = "episode_reward"
     controller: Callable[[Any], nn.Module] | None = field(default=None, compare=False)
     terms: tuple[str, ...] | None = None
+    model: tuple[tuple[str, Any], ...] = ()
+    actor_kwargs: Callable[[Any], dict] | None = field(default=None, compare=False)
+
+    def actor_model(self, model: Any) -> Any:
+        """The run's ``model`` settings with this group's replacements (a ``ModelConfig``-like mapping)."""
+        if not self.model:
+            return model
+        from psvrl.config import as_dict
+
+        return {**as_dict(model), **dict(self.model)}
+
+    def build_actor(self, model: Any, env: Any, obs_dim: int, task_actor_kwargs: Callable[[Any], dict]) -> nn.Module:
+        """This group's actor on root keys (:func:`rekey_actor` moves it to its keys): the run's
+        ``model`` with the group's replacements, the group's or else the task's actor extras."""
+        from psvrl.modules import make_actor
+
+        kwargs = (self.actor_kwargs or task_actor_kwargs)(env)
+        return make_actor(self.actor_model(model), obs_dim, env.full_action_spec_unbatched[self.action_key], **kwargs)
 
     @property
     def namespace(self) -> tuple[str, ...]:
