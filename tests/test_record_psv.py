@@ -147,18 +147,26 @@ def test_noise_ore_and_several_random_episodes(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("extra", [(), ("compare=pi",)])
 def test_pretrained_is_refused_naming_what_is_allowed(extra: tuple[str, ...], tmp_path: Path) -> None:
-    cfg = _compose("task=psv_interface", "policy=pretrained", "task.episode_hours=4", f"out={tmp_path / 'x.rrd'}", *extra)
-    with pytest.raises(ValueError, match=r"policy='pretrained': task 'psv_interface' ships no pretrained policy; "
+    """A task that ships no policy (the CSTR) refuses ``policy=pretrained`` before simulating."""
+    cfg = _compose("task=cstr_servo", "policy=pretrained", f"out={tmp_path / 'x.rrd'}", *extra)
+    with pytest.raises(ValueError, match=r"policy='pretrained': task 'cstr_servo' ships no pretrained policy; "
                        r"allowed for it are 'pi'"):  # fmt: skip
         record(cfg)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_shipped_interface_policy_records_beside_the_pi(tmp_path: Path) -> None:
+    result = record(_compose(
+        "task=psv_interface", "policy=pretrained", "compare=pi", "task.episode_hours=4", f"out={tmp_path / 'x.rrd'}"
+    ))  # fmt: skip
+    assert result["labels"] == {"policy": "pretrained", "pi": "PI"} and (tmp_path / "x.rrd").is_file()
 
 
 def test_cli_exits_2_for_pretrained_and_leaves_out_untouched(tmp_path: Path) -> None:
     out = tmp_path / "keep.rrd"
     out.write_bytes(b"keep me")
     proc = subprocess.run(
-        [sys.executable, "-m", "psvrl.record", "task=psv_interface", "policy=pretrained", f"out={out}"],
+        [sys.executable, "-m", "psvrl.record", "task=cstr_servo", "policy=pretrained", f"out={out}"],
         cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONWARNINGS": "ignore"},
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr[-2000:]

@@ -22,7 +22,8 @@
   (:func:`~psvrl.envs.psv_factory.make_psv_train_env`), validations run uncoerced episodes
   of ``task.train_episode_hours``, the final evaluation the 4000 h standard schedule.
 
-It ships no policy yet.
+It ships the interface agent of one default training run (``psvrl/pretrained/psv_interface.pt``,
+``policy=pretrained``; docs/psv_model.md, "The scheduled-PI agent").
 """
 
 from __future__ import annotations
@@ -346,6 +347,7 @@ register_task(
         recording=PSV_RECORDING,
         trainable=True,
         base_env_type=PSVPlantEnv,
+        pretrained="psv_interface.pt",
         groups=psv_groups,
         group_keys=("density_control", "interface_control", "sanding"),
         train_env=make_psv_train_env,
