@@ -128,6 +128,11 @@ def resume_config(run_dir: str | Path, cfg: DictConfig, overrides: list[str]) ->
         key = override.key_or_group.lstrip("+~")
         if key.startswith("hydra") or key.split(".")[0] in RESUME_FREE_KEYS:
             continue
+        if key == "task":  # the task group's choice (psvrl.train adds the run's own): by name
+            before, after = (saved.get("task") or {}).get("name"), cfg.task.name
+            if before != after:
+                changed.append(f"task: {before!r} -> {after!r}")
+            continue
         before, after = OmegaConf.select(OmegaConf.create(saved), key), OmegaConf.select(cfg, key)
         if isinstance(before, DictConfig):
             before = OmegaConf.to_container(before, resolve=True)
@@ -194,12 +199,18 @@ def file_bytes(path: Path) -> torch.Tensor | None:
 
 
 def _env_tensors(env: Any) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    """The base env's tensors and random generators, and those of the objects it holds one level
+    down (``"_noise.generator"``: the PSV's ore noise draws from its own generator)."""
     tensors, generators = {}, {}
     for name, value in vars(env).items():
         if isinstance(value, torch.Tensor):
             tensors[name] = value.detach().clone()
         elif isinstance(value, torch.Generator):
             generators[name] = value.get_state()
+        elif hasattr(value, "__dict__") and not isinstance(value, (type, torch.nn.Module)):
+            for inner, held in vars(value).items():
+                if isinstance(held, torch.Generator):
+                    generators[f"{name}.{inner}"] = held.get_state()
     return tensors, generators
 
 
@@ -217,6 +228,8 @@ def collector_state(collector: Any) -> dict[str, Any] | None:
         "carrier": collector._carrier.to_dict(),
         "env_tensors": tensors,
         "env_generators": generators,
+        # the transforms' buffers (coerced learning's hour count, CoercedAction.steps_taken)
+        "env_transforms": {k: v.detach().clone() for k, v in collector.env.transform.state_dict().items()},
     }
     if collector.track_traj_ids:
         state["traj_pool"] = collector._traj_pool.state_dict()["traj_id"]
@@ -235,9 +248,17 @@ def restore_collector_state(collector: Any, state: dict[str, Any]) -> None:
         if not isinstance(current, torch.Tensor) or current.shape != value.shape:
             raise CheckpointError(f"the env's {name!r} does not match the checkpoint's (another task or batch size?)")
         with torch.no_grad():
-            current.copy_(value)  # in place: keeps the buffer's memory layout (time-major schedule)
+            if torch._debug_has_internal_overlap(current) == 0:
+                current.copy_(value)  # in place: keeps the buffer's memory layout (time-major schedule)
+            elif not torch.equal(current, value):  # one value broadcast over the copies (the PSV's constant ore)
+                setattr(base, name, value.clone())
     for name, value in state["env_generators"].items():
-        getattr(base, name).set_state(value)
+        holder = base
+        for part in name.split(".")[:-1]:
+            holder = getattr(holder, part)
+        getattr(holder, name.split(".")[-1]).set_state(value)
+    if "env_transforms" in state:  # checkpoints before it start the transforms' counts anew
+        collector.env.transform.load_state_dict(state["env_transforms"])
     carrier = TensorDict(state["carrier"], batch_size=collector.env.batch_size)
     if collector._carrier_has_no_device:
         carrier.clear_device_()

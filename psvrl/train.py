@@ -110,7 +110,15 @@ def with_task_overrides(argv: list[str]) -> list[str]:
     collector and validation interval (``model=psv algo=coerced ...``) while ``model=NAME``
     or ``eval_every=N`` on the command line still wins. Only a plain ``task=NAME`` override is
     read; without one (the root's default task) nothing is added.
+
+    ``resume=RUN_DIR`` without ``task=``: the run's task (``task.name`` of its ``config.yaml``)
+    is added instead, so that Hydra composes that task's schema before the run's own config
+    is merged into it (:func:`psvrl.resume.resume_config`); nothing else is added.
     """
+    resumes = [a.split("=", 1)[1] for a in argv[1:] if a.startswith("resume=")]
+    if resumes and resumes[-1] and not any(a.startswith("task=") for a in argv[1:]):
+        name = _saved_task_name(resumes[-1])
+        return [*argv, f"task={name}"] if name else argv
     tasks = [a.split("=", 1)[1] for a in argv[1:] if a.startswith("task=")]
     if len(tasks) != 1:
         return argv
@@ -120,6 +128,18 @@ def with_task_overrides(argv: list[str]) -> list[str]:
         return argv  # an unknown task or config: Hydra reports it
     given = {a.split("=", 1)[0].lstrip("+~").split("@", 1)[0] for a in argv[1:] if "=" in a}
     return [*argv, *(f"{key}={value}" for key, value in overrides.items() if key not in given)]
+
+
+def _saved_task_name(run_dir: str) -> str | None:
+    """``task.name`` of ``RUN_DIR/config.yaml``; None where it cannot be read (resume reports why)."""
+    import yaml
+
+    try:
+        saved = yaml.safe_load((Path(run_dir) / "config.yaml").read_text())
+        name = saved["task"]["name"]
+    except (OSError, TypeError, KeyError, yaml.YAMLError):
+        return None
+    return name if isinstance(name, str) and name.isidentifier() else None
 
 
 if __name__ == "__main__":
