@@ -40,14 +40,13 @@ from psvrl.experiment import VALIDATION_SEED, evaluate_policy
 from psvrl.modules import make_actor
 from psvrl.objectives.bc import pretrain_actor
 from psvrl.policies import make_policy
+from psvrl.tables import metric_at
 from psvrl.tasks import get_task
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["dagger"]
 
 TRAIN_SEED = 31_337  # seeds the training schedules: not the validation or the held-out seed
-KEEP = ("observation", ("plant", "v"), ("plant", "h"), ("setpoint", "h"), ("setpoint", "error"),
-        ("setpoint", "error_previous"))  # fmt: skip
 
 
 class _Labelled(nn.Module):
@@ -67,20 +66,25 @@ class _Labelled(nn.Module):
         return td
 
 
-def _label(make_env, task: dict, actor: nn.Module | None, envs: int, seed: int, mpc: dict | None) -> tuple[TensorDictBase, dict]:
+def _label(
+    make_env, task: dict, actor: nn.Module | None, keep: list, envs: int, seed: int, mpc: dict | None
+) -> tuple[TensorDictBase, dict]:
+    """The MPC's moves on the states ``actor`` (None: the MPC itself) visits; ``keep``: what the actor reads."""
     env = make_env(num_envs=envs, seed=seed, setpoints="random")
     env, expert, info = make_policy("mpc", task, env, mpc=mpc)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         rollout = env.rollout(int(task["episode_steps"]), _Labelled(actor, expert), break_when_any_done=False)
-    data = rollout.select(*KEEP, "expert_action").reshape(-1)
+    data = rollout.select(*keep, "expert_action").reshape(-1)
     data = data.set("action", data.get("expert_action")).exclude("expert_action")
     return data, dict(info["mpc"])
 
 
-def _validate(make_env, actor: nn.Module) -> dict:
+def _validate(make_env, actor: nn.Module, outputs: tuple) -> dict:
+    """The validation MSE of each tracked output of the task (``TaskSpec.comparison.outputs``) and their sum."""
     env = make_env(num_envs=16, seed=VALIDATION_SEED, setpoints="random")
     metrics, _ = evaluate_policy(env, actor)
-    return {"h1": metrics["h1"]["mse"], "h2": metrics["h2"]["mse"], "sum": metrics["h1"]["mse"] + metrics["h2"]["mse"]}
+    mse = {output.name: metric_at(metrics, output.mse) for output in outputs}
+    return {**mse, "sum": sum(mse.values())}
 
 
 def dagger(
@@ -102,6 +106,8 @@ def dagger(
     task = dict(task or dataclasses.asdict(QTTaskConfig()))
     model = model or ModelConfig(actor_hidden=[128, 128], actor_activation="tanh", head="move", init_std=0.05)
     spec = get_task(task["name"])
+    if "mpc" not in spec.baselines or spec.comparison is None:
+        raise ValueError(f"psvrl.dagger imitates the task's MPC; task {task['name']!r} has none (its baselines: {sorted(spec.baselines)})")
 
     def make_env(**kwargs):
         return spec.make_env(task, **kwargs)
@@ -109,6 +115,7 @@ def dagger(
     probe = make_env(num_envs=1, seed=seed)
     obs_dim = probe.observation_spec["observation"].shape[-1]
     actor = make_actor(model, obs_dim, probe.action_spec_unbatched, **spec.actor_kwargs(probe))
+    keep = list(dict.fromkeys(actor.in_keys))  # the states' keys the actor reads
     out.mkdir(parents=True, exist_ok=True)
     settings = {"task": task, "model": dataclasses.asdict(model), "envs": envs, "seed": seed, "mpc": mpc or {}, "epochs": epochs}
     datasets, rows, best = [], [], None
@@ -120,14 +127,14 @@ def dagger(
             data, stats = cached
             label_s = 0.0
         else:
-            data, stats = _label(make_env, task, actor if it else None, envs, TRAIN_SEED + seed + it, mpc)
+            data, stats = _label(make_env, task, actor if it else None, keep, envs, TRAIN_SEED + seed + it, mpc)
             label_s = time.perf_counter() - start
             save_checkpoint(cache, {"settings": json.dumps(settings), "data": data.to_dict(), "stats": json.dumps(stats)})
         datasets.append(data)
         fit_start = time.perf_counter()
         fit = pretrain_actor(actor, torch.cat(datasets), epochs=epochs, batch_size=1024, lr=1e-3, seed=seed + it)
         fit_s = time.perf_counter() - fit_start
-        val = _validate(make_env, actor)
+        val = _validate(make_env, actor, spec.comparison.outputs)
         row = {"iteration": it, "labels": int(data.numel()), "cached": cached is not None, "label_s": label_s,
                "fit_s": fit_s, "fit_action_mse": fit, "validation_mse": val,
                "mpc_solve_ms_mean": stats.get("solve_ms_mean"), "mpc_failed_solves": stats.get("failed_solves")}  # fmt: skip

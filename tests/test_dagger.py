@@ -44,3 +44,5 @@ def test_dagger_labels_are_cached_and_the_policy_loads(tmp_path: Path) -> None:
 def test_dagger_refuses_bad_settings(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="iterations=0"):
         dagger(tmp_path, iterations=0)
+    with pytest.raises(ValueError, match=r"task 'cstr_servo' has none \(its baselines: \['pi'\]\)"):
+        dagger(tmp_path, task={"name": "cstr_servo"})
