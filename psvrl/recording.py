@@ -83,6 +83,8 @@ class Series:
         shared: the same for every controller on a schedule (logged once, under ``/schedule``).
         step_after: draw as a staircase (values hold until the next sample).
         shade: 0 or 1, to tell two series of one agent apart in one plot.
+        optional: logged only where the rollouts hold ``key`` (an agent group a task has in
+            some settings only, e.g. the PSV's sanding agent); its plots are left out otherwise.
     """
 
     path: str
@@ -93,6 +95,12 @@ class Series:
     shared: bool = False
     step_after: bool = False
     shade: int = 0
+    optional: bool = False
+
+    def present(self, episode: Any) -> bool:
+        """Whether ``episode`` (a rollout) holds this series' key."""
+        key = ("next", *self.key) if self.timing == "outcome" else self.key
+        return key in episode.keys(include_nested=True)
 
     def __post_init__(self) -> None:
         if self.timing not in ("state", "input", "outcome"):
@@ -236,8 +244,11 @@ def _episodes(rollout: Any) -> list:
     raise ValueError(f"a rollout of shape {tuple(rollout.shape)} is not [T] or [N, T]")
 
 
-def build_blueprint(spec: RecordingSpec, agents: Mapping[str, str], episodes: int, task: Mapping[str, Any]) -> Any:
-    """The blueprint of a recording of ``episodes`` episodes of ``agents`` (entity root -> label)."""
+def build_blueprint(
+    spec: RecordingSpec, agents: Mapping[str, str], episodes: int, task: Mapping[str, Any], absent: frozenset = frozenset()
+) -> Any:
+    """The blueprint of a recording of ``episodes`` episodes of ``agents`` (entity root -> label);
+    ``absent``: the paths of optional series the rollouts lack (a plot of none of its series is left out)."""
     import rerun.blueprint as rrb
 
     # the whole episode on the x axis, as in the thesis's figures (the viewer's default
@@ -251,8 +262,12 @@ def build_blueprint(spec: RecordingSpec, agents: Mapping[str, str], episodes: in
         for column in spec.columns:
             views = []
             for plot in column:
+                if all(path in absent for path in plot.series):
+                    continue
                 contents = []
                 for path in plot.series:
+                    if path in absent:
+                        continue
                     series = next(s for s in spec.series if s.path == path)
                     if series.shared:
                         contents.append(f"/{SHARED_ROOT}/episode_{k}/{path}")
@@ -352,7 +367,9 @@ def _write_recording(
     n_episodes, steps = len(per_agent[agents[0]]), int(per_agent[agents[0]][0].shape[0])
     rec = rr.RecordingStream(f"psvrl_{spec.task}", recording_id=str(uuid.uuid4()), send_properties=False)
     rec.save(tmp)
-    rec.send_blueprint(build_blueprint(spec, labels, n_episodes, task), make_active=True, make_default=True)
+    first = per_agent[agents[0]][0]
+    absent = frozenset(s.path for s in spec.series if s.optional and not s.present(first))
+    rec.send_blueprint(build_blueprint(spec, labels, n_episodes, task, absent), make_active=True, make_default=True)
     if recording_name:
         rec.send_recording_name(recording_name)
     limits = [rr.TimeColumn("step", sequence=[0, steps]), rr.TimeColumn("time", duration=[0.0, steps * dt])]
@@ -367,6 +384,8 @@ def _write_recording(
         rec.send_columns(entity, indexes=limits, columns=rr.Scalars.columns(scalars=[value, value]))
     for k in range(n_episodes):
         for series in spec.series:
+            if series.path in absent:
+                continue
             owners = agents[:1] if series.shared else agents
             reference = None
             for agent in agents:

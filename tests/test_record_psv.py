@@ -42,6 +42,7 @@ def _described(episodes: int = 1, agents: tuple[str, ...] = ("policy",)) -> set[
         f"/{root}/episode_{k}/{s.path}"
         for k in range(episodes)
         for s in PSV_RECORDING.series
+        if not s.optional  # the sanding agent's, absent without task.density_control=agent
         for root in (["schedule"] if s.shared else agents)
     }
 
@@ -51,7 +52,7 @@ def test_entities_timelines_and_lengths_match_the_episode(recorded) -> None:
     assert rec.application_id == "psvrl_psv_interface" and rec.timelines == {"step", "time"}
     expected = {"state": HOURS + 1, "input": HOURS, "outcome": HOURS}
     first = {"state": 0, "input": 0, "outcome": 1}
-    for series in PSV_RECORDING.series:
+    for series in (s for s in PSV_RECORDING.series if not s.optional):
         entity = f"/{'schedule' if series.shared else 'policy'}/episode_0/{series.path}"
         s = rec.scalars[entity]
         assert len(s.values) == expected[series.timing], series.path
@@ -72,7 +73,7 @@ def test_values_are_those_of_the_rollout(recorded) -> None:
     for path, key in (("interface", ("measurement", "interface")), ("flow/F_m", ("plant", "F_m"))):
         values = torch.cat([rollout[key][:1], rollout[("next", *key)]])[:, 0].double().numpy()
         np.testing.assert_array_equal(rec.scalars[f"/policy/episode_0/{path}"].values, values)
-    reward = rec.scalars["/policy/episode_0/reward"].values
+    reward = rec.scalars["/policy/episode_0/interface_agent/reward"].values
     np.testing.assert_array_equal(reward, rollout["next", "reward"][:, 0].double().numpy())
     np.testing.assert_allclose(reward.sum(), result["metrics"]["policy"]["episode_return"], rtol=1e-6)
     # the CSV's moves, hour by hour
@@ -172,3 +173,26 @@ def test_cli_exits_2_for_pretrained_and_leaves_out_untouched(tmp_path: Path) -> 
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert "ships no pretrained policy" in proc.stderr and "allowed for it are 'pi'" in proc.stderr
     assert out.read_bytes() == b"keep me"
+
+
+def test_each_agent_has_its_own_entity_path(tmp_path: Path) -> None:
+    """With the sanding agent (``task.density_control=agent``) its move and reward are recorded
+    under ``sanding_agent/`` beside the interface agent's ``interface_agent/``, with plots of
+    their own; without it neither its entities nor its plots appear."""
+    out = tmp_path / "both.rrd"
+    cfg = _compose("task=psv_interface", "policy=pi", "task.episode_hours=6", "task.density_control=agent",
+                   "task.ore=noise", "task.density_setpoint=1440", f"out={out}")  # fmt: skip
+    result = record(cfg)
+    rec = read_recording(out)
+    rollout = result["rollouts"]["policy"]
+    for agent in ("interface_agent", "sanding_agent"):
+        assert {f"/policy/episode_0/{agent}/action", f"/policy/episode_0/{agent}/reward"} <= rec.entities
+    np.testing.assert_array_equal(
+        rec.scalars["/policy/episode_0/sanding_agent/reward"].values, rollout["next", "sanding", "reward"][:, 0].double().numpy()
+    )
+    assert "sanding agent: reward per hour (eq 4.51)" in rec.views
+    alone = tmp_path / "alone.rrd"
+    record(_compose("task=psv_interface", "policy=pi", "task.episode_hours=6", f"out={alone}"))
+    rec = read_recording(alone)
+    assert not any("sanding_agent" in e for e in rec.entities)
+    assert not any(v.startswith("sanding agent") for v in rec.views)

@@ -283,8 +283,13 @@ PSV_RECORDING = RecordingSpec(
         Series("recovery_rate", ("measurement", "recovery_rate"), 0, "state", "recovery rate"),
         Series("flow/F_m", ("plant", "F_m"), 0, "state", "F_m"),
         Series("flow/F_t", ("plant", "F_t"), 0, "state", "F_t"),
-        Series("action", ("action",), 0, "input", "ΔF_m (normalised)", step_after=True),
-        Series("reward", ("reward",), 0, "outcome", "reward"),
+        # each agent under its own entity path: the interface agent's move and reward, the sanding agent's
+        Series("interface_agent/action", ("action",), 0, "input", "ΔF_m (normalised)", step_after=True),
+        Series("interface_agent/reward", ("reward",), 0, "outcome", "interface reward"),
+        Series(
+            "sanding_agent/action", SANDING_GROUP_ACTION, 0, "input", "ΔF_t (normalised)", step_after=True, optional=True
+        ),
+        Series("sanding_agent/reward", ("sanding", "reward"), 0, "outcome", "sanding reward (eq 4.51)", optional=True),
         Series(
             "setpoint/interface", ("setpoint", "interface"), 0, "input", "interface setpoint",
             shared=True, step_after=True,
@@ -322,8 +327,10 @@ PSV_RECORDING = RecordingSpec(
         (
             Plot("F_m, middlings [m³/s]", ("flow/F_m",), ("F_m_min", "F_m_max")),
             Plot("F_t, tailings [m³/s]", ("flow/F_t",), ("F_t_min", "F_t_max")),
-            Plot("move ΔF_m (normalised action)", ("action",)),
-            Plot("reward per hour (eq 4.37)", ("reward",)),
+            Plot("move ΔF_m (normalised action)", ("interface_agent/action",)),
+            Plot("reward per hour (eq 4.37)", ("interface_agent/reward",)),
+            Plot("sanding agent: move ΔF_t (normalised action)", ("sanding_agent/action",)),
+            Plot("sanding agent: reward per hour (eq 4.51)", ("sanding_agent/reward",)),
         ),
     ),
     drawing=Drawing("vessel", _psv_log_vessel, _psv_vessel_view),
