@@ -143,7 +143,8 @@ def trajectory_from_rollout(rollout: Any, task: Mapping[str, Any], label: str) -
     spec, recording = report_spec(task_spec.name), task_spec.recording
     dt = float(recording.dt(task)) if recording.dt is not None else float(task["dt"])
     steps = rollout.shape[0]
-    series = {s.path: series_values(rollout, s)[0] for s in recording.series}
+    # an optional series (an agent group the run did not have) is left out where the rollout lacks it
+    series = {s.path: series_values(rollout, s)[0] for s in recording.series if not s.optional or s.present(rollout)}
     trajectory = Trajectory(
         label=label,
         time=np.arange(steps + 1) * dt,
@@ -194,10 +195,10 @@ def trajectories_from_recording(path: Path) -> tuple[str, list[Trajectory]]:
         time, _ = series(f"{prefix}/{probe}")
         values = dict(shared)
         for s in task_spec.recording.series:
-            if not s.shared:
+            if not s.shared and not (s.optional and f"{prefix}/{s.path}" not in rec.scalars):
                 values[s.path] = series(f"{prefix}/{s.path}")[1]
         for s in task_spec.recording.series:
-            if len(values[s.path]) != len(time) - (s.timing != "state"):
+            if s.path in values and len(values[s.path]) != len(time) - (s.timing != "state"):
                 raise ReportError(f"recording {str(path)!r}: the series of {agent!r} have inconsistent lengths")
         trajectory = Trajectory("PI" if agent == "pi" else agent, time, values, limits)
         trajectory.metrics = spec.series_metrics(values)
@@ -300,6 +301,8 @@ def plot_servo(entry: Entry, path: Path) -> Path:
     task_spec = get_task(entry.task)
     spec, recording = report_spec(entry.task), task_spec.recording
     plots = spec.plots if spec.plots is not None else recording.columns[0]
+    held = set(entry.trajectories[0].series)
+    plots = [plot for plot in plots if any(p in held for p in plot.series)]  # not of absent optional series
     by_path = {s.path: s for s in recording.series}
     limits = {c.path: c for c in recording.constraints}
     ncols = max(1, min(spec.grid_columns, len(plots)))
@@ -318,6 +321,8 @@ def plot_servo(entry: Entry, path: Path) -> Path:
         own = [p for p in plot.series if not by_path[p].shared]
         for p in plot.series:
             series = by_path[p]
+            if p not in held:
+                continue
             if series.shared:  # once, in black (setpoints: a staircase)
                 x, y = times(reference, series.timing), reference.series[p]
                 if series.step_after:

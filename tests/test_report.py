@@ -196,3 +196,23 @@ def test_a_recording_of_a_task_without_series_metrics_is_named(tmp_path: Path, c
     rec = record(_compose("record", "task=psv_interface", "policy=pi", "task.episode_hours=4", f"out={tmp_path / 'psv.rrd'}"))
     _fails(capsys, [str(rec["path"]), f"out={tmp_path / 'r'}"], "task 'psv_interface' measures no recorded series")
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("sanding", [False, True])
+def test_a_psv_run_is_reported_with_or_without_its_sanding_agent(tmp_path: Path, sanding: bool) -> None:
+    """A PSV run directory: figures 4.9-4.12's panels of the run's best.pt beside the PI; the
+    sanding agent's series (optional in the recording spec) are drawn only where the run had it."""
+    from tests.conftest import _train_run
+
+    args = [
+        "task=psv_interface", "collector.envs_per_worker=2", "collector.frames_per_batch=20",
+        "collector.total_frames=40", "task.episode_hours=10", "task.train_episode_hours=10",
+        "task.steps_per_hour=6", "eval_every=1", "progress=false", "num_threads=1",
+    ]  # fmt: skip
+    if sanding:
+        args += ["task.density_control=agent", "task.interface_control=pi", "task.ore=noise"]
+    run = _train_run(args, tmp_path / "run")
+    result = report([run], tmp_path / "out", log=lambda _: None)
+    names = {Path(f).name for f in result["files"]}
+    assert {"reward_per_episode.png", "servo_run.png", "metrics.md"} <= names
+    assert "interface" in (tmp_path / "out" / "metrics.md").read_text().lower()
