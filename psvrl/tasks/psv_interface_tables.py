@@ -16,7 +16,7 @@ from psvrl.tables import Column, ComparisonSpec, ReportSpec, TrackedOutput
 __all__ = ["PSV_COMPARISON", "PSV_REPORT"]
 
 PSV_COLUMNS = (
-    Column("interface MSE [m²]", ("interface", "mse"), ".4f"),
+    Column("interface MSE [m²]", ("interface", "mse"), ".4g"),  # constant ore: 1e-3 and less
     Column("interface IAE [m h]", ("interface", "iae"), ".2f"),
     Column("VC, var F_m [(m³/s)²]", ("interface", "vc"), ".3e"),
     Column("max tailings density [kg/m³]", ("rho_t_max",), ".1f"),
@@ -24,7 +24,9 @@ PSV_COLUMNS = (
     Column("h over the sanding threshold", ("violations", "sanding"), "g"),
     Column("return", ("episode_return",), ".1f"),
 )
-PSV_COMPARISON = ComparisonSpec(columns=PSV_COLUMNS, outputs=(TrackedOutput("interface", ("interface", "mse"), "m²"),))
+PSV_COMPARISON = ComparisonSpec(
+    columns=PSV_COLUMNS, outputs=(TrackedOutput("interface", ("interface", "mse"), "m²", ".4g"),)
+)
 PSV_REPORT = ReportSpec(
     columns=PSV_COLUMNS,
     title="Interface tracking: {name} (cf. thesis figs 4.9-4.12)",
