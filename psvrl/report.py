@@ -341,6 +341,7 @@ def plot_servo(entry: Entry, path: Path) -> Path:
             value = reference.limits[c]
             ax.axhline(value, color="C3", linewidth=0.8, linestyle=":", label=f"{limits[c].name} ({value:g})")
         ax.set_title(plot.name)
+        ax.ticklabel_format(axis="y", useOffset=False)  # a near-constant series (the PSV's constant ore) reads as its value
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         if k + ncols >= len(plots):  # the lowest panel of its column
