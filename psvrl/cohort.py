@@ -211,7 +211,7 @@ def build_tables(jobs: list[Job]) -> str:
         lines += [
             "### Summary",
             "",
-            f"Median [min, max] over seeds {seeds}: updates, level MSE of each job's best policy on the "
+            f"Median [min, max] over seeds {seeds}: updates, {spec.summary_what} of each job's best policy on the "
             "standard schedule, highest accumulated training reward, mean weight versions a frame is "
             "behind the learner.",
             "",

@@ -178,6 +178,7 @@ class CohortSpec:
     Attributes:
         summary: the summary table's columns of each job's ``eval.json`` (median and range
             over seeds; ``fmt`` sets the digits).
+        summary_what: what those columns are, in the summary's caption (``"level MSE"``).
         training_title: the training table's title.
         training_reference: workers -> published (highest reward, convergence episode,
             variance after convergence), the training table's ``thesis`` cells.
@@ -186,6 +187,7 @@ class CohortSpec:
     """
 
     summary: tuple[Column, ...] = ()
+    summary_what: str = "the evaluation figures"
     training_title: str = "Training"
     training_reference: Mapping[int, tuple[float, float, float]] = field(default_factory=dict)
     reference_note: str = ""

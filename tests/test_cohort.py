@@ -138,6 +138,7 @@ def test_the_tables_are_those_of_the_jobs_task(tmp_path: Path) -> None:
     text = build_tables(cstr)
     assert "| study | batch | workers | jobs | updates | C_A MSE [mol²/L²] | highest reward | versions behind |" in text
     assert "| 1.50e-04 [1.00e-04, 2.00e-04] |" in text and "**Training**" in text and "Table 3." not in text
+    assert "updates, C_A MSE of each job's best policy" in text and "level MSE" not in text
     level = {"mse": 0.2, "iae": 300.0, "vc": 0.2}
     with pytest.raises(ValueError, match="one task"):
         build_tables([*cstr, job("qt_servo", 2, {"h1": level, "h2": level})])

@@ -483,7 +483,7 @@ CSTR_COMPARISON = ComparisonSpec(columns=_CSTR_COLUMNS, outputs=(TrackedOutput("
 CSTR_REPORT = ReportSpec(
     columns=_CSTR_COLUMNS, series_metrics=cstr_series_metrics, grid_columns=3, time_unit=("min", 60.0)
 )
-CSTR_COHORT = CohortSpec(summary=(Column("C_A MSE [mol²/L²]", ("mse",), ".2e"),))  # no published cohort study
+CSTR_COHORT = CohortSpec(summary=(Column("C_A MSE [mol²/L²]", ("mse",), ".2e"),), summary_what="C_A MSE")  # no published cohort study
 
 
 register_task(

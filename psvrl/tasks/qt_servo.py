@@ -428,6 +428,7 @@ QT_REPORT = ReportSpec(  # figure 3.7: h1, h2 against their setpoints, the manip
 
 QT_COHORT = CohortSpec(  # §3.4.2-3.4.4
     summary=_per_level("{level} MSE [cm²]", "mse", ".2f"),
+    summary_what="level MSE",
     training_title="Table 3.2 (training)",
     training_reference=THESIS_TABLE_3_2,
     reference_note="thesis (A3C, 15,000 episodes) beside. ",
