@@ -164,7 +164,7 @@ def bench_training(head: str = "move", batches: int = 2, overrides: tuple[str, .
 
     The config is ``python -m psvrl.train task=psv_interface model.head=HEAD *overrides``'s; one
     untimed batch first (the collector's start), then ``batches`` timed ones, each collected
-    and learnt from exactly as :meth:`psvrl.experiment.Experiment.run` does.
+    and learnt from by :meth:`psvrl.experiment.Experiment.learn`, the step of its ``run``.
     """
     import tempfile
 
@@ -181,14 +181,9 @@ def bench_training(head: str = "move", batches: int = 2, overrides: tuple[str, .
         cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
     with tempfile.TemporaryDirectory() as tmp:
         exp = Experiment(cfg, Path(tmp) / "run", callbacks=[])
-        frames, t0 = 0, None
+        frames, t0, stale = 0, None, {}
         for i, batch in enumerate(exp.collector):
-            for learner in exp.trained:
-                learner.optimise(
-                    batch, policy_version=i, frames=frames + batch.numel(), lr=None,
-                    minibatches=int(cfg.algo.num_minibatches), max_norm=float(cfg.algo.max_grad_norm), critic_only=False,
-                )  # fmt: skip
-            exp.collector.update_policy_weights_()
+            _, stale = exp.learn(batch, stale)  # the training step of Experiment.run
             if t0 is None:  # the first batch starts the collector: not timed
                 t0 = time.perf_counter()
                 continue

@@ -408,10 +408,7 @@ class Experiment:
         checkpoint_every = int(cfg.checkpoint.every)
         total = int(cfg.collector.total_frames)
         csv_path = self.run_dir / "metrics.csv"
-        minibatches = int(cfg.algo.num_minibatches)
-        max_norm = float(cfg.algo.max_grad_norm)
         stale: dict = {}
-        lr0 = float(cfg.algo.lr)
         progress = None
         if cfg.progress:
             from tqdm import tqdm
@@ -440,22 +437,8 @@ class Experiment:
             if self.resumed is None:
                 writer.writeheader()
             for batch in self.collector:
-                # --- collect
                 n = batch.numel()
-                self.frames += n
-                self.batches += 1
-                # --- learn, group by group (the frozen ones and the controllers act only)
-                lr = lr0 * max(0.0, 1.0 - self.frames / total) if cfg.algo.anneal_lr else None
-                warmup = self.batches <= int(cfg.algo.critic_warmup_batches)
-                group_losses = {}
-                for learner in self.trained:
-                    group_losses[learner.group.name], stale = learner.optimise(
-                        batch, policy_version=self.weight_updates, frames=self.frames, lr=lr,
-                        minibatches=minibatches, max_norm=max_norm, critic_only=warmup,
-                    )  # fmt: skip
-                self._count_stale(n, stale)  # the same for every group: one policy version
-                self.collector.update_policy_weights_()
-                self.weight_updates += 1
+                group_losses, stale = self.learn(batch, stale)
                 # --- log finished episodes
                 wall = time.perf_counter() - start
                 fps = self.frames / wall
@@ -502,6 +485,29 @@ class Experiment:
         for callback in self.callbacks:
             callback.on_end(self, result)
         return result
+
+    def learn(self, batch: Any, stale: dict) -> tuple[dict, dict]:
+        """One collected ``batch`` counted and learnt from, group by group (the frozen groups and
+        the controllers act only), and the new weights sent to the collector: the training
+        step of :meth:`run` (``benchmarks.psv_throughput`` times it too). Returns each trained
+        group's losses and the batch's staleness statistics (``stale`` where no group trains)."""
+        cfg = self.cfg
+        n = batch.numel()
+        self.frames += n
+        self.batches += 1
+        total = int(cfg.collector.total_frames)
+        lr = float(cfg.algo.lr) * max(0.0, 1.0 - self.frames / total) if cfg.algo.anneal_lr else None
+        warmup = self.batches <= int(cfg.algo.critic_warmup_batches)
+        group_losses = {}
+        for learner in self.trained:
+            group_losses[learner.group.name], stale = learner.optimise(
+                batch, policy_version=self.weight_updates, frames=self.frames, lr=lr,
+                minibatches=int(cfg.algo.num_minibatches), max_norm=float(cfg.algo.max_grad_norm), critic_only=warmup,
+            )  # fmt: skip
+        self._count_stale(n, stale)  # the same for every group: one policy version
+        self.collector.update_policy_weights_()
+        self.weight_updates += 1
+        return group_losses, stale
 
     def csv_fields(self) -> list[str]:
         """metrics.csv's columns: :data:`CSV_FIELDS`, with several groups each group's losses, then the task's ``train_stats``."""

@@ -34,7 +34,8 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
-from psvrl.config import cfg_value
+from psvrl.config import as_dict, cfg_value
+from psvrl.modules import make_actor
 from psvrl.objectives import Objective, make_objective, make_optimizer
 from psvrl.objectives.bc import expert_key
 from psvrl.tasks import get_task
@@ -91,15 +92,11 @@ class AgentGroup:
         """The run's ``model`` settings with this group's replacements (a ``ModelConfig``-like mapping)."""
         if not self.model:
             return model
-        from psvrl.config import as_dict
-
         return {**as_dict(model), **dict(self.model)}
 
     def build_actor(self, model: Any, env: Any, obs_dim: int, task_actor_kwargs: Callable[[Any], dict]) -> nn.Module:
         """This group's actor on root keys (:func:`rekey_actor` moves it to its keys): the run's
         ``model`` with the group's replacements, the group's or else the task's actor extras."""
-        from psvrl.modules import make_actor
-
         kwargs = (self.actor_kwargs or task_actor_kwargs)(env)
         return make_actor(self.actor_model(model), obs_dim, env.full_action_spec_unbatched[self.action_key], **kwargs)
 

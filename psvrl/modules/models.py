@@ -281,6 +281,7 @@ class _ScheduledPIHead(nn.Module):
         ki = gains.integral(dt)
         pairing = gains.pairing(bound.shape[-1])  # rows: actuators, columns: loops
         self.shape = tuple(pairing.shape)
+        self.gain_outputs = 2 * self.shape[0] * self.shape[1]  # the net's first outputs: Kp and Ki changes
         self.register_buffer("kp0", pairing * kp)
         self.register_buffer("ki0", pairing * ki)
         self.register_buffer("kp_scale", kp.abs().mean())
@@ -290,8 +291,7 @@ class _ScheduledPIHead(nn.Module):
     def gains(self, observation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(Kp, Ki, raw)``: the scheduled gain matrices ``[..., actuator, loop]`` and the net's output."""
         raw = self.net(observation)
-        count = 2 * self.shape[0] * self.shape[1]
-        d = raw[..., :count].unflatten(-1, (2, *self.shape))
+        d = raw[..., : self.gain_outputs].unflatten(-1, (2, *self.shape))
         return self.kp0 + self.kp_scale * d[..., 0, :, :], self.ki0 + self.ki_scale * d[..., 1, :, :], raw
 
     def forward(
@@ -299,7 +299,7 @@ class _ScheduledPIHead(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         kp, ki, raw = self.gains(observation)
         move = (kp @ (error - error_previous).unsqueeze(-1) + ki @ error.unsqueeze(-1)).squeeze(-1)
-        _, scale = self.extract(raw[..., 2 * self.shape[0] * self.shape[1] :])
+        _, scale = self.extract(raw[..., self.gain_outputs :])
         unit = move / self.bound
         loc = torch.atanh(unit.clamp(-0.999, 0.999)) if self.squashed else unit.clamp(-1.0, 1.0)
         return loc, scale
