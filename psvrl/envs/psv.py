@@ -183,8 +183,11 @@ class PSVPlantEnv(EnvBase):
         steps_per_hour: plant iterations per control step (60, §4.3.5); substeps: plant
             sub-steps per iteration.
         schedule: ``"random"``, ``"constant"`` (the nominal 23.5 m: the regulated-interface
-            baseline of Table 4.3), a number (constant level), rows ``(time_h, level)``, or
-            a tensor ``[episode_hours]`` or ``[*batch_size, episode_hours]`` (thesis m).
+            baseline of Table 4.3), a number (constant level), rows ``(time_h, level)``, a
+            tensor ``[episode_hours]`` or ``[*batch_size, episode_hours]`` (thesis m), or
+            ``"held"``: the setpoint is an input, each step's ``("setpoint", "interface")``
+            held into its output (a supervisor writes it, :mod:`psvrl.envs.hierarchy`), the
+            start level at reset.
         setpoint_period_hours: a random setpoint holds this long (400 h, §4.4.2).
         setpoint_range: (low, high) of random setpoints, thesis m (18.8-28.2, §4.3.5).
         setpoint_move_max: a random move is uniform in ±this (thesis m; 1.2, eq 4.41),
@@ -279,7 +282,8 @@ class PSVPlantEnv(EnvBase):
 
         self._generator = torch.Generator()
         self._generator.manual_seed(0 if seed is None else int(seed))
-        self._fixed_schedule = self._parse_schedule(schedule)
+        self.held_setpoint = isinstance(schedule, str) and schedule == "held"
+        self._fixed_schedule = None if self.held_setpoint else self._parse_schedule(schedule)
         self.schedule = torch.zeros(*self.batch_size, episode_hours, dtype=dtype, device=self.device)
 
         # ore disturbance (§4.4.2); the profile is looked up per copy, by each copy's own clock
@@ -328,7 +332,7 @@ class PSVPlantEnv(EnvBase):
                 return None
             if schedule != "constant":
                 raise ValueError(
-                    f"PSVPlantEnv: schedule={schedule!r}; allowed: 'random', 'constant', a number, rows or a tensor"
+                    f"PSVPlantEnv: schedule={schedule!r}; allowed: 'random', 'constant', 'held', a number, rows or a tensor"
                 )
             schedule = self.plant.thesis_level_nominal
         if isinstance(schedule, (int, float)):
@@ -568,19 +572,22 @@ class PSVPlantEnv(EnvBase):
         time_step = values[_CLOCK] // self.steps_per_hour
         # eq 4.37 with the setpoint the step was run for (the input's)
         values["reward"] = -(values[_INTERFACE] - values[_SETPOINT]).abs()
-        self._measure(values, state, inputs, time_step)
+        self._measure(values, state, inputs, time_step, setpoint_held=self.held_setpoint)
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         values["done"], values["terminated"] = done, done.clone()
         return values
 
-    def _measure(self, values: dict, state: PSVState, inputs: PSVInputs, time_step: torch.Tensor) -> None:
+    def _measure(
+        self, values: dict, state: PSVState, inputs: PSVInputs, time_step: torch.Tensor, setpoint_held: bool = False
+    ) -> None:
         o = outputs(state, inputs, self._coeffs)
         values["measurement", "recovery_rate"] = o.recovery_rate.unsqueeze(-1)
         values["measurement", "froth_flow"] = o.froth_flow.unsqueeze(-1)
         froth, plant = self._bitumen_held(state)
         values["measurement", "froth_bitumen_holdup"], values["measurement", "bitumen_holdup"] = froth, plant
         values["time_step"] = time_step
-        values[_SETPOINT] = self._setpoint_at(time_step)
+        if not setpoint_held:  # held: the step's input setpoint stays (schedule="held")
+            values[_SETPOINT] = self._setpoint_at(time_step)
         values["setpoint", "tailings_density"] = torch.full_like(values[_INTERFACE], self.density_setpoint)
 
     # ---------------------------------------------------------------- EnvBase API
@@ -602,7 +609,9 @@ class PSVPlantEnv(EnvBase):
             start_level = low + (high - low) * torch.rand(n, generator=self._generator, dtype=torch.float64)
         else:
             start_level = nominal_level
-        if self._fixed_schedule is not None:
+        if self.held_setpoint:  # the start level, until a step's input moves it
+            new_schedule = start_level.to(dev, dt).unsqueeze(-1).expand(n, self.episode_hours)
+        elif self._fixed_schedule is not None:
             new_schedule = self._fixed_schedule.reshape(numel, -1)[flat_mask]
         else:
             new_schedule = self._random_schedules(start_level)

@@ -146,13 +146,15 @@ def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int) -> list
 
 
 def _resolve_setpoints(spec: str) -> str | tuple:
-    if spec in ("random", "constant"):
+    if spec in ("random", "constant", "held"):  # held: a supervisor sets it (psvrl.envs.hierarchy)
         return spec
     if spec == "standard":
         return PSV_STANDARD_SCHEDULE
     path = Path(spec).expanduser()
     if path.suffix.lower() != ".csv" and not path.exists():
-        raise ValueError(f"setpoints={spec!r}: allowed are 'random', 'constant', 'standard' or the path of a CSV file")
+        raise ValueError(
+            f"setpoints={spec!r}: allowed are 'random', 'constant', 'standard', 'held' or the path of a CSV file"
+        )
     return tuple(read_level_schedule_csv(path))
 
 

@@ -397,14 +397,28 @@ class ControllerInLoop(Transform):
         with torch.no_grad():
             return module(tensordict)
 
-    def _with_previous(self, current: TensorDictBase, source: TensorDictBase) -> TensorDictBase:
+    def _with_previous(self, current: TensorDictBase, source: TensorDictBase | dict) -> TensorDictBase:
         if not self.previous:
             return self._run(current, self.module)
-        for key in self.previous:
-            current.set(_prefixed("previous", key), source.get(key))
+        values = {key: source.get(key) for key in self.previous}
+        # kept for refresh(): the previous values this output was computed with
+        self.__dict__["_last_previous"] = values
+        for key, value in values.items():
+            current.set(_prefixed("previous", key), value)
         out = self._run(current, self.module)
         del out["previous"]
         return out
+
+    def refresh(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Re-run an ``after_step`` module on ``tensordict`` (an output of this env whose inputs
+        were changed from outside, e.g. a supervisor's new setpoint) with the previous values
+        of the step that produced it (:func:`psvrl.envs.hierarchy.refresh_observation`)."""
+        if self.when != "after_step":
+            raise RuntimeError("ControllerInLoop.refresh is for after_step controllers")
+        last = self.__dict__.get("_last_previous")
+        if self.previous and last is None:
+            raise RuntimeError("ControllerInLoop.refresh: the env has not been reset or stepped yet")
+        return self._with_previous(tensordict, last or {})
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.when == "before_step":
@@ -420,7 +434,17 @@ class ControllerInLoop(Transform):
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         if self.when == "after_step":
-            return self._with_previous(tensordict_reset, tensordict_reset)
+            kept = self.__dict__.get("_last_previous")
+            out = self._with_previous(tensordict_reset, tensordict_reset)
+            if kept is not None and tensordict is not None and "_reset" in tensordict.keys():
+                # a partial reset: the rows that go on keep the previous values they had
+                fresh = self.__dict__["_last_previous"]
+                mask = tensordict["_reset"]
+                self.__dict__["_last_previous"] = {
+                    key: torch.where(mask.reshape(value.shape[:-1]).unsqueeze(-1), value, kept[key])
+                    for key, value in fresh.items()
+                }
+            return out
         if self.memory:
             fresh = self._run(tensordict_reset.select(*self.init_module.in_keys, strict=False), self.init_module)
             for key in self.memory:
