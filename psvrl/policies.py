@@ -24,6 +24,7 @@ from psvrl.tasks import TASKS, TaskSpec, get_task, task_of_env
 __all__ = [
     "actor_from_checkpoint",
     "collect_expert",
+    "group_actor_from_checkpoint",
     "checkpoint_task_overrides",
     "load_task_checkpoint",
     "make_policy",
@@ -67,25 +68,42 @@ def policy_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
     groups = task_groups(task_spec.name, env)
     if len(groups) == 1 and groups[0].controller is None:
         return actor_from_checkpoint(checkpoint, env)
-    model = ModelConfig(**checkpoint["model"])
-    entries = checkpoint_groups(checkpoint)
     acting = []
     for group in groups:
         if group.controller is not None:
             acting.append(group.controller(env))
             continue
-        if group.name not in entries:
-            raise CheckpointError(f"the checkpoint holds no agent group {group.name!r}; it has {sorted(entries)}")
-        obs_dim = env.observation_spec[group.observation_key].shape[-1]
-        if int(entries[group.name].get("obs_dim", obs_dim)) != obs_dim:
-            raise CheckpointError(
-                f"agent group {group.name!r} was trained with a {entries[group.name]['obs_dim']}-value "
-                f"observation, the env gives {obs_dim}"
-            )
-        actor = rekey_actor(group.build_actor(model, env, obs_dim, task_spec.actor_kwargs), group)
-        actor.load_state_dict(entries[group.name]["actor"])
-        acting.append(actor.eval())
+        acting.append(_group_actor(checkpoint, group, env, task_spec))
     return compose_policy(acting).eval()
+
+
+def _group_actor(checkpoint: dict, group: Any, env: TransformedEnv, task_spec: TaskSpec) -> nn.Module:
+    entries = checkpoint_groups(checkpoint)
+    if group.name not in entries:
+        raise CheckpointError(f"the checkpoint holds no agent group {group.name!r}; it has {sorted(entries)}")
+    obs_dim = env.observation_spec[group.observation_key].shape[-1]
+    if int(entries[group.name].get("obs_dim", obs_dim)) != obs_dim:
+        raise CheckpointError(
+            f"agent group {group.name!r} was trained with a {entries[group.name]['obs_dim']}-value "
+            f"observation, the env gives {obs_dim}"
+        )
+    actor = rekey_actor(group.build_actor(ModelConfig(**checkpoint["model"]), env, obs_dim, task_spec.actor_kwargs), group)
+    actor.load_state_dict(entries[group.name]["actor"])
+    return actor.eval()
+
+
+def group_actor_from_checkpoint(checkpoint: dict, group_name: str, env: TransformedEnv) -> nn.Module:
+    """One agent group's actor of ``checkpoint`` on ``env`` (an env of the checkpoint's task
+    whose groups include ``group_name``), with its stored weights: a group loaded alone, e.g.
+    the interface or the sanding agent under the PSV's supervisor (:mod:`psvrl.tasks.psv_hierarchy`)."""
+    task_spec = get_task(checkpoint["task"]["name"])
+    groups = {g.name: g for g in task_groups(task_spec.name, env)}
+    if group_name not in groups:
+        raise CheckpointError(f"the env has no agent group {group_name!r} (its groups: {sorted(groups)})")
+    group = groups[group_name]
+    if len(groups) == 1 and group_name == DEFAULT_GROUP and group.controller is None:
+        return actor_from_checkpoint(checkpoint, env)
+    return _group_actor(checkpoint, group, env, task_spec)
 
 
 def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> tuple[TransformedEnv, nn.Module, dict]:
@@ -101,15 +119,27 @@ def make_policy(spec: str, task: Any, env: TransformedEnv, mpc: Any = None) -> t
     """
     task = dict(task or {})
     task_spec = get_task(task["name"]) if "name" in task else task_of_env(env)
+    name, arg = _baseline_arg(task_spec, spec)
+    if arg is not None:  # a baseline with an argument, e.g. psv_hierarchy's fixed:X
+        return task_spec.baselines[name](task, env, {"arg": arg})
     if _is_baseline(task_spec, spec):
         return task_spec.baselines[spec](task, env, mpc)
     checkpoint = load_task_checkpoint(spec, task_spec.name)
     return env, policy_from_checkpoint(checkpoint, env), {"policy": str(spec), "frames": checkpoint.get("frames")}
 
 
+def _baseline_arg(task_spec: TaskSpec, spec: str) -> tuple[str, str | None]:
+    """``("fixed", "25.5")`` for ``spec="fixed:25.5"`` where ``fixed`` is a baseline of the task
+    (a baseline's argument after a colon); ``(spec, None)`` otherwise."""
+    name, sep, arg = str(spec).partition(":")
+    if sep and name in task_spec.baselines and not Path(spec).exists():
+        return name, arg
+    return spec, None
+
+
 def _is_baseline(task_spec: TaskSpec, spec: str) -> bool:
     """Whether ``spec`` is a baseline of the task; another task's baseline raises, naming this task's."""
-    if spec in task_spec.baselines:
+    if spec in task_spec.baselines or _baseline_arg(task_spec, spec)[1] is not None:
         return True
     if any(spec in t.baselines for t in TASKS.values()):
         task_spec.baseline(spec)  # raises

@@ -221,7 +221,16 @@ class HierarchicalEnv(EnvBase):
         self.observe_fn, self.reward_fn = observe, reward
         self.extra_observation = {_key(k): v for k, v in (extra_observation or {}).items()}
         self.trace = bool(trace)
+        self._low_actions = {_key(k) for k in low_env.full_action_spec.keys(True, True)}
         self._make_specs()
+
+    @property
+    def episode_steps(self) -> int:
+        """Supervisor steps of an episode: the low env's ``episode_steps`` over ``steps``."""
+        low_steps_ = getattr(self.low_env.base_env, "episode_steps", None) if hasattr(self.low_env, "base_env") else None
+        if low_steps_ is None:
+            low_steps_ = getattr(self.low_env, "episode_steps")
+        return int(low_steps_) // self.steps
 
     # ---------------------------------------------------------------- specs
     def _make_specs(self) -> None:
@@ -257,8 +266,12 @@ class HierarchicalEnv(EnvBase):
     def _act(self, low: TensorDictBase) -> TensorDictBase:
         if self.low_policy is None:
             return low
+        before = set(low.keys(True, True))
         with torch.no_grad():
-            return self.low_policy(low)
+            low = self.low_policy(low)
+        # what the policy writes besides the low env's actions (a distribution's loc, a log-prob) stays out
+        extra = [k for k in low.keys(True, True) if k not in before and _key(k) not in self._low_actions]
+        return low.exclude(*extra) if extra else low
 
     def _finish(self, out: TensorDictBase, tensordict: TensorDictBase | None) -> TensorDictBase:
         if self.observe_fn is not None:

@@ -34,7 +34,7 @@ from psvrl.controllers.psv_pi import (
     PSVInterfaceExpert,
     PSVPIGains,
 )
-from psvrl.envs.plants.psv import PSVParams
+from psvrl.envs.plants.psv import PSV_VARIANTS, PSVParams, psv_variant
 from psvrl.envs.psv import (
     PSV_STANDARD_SCHEDULE,
     SPREAD_FIELDS,
@@ -116,14 +116,26 @@ PSV_CRITIC_OBSERVATIONS: dict[str, list | None] = {
 
 
 def psv_plant_params(task: Mapping) -> PSVParams:
-    """The plant of ``task["plant"]`` (all or some PSVParams fields), validated by PSVParams."""
+    """The plant of ``task["plant"]`` (all or some PSVParams fields), validated by PSVParams.
+
+    A ``variant`` entry (``thesis`` | ``extended``, :data:`~psvrl.envs.plants.psv.PSV_VARIANTS`)
+    starts from that configuration; the other entries that differ from PSVParams' defaults
+    are applied over it (``task.plant.variant=extended task.plant.carryover_length=0.5``).
+    """
     plant = task.get("plant") or {}
     plant = as_dict(plant) if not isinstance(plant, Mapping) else dict(plant)
+    variant = plant.pop("variant", None)
     known = {f.name for f in dataclasses.fields(PSVParams)}
     unknown = sorted(set(plant) - known)
     if unknown:
         raise ValueError(f"task.plant: unknown PSVParams field(s) {unknown}")
-    return PSVParams(**{k: tuple(v) if isinstance(v, list) else v for k, v in plant.items()})
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in plant.items()}
+    if variant is None:
+        return PSVParams(**fields)
+    if variant not in PSV_VARIANTS:
+        raise ValueError(f"task.plant.variant={variant!r}; allowed: {sorted(PSV_VARIANTS)}")
+    defaults = PSVParams()
+    return psv_variant(variant, **{k: v for k, v in fields.items() if v != getattr(defaults, k)})
 
 
 def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int) -> list[PSVParams]:

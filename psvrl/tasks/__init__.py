@@ -28,6 +28,7 @@ __all__ = ["TASKS", "TASK_MODULES", "TaskSpec", "get_task", "register_task", "ta
 TASK_MODULES = (
     "psvrl.tasks.qt_servo",
     "psvrl.tasks.psv_interface",
+    "psvrl.tasks.psv_hierarchy",
     "psvrl.tasks.cstr_servo",
 )
 

@@ -43,7 +43,10 @@ class ConstantOre:
         return self._fractions, None
 
 
-ORE_HOLDS = {"minute": None, "hour": 1, "2h": 2}  # hours a white-noise draw holds (None: one plant step)
+# hours a white-noise draw holds (None: one plant step); 12h and 24h: an ore that changes by the
+# shift or the day (a mine face, a stockpile), persistent enough for a supervisor reading the
+# 2-hourly lab sample (§4.3.6) to act on (docs/psv_model.md, "The hierarchy")
+ORE_HOLDS = {"minute": None, "hour": 1, "2h": 2, "12h": 12, "24h": 24}
 
 
 class WhiteNoiseOre:
@@ -54,7 +57,8 @@ class WhiteNoiseOre:
         amplitude: relative magnitude (0.3 in §4.4.2).
         seed: seed of this disturbance's own generator (never the global RNG).
         hold: ``"minute"`` (new draw every plant step), ``"hour"`` (one per control step) or
-            ``"2h"`` (one per 2 h lab sample, §4.3.6), counted from hour 0.
+            ``"2h"`` (one per 2 h lab sample, §4.3.6), ``"12h"`` or ``"24h"`` (an ore that
+            changes by the shift or the day), counted from hour 0.
         batch_shape: one independent sequence per env copy.
     """
 

@@ -1,0 +1,474 @@
+"""The PSV hierarchy ``psv_hierarchy`` (thesis §4.3.6, §4.4.3, eqs 4.38-4.44, Table 4.3).
+
+A supervisory agent moves the interface setpoint every 2 h (the lab sample's period, §4.3.6)
+over the low-level loops of the interface task, which run every hour on the plant's
+1-minute iterations: the interface loop (the PI, the shipped interface agent or a
+checkpoint, ``task.interface_policy``) and the sanding loop (the PI in the env or a
+checkpoint's sanding agent, ``task.sanding_policy``), one after the other each hour. The env
+is :class:`psvrl.envs.hierarchy.HierarchicalEnv` over :func:`psvrl.envs.psv_factory.make_psv_env`
+(the interface task's env with the setpoint held, ``setpoints=held``): nesting is
+configuration.
+
+* The supervisor's observation (``task.supervisor_observation``): ``thesis`` is eq 4.38,
+  ``[RR, RR_SP]``, RR the block's windowed recovery (bitumen out with the froth over bitumen
+  in, over the 2 h) and RR_SP the regulated steady recovery (23.5 m, nominal ore);
+  ``lab`` (default) adds the 2-hourly lab sample of the ore's bitumen (the block's mean
+  volume fraction: §4.3.6's reason for the 2 h step), the setpoint and the interface, without
+  which an incremental setpoint move has no state to act from.
+* The action: ``ΔI_SP = 1.2 a`` m, ``a`` in [-1, 1] (eqs 4.40-4.41), the setpoint kept in
+  18.8-28.2 m.
+* The reward (``task.reward``): ``thesis``, eq 4.44 as printed, ``ΔRR - 0.5 ΔI_SP`` (signed:
+  it pays for lowering the setpoint, docs/psv_model.md "The hierarchy"); ``economic``, the
+  block's economic objective (:func:`psvrl.psv_metrics.economic_rate`), inventory-corrected
+  (the froth's change of bitumen and of water + solids counted as if it had overflowed), as a
+  percentage gain over the regulated steady objective, less ``task.move_penalty |ΔI_SP|``.
+* The critic (``task.supervisor_critic``): the actor's input, or eqs 4.42-4.43's ``[ΔRR, -ΔI_SP]``.
+* Baselines (``policy=``): ``regulated`` or ``pi`` (23.5 m, Table 4.3's comparison), ``fixed:X`` (any
+  fixed setpoint, reached at the eq 4.41 rate), ``best_fixed`` (the fixed setpoint best on
+  the training ore, by a simulated sweep).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
+from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, TransformedEnv
+
+from psvrl.config import as_dict, check_choice
+from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+from psvrl.envs.hierarchy import HierarchicalEnv, SetpointMove, low_steps
+from psvrl.envs.plants.psv import BITUMEN
+from psvrl.envs.psv_factory import make_psv_env, psv_plant_params
+from psvrl.envs.transforms import Aggregate
+from psvrl.groups import compose_policy
+from psvrl.psv_metrics import PSV_SANDING_THRESHOLD, PSVPrices, economic_rate, format_psv_table, psv_metrics
+from psvrl.tasks import TaskSpec, register_task
+from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
+
+__all__ = [
+    "REGULATED_SETPOINT",
+    "SUPERVISOR_OBSERVATIONS",
+    "SetpointTarget",
+    "best_fixed_setpoint",
+    "make_psv_hierarchy_env",
+    "psv_hierarchy_metrics",
+]
+
+REGULATED_SETPOINT = 23.5  # thesis m: the regulated interface of Table 4.3 (the nominal level)
+SUPERVISOR = "supervisor"
+INTERFACE_SP = ("setpoint", "interface")
+REWARDS = ("thesis", "economic")
+_S = SUPERVISOR
+
+# The supervisor's flat input "observation" (task.supervisor_observation).
+SUPERVISOR_OBSERVATIONS: dict[str, list] = {
+    "thesis": [(_S, "recovery_rate"), (_S, "rr_setpoint")],  # eq 4.38
+    "lab": [(_S, "recovery_rate"), (_S, "rr_setpoint"), (_S, "ore_sample"), (_S, "setpoint"), (_S, "interface")],
+}
+SUPERVISOR_CRITICS: dict[str, list | None] = {
+    "actor": None,
+    "thesis": [(_S, "rr_error"), (_S, "negative_move")],  # eqs 4.42-4.43
+}
+# the block's sums and means of the hour's outputs (what the supervisor sees of its 2 h)
+SUPERVISOR_AGGREGATES = {
+    (_S, "bitumen_in"): Aggregate("sum", ("measurement", "bitumen_in")),
+    (_S, "bitumen_froth"): Aggregate("sum", ("measurement", "bitumen_froth")),
+    (_S, "froth_water_solids"): Aggregate("sum", ("measurement", "froth_water_solids")),
+    (_S, "froth_bitumen_change"): Aggregate("sum", ("measurement", "froth_bitumen_change")),
+    (_S, "ore_sample"): Aggregate("mean", ("measurement", "ore_bitumen")),  # the 2-hourly lab sample
+    # the block's extremes of every minute, for the constraints (§4.3.5 limits, §4.4.4 threshold)
+    (_S, "interface_max"): Aggregate("max", ("measurement", "interface_max")),
+    (_S, "interface_min"): Aggregate("min", ("measurement", "interface_min")),
+    (_S, "tailings_density_max"): Aggregate("max", ("measurement", "tailings_density_max")),
+}
+_EXTRA = ("recovery_rate", "recovery_rate_corrected", "rr_setpoint", "rr_error", "economic", "economic_gain",
+          "economic_corrected", "economic_gain_corrected", "setpoint", "interface", "setpoint_move",
+          "negative_move")  # fmt: skip
+_HIERARCHY_ONLY = {f for f in PSVHierarchyConfig.__dataclass_fields__} - set(
+    PSVHierarchyConfig.__mro__[1].__dataclass_fields__
+)
+
+
+def _task(task: Any) -> dict:
+    task = {**as_dict(PSVHierarchyConfig()), **as_dict(task)}
+    check_choice(task, "reward", {r: None for r in REWARDS})
+    check_choice(task, "supervisor_observation", SUPERVISOR_OBSERVATIONS)
+    check_choice(task, "supervisor_critic", SUPERVISOR_CRITICS)
+    hours, period = task["supervisor_hours"], task["episode_hours"]
+    if not (isinstance(hours, int) and not isinstance(hours, bool) and hours >= 1):
+        raise ValueError(f"task.supervisor_hours={hours!r} must be an integer >= 1")
+    for key in ("episode_hours", "train_episode_hours"):
+        value = task[key]
+        if value is not None and int(value) % hours:
+            raise ValueError(
+                f"task.{key}={value!r} must be a multiple of task.supervisor_hours={hours} (whole supervisory steps)"
+            )
+    move = task["setpoint_move"]
+    if not (isinstance(move, (int, float)) and 0 < move <= (task["setpoint_high"] - task["setpoint_low"]) / 2):
+        raise ValueError(f"task.setpoint_move={move!r} must be a number in (0, half the setpoint range]")
+    for key in ("move_penalty", "limit_penalty"):
+        penalty = task[key]
+        if not (isinstance(penalty, (int, float)) and not isinstance(penalty, bool) and math.isfinite(penalty) and penalty >= 0):
+            raise ValueError(f"task.{key}={penalty!r} must be a finite number >= 0")
+    del period
+    return task
+
+
+@functools.lru_cache(maxsize=16)
+def _references(plant_json: str) -> tuple[float, float]:
+    """(RR_SP, J_ref): the regulated steady recovery (eq 4.13) and objective ($/h) at 23.5 m, nominal ore."""
+    from psvrl.psv_optimum import steady_objective
+
+    params = psv_plant_params({"plant": json.loads(plant_json)})
+    objective, rr = steady_objective(params, torch.tensor([REGULATED_SETPOINT], dtype=torch.float64), PSVPrices())
+    return float(rr[0]), float(objective[0])
+
+
+def _low_task(task: Mapping) -> dict:
+    """The low env's task: the interface task's keys, the setpoint held, the checkpoints' layouts."""
+    from psvrl.policies import checkpoint_task_overrides
+
+    low = {k: v for k, v in task.items() if k not in _HIERARCHY_ONLY}
+    low["name"], low["setpoints"] = "psv_interface", "held"
+    if task["interface_policy"] != "pi":
+        low.update(checkpoint_task_overrides(task["interface_policy"], "psv_interface"))
+    if task["sanding_policy"] != "pi":
+        low["density_control"] = "agent"
+        low["sanding"] = checkpoint_task_overrides(task["sanding_policy"], "psv_interface").get("sanding", low["sanding"])
+    return low
+
+
+def _low_policy(task: Mapping, low_env: Any) -> TensorDictModuleBase:
+    """The interface loop, then the sanding loop (each hour one after the other, §4.4.4)."""
+    from psvrl.policies import group_actor_from_checkpoint, load_task_checkpoint
+
+    modules = []
+    if task["interface_policy"] == "pi":
+        modules.append(PSVInterfacePIPolicy())
+    else:
+        checkpoint = load_task_checkpoint(task["interface_policy"], "psv_interface", what="task.interface_policy")
+        modules.append(group_actor_from_checkpoint(checkpoint, "agent", low_env))
+    if task["sanding_policy"] != "pi":
+        checkpoint = load_task_checkpoint(task["sanding_policy"], "psv_interface", what="task.sanding_policy")
+        modules.append(group_actor_from_checkpoint(checkpoint, "psv_sanding", low_env))
+    return compose_policy(modules).eval()
+
+
+def _observe(rr_setpoint: float, j_ref: float, steps: int):
+    def observe(out: TensorDictBase, step_input: TensorDictBase | None) -> TensorDictBase:
+        low = out.get("low")
+        b_in, b_froth = out.get((_S, "bitumen_in")), out.get((_S, "bitumen_froth"))
+        started = b_in > 0  # at reset nothing has flowed yet: eq 4.13 at the reset state
+        safe_in = torch.where(started, b_in, torch.ones_like(b_in))
+        instantaneous = low.get(("measurement", "recovery_rate"))
+        rr = torch.where(started, b_froth / safe_in, instantaneous)
+        corrected = torch.where(started, (b_froth + out.get((_S, "froth_bitumen_change"))) / safe_in, instantaneous)
+        water_solids = out.get((_S, "froth_water_solids"))
+        economic = economic_rate(b_froth, water_solids) / steps  # $/h over the block
+        economic = torch.where(started, economic, torch.full_like(economic, j_ref))
+        setpoint = low.get(INTERFACE_SP)
+        if step_input is None:
+            move, corrected_economic = torch.zeros_like(setpoint), economic
+        else:
+            move = setpoint - step_input.get(("low", *INTERFACE_SP))
+            # the froth held back (or drained) over the block, valued as if it had overflowed
+            bitumen_held, water_solids_held = _froth_holdup(low)
+            bitumen_before, water_solids_before = _froth_holdup(step_input.get("low"))
+            corrected_economic = economic_rate(
+                b_froth + bitumen_held - bitumen_before, water_solids + water_solids_held - water_solids_before
+            ) / steps
+        values = {
+            "recovery_rate": rr,
+            "recovery_rate_corrected": corrected,
+            "rr_setpoint": torch.full_like(rr, rr_setpoint),
+            "rr_error": rr - rr_setpoint,  # eq 4.43
+            "economic": economic,
+            "economic_gain": 100.0 * (economic / j_ref - 1.0),  # % over the regulated steady objective
+            "economic_corrected": corrected_economic,
+            "economic_gain_corrected": 100.0 * (corrected_economic / j_ref - 1.0),
+            "setpoint": setpoint,
+            "interface": low.get(("measurement", "interface")),
+            "setpoint_move": move,  # dI_SP applied at the block's start (m)
+            "negative_move": -move,  # eq 4.42's -dI_SP
+        }
+        for key, value in values.items():
+            out.set((_S, key), value)
+        return out
+
+    return observe
+
+
+def _froth_holdup(low: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bitumen, and water + solids, held in the froth layer (m^3, ``[*B, 1]``)."""
+    volume = low.get(("plant", "froth_volume"))
+    bitumen = volume * low.get(("plant", "froth"))[..., BITUMEN].sum(-1, keepdim=True)
+    return bitumen, volume - bitumen
+
+
+def _reward(kind: str, move_penalty: float, limit_penalty: float, limits: tuple[float, float]):
+    low, high = limits
+
+    def excursion(out: TensorDictBase) -> torch.Tensor:
+        """m by which the block's interface left the limits, plus 20 kg/m^3 of density over 1480 as 1."""
+        above = (out.get((_S, "interface_max")) - high).clamp_min(0.0)
+        below = (low - out.get((_S, "interface_min"))).clamp_min(0.0)
+        sanding = (out.get((_S, "tailings_density_max")) - PSV_SANDING_THRESHOLD).clamp_min(0.0) / 20.0
+        return above + below + sanding
+
+    if kind == "thesis":  # eq 4.44 as printed: dRR - 0.5 dI_SP (signed)
+        return lambda out, step_input: out.get((_S, "rr_error")) - 0.5 * out.get((_S, "setpoint_move"))
+    # the inventory-corrected gain: holding froth back or draining it earns nothing by itself
+    return lambda out, step_input: (
+        out.get((_S, "economic_gain_corrected"))
+        - move_penalty * out.get((_S, "setpoint_move")).abs()
+        - limit_penalty * excursion(out)
+    )
+
+
+def _norm(keys: list, task: Mapping, rr_setpoint: float, ore_nominal: float) -> tuple[torch.Tensor, torch.Tensor]:
+    low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
+    loc, scale = [], []
+    for key in keys:
+        leaf = key[-1]
+        if leaf in ("recovery_rate", "rr_setpoint"):
+            loc.append(rr_setpoint), scale.append(0.05)
+        elif leaf == "rr_error":
+            loc.append(0.0), scale.append(0.05)
+        elif leaf == "ore_sample":  # ±30 % -> ±2
+            loc.append(ore_nominal), scale.append(0.15 * ore_nominal)
+        elif leaf == "negative_move":
+            loc.append(0.0), scale.append(float(task["setpoint_move"]))
+        else:  # setpoint, interface: the range -> ±2
+            loc.append((low + high) / 2), scale.append((high - low) / 4)
+    return torch.tensor(loc), torch.tensor(scale)
+
+
+def make_psv_hierarchy_env(
+    task: Any,
+    *,
+    num_envs: int = 0,
+    seed: int = 0,
+    setpoints: str | None = None,
+    device: str | torch.device = "cpu",
+    role: str = "evaluate",
+    trace: bool = True,
+) -> TransformedEnv:
+    """The supervisor's env of ``task`` (a :class:`PSVHierarchyConfig`, DictConfig or mapping).
+
+    The arguments are every task's (:attr:`psvrl.tasks.TaskSpec.make_env`); ``setpoints`` is
+    the supervisor's to set: ``held``, ``standard`` and ``random`` (the entry points' defaults)
+    mean it, anything else is refused. ``trace``: keep the hours under each step (for the
+    evaluation's figures, :func:`psvrl.envs.hierarchy.low_steps`).
+    """
+    task = _task(task)
+    spec = setpoints or task["setpoints"]
+    if spec not in ("held", "standard", "random"):
+        raise ValueError(f"task.setpoints={spec!r}: in psv_hierarchy the supervisor sets the interface setpoint (allowed: 'held')")
+    low_task = _low_task(task)
+    low_env = make_psv_env(low_task, num_envs=num_envs, seed=seed, setpoints="held", device=device, role=role)
+    steps = int(task["supervisor_hours"])
+    rr_setpoint, j_ref = _references(json.dumps(as_dict(task["plant"]), sort_keys=True))
+    env = HierarchicalEnv(
+        low_env,
+        _low_policy(task, low_env),
+        SetpointMove(INTERFACE_SP, float(task["setpoint_move"]), float(task["setpoint_low"]), float(task["setpoint_high"])),
+        steps=steps,
+        aggregate=SUPERVISOR_AGGREGATES,
+        observe=_observe(rr_setpoint, j_ref, steps),
+        extra_observation={(_S, k): Unbounded(shape=(1,)) for k in _EXTRA},
+        reward=_reward(
+            task["reward"], float(task["move_penalty"]), float(task["limit_penalty"]),
+            (float(task["setpoint_low"]), float(task["setpoint_high"])),
+        ),  # fmt: skip
+        trace=trace,
+    )
+    ore_nominal = float(low_env.base_env.plant.ore_volume_fractions[0])
+    keys = SUPERVISOR_OBSERVATIONS[task["supervisor_observation"]]
+    loc, scale = _norm(keys, task, rr_setpoint, ore_nominal)
+    transforms = [
+        CatTensors(in_keys=keys, out_key="observation", del_keys=False, sort=False),
+        ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
+    ]
+    critic = SUPERVISOR_CRITICS[task["supervisor_critic"]]
+    if critic is not None:
+        c_loc, c_scale = _norm(critic, task, rr_setpoint, ore_nominal)
+        transforms += [
+            CatTensors(in_keys=critic, out_key="critic_observation", del_keys=False, sort=False),
+            ObservationNorm(loc=c_loc.to(device), scale=c_scale.to(device), in_keys=["critic_observation"], standard_normal=True),
+        ]
+    transforms.append(RewardSum())
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def make_psv_hierarchy_train_env(task: Any, **kwargs: Any) -> TransformedEnv:
+    """The collector's env: ``task.train_episode_hours`` long, no hourly trace."""
+    return make_psv_hierarchy_env(task, role="train", trace=False, **kwargs)
+
+
+def make_psv_hierarchy_validation_env(task: Any, **kwargs: Any) -> TransformedEnv:
+    """The validations' env: ``task.train_episode_hours`` long, with the hourly trace the metrics read."""
+    return make_psv_hierarchy_env(task, role="validate", **kwargs)
+
+
+# ---------------------------------------------------------------------- metrics
+def psv_hierarchy_metrics(rollout: TensorDictBase) -> dict:
+    """The interface task's figures of the hours under the supervisor (:func:`psv_metrics`), and the supervisor's.
+
+    ``episode_return`` is the supervisor's (validation picks ``best.pt`` by it); the low level's
+    is ``low_episode_return``. ``supervisor``: ``setpoint_mean`` (m, over the hours),
+    ``setpoint_final`` (m), ``setpoint_moves`` (supervisory steps that moved it), and the
+    means over its steps of the windowed RR, the inventory-corrected RR and the economic gain (%).
+    """
+    hours = low_steps(rollout)
+    result = psv_metrics(hours)
+    result["low_episode_return"] = result["episode_return"]
+    nxt = rollout.get("next")
+    s = nxt.get(_S)
+
+    def mean(x: torch.Tensor) -> float:
+        return float(x.double().mean())
+
+    setpoint = hours.get(INTERFACE_SP)[..., 0]
+    result["supervisor"] = {
+        "setpoint_mean": mean(setpoint),
+        "setpoint_final": mean(setpoint[..., -1]),
+        "setpoint_moves": mean((s.get("setpoint_move")[..., 0].abs() > 1e-6).double().sum(-1)),
+        "rr_window_mean": mean(s.get("recovery_rate")),
+        "rr_corrected_mean": mean(s.get("recovery_rate_corrected")),
+        "economic_gain_mean": mean(s.get("economic_gain")),
+        "economic_corrected_mean": mean(s.get("economic_corrected")),
+        "economic_gain_corrected_mean": mean(s.get("economic_gain_corrected")),
+        "episode_return": mean(nxt.get("reward")[..., 0].double().sum(-1)),
+    }
+    result["episode_return"] = result["supervisor"]["episode_return"]
+    return result
+
+
+def format_psv_hierarchy_table(result: dict) -> str:
+    s = result["supervisor"]
+    rows = [
+        ("setpoint mean / final [m]", f"{s['setpoint_mean']:.2f} / {s['setpoint_final']:.2f}"),
+        ("setpoint moves", f"{s['setpoint_moves']:.1f}"),
+        ("RR over 2 h windows, raw / inventory-corrected", f"{s['rr_window_mean']:.4f} / {s['rr_corrected_mean']:.4f}"),
+        ("economic objective, inventory-corrected [$/h]", f"{s['economic_corrected_mean']:.1f}"),
+        ("economic gain over regulated steady, raw / inventory-corrected [%]",
+         f"{s['economic_gain_mean']:+.2f} / {s['economic_gain_corrected_mean']:+.2f}"),
+        ("supervisor return", f"{s['episode_return']:.2f}"),
+    ]
+    lines = ["| supervisor | value |", "|---|---|", *(f"| {a} | {b} |" for a, b in rows)]
+    return format_psv_table(result) + "\n\n" + "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- baselines
+class SetpointTarget(TensorDictModuleBase):
+    """A supervisor that moves the setpoint toward a target at eq 4.41's rate and then holds it.
+
+    ``target``: a fixed setpoint (m) or ``target(td) -> [*B, 1]`` of the supervisor's observation.
+    """
+
+    in_keys = [("low", *INTERFACE_SP)]
+    out_keys = ["action"]
+
+    def __init__(self, target, move: float) -> None:
+        super().__init__()
+        self.target, self.move = target, float(move)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        setpoint = td.get(("low", *INTERFACE_SP))
+        target = self.target(td) if callable(self.target) else torch.full_like(setpoint, float(self.target))
+        td.set("action", ((target - setpoint) / self.move).clamp(-1.0, 1.0))
+        return td
+
+
+def _fixed_setpoint(task: Mapping, value: Any) -> float:
+    try:
+        level = float(value)
+    except (TypeError, ValueError):
+        level = float("nan")
+    low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
+    if not (math.isfinite(level) and low <= level <= high):
+        raise ValueError(f"policy=fixed:{value}: the setpoint must be a number in [{low:g}, {high:g}] m")
+    return level
+
+
+def _regulated(task: Mapping, env: Any, options: Any = None) -> tuple:
+    task = _task(task)
+    return env, SetpointTarget(REGULATED_SETPOINT, task["setpoint_move"]), {"policy": "regulated", "setpoint": REGULATED_SETPOINT}
+
+
+def _fixed(task: Mapping, env: Any, options: Any = None) -> tuple:
+    arg = (options or {}).get("arg") if isinstance(options, Mapping) else None
+    if arg is None:
+        raise ValueError("policy=fixed needs a setpoint: policy=fixed:X with X in thesis m (e.g. fixed:25.5)")
+    task = _task(task)
+    level = _fixed_setpoint(task, arg)
+    return env, SetpointTarget(level, task["setpoint_move"]), {"policy": f"fixed:{level:g}", "setpoint": level}
+
+
+BEST_FIXED_SEED = 0  # the training runs' ore (psvrl.train's default seed); evaluations use 700001
+
+
+@functools.lru_cache(maxsize=8)
+def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> tuple[float, list]:
+    task = json.loads(task_json)
+    low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
+    grid = torch.linspace(low, high, points, dtype=torch.float64).tolist()
+    scores = []
+    for level in grid:
+        env = make_psv_hierarchy_env(task, num_envs=copies, seed=seed, role="train", trace=False)
+        steps = int(task["train_episode_hours"] or task["episode_hours"]) // int(task["supervisor_hours"])
+        with torch.no_grad():
+            rollout = env.rollout(steps, SetpointTarget(level, task["setpoint_move"]), break_when_any_done=False)
+        s = rollout["next", _S]
+        if task["reward"] == "economic":
+            score = float(s["economic_corrected"].double().mean())
+        else:
+            score = float(s["bitumen_froth"].double().sum() / s["bitumen_in"].double().sum())
+        scores.append([level, score])
+    best = max(scores, key=lambda p: p[1])[0]
+    return best, scores
+
+
+def best_fixed_setpoint(task: Any, seed: int = BEST_FIXED_SEED, points: int = 21, copies: int = 8) -> tuple[float, list]:
+    """The fixed setpoint (m) best on the training ore: a sweep of ``points`` setpoints over the
+    range, each over ``copies`` training episodes of the same ore (seed ``seed``), scored by the
+    mean economic objective (``task.reward=economic``) or the episodes' windowed RR (``thesis``).
+    Returns ``(best, [[setpoint, score], ...])``; memoised per task."""
+    task = _task(task)
+    return _best_fixed(json.dumps(task, sort_keys=True, default=str), int(seed), int(points), int(copies))
+
+
+def _best_fixed_policy(task: Mapping, env: Any, options: Any = None) -> tuple:
+    task = _task(task)
+    level, scores = best_fixed_setpoint(task)
+    info = {"policy": "best_fixed", "setpoint": level, "sweep": scores, "sweep_seed": BEST_FIXED_SEED}
+    return env, SetpointTarget(level, task["setpoint_move"]), info
+
+
+register_task(
+    TaskSpec(
+        name="psv_hierarchy",
+        schema=PSVHierarchyConfig,
+        make_env=make_psv_hierarchy_env,
+        metrics=psv_hierarchy_metrics,
+        format_table=format_psv_hierarchy_table,
+        summary_keys=("supervisor", "rr_mean", "rr_inventory_corrected", "economic_mean", "violations", "episode_return"),
+        # pi: the conventional scheme, the regulated interface (the same as regulated; every task has a pi)
+        baselines={"regulated": _regulated, "pi": _regulated, "fixed": _fixed, "best_fixed": _best_fixed_policy},
+        actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},
+        trainable=True,
+        base_env_type=HierarchicalEnv,
+        train_env=make_psv_hierarchy_train_env,
+        validation_env=make_psv_hierarchy_validation_env,
+        # the supervisor's networks: §4.4.1's sizes with the move head (docs/psv_model.md, "The hierarchy")
+        train_overrides={"model": "psv_supervisor", "collector": "psv", "eval_every": "5"},
+    )
+)

@@ -1,0 +1,107 @@
+"""The PSV hierarchy task (psvrl/tasks/psv_hierarchy.py): its env, baselines, figures and entry points."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from torchrl.envs.utils import check_env_specs
+
+from psvrl.policies import make_policy
+from psvrl.rollouts import evaluate_policy
+from psvrl.tasks import get_task
+from tests.test_resume import _finish, _rows, _train
+
+ROOT = Path(__file__).resolve().parents[2]
+SHORT = {"name": "psv_hierarchy", "episode_hours": 12, "steps_per_hour": 12}
+
+
+def _evaluate(policy: str, num_envs: int = 2, **task) -> tuple[dict, dict]:
+    spec = get_task("psv_hierarchy")
+    task = {**SHORT, **task}
+    env = spec.make_env(task, num_envs=num_envs, seed=700_001)  # a fresh env: the same ore for every policy
+    env, actor, info = make_policy(policy, task, env)
+    metrics, _ = evaluate_policy(env, actor, metrics=spec.metrics)
+    return metrics, info
+
+
+@pytest.mark.parametrize("num_envs", [0, 3])
+@pytest.mark.parametrize("low", ["pi", "pretrained"])
+def test_the_task_env_passes_check_env_specs(num_envs: int, low: str) -> None:
+    env = get_task("psv_hierarchy").make_env({**SHORT, "interface_policy": low, "supervisor_critic": "thesis"}, num_envs=num_envs)
+    check_env_specs(env, seed=0)
+    assert env.observation_spec["observation"].shape[-1] == 5  # eq 4.38 + lab sample, setpoint, interface
+    assert env.observation_spec["critic_observation"].shape[-1] == 2  # eq 4.42
+
+
+def test_fixed_setpoints_are_reached_at_the_eq_4_41_rate_and_held() -> None:
+    regulated, _ = _evaluate("regulated")
+    assert regulated["supervisor"]["setpoint_mean"] == pytest.approx(23.5)
+    assert regulated["supervisor"]["setpoint_moves"] == 0
+    fixed, info = _evaluate("fixed:26.0")
+    assert info["setpoint"] == 26.0
+    assert fixed["supervisor"]["setpoint_final"] == pytest.approx(26.0, abs=1e-5)
+    assert fixed["supervisor"]["setpoint_moves"] == 3  # 2.5 m at <= 1.2 m per 2 h step
+    with pytest.raises(ValueError, match=r"fixed:31.*\[18.8, 28.2\]"):
+        _evaluate("fixed:31")
+
+
+def test_in_the_thesis_plant_a_setpoint_gains_only_inventory() -> None:
+    """Raw RR rises when the setpoint falls (froth drained); corrected for the froth's holdup it does not move."""
+    high, _ = _evaluate("fixed:26.0", ore="constant")
+    low, _ = _evaluate("fixed:21.0", ore="constant")
+    assert low["rr_mean"] > high["rr_mean"] + 0.005
+    assert low["rr_inventory_corrected"] == pytest.approx(high["rr_inventory_corrected"], abs=1e-3)
+    # and eq 4.44 as printed (-0.5 dI_SP, signed) pays for the drawdown
+    thesis_low, _ = _evaluate("fixed:21.0", ore="constant", reward="thesis")
+    thesis_reg, _ = _evaluate("regulated", ore="constant", reward="thesis")
+    assert thesis_low["episode_return"] > thesis_reg["episode_return"] + 1.0
+
+
+def test_in_the_extended_plant_a_thicker_froth_pays() -> None:
+    plant = {"variant": "extended"}
+    regulated, _ = _evaluate("regulated", ore="constant", plant=plant)
+    fixed, _ = _evaluate("fixed:25.5", ore="constant", plant=plant)
+    gain = fixed["supervisor"]["economic_corrected_mean"] / regulated["supervisor"]["economic_corrected_mean"] - 1
+    assert gain > 0.01
+
+
+def test_bad_task_values_are_refused() -> None:
+    spec = get_task("psv_hierarchy")
+    for key, value, match in [("reward", "rr", "task.reward"), ("supervisor_hours", 5, "multiple of"),
+                              ("setpoint_move", 9.0, "setpoint_move"), ("plant", {"variant": "big"}, "variant"),
+                              ("setpoints", "standard.csv", "supervisor sets")]:  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            spec.make_env({**SHORT, key: value})
+
+
+def test_evaluate_cli_writes_the_supervisor_block_and_refuses_bad_input(tmp_path: Path) -> None:
+    out = tmp_path / "h.json"
+    args = [sys.executable, "-m", "psvrl.evaluate", "task=psv_hierarchy", "task.episode_hours=8", "task.steps_per_hour=6"]
+    done = subprocess.run([*args, "policy=fixed:24.7", f"out={out}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(out.read_text())
+    assert result["supervisor"]["setpoint_final"] == pytest.approx(24.7, abs=1e-5) and result["policy"] == "fixed:24.7"
+    assert {"rr_mean", "rr_inventory_corrected", "economic_mean", "violations"} <= set(result)
+    before = out.read_bytes()
+    bad = subprocess.run([*args, "policy=fixed:high", f"out={out}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "fixed:high" in bad.stderr
+    assert out.read_bytes() == before
+
+
+@pytest.mark.parametrize("kind", ["single", "multi_sync", "multi_async"])
+def test_the_supervisor_trains_with_every_collector_kind(tmp_path: Path, kind: str) -> None:
+    run = tmp_path / kind
+    args = ["task=psv_hierarchy", "progress=false", "num_threads=1", f"collector={kind}", "collector.envs_per_worker=2",
+            "collector.frames_per_batch=12", "collector.total_frames=24", "task.episode_hours=12",
+            "task.steps_per_hour=6", "eval_every=1", "checkpoint.every=0"]  # fmt: skip
+    if kind != "single":
+        args.append("collector.num_workers=2")
+    done = _finish(_train(*args, f"hydra.run.dir={run}"), timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = _rows(run)
+    assert rows and all(r["loss_objective"] != "" for r in rows)
+    assert "supervisor" in json.loads((run / "eval.json").read_text())
