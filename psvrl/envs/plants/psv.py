@@ -738,6 +738,9 @@ def steady_state(
     hours: float = 5000.0,
     dt: float = 1800.0,
     tol: float = 1e-9,
+    ore: torch.Tensor | None = None,
+    ore_flow: float | torch.Tensor | None = None,
+    flood_flow: float | torch.Tensor | None = None,
 ) -> tuple[PSVState, PSVInputs]:
     """Steady state at a held interface (float64), and the inputs that hold it.
 
@@ -756,16 +759,27 @@ def steady_state(
     froth's inflow: F_m = F_fd - F_t - A W + q_e(F_m), solved by fixed-point iteration (q_e
     grows slower than F_m, so the iteration contracts). The froth carryover q_c(F_f) adds to the
     froth's inflow the same way: F_m = F_fd - F_t - A W + q_e - q_c.
+
+    ``ore`` (volume fractions ``[..., 6]``, e.g. :func:`ore_fractions_by_volume`; it replaces
+    ``bitumen_mass``), ``ore_flow`` and ``flood_flow`` (m^3/s; default the params') may be
+    tensors that broadcast against the thickness's shape: a batch of ores solved at once. For a
+    lean ore (<= 0.75 x the nominal bitumen volume fraction) under a thin froth of the extended
+    plant the default ``dt`` stalls on a state that is not steady; ``dt=900`` converges
+    (docs/psv_model.md, "A steady-state pitfall").
     """
+    if ore is not None and bitumen_mass is not None:
+        raise ValueError("steady_state: give ore or bitumen_mass, not both")
     thickness = torch.as_tensor(params.froth_thickness if froth_thickness is None else froth_thickness, dtype=torch.float64)
     shape = thickness.shape
     c = plant_coefficients(params.to_tensordict(shape))
     state = initial_state(params, shape)
     vf = thickness * params.area
     state = state._replace(froth_volume=vf.clone(), middlings_volume=params.settling_volume - vf)
-    ore = ore_fractions(params, bitumen_mass)
+    ore = ore_fractions(params, bitumen_mass) if ore is None else ore
     f_t = params.tailings_flow if tailings_flow is None else tailings_flow
-    inputs = inputs_like(shape, 0.0, f_t, params.ore_flow, params.flood_flow, ore)
+    f_ore = params.ore_flow if ore_flow is None else ore_flow
+    f_fl = params.flood_flow if flood_flow is None else flood_flow
+    inputs = inputs_like(shape, 0.0, f_t, f_ore, f_fl, ore)
 
     def hold(state: PSVState) -> PSVInputs:
         f_m = holding_middlings_flow(state, inputs, c)
