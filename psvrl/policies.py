@@ -189,15 +189,16 @@ def load_task_checkpoint(spec: str, task_name: str, what: str = "policy") -> dic
 
 
 def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
-    """The task keys a checkpoint fixes, or {} for a baseline of the task: its observation
-    layout and, where its agent groups are not the single default one, the task's
-    ``TaskSpec.group_keys`` (which decide the groups, e.g. the PSV's ``density_control``)."""
+    """The task keys a checkpoint fixes, or {} for a baseline of the task: the task's
+    ``TaskSpec.checkpoint_keys`` (its observation layout, ...) and, where its agent groups are
+    not the single default one, the task's ``TaskSpec.group_keys`` (which decide the groups,
+    e.g. the PSV's ``density_control``)."""
     task_spec = get_task(task_name)
     if _is_baseline(task_spec, spec):
         return {}
     checkpoint = load_task_checkpoint(spec, task_name)
     saved = checkpoint["task"]
-    overrides = {"observation": saved["observation"]}
+    overrides = {key: saved[key] for key in task_spec.checkpoint_keys if key in saved}
     if sorted(checkpoint_groups(checkpoint)) != [DEFAULT_GROUP]:
         overrides.update({key: saved[key] for key in task_spec.group_keys if key in saved})
     return overrides

@@ -76,7 +76,9 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
         env, policy, _ = make_policy(spec, task, env, mpc=cfg.get("mpc"))
         rollouts[agent] = _deterministic_rollout(env, policy, int(steps or env.base_env.episode_steps))
         metrics[agent] = recording_spec.summary(rollouts[agent]) if recording_spec.summary else {}
-        labels[agent] = "PI" if spec == "pi" else ("pretrained" if spec == "pretrained" else Path(spec).stem)
+        # a checkpoint by its file's name, a baseline by its own (fixed:25.5 keeps its decimals)
+        named = spec == "pretrained" or not (Path(spec).suffix == ".pt" or Path(spec).exists())
+        labels[agent] = "PI" if spec == "pi" else (spec if named else Path(spec).stem)
     name = " vs ".join(labels.values()) + f" on {task['setpoints']}"
     path = record_episodes(rollouts, task, out, labels=labels, drawing=bool(cfg.drawing), recording_name=name)
     return {"path": path, "metrics": metrics, "labels": labels, "rollouts": rollouts}

@@ -18,7 +18,8 @@ ore_hold: 12h              # a noise draw holds a shift: a grade the 2-hourly la
 coerce:
   hours: 0                 # the low level is not trained here
 supervisor_hours: 2        # §4.3.6: the lab sample's period, the supervisor's step
-setpoint_move: 1.2         # m, eq 4.41
+setpoint_move: 1.2         # m, eq 4.41: the largest setpoint move per step
+supervisor_action: target  # target (a setpoint, reached at <= 1.2 m per step) | move (eqs 4.40-4.41: dI_SP = 1.2 a)
 reward: economic           # thesis (eq 4.44 as printed) | economic (% gain over the regulated objective - penalty)
 move_penalty: 0.5          # economic reward: - this x |dI_SP| (m), eq 4.44's weight
 limit_penalty: 10.0        # economic reward: - this x (m outside 18.8-28.2 + (rho_t - 1480) / 20 kg/m^3), per block

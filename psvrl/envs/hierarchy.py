@@ -59,22 +59,32 @@ _FLAGS = ("reward", "done", "terminated", "truncated")  # of a step's output, no
 class SetpointMove:
     """The supervisor's command: its action moves a setpoint of the low env (eq 4.41).
 
-    ``setpoint <- clip(setpoint + scale * clip(action, -1, 1), low, high)``: the PSV's
-    ``ΔI_SP`` within ±1.2 m (eq 4.41), the setpoint kept in 18.8-28.2 m (§4.3.6).
+    ``mode="move"`` (eqs 4.40-4.41): ``setpoint <- clip(setpoint + scale * clip(action, -1, 1),
+    low, high)``, the PSV's ``ΔI_SP`` within ±1.2 m, the setpoint kept in 18.8-28.2 m (§4.3.6).
+    ``mode="target"``: the action names a setpoint in the range (``-1`` the low end, ``+1`` the
+    high end) and the setpoint moves toward it by at most ``scale`` per step, so eq 4.41's bound
+    still holds while the policy's mean is the setpoint itself.
 
     Args:
         target: the low env's setpoint key (e.g. ``("setpoint", "interface")``).
-        scale: the move at ``|action| = 1``.
+        scale: the largest move per step (the move at ``|action| = 1`` in ``move`` mode).
         low, high: the setpoint's range.
         action_key: the supervisor's action.
         dim: the action's size (one setpoint per entry of ``target``'s last dim).
+        mode: ``"move"`` or ``"target"``.
     """
 
-    def __init__(self, target, scale: float, low: float, high: float, action_key="action", dim: int = 1) -> None:
+    MODES = ("move", "target")
+
+    def __init__(
+        self, target, scale: float, low: float, high: float, action_key="action", dim: int = 1, mode: str = "move"
+    ) -> None:
         if not (scale > 0 and low < high):
             raise ValueError(f"SetpointMove: scale={scale!r} must be > 0 and low={low!r} < high={high!r}")
+        if mode not in self.MODES:
+            raise ValueError(f"SetpointMove: mode={mode!r}; allowed: {list(self.MODES)}")
         self.target, self.action_key = _key(target), _key(action_key)
-        self.scale, self.low, self.high, self.dim = float(scale), float(low), float(high), int(dim)
+        self.scale, self.low, self.high, self.dim, self.mode = float(scale), float(low), float(high), int(dim), mode
 
     def action_spec(self, batch_size: torch.Size, device, dtype) -> Composite:
         return Composite(
@@ -82,15 +92,25 @@ class SetpointMove:
             shape=batch_size,
         )
 
-    def move(self, action: torch.Tensor) -> torch.Tensor:
-        """The setpoint change of ``action`` (thesis units)."""
-        return self.scale * action.clamp(-1.0, 1.0)
+    def moved(self, setpoint: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The setpoint after ``action``."""
+        action = action.to(setpoint.dtype).clamp(-1.0, 1.0)
+        if self.mode == "move":
+            step = self.scale * action
+        else:
+            goal = self.low + (action + 1.0) / 2.0 * (self.high - self.low)
+            step = (goal - setpoint).clamp(-self.scale, self.scale)
+        return (setpoint + step).clamp(self.low, self.high)
+
+    def action_toward(self, goal: torch.Tensor, setpoint: torch.Tensor) -> torch.Tensor:
+        """The action that moves ``setpoint`` toward ``goal`` as fast as the bound allows (a baseline's)."""
+        if self.mode == "move":
+            return ((goal - setpoint) / self.scale).clamp(-1.0, 1.0)
+        return (2.0 * (goal - self.low) / (self.high - self.low) - 1.0).clamp(-1.0, 1.0)
 
     def __call__(self, tensordict: TensorDictBase, low: TensorDictBase) -> list:
         """Write the moved setpoint into ``low`` (the low env's tensordict); the keys changed."""
-        setpoint = low.get(self.target)
-        moved = setpoint + self.move(tensordict.get(self.action_key)).to(setpoint.dtype)
-        low.set(self.target, moved.clamp(self.low, self.high))
+        low.set(self.target, self.moved(low.get(self.target), tensordict.get(self.action_key)))
         return [self.target]
 
 

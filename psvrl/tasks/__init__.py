@@ -83,6 +83,9 @@ class TaskSpec:
             a checkpoint whose groups are not the single default one fixes them when it is
             evaluated (:func:`psvrl.policies.checkpoint_task_overrides`), as it fixes
             ``task.observation``.
+        checkpoint_keys: the task keys a checkpoint fixes when it is evaluated (its actor reads
+            and acts by them: the observation layout, an action's meaning), taken from the
+            checkpoint's saved task (:func:`psvrl.policies.checkpoint_task_overrides`).
         train_stats: extra columns of ``metrics.csv``, ``(name, fn)`` pairs with
             ``fn(batch) -> float`` of each collected batch (e.g. the share of its steps in
             coerced learning's first phase); written on every row of the batch's episodes.
@@ -110,6 +113,7 @@ class TaskSpec:
     base_env_type: type | None = None
     groups: Callable[[Any], tuple] | None = None
     group_keys: tuple[str, ...] = ()
+    checkpoint_keys: tuple[str, ...] = ("observation",)
     train_env: Callable[..., Any] | None = None
     validation_env: Callable[..., Any] | None = None
     train_overrides: Mapping[str, str] = field(default_factory=dict)

@@ -15,8 +15,11 @@ configuration.
   ``lab`` (default) adds the 2-hourly lab sample of the ore's bitumen (the block's mean
   volume fraction: §4.3.6's reason for the 2 h step), the setpoint and the interface, without
   which an incremental setpoint move has no state to act from.
-* The action: ``ΔI_SP = 1.2 a`` m, ``a`` in [-1, 1] (eqs 4.40-4.41), the setpoint kept in
-  18.8-28.2 m.
+* The action (``task.supervisor_action``): ``move`` is eqs 4.40-4.41's, ``ΔI_SP = 1.2 a`` m,
+  ``a`` in [-1, 1]; ``target`` (default) names a setpoint in 18.8-28.2 m that the setpoint moves
+  toward by at most 1.2 m per step (eq 4.41's bound kept; the policy's mean is then the
+  setpoint, a static map from the lab sample, which A2C learns where the increments did not:
+  docs/psv_model.md, "The hierarchy"). Either way the setpoint stays in 18.8-28.2 m.
 * The reward (``task.reward``): ``thesis``, eq 4.44 as printed, ``ΔRR - 0.5 ΔI_SP`` (signed:
   it pays for lowering the setpoint, docs/psv_model.md "The hierarchy"); ``economic``, the
   block's economic objective (:func:`psvrl.psv_metrics.economic_rate`), inventory-corrected
@@ -25,7 +28,8 @@ configuration.
 * The critic (``task.supervisor_critic``): the actor's input, or eqs 4.42-4.43's ``[ΔRR, -ΔI_SP]``.
 * Baselines (``policy=``): ``regulated`` or ``pi`` (23.5 m, Table 4.3's comparison), ``fixed:X`` (any
   fixed setpoint, reached at the eq 4.41 rate), ``best_fixed`` (the fixed setpoint best on
-  the training ore, by a simulated sweep).
+  the training ore, by a simulated sweep), ``oracle`` (the steady-state optimum of the present
+  ore, :func:`psvrl.psv_optimum.oracle_table`, re-solved every 2 h).
 """
 
 from __future__ import annotations
@@ -102,6 +106,7 @@ def _task(task: Any) -> dict:
     check_choice(task, "reward", {r: None for r in REWARDS})
     check_choice(task, "supervisor_observation", SUPERVISOR_OBSERVATIONS)
     check_choice(task, "supervisor_critic", SUPERVISOR_CRITICS)
+    check_choice(task, "supervisor_action", {m: None for m in SetpointMove.MODES})
     hours, period = task["supervisor_hours"], task["episode_hours"]
     if not (isinstance(hours, int) and not isinstance(hours, bool) and hours >= 1):
         raise ValueError(f"task.supervisor_hours={hours!r} must be an integer >= 1")
@@ -251,6 +256,14 @@ def _norm(keys: list, task: Mapping, rr_setpoint: float, ore_nominal: float) -> 
     return torch.tensor(loc), torch.tensor(scale)
 
 
+def _command(task: Mapping) -> SetpointMove:
+    """The supervisor's action on the interface setpoint (eq 4.41's bound, the 18.8-28.2 m range)."""
+    return SetpointMove(
+        INTERFACE_SP, float(task["setpoint_move"]), float(task["setpoint_low"]), float(task["setpoint_high"]),
+        mode=task["supervisor_action"],
+    )  # fmt: skip
+
+
 def make_psv_hierarchy_env(
     task: Any,
     *,
@@ -279,7 +292,7 @@ def make_psv_hierarchy_env(
     env = HierarchicalEnv(
         low_env,
         _low_policy(task, low_env),
-        SetpointMove(INTERFACE_SP, float(task["setpoint_move"]), float(task["setpoint_low"]), float(task["setpoint_high"])),
+        _command(task),
         steps=steps,
         aggregate=SUPERVISOR_AGGREGATES,
         observe=_observe(rr_setpoint, j_ref, steps),
@@ -371,20 +384,22 @@ def format_psv_hierarchy_table(result: dict) -> str:
 class SetpointTarget(TensorDictModuleBase):
     """A supervisor that moves the setpoint toward a target at eq 4.41's rate and then holds it.
 
-    ``target``: a fixed setpoint (m) or ``target(td) -> [*B, 1]`` of the supervisor's observation.
+    ``target``: a fixed setpoint (m) or ``target(td) -> [*B, 1]`` of the supervisor's observation;
+    ``command``: the env's :class:`~psvrl.envs.hierarchy.SetpointMove` (the action's meaning).
     """
 
     in_keys = [("low", *INTERFACE_SP)]
     out_keys = ["action"]
 
-    def __init__(self, target, move: float) -> None:
+    def __init__(self, target, command: SetpointMove, reads: tuple = ()) -> None:
         super().__init__()
-        self.target, self.move = target, float(move)
+        self.target, self.command = target, command
+        self.in_keys = [("low", *INTERFACE_SP), *reads]  # reads: what a callable target reads
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         setpoint = td.get(("low", *INTERFACE_SP))
         target = self.target(td) if callable(self.target) else torch.full_like(setpoint, float(self.target))
-        td.set("action", ((target - setpoint) / self.move).clamp(-1.0, 1.0))
+        td.set("action", self.command.action_toward(target, setpoint).to(setpoint.dtype))
         return td
 
 
@@ -401,7 +416,7 @@ def _fixed_setpoint(task: Mapping, value: Any) -> float:
 
 def _regulated(task: Mapping, env: Any, options: Any = None) -> tuple:
     task = _task(task)
-    return env, SetpointTarget(REGULATED_SETPOINT, task["setpoint_move"]), {"policy": "regulated", "setpoint": REGULATED_SETPOINT}
+    return env, SetpointTarget(REGULATED_SETPOINT, _command(task)), {"policy": "regulated", "setpoint": REGULATED_SETPOINT}
 
 
 def _fixed(task: Mapping, env: Any, options: Any = None) -> tuple:
@@ -410,7 +425,7 @@ def _fixed(task: Mapping, env: Any, options: Any = None) -> tuple:
         raise ValueError("policy=fixed needs a setpoint: policy=fixed:X with X in thesis m (e.g. fixed:25.5)")
     task = _task(task)
     level = _fixed_setpoint(task, arg)
-    return env, SetpointTarget(level, task["setpoint_move"]), {"policy": f"fixed:{level:g}", "setpoint": level}
+    return env, SetpointTarget(level, _command(task)), {"policy": f"fixed:{level:g}", "setpoint": level}
 
 
 BEST_FIXED_SEED = 0  # the training runs' ore (psvrl.train's default seed); evaluations use 700001
@@ -426,7 +441,7 @@ def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> tuple[fl
         env = make_psv_hierarchy_env(task, num_envs=copies, seed=seed, role="train", trace=False)
         steps = int(task["train_episode_hours"] or task["episode_hours"]) // int(task["supervisor_hours"])
         with torch.no_grad():
-            rollout = env.rollout(steps, SetpointTarget(level, task["setpoint_move"]), break_when_any_done=False)
+            rollout = env.rollout(steps, SetpointTarget(level, _command(task)), break_when_any_done=False)
         s = rollout["next", _S]
         if task["reward"] == "economic":
             score = float(s["economic_corrected"].double().mean())
@@ -450,7 +465,135 @@ def _best_fixed_policy(task: Mapping, env: Any, options: Any = None) -> tuple:
     task = _task(task)
     level, scores = best_fixed_setpoint(task)
     info = {"policy": "best_fixed", "setpoint": level, "sweep": scores, "sweep_seed": BEST_FIXED_SEED}
-    return env, SetpointTarget(level, task["setpoint_move"]), info
+    return env, SetpointTarget(level, _command(task)), info
+
+
+# ---------------------------------------------------------------------- recording
+def _hierarchy_summary(rollout: TensorDictBase) -> dict:
+    m = psv_hierarchy_metrics(rollout)
+    s, v = m["supervisor"], m["violations"]
+    return {
+        "setpoint_mean": s["setpoint_mean"],
+        "rr_window": s["rr_window_mean"],
+        "rr_corrected": s["rr_corrected_mean"],
+        "economic_gain": s["economic_gain_corrected_mean"],
+        "hours_outside": float(v["interface_low"] + v["interface_high"]),
+        "hours_sanding": float(v["sanding"]),
+        "episode_return": m["episode_return"],
+    }
+
+
+def _hierarchy_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:
+    lines = [
+        "| supervisor | setpoint mean [m] | RR (2 h windows) raw / corrected | economic gain, corrected [%] | "
+        "h interface outside 18.8–28.2 m | h over 1480 kg/m³ | return |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for agent, m in metrics.items():
+        lines.append(
+            f"| {labels[agent]} | {m['setpoint_mean']:.2f} | {m['rr_window']:.4f} / {m['rr_corrected']:.4f} | "
+            f"{m['economic_gain']:+.2f} | {m['hours_outside']:.1f} | {m['hours_sanding']:.1f} | {m['episode_return']:.1f} |"
+        )
+    return "\n".join(lines)
+
+
+def _recording() -> Any:
+    from psvrl.recording import Constraint, Plot, RecordingSpec, Series
+
+    low = "low"
+    series = (
+        # the supervisor every 2 h: its setpoint (a staircase), action, reward and what it reads
+        Series("supervisor/setpoint", (_S, "setpoint"), 0, "state", "interface setpoint", step_after=True),
+        Series("supervisor/action", ("action",), 0, "input", "supervisor action", step_after=True),
+        Series("supervisor/reward", ("reward",), 0, "outcome", "supervisor reward"),
+        Series("supervisor/rr_window", (_S, "recovery_rate"), 0, "state", "RR over 2 h"),
+        Series("supervisor/rr_corrected", (_S, "recovery_rate_corrected"), 0, "state", "RR inventory-corrected", shade=1),
+        Series("supervisor/economic_gain", (_S, "economic_gain_corrected"), 0, "state", "economic gain (corrected) %"),
+        Series("ore/lab_sample", (_S, "ore_sample"), 0, "state", "lab sample: ore bitumen", shared=True),
+        # the plant and the low-level agents at the end of each block
+        Series("interface", (low, "measurement", "interface"), 0, "state", "interface"),
+        Series("tailings_density", (low, "measurement", "tailings_density"), 0, "state", "tailings density"),
+        Series("flow/F_m", (low, "plant", "F_m"), 0, "state", "F_m"),
+        Series("flow/F_t", (low, "plant", "F_t"), 0, "state", "F_t"),
+        # each low-level hour of a block: the interface agent's moves (hour 1 and hour 2)
+        Series("interface_agent/move_hour_1", (LOW_STEPS_KEY, "action"), 0, "outcome", "ΔF_m, 1st hour", step_after=True),
+        Series("interface_agent/move_hour_2", (LOW_STEPS_KEY, "action"), 1, "outcome", "ΔF_m, 2nd hour",
+               step_after=True, shade=1),  # fmt: skip
+        Series("sanding_agent/move_hour_1", (LOW_STEPS_KEY, "sanding", "action"), 0, "outcome", "ΔF_t, 1st hour",
+               step_after=True, optional=True),  # fmt: skip
+    )
+    return RecordingSpec(
+        task="psv_hierarchy",
+        series=series,
+        constraints=(
+            Constraint("interface_low", "interface low limit", lambda task: float(task["setpoint_low"])),
+            Constraint("interface_high", "interface high limit", lambda task: float(task["setpoint_high"])),
+            Constraint("sanding", "sanding threshold", lambda task: PSV_SANDING_THRESHOLD),
+        ),
+        columns=(
+            (  # figure 4.11: recovery, interface (and setpoint), middlings flow
+                Plot("recovery rate over 2 h (figure 4.11a)", ("supervisor/rr_window", "supervisor/rr_corrected")),
+                Plot("interface and setpoint [m] (figure 4.11b)", ("supervisor/setpoint", "interface"),
+                     ("interface_low", "interface_high")),  # fmt: skip
+                Plot("F_m, middlings [m³/s] (figure 4.11c)", ("flow/F_m",)),
+                Plot("ore: the 2-hourly lab sample", ("ore/lab_sample",)),
+            ),
+            (
+                Plot("supervisor action", ("supervisor/action",)),
+                Plot("supervisor reward", ("supervisor/reward",)),
+                Plot("economic gain over regulated, inventory-corrected [%]", ("supervisor/economic_gain",)),
+                Plot("interface agent: moves in the block's hours", ("interface_agent/move_hour_1", "interface_agent/move_hour_2")),
+                Plot("tailings density [kg/m³]", ("tailings_density",), ("sanding",)),
+                Plot("sanding agent: move", ("sanding_agent/move_hour_1",)),
+            ),
+        ),
+        summary=_hierarchy_summary,
+        markdown=_hierarchy_markdown,
+        dt=lambda task: 3600.0 * int(task["supervisor_hours"]),
+        episode_steps=lambda task: int(task["episode_hours"]) // int(task["supervisor_hours"]),
+    )
+
+
+LOW_STEPS_KEY = "low_steps"
+
+
+def _report() -> Any:
+    """``psvrl.report``'s figure (figure 4.11: the recording's first column) and metrics table."""
+    from psvrl.tables import Column, ReportSpec
+
+    columns = (
+        Column("setpoint mean [m]", ("supervisor", "setpoint_mean"), ".2f"),
+        Column("RR over the episode", ("rr_mean",), ".4f"),
+        Column("RR, inventory-corrected", ("rr_inventory_corrected",), ".4f"),
+        Column("economic, corrected [$/h]", ("supervisor", "economic_corrected_mean"), ".1f"),
+        Column("h interface above 28.2 m", ("violations", "interface_high"), "g"),
+        Column("h interface below 18.8 m", ("violations", "interface_low"), "g"),
+        Column("h over 1480 kg/m³", ("violations", "sanding"), "g"),
+        Column("return", ("episode_return",), ".1f"),
+    )
+    return ReportSpec(columns=columns, title="PSV hierarchy: {name} (cf. thesis fig 4.11)", time_unit=("h", 3600.0))
+
+def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
+    """The steady-state optimum of the present ore, re-solved every supervisory step.
+
+    The setpoint of :func:`psvrl.psv_optimum.oracle_table` (the plant's own variant and the
+    objective's prices, keyed by the ore's bitumen volume fraction) at the true grade of the
+    last hour's feed (``("low", "measurement", "ore_bitumen")``: the plant's, not a lab
+    sample), reached at the eq 4.41 rate. It knows the model and the present ore exactly, not
+    the coming ore: after a change of grade it is one step late, as every causal supervisor.
+    """
+    from psvrl.psv_optimum import oracle_table
+
+    task = _task(task)
+    variant = (task.get("plant") or {}).get("variant") or "thesis"
+    table = oracle_table(variant, PSVPrices())
+    grade = ("low", "measurement", "ore_bitumen")
+
+    def target(td: TensorDictBase) -> torch.Tensor:
+        return table.setpoint(td.get(grade)).to(td.get(grade).dtype)
+
+    policy = SetpointTarget(target, _command(task), reads=(grade,))
+    return env, policy, {"policy": "oracle", "variant": variant}
 
 
 register_task(
@@ -462,13 +605,19 @@ register_task(
         format_table=format_psv_hierarchy_table,
         summary_keys=("supervisor", "rr_mean", "rr_inventory_corrected", "economic_mean", "violations", "episode_return"),
         # pi: the conventional scheme, the regulated interface (the same as regulated; every task has a pi)
-        baselines={"regulated": _regulated, "pi": _regulated, "fixed": _fixed, "best_fixed": _best_fixed_policy},
+        baselines={
+            "regulated": _regulated, "pi": _regulated, "fixed": _fixed, "best_fixed": _best_fixed_policy, "oracle": _oracle,
+        },  # fmt: skip
         actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},
+        recording=_recording(),
+        report=_report(),
         trainable=True,
         base_env_type=HierarchicalEnv,
+        # the supervisor's input layout and the meaning of its action come with its checkpoint
+        checkpoint_keys=("observation", "supervisor_observation", "supervisor_action", "supervisor_critic"),
         train_env=make_psv_hierarchy_train_env,
         validation_env=make_psv_hierarchy_validation_env,
         # the supervisor's networks: §4.4.1's sizes with the move head (docs/psv_model.md, "The hierarchy")
-        train_overrides={"model": "psv_supervisor", "collector": "psv", "eval_every": "5"},
+        train_overrides={"model": "psv_supervisor", "algo": "supervisor", "collector": "psv_supervisor", "eval_every": "16"},
     )
 )

@@ -36,7 +36,9 @@ class PSVHierarchyConfig(PSVTaskConfig):
     ore: str = "noise"  # constant | noise | FILE.csv
     ore_hold: str = "12h"  # a noise draw holds a shift: a grade the 2-hourly lab sample can act on
     supervisor_hours: int = 2  # §4.3.6: the lab sample's period, the supervisor's step
-    setpoint_move: float = 1.2  # m, eq 4.41: |dI_SP| at |action| = 1
+    setpoint_move: float = 1.2  # m, eq 4.41: the largest |dI_SP| per step
+    # target: the action names a setpoint, reached at <= setpoint_move per step | move: eqs 4.40-4.41, dI_SP = 1.2 a
+    supervisor_action: str = "target"
     reward: str = "economic"  # thesis (eq 4.44 as printed) | economic (the objective's gain over the regulated)
     move_penalty: float = 0.5  # economic reward: - this x |dI_SP| (m), eq 4.44's weight
     # economic reward: - this x (m by which the block's interface left 18.8-28.2 m + (rho_t - 1480) / 20 kg/m^3)

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from torchrl.envs.utils import check_env_specs
 
 from psvrl.policies import make_policy
@@ -105,3 +106,35 @@ def test_the_supervisor_trains_with_every_collector_kind(tmp_path: Path, kind: s
     rows = _rows(run)
     assert rows and all(r["loss_objective"] != "" for r in rows)
     assert "supervisor" in json.loads((run / "eval.json").read_text())
+
+
+def test_the_oracle_follows_the_steady_optimum_of_the_present_ore() -> None:
+    from psvrl.psv_optimum import oracle_table
+
+    plant = {"variant": "extended"}
+    oracle, info = _evaluate("oracle", ore="constant", plant=plant)
+    best = float(oracle_table("extended").setpoint(torch.tensor(0.2306)))
+    assert info["policy"] == "oracle" and 25.0 < best < 26.0
+    assert oracle["supervisor"]["setpoint_final"] == pytest.approx(best, abs=0.05)
+    # on a varying ore it moves the setpoint with the grade: more than one level over the episode
+    noisy, _ = _evaluate("oracle", num_envs=0, plant=plant, ore_hold="2h")
+    assert noisy["supervisor"]["setpoint_moves"] > 3
+
+
+def test_a_recording_of_a_hierarchical_episode(tmp_path: Path) -> None:
+    """Each agent under its own entity path, the supervisor's 2 h steps on the time axis."""
+    from psvrl.recording import read_recording
+
+    rrd = tmp_path / "h.rrd"
+    args = [sys.executable, "-m", "psvrl.record", "task=psv_hierarchy", "policy=fixed:25.5", "compare=pi",
+            "task.episode_hours=8", "task.steps_per_hour=6", f"out={rrd}"]  # fmt: skip
+    done = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    rec = read_recording(rrd)
+    for agent in ("policy", "pi"):
+        for part in ("supervisor/setpoint", "supervisor/action", "interface_agent/move_hour_1", "interface_agent/move_hour_2"):
+            assert f"/{agent}/episode_0/{part}" in rec.scalars
+    setpoint = rec.scalars["/policy/episode_0/supervisor/setpoint"]
+    assert [float(t) for t in setpoint.time[:3]] == [0.0, 7200.0, 14400.0]  # one sample per 2 h step
+    assert float(setpoint.values[-1]) == pytest.approx(25.5, abs=1e-4)
+    assert "fixed:25.5" in done.stdout  # the label keeps the decimals
