@@ -377,13 +377,16 @@ class Experiment:
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
         metrics, rollout = evaluate_policy(self.validation_env, self.policy, metrics=self.task_spec.metrics)
         self.policy.train()
-        improved = metrics["episode_return"] > self.best_return
+        score_fn = self.task_spec.validation_score
+        score = float(metrics["episode_return"] if score_fn is None else score_fn(metrics))
+        improved = score > self.best_return
         if improved:
-            self.best_return = metrics["episode_return"]
+            self.best_return = score
             self._save("best.pt", {"validation": metrics})
         log.info(
-            "validation at %d frames (%d updates): return %.2f%s",
-            self.frames, self.batches, metrics["episode_return"], ", new best.pt" if improved else "",
+            "validation at %d frames (%d updates): return %.2f%s%s",
+            self.frames, self.batches, metrics["episode_return"],
+            "" if score_fn is None else f", score {score:.2f}", ", new best.pt" if improved else "",
         )  # fmt: skip
         for callback in self.callbacks:
             callback.on_validation(self, metrics, rollout)

@@ -19,6 +19,7 @@ __all__ = [
     "PSV_SANDING_THRESHOLD",
     "PSVPrices",
     "economic_rate",
+    "psv_validation_score",
     "format_psv_table",
     "psv_metrics",
 ]
@@ -201,3 +202,17 @@ def format_psv_table(result: dict) -> str:
     lines = ["| quantity | value |", "|---|---:|", *(f"| {name} | {value} |" for name, value in rows)]
     lines.append(f"episode return: {result['episode_return']:.2f} over {result['hours']} h")
     return "\n".join(lines)
+
+
+# an hour outside the constraints outweighs any difference of return a validation sees
+VIOLATION_HOUR_WEIGHT = 1.0e4
+
+
+def psv_validation_score(metrics: dict) -> float:
+    """What a PSV run's validations rank policies by (``TaskSpec.validation_score``): the hours
+    with the interface outside its limits or the tailings over the sanding threshold first
+    (each weighs :data:`VIOLATION_HOUR_WEIGHT`), then the episode return. A summed return alone
+    picked a sanding policy with more hours over 1480 kg/m^3 (docs/psv_model.md, "The sanding agent")."""
+    violations = metrics.get("violations") or {}
+    return float(metrics["episode_return"]) - VIOLATION_HOUR_WEIGHT * float(sum(violations.values()))
+

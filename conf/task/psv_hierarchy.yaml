@@ -9,7 +9,7 @@ defaults:
 
 name: psv_hierarchy
 plant:
-  variant: thesis          # thesis (the thesis-faithful plant) | extended (an economic optimum inside the range)
+  variant: extended        # extended (an economic optimum inside the range) | thesis (the thesis-faithful plant, flat)
 episode_hours: 100         # §4.4.3: episodes of 100 h
 train_episode_hours: null  # training and validation episodes (null: episode_hours)
 setpoints: held            # the supervisor sets the interface setpoint

@@ -667,6 +667,10 @@ class PSVPlantEnv(EnvBase):
         self._generator.manual_seed(0 if seed is None else int(seed))
         if self._noise is not None:
             self._noise.generator.manual_seed(self._noise_seed(seed))
+            # the noise's clock restarts too, so that a reseeded env draws the same ore at the
+            # same hours (a run's validations, every one on the same ore)
+            self._steps_taken[0] = 0
+            self._noise._last_period = None
 
 
 def _nested(values: dict) -> dict:

@@ -83,6 +83,9 @@ class TaskSpec:
             a checkpoint whose groups are not the single default one fixes them when it is
             evaluated (:func:`psvrl.policies.checkpoint_task_overrides`), as it fixes
             ``task.observation``.
+        validation_score: ``validation_score(metrics) -> float``, what a run's validations rank
+            policies by for ``best.pt`` (higher is better); None: ``metrics["episode_return"]``.
+            E.g. the PSV's: hours outside the constraints first, then the return.
         checkpoint_keys: the task keys a checkpoint fixes when it is evaluated (its actor reads
             and acts by them: the observation layout, an action's meaning), taken from the
             checkpoint's saved task (:func:`psvrl.policies.checkpoint_task_overrides`).
@@ -114,6 +117,7 @@ class TaskSpec:
     groups: Callable[[Any], tuple] | None = None
     group_keys: tuple[str, ...] = ()
     checkpoint_keys: tuple[str, ...] = ("observation",)
+    validation_score: Callable[[dict], float] | None = None
     train_env: Callable[..., Any] | None = None
     validation_env: Callable[..., Any] | None = None
     train_overrides: Mapping[str, str] = field(default_factory=dict)

@@ -49,11 +49,18 @@ from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, Transf
 from psvrl.config import as_dict, check_choice
 from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
 from psvrl.envs.hierarchy import HierarchicalEnv, SetpointMove, low_steps
-from psvrl.envs.plants.psv import BITUMEN
+from psvrl.envs.plants.psv import BITUMEN, psv_variant
 from psvrl.envs.psv_factory import make_psv_env, psv_plant_params
 from psvrl.envs.transforms import Aggregate
 from psvrl.groups import compose_policy
-from psvrl.psv_metrics import PSV_SANDING_THRESHOLD, PSVPrices, economic_rate, format_psv_table, psv_metrics
+from psvrl.psv_metrics import (
+    PSV_SANDING_THRESHOLD,
+    PSVPrices,
+    economic_rate,
+    format_psv_table,
+    psv_metrics,
+    psv_validation_score,
+)
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
 
@@ -438,8 +445,11 @@ def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> tuple[fl
     grid = torch.linspace(low, high, points, dtype=torch.float64).tolist()
     scores = []
     for level in grid:
-        env = make_psv_hierarchy_env(task, num_envs=copies, seed=seed, role="train", trace=False)
-        steps = int(task["train_episode_hours"] or task["episode_hours"]) // int(task["supervisor_hours"])
+        env = make_psv_hierarchy_env(
+            {**task, "episode_hours": int(task["train_episode_hours"] or PSVHierarchyConfig.episode_hours)},
+            num_envs=copies, seed=seed, role="train", trace=False,
+        )  # fmt: skip
+        steps = int(task["train_episode_hours"] or PSVHierarchyConfig.episode_hours) // int(task["supervisor_hours"])
         with torch.no_grad():
             rollout = env.rollout(steps, SetpointTarget(level, _command(task)), break_when_any_done=False)
         s = rollout["next", _S]
@@ -454,7 +464,8 @@ def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> tuple[fl
 
 def best_fixed_setpoint(task: Any, seed: int = BEST_FIXED_SEED, points: int = 21, copies: int = 8) -> tuple[float, list]:
     """The fixed setpoint (m) best on the training ore: a sweep of ``points`` setpoints over the
-    range, each over ``copies`` training episodes of the same ore (seed ``seed``), scored by the
+    range, each over ``copies`` training episodes of the same ore (seed ``seed``; episodes of
+    ``task.train_episode_hours``, or the task's default 100 h, whatever an evaluation's length), scored by the
     mean economic objective (``task.reward=economic``) or the episodes' windowed RR (``thesis``).
     Returns ``(best, [[setpoint, score], ...])``; memoised per task."""
     task = _task(task)
@@ -586,6 +597,11 @@ def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
 
     task = _task(task)
     variant = (task.get("plant") or {}).get("variant") or "thesis"
+    if psv_plant_params(task) != psv_variant(variant):
+        raise ValueError(
+            f"policy=oracle: the oracle's table is of the named plant variants; this task.plant differs from"
+            f" variant {variant!r} in other fields"
+        )
     table = oracle_table(variant, PSVPrices())
     grade = ("low", "measurement", "ore_bitumen")
 
@@ -611,6 +627,8 @@ register_task(
         actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},
         recording=_recording(),
         report=_report(),
+        validation_score=psv_validation_score,  # hours outside the constraints first, then the return
+        pretrained="psv_hierarchy.pt",  # one default run's best.pt (docs/psv_model.md, "The hierarchy")
         trainable=True,
         base_env_type=HierarchicalEnv,
         # the supervisor's input layout and the meaning of its action come with its checkpoint

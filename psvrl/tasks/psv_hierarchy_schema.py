@@ -16,7 +16,7 @@ __all__ = ["PSVHierarchyConfig", "PSVHierarchyPlantConfig"]
 
 # The plant's fields plus the named configuration they start from (task.plant.variant=extended).
 PSVHierarchyPlantConfig = dataclasses.make_dataclass(
-    "PSVHierarchyPlantConfig", [("variant", str, "thesis")], bases=(PSVPlantConfig,)
+    "PSVHierarchyPlantConfig", [("variant", str, "extended")], bases=(PSVPlantConfig,)
 )
 PSVHierarchyPlantConfig.__module__ = __name__
 PSVHierarchyPlantConfig.__doc__ = (

@@ -49,7 +49,7 @@ from psvrl.envs.psv_factory import (
     psv_plant_params,
 )
 from psvrl.groups import AgentGroup, default_groups
-from psvrl.psv_metrics import format_psv_table, psv_metrics
+from psvrl.psv_metrics import format_psv_table, psv_metrics, psv_validation_score
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
@@ -364,5 +364,6 @@ register_task(
         train_stats=PSV_TRAIN_STATS,
         comparison=PSV_COMPARISON,  # psvrl.compare's and psvrl.report's tables (psv_interface_tables.py)
         report=PSV_REPORT,
+        validation_score=psv_validation_score,  # hours outside the constraints first, then the return
     )
 )

@@ -52,13 +52,14 @@ def test_fixed_setpoints_are_reached_at_the_eq_4_41_rate_and_held() -> None:
 
 def test_in_the_thesis_plant_a_setpoint_gains_only_inventory() -> None:
     """Raw RR rises when the setpoint falls (froth drained); corrected for the froth's holdup it does not move."""
-    high, _ = _evaluate("fixed:26.0", ore="constant")
-    low, _ = _evaluate("fixed:21.0", ore="constant")
+    thesis = {"variant": "thesis"}
+    high, _ = _evaluate("fixed:26.0", ore="constant", plant=thesis)
+    low, _ = _evaluate("fixed:21.0", ore="constant", plant=thesis)
     assert low["rr_mean"] > high["rr_mean"] + 0.005
     assert low["rr_inventory_corrected"] == pytest.approx(high["rr_inventory_corrected"], abs=1e-3)
     # and eq 4.44 as printed (-0.5 dI_SP, signed) pays for the drawdown
-    thesis_low, _ = _evaluate("fixed:21.0", ore="constant", reward="thesis")
-    thesis_reg, _ = _evaluate("regulated", ore="constant", reward="thesis")
+    thesis_low, _ = _evaluate("fixed:21.0", ore="constant", reward="thesis", plant=thesis)
+    thesis_reg, _ = _evaluate("regulated", ore="constant", reward="thesis", plant=thesis)
     assert thesis_low["episode_return"] > thesis_reg["episode_return"] + 1.0
 
 
