@@ -204,15 +204,18 @@ def format_psv_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-# an hour outside the constraints outweighs any difference of return a validation sees
-VIOLATION_HOUR_WEIGHT = 1.0e4
+# a sanded vessel stops: an hour over the sanding threshold outweighs any hours of the interface
+# outside its limits, and those outweigh any difference of return a validation sees
+SANDING_HOUR_WEIGHT = 1.0e6
+INTERFACE_HOUR_WEIGHT = 1.0e4
 
 
 def psv_validation_score(metrics: dict) -> float:
-    """What a PSV run's validations rank policies by (``TaskSpec.validation_score``): the hours
-    with the interface outside its limits or the tailings over the sanding threshold first
-    (each weighs :data:`VIOLATION_HOUR_WEIGHT`), then the episode return. A summed return alone
-    picked a sanding policy with more hours over 1480 kg/m^3 (docs/psv_model.md, "The sanding agent")."""
-    violations = metrics.get("violations") or {}
-    return float(metrics["episode_return"]) - VIOLATION_HOUR_WEIGHT * float(sum(violations.values()))
-
+    """What a PSV interface run's validations rank policies by (``TaskSpec.validation_score``):
+    the hours with the tailings over the sanding threshold first, then the hours with the
+    interface outside its limits, then the episode return (weights :data:`SANDING_HOUR_WEIGHT`,
+    :data:`INTERFACE_HOUR_WEIGHT`). A summed return alone picked a sanding policy with more
+    hours over 1480 kg/m^3 (docs/psv_model.md, "The sanding agent")."""
+    v = metrics.get("violations") or {}
+    interface = float(v.get("interface_low", 0.0)) + float(v.get("interface_high", 0.0))
+    return float(metrics["episode_return"]) - SANDING_HOUR_WEIGHT * float(v.get("sanding", 0.0)) - INTERFACE_HOUR_WEIGHT * interface

@@ -26,4 +26,4 @@ limit_penalty: 10.0        # economic reward: - this x (m outside 18.8-28.2 + (r
 supervisor_observation: lab  # thesis (eq 4.38: RR, RR_SP) | lab (+ lab sample, setpoint, interface)
 supervisor_critic: actor   # actor | thesis (eqs 4.42-4.43)
 interface_policy: pi       # pi | pretrained (the shipped interface agent) | PATH of a psv_interface checkpoint
-sanding_policy: pi         # pi (the sanding PI in the env) | PATH of a checkpoint with the psv_sanding group
+sanding_policy: pi         # pi (the sanding PI in the env) | pretrained (the shipped sanding agent) | PATH (a psv_sanding group's checkpoint)

@@ -242,6 +242,8 @@ class HierarchicalEnv(EnvBase):
         self.extra_observation = {_key(k): v for k, v in (extra_observation or {}).items()}
         self.trace = bool(trace)
         self._low_actions = {_key(k) for k in low_env.full_action_spec.keys(True, True)}
+        # a step's rewards and flags (every agent group's), not part of the low state
+        self._flags = tuple(dict.fromkeys([*_FLAGS, *(_key(k) for k in low_env.reward_keys), *(_key(k) for k in low_env.done_keys)]))
         self._make_specs()
 
     @property
@@ -265,7 +267,7 @@ class HierarchicalEnv(EnvBase):
         for key, template in self.extra_observation.items():
             obs[key] = Unbounded(shape=(*shape, template.shape[-1]), dtype=template.dtype, device=dev)
         if self.trace:  # the low env's step tensordicts of a block, unbounded specs of their shapes
-            fake = low.fake_tensordict().exclude(*_FLAGS)
+            fake = low.fake_tensordict().exclude(*self._flags)
             block = fake.unsqueeze(len(shape)).expand(*shape, self.steps).clone()
             obs[LOW_STEPS] = make_composite_from_td(block)
         self.observation_spec = obs
@@ -304,7 +306,7 @@ class HierarchicalEnv(EnvBase):
         if tensordict is not None and "_reset" in tensordict.keys():
             low_in = TensorDict({"_reset": tensordict.get("_reset")}, batch_size=self.batch_size, device=self.device)
         low = self.low_env.reset(low_in)
-        out = TensorDict({LOW: low.exclude(*_FLAGS)}, batch_size=self.batch_size, device=self.device)
+        out = TensorDict({LOW: low.exclude(*self._flags)}, batch_size=self.batch_size, device=self.device)
         for out_key, (how, source, _) in self.aggregations.items():
             value = low.get(source)
             out.set(out_key, torch.zeros_like(value) if how == "sum" else value.clone())
@@ -325,7 +327,7 @@ class HierarchicalEnv(EnvBase):
             low = self._act(low)
             stepped = self.low_env.step(low)
             if self.trace:
-                trace.append(stepped.clone(False).exclude(*_FLAGS))
+                trace.append(stepped.clone(False).exclude(*self._flags))
             nxt = stepped.get("next")
             for out_key, (how, source, include_start) in self.aggregations.items():
                 value = nxt.get(source)
@@ -338,7 +340,7 @@ class HierarchicalEnv(EnvBase):
             flags = self._done(nxt)
             done = flags if done is None else {key: done[key] | flags[key] for key in flags}
             low = nxt.clone(False)  # what the next step writes (its action, "next") stays out of the trace
-        out = TensorDict({LOW: low.exclude(*_FLAGS)}, batch_size=self.batch_size, device=self.device)
+        out = TensorDict({LOW: low.exclude(*self._flags)}, batch_size=self.batch_size, device=self.device)
         for out_key, (how, _, _) in self.aggregations.items():
             value = acc[out_key]
             out.set(out_key, value / self.steps if how == "mean" else value)

@@ -59,7 +59,6 @@ from psvrl.psv_metrics import (
     economic_rate,
     format_psv_table,
     psv_metrics,
-    psv_validation_score,
 )
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
@@ -144,6 +143,18 @@ def _references(plant_json: str) -> tuple[float, float]:
     return float(rr[0]), float(objective[0])
 
 
+SANDING_PRETRAINED = "psv_sanding.pt"  # the shipped sanding agent (a psv_interface checkpoint, group psv_sanding)
+
+
+def _sanding_spec(spec: str) -> str:
+    """``task.sanding_policy``'s checkpoint: ``pretrained`` is the shipped sanding agent."""
+    if spec == "pretrained":
+        from importlib import resources
+
+        return str(resources.files("psvrl") / "pretrained" / SANDING_PRETRAINED)
+    return spec
+
+
 def _low_task(task: Mapping) -> dict:
     """The low env's task: the interface task's keys, the setpoint held, the checkpoints' layouts."""
     from psvrl.policies import checkpoint_task_overrides
@@ -154,7 +165,8 @@ def _low_task(task: Mapping) -> dict:
         low.update(checkpoint_task_overrides(task["interface_policy"], "psv_interface"))
     if task["sanding_policy"] != "pi":
         low["density_control"] = "agent"
-        low["sanding"] = checkpoint_task_overrides(task["sanding_policy"], "psv_interface").get("sanding", low["sanding"])
+        saved = checkpoint_task_overrides(_sanding_spec(task["sanding_policy"]), "psv_interface")
+        low["sanding"] = saved.get("sanding", low["sanding"])
     return low
 
 
@@ -169,7 +181,7 @@ def _low_policy(task: Mapping, low_env: Any) -> TensorDictModuleBase:
         checkpoint = load_task_checkpoint(task["interface_policy"], "psv_interface", what="task.interface_policy")
         modules.append(group_actor_from_checkpoint(checkpoint, "agent", low_env))
     if task["sanding_policy"] != "pi":
-        checkpoint = load_task_checkpoint(task["sanding_policy"], "psv_interface", what="task.sanding_policy")
+        checkpoint = load_task_checkpoint(_sanding_spec(task["sanding_policy"]), "psv_interface", what="task.sanding_policy")
         modules.append(group_actor_from_checkpoint(checkpoint, "psv_sanding", low_env))
     return compose_policy(modules).eval()
 
@@ -344,7 +356,8 @@ def psv_hierarchy_metrics(rollout: TensorDictBase) -> dict:
 
     ``episode_return`` is the supervisor's (validation picks ``best.pt`` by it); the low level's
     is ``low_episode_return``. ``supervisor``: ``setpoint_mean`` (m, over the hours),
-    ``setpoint_final`` (m), ``setpoint_moves`` (supervisory steps that moved it), and the
+    ``setpoint_final`` (m), ``setpoint_moves`` (supervisory steps that moved it), ``ore_tracking``
+    (the correlation over every step of the lab sample it read and the setpoint it set), and the
     means over its steps of the windowed RR, the inventory-corrected RR and the economic gain (%).
     """
     hours = low_steps(rollout)
@@ -357,10 +370,16 @@ def psv_hierarchy_metrics(rollout: TensorDictBase) -> dict:
         return float(x.double().mean())
 
     setpoint = hours.get(INTERFACE_SP)[..., 0]
+    # does the setpoint follow the ore: the lab sample a step reads against the setpoint it sets
+    sample = rollout.get((_S, "ore_sample"))[..., 0].reshape(-1).double()
+    chosen = s.get("setpoint")[..., 0].reshape(-1).double()
+    both = torch.stack([sample, chosen])
+    tracking = float(torch.corrcoef(both)[0, 1]) if bool((both.std(-1) > 1e-9).all()) else float("nan")
     result["supervisor"] = {
         "setpoint_mean": mean(setpoint),
         "setpoint_final": mean(setpoint[..., -1]),
         "setpoint_moves": mean((s.get("setpoint_move")[..., 0].abs() > 1e-6).double().sum(-1)),
+        "ore_tracking": tracking,  # correlation of the lab sample read and the setpoint set (NaN: either constant)
         "rr_window_mean": mean(s.get("recovery_rate")),
         "rr_corrected_mean": mean(s.get("recovery_rate_corrected")),
         "economic_gain_mean": mean(s.get("economic_gain")),
@@ -374,9 +393,11 @@ def psv_hierarchy_metrics(rollout: TensorDictBase) -> dict:
 
 def format_psv_hierarchy_table(result: dict) -> str:
     s = result["supervisor"]
+    low = {**result, "episode_return": result["low_episode_return"]}  # the low level's table, its own return
     rows = [
         ("setpoint mean / final [m]", f"{s['setpoint_mean']:.2f} / {s['setpoint_final']:.2f}"),
         ("setpoint moves", f"{s['setpoint_moves']:.1f}"),
+        ("correlation of lab sample and setpoint", f"{s['ore_tracking']:.3f}"),
         ("RR over 2 h windows, raw / inventory-corrected", f"{s['rr_window_mean']:.4f} / {s['rr_corrected_mean']:.4f}"),
         ("economic objective, inventory-corrected [$/h]", f"{s['economic_corrected_mean']:.1f}"),
         ("economic gain over regulated steady, raw / inventory-corrected [%]",
@@ -384,7 +405,7 @@ def format_psv_hierarchy_table(result: dict) -> str:
         ("supervisor return", f"{s['episode_return']:.2f}"),
     ]
     lines = ["| supervisor | value |", "|---|---|", *(f"| {a} | {b} |" for a, b in rows)]
-    return format_psv_table(result) + "\n\n" + "\n".join(lines)
+    return format_psv_table(low) + "\n\n" + "\n".join(lines)
 
 
 # ---------------------------------------------------------------------- baselines
@@ -627,7 +648,8 @@ register_task(
         actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},
         recording=_recording(),
         report=_report(),
-        validation_score=psv_validation_score,  # hours outside the constraints first, then the return
+        # validations rank by the supervisor's return, whose limit penalty already weighs the constraints:
+        # ranking by hours first picked the first policy near 23.5 m (the low level's excursions decide them)
         pretrained="psv_hierarchy.pt",  # one default run's best.pt (docs/psv_model.md, "The hierarchy")
         trainable=True,
         base_env_type=HierarchicalEnv,

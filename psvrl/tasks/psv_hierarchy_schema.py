@@ -46,6 +46,7 @@ class PSVHierarchyConfig(PSVTaskConfig):
     supervisor_observation: str = "lab"  # thesis (eq 4.38: RR, RR_SP) | lab (+ the lab sample, the setpoint, the interface)
     supervisor_critic: str = "actor"  # actor | thesis (eqs 4.42-4.43: dRR, -dI_SP)
     # the low-level policies: the interface PI (pi), the shipped interface agent (pretrained) or a
-    # psv_interface checkpoint (PATH); the sanding PI in the env (pi) or a checkpoint with the psv_sanding group
+    # psv_interface checkpoint (PATH); the sanding PI in the env (pi), the shipped sanding agent
+    # (pretrained, psvrl/pretrained/psv_sanding.pt) or a checkpoint with the psv_sanding group (PATH)
     interface_policy: str = "pi"
     sanding_policy: str = "pi"

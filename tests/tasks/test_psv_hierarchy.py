@@ -30,12 +30,15 @@ def _evaluate(policy: str, num_envs: int = 2, **task) -> tuple[dict, dict]:
 
 
 @pytest.mark.parametrize("num_envs", [0, 3])
-@pytest.mark.parametrize("low", ["pi", "pretrained"])
-def test_the_task_env_passes_check_env_specs(num_envs: int, low: str) -> None:
-    env = get_task("psv_hierarchy").make_env({**SHORT, "interface_policy": low, "supervisor_critic": "thesis"}, num_envs=num_envs)
+@pytest.mark.parametrize(("low", "sanding"), [("pi", "pi"), ("pretrained", "pi"), ("pretrained", "pretrained")])
+def test_the_task_env_passes_check_env_specs(num_envs: int, low: str, sanding: str) -> None:
+    """The PI loops, the shipped interface agent, and three agents on one plant (+ the shipped sanding agent)."""
+    task = {**SHORT, "interface_policy": low, "sanding_policy": sanding, "supervisor_critic": "thesis"}
+    env = get_task("psv_hierarchy").make_env(task, num_envs=num_envs)
     check_env_specs(env, seed=0)
     assert env.observation_spec["observation"].shape[-1] == 5  # eq 4.38 + lab sample, setpoint, interface
     assert env.observation_spec["critic_observation"].shape[-1] == 2  # eq 4.42
+    assert (("low", "sanding", "observation") in env.observation_spec.keys(True)) == (sanding != "pi")
 
 
 def test_fixed_setpoints_are_reached_at_the_eq_4_41_rate_and_held() -> None:
