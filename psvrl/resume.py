@@ -214,6 +214,53 @@ def _env_tensors(env: Any) -> tuple[dict[str, torch.Tensor], dict[str, torch.Ten
     return tensors, generators
 
 
+def _restore_env(base: Any, tensors: dict, generators: dict) -> None:
+    for name, value in tensors.items():
+        current = getattr(base, name, None)
+        if not isinstance(current, torch.Tensor) or current.shape != value.shape:
+            raise CheckpointError(f"the env's {name!r} does not match the checkpoint's (another task or batch size?)")
+        with torch.no_grad():
+            if torch._debug_has_internal_overlap(current) == 0:
+                current.copy_(value)  # in place: keeps the buffer's memory layout (time-major schedule)
+            elif not torch.equal(current, value):  # one value broadcast over the copies (the PSV's constant ore)
+                setattr(base, name, value.clone())
+    for name, value in generators.items():
+        holder = base
+        for part in name.split(".")[:-1]:
+            holder = getattr(holder, part)
+        getattr(holder, name.split(".")[-1]).set_state(value)
+
+
+def _env_extra(base: Any) -> dict[str, Any]:
+    """What an env keeps outside its tensors and generators (``resume_state()``, e.g. the PSV's
+    ore-noise clock), and the env below a supervisor's (``low_env``: its base env's state and
+    its transforms' buffers), recursively."""
+    extra: dict[str, Any] = {}
+    if hasattr(base, "resume_state"):
+        extra["env_extra"] = base.resume_state()
+    low = getattr(base, "low_env", None)
+    if low is not None and hasattr(low, "base_env"):
+        tensors, generators = _env_tensors(low.base_env)
+        extra["env_low"] = {
+            "env_tensors": tensors,
+            "env_generators": generators,
+            "env_transforms": {k: v.detach().clone() for k, v in low.transform.state_dict().items()},
+            **_env_extra(low.base_env),
+        }
+    return extra
+
+
+def _restore_env_extra(base: Any, state: dict[str, Any]) -> None:
+    if "env_extra" in state and hasattr(base, "load_resume_state"):
+        base.load_resume_state(state["env_extra"])
+    low_state = state.get("env_low")
+    if low_state is not None:
+        low = base.low_env
+        _restore_env(low.base_env, low_state["env_tensors"], low_state["env_generators"])
+        low.transform.load_state_dict(low_state["env_transforms"])
+        _restore_env_extra(low.base_env, low_state)
+
+
 def collector_state(collector: Any) -> dict[str, Any] | None:
     """The in-process collector's rollout state at a batch boundary; None for multi-process ones."""
     from torchrl.collectors import Collector
@@ -230,6 +277,7 @@ def collector_state(collector: Any) -> dict[str, Any] | None:
         "env_generators": generators,
         # the transforms' buffers (coerced learning's hour count, CoercedAction.steps_taken)
         "env_transforms": {k: v.detach().clone() for k, v in collector.env.transform.state_dict().items()},
+        **_env_extra(base),
     }
     if collector.track_traj_ids:
         state["traj_pool"] = collector._traj_pool.state_dict()["traj_id"]
@@ -243,22 +291,10 @@ def restore_collector_state(collector: Any, state: dict[str, Any]) -> None:
     if "traj_pool" in state:
         collector._traj_pool.load_state_dict({"traj_id": state["traj_pool"]})
     base = collector.env.base_env
-    for name, value in state["env_tensors"].items():
-        current = getattr(base, name, None)
-        if not isinstance(current, torch.Tensor) or current.shape != value.shape:
-            raise CheckpointError(f"the env's {name!r} does not match the checkpoint's (another task or batch size?)")
-        with torch.no_grad():
-            if torch._debug_has_internal_overlap(current) == 0:
-                current.copy_(value)  # in place: keeps the buffer's memory layout (time-major schedule)
-            elif not torch.equal(current, value):  # one value broadcast over the copies (the PSV's constant ore)
-                setattr(base, name, value.clone())
-    for name, value in state["env_generators"].items():
-        holder = base
-        for part in name.split(".")[:-1]:
-            holder = getattr(holder, part)
-        getattr(holder, name.split(".")[-1]).set_state(value)
+    _restore_env(base, state["env_tensors"], state["env_generators"])
     if "env_transforms" in state:  # checkpoints before it start the transforms' counts anew
         collector.env.transform.load_state_dict(state["env_transforms"])
+    _restore_env_extra(base, state)
     carrier = TensorDict(state["carrier"], batch_size=collector.env.batch_size)
     if collector._carrier_has_no_device:
         carrier.clear_device_()

@@ -663,6 +663,22 @@ class PSVPlantEnv(EnvBase):
         del values[_COMMAND_F_M], values[_COMMAND_F_T]  # inputs, not observations
         return TensorDict(_nested(values), batch_size=self.batch_size, device=self.device)
 
+    def resume_state(self) -> dict:
+        """What :mod:`psvrl.resume` saves beside the env's tensors and generators: the ore
+        noise's clock and the draw it holds (a draw held 12 h spans checkpoints)."""
+        noise = None
+        if self._noise is not None:
+            value = self._noise._value
+            noise = {"last_period": self._noise._last_period, "value": None if value is None else value.clone()}
+        return {"steps_taken": int(self._steps_taken[0]), "noise": noise}
+
+    def load_resume_state(self, state: dict) -> None:
+        self._steps_taken[0] = int(state["steps_taken"])
+        if self._noise is not None and state.get("noise") is not None:
+            self._noise._last_period = state["noise"]["last_period"]
+            value = state["noise"]["value"]
+            self._noise._value = None if value is None else value.clone()
+
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
         if self._noise is not None:

@@ -142,3 +142,27 @@ def test_a_recording_of_a_hierarchical_episode(tmp_path: Path) -> None:
     assert [float(t) for t in setpoint.time[:3]] == [0.0, 7200.0, 14400.0]  # one sample per 2 h step
     assert float(setpoint.values[-1]) == pytest.approx(25.5, abs=1e-4)
     assert "fixed:25.5" in done.stdout  # the label keeps the decimals
+
+
+def test_a_killed_supervisor_run_resumes_to_the_uninterrupted_end_state(tmp_path: Path) -> None:
+    """The low env's state two levels down (its plant, the ore noise's 12 h draw and clock, its
+    transforms) comes back with the checkpoint: the resumed run ends bit for bit as the other."""
+    from psvrl.checkpoint import load_checkpoint
+    from tests.test_resume import _eval, _kill_after
+
+    args = ["task=psv_hierarchy", "progress=false", "num_threads=1", "collector.envs_per_worker=2",
+            "collector.frames_per_batch=12", "collector.total_frames=120", "task.episode_hours=24",
+            "task.steps_per_hour=6", "eval_every=3", "checkpoint.every=2", "checkpoint.keep=5"]  # fmt: skip
+    reference, killed = tmp_path / "reference", tmp_path / "killed"
+    done = _finish(_train(*args, f"hydra.run.dir={reference}"), timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    _kill_after(_train(*args, f"hydra.run.dir={killed}"), killed / "checkpoints" / "batch_00000004.pt")
+    assert not (killed / "last.pt").exists()
+    done = _finish(_train(f"resume={killed}"), timeout=400)
+    assert done.returncode == 0, done.stderr[-3000:]
+    a, b = load_checkpoint(reference / "last.pt")["groups"]["agent"], load_checkpoint(killed / "last.pt")["groups"]["agent"]
+    for part in ("actor", "critic"):
+        assert all(torch.equal(a[part][k], b[part][k]) for k in a[part])
+    assert _rows(reference) == _rows(killed)
+    assert json.loads((reference / "validation.json").read_text()) == json.loads((killed / "validation.json").read_text())
+    assert _eval(reference) == _eval(killed)
