@@ -589,11 +589,11 @@ def _recording() -> Any:
 LOW_STEPS_KEY = "low_steps"
 
 
-def _report() -> Any:
-    """``psvrl.report``'s figure (figure 4.11: the recording's first column) and metrics table."""
-    from psvrl.tables import Column, ReportSpec
+def _columns() -> tuple:
+    """The columns of ``psvrl.compare``'s and ``psvrl.report``'s tables (Table 4.3's figures)."""
+    from psvrl.tables import Column
 
-    columns = (
+    return (
         Column("setpoint mean [m]", ("supervisor", "setpoint_mean"), ".2f"),
         Column("RR over the episode", ("rr_mean",), ".4f"),
         Column("RR, inventory-corrected", ("rr_inventory_corrected",), ".4f"),
@@ -603,7 +603,22 @@ def _report() -> Any:
         Column("h over 1480 kg/m³", ("violations", "sanding"), "g"),
         Column("return", ("episode_return",), ".1f"),
     )
-    return ReportSpec(columns=columns, title="PSV hierarchy: {name} (cf. thesis fig 4.11)", time_unit=("h", 3600.0))
+
+
+def _report() -> Any:
+    """``psvrl.report``'s figure (figure 4.11: the recording's first column) and metrics table."""
+    from psvrl.tables import ReportSpec
+
+    return ReportSpec(columns=_columns(), title="PSV hierarchy: {name} (cf. thesis fig 4.11)", time_unit=("h", 3600.0))
+
+
+def _comparison() -> Any:
+    """``python -m psvrl.compare --task psv_hierarchy --policies pretrained regulated best_fixed oracle``:
+    Table 4.3's figures for one episode and the mean of ``--heldout`` (the setpoint is the
+    supervisor's: both sets differ in their ore only); no MSE gap table (the oracle is a policy here)."""
+    from psvrl.tables import ComparisonSpec
+
+    return ComparisonSpec(columns=_columns(), outputs=())
 
 def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
     """The steady-state optimum of the present ore, re-solved every supervisory step.
@@ -648,6 +663,7 @@ register_task(
         actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},
         recording=_recording(),
         report=_report(),
+        comparison=_comparison(),
         # validations rank by the supervisor's return, whose limit penalty already weighs the constraints:
         # ranking by hours first picked the first policy near 23.5 m (the low level's excursions decide them)
         pretrained="psv_hierarchy.pt",  # one default run's best.pt (docs/psv_model.md, "The hierarchy")

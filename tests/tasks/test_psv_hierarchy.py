@@ -166,3 +166,15 @@ def test_a_killed_supervisor_run_resumes_to_the_uninterrupted_end_state(tmp_path
     assert _rows(reference) == _rows(killed)
     assert json.loads((reference / "validation.json").read_text()) == json.loads((killed / "validation.json").read_text())
     assert _eval(reference) == _eval(killed)
+
+
+def test_compare_tabulates_table_4_3_for_the_hierarchy(tmp_path: Path) -> None:
+    out = tmp_path / "c.json"
+    args = [sys.executable, "-m", "psvrl.compare", "--task", "psv_hierarchy", "--policies", "regulated", "fixed:25.5",
+            "--heldout", "2", "--set", "episode_hours=8", "--json", str(out)]  # fmt: skip
+    done = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "economic, corrected [$/h]" in done.stdout and "| fixed:25.5 |" in done.stdout
+    result = json.loads(out.read_text())
+    assert result["fixed:25.5"]["heldout"]["supervisor"]["setpoint_final"] == pytest.approx(25.5, abs=1e-4)
+    assert result["regulated"]["standard"]["hours"] == 8
