@@ -665,7 +665,7 @@ register_task(
         report=_report(),
         comparison=_comparison(),
         # validations rank by the supervisor's return, whose limit penalty already weighs the constraints:
-        # ranking by hours first picked the first policy near 23.5 m (the low level's excursions decide them)
+        # ranking by hours first would pick the first validation's policy near 23.5 m (the low level decides them)
         pretrained="psv_hierarchy.pt",  # one default run's best.pt (docs/psv_model.md, "The hierarchy")
         trainable=True,
         base_env_type=HierarchicalEnv,
