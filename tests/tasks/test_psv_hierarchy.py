@@ -178,3 +178,12 @@ def test_compare_tabulates_table_4_3_for_the_hierarchy(tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert result["fixed:25.5"]["heldout"]["supervisor"]["setpoint_final"] == pytest.approx(25.5, abs=1e-4)
     assert result["regulated"]["standard"]["hours"] == 8
+
+
+def test_the_shipped_supervisor_evaluates_and_moves_toward_the_thick_froth_optimum() -> None:
+    shipped, info = _evaluate("pretrained", ore="constant", episode_hours=24)
+    assert info["policy"] == "pretrained" and info["frames"] > 0
+    # the extended plant's steady optimum at the nominal ore is 25.5 m (psv_optimum table=1)
+    assert 24.5 < shipped["supervisor"]["setpoint_final"] < 26.5
+    regulated, _ = _evaluate("regulated", ore="constant", episode_hours=24)
+    assert shipped["supervisor"]["economic_corrected_mean"] > regulated["supervisor"]["economic_corrected_mean"]
