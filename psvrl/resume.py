@@ -231,34 +231,35 @@ def _restore_env(base: Any, tensors: dict, generators: dict) -> None:
         getattr(holder, name.split(".")[-1]).set_state(value)
 
 
-def _env_extra(base: Any) -> dict[str, Any]:
-    """What an env keeps outside its tensors and generators (``resume_state()``, e.g. the PSV's
-    ore-noise clock), and the env below a supervisor's (``low_env``: its base env's state and
-    its transforms' buffers), recursively."""
-    extra: dict[str, Any] = {}
+def _env_state(env: Any) -> dict[str, Any]:
+    """A transformed env's state outside the tensordict: its base env's tensors and generators,
+    its transforms' buffers (coerced learning's hour count, CoercedAction.steps_taken), what the
+    base env keeps besides (``resume_state()``, e.g. the PSV's ore-noise clock) and, for a
+    supervisor's env, the same of the env below it (``low_env``), recursively."""
+    base = env.base_env
+    tensors, generators = _env_tensors(base)
+    state: dict[str, Any] = {
+        "env_tensors": tensors,
+        "env_generators": generators,
+        "env_transforms": {k: v.detach().clone() for k, v in env.transform.state_dict().items()},
+    }
     if hasattr(base, "resume_state"):
-        extra["env_extra"] = base.resume_state()
+        state["env_extra"] = base.resume_state()
     low = getattr(base, "low_env", None)
     if low is not None and hasattr(low, "base_env"):
-        tensors, generators = _env_tensors(low.base_env)
-        extra["env_low"] = {
-            "env_tensors": tensors,
-            "env_generators": generators,
-            "env_transforms": {k: v.detach().clone() for k, v in low.transform.state_dict().items()},
-            **_env_extra(low.base_env),
-        }
-    return extra
+        state["env_low"] = _env_state(low)
+    return state
 
 
-def _restore_env_extra(base: Any, state: dict[str, Any]) -> None:
+def _restore_env_state(env: Any, state: dict[str, Any]) -> None:
+    base = env.base_env
+    _restore_env(base, state["env_tensors"], state["env_generators"])
+    if "env_transforms" in state:  # checkpoints before it start the transforms' counts anew
+        env.transform.load_state_dict(state["env_transforms"])
     if "env_extra" in state and hasattr(base, "load_resume_state"):
         base.load_resume_state(state["env_extra"])
-    low_state = state.get("env_low")
-    if low_state is not None:
-        low = base.low_env
-        _restore_env(low.base_env, low_state["env_tensors"], low_state["env_generators"])
-        low.transform.load_state_dict(low_state["env_transforms"])
-        _restore_env_extra(low.base_env, low_state)
+    if state.get("env_low") is not None:
+        _restore_env_state(base.low_env, state["env_low"])
 
 
 def collector_state(collector: Any) -> dict[str, Any] | None:
@@ -267,17 +268,11 @@ def collector_state(collector: Any) -> dict[str, Any] | None:
 
     if not isinstance(collector, Collector):
         return None
-    base = collector.env.base_env
-    tensors, generators = _env_tensors(base)
     state = {
         "frames": int(collector._frames),
         "iter": int(collector._iter),
         "carrier": collector._carrier.to_dict(),
-        "env_tensors": tensors,
-        "env_generators": generators,
-        # the transforms' buffers (coerced learning's hour count, CoercedAction.steps_taken)
-        "env_transforms": {k: v.detach().clone() for k, v in collector.env.transform.state_dict().items()},
-        **_env_extra(base),
+        **_env_state(collector.env),
     }
     if collector.track_traj_ids:
         state["traj_pool"] = collector._traj_pool.state_dict()["traj_id"]
@@ -290,11 +285,7 @@ def restore_collector_state(collector: Any, state: dict[str, Any]) -> None:
     collector.load_state_dict({"frames": state["frames"], "iter": state["iter"]}, strict=False)
     if "traj_pool" in state:
         collector._traj_pool.load_state_dict({"traj_id": state["traj_pool"]})
-    base = collector.env.base_env
-    _restore_env(base, state["env_tensors"], state["env_generators"])
-    if "env_transforms" in state:  # checkpoints before it start the transforms' counts anew
-        collector.env.transform.load_state_dict(state["env_transforms"])
-    _restore_env_extra(base, state)
+    _restore_env_state(collector.env, state)
     carrier = TensorDict(state["carrier"], batch_size=collector.env.batch_size)
     if collector._carrier_has_no_device:
         carrier.clear_device_()

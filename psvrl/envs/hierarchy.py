@@ -249,10 +249,7 @@ class HierarchicalEnv(EnvBase):
     @property
     def episode_steps(self) -> int:
         """Supervisor steps of an episode: the low env's ``episode_steps`` over ``steps``."""
-        low_steps_ = getattr(self.low_env.base_env, "episode_steps", None) if hasattr(self.low_env, "base_env") else None
-        if low_steps_ is None:
-            low_steps_ = getattr(self.low_env, "episode_steps")
-        return int(low_steps_) // self.steps
+        return int(getattr(self.low_env, "base_env", self.low_env).episode_steps) // self.steps
 
     # ---------------------------------------------------------------- specs
     def _make_specs(self) -> None:

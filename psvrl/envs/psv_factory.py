@@ -66,6 +66,7 @@ __all__ = [
     "PSV_ENV_ROLES",
     "PSV_OBSERVATIONS",
     "SANDING_OBSERVATIONS",
+    "flat_normalised",
     "make_psv_env",
     "make_psv_hour_env",
     "make_psv_train_env",
@@ -201,6 +202,14 @@ def psv_observation_norm(keys: list, task: Mapping, nominal_middlings_flow: floa
     return torch.tensor(loc), torch.tensor(scale)
 
 
+def flat_normalised(keys: list, out_key, loc: torch.Tensor, scale: torch.Tensor, device) -> list[Transform]:
+    """``out_key`` = the named ``keys`` concatenated, then ``(x - loc) / scale``: an agent's flat input."""
+    return [
+        CatTensors(in_keys=keys, out_key=out_key, del_keys=False, sort=False),
+        ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=[out_key], standard_normal=True),
+    ]
+
+
 def make_psv_env(
     task: Any,
     *,
@@ -276,18 +285,12 @@ def make_psv_env(
     transforms = [
         *hour,
         StepCounter(max_steps=hours),  # truncation at 4000 h (§4.4.2)
-        CatTensors(in_keys=keys, out_key="observation", del_keys=False, sort=False),
-        ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
+        *flat_normalised(keys, "observation", loc, scale, device),
     ]
     critic_keys = PSV_CRITIC_OBSERVATIONS[task["critic_observation"]]
     if critic_keys is not None:
         c_loc, c_scale = psv_observation_norm(critic_keys, task, base.nominal_middlings_flow)
-        transforms += [
-            CatTensors(in_keys=critic_keys, out_key="critic_observation", del_keys=False, sort=False),
-            ObservationNorm(
-                loc=c_loc.to(device), scale=c_scale.to(device), in_keys=["critic_observation"], standard_normal=True
-            ),
-        ]
+        transforms += flat_normalised(critic_keys, "critic_observation", c_loc, c_scale, device)
     if task["density_control"] != "agent":
         transforms.append(RewardSum())
         return _with_controls(TransformedEnv(base, Compose(*transforms)), task)
@@ -295,10 +298,7 @@ def make_psv_env(
     s_keys = SANDING_OBSERVATIONS[sanding["observation"]]
     s_loc, s_scale = psv_observation_norm(s_keys, task, base.nominal_middlings_flow)
     transforms += [
-        CatTensors(in_keys=s_keys, out_key=SANDING_OBSERVATION, del_keys=False, sort=False),
-        ObservationNorm(
-            loc=s_loc.to(device), scale=s_scale.to(device), in_keys=[SANDING_OBSERVATION], standard_normal=True
-        ),
+        *flat_normalised(s_keys, SANDING_OBSERVATION, s_loc, s_scale, device),
         RewardSum(in_keys=["reward"], out_keys=["episode_reward"]),
         RewardSum(in_keys=[SANDING_REWARD], out_keys=[("sanding", "episode_reward")]),
     ]

@@ -44,13 +44,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Unbounded
-from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, TransformedEnv
+from torchrl.envs import Compose, RewardSum, TransformedEnv
 
 from psvrl.config import as_dict, check_choice
 from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
 from psvrl.envs.hierarchy import HierarchicalEnv, SetpointMove, low_steps
 from psvrl.envs.plants.psv import BITUMEN, psv_variant
-from psvrl.envs.psv_factory import make_psv_env, psv_plant_params
+from psvrl.envs.psv_factory import flat_normalised, make_psv_env, psv_plant_params
 from psvrl.envs.transforms import Aggregate
 from psvrl.groups import compose_policy
 from psvrl.psv_metrics import (
@@ -62,6 +62,7 @@ from psvrl.psv_metrics import (
 )
 from psvrl.tasks import TaskSpec, register_task
 from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
 __all__ = [
     "REGULATED_SETPOINT",
@@ -103,7 +104,7 @@ _EXTRA = ("recovery_rate", "recovery_rate_corrected", "rr_setpoint", "rr_error",
           "economic_corrected", "economic_gain_corrected", "setpoint", "interface", "setpoint_move",
           "negative_move")  # fmt: skip
 _HIERARCHY_ONLY = {f for f in PSVHierarchyConfig.__dataclass_fields__} - set(
-    PSVHierarchyConfig.__mro__[1].__dataclass_fields__
+    PSVTaskConfig.__dataclass_fields__
 )
 
 
@@ -113,7 +114,7 @@ def _task(task: Any) -> dict:
     check_choice(task, "supervisor_observation", SUPERVISOR_OBSERVATIONS)
     check_choice(task, "supervisor_critic", SUPERVISOR_CRITICS)
     check_choice(task, "supervisor_action", {m: None for m in SetpointMove.MODES})
-    hours, period = task["supervisor_hours"], task["episode_hours"]
+    hours = task["supervisor_hours"]
     if not (isinstance(hours, int) and not isinstance(hours, bool) and hours >= 1):
         raise ValueError(f"task.supervisor_hours={hours!r} must be an integer >= 1")
     for key in ("episode_hours", "train_episode_hours"):
@@ -129,7 +130,6 @@ def _task(task: Any) -> dict:
         penalty = task[key]
         if not (isinstance(penalty, (int, float)) and not isinstance(penalty, bool) and math.isfinite(penalty) and penalty >= 0):
             raise ValueError(f"task.{key}={penalty!r} must be a finite number >= 0")
-    del period
     return task
 
 
@@ -325,17 +325,11 @@ def make_psv_hierarchy_env(
     ore_nominal = float(low_env.base_env.plant.ore_volume_fractions[0])
     keys = SUPERVISOR_OBSERVATIONS[task["supervisor_observation"]]
     loc, scale = _norm(keys, task, rr_setpoint, ore_nominal)
-    transforms = [
-        CatTensors(in_keys=keys, out_key="observation", del_keys=False, sort=False),
-        ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
-    ]
+    transforms = flat_normalised(keys, "observation", loc, scale, device)
     critic = SUPERVISOR_CRITICS[task["supervisor_critic"]]
     if critic is not None:
         c_loc, c_scale = _norm(critic, task, rr_setpoint, ore_nominal)
-        transforms += [
-            CatTensors(in_keys=critic, out_key="critic_observation", del_keys=False, sort=False),
-            ObservationNorm(loc=c_loc.to(device), scale=c_scale.to(device), in_keys=["critic_observation"], standard_normal=True),
-        ]
+        transforms += flat_normalised(critic, "critic_observation", c_loc, c_scale, device)
     transforms.append(RewardSum())
     return TransformedEnv(env, Compose(*transforms))
 
