@@ -12,9 +12,13 @@ prints, all measured in one run:
 * for one copy, the quadruple tank's step alone in Python floats (the single env's path),
   numpy (the vector env's) and one-thread torch (the TorchRL env's ``_step_core``): why the
   single env computes in floats;
+* for one copy, the PSV's hour (60 one-minute plant iterations, inputs held) in Python
+  floats (:mod:`psvrl.envs.plants.psv_scalar`, the single env's path) and one-thread torch
+  (``step_from_coefficients`` at batch size ``()``, the TorchRL env's): why the single env's
+  hour runs on floats;
 * at batch size ``()``, steps/s of the TorchRL task env's ``step`` (TensorDict bookkeeping
-  and transforms) and of its plant env's ``_step`` alone: what a gym step costs at least
-  where it calls the plant env (the PSV);
+  and transforms) and of its plant env's ``_step`` alone: what a gym step would cost if it
+  called the TorchRL env (the PSV single env did until its hour moved to floats);
 * env-steps/s of the vector envs (``gymnasium.make_vec(id, num_envs=N,
   vectorization_mode="vector_entry_point")``) at N = 1, 16, 256, 1024, and the seconds of
   their first reset;
@@ -205,17 +209,55 @@ def bench_one_copy(seconds: float) -> dict[str, float]:
     }
 
 
+def bench_psv_one_copy(seconds: float) -> dict[str, float]:
+    """Hours/s of the PSV's 60 one-minute iterations for one copy: floats against torch at batch ``()``."""
+    from psvrl.envs.plants.psv import step_from_coefficients
+    from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients, scalar_state
+    from psvrl.envs.psv_factory import make_psv_env
+    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+
+    base = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=0, seed=0, dtype=torch.float64).base_env
+    td = base._reset(None)
+    state = base._state_of(td)
+    fractions, flow = base._ore_at(td["time_step"], 0)
+    inputs = base._inputs(td["plant", "F_m"], td["plant", "F_t"], flow, fractions)
+    c, sc, start = base._coeffs, scalar_coefficients(base._coeffs), scalar_state(state)
+    args = (float(inputs.middlings_flow), float(inputs.tailings_flow), float(flow), base._flood_flow, fractions.tolist())
+
+    def floats(i: int) -> None:
+        s = start
+        for _ in range(60):
+            s = minute(s, *args, sc, base.plant_dt)[0]
+
+    def torch_hour(i: int) -> None:
+        s = state
+        for _ in range(60):
+            s = step_from_coefficients(s, inputs, c, base.plant_dt)[0]
+
+    return {"floats": _rate(floats, seconds), "torch": _rate(torch_hour, seconds)}
+
+
 def bench_torchrl_step(make_env: Callable, seconds: float) -> dict[str, float]:
     """Steps/s at batch size ``()`` of the TorchRL task env (``env.step``, transforms included)
-    and of its plant env's ``_step`` alone (what the gym envs call for the PSV)."""
+    and of its plant env's ``_step`` alone, per env step (the PSV: 60 plant steps an hour)."""
     env = make_env()
     td = env.reset()
     td["action"] = torch.zeros(env.action_spec.shape)
     base = env.base_env
-    plain = base._reset(None).set("action", td["action"].clone())
+    plain = base._reset(None)
+    # the plant env's own actions: the PSV's are flow commands, held at the flows in force
+    for key in base.full_action_spec.keys(True, True):
+        held = ("plant", key[-1]) if isinstance(key, tuple) else None
+        if held is not None and held in plain.keys(True, True):
+            plain.set(key, plain.get(held).clone())
+        else:
+            plain.set(key, base.full_action_spec[key].zero())
+    # plant steps per env step (the PSV's hour is 60 plant-env steps, MultiRateHold): the plant
+    # env's rate is reported per env step, so the columns compare the same unit of work
+    inner = getattr(base, "steps_per_hour", 1)
     return {
         "torchrl_env_step": _rate(lambda i: env.step(td.clone(False)), seconds),
-        "plant_env_step": _rate(lambda i: base._step(plain), seconds),
+        "plant_env_step": _rate(lambda i: base._step(plain), seconds) / inner,
     }
 
 
@@ -320,8 +362,9 @@ def run(quick: bool = False, seconds: float = 2.0, ppo_envs: int = 16, ppo_frame
     out: dict = {"single": {}, "vector": {}, "ppo": {}}
     out["single"]["pcgym_four_tank"] = bench_single(pcgym_four_tank, seconds)
     out["single"][QT] = bench_single(lambda: gymnasium.make(QT), seconds)
-    out["single"][PSV] = bench_single(lambda: gymnasium.make(PSV), 3 * seconds)  # ~25 ms a step: time more
+    out["single"][PSV] = bench_single(lambda: gymnasium.make(PSV), seconds)
     out["one_copy"] = bench_one_copy(seconds / 2)
+    out["psv_one_copy"] = bench_psv_one_copy(seconds)
     from psvrl.envs.psv_factory import make_psv_env
     from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
@@ -368,9 +411,13 @@ def format_report(res: dict) -> str:
     lines += ["", "| QT step alone, one copy | steps/s | × torch |", "|---|---:|---:|"]
     for name in ("floats", "numpy", "torch"):
         lines.append(f"| {name} | {one[name]:,.0f} | {one[name] / one['torch']:.1f} |")
+    psv = res["psv_one_copy"]
+    lines += ["", "| PSV hour alone (60 iterations), one copy | hours/s | × torch |", "|---|---:|---:|"]
+    for name in ("floats", "torch"):
+        lines.append(f"| {name} | {psv[name]:,.0f} | {psv[name] / psv['torch']:.1f} |")
     lines += [
         "",
-        "| batch `()`, one step | TorchRL `env.step` steps/s | plant env `_step` steps/s | gym env steps/s |",
+        "| batch `()`, one env step | TorchRL `env.step` steps/s | plant env `_step` alone, per env step | gym env steps/s |",
         "|---|---:|---:|---:|",
     ]
     for env_id, row in res["torchrl"].items():

@@ -22,8 +22,11 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
 from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action  # noqa: I001  (imports torchrl first)
+from psvrl.controllers.psv_pi import PSVDensityLoop, PSVInterfaceExpert, interface_move
 from psvrl.envs.plants.psv import to_thesis_level
+from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients
 from psvrl.envs.psv_factory import make_psv_env
+from psvrl.envs.transforms import ActionPenalty, CoercedAction, ControllerInLoop, IncrementalAction
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 from psvrl.gym_qt import task_dict
 from torchrl.envs import CatTensors, ObservationNorm, StepCounter
@@ -45,8 +48,8 @@ INFO_KEYS = (
 class _PSVCopies:
     """``N`` PSV task copies (or one at batch size ``()``) behind the task env's ``reset``/``_step``."""
 
-    def __init__(self, task: dict, num_envs: int, seed: int) -> None:
-        env = make_psv_env(task, num_envs=num_envs, seed=seed)
+    def __init__(self, task: dict, num_envs: int, seed: int, dtype: torch.dtype = torch.float32) -> None:
+        env = make_psv_env(task, num_envs=num_envs, seed=seed, dtype=dtype)
         if env.psv_controls["interface"] != "agent" or env.psv_controls["density"] == "agent":
             raise ValueError(
                 f"the gymnasium PSV env is the interface agent's alone; task.density_control="
@@ -145,6 +148,153 @@ class _PSVCopies:
         return canvas.image
 
 
+def _transform(env, kind, module=None):
+    for t in env.transform:
+        if isinstance(t, kind) and (module is None or isinstance(t.module, module)):
+            return t
+    return None
+
+
+class _PSVOneCopy(_PSVCopies):
+    """One copy (batch size ``()``) whose hour runs on Python floats: the single env's fast path.
+
+    Resets go through the TorchRL task env (its ``reset``: setpoint schedule, random start,
+    every transform's reset) and its output is read into floats; each step is then the task
+    env's hour written out for one copy, in the order its transforms run
+    (:func:`psvrl.envs.psv_factory.psv_hour_transforms`): the agent's incremental F_m move
+    (eqs 4.31-4.33), the sanding PI on F_t (§4.4.4), the feed cut (§4.2.5), 60 one-minute
+    plant iterations of :func:`psvrl.envs.plants.psv_scalar.minute` with the env's ore
+    (constant, or the env's own white-noise draws on its own clock), the hour's interface
+    change, eq 4.37's reward (minus the move penalty) and the expert PI's move. The plant
+    arithmetic is float64 on the float32 env's constants; the trajectory equals the TorchRL
+    env's to float32 rounding (``tests/test_gym_psv.py``). What this path does not cover
+    (an ore profile, an active coercion) keeps the TorchRL step (``fast`` is False).
+    """
+
+    def __init__(self, task: dict, seed: int) -> None:
+        self.fast = self.supported(task)
+        # float64 where the floats step: the TorchRL env then resets (and would step) in the
+        # same precision, so the two agree to round-off (tests/test_gym_psv.py)
+        super().__init__(task, 0, seed, dtype=torch.float64 if self.fast else torch.float32)
+        if not self.fast:
+            return
+        env, base = self.env, self.base
+        self.coeffs = scalar_coefficients(base._coeffs)
+        self.minutes, self.substeps, self.plant_dt = base.steps_per_hour, base.substeps, base.plant_dt
+        self.ore_flow, self.flood_flow = base._ore_flow, base._flood_flow
+        self.feed = base.plant.ore_flow + base.plant.flood_flow  # FeedCut: PSVPlantEnv.least_feed without a profile
+        self.constant_ore = base._constant_ore.reshape(6).tolist()
+        self.density_setpoint = base.density_setpoint
+        move = _transform(env, IncrementalAction)
+        self.move_scale, self.move_low, self.move_high = move.scale, move.low, move.high
+        density = _transform(env, ControllerInLoop, PSVDensityLoop).module
+        self.density_active, self.density_pi = density.active, density.controller
+        expert = _transform(env, ControllerInLoop, PSVInterfaceExpert).module
+        g = expert.gains
+        self.expert = (g.interface_kp, g.interface_ti, g.interface_setpoint_weight, expert.per_metre, expert.action_flow)
+        penalty = _transform(env, ActionPenalty)
+        self.penalty = 0.0 if penalty is None else penalty.weight
+        coerce = _transform(env, CoercedAction)
+        assert coerce is None or coerce.steps == 0, "an evaluation env is never coerced"
+        c = base._coeffs
+        self.level_map = (float(c.area), float(c.thesis_level_nominal), float(c.froth_thickness), float(c.thesis_level_per_metre))
+        self.values: dict = {}
+
+    @staticmethod
+    def supported(task: dict) -> bool:
+        """Whether the task's hour is one this path writes out: all but an ore profile (CSV),
+        whose per-minute lookups and least-feed cut keep the TorchRL step."""
+        return str(task["ore"]) in ("constant", "noise")
+
+    def reset_copies(self, mask: np.ndarray) -> None:
+        super().reset_copies(mask)
+        if not self.fast:
+            return
+        td, v = self.td, {}
+        for key in (*self.obs_keys, *INFO_KEYS, ("plant", "F_t"), ("measurement", "tailings_density"), ("controller", "density_error")):
+            v[key] = float(td[key])
+        self.state = (
+            float(td["plant", "froth_volume"]),
+            float(td["plant", "middlings_volume"]),
+            *(td["plant", k].tolist() for k in ("froth", "middlings", "tailings", "mixer")),
+        )
+        self.clock = int(td["clock", "plant_step"])
+        self.schedule = self.base.schedule.tolist()
+        self.values = v
+
+    def _level(self, froth_volume: float) -> float:
+        area, nominal, thickness, per_metre = self.level_map
+        return nominal + (froth_volume / area - thickness) * per_metre  # eq 4.28, thesis scale
+
+    def advance(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not self.fast:
+            return super().advance(a)
+        v, base, c = self.values, self.base, self.coeffs
+        action = min(max(float(a.reshape(-1)[0]), -1.0), 1.0)
+        level_before, setpoint_before = v[("measurement", "interface")], v[("setpoint", "interface")]
+        # the hour's commands: the agent's move of F_m, the sanding PI's F_t, both cut to the feed
+        f_m = min(max(v[("plant", "F_m")] + action * self.move_scale, self.move_low), self.move_high)
+        error = v[("measurement", "tailings_density")] - self.density_setpoint
+        f_t = v[("plant", "F_t")]
+        if self.density_active:
+            f_t = float(self.density_pi.tailings_flow(*(torch.tensor(x, dtype=torch.float64) for x in (error, v[("controller", "density_error")], f_t))))
+        v[("controller", "density_error")] = error
+        f_t = min(f_t, self.feed)
+        f_m = min(f_m, self.feed - f_t)
+        # the hour: 60 one-minute plant iterations with the env's ore
+        state, noise, ore, draw = self.state, base._noise, self.constant_ore, None
+        clock = base._steps_taken
+        for _ in range(self.minutes):
+            if noise is not None:
+                fresh = noise(clock[0] // self.minutes, 0)[0]
+                if fresh is not draw:  # a new draw (hold="minute": every iteration)
+                    draw, ore = fresh, fresh.to(torch.float64).tolist()
+            state, _, _, _ = minute(state, f_m, f_t, self.ore_flow, self.flood_flow, ore, c, self.plant_dt, self.substeps)
+            clock[0] += 1
+        self.state, self.clock = state, self.clock + self.minutes
+        level = self._level(state[0])
+        tailings = c.rho_water + sum(x * e for x, e in zip(state[4], c.species_excess))  # eq 4.6
+        reward = -abs(level - setpoint_before) - self.penalty * abs(action)  # eq 4.37
+        time_step = self.clock // self.minutes
+        setpoint = self.schedule[min(time_step, len(self.schedule) - 1)]
+        feed = self.ore_flow + self.flood_flow
+        froth_flow = max(feed - min(max(f_m, 0.0), feed - min(max(f_t, 0.0), feed)) - min(max(f_t, 0.0), feed), 0.0)
+        recovery = sum(state[2][:3]) * froth_flow / (self.ore_flow * sum(ore[:3]))  # eq 4.13
+        kp, ti, beta, per_metre, action_flow = self.expert
+        expert = interface_move(kp, ti, beta, level / per_metre, level_before / per_metre, setpoint / per_metre, setpoint_before / per_metre)
+        v.update({
+            ("measurement", "interface"): level,
+            ("setpoint", "interface"): setpoint,
+            ("plant", "F_m"): f_m,
+            ("plant", "F_t"): f_t,
+            ("measurement", "tailings_density"): tailings,
+            ("measurement", "recovery_rate"): recovery,
+            ("measurement", "interface_change"): level - level_before,
+            ("setpoint", "interface_error"): level - setpoint,
+            ("expert", "action"): min(max(expert / action_flow, -1.0), 1.0),
+        })  # fmt: skip
+        self.count += 1
+        return np.array([reward], np.float32), self.count >= self.max_steps
+
+    def _rows(self, key) -> np.ndarray:
+        if not self.fast:
+            return super()._rows(key)
+        if key == ("plant", "froth_volume"):
+            return np.array([[self.state[0]]])
+        return np.array([[self.values[key]]])
+
+    def observation(self) -> np.ndarray:
+        if not self.fast:
+            return super().observation()
+        flat = np.array([[self.values[k] for k in self.obs_keys]], np.float32)
+        return np.clip((flat - self.loc) / self.scale, self.low, self.high)
+
+    def info(self) -> dict[str, np.ndarray]:
+        if not self.fast:
+            return super().info()
+        return {"/".join(k): np.array([self.values[k]], np.float32) for k in INFO_KEYS}
+
+
 class PSVInterfaceGymEnv(OneCopyEnv):
     """``psvrl/PSVInterface-v0``: the PSV interface-level task (thesis §4.3.5), one env.
 
@@ -187,7 +337,7 @@ class PSVInterfaceGymEnv(OneCopyEnv):
 
     def __init__(self, task: Mapping | Any | None = None, *, seed: int = 0, render_mode: str | None = None) -> None:
         self._start(render_mode)
-        self._copies = _PSVCopies(task_dict(PSVTaskConfig(), task), 0, int(seed))
+        self._copies = _PSVOneCopy(task_dict(PSVTaskConfig(), task), int(seed))
         self.observation_space = spaces.Box(self._copies.low, self._copies.high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
 

@@ -9,12 +9,15 @@ from benchmarks.gym_clients import (
     PSV,
     QT,
     bench_one_copy,
+    bench_psv_one_copy,
     bench_single,
     bench_torchrl_step,
     bench_vector,
     format_report,
 )
 from psvrl.envs.factory import make_qt_env
+from psvrl.envs.psv_factory import make_psv_env
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 
@@ -23,12 +26,17 @@ def test_measurements_run_and_the_report_has_every_row():
     vector, reset_s = bench_vector(PSV, 2, 0.01, task={"episode_hours": 2})
     one = bench_one_copy(0.01)
     torchrl = bench_torchrl_step(lambda: make_qt_env(QTTaskConfig(), num_envs=0, seed=0), 0.01)
-    assert single > 0 and vector > 0 and reset_s > 0 and all(v > 0 for v in (*one.values(), *torchrl.values()))
+    # the PSV plant env's actions are flow commands, not "action" (this row once crashed on that)
+    psv_torchrl = bench_torchrl_step(lambda: make_psv_env(PSVTaskConfig(episode_hours=100), num_envs=0, seed=0), 0.01)
+    psv_one = bench_psv_one_copy(0.01)
+    rates = (*one.values(), *torchrl.values(), *psv_torchrl.values(), *psv_one.values())
+    assert single > 0 and vector > 0 and reset_s > 0 and all(v > 0 for v in rates)
     res = {
         # the report's baseline row is pc-gym's; here the measured QT rate stands in for it
         "single": {"pcgym_four_tank": single, QT: single, PSV: vector / 2},
         "one_copy": one,
-        "torchrl": {QT: torchrl, PSV: torchrl},
+        "psv_one_copy": psv_one,
+        "torchrl": {QT: torchrl, PSV: psv_torchrl},
         "vector": {PSV: {2: {"steps_per_s": vector, "reset_s": reset_s}}},
         "ppo": {
             "n_envs": 2,
@@ -45,6 +53,7 @@ def test_measurements_run_and_the_report_has_every_row():
         "numpy",
         "torch",
         "TorchRL `env.step`",
+        "PSV hour alone",
         f"| {PSV} | 2 |",
         "via `psvrl.sb3`",
     ):

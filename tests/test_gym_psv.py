@@ -28,7 +28,53 @@ def _actions(steps: int, n: int | None = None, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).uniform(-1.2, 1.2, shape).astype(np.float32)
 
 
-def test_single_env_follows_the_torchrl_task_env():
+EXTENDED = {"stratified_draw": True, "froth_carryover": 0.7, "carryover_length": 0.35}
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {},
+        {"ore_hold": "minute"},
+        {"observation": "thesis", "density_control": "off", "reward_lambda": 0.3},
+        {"plant": EXTENDED, "steps_per_hour": 30, "substeps": 2},
+    ],
+    ids=["default", "ore-per-minute", "thesis-obs-no-sanding-penalty", "extended-30x2"],
+)
+def test_single_env_steps_floats_and_follows_the_float64_torchrl_env(extra: dict) -> None:
+    """The single env's hour on floats (gym_psv._PSVOneCopy) is the TorchRL task env's hour:
+    the whole plant state to round-off over 120 h with ore noise and four setpoint moves, under
+    the expert PI's moves perturbed by +-0.3 (random moves drive the vessel onto a floor,
+    where the model itself amplifies round-off: docs/psv_model.md)."""
+    task = task_dict(PSVTaskConfig(), {**SHORT, "episode_hours": 120, "setpoint_period_hours": 30, **extra})
+    env, ref = PSVInterfaceGymEnv(task), make_psv_env(task, num_envs=0, seed=0, dtype=torch.float64)
+    copies = env._copies
+    assert copies.fast
+    obs, info = env.reset(seed=4)
+    ref.set_seed(4)
+    td = ref.reset()
+    np.testing.assert_allclose(obs, td["observation"].numpy(), atol=1e-6)
+    rng = np.random.default_rng(0)
+    names = ("froth_volume", "middlings_volume", "froth", "middlings", "tailings", "mixer")
+    for _ in range(120):
+        a = np.array([info["expert/action"] + rng.uniform(-0.3, 0.3)], np.float32)
+        obs, reward, terminated, truncated, info = env.step(a)
+        td["action"] = torch.from_numpy(np.clip(a, -1, 1)).double()
+        td = ref.step(td)
+        nxt = td["next"]
+        for name, value in zip(names, copies.state):
+            np.testing.assert_allclose(value, nxt["plant", name].numpy().reshape(np.shape(value)), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(obs, nxt["observation"].numpy(), atol=1e-6)  # float32 observations
+        assert reward == pytest.approx(float(nxt["reward"]), abs=1e-5)
+        assert (terminated, truncated) == (False, bool(nxt["truncated"]))
+        for key, value in info.items():
+            assert value == pytest.approx(float(nxt[tuple(key.split("/"))]), rel=1e-6, abs=1e-6), key
+        td = step_mdp(td)
+    assert truncated
+
+
+def test_single_env_follows_the_default_float32_torchrl_env():
+    """Against the float32 env users train on: the same trajectory to float32 rounding."""
     task = task_dict(PSVTaskConfig(), SHORT)
     env, ref = PSVInterfaceGymEnv(task), make_psv_env(task, num_envs=0, seed=0)
     obs, _ = env.reset(seed=4)
@@ -40,12 +86,29 @@ def test_single_env_follows_the_torchrl_task_env():
         td["action"] = torch.from_numpy(np.clip(a, -1, 1))
         td = ref.step(td)
         nxt = td["next"]
-        np.testing.assert_allclose(obs, nxt["observation"].numpy(), atol=ATOL)
-        assert reward == pytest.approx(float(nxt["reward"]), abs=ATOL)
-        assert (terminated, truncated) == (False, bool(nxt["truncated"]))
+        np.testing.assert_allclose(obs, nxt["observation"].numpy(), atol=1e-4)
+        assert reward == pytest.approx(float(nxt["reward"]), abs=1e-4)
         assert info["plant/F_m"] == pytest.approx(float(nxt["plant", "F_m"]), rel=1e-6)
         td = step_mdp(td)
     assert truncated
+
+
+def test_an_ore_profile_keeps_the_torchrl_step(tmp_path):
+    profile = tmp_path / "ore.csv"
+    profile.write_text("time_h,bitumen_fraction\n0,0.11\n1.5,0.09\n")
+    task = task_dict(PSVTaskConfig(), {**SHORT, "ore": str(profile), "episode_hours": 3})
+    env, ref = PSVInterfaceGymEnv(task), make_psv_env(task, num_envs=0, seed=0)
+    assert not env._copies.fast
+    obs, _ = env.reset(seed=2)
+    ref.set_seed(2)
+    td = ref.reset()
+    for a in _actions(3):
+        obs, reward, *_ = env.step(a)
+        td["action"] = torch.from_numpy(np.clip(a, -1, 1))
+        td = ref.step(td)
+        np.testing.assert_allclose(obs, td["next", "observation"].numpy(), atol=ATOL)
+        assert reward == pytest.approx(float(td["next", "reward"]), abs=ATOL)
+        td = step_mdp(td)
 
 
 def test_vector_env_follows_the_torchrl_batched_env_through_autoresets():

@@ -218,6 +218,7 @@ def make_psv_env(
     setpoints: str | None = None,
     device: str | torch.device = "cpu",
     role: str = "evaluate",
+    dtype: torch.dtype = torch.float32,
 ) -> TransformedEnv:
     """The PSV interface-level env of ``task`` (a :class:`PSVTaskConfig`, DictConfig or mapping) with its transforms.
 
@@ -227,6 +228,8 @@ def make_psv_env(
     ``"validate"`` (``task.train_episode_hours`` long, never coerced) or ``"train"``
     (``task.train_episode_hours`` long, and its :class:`~psvrl.envs.transforms.CoercedAction`
     coerces for ``task.coerce.hours`` hours); every role has the same keys and specs.
+    ``dtype``: of every floating tensor (float32; float64 for precision studies, e.g. the
+    gymnasium single env, :mod:`psvrl.gym_psv`).
 
     Example:
         >>> env = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=2)
@@ -267,6 +270,7 @@ def make_psv_env(
         middlings_bound=float(task["middlings_bound"]),
         seed=seed,
         device=device,
+        dtype=dtype,
         plant_copies=copies,
     )
     hour = psv_hour_transforms(
@@ -281,7 +285,7 @@ def make_psv_env(
         sanding_threshold_penalty=float(sanding["threshold_penalty"]),
     )
     keys = PSV_OBSERVATIONS[task["observation"]]
-    loc, scale = psv_observation_norm(keys, task, base.nominal_middlings_flow)
+    loc, scale = (x.to(dtype) for x in psv_observation_norm(keys, task, base.nominal_middlings_flow))
     transforms = [
         *hour,
         StepCounter(max_steps=hours),  # truncation at 4000 h (§4.4.2)
@@ -289,14 +293,14 @@ def make_psv_env(
     ]
     critic_keys = PSV_CRITIC_OBSERVATIONS[task["critic_observation"]]
     if critic_keys is not None:
-        c_loc, c_scale = psv_observation_norm(critic_keys, task, base.nominal_middlings_flow)
+        c_loc, c_scale = (x.to(dtype) for x in psv_observation_norm(critic_keys, task, base.nominal_middlings_flow))
         transforms += flat_normalised(critic_keys, "critic_observation", c_loc, c_scale, device)
     if task["density_control"] != "agent":
         transforms.append(RewardSum())
         return _with_controls(TransformedEnv(base, Compose(*transforms)), task)
     # the sanding agent group's input and its own episode return (docs/psv_model.md, "The sanding agent")
     s_keys = SANDING_OBSERVATIONS[sanding["observation"]]
-    s_loc, s_scale = psv_observation_norm(s_keys, task, base.nominal_middlings_flow)
+    s_loc, s_scale = (x.to(dtype) for x in psv_observation_norm(s_keys, task, base.nominal_middlings_flow))
     transforms += [
         *flat_normalised(s_keys, SANDING_OBSERVATION, s_loc, s_scale, device),
         RewardSum(in_keys=["reward"], out_keys=["episode_reward"]),

@@ -1,0 +1,215 @@
+"""One copy of the PSV plant in Python floats: :func:`psvrl.envs.plants.psv.step_from_coefficients` without torch.
+
+The same arithmetic as the batched torch step (thesis eqs 4.1-4.13 with the corrections of
+``docs/psv_model.md``: the transport rates of :func:`~psvrl.envs.plants.psv.transport`, then
+the frozen-coefficient backward-Euler solve and the froth-packing correction), written out
+per particle class on floats, in float64. At batch size ``()`` each of the torch step's ~150
+tensor operations costs its dispatch (0.3-0.6 ms an iteration); here an iteration is a few
+hundred float operations (tens of microseconds), which is what lets the gymnasium env
+(:mod:`psvrl.gym_psv`) run an hour of 60 iterations in a millisecond or two.
+
+Nothing here is a second model: every line mirrors a line of
+:mod:`psvrl.envs.plants.psv` (``tests/envs/test_psv_scalar.py`` holds the two equal to
+round-off over random states, floors, starved flows, packing and both plant variants).
+
+A state is ``(V_f, V_m, froth, middlings, tailings, mixer)``: two floats (m^3) and four
+lists of 6 volume fractions in :data:`~psvrl.envs.plants.psv.CLASSES` order.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+from psvrl.envs.plants.psv import BITUMEN, PSVCoefficients, PSVState
+
+assert (BITUMEN.start, BITUMEN.stop) == (0, 3), "the sums below write out the bitumen classes 0-2"
+
+__all__ = ["ScalarCoefficients", "minute", "scalar_coefficients", "scalar_state", "tensor_state"]
+
+
+_J = range(6)
+
+
+class ScalarCoefficients(NamedTuple):
+    """:class:`~psvrl.envs.plants.psv.PSVCoefficients` of one copy as floats (per-class lists of 6)."""
+
+    area: float
+    settling_volume: float
+    tailings_volume: float
+    mixer_volume: float
+    min_volume: float
+    rho_water: float
+    species_excess: list
+    species_density: list
+    stokes_numerator: list
+    inertial_factor: list
+    viscous_term: list
+    hindered_coefficient: float
+    hindered_exponent: float
+    hindered_denominator: float
+    wallis_min_jump: float
+    stratified: float
+    nozzle_depth: float
+    craya_froude: float
+    froth_carryover: float
+    carryover_length: float
+    g: float
+
+
+def scalar_coefficients(c: PSVCoefficients) -> ScalarCoefficients:
+    """The floats of ``c``, a coefficient set of batch size ``()`` (or the first copy of a batch)."""
+
+    def one(x) -> float:
+        return float(x.reshape(-1)[0])
+
+    def per_class(x) -> list:
+        return [float(v) for v in x.reshape(-1, 6)[0].tolist()]
+
+    return ScalarCoefficients(
+        area=one(c.area),
+        settling_volume=one(c.settling_volume),
+        tailings_volume=one(c.tailings_volume),
+        mixer_volume=one(c.mixer_volume),
+        min_volume=one(c.min_volume),
+        rho_water=one(c.rho_water),
+        species_excess=per_class(c.species_excess),
+        species_density=per_class(c.species_density),
+        stokes_numerator=per_class(c.stokes_numerator),
+        inertial_factor=per_class(c.inertial_factor),
+        viscous_term=per_class(c.viscous_term),
+        hindered_coefficient=one(c.hindered_coefficient),
+        hindered_exponent=one(c.hindered_exponent),
+        hindered_denominator=one(c.hindered_denominator),
+        wallis_min_jump=one(c.wallis_min_jump),
+        stratified=one(c.stratified),
+        nozzle_depth=one(c.nozzle_depth),
+        craya_froude=one(c.craya_froude),
+        froth_carryover=one(c.froth_carryover),
+        carryover_length=one(c.carryover_length),
+        g=one(c.g),
+    )
+
+
+def scalar_state(state: PSVState) -> tuple:
+    """A batch-size-``()`` :class:`PSVState` as floats."""
+    return (
+        float(state.froth_volume),
+        float(state.middlings_volume),
+        *([float(v) for v in x.reshape(6).tolist()] for x in state[2:]),
+    )
+
+
+def tensor_state(state: tuple, like: PSVState) -> PSVState:
+    """Floats back into a :class:`PSVState` with ``like``'s dtype and device."""
+    ref = like.froth
+    return PSVState(
+        ref.new_tensor(state[0]).reshape(like.froth_volume.shape),
+        ref.new_tensor(state[1]).reshape(like.middlings_volume.shape),
+        *(ref.new_tensor(x).reshape(ref.shape) for x in state[2:]),
+    )
+
+
+def _hinder(layer: list, c: ScalarCoefficients) -> tuple[float, float]:
+    """Eq 4.6's density and eq 4.4's hindrance factor of one layer (psv.settling_velocities)."""
+    e = c.species_excess
+    rho = c.rho_water + (
+        layer[0] * e[0] + layer[1] * e[1] + layer[2] * e[2] + layer[3] * e[3] + layer[4] * e[4] + layer[5] * e[5]
+    )
+    phi = min(max(layer[0] + layer[1] + layer[2] + layer[3] + layer[4] + layer[5], 0.0), 1.0)
+    base = max(1.0 - c.hindered_coefficient * phi, 0.0)
+    return rho, base**c.hindered_exponent / (1.0 + c.hindered_denominator * phi ** (1.0 / 3.0))
+
+
+def minute(
+    state: tuple, f_m: float, f_t: float, f_ore: float, f_fl: float, ore: list, c: ScalarCoefficients, dt: float,
+    substeps: int = 1,
+) -> tuple[tuple, list, list, float]:  # fmt: skip
+    """Advance ``dt`` seconds in ``substeps`` sub-steps (:func:`~psvrl.envs.plants.psv.step_from_coefficients`).
+
+    Returns the new state, the species volumes in with the ore and out with the froth over
+    the step (m^3, lists of 6; :class:`~psvrl.envs.plants.psv.StepFlows`) and the froth
+    overflow volume (m^3).
+    """
+    h = dt / substeps
+    area, vt, vx = c.area, c.tailings_volume, c.mixer_volume
+    phi_max = 1.0 / c.hindered_coefficient
+    sqrt = math.sqrt
+    constants = tuple(zip(c.species_density, c.stokes_numerator, c.inertial_factor, c.viscous_term))
+    ore_in, froth_out, froth_volume_out = [0.0] * 6, [0.0] * 6, 0.0
+    vf0, vm0, a_f, a_m, a_t, a_x = state
+    feed = f_ore + f_fl
+    tailings_flow = min(max(f_t, 0.0), feed)
+    middlings_flow = min(max(f_m, 0.0), feed - tailings_flow)
+    froth_flow = max(feed - middlings_flow - tailings_flow, 0.0)  # §4.2.5, F_f >= 0
+    bulk_up = froth_flow / area
+    for _ in range(substeps):
+        # --- transport (psv.transport with dt = h): eqs 4.4-4.6 per layer and class
+        rho_f, hin_f = _hinder(a_f, c)
+        rho_m, hin_m = _hinder(a_m, c)
+        rho_t, hin_t = _hinder(a_t, c)
+        v_f, v_m, v_t = [], [], []
+        for density, stokes, inertial, viscous in constants:
+            d = density - rho_f
+            v_f.append(stokes * d / (inertial * sqrt(abs(d) * rho_f) + viscous) * hin_f)  # eq 4.5 (docs)
+            d = density - rho_m
+            v_m.append(stokes * d / (inertial * sqrt(abs(d) * rho_m) + viscous) * hin_m)
+            d = density - rho_t
+            v_t.append(stokes * d / (inertial * sqrt(abs(d) * rho_t) + viscous) * hin_t)
+        # eq 4.7 with the bulk flux, the denominator guarded
+        num = (a_m[0] * v_m[0] + a_m[1] * v_m[1] + a_m[2] * v_m[2]) - (a_f[0] * v_f[0] + a_f[1] * v_f[1] + a_f[2] * v_f[2])
+        jump = (a_m[0] + a_m[1] + a_m[2]) - (a_f[0] + a_f[1] + a_f[2])
+        jump = min(jump, -c.wallis_min_jump) if jump < 0 else max(jump, c.wallis_min_jump)
+        v_i = num / jump - bulk_up
+        thickness = vf0 / area
+        distance = max(c.nozzle_depth - thickness, 0.0)
+        g_reduced = c.g * max((rho_m - rho_f) / rho_m, 1e-3)
+        critical = max(middlings_flow / (c.craya_froude * sqrt(g_reduced)), 1e-12) ** 0.4
+        entrained = min(max(1.0 - distance / critical, 0.0), 1.0) ** 2 * c.stratified * middlings_flow
+        carried = c.froth_carryover * froth_flow * math.exp(-thickness / c.carryover_length)
+        froth_rate = area * v_i - entrained + carried
+        froth_rate = min(max(froth_rate, (c.min_volume - vf0) / h), (vm0 - c.min_volume) / h)
+        rel = (froth_rate + entrained - carried) / area + bulk_up
+        # eq 4.3 / 4.10 upwinded, the flux into the froth capped at its packing room
+        up = [area * max(rel - v, 0.0) for v in v_m]
+        demand = up[0] * a_m[0] + up[1] * a_m[1] + up[2] * a_m[2] + up[3] * a_m[3] + up[4] * a_m[4] + up[5] * a_m[5]
+        phi_f = a_f[0] + a_f[1] + a_f[2] + a_f[3] + a_f[4] + a_f[5]
+        room = phi_max * max(area * rel, 0.0) + max(phi_max - phi_f, 0.0) * vf0 / h
+        share = min(room / max(demand, 1e-30), 1.0)
+        # --- the implicit solve (psv.step_from_coefficients), per class
+        vf1 = vf0 + h * froth_rate
+        vm1 = c.settling_volume - vf1
+        h_ore, h_feed, h_ff = h * f_ore, h * feed, h * froth_flow
+        den_x = vx + h_feed
+        den_f0 = vf1 + h * (froth_flow + entrained)
+        den_t0 = vt + h * tailings_flow
+        den_m0 = vm1 + h * (middlings_flow - entrained)
+        x_f, x_m, x_t, x_x = [], [], [], []
+        for j in _J:
+            u = h * (up[j] * share + carried)
+            down = h * area * max(v_f[j] - rel, 0.0)
+            through = tailings_flow + area * v_t[j]  # eq 4.11, upwinded
+            to_t, from_t = h * max(through, 0.0), h * max(-through, 0.0)
+            xx = (vx * a_x[j] + h_ore * ore[j]) / den_x
+            den_f = den_f0 + down
+            p_f, q_f = vf0 * a_f[j] / den_f, u / den_f
+            den_t = den_t0 + from_t
+            p_t, q_t = vt * a_t[j] / den_t, to_t / den_t
+            xm = (vm0 * a_m[j] + h_feed * xx + down * p_f + from_t * p_t) / (den_m0 + u + to_t - down * q_f - from_t * q_t)
+            xf = p_f + q_f * xm
+            x_f.append(xf)
+            x_m.append(xm)
+            x_t.append(p_t + q_t * xm)
+            x_x.append(xx)
+            ore_in[j] += h_ore * ore[j]
+            froth_out[j] += h_ff * xf
+        froth_volume_out += h_ff
+        # froth packing: what the froth cannot hold at 1/1.45 goes back to the middlings
+        phi = x_f[0] + x_f[1] + x_f[2] + x_f[3] + x_f[4] + x_f[5]
+        if phi > phi_max:
+            keep = phi_max / phi
+            ratio = (1.0 - keep) * vf1 / vm1
+            x_m = [m + ratio * f for m, f in zip(x_m, x_f)]
+            x_f = [f * keep for f in x_f]
+        vf0, vm0, a_f, a_m, a_t, a_x = vf1, vm1, x_f, x_m, x_t, x_x
+    return (vf0, vm0, a_f, a_m, a_t, a_x), ore_in, froth_out, froth_volume_out
