@@ -13,7 +13,11 @@ the model page comes from here):
 6. a 4000 h episode under the two PI loops with ±30 % white ore noise (``--hours``);
 7. recovery over 2 h windows, raw and froth-inventory corrected, after a 28.2 -> 18.8 m move
    (the env, :func:`psvrl.envs.psv_factory.make_psv_hour_env`, under its PI policy);
-8. the ore noise's hold time (minute, hour, 2 h lab sample) and what the PI loops make of it.
+8. the ore noise's hold time (minute, hour, 2 h lab sample) and what the PI loops make of it;
+9. 12 h ore steps (the hierarchy's default ore) under hourly interface PIs of several gains:
+   how far the interface moves in the first hour of a step, before an hourly controller's
+   first move, and the hours outside 18.8-28.2 m at the regulated and the economic setpoint
+   (``--ore-steps-only`` prints this section alone).
 
 Figures (matplotlib, Agg backend, into ``--figures DIR``, default ``docs/img`` relative to the
 working directory; each PNG is written to a temporary file in DIR and renamed into place):
@@ -26,6 +30,7 @@ Examples:
     python -m psvrl.psv_report --quick     # 400 h episode instead of 4000 h
     python -m psvrl.psv_report --figures /tmp/psv_img
     python -m psvrl.psv_report --no-figures
+    python -m psvrl.psv_report --ore-steps-only   # section 9 alone (a few minutes)
 """
 
 from __future__ import annotations
@@ -51,6 +56,7 @@ from psvrl.envs.plants.psv import (
     nominal_inputs,
     outputs,
     plant_coefficients,
+    psv_variant,
     steady_state,
     step_from_coefficients,
     to_thesis_level,
@@ -224,6 +230,87 @@ def ore_hold_episodes(params: PSVParams, hours: int = 400, copies: int = 4, seed
             "interface_high_m": float(m["interface_max"].max()),
         }
     return out
+
+
+# Section 9's interface PI gains (Kp per model m, Ti in h, setpoint weight): the shipped
+# tuning first. The interface integrates F_m at 3600 / A = 7.3 model m per m^3/s per hour, so an
+# hourly P move is deadbeat at Kp = A / 3600 (about 0.137) and unstable above twice that.
+ORE_STEP_GAINS = ((0.1, 6.0, 0.5), (0.137, 6.0, 0.5), (0.2, 6.0, 0.5), (0.2, 3.0, 0.5), (0.3, 6.0, 0.5))
+
+
+def ore_step_episodes(
+    params: PSVParams, setpoint: float, gains=None, hours: int = 600, copies: int = 16, seed: int = 700001, hold: str = "12h"
+) -> dict:
+    """The interface PI (and the density PI) at a fixed ``setpoint`` (thesis m) under ±30 % ore
+    steps held ``hold`` (``"12h"``, the hierarchy's default; ``"hour"``: the interface task's
+    varying ore), ``copies`` x ``hours``.
+
+    Returns the hours outside 18.8-28.2 m per 100 h (an hour counts where the interface left
+    the range at any minute), the interface MSE, and the interface's largest rise and fall
+    within the first hour of each ore step, measured from the hour's start (quantiles over all
+    steps): what happens before an hourly controller's first move.
+    """
+    from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, PSVPIGains
+    from psvrl.envs.psv_factory import make_psv_hour_env
+
+    kp, ti, beta = gains or ORE_STEP_GAINS[0]
+    env = make_psv_hour_env(
+        params,
+        pi_gains=PSVPIGains(interface_kp=kp, interface_ti=ti, interface_setpoint_weight=beta),
+        batch_size=(copies,),
+        episode_hours=hours,
+        schedule=float(setpoint),
+        ore="noise",
+        ore_hold=hold,
+        seed=seed,
+    )
+    with torch.inference_mode():
+        roll = env.rollout(hours, PSVInterfacePIPolicy(), break_when_any_done=False)
+    m = roll["next", "measurement"]
+    start = roll["measurement", "interface"]
+    outside = (m["interface_max"] > 28.2) | (m["interface_min"] < 18.8)
+    period = {"12h": 12, "hour": 1}[hold]
+    first = slice(period, None, period)  # the first hour of every ore step after the first draw
+    rise = (m["interface_max"] - start)[:, first].flatten()
+    fall = (start - m["interface_min"])[:, first].flatten()
+    error = m["interface"] - roll["next", "setpoint", "interface"]
+
+    def q(x: torch.Tensor, p: float) -> float:
+        return float(torch.quantile(x.double(), p))
+
+    return {
+        "setpoint": float(setpoint),
+        "gains": (kp, ti, beta),
+        "hours_outside_per_100h": 100.0 * float(outside.sum()) / outside.numel(),
+        "first_hour_share": float(outside[:, first].sum()) / max(float(outside.sum()), 1.0),
+        "mse": float((error**2).mean()),
+        "rise_max": float(rise.max()),
+        "rise_q95": q(rise, 0.95),
+        "fall_max": float(fall.max()),
+        "fall_q95": q(fall, 0.95),
+        "steps": int(rise.numel()),
+    }
+
+
+def print_ore_steps(params: PSVParams) -> None:
+    """Section 9 (see the module's docstring)."""
+    print("\n## 9. ±30 % ore steps under hourly interface PIs (extended plant, density PI, 16 copies x 600 h, seed 700001; held 12 h unless said)\n")
+    print(
+        "| Kp, Ti (h), beta | setpoint (m) | hours outside 18.8-28.2 per 100 h | of them in a step's first hour"
+        " | interface MSE | first-hour rise max / q95 (m) | first-hour fall max / q95 (m) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    rows = [(gains, setpoint, "12h") for gains in ORE_STEP_GAINS for setpoint in (23.5, 24.8, 25.5)]
+    rows += [(gains, 23.5, "hour") for gains in ORE_STEP_GAINS[:4]]
+    for gains, setpoint, hold in rows:
+        r = ore_step_episodes(params, setpoint, gains, hold=hold)
+        if hold == "hour" and gains == ORE_STEP_GAINS[0]:
+            print("| *ore held 1 h (every hour a step)* | | | | | | |")
+        print(
+            f"| {gains[0]:g}, {gains[1]:g}, {gains[2]:g} | {setpoint} | {r['hours_outside_per_100h']:.2f}"
+            f" | {100 * r['first_hour_share']:.0f} % | {r['mse']:.2f} | {r['rise_max']:.2f} / {r['rise_q95']:.2f}"
+            f" | {r['fall_max']:.2f} / {r['fall_q95']:.2f} |"
+        )
 
 
 def steady_rr(params: PSVParams, levels: torch.Tensor) -> dict[bool, tuple[torch.Tensor, torch.Tensor]]:
@@ -460,7 +547,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default="docs/img", metavar="DIR",
                     help="directory for the PNG figures (created if missing; default docs/img, relative to the working directory)")  # fmt: skip
     ap.add_argument("--no-figures", action="store_true", help="print the tables only")
+    ap.add_argument("--ore-steps-only", action="store_true", help="section 9 alone (12 h ore steps, extended plant)")
     args = ap.parse_args(argv)
+    if args.ore_steps_only:
+        torch.set_num_threads(1)
+        print_ore_steps(psv_variant("extended"))
+        return 0
     fig_dir = None
     if not args.no_figures:
         try:
@@ -614,6 +706,8 @@ def main(argv: list[str] | None = None) -> int:
             f"| {hold} | {r['interface_low_m']:.2f} / {r['interface_high_m']:.2f} | {r['interface']['iae'] / r['hours']:.3f}"
             f" | {outside:g} | {r['rho_t_max']:.0f} | {r['rr_mean']:.4f} | {r['rr_window']['raw']['std']:.4f} |"
         )
+
+    print_ore_steps(psv_variant("extended"))
 
     if fig_dir is not None:
         data = FigureData(p, levels, rr, transients, 2, fm_step, 1.05, ft_step, 1.05, tr, 0.3)
