@@ -18,6 +18,7 @@ iteration: labels, MPC solve time and failures, fit error and validation MSE.
 
 Example:
     python -m psvrl.dagger --out runs/qt_dagger --iterations 4 --envs 4
+    python -m psvrl.dagger --out runs/qt_dagger81 --iterations 5 --envs 4 --mpc "tank_weights=[8,1]"
 """
 
 from __future__ import annotations
@@ -171,10 +172,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--envs", type=int, default=4, help="env copies (1800-step episodes) labelled per iteration")
     parser.add_argument("--epochs", type=int, default=200, help="passes over the aggregated data per refit")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--mpc", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="options of the expert MPC (docs/mpc.md), e.g. tank_weights=[8,1]")  # fmt: skip
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
-        dagger(args.out, iterations=args.iterations, envs=args.envs, epochs=args.epochs, seed=args.seed)
+        from psvrl.compare import _key_values
+        from psvrl.controllers.mpc import check_options
+
+        mpc = _key_values(args.mpc, "--mpc")
+        if mpc:
+            check_options(mpc)  # a bad option fails before any solve
+        dagger(args.out, iterations=args.iterations, envs=args.envs, epochs=args.epochs, seed=args.seed, mpc=mpc or None)
     except ValueError as exc:
         parser.exit(2, f"error: {exc}\n")
 
