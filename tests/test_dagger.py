@@ -46,3 +46,14 @@ def test_dagger_refuses_bad_settings(tmp_path: Path) -> None:
         dagger(tmp_path, iterations=0)
     with pytest.raises(ValueError, match=r"task 'cstr_servo' has none \(its baselines: \['pi'\]\)"):
         dagger(tmp_path, task={"name": "cstr_servo"})
+
+
+def test_dagger_command_refuses_a_bad_mpc_option_before_solving(tmp_path: Path, capsys) -> None:
+    from psvrl.dagger import main
+
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(out), "--mpc", "tank_weights=[0,1]"])
+    assert exc.value.code == 2
+    assert "tank_weights" in capsys.readouterr().err
+    assert not out.exists()  # nothing written
