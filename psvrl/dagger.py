@@ -174,6 +174,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--mpc", nargs="*", default=[], metavar="KEY=VALUE",
                         help="options of the expert MPC (docs/mpc.md), e.g. tank_weights=[8,1]")  # fmt: skip
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="fields of the qt_servo task, e.g. param_spread=0.15 (per-copy plants to label on)")  # fmt: skip
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -183,7 +185,14 @@ def main(argv: list[str] | None = None) -> None:
         mpc = _key_values(args.mpc, "--mpc")
         if mpc:
             check_options(mpc)  # a bad option fails before any solve
-        dagger(args.out, iterations=args.iterations, envs=args.envs, epochs=args.epochs, seed=args.seed, mpc=mpc or None)
+        task = dataclasses.asdict(QTTaskConfig())
+        fields = _key_values(args.set, "--set")
+        unknown = sorted(set(fields) - set(task))
+        if unknown:
+            raise ValueError(f"--set: unknown task field(s) {unknown}; allowed: {sorted(task)}")
+        task.update(fields)
+        dagger(args.out, task=task, iterations=args.iterations, envs=args.envs, epochs=args.epochs, seed=args.seed,
+               mpc=mpc or None)  # fmt: skip
     except ValueError as exc:
         parser.exit(2, f"error: {exc}\n")
 

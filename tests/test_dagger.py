@@ -57,3 +57,13 @@ def test_dagger_command_refuses_a_bad_mpc_option_before_solving(tmp_path: Path, 
     assert exc.value.code == 2
     assert "tank_weights" in capsys.readouterr().err
     assert not out.exists()  # nothing written
+
+
+def test_dagger_command_refuses_an_unknown_task_field(tmp_path: Path, capsys) -> None:
+    from psvrl.dagger import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(tmp_path / "run"), "--set", "param_spreed=0.1"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "param_spreed" in err and "param_spread" in err  # the bad name and what is allowed
