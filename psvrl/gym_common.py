@@ -20,7 +20,9 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-__all__ = ["BatchedVectorEnv", "Canvas", "OneCopyEnv", "check_action", "final_info", "import_torchrl", "seeds_for"]
+__all__ = [
+    "BatchedVectorEnv", "Canvas", "OneCopyEnv", "check_action", "final_info", "find_transform", "import_torchrl", "seeds_for",
+]  # fmt: skip
 
 
 def import_torchrl() -> None:
@@ -33,6 +35,16 @@ def import_torchrl() -> None:
 
 
 import_torchrl()
+
+
+def find_transform(env, kind: type, module: type | None = None):
+    """The first transform of ``env`` that is a ``kind`` (and whose ``module`` is a ``module``,
+    for :class:`~psvrl.envs.transforms.ControllerInLoop`), or None: where the gym envs read the
+    task env's constants."""
+    for t in env.transform:
+        if isinstance(t, kind) and (module is None or isinstance(getattr(t, "module", None), module)):
+            return t
+    return None
 
 
 def check_action(action, shape: tuple[int, ...], *, batch: int | None = None) -> np.ndarray:

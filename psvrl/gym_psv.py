@@ -1,14 +1,16 @@
 """``psvrl/PSVInterface-v0`` for gymnasium users: one env and a vector env on one batched plant.
 
-A thin layer over the TorchRL task env that :func:`psvrl.envs.psv_factory.make_psv_env`
-builds: each step calls that env's own ``_step`` (the hour of 60 one-minute plant
-iterations, the sanding PI and the expert as transforms, the ore) and each reset its
-``reset``, without TorchRL's per-step bookkeeping (spec checks, ``"next"`` nesting, the
-``step_mdp`` copy); the flat observation and its normalisation are computed here in numpy from
-their constants, read off the built env. The same seed and actions therefore give the TorchRL
-env's trajectory (tested). The vector env steps all copies as one batched plant env, so its
-per-copy cost falls with N; the single env's speed is that of the plant step at batch size
-``()`` (about 60 x 100 small torch operations an hour; see the README's benchmark section).
+Both are built on the TorchRL task env that :func:`psvrl.envs.psv_factory.make_psv_env`
+builds, and every reset is that env's ``reset``. The single env then runs each hour on Python
+floats (:class:`_PSVOneCopy`: the task env's transforms written out for one copy around the
+plant step of :mod:`psvrl.envs.plants.psv_scalar`), because at batch size ``()`` the torch
+step costs its ~150 tensor operations' dispatch 60 times an hour; it follows the float64
+TorchRL env to round-off (tested). The vector env calls the batched env's own ``_step`` (the
+hour of 60 one-minute plant iterations, the sanding PI and the expert as transforms, the ore)
+without TorchRL's per-step bookkeeping (spec checks, ``"next"`` nesting, the ``step_mdp``
+copy), so its per-copy cost falls with N. The flat observation and its normalisation are
+computed here in numpy from their constants, read off the built env. See the README's
+benchmark section for the speeds.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
-from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action  # noqa: I001  (imports torchrl first)
+from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform  # noqa: I001  (imports torchrl first)
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVInterfaceExpert, interface_move
 from psvrl.envs.plants.psv import to_thesis_level
 from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients
@@ -148,13 +150,6 @@ class _PSVCopies:
         return canvas.image
 
 
-def _transform(env, kind, module=None):
-    for t in env.transform:
-        if isinstance(t, kind) and (module is None or isinstance(t.module, module)):
-            return t
-    return None
-
-
 class _PSVOneCopy(_PSVCopies):
     """One copy (batch size ``()``) whose hour runs on Python floats: the single env's fast path.
 
@@ -165,10 +160,10 @@ class _PSVOneCopy(_PSVCopies):
     (eqs 4.31-4.33), the sanding PI on F_t (§4.4.4), the feed cut (§4.2.5), 60 one-minute
     plant iterations of :func:`psvrl.envs.plants.psv_scalar.minute` with the env's ore
     (constant, or the env's own white-noise draws on its own clock), the hour's interface
-    change, eq 4.37's reward (minus the move penalty) and the expert PI's move. The plant
-    arithmetic is float64 on the float32 env's constants; the trajectory equals the TorchRL
-    env's to float32 rounding (``tests/test_gym_psv.py``). What this path does not cover
-    (an ore profile, an active coercion) keeps the TorchRL step (``fast`` is False).
+    change, eq 4.37's reward (minus the move penalty) and the expert PI's move. The TorchRL
+    env is built in float64 here, so the floats and its own step agree to round-off (the
+    whole plant state to 1e-9 over 120 h, ``tests/test_gym_psv.py``). An ore profile keeps
+    the TorchRL step (``fast`` is False; the env is then float32 as elsewhere).
     """
 
     def __init__(self, task: dict, seed: int) -> None:
@@ -185,16 +180,16 @@ class _PSVOneCopy(_PSVCopies):
         self.feed = base.plant.ore_flow + base.plant.flood_flow  # FeedCut: PSVPlantEnv.least_feed without a profile
         self.constant_ore = base._constant_ore.reshape(6).tolist()
         self.density_setpoint = base.density_setpoint
-        move = _transform(env, IncrementalAction)
+        move = find_transform(env, IncrementalAction)
         self.move_scale, self.move_low, self.move_high = move.scale, move.low, move.high
-        density = _transform(env, ControllerInLoop, PSVDensityLoop).module
+        density = find_transform(env, ControllerInLoop, PSVDensityLoop).module
         self.density_active, self.density_pi = density.active, density.controller
-        expert = _transform(env, ControllerInLoop, PSVInterfaceExpert).module
+        expert = find_transform(env, ControllerInLoop, PSVInterfaceExpert).module
         g = expert.gains
         self.expert = (g.interface_kp, g.interface_ti, g.interface_setpoint_weight, expert.per_metre, expert.action_flow)
-        penalty = _transform(env, ActionPenalty)
+        penalty = find_transform(env, ActionPenalty)
         self.penalty = 0.0 if penalty is None else penalty.weight
-        coerce = _transform(env, CoercedAction)
+        coerce = find_transform(env, CoercedAction)
         assert coerce is None or coerce.steps == 0, "an evaluation env is never coerced"
         c = base._coeffs
         self.level_map = (float(c.area), float(c.thesis_level_nominal), float(c.froth_thickness), float(c.thesis_level_per_metre))
@@ -257,9 +252,11 @@ class _PSVOneCopy(_PSVCopies):
         reward = -abs(level - setpoint_before) - self.penalty * abs(action)  # eq 4.37
         time_step = self.clock // self.minutes
         setpoint = self.schedule[min(time_step, len(self.schedule) - 1)]
+        # eq 4.13 on the hour's last minute: F_f as the plant computes it (the flows starved to the feed)
         feed = self.ore_flow + self.flood_flow
-        froth_flow = max(feed - min(max(f_m, 0.0), feed - min(max(f_t, 0.0), feed)) - min(max(f_t, 0.0), feed), 0.0)
-        recovery = sum(state[2][:3]) * froth_flow / (self.ore_flow * sum(ore[:3]))  # eq 4.13
+        tailings_flow = min(max(f_t, 0.0), feed)
+        froth_flow = max(feed - min(max(f_m, 0.0), feed - tailings_flow) - tailings_flow, 0.0)
+        recovery = sum(state[2][:3]) * froth_flow / (self.ore_flow * sum(ore[:3]))
         kp, ti, beta, per_metre, action_flow = self.expert
         expert = interface_move(kp, ti, beta, level / per_metre, level_before / per_metre, setpoint / per_metre, setpoint_before / per_metre)
         v.update({

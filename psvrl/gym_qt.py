@@ -31,7 +31,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from tensordict import TensorDict
 
-from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action  # noqa: I001  (imports torchrl first)
+from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform  # noqa: I001  (imports torchrl first)
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import ErrorIntegral, SquaredErrorReward, make_qt_env
 from psvrl.envs.plants.quadruple_tank import plant_coefficients
@@ -55,9 +55,6 @@ def task_dict(defaults: Any, task: Mapping | Any | None) -> dict:
     return {**base, **overrides}
 
 
-def _transform(env, kind):
-    found = [t for t in env.transform if isinstance(t, kind)]
-    return found[0] if found else None
 
 
 class _QTCopies:
@@ -92,14 +89,14 @@ class _QTCopies:
         self.v_min = np.repeat(params["v_min"].numpy()[:, None], 2, axis=1).astype(np.float32)
         self.v_max = np.repeat(params["v_max"].numpy()[:, None], 2, axis=1).astype(np.float32)
 
-        counter, integral = _transform(env, StepCounter), _transform(env, ErrorIntegral)
+        counter, integral = find_transform(env, StepCounter), find_transform(env, ErrorIntegral)
         cat = [t for t in env.transform if isinstance(t, CatTensors) and t.out_keys[0] == "observation"][0]
-        norm = _transform(env, ObservationNorm)
+        norm = find_transform(env, ObservationNorm)
         self.max_steps = int(counter.max_steps)
         self.int_dt, self.int_tau, self.int_limit = integral.dt, integral.tau, integral.limit
         self.obs_keys = [tuple(k) if isinstance(k, tuple) else (k,) for k in cat.in_keys]
         self.loc, self.scale = norm.loc.numpy().astype(np.float32), norm.scale.numpy().astype(np.float32)
-        squared = _transform(env, SquaredErrorReward)
+        squared = find_transform(env, SquaredErrorReward)
         self.reward_power = None if squared is None else squared.power
         self.low, self.high = self._bounds(
             float(params["tank_height"].max()), float(params["v_min"].min()), float(params["v_max"].max())
