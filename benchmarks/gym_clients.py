@@ -209,20 +209,25 @@ def bench_one_copy(seconds: float) -> dict[str, float]:
     }
 
 
+def _psv_start(dtype: torch.dtype):
+    """The PSV plant env of batch size ``()`` at its reset, with the reset's state and inputs."""
+    from psvrl.envs.psv_factory import make_psv_env
+    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+
+    base = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=0, seed=0, dtype=dtype).base_env
+    td = base._reset(None)
+    fractions, flow = base._ore_at(td["time_step"], 0)
+    return base, base._state_of(td), base._inputs(td["plant", "F_m"], td["plant", "F_t"], flow, fractions)
+
+
 def bench_psv_one_copy(seconds: float) -> dict[str, float]:
     """Hours/s of the PSV's 60 one-minute iterations for one copy: floats against torch at batch ``()``."""
     from psvrl.envs.plants.psv import step_from_coefficients
     from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients, scalar_state
-    from psvrl.envs.psv_factory import make_psv_env
-    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
-    base = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=0, seed=0, dtype=torch.float64).base_env
-    td = base._reset(None)
-    state = base._state_of(td)
-    fractions, flow = base._ore_at(td["time_step"], 0)
-    inputs = base._inputs(td["plant", "F_m"], td["plant", "F_t"], flow, fractions)
+    base, state, inputs = _psv_start(torch.float64)
     c, sc, start = base._coeffs, scalar_coefficients(base._coeffs), scalar_state(state)
-    args = (float(inputs.middlings_flow), float(inputs.tailings_flow), float(flow), base._flood_flow, fractions.tolist())
+    args = (float(inputs.middlings_flow), float(inputs.tailings_flow), float(inputs.ore_flow), base._flood_flow, inputs.ore.tolist())
 
     def floats(i: int) -> None:
         s = start
@@ -326,14 +331,8 @@ def psv_compiled_minutes(minutes: int, calls: int = 200) -> dict:
     it, beside eager. An hour is 60 iterations; 500 hours/s needs about 33 µs an iteration.
     """
     from psvrl.envs.plants.psv import step_from_coefficients
-    from psvrl.envs.psv_factory import make_psv_env
-    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
-    base = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=0, seed=0).base_env
-    td = base._reset(None)
-    state = base._state_of(td)
-    fractions, flow = base._ore_at(td["time_step"], 0)
-    inputs = base._inputs(td["plant", "F_m"], td["plant", "F_t"], flow, fractions)
+    base, state, inputs = _psv_start(torch.float32)
 
     def chunk(state, inputs):
         for _ in range(minutes):

@@ -55,6 +55,7 @@ class ScalarCoefficients(NamedTuple):
     froth_carryover: float
     carryover_length: float
     g: float
+    settling: tuple  # per class (species_density, stokes_numerator, inertial_factor, viscous_term): eq 4.5's constants, zipped once
 
 
 def scalar_coefficients(c: PSVCoefficients) -> ScalarCoefficients:
@@ -88,6 +89,7 @@ def scalar_coefficients(c: PSVCoefficients) -> ScalarCoefficients:
         froth_carryover=one(c.froth_carryover),
         carryover_length=one(c.carryover_length),
         g=one(c.g),
+        settling=tuple(zip(*(per_class(x) for x in (c.species_density, c.stokes_numerator, c.inertial_factor, c.viscous_term)))),
     )
 
 
@@ -135,7 +137,6 @@ def minute(
     area, vt, vx = c.area, c.tailings_volume, c.mixer_volume
     phi_max = 1.0 / c.hindered_coefficient
     sqrt = math.sqrt
-    constants = tuple(zip(c.species_density, c.stokes_numerator, c.inertial_factor, c.viscous_term))
     ore_in, froth_out, froth_volume_out = [0.0] * 6, [0.0] * 6, 0.0
     vf0, vm0, a_f, a_m, a_t, a_x = state
     feed = f_ore + f_fl
@@ -149,7 +150,7 @@ def minute(
         rho_m, hin_m = _hinder(a_m, c)
         rho_t, hin_t = _hinder(a_t, c)
         v_f, v_m, v_t = [], [], []
-        for density, stokes, inertial, viscous in constants:
+        for density, stokes, inertial, viscous in c.settling:
             d = density - rho_f
             v_f.append(stokes * d / (inertial * sqrt(abs(d) * rho_f) + viscous) * hin_f)  # eq 4.5 (docs)
             d = density - rho_m
