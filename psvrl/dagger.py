@@ -37,6 +37,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.checkpoint import load_checkpoint, save_checkpoint
 from psvrl.config import ModelConfig
+from psvrl.controllers.mpc import check_options
 from psvrl.experiment import VALIDATION_SEED, evaluate_policy
 from psvrl.modules import make_actor
 from psvrl.objectives.bc import pretrain_actor
@@ -48,6 +49,8 @@ from psvrl.tasks.qt_servo_schema import QTTaskConfig
 __all__ = ["dagger"]
 
 TRAIN_SEED = 31_337  # seeds the training schedules: not the validation or the held-out seed
+# the actor when none is given: a 2 x 128 tanh MLP whose mean is the move (`--model KEY=VALUE` changes it)
+DEFAULT_MODEL = ModelConfig(actor_hidden=[128, 128], actor_activation="tanh", head="move", init_std=0.05)
 
 
 class _Labelled(nn.Module):
@@ -105,7 +108,7 @@ def dagger(
         raise ValueError(f"iterations={iterations}, envs={envs}, epochs={epochs}: each must be >= 1")
     torch.manual_seed(seed)
     task = dict(task or dataclasses.asdict(QTTaskConfig()))
-    model = model or ModelConfig(actor_hidden=[128, 128], actor_activation="tanh", head="move", init_std=0.05)
+    model = model or DEFAULT_MODEL
     spec = get_task(task["name"])
     if "mpc" not in spec.baselines or spec.comparison is None:
         raise ValueError(f"psvrl.dagger imitates the task's MPC; task {task['name']!r} has none (its baselines: {sorted(spec.baselines)})")
@@ -118,7 +121,10 @@ def dagger(
     actor = make_actor(model, obs_dim, probe.action_spec_unbatched, **spec.actor_kwargs(probe))
     keep = list(dict.fromkeys(actor.in_keys))  # the states' keys the actor reads
     out.mkdir(parents=True, exist_ok=True)
-    settings = {"task": task, "model": dataclasses.asdict(model), "envs": envs, "seed": seed, "mpc": mpc or {}, "epochs": epochs}
+    # the MPC's options as resolved (defaults included), so that labels cached under other
+    # defaults are solved again rather than reused
+    resolved_mpc = dataclasses.asdict(check_options(mpc))
+    settings = {"task": task, "model": dataclasses.asdict(model), "envs": envs, "seed": seed, "mpc": resolved_mpc, "epochs": epochs}
     datasets, rows, best = [], [], None
     for it in range(iterations):
         start = time.perf_counter()
@@ -174,6 +180,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--mpc", nargs="*", default=[], metavar="KEY=VALUE",
                         help="options of the expert MPC (docs/mpc.md), e.g. tank_weights=[8,1]")  # fmt: skip
+    parser.add_argument("--model", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="fields of the actor's model (default: a 2 x 128 tanh MLP whose mean is the move), "
+                        "e.g. head=scheduled_pi (a PI whose gains the network schedules: integral action kept)")  # fmt: skip
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                         help="fields of the qt_servo task, e.g. param_spread=0.15 (per-copy plants to label on)")  # fmt: skip
     args = parser.parse_args(argv)
@@ -191,8 +200,14 @@ def main(argv: list[str] | None = None) -> None:
         if unknown:
             raise ValueError(f"--set: unknown task field(s) {unknown}; allowed: {sorted(task)}")
         task.update(fields)
-        dagger(args.out, task=task, iterations=args.iterations, envs=args.envs, epochs=args.epochs, seed=args.seed,
-               mpc=mpc or None)  # fmt: skip
+        model_fields = _key_values(args.model, "--model")
+        known = {f.name for f in dataclasses.fields(ModelConfig)}
+        unknown = sorted(set(model_fields) - known)
+        if unknown:
+            raise ValueError(f"--model: unknown model field(s) {unknown}; allowed: {sorted(known)}")
+        model = dataclasses.replace(DEFAULT_MODEL, **model_fields)
+        dagger(args.out, task=task, model=model, iterations=args.iterations, envs=args.envs, epochs=args.epochs,
+               seed=args.seed, mpc=mpc or None)  # fmt: skip
     except ValueError as exc:
         parser.exit(2, f"error: {exc}\n")
 

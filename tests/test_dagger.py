@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from psvrl.config import MPCConfig
+
 pytest.importorskip("casadi")
 
 from psvrl.dagger import dagger  # noqa: E402
@@ -30,6 +32,14 @@ def test_dagger_labels_are_cached_and_the_policy_loads(tmp_path: Path) -> None:
     again = dagger(tmp_path, task=task, iterations=2, envs=1, epochs=3, log=lambda _: None)
     assert all(r["cached"] and r["label_s"] == 0.0 for r in again["iterations"])
     assert [r["validation_mse"] for r in again["iterations"]] == [r["validation_mse"] for r in rows]
+    # the cache is keyed on the MPC's resolved options: the defaults named explicitly are the
+    # same settings, a changed option (or a changed default) is not
+    named = dagger(tmp_path, task=task, iterations=2, envs=1, epochs=3, mpc={"tank_weights": list(MPCConfig().tank_weights)},
+                   log=lambda _: None)  # fmt: skip
+    assert all(r["cached"] for r in named["iterations"])
+    assert json.loads((tmp_path / "dagger.json").read_text())["settings"]["mpc"] == dataclasses.asdict(MPCConfig())
+    moved = dagger(tmp_path, task=task, iterations=1, envs=1, epochs=3, mpc={"move_weight": 0.02}, log=lambda _: None)
+    assert not moved["iterations"][0]["cached"]
     # other settings do not reuse the labels
     other = dagger(tmp_path, task=task, iterations=1, envs=1, epochs=4, log=lambda _: None)
     assert not other["iterations"][0]["cached"]
