@@ -182,12 +182,18 @@ class MPCConfig:
 
     horizon: int = 80  # prediction steps (of dt): 80 = 400 s (40 leaves a steady offset: docs/mpc.md)
     track_weight: float = 1.0  # cost per cm^2 of bottom-level error and step
-    tank_weights: list[float] = field(default_factory=lambda: [1.0, 1.0])  # relative weights of the h1, h2 errors
+    # relative weights of the h1, h2 errors: [3, 1] chosen on training schedules, confirmed on
+    # validation (docs/mpc.md, "Choosing the defaults"); [1, 1] trades tank 1 for tank 2
+    tank_weights: list[float] = field(default_factory=lambda: [3.0, 1.0])
     move_weight: float = 0.01  # cost per V^2 of voltage move
     preview: bool = False  # true: the MPC sees the coming setpoints (no RL actor does: unfair)
-    estimator: str = "none"  # none | offset_free (constant state disturbance: integral action)
+    estimator: str = "offset_free"  # offset_free (constant state disturbance: integral action) | none
     estimator_gain: float = 0.1  # share of the one-step prediction error taken into the estimate
-    max_iter: int = 100  # IPOPT iterations a solve; a solve that does not converge falls back
+    # task: the model is task.plant (the fair oracle: it does not know a process shift or a
+    # copy's spread) | env: each env copy's own plant (a perfect-model oracle, and DAgger's
+    # privileged expert on spread plants)
+    model: str = "task"
+    max_iter: int = 300  # IPOPT iterations a solve (100 failed 12 % of [3, 1]'s); one that does not converge falls back
 
 
 @dataclass

@@ -17,8 +17,11 @@ def test_compare_pi_and_pretrained_table() -> None:
         for label in ("standard", "heldout"):
             m = results[spec][label]
             assert m["h1"]["mse"] > 0 and m["h2"]["mse"] > 0 and m["episode_return"] < 0
-    # the shipped policy tracks: far better than holding the voltages (MSE of several cm^2)
-    assert results["pretrained"]["standard"]["h1"]["mse"] < 1.0
+    # the shipped policy (DAgger toward the MPC) beats the PI on both tanks on the standard
+    # schedule (measured 0.1440 / 0.2270 against 0.2148 / 0.3682) and on these two held-out ones
+    for label in ("standard", "heldout"):
+        for tank in ("h1", "h2"):
+            assert results["pretrained"][label][tank]["mse"] < results["pi"][label][tank]["mse"], (label, tank)
     table = to_markdown(results, 2)
     assert len(table.splitlines()) == 7  # header, rule, 4 policy rows, thesis row
     assert f"{THESIS['h1']['mse']:.4f}" in table and "2 held-out (mean)" in table

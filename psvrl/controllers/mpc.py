@@ -18,7 +18,8 @@ Options (:class:`psvrl.config.MPCConfig`, the ``mpc.*`` keys of ``psvrl.evaluate
 * ``preview``: off (the default, the fair comparison: an RL actor sees only the present
   setpoint) holds the present setpoint over the horizon; on reads the coming setpoints from
   the env's schedule.
-* ``estimator``: ``none`` (a plain NMPC, no integral action) or ``offset_free``: a constant
+* ``estimator``: ``offset_free`` (the default) or ``none`` (a plain NMPC, no integral
+  action). ``offset_free``: a constant
   additive state disturbance ``w`` in the model, ``h_{k+1} = clip(F(h_k, v_k) + w)``, moved
   after every step by ``estimator_gain`` times the error of the model's one-step prediction
   of the measured levels (a constant-disturbance observer: integral action). At a steady
@@ -27,8 +28,13 @@ Options (:class:`psvrl.config.MPCConfig`, the ``mpc.*`` keys of ``psvrl.evaluate
 * ``horizon`` (80 steps = 400 s by default: with 40 the NMPC settles 0.19 cm off the setpoint
   even on the nominal plant, the finite horizon against the non-minimum-phase zero; with 10
   or 20 it drives the upper tanks to their limits and IPOPT fails often; see docs/mpc.md),
-  ``track_weight``, ``tank_weights`` (h1, h2), ``move_weight``, ``max_iter`` (IPOPT
-  iterations a solve).
+  ``track_weight``, ``tank_weights`` (h1, h2; ``[3, 1]`` by default, chosen on training
+  schedules and confirmed on validation ones: with ``[1, 1]`` the MPC trades tank 1 for tank 2
+  and its h1 MSE is above the PI's), ``move_weight``, ``max_iter`` (IPOPT iterations a solve).
+* ``model``: ``task`` (the default, the fair oracle) builds the model from the task's plant,
+  which may not be the env's (a process shift, per-copy spread); ``env`` gives each env copy
+  its own plant (``copy_plants``): a perfect-model oracle, and the privileged expert that
+  :mod:`psvrl.dagger` labels spread plants with.
 
 Speed: the NLP (multiple shooting: voltages and levels over the horizon as variables, the
 model as equality constraints, plant parameters, measured state, setpoints and disturbance
@@ -64,6 +70,7 @@ from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
 __all__ = ["ESTIMATORS", "MPCPolicy", "check_options"]
 
 ESTIMATORS = ("none", "offset_free")
+MODELS = ("task", "env")
 # The plant's sqrt(max(h, 0)) has an infinite slope at an empty tank, which IPOPT cannot
 # differentiate: below SQRT_FLOOR (1e-4 cm, a tank empty for every practical purpose) the
 # model's sqrt is the quadratic through 0 that meets sqrt at the floor with the same value
@@ -111,6 +118,8 @@ def check_options(options: Any) -> MPCConfig:
         problems.append(f"mpc.estimator={cfg.estimator!r}; allowed: {list(ESTIMATORS)}")
     if not (isinstance(cfg.estimator_gain, (int, float)) and 0 < cfg.estimator_gain <= 1):
         problems.append(f"mpc.estimator_gain={cfg.estimator_gain!r} must lie in (0, 1]")
+    if cfg.model not in MODELS:
+        problems.append(f"mpc.model={cfg.model!r}; allowed: {list(MODELS)}")
     if not (isinstance(cfg.max_iter, int) and not isinstance(cfg.max_iter, bool) and cfg.max_iter >= 1):
         problems.append(f"mpc.max_iter={cfg.max_iter!r} must be an integer >= 1")
     if problems:
@@ -266,6 +275,8 @@ class MPCPolicy(TensorDictModuleBase):
     Args:
         plant: the model's plant (the task's parameters; the env's copies may differ from it,
             as under a process shift).
+        copy_plants: with ``model=env``, each env copy's own plant (in the order of the
+            flattened batch; one plant for all copies if one is given).
         options: an :class:`~psvrl.config.MPCConfig` or mapping (checked by :func:`check_options`).
         dt, substeps, dv_max: the env's sample time, Euler sub-steps and move bound.
         schedule_source: an object with ``schedule`` ``[*batch, steps, 2]`` (the plant env),
@@ -289,15 +300,22 @@ class MPCPolicy(TensorDictModuleBase):
         substeps: int = 1,
         dv_max: float = 0.5,
         schedule_source: Any = None,
+        copy_plants: Any = None,
     ) -> None:
         super().__init__()
         self.cfg = check_options(options)
+        if self.cfg.model == "env" and copy_plants is None:
+            raise ValueError("mpc.model=env needs each env copy's plant (copy_plants)")
         if self.cfg.preview and schedule_source is None:
             raise ValueError("mpc.preview=true needs the env's schedule (schedule_source)")
         self.plant, self.dt, self.substeps, self.dv_max = plant, float(dt), int(substeps), float(dv_max)
         self.schedule_source = schedule_source
         self.solver = _Solver(self.cfg, self.dt, self.substeps, self.dv_max)
         self.plant_vec = _plant_vector(plant)
+        self.copy_plant_vecs = None
+        if self.cfg.model == "env":
+            plants = list(copy_plants) if isinstance(copy_plants, (list, tuple)) else [copy_plants]
+            self.copy_plant_vecs = [_plant_vector(p) for p in plants]
         self.lbx, self.ubx = self.solver.bounds(plant.v_min, plant.v_max, plant.tank_height)
         self._copies: dict[int, dict] = {}
         self._warned = False
@@ -322,7 +340,15 @@ class MPCPolicy(TensorDictModuleBase):
         idx = torch.arange(t, t + n).clamp_max(rows.shape[-2] - 1)  # past the end the last value holds
         return rows.index_select(-2, idx).double().numpy()
 
-    def _update_disturbance(self, state: dict, h_meas: np.ndarray, v: np.ndarray) -> None:
+    def _model_plant(self, copy: int) -> np.ndarray:
+        """The model's plant numbers for env copy ``copy``: the task's, or with ``model=env`` its own."""
+        if self.copy_plant_vecs is None:
+            return self.plant_vec
+        if len(self.copy_plant_vecs) == 1:
+            return self.copy_plant_vecs[0]
+        return self.copy_plant_vecs[copy]
+
+    def _update_disturbance(self, state: dict, h_meas: np.ndarray, v: np.ndarray, plant_vec: np.ndarray) -> None:
         """Offset-free estimate: filter the one-step prediction error of the model with ``w``.
 
         The prediction ``clip(F(h_prev, v) + w)`` uses the present estimate; its error is how
@@ -331,7 +357,7 @@ class MPCPolicy(TensorDictModuleBase):
         """
         if self.cfg.estimator == "none" or state.get("h_prev") is None:
             return
-        predicted = np.asarray(self.solver.one_step(state["h_prev"], v, state["w"], self.plant_vec)).reshape(-1)
+        predicted = np.asarray(self.solver.one_step(state["h_prev"], v, state["w"], plant_vec)).reshape(-1)
         state["w"] = state["w"] + self.cfg.estimator_gain * (h_meas - predicted)
 
     def _solve_copy(self, copy: int, h_meas, v, sp_now, t: int, batched: bool) -> np.ndarray:
@@ -339,9 +365,10 @@ class MPCPolicy(TensorDictModuleBase):
         if state is None or t == 0:
             state = {"x": None, "lam_x": None, "lam_g": None, "w": np.zeros(4), "h_prev": None, "plan": None}
             self._copies[copy] = state
-        self._update_disturbance(state, h_meas, v)
+        plant_vec = self._model_plant(copy)
+        self._update_disturbance(state, h_meas, v, plant_vec)
         sp = self._setpoints(copy, t, sp_now, batched)
-        p = np.concatenate([h_meas, v, sp.reshape(-1), state["w"], self.plant_vec])
+        p = np.concatenate([h_meas, v, sp.reshape(-1), state["w"], plant_vec])
         n = self.solver.n
         if state["x"] is None:
             x0 = np.concatenate([np.tile(v, n), np.tile(np.clip(h_meas, 0.0, self.plant.tank_height), n)])

@@ -246,13 +246,16 @@ def _pi(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
 
 
 def _mpc(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
-    """The NMPC with the model of ``task.plant`` (else the env's plant: a BC expert gets no task)."""
+    """The NMPC with the model of ``task.plant`` (else the env's plant: a BC expert gets no task;
+    ``mpc.model=env``: each env copy's own plant)."""
     base = env.base_env
     if "plant" in task:
         plant = plant_params(task)
     else:  # the env's plant, its first copy's where copies differ
         plant = base.plant[0] if isinstance(base.plant, (list, tuple)) else base.plant
-    policy = MPCPolicy(plant, options, dt=base.dt, substeps=base.substeps, dv_max=base.dv_max, schedule_source=base)
+    # mpc.model=env: each copy's own plant (base.plant is a list where the copies differ)
+    policy = MPCPolicy(plant, options, dt=base.dt, substeps=base.substeps, dv_max=base.dv_max, schedule_source=base,
+                       copy_plants=base.plant)  # fmt: skip
     return env, policy, {"policy": "mpc", "mpc": policy.stats}
 
 

@@ -72,7 +72,7 @@ def test_mpc_beats_the_pi_on_both_tanks_held_out() -> None:
     task = _task(600)
     mpc, _, info = _run("mpc", task, num_envs=2, setpoints="random")
     pi, _, _ = _run("pi", task, num_envs=2, setpoints="random")
-    # measured: MPC 0.0173 / 0.0428 cm^2 against the PI's 0.0449 / 0.1571
+    # measured: MPC 0.0160 / 0.0496 cm^2 (the defaults: tank weights [3, 1], offset-free) against the PI's 0.0449 / 0.1571
     assert mpc["h1"]["mse"] < pi["h1"]["mse"]
     assert mpc["h2"]["mse"] < pi["h2"]["mse"]
     stats = info["mpc"]
@@ -133,12 +133,45 @@ def test_offset_free_estimator_removes_the_offset_of_a_shifted_plant(tmp_path: P
     task, shifted = _task(300), _task(300, gamma1=0.40, gamma2=0.30)
     task["setpoints"] = shifted["setpoints"] = str(csv)
     tails = {}
-    for name, options in (("plain", None), ("offset_free", {"estimator": "offset_free"})):
+    for name, options in (("plain", {"estimator": "none"}), ("offset_free", None)):  # offset_free: the default
         _, rollout, _ = _run("mpc", task, env_task=shifted, setpoints=str(csv), mpc=options)
         error = rollout["setpoint", "h"] - rollout["next", "plant", "h"][..., :2]
         tails[name] = float(error[250:].abs().max())  # the last 50 steps (4 min)
     assert tails["plain"] > 0.5  # measured 1.93 cm
     assert tails["offset_free"] < 0.02  # measured 1e-6 cm
+
+
+def test_a_perfect_model_needs_no_estimator_on_a_shifted_plant(tmp_path: Path) -> None:
+    """``mpc.model=env``: the model is the env copy's own (shifted) plant, so even the plain NMPC
+    holds the setpoint the task-model one misses (the previous test's 1.93 cm)."""
+    csv = tmp_path / "hold.csv"
+    csv.write_text("time_s,h1_sp,h2_sp\n0,12,14\n")
+    task, shifted = _task(300), _task(300, gamma1=0.40, gamma2=0.30)
+    task["setpoints"] = shifted["setpoints"] = str(csv)
+    _, rollout, info = _run("mpc", task, env_task=shifted, setpoints=str(csv), mpc={"estimator": "none", "model": "env"})
+    error = rollout["setpoint", "h"] - rollout["next", "plant", "h"][..., :2]
+    assert float(error[250:].abs().max()) < 0.02
+    assert info["mpc"]["options"]["model"] == "env"
+
+
+def test_a_perfect_model_is_each_copys_own_plant() -> None:
+    """With per-copy plants (task.param_spread) ``model=env`` solves copy i with plant i: its
+    moves are those of a task-model MPC whose task plant is plant i."""
+    import dataclasses
+
+    task = {**_task(12), "param_spread": 0.15}
+    options = {"estimator": "none", "model": "env"}
+    _, batched, _ = _run("mpc", task, num_envs=2, setpoints="random", mpc=options)
+    plants = make_qt_env(task, num_envs=2, seed=HELDOUT_SEED, setpoints="random").base_env.plant
+    assert plants[0] != plants[1]
+    for i in range(2):
+        own = {**task, "plant": dataclasses.asdict(plants[i])}
+        env = make_qt_env(task, num_envs=2, seed=HELDOUT_SEED, setpoints="random")  # the same spread plants
+        env, policy, _ = make_policy("mpc", own, env, mpc={"estimator": "none"})
+        rollout = env.rollout(12, policy, break_when_any_done=False)
+        torch.testing.assert_close(rollout["action"][i], batched["action"][i], atol=1e-6, rtol=0)
+    other = batched["action"][0] - batched["action"][1]
+    assert float(other.abs().max()) > 1e-3  # the copies do differ
 
 
 def test_failed_solves_fall_back_and_are_counted() -> None:
@@ -165,6 +198,7 @@ def test_failed_solves_fall_back_and_are_counted() -> None:
         ({"move_weight": -1.0}, "mpc.move_weight=-1.0"),
         ({"track_weight": 0.0}, "mpc.track_weight=0"),
         ({"max_iter": 0}, "mpc.max_iter=0"),
+        ({"model": "true"}, "mpc.model='true'; allowed: ['task', 'env']"),
         ({"tank_weights": [1.0]}, "mpc.tank_weights=[1.0] must be two finite numbers > 0"),
         ({"tank_weights": [1.0, -2.0]}, "mpc.tank_weights=[1.0, -2.0]"),
         ({"horizn": 10}, "unknown MPC option(s) ['horizn']"),
