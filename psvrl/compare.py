@@ -90,7 +90,7 @@ def compare(
             unknown = sorted(set(shift) - set(t["plant"]))
             if unknown:
                 raise ValueError(f"--shift {unknown}: not plant parameters of task {name!r}; allowed: {sorted(t['plant'])}")
-            sets.append(("shift", {**t, "plant": {**t["plant"], **shift}}, {"num_envs": heldout, "setpoints": "random"}))
+            sets.append(("shift", shifted_task(t, shift), {"num_envs": heldout, "setpoints": "random"}))
         row = {}
         for label, env_task, kwargs in sets:
             env = make_env(env_task, seed=HELDOUT_SEED, **kwargs)
@@ -105,6 +105,16 @@ def compare(
                 row[label]["mpc"] = dict(info["mpc"])
         results[spec] = row
     return results
+
+
+def shifted_task(task: dict, shift: dict) -> dict:
+    """``task`` with the plant parameters of ``shift`` moved; where the task has a
+    ``model_plant`` (the plant of a controller's own model, e.g. ``qt_servo``'s disturbance
+    observer) left at its default, that stays the unshifted plant: the controller is not told."""
+    shifted = {**task, "plant": {**task["plant"], **shift}}
+    if "model_plant" in task and not task["model_plant"]:
+        shifted["model_plant"] = dict(task["plant"])
+    return shifted
 
 
 def gap_to_oracle(results: dict, oracle: str = "mpc", baseline: str = "pi", task_name: str = DEFAULT_TASK) -> dict:

@@ -149,3 +149,17 @@ def test_cli_takes_the_task_from_a_checkpoint_and_names_bad_tasks(
     )  # fmt: skip
     assert code == 0, err
     assert "| pi | 1 held-out, shifted plant |" in stdout
+
+
+def test_the_shift_moves_the_plant_not_the_controllers_model() -> None:
+    from psvrl.compare import shifted_task
+    from psvrl.tasks.qt_servo_schema import QTTaskConfig
+
+    task = dataclasses.asdict(QTTaskConfig())
+    shifted = shifted_task(task, {"gamma1": 0.40, "gamma2": 0.30})
+    assert (shifted["plant"]["gamma1"], shifted["plant"]["gamma2"]) == (0.40, 0.30)
+    assert shifted["model_plant"] == task["plant"] and task["model_plant"] is None  # the input is not edited
+    given = {**task, "model_plant": {**task["plant"], "gamma1": 0.5}}
+    assert shifted_task(given, {"gamma1": 0.40})["model_plant"]["gamma1"] == 0.5  # a model named is kept
+    assert "model_plant" not in shifted_task({"plant": {"k": 1.0}}, {"k": 2.0})  # other tasks: the plant only
+

@@ -20,6 +20,7 @@ from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule, read_schedule_csv
 from psvrl.envs.transforms import (  # the tracking terms live with the other generic transforms
     PREVIEW_STEPS,
+    DisturbanceEstimate,
     ErrorIntegral,
     PreviousError,
     SchedulePreview,
@@ -54,7 +55,17 @@ OBSERVATIONS: dict[str, list] = {
         ("setpoint", "error"),
         ("setpoint", "error_integral"),
     ],
+    # + the offset-free MPC's disturbance estimate (DisturbanceEstimate, on task.model_plant)
+    "voltages_integral_disturbance": [
+        ("measurement", "h"),
+        ("setpoint", "h"),
+        ("plant", "v"),
+        ("setpoint", "error"),
+        ("setpoint", "error_integral"),
+        ("estimate", "disturbance"),
+    ],
 }
+DISTURBANCE_SCALE = 0.05  # cm a step: the estimate's scale in the observation (about 0.04-0.07 under the held-out shift)
 
 
 # What the critic sees (``task.critic_observation``): the actor's observation, or that plus
@@ -104,6 +115,10 @@ def observation_norm(task: Any, params: QuadrupleTankParams) -> tuple[torch.Tens
         if key[-1] == "v":
             lo, hi = params.v_min, params.v_max
             width = 2
+        elif key[-1] == "disturbance":
+            loc += [0.0] * 4
+            scale += [DISTURBANCE_SCALE] * 4
+            continue
         elif key[-1] in ("error", "error_integral"):
             lo, hi = -params.tank_height / 4, params.tank_height / 4  # +-5 cm -> +-2
             width = 2
@@ -159,6 +174,10 @@ def make_qt_env(
             SchedulePreview(loc=height / 2, scale=height / 4),
             CatTensors(in_keys=["observation", ("critic", "preview")], out_key="critic_observation", del_keys=False, sort=False),
         ]
+    observer = []  # the disturbance estimate, on the controller's model (not the env's plant)
+    if ("estimate", "disturbance") in OBSERVATIONS[task["observation"]]:
+        model = plant_params({"plant": task["model_plant"]}) if task.get("model_plant") else params
+        observer.append(DisturbanceEstimate(model.to_tensordict(), dt=float(task["dt"]), substeps=int(task["substeps"])))
     reward = task.get("reward", "thesis")
     if reward not in REWARDS:
         raise ValueError(f"task.reward={reward!r}; allowed: {list(REWARDS)}")
@@ -169,6 +188,7 @@ def make_qt_env(
         TrackingError(),
         ErrorIntegral(dt=float(task["dt"])),
         PreviousError(),
+        *observer,
         CatTensors(in_keys=OBSERVATIONS[task["observation"]], out_key="observation", del_keys=False, sort=False),
         ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
         *extra,

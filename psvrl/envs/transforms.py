@@ -67,6 +67,7 @@ __all__ = [
     "StepChange",
     "ThresholdPenalty",
     "TrackingError",
+    "DisturbanceEstimate",
     "kept_on_partial_reset",
 ]
 
@@ -944,6 +945,59 @@ class ErrorIntegral(Transform):
         observation_spec["setpoint", "error_integral"] = Bounded(
             -self.limit, self.limit, shape=error.shape, device=error.device
         )
+        return observation_spec
+
+
+class DisturbanceEstimate(Transform):
+    """``("estimate", "disturbance")``: the offset-free MPC's constant-disturbance estimate (cm).
+
+    The observer of ``mpc.estimator=offset_free`` (:mod:`psvrl.controllers.mpc`) as an
+    observation: with the model's one-step prediction ``p = clip(F(h_prev, v) + w)`` (the env's
+    Euler integrator of eqs 3.8-3.11 with the *model's* plant, ``w`` added before the last
+    clip), ``w <- w + gain (h - p)`` after every step, zero at reset. On the model's own plant it
+    stays 0; on another (a process shift, a copy's spread) it settles where the model predicts
+    the measured levels, which is what lets the MPC hold a setpoint without offset. A policy that
+    reads it (``task.observation=voltages_integral_disturbance``) can imitate the MPC's response
+    to a plant that is not its model; the MPC's own model differs from this one only by its
+    rounded clip and square root (<= 5e-4 cm a step).
+    """
+
+    KEY = ("estimate", "disturbance")
+
+    def __init__(self, params: TensorDictBase, dt: float, substeps: int = 1, gain: float = 0.1) -> None:
+        super().__init__(in_keys=[("measurement", "h"), ("plant", "v")], out_keys=[self.KEY])
+        from psvrl.envs.plants.quadruple_tank import plant_coefficients
+
+        self.coeffs = plant_coefficients(params)
+        self.dt, self.substeps, self.gain = float(dt), int(substeps), float(gain)
+
+    def predict(self, h: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """The model's levels after one sample from ``h`` under ``v``, plus ``w`` before the last clip."""
+        from psvrl.envs.plants.quadruple_tank import derivatives_from_coefficients
+
+        c, h_dt = self.coeffs, self.dt / self.substeps
+        for i in range(self.substeps):
+            h = h + derivatives_from_coefficients(h, v, c) * h_dt
+            if i == self.substeps - 1:
+                h = h + w
+            h = torch.clamp(h, c.empty, c.height)
+        return h
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        w = tensordict.get(self.KEY)
+        h_prev, h = tensordict["measurement", "h"], next_tensordict["measurement", "h"]
+        predicted = self.predict(h_prev, next_tensordict["plant", "v"], w)
+        next_tensordict.set(self.KEY, w + self.gain * (h - predicted))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        fresh = torch.zeros_like(tensordict_reset["measurement", "h"])
+        tensordict_reset.set(self.KEY, kept_on_partial_reset(tensordict, self.KEY, fresh))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        h = observation_spec["measurement", "h"]
+        observation_spec[self.KEY] = Unbounded(shape=h.shape, device=h.device)
         return observation_spec
 
 

@@ -8,6 +8,7 @@ and recording spec.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 __all__ = ["QTPlantConfig", "QTTaskConfig"]
 
@@ -51,7 +52,11 @@ class QTTaskConfig:
     eval_setpoints: str = "standard"  # standard | random | path to a CSV file (evaluation)
     # the defaults are conf/task/qt_servo.yaml's, so code that builds QTTaskConfig() (or
     # gymnasium.make("psvrl/QuadrupleTank-v0")) gets the task the shipped policy was trained on
-    observation: str = "voltages_integral"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h) | voltages_integral (+ e, its integral)
+    observation: str = "voltages_integral"  # thesis (eq 3.12) | voltages (+ v1, v2) | voltages_error (+ sp - h) | voltages_integral (+ e, its integral) | voltages_integral_disturbance (+ the MPC's disturbance estimate)
     reward: str = "thesis"  # thesis (eq 3.18, |e|) | squared (e^2 in place of |e|)
     critic_observation: str = "preview"  # actor (the critic sees the actor's input) | preview (+ schedule preview)
     param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
+    # the plant of the controller's own model where an observation needs one (the disturbance
+    # estimate of observation=voltages_integral_disturbance); null: task.plant. psvrl.compare's
+    # process shift moves task.plant and keeps this at the nominal plant
+    model_plant: Optional[QTPlantConfig] = None

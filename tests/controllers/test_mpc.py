@@ -174,6 +174,31 @@ def test_a_perfect_model_is_each_copys_own_plant() -> None:
     assert float(other.abs().max()) > 1e-3  # the copies do differ
 
 
+def test_the_disturbance_observation_is_the_mpcs_estimate() -> None:
+    """``task.observation=voltages_integral_disturbance`` on a shifted plant (the observer on the
+    nominal ``model_plant``): the env's ``("estimate", "disturbance")`` is the offset-free MPC's
+    own ``w`` at every step (its model differs only by the rounded clip and square root)."""
+    import numpy as np
+
+    task = {**_task(200), "observation": "voltages_integral_disturbance"}
+    shifted = {**task, "plant": {**task["plant"], "gamma1": 0.40, "gamma2": 0.30}, "model_plant": task["plant"]}
+    env = make_qt_env(shifted, num_envs=2, seed=HELDOUT_SEED, setpoints="random")
+    env, policy, _ = make_policy("mpc", task, env)
+    td, gap = env.reset(), 0.0
+    for _ in range(200):
+        td = env.step(policy(td))["next"]
+        # the MPC moves its estimate when it next acts, from the same measurements
+        for i in range(2):
+            state = policy._copies[i]
+            h = td["measurement", "h"][i].double().numpy()
+            v = td["plant", "v"][i].double().numpy()
+            predicted = np.asarray(policy.solver.one_step(state["h_prev"], v, state["w"], policy.plant_vec)).reshape(-1)
+            w_next = state["w"] + policy.cfg.estimator_gain * (h - predicted)
+            gap = max(gap, float(np.abs(w_next - td["estimate", "disturbance"][i].double().numpy()).max()))
+    assert gap < 1e-4
+    assert float(td["estimate", "disturbance"].abs().max()) > 0.02  # the shift is seen (measured 0.04-0.07 cm)
+
+
 def test_failed_solves_fall_back_and_are_counted() -> None:
     """One IPOPT iteration cannot converge: every such solve falls back, is counted and warned of."""
     with warnings.catch_warnings(record=True) as caught:

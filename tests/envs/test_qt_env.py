@@ -71,6 +71,24 @@ def test_factory_env_passes_check_env_specs(small_task, num_envs, observation):
     assert td["observation"].shape == (*batch, width)
 
 
+def test_the_disturbance_estimate_is_zero_on_the_models_own_plant(small_task, action_generator):
+    """``observation=voltages_integral_disturbance``: the observer's model is ``task.plant``, so
+    on that plant its estimate stays at round-off under any moves; on spread copies it does not."""
+    small_task.observation = "voltages_integral_disturbance"
+    for spread, check in ((0.0, lambda w: w < 1e-5), (0.15, lambda w: w > 1e-3)):
+        small_task.param_spread = spread
+        env = make_qt_env(small_task, num_envs=4, seed=0, setpoints="random")
+
+        shape = env.action_spec.shape
+
+        def random_moves(td):
+            return td.set("action", 0.5 * (2.0 * torch.rand(shape, generator=action_generator) - 1.0))
+
+        rollout = env.rollout(STEPS, random_moves, break_when_any_done=False)
+        w = float(rollout["next", "estimate", "disturbance"].abs().max())
+        assert check(w), (spread, w)
+
+
 def test_per_copy_params_env_passes_check_env_specs():
     p = QuadrupleTankParams()
     plants = [p, p.replace(gamma1=0.45), p.replace(gamma2=0.25), p.replace(k1=3.0, tank_height=25.0)]
