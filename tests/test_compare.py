@@ -18,7 +18,7 @@ def test_compare_pi_and_pretrained_table() -> None:
             m = results[spec][label]
             assert m["h1"]["mse"] > 0 and m["h2"]["mse"] > 0 and m["episode_return"] < 0
     # the shipped policy (DAgger toward the MPC) beats the PI on both tanks on the standard
-    # schedule (measured 0.1440 / 0.2270 against 0.2148 / 0.3682) and on these two held-out ones
+    # schedule (measured 0.1424 / 0.2462 against 0.2148 / 0.3682) and on these two held-out ones
     for label in ("standard", "heldout"):
         for tank in ("h1", "h2"):
             assert results["pretrained"][label][tank]["mse"] < results["pi"][label][tank]["mse"], (label, tank)
