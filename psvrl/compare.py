@@ -22,7 +22,7 @@ on, else ``qt_servo``; ``--set KEY=VALUE`` overrides its config (e.g. shorter ep
 
 Examples (the quadruple tank, then the CSTR and the PSV):
     python -m psvrl.compare --policies pretrained pi mpc --heldout 16 --json compare.json
-    python -m psvrl.compare --policies pi mpc --mpc estimator=offset_free --shift gamma1=0.30,gamma2=0.40
+    python -m psvrl.compare --policies pi mpc --mpc estimator=none --shift gamma1=0.30,gamma2=0.40
     python -m psvrl.compare --task cstr_servo --policies pi --heldout 4
     python -m psvrl.compare --task psv_interface --policies pi --heldout 2 --set episode_hours=400
 """

@@ -183,7 +183,7 @@ class MPCConfig:
     horizon: int = 80  # prediction steps (of dt): 80 = 400 s (40 leaves a steady offset: docs/mpc.md)
     track_weight: float = 1.0  # cost per cm^2 of bottom-level error and step
     # relative weights of the h1, h2 errors: [3, 1] chosen on training schedules, confirmed on
-    # validation (docs/mpc.md, "Choosing the defaults"); [1, 1] trades tank 1 for tank 2
+    # validation (docs/mpc.md, "Choosing the tank weights"); [1, 1] trades tank 1 for tank 2
     tank_weights: list[float] = field(default_factory=lambda: [3.0, 1.0])
     move_weight: float = 0.01  # cost per V^2 of voltage move
     preview: bool = False  # true: the MPC sees the coming setpoints (no RL actor does: unfair)

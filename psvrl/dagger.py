@@ -18,7 +18,8 @@ iteration: labels, MPC solve time and failures, fit error and validation MSE.
 
 Example:
     python -m psvrl.dagger --out runs/qt_dagger --iterations 4 --envs 4
-    python -m psvrl.dagger --out runs/qt_dagger81 --iterations 5 --envs 4 --mpc "tank_weights=[8,1]"
+    # the shipped policy: the MPC's disturbance estimate observed, labels on spread plants
+    python -m psvrl.dagger --out runs/qt_dagger_obs --iterations 8 --envs 4 --set observation=voltages_integral_disturbance param_spread=0.15
 """
 
 from __future__ import annotations
