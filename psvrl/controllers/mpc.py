@@ -275,12 +275,12 @@ class MPCPolicy(TensorDictModuleBase):
     Args:
         plant: the model's plant (the task's parameters; the env's copies may differ from it,
             as under a process shift).
-        copy_plants: with ``model=env``, each env copy's own plant (in the order of the
-            flattened batch; one plant for all copies if one is given).
         options: an :class:`~psvrl.config.MPCConfig` or mapping (checked by :func:`check_options`).
         dt, substeps, dv_max: the env's sample time, Euler sub-steps and move bound.
         schedule_source: an object with ``schedule`` ``[*batch, steps, 2]`` (the plant env),
             read only with ``preview``.
+        copy_plants: with ``model=env``, each env copy's own plant (in the order of the
+            flattened batch; one plant for all copies if one is given).
 
     Attributes:
         stats: ``{"solves", "failed_solves", "failed_status" (count per IPOPT status),

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
 
-from psvrl.config import as_dict, check_choice, check_spread
+from psvrl.config import MPCConfig, as_dict, check_choice, check_spread
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule, read_schedule_csv
@@ -177,7 +177,9 @@ def make_qt_env(
     observer = []  # the disturbance estimate, on the controller's model (not the env's plant)
     if ("estimate", "disturbance") in OBSERVATIONS[task["observation"]]:
         model = plant_params({"plant": task["model_plant"]}) if task.get("model_plant") else params
-        observer.append(DisturbanceEstimate(model.to_tensordict(), dt=float(task["dt"]), substeps=int(task["substeps"])))
+        # the gain of the MPC's default estimator: what the policy sees is the default MPC's estimate
+        gain = MPCConfig().estimator_gain
+        observer.append(DisturbanceEstimate(model.to_tensordict(), dt=float(task["dt"]), substeps=int(task["substeps"]), gain=gain))
     reward = task.get("reward", "thesis")
     if reward not in REWARDS:
         raise ValueError(f"task.reward={reward!r}; allowed: {list(REWARDS)}")
