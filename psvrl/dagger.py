@@ -195,18 +195,16 @@ def main(argv: list[str] | None = None) -> None:
         mpc = _key_values(args.mpc, "--mpc")
         if mpc:
             check_options(mpc)  # a bad option fails before any solve
+        def fields(items: list[str], option: str, what: str, known) -> dict:
+            values = _key_values(items, option)
+            unknown = sorted(set(values) - set(known))
+            if unknown:
+                raise ValueError(f"{option}: unknown {what} field(s) {unknown}; allowed: {sorted(known)}")
+            return values
+
         task = dataclasses.asdict(QTTaskConfig())
-        fields = _key_values(args.set, "--set")
-        unknown = sorted(set(fields) - set(task))
-        if unknown:
-            raise ValueError(f"--set: unknown task field(s) {unknown}; allowed: {sorted(task)}")
-        task.update(fields)
-        model_fields = _key_values(args.model, "--model")
-        known = {f.name for f in dataclasses.fields(ModelConfig)}
-        unknown = sorted(set(model_fields) - known)
-        if unknown:
-            raise ValueError(f"--model: unknown model field(s) {unknown}; allowed: {sorted(known)}")
-        model = dataclasses.replace(DEFAULT_MODEL, **model_fields)
+        task.update(fields(args.set, "--set", "task", task))
+        model = dataclasses.replace(DEFAULT_MODEL, **fields(args.model, "--model", "model", dataclasses.asdict(DEFAULT_MODEL)))
         dagger(args.out, task=task, model=model, iterations=args.iterations, envs=args.envs, epochs=args.epochs,
                seed=args.seed, mpc=mpc or None)  # fmt: skip
     except ValueError as exc:

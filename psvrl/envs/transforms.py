@@ -47,6 +47,8 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
+from psvrl.envs.plants.quadruple_tank import derivatives_from_coefficients, plant_coefficients
+
 __all__ = [
     "AGGREGATIONS",
     "COERCE_BANDS",
@@ -56,6 +58,7 @@ __all__ = [
     "Aggregate",
     "CoercedAction",
     "ControllerInLoop",
+    "DisturbanceEstimate",
     "ErrorIntegral",
     "IncrementalAction",
     "InnerStepper",
@@ -67,7 +70,6 @@ __all__ = [
     "StepChange",
     "ThresholdPenalty",
     "TrackingError",
-    "DisturbanceEstimate",
     "kept_on_partial_reset",
 ]
 
@@ -966,15 +968,11 @@ class DisturbanceEstimate(Transform):
 
     def __init__(self, params: TensorDictBase, dt: float, substeps: int = 1, gain: float = 0.1) -> None:
         super().__init__(in_keys=[("measurement", "h"), ("plant", "v")], out_keys=[self.KEY])
-        from psvrl.envs.plants.quadruple_tank import plant_coefficients
-
         self.coeffs = plant_coefficients(params)
         self.dt, self.substeps, self.gain = float(dt), int(substeps), float(gain)
 
     def predict(self, h: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """The model's levels after one sample from ``h`` under ``v``, plus ``w`` before the last clip."""
-        from psvrl.envs.plants.quadruple_tank import derivatives_from_coefficients
-
         c, h_dt = self.coeffs, self.dt / self.substeps
         for i in range(self.substeps):
             h = h + derivatives_from_coefficients(h, v, c) * h_dt
