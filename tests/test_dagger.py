@@ -77,3 +77,23 @@ def test_dagger_command_refuses_an_unknown_task_field(tmp_path: Path, capsys) ->
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "param_spreed" in err and "param_spread" in err  # the bad name and what is allowed
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--model", "hed=1"], "--model: unknown model field(s) ['hed']"),
+        (["--model", "head=bogus"], "model.head='bogus'"),
+        (["--set", "nope=1"], "--set: unknown task field(s) ['nope']"),
+    ],
+)
+def test_dagger_command_refuses_bad_model_and_task_fields(tmp_path: Path, capsys, argv: list, message: str) -> None:
+    from psvrl.dagger import main
+
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(out), *argv])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()  # refused before anything is written or solved
+
