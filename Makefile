@@ -9,7 +9,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.psvrl-installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: train test bench install
+.PHONY: train test lint bench install
 
 install: $(STAMP)
 
@@ -25,11 +25,16 @@ $(STAMP): pyproject.toml
 train: $(STAMP)
 	$(PY) -m psvrl.train $(ARGS)
 
-# Run the whole test suite, on every core (pytest-xdist; the tests that start a local Ray
-# run one after the other, tests/conftest.py). PYTEST_WORKERS=0 runs it in one process.
+# Lint (ruff, pinned in the dev extra), then the whole test suite on every core (pytest-xdist;
+# the tests that start a local Ray run one after the other, tests/conftest.py).
+# PYTEST_WORKERS=0 runs it in one process; `make lint` runs the lint alone.
 PYTEST_WORKERS ?= auto
-test: $(STAMP)
+test: lint
 	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadgroup $(ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.qt_throughput $(ARGS)

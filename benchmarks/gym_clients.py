@@ -53,10 +53,10 @@ import numpy as np
 import torch
 
 import psvrl.gym  # noqa: F401  (registers the ids)
-from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.envs.quadruple_tank import _step_core
 from psvrl.gym_qt import _QTCopies, _QTOne, task_dict
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = [
     "EndOnIntegratorFailure",
@@ -68,9 +68,9 @@ __all__ = [
     "format_ppo_vs_pi",
     "format_report",
     "main",
+    "pcgym_four_tank",
     "ppo_vs_pi",
     "psv_compiled_minutes",
-    "pcgym_four_tank",
 ]
 
 QT, PSV = "psvrl/QuadrupleTank-v0", "psvrl/PSVInterface-v0"
@@ -227,7 +227,13 @@ def bench_psv_one_copy(seconds: float) -> dict[str, float]:
 
     base, state, inputs = _psv_start(torch.float64)
     c, sc, start = base._coeffs, scalar_coefficients(base._coeffs), scalar_state(state)
-    args = (float(inputs.middlings_flow), float(inputs.tailings_flow), float(inputs.ore_flow), base._flood_flow, inputs.ore.tolist())
+    args = (
+        float(inputs.middlings_flow),
+        float(inputs.tailings_flow),
+        float(inputs.ore_flow),
+        base._flood_flow,
+        inputs.ore.tolist(),
+    )
 
     def floats(i: int) -> None:
         s = start
@@ -439,8 +445,10 @@ def format_report(res: dict) -> str:
     s = ppo["settings"]
     lines += [
         "",
-        f"| SB3 PPO, {ppo['n_envs']} envs, {ppo['frames']} frames (n_steps={s['n_steps']}, "
-        f"batch_size={s['batch_size']}, n_epochs={s['n_epochs']}) | frames/s | × pc-gym |",
+        (
+            f"| SB3 PPO, {ppo['n_envs']} envs, {ppo['frames']} frames (n_steps={s['n_steps']}, "
+            f"batch_size={s['batch_size']}, n_epochs={s['n_epochs']}) | frames/s | × pc-gym |"
+        ),
         "|---|---:|---:|",
     ]
     for name in ("pcgym_four_tank", QT):

@@ -122,16 +122,24 @@ def bench_scipy(hours: int = 2) -> dict:
     def rhs(_t, y):
         t = torch.from_numpy(y)
         d = derivatives(PSVState(t[0], t[1], t[2:8], t[8:14], t[14:20], t[20:26]), inp, c)
-        return torch.cat([d.froth_volume[None], d.middlings_volume[None], d.froth, d.middlings, d.tailings, d.mixer]).numpy()
+        return torch.cat(
+            [d.froth_volume[None], d.middlings_volume[None], d.froth, d.middlings, d.tailings, d.mixer]
+        ).numpy()
 
-    y = torch.cat([st.froth_volume[None], st.middlings_volume[None], st.froth, st.middlings, st.tailings, st.mixer]).numpy()
+    y = torch.cat(
+        [st.froth_volume[None], st.middlings_volume[None], st.froth, st.middlings, st.tailings, st.mixer]
+    ).numpy()
     t0 = time.perf_counter()
     nfev = 0
     for _ in range(hours):
         sol = solve_ivp(rhs, (0.0, 3600.0), y, method="LSODA", rtol=1e-6, atol=1e-9)
         y, nfev = sol.y[:, -1], nfev + sol.nfev
     elapsed = time.perf_counter() - t0
-    return {"plant_hours_per_s": hours / elapsed, "rhs_evaluations_per_hour": nfev / hours, "finite": bool(np.isfinite(y).all())}
+    return {
+        "plant_hours_per_s": hours / elapsed,
+        "rhs_evaluations_per_hour": nfev / hours,
+        "finite": bool(np.isfinite(y).all()),
+    }
 
 
 def bench_env(n: int, hours: int = 20, repeats: int = 3) -> dict:
@@ -200,8 +208,10 @@ def bench_training(head: str = "move", batches: int = 2, overrides: tuple[str, .
 def format_training_table(rows: list[dict], env_rows: dict) -> str:
     base = env_rows.get("64", {}).get("agent_hours_per_s")
     lines = [
-        "| PSV training loop (64 copies, `python -m psvrl.train task=psv_interface`) | agent-hours/s | of (d) at N = 64 | "
-        "20,000 × 4000 h would take |",
+        (
+            "| PSV training loop (64 copies, `python -m psvrl.train task=psv_interface`) | agent-hours/s | of (d) at N = 64 | "
+            "20,000 × 4000 h would take |"
+        ),
         "|---|---:|---:|---:|",
     ]
     for row in rows:
@@ -250,15 +260,40 @@ def format_table(results: dict) -> str:
     sizes = results["sizes"]
     base = results["scipy"]["plant_hours_per_s"]
     lines = ["| PSV plant | " + " | ".join(f"N = {n}" for n in sizes) + " |", "|---|" + "---:|" * len(sizes)]
-    lines.append("| (a) scipy solve_ivp, one env: plant-h/s | " + " | ".join([f"{base:.3g} (1×)"] + [""] * (len(sizes) - 1)) + " |")
+    lines.append(
+        "| (a) scipy solve_ivp, one env: plant-h/s | "
+        + " | ".join([f"{base:.3g} (1×)"] + [""] * (len(sizes) - 1))
+        + " |"
+    )
     t = results["torch"]
-    lines.append("| (b) torch implicit 60 s: plant-h/s (× scipy) | " + " | ".join(f"{_si(t[str(n)]['plant_hours_per_s'])} ({t[str(n)]['plant_hours_per_s'] / base:,.0f}×)" for n in sizes) + " |")
+    lines.append(
+        "| (b) torch implicit 60 s: plant-h/s (× scipy) | "
+        + " | ".join(
+            f"{_si(t[str(n)]['plant_hours_per_s'])} ({t[str(n)]['plant_hours_per_s'] / base:,.0f}×)" for n in sizes
+        )
+        + " |"
+    )
     lines.append("| (b) plant steps/s | " + " | ".join(_si(t[str(n)]["steps_per_s"]) for n in sizes) + " |")
-    lines.append("| (b) equivalent 5 s explicit sub-steps/s | " + " | ".join(_si(t[str(n)]["explicit_substeps_per_s"]) for n in sizes) + " |")
+    lines.append(
+        "| (b) equivalent 5 s explicit sub-steps/s | "
+        + " | ".join(_si(t[str(n)]["explicit_substeps_per_s"]) for n in sizes)
+        + " |"
+    )
     cmp = results.get("compiled")
     if cmp:
-        lines.append("| (c) same, `torch.compile`: plant-h/s (× scipy) | " + " | ".join(f"{_si(cmp[str(n)]['plant_hours_per_s'])} ({cmp[str(n)]['plant_hours_per_s'] / base:,.0f}×)" for n in sizes) + " |")
-        lines.append("| (c) compiling call, not in the rate | " + " | ".join(f"{cmp[str(n)]['compile_s']:.1f} s" for n in sizes) + " |")
+        lines.append(
+            "| (c) same, `torch.compile`: plant-h/s (× scipy) | "
+            + " | ".join(
+                f"{_si(cmp[str(n)]['plant_hours_per_s'])} ({cmp[str(n)]['plant_hours_per_s'] / base:,.0f}×)"
+                for n in sizes
+            )
+            + " |"
+        )
+        lines.append(
+            "| (c) compiling call, not in the rate | "
+            + " | ".join(f"{cmp[str(n)]['compile_s']:.1f} s" for n in sizes)
+            + " |"
+        )
     if "1024" in t:
         r = cmp["1024"] if cmp and "1024" in cmp else t["1024"]
         met = "met" if r["explicit_substeps_per_s"] >= 1e7 else "not met"
@@ -293,13 +328,21 @@ def main(argv: list[str] | None = None) -> int:
     env_rows = {str(n): bench_env(n, env_hours, env_repeats) for n in env_sizes}
     train_rows = []
     if args.train:
-        small = ("collector.envs_per_worker=4", "collector.frames_per_batch=8", "task.steps_per_hour=6") if args.quick else ()
-        train_rows = [bench_training(head, 1 if args.quick else args.train_batches, small) for head in ("move", "scheduled_pi")]
+        small = (
+            ("collector.envs_per_worker=4", "collector.frames_per_batch=8", "task.steps_per_hour=6")
+            if args.quick
+            else ()
+        )
+        train_rows = [
+            bench_training(head, 1 if args.quick else args.train_batches, small) for head in ("move", "scheduled_pi")
+        ]
     if args.env_only:
         print(format_env_table(env_rows))
         if args.json is not None:
             args.json.parent.mkdir(parents=True, exist_ok=True)
-            args.json.write_text(json.dumps({"env": env_rows, "settings": {"env_hours": env_hours, "quick": args.quick}}, indent=2))
+            args.json.write_text(
+                json.dumps({"env": env_rows, "settings": {"env_hours": env_hours, "quick": args.quick}}, indent=2)
+            )
         return 0
     sizes = tuple(int(x) for x in args.sizes.split(","))
     hours, scipy_hours, repeats = (0.1, 1, 1) if args.quick else (args.hours, 2, args.repeats)

@@ -50,10 +50,10 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 
-from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import make_qt_env
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = [
     "ROWS",
@@ -240,9 +240,7 @@ with open(sys.argv[1], "w") as out:
 """
 
 
-def bench_training(
-    total_frames: int = 200_000, overrides: Sequence[str] = (), timeout_s: float = 1800.0
-) -> dict:
+def bench_training(total_frames: int = 200_000, overrides: Sequence[str] = (), timeout_s: float = 1800.0) -> dict:
     """A2C training with the default config in a subprocess: frames/s and its peak RSS.
 
     The peak resident set size is ``ru_maxrss`` of the training process as its parent's

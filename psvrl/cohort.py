@@ -211,9 +211,11 @@ def build_tables(jobs: list[Job]) -> str:
         lines += [
             "### Summary",
             "",
-            f"Median [min, max] over seeds {seeds}: updates, {spec.summary_what} of each job's best policy on the "
-            "standard schedule, highest accumulated training reward, mean weight versions a frame is "
-            "behind the learner.",
+            (
+                f"Median [min, max] over seeds {seeds}: updates, {spec.summary_what} of each job's best policy on the "
+                "standard schedule, highest accumulated training reward, mean weight versions a frame is "
+                "behind the learner."
+            ),
             "",
             *summary_table(jobs),
             "",
@@ -228,8 +230,10 @@ def build_tables(jobs: list[Job]) -> str:
         lines += [
             f"### {label}, batch treatment: {batch}",
             "",
-            f"Median [min, max] over seeds {seeds}; {spec.reference_note}"
-            f"Variance over the {window} episodes after convergence (set by the slowest job).",
+            (
+                f"Median [min, max] over seeds {seeds}; {spec.reference_note}"
+                f"Variance over the {window} episodes after convergence (set by the slowest job)."
+            ),
             "",
             f"**{spec.training_title}**",
             "",
@@ -266,7 +270,12 @@ def build_tables(jobs: list[Job]) -> str:
     if not done:
         lines += ["No job of this sweep finished.", ""]
     if failed:
-        lines += [f"**Failed jobs ({len(failed)} of {len(jobs)})**", "", "| job | kind | batch | workers | seed | why |", "|---|---|---|---|---|---|"]
+        lines += [
+            f"**Failed jobs ({len(failed)} of {len(jobs)})**",
+            "",
+            "| job | kind | batch | workers | seed | why |",
+            "|---|---|---|---|---|---|",
+        ]
         for j in failed:
             why = (j.error or "").replace("|", "\\|")
             lines.append(f"| {j.path.name} | {j.kind} | {j.batch or '–'} | {j.workers} | {j.seed} | {why} |")

@@ -89,7 +89,9 @@ def compare(
         if shift:
             unknown = sorted(set(shift) - set(t["plant"]))
             if unknown:
-                raise ValueError(f"--shift {unknown}: not plant parameters of task {name!r}; allowed: {sorted(t['plant'])}")
+                raise ValueError(
+                    f"--shift {unknown}: not plant parameters of task {name!r}; allowed: {sorted(t['plant'])}"
+                )
             sets.append(("shift", shifted_task(t, shift), {"num_envs": heldout, "setpoints": "random"}))
         row = {}
         for label, env_task, kwargs in sets:
@@ -139,7 +141,8 @@ def gap_to_oracle(results: dict, oracle: str = "mpc", baseline: str = "pi", task
             for part in (*outputs, "sum"):
                 paths = [o.mse for o in outputs.values()] if part == "sum" else [outputs[part].mse]
                 own, best, base = (
-                    sum(metric_at(m, path) for path in paths) for m in (metrics, results[oracle][label], results[baseline][label])
+                    sum(metric_at(m, path) for path in paths)
+                    for m in (metrics, results[oracle][label], results[baseline][label])
                 )
                 gap = base - best
                 entry[part] = {
@@ -158,7 +161,11 @@ def gap_markdown(results: dict, heldout: int, oracle: str = "mpc", task_name: st
     if not gaps:
         return ""
     outputs = comparison_of(task_name).outputs
-    names = {"standard": "standard", "heldout": f"{heldout} held-out (mean)", "shift": f"{heldout} held-out, shifted plant"}
+    names = {
+        "standard": "standard",
+        "heldout": f"{heldout} held-out (mean)",
+        "shift": f"{heldout} held-out, shifted plant",
+    }
 
     def pct(x: float | None) -> str:
         return "-" if x is None else f"{100 * x:.0f} %"
@@ -208,14 +215,18 @@ def to_markdown(results: dict, heldout: int, task_name: str = DEFAULT_TASK) -> s
         for label in ("standard", "heldout", "shift"):
             if label not in sets:
                 continue
-            name = {"standard": "standard", "heldout": f"{heldout} held-out (mean)"}.get(label, f"{heldout} held-out, shifted plant")
+            name = {"standard": "standard", "heldout": f"{heldout} held-out (mean)"}.get(
+                label, f"{heldout} held-out, shifted plant"
+            )
             lines.append(row(spec, name, sets[label]))
     for reference in comparison.references:
         lines.append(row(reference.policy, reference.schedule, reference.metrics))
     return "\n".join(lines)
 
 
-def analysis_markdown(results: dict, heldout: int, window: int | None = None, task_name: str = DEFAULT_TASK) -> list[str]:
+def analysis_markdown(
+    results: dict, heldout: int, window: int | None = None, task_name: str = DEFAULT_TASK
+) -> list[str]:
     """The table of each of the task's extra analyses (``window`` None: each analysis's default)."""
     return [a.markdown(results, heldout, window or a.window) for a in comparison_of(task_name).analyses]
 
@@ -265,7 +276,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policies", nargs="+", default=["pretrained", "pi"], help="pretrained | pi | PATH ...")
     parser.add_argument(
-        "--task", default=None, help=f"the task (default: the checkpoints' task, else {DEFAULT_TASK}); tasks: {sorted(TASKS)}"
+        "--task",
+        default=None,
+        help=f"the task (default: the checkpoints' task, else {DEFAULT_TASK}); tasks: {sorted(TASKS)}",
     )
     parser.add_argument("--heldout", type=int, default=16, help="number of held-out random schedules")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here (atomically)")

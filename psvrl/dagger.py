@@ -112,7 +112,9 @@ def dagger(
     model = model or DEFAULT_MODEL
     spec = get_task(task["name"])
     if "mpc" not in spec.baselines or spec.comparison is None:
-        raise ValueError(f"psvrl.dagger imitates the task's MPC; task {task['name']!r} has none (its baselines: {sorted(spec.baselines)})")
+        raise ValueError(
+            f"psvrl.dagger imitates the task's MPC; task {task['name']!r} has none (its baselines: {sorted(spec.baselines)})"
+        )
 
     def make_env(**kwargs):
         return spec.make_env(task, **kwargs)
@@ -125,7 +127,14 @@ def dagger(
     # the MPC's options as resolved (defaults included), so that labels cached under other
     # defaults are solved again rather than reused
     resolved_mpc = dataclasses.asdict(check_options(mpc))
-    settings = {"task": task, "model": dataclasses.asdict(model), "envs": envs, "seed": seed, "mpc": resolved_mpc, "epochs": epochs}
+    settings = {
+        "task": task,
+        "model": dataclasses.asdict(model),
+        "envs": envs,
+        "seed": seed,
+        "mpc": resolved_mpc,
+        "epochs": epochs,
+    }
     datasets, rows, best = [], [], None
     for it in range(iterations):
         start = time.perf_counter()
@@ -137,7 +146,9 @@ def dagger(
         else:
             data, stats = _label(make_env, task, actor if it else None, keep, envs, TRAIN_SEED + seed + it, mpc)
             label_s = time.perf_counter() - start
-            save_checkpoint(cache, {"settings": json.dumps(settings), "data": data.to_dict(), "stats": json.dumps(stats)})
+            save_checkpoint(
+                cache, {"settings": json.dumps(settings), "data": data.to_dict(), "stats": json.dumps(stats)}
+            )
         datasets.append(data)
         fit_start = time.perf_counter()
         fit = pretrain_actor(actor, torch.cat(datasets), epochs=epochs, batch_size=1024, lr=1e-3, seed=seed + it)
@@ -195,6 +206,7 @@ def main(argv: list[str] | None = None) -> None:
         mpc = _key_values(args.mpc, "--mpc")
         if mpc:
             check_options(mpc)  # a bad option fails before any solve
+
         def fields(items: list[str], option: str, what: str, known) -> dict:
             values = _key_values(items, option)
             unknown = sorted(set(values) - set(known))
@@ -204,7 +216,9 @@ def main(argv: list[str] | None = None) -> None:
 
         task = dataclasses.asdict(QTTaskConfig())
         task.update(fields(args.set, "--set", "task", task))
-        model = dataclasses.replace(DEFAULT_MODEL, **fields(args.model, "--model", "model", dataclasses.asdict(DEFAULT_MODEL)))
+        model = dataclasses.replace(
+            DEFAULT_MODEL, **fields(args.model, "--model", "model", dataclasses.asdict(DEFAULT_MODEL))
+        )
         dagger(args.out, task=task, model=model, iterations=args.iterations, envs=args.envs, epochs=args.epochs,
                seed=args.seed, mpc=mpc or None)  # fmt: skip
     except ValueError as exc:

@@ -172,7 +172,11 @@ class Experiment:
             if cfg.algo.bc_expert not in ("pi", "mpc"):
                 raise ValueError(f"algo.bc_expert={cfg.algo.bc_expert!r}; allowed: '' (none), 'pi' or 'mpc'")
             data = collect_expert(
-                self.make_env, cfg.algo.bc_expert, int(cfg.algo.bc_envs), int(self.task["episode_steps"]), seed=int(cfg.seed) + 424_242
+                self.make_env,
+                cfg.algo.bc_expert,
+                int(cfg.algo.bc_envs),
+                int(self.task["episode_steps"]),
+                seed=int(cfg.seed) + 424_242,
             )
             mse = pretrain_actor(self.actor, data, epochs=int(cfg.algo.bc_epochs), seed=int(cfg.seed))
             self.bc_report = {"expert": cfg.algo.bc_expert, "frames": int(data.numel()), "action_mse": mse}
@@ -610,5 +614,3 @@ def _peak_rss_mb() -> float:
     import resource
 
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-
-

@@ -132,4 +132,3 @@ def check_input_size(path: str | Path, what: str, limit: int = MAX_CSV_BYTES) ->
             f"{what} {str(path)!r} is {size / 2**20:.1f} MiB; the limit is {limit // 2**20} MiB: keep the rows an "
             "episode needs"
         )
-

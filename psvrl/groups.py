@@ -157,7 +157,9 @@ def trained_group_names(groups: Sequence[AgentGroup], train_groups: Sequence[str
         if name not in names:
             raise ValueError(f"algo.train_groups names {name!r}; this task's agent groups: {names}")
         if name not in learnable:
-            raise ValueError(f"algo.train_groups names {name!r}, which the task runs by a controller; trainable: {learnable}")
+            raise ValueError(
+                f"algo.train_groups names {name!r}, which the task runs by a controller; trainable: {learnable}"
+            )
     return [n for n in learnable if n in set(train_groups)]
 
 
@@ -253,7 +255,11 @@ class GroupLearner:
 
     def state(self) -> dict[str, Any]:
         """The group's checkpoint entry (``groups.<name>``)."""
-        entry: dict[str, Any] = {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(), "obs_dim": self.obs_dim}
+        entry: dict[str, Any] = {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "obs_dim": self.obs_dim,
+        }
         if self.optimizer is not None:
             entry["optimizer"] = self.optimizer.state_dict()
         return entry

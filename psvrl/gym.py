@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import gymnasium
 
-from psvrl.gym_common import import_torchrl  # noqa: I001  (before anything imports torchrl)
+from psvrl.gym_common import import_torchrl
 from psvrl.gym_psv import PSVInterfaceGymEnv, PSVInterfaceVectorEnv
 from psvrl.gym_qt import QuadrupleTankGymEnv, QuadrupleTankVectorEnv
 

@@ -55,9 +55,14 @@ def check_action(action, shape: tuple[int, ...], *, batch: int | None = None) ->
             stepped, so the env's state is as it was.
     """
     want = shape if batch is None else (batch, *shape)
-    if type(action) is np.ndarray and action.dtype == np.float32 and action.shape == want and batch is None:
-        if all(map(math.isfinite, action.tolist())):  # the common case, cheaply
-            return action
+    if (
+        type(action) is np.ndarray
+        and action.dtype == np.float32
+        and action.shape == want
+        and batch is None
+        and all(map(math.isfinite, action.tolist()))  # the common case, cheaply
+    ):
+        return action
     try:
         a = np.asarray(action, dtype=np.float32)
     except (TypeError, ValueError) as err:

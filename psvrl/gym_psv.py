@@ -22,16 +22,16 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
+from torchrl.envs import CatTensors, ObservationNorm, StepCounter
 
-from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform  # noqa: I001  (imports torchrl first)
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVInterfaceExpert, interface_move
 from psvrl.envs.plants.psv import to_thesis_level
 from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients
 from psvrl.envs.psv_factory import make_psv_env
 from psvrl.envs.transforms import ActionPenalty, CoercedAction, ControllerInLoop, IncrementalAction
-from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform
 from psvrl.gym_qt import task_dict
-from torchrl.envs import CatTensors, ObservationNorm, StepCounter
+from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
 __all__ = ["PSVInterfaceGymEnv", "PSVInterfaceVectorEnv"]
 
@@ -61,9 +61,9 @@ class _PSVCopies:
             )
         self.env, self.base = env, env.base_env
         self.n, self.batched = max(num_envs, 1), num_envs > 0
-        counter = [t for t in env.transform if isinstance(t, StepCounter)][0]
-        cat = [t for t in env.transform if isinstance(t, CatTensors) and t.out_keys[0] == "observation"][0]
-        norm = [t for t in env.transform if isinstance(t, ObservationNorm) and t.in_keys == ["observation"]][0]
+        counter = next(t for t in env.transform if isinstance(t, StepCounter))
+        cat = next(t for t in env.transform if isinstance(t, CatTensors) and t.out_keys[0] == "observation")
+        norm = next(t for t in env.transform if isinstance(t, ObservationNorm) and t.in_keys == ["observation"])
         self.max_steps = int(counter.max_steps)
         self.obs_keys = [tuple(k) for k in cat.in_keys]
         self.loc, self.scale = norm.loc.numpy().astype(np.float32), norm.scale.numpy().astype(np.float32)
@@ -186,13 +186,24 @@ class _PSVOneCopy(_PSVCopies):
         self.density_active, self.density_pi = density.active, density.controller
         expert = find_transform(env, ControllerInLoop, PSVInterfaceExpert).module
         g = expert.gains
-        self.expert = (g.interface_kp, g.interface_ti, g.interface_setpoint_weight, expert.per_metre, expert.action_flow)
+        self.expert = (
+            g.interface_kp,
+            g.interface_ti,
+            g.interface_setpoint_weight,
+            expert.per_metre,
+            expert.action_flow,
+        )
         penalty = find_transform(env, ActionPenalty)
         self.penalty = 0.0 if penalty is None else penalty.weight
         coerce = find_transform(env, CoercedAction)
         assert coerce is None or coerce.steps == 0, "an evaluation env is never coerced"
         c = base._coeffs
-        self.level_map = (float(c.area), float(c.thesis_level_nominal), float(c.froth_thickness), float(c.thesis_level_per_metre))
+        self.level_map = (
+            float(c.area),
+            float(c.thesis_level_nominal),
+            float(c.froth_thickness),
+            float(c.thesis_level_per_metre),
+        )
         self.values: dict = {}
 
     @staticmethod
@@ -206,7 +217,13 @@ class _PSVOneCopy(_PSVCopies):
         if not self.fast:
             return
         td, v = self.td, {}
-        for key in (*self.obs_keys, *INFO_KEYS, ("plant", "F_t"), ("measurement", "tailings_density"), ("controller", "density_error")):
+        for key in (
+            *self.obs_keys,
+            *INFO_KEYS,
+            ("plant", "F_t"),
+            ("measurement", "tailings_density"),
+            ("controller", "density_error"),
+        ):
             v[key] = float(td[key])
         self.state = (
             float(td["plant", "froth_volume"]),
@@ -232,7 +249,11 @@ class _PSVOneCopy(_PSVCopies):
         error = v[("measurement", "tailings_density")] - self.density_setpoint
         f_t = v[("plant", "F_t")]
         if self.density_active:
-            f_t = float(self.density_pi.tailings_flow(*(torch.tensor(x, dtype=torch.float64) for x in (error, v[("controller", "density_error")], f_t))))
+            f_t = float(
+                self.density_pi.tailings_flow(
+                    *(torch.tensor(x, dtype=torch.float64) for x in (error, v[("controller", "density_error")], f_t))
+                )
+            )
         v[("controller", "density_error")] = error
         f_t = min(f_t, self.feed)
         f_m = min(f_m, self.feed - f_t)
@@ -244,7 +265,9 @@ class _PSVOneCopy(_PSVCopies):
                 fresh = noise(clock[0] // self.minutes, 0)[0]
                 if fresh is not draw:  # a new draw (hold="minute": every iteration)
                     draw, ore = fresh, fresh.to(torch.float64).tolist()
-            state, _, _, _ = minute(state, f_m, f_t, self.ore_flow, self.flood_flow, ore, c, self.plant_dt, self.substeps)
+            state, _, _, _ = minute(
+                state, f_m, f_t, self.ore_flow, self.flood_flow, ore, c, self.plant_dt, self.substeps
+            )
             clock[0] += 1
         self.state, self.clock = state, self.clock + self.minutes
         level = self._level(state[0])
@@ -258,7 +281,9 @@ class _PSVOneCopy(_PSVCopies):
         froth_flow = max(feed - min(max(f_m, 0.0), feed - tailings_flow) - tailings_flow, 0.0)
         recovery = sum(state[2][:3]) * froth_flow / (self.ore_flow * sum(ore[:3]))
         kp, ti, beta, per_metre, action_flow = self.expert
-        expert = interface_move(kp, ti, beta, level / per_metre, level_before / per_metre, setpoint / per_metre, setpoint_before / per_metre)
+        expert = interface_move(
+            kp, ti, beta, level / per_metre, level_before / per_metre, setpoint / per_metre, setpoint_before / per_metre
+        )
         v.update({
             ("measurement", "interface"): level,
             ("setpoint", "interface"): setpoint,

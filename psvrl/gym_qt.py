@@ -30,12 +30,12 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from tensordict import TensorDict
+from torchrl.envs import CatTensors, ObservationNorm, StepCounter
 
-from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform  # noqa: I001  (imports torchrl first)
-from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from psvrl.envs.factory import ErrorIntegral, SquaredErrorReward, make_qt_env
 from psvrl.envs.plants.quadruple_tank import plant_coefficients
-from torchrl.envs import CatTensors, ObservationNorm, StepCounter
+from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["QuadrupleTankGymEnv", "QuadrupleTankVectorEnv", "task_dict"]
 
@@ -53,8 +53,6 @@ def task_dict(defaults: Any, task: Mapping | Any | None) -> dict:
     if unknown:
         raise ValueError(f"unknown task field(s) {unknown}; allowed: {sorted(base)}")
     return {**base, **overrides}
-
-
 
 
 class _QTCopies:
@@ -90,7 +88,7 @@ class _QTCopies:
         self.v_max = np.repeat(params["v_max"].numpy()[:, None], 2, axis=1).astype(np.float32)
 
         counter, integral = find_transform(env, StepCounter), find_transform(env, ErrorIntegral)
-        cat = [t for t in env.transform if isinstance(t, CatTensors) and t.out_keys[0] == "observation"][0]
+        cat = next(t for t in env.transform if isinstance(t, CatTensors) and t.out_keys[0] == "observation")
         norm = find_transform(env, ObservationNorm)
         self.max_steps = int(counter.max_steps)
         self.int_dt, self.int_tau, self.int_limit = integral.dt, integral.tau, integral.limit

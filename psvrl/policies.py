@@ -23,9 +23,9 @@ from psvrl.tasks import TASKS, TaskSpec, get_task, task_of_env
 
 __all__ = [
     "actor_from_checkpoint",
+    "checkpoint_task_overrides",
     "collect_expert",
     "group_actor_from_checkpoint",
-    "checkpoint_task_overrides",
     "load_task_checkpoint",
     "make_policy",
     "policy_from_checkpoint",
@@ -87,7 +87,9 @@ def _group_actor(checkpoint: dict, group: Any, env: TransformedEnv, task_spec: T
             f"agent group {group.name!r} was trained with a {entries[group.name]['obs_dim']}-value "
             f"observation, the env gives {obs_dim}"
         )
-    actor = rekey_actor(group.build_actor(ModelConfig(**checkpoint["model"]), env, obs_dim, task_spec.actor_kwargs), group)
+    actor = rekey_actor(
+        group.build_actor(ModelConfig(**checkpoint["model"]), env, obs_dim, task_spec.actor_kwargs), group
+    )
     actor.load_state_dict(entries[group.name]["actor"])
     return actor.eval()
 
@@ -169,9 +171,7 @@ def policy_path(spec: str, task_name: str, what: str = "policy") -> Path:
             raise ValueError(f"{what}={spec!r} is a directory; give a checkpoint file in it (best.pt or last.pt)")
         return path
     if path.suffix or len(path.parts) > 1:  # meant as a file
-        raise ValueError(
-            f"{what}={spec!r}: no such checkpoint file (allowed: {allowed})"
-        )
+        raise ValueError(f"{what}={spec!r}: no such checkpoint file (allowed: {allowed})")
     raise ValueError(f"{what}={spec!r}: allowed are {allowed}")
 
 
@@ -202,4 +202,3 @@ def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
     if sorted(checkpoint_groups(checkpoint)) != [DEFAULT_GROUP]:
         overrides.update({key: saved[key] for key in task_spec.group_keys if key in saved})
     return overrides
-

@@ -19,9 +19,9 @@ __all__ = [
     "PSV_SANDING_THRESHOLD",
     "PSVPrices",
     "economic_rate",
-    "psv_validation_score",
     "format_psv_table",
     "psv_metrics",
+    "psv_validation_score",
 ]
 
 PSV_INTERFACE_LIMITS = (18.8, 28.2)  # thesis m, §4.3.5: the interface's operating range
@@ -218,4 +218,8 @@ def psv_validation_score(metrics: dict) -> float:
     hours over 1480 kg/m^3 (docs/psv_model.md, "The sanding agent")."""
     v = metrics.get("violations") or {}
     interface = float(v.get("interface_low", 0.0)) + float(v.get("interface_high", 0.0))
-    return float(metrics["episode_return"]) - SANDING_HOUR_WEIGHT * float(v.get("sanding", 0.0)) - INTERFACE_HOUR_WEIGHT * interface
+    return (
+        float(metrics["episode_return"])
+        - SANDING_HOUR_WEIGHT * float(v.get("sanding", 0.0))
+        - INTERFACE_HOUR_WEIGHT * interface
+    )

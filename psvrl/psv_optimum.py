@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 import math
 import sys
@@ -328,7 +329,7 @@ def oracle_table(
     top = 1.0 - params.ore_volume_fractions[1]  # the env's ore leaves room for its connate water
     if len(grades) < 2 or not all(math.isfinite(g) and 0 < g < top for g in grades):
         raise ValueError(f"grades={grades!r}: need >= 2 bitumen volume fractions, each in (0, {top:.4f})")
-    if any(b <= a for a, b in zip(grades, grades[1:])):
+    if any(b <= a for a, b in itertools.pairwise(grades)):
         raise ValueError(f"grades={grades!r}: must be strictly increasing")
     if isinstance(points, bool) or not isinstance(points, int) or points < 3:
         raise ValueError(f"points={points!r} must be an int >= 3")
@@ -473,8 +474,10 @@ def format_oracle_table(table: OracleTable) -> str:
     nominal = psv_variant(table.variant).ore_volume_fractions[0]
     lines = [
         f"variant={table.variant} basis={table.basis}: {OBJECTIVE}",
-        "| ore bitumen (vol) | x nominal | ore bitumen (wt) | best setpoint (m) | objective best ($/h)"
-        " | objective at 23.5 m ($/h) | gain | RR best | rho_t best (kg/m^3) |",
+        (
+            "| ore bitumen (vol) | x nominal | ore bitumen (wt) | best setpoint (m) | objective best ($/h)"
+            " | objective at 23.5 m ($/h) | gain | RR best | rho_t best (kg/m^3) |"
+        ),
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for k, v in enumerate(table.bitumen_volume):

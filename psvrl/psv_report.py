@@ -82,14 +82,21 @@ __all__ = [
     "write_figures",
 ]
 
-FIGURE_NAMES = ("psv_rr_vs_interface.png", "psv_rr_transient.png", "psv_step_responses.png", "psv_closed_loop_4000h.png")
+FIGURE_NAMES = (
+    "psv_rr_vs_interface.png",
+    "psv_rr_transient.png",
+    "psv_step_responses.png",
+    "psv_closed_loop_4000h.png",
+)
 ENVELOPE_THESIS_M = (18.8, 28.2)  # §4.3.5 setpoint range
 SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4
 DENSITY_SETPOINT = 1460.0  # kg/m^3, closed_loop's default
 
 
 def _flat(s: PSVState) -> np.ndarray:
-    return torch.cat([s.froth_volume[None], s.middlings_volume[None], s.froth, s.middlings, s.tailings, s.mixer]).numpy()
+    return torch.cat(
+        [s.froth_volume[None], s.middlings_volume[None], s.froth, s.middlings, s.tailings, s.mixer]
+    ).numpy()
 
 
 def _unflat(y) -> PSVState:
@@ -105,7 +112,14 @@ def solve_reference(state, segments, c, rtol=1e-10, atol=1e-12) -> np.ndarray:
     out = [y]
     for hours, u in segments:
         for _ in range(hours):
-            sol = solve_ivp(lambda _t, y, u=u: _flat(derivatives(_unflat(y), u, c)), (0.0, 3600.0), y, method="Radau", rtol=rtol, atol=atol)
+            sol = solve_ivp(
+                lambda _t, y, u=u: _flat(derivatives(_unflat(y), u, c)),
+                (0.0, 3600.0),
+                y,
+                method="Radau",
+                rtol=rtol,
+                atol=atol,
+            )
             if not sol.success:
                 raise RuntimeError(sol.message)
             y = sol.y[:, -1]
@@ -128,7 +142,13 @@ def _scenarios(params: PSVParams):
     fm = float(inp.middlings_flow)
     moves = [
         (1, inp._replace(middlings_flow=torch.tensor(0.95 * fm, dtype=torch.float64))),
-        (2, inp._replace(middlings_flow=torch.tensor(1.03 * fm, dtype=torch.float64), tailings_flow=torch.tensor(1.25, dtype=torch.float64))),
+        (
+            2,
+            inp._replace(
+                middlings_flow=torch.tensor(1.03 * fm, dtype=torch.float64),
+                tailings_flow=torch.tensor(1.25, dtype=torch.float64),
+            ),
+        ),
     ]
     thin = 0.1 * params.area
     stiff = st._replace(
@@ -145,7 +165,10 @@ def integration_errors(params: PSVParams) -> list[dict]:
     rows = []
     for name, (st, segs) in _scenarios(params).items():
         ref = solve_reference(st, segs, c)
-        schemes = {f"implicit, {k} sub-step(s)": (lambda s, u, k=k: step_from_coefficients(s, u, c, 60.0, k)[0]) for k in (1, 2, 4)}
+        schemes = {
+            f"implicit, {k} sub-step(s)": (lambda s, u, k=k: step_from_coefficients(s, u, c, 60.0, k)[0])
+            for k in (1, 2, 4)
+        }
 
         def euler(s, u, k):
             h = 60.0 / k
@@ -164,7 +187,9 @@ def integration_errors(params: PSVParams) -> list[dict]:
                 {
                     "scenario": name,
                     "scheme": label,
-                    "interface_err_m": float(np.abs(tr[:, 0] - ref[:, 0]).max() / params.area) if finite else float("nan"),
+                    "interface_err_m": float(np.abs(tr[:, 0] - ref[:, 0]).max() / params.area)
+                    if finite
+                    else float("nan"),
                     "fraction_err": float(np.abs(tr[:, 2:] - ref[:, 2:]).max()) if finite else float("nan"),
                     "finite": finite,
                 }
@@ -220,7 +245,13 @@ def ore_hold_episodes(params: PSVParams, hours: int = 400, copies: int = 4, seed
     out = {}
     for hold in ("minute", "hour", "2h"):
         env = make_psv_hour_env(
-            params, batch_size=(copies,), episode_hours=hours, schedule="constant", ore="noise", ore_hold=hold, seed=seed
+            params,
+            batch_size=(copies,),
+            episode_hours=hours,
+            schedule="constant",
+            ore="noise",
+            ore_hold=hold,
+            seed=seed,
         )
         rollout = env.rollout(hours, PSVInterfacePIPolicy(), break_when_any_done=False)
         m = rollout["next", "measurement"]
@@ -239,7 +270,13 @@ ORE_STEP_GAINS = ((0.1, 6.0, 0.5), (0.137, 6.0, 0.5), (0.2, 6.0, 0.5), (0.2, 3.0
 
 
 def ore_step_episodes(
-    params: PSVParams, setpoint: float, gains=None, hours: int = 600, copies: int = 16, seed: int = 700001, hold: str = "12h"
+    params: PSVParams,
+    setpoint: float,
+    gains=None,
+    hours: int = 600,
+    copies: int = 16,
+    seed: int = 700001,
+    hold: str = "12h",
 ) -> dict:
     """The interface PI (and the density PI) at a fixed ``setpoint`` (thesis m) under ±30 % ore
     steps held ``hold`` (``"12h"``, the hierarchy's default; ``"hour"``: the interface task's
@@ -294,7 +331,9 @@ def ore_step_episodes(
 
 def print_ore_steps(params: PSVParams) -> None:
     """Section 9 (see the module's docstring)."""
-    print("\n## 9. ±30 % ore steps under hourly interface PIs (extended plant, density PI, 16 copies x 600 h, seed 700001; held 12 h unless said)\n")
+    print(
+        "\n## 9. ±30 % ore steps under hourly interface PIs (extended plant, density PI, 16 copies x 600 h, seed 700001; held 12 h unless said)\n"
+    )
     print(
         "| Kp, Ti (h), beta | setpoint (m) | hours outside 18.8-28.2 per 100 h | of them in a step's first hour"
         " | interface MSE | first-hour rise max / q95 (m) | first-hour fall max / q95 (m) |"
@@ -364,7 +403,9 @@ def figure_dir(path: str | os.PathLike) -> Path:
     """
     out = Path(path)
     if out.exists() and not out.is_dir():
-        raise FigureDirError(f"--figures {str(out)!r} exists and is not a directory; give a directory (created if missing)")
+        raise FigureDirError(
+            f"--figures {str(out)!r} exists and is not a directory; give a directory (created if missing)"
+        )
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -437,21 +478,29 @@ def _plot_rr_transient(d: FigureData, plt) -> object:
         lw = 1.6 if main_move else 1.0
         ax_rr.plot(t_min, minutes, color=color, lw=lw, label=f"{a} -> {b} m")
         if main_move:
-            ax_rr.fill_between(t_min, 1.0, minutes, where=minutes > 1.0, color=color, alpha=0.25, label="RR > 1 (froth draining)")
+            ax_rr.fill_between(
+                t_min, 1.0, minutes, where=minutes > 1.0, color=color, alpha=0.25, label="RR > 1 (froth draining)"
+            )
         hours = np.arange(tr.thesis_interface_level.numel())
         ax_i.plot(hours, tr.thesis_interface_level.numpy(), "o-", color=color, lw=lw, ms=3)
         # sample k is the end of hour k - 1 and carries that hour's setpoint
         ax_i.step(hours, _thesis(tr.interface_setpoint, p), where="pre", color=color, lw=0.9, ls="--")
     ax_rr.axhline(1.0, color="k", lw=0.8, ls=":")
     ax_rr.set_ylabel("RR (eq 4.13), per minute (-)")
-    ax_rr.set_title(f"RR after interface setpoint moves at hour {d.move_at}, thesis-faithful, PI on F_m (table 4, cf. fig 4.11)", fontsize=10)
+    ax_rr.set_title(
+        f"RR after interface setpoint moves at hour {d.move_at}, thesis-faithful, PI on F_m (table 4, cf. fig 4.11)",
+        fontsize=10,
+    )
     ax_rr.grid(alpha=0.3)
     ax_rr.legend(fontsize=8, ncol=2)
     for b in ENVELOPE_THESIS_M:
         ax_i.axhline(b, color="0.5", lw=0.8, ls=":")
     ax_i.set_ylabel("interface, thesis scale (m)")
     ax_i.set_xlabel("time (h)")
-    ax_i.set_title("interface level (eq 4.28), hourly samples, colours as above; dashed: setpoint; dotted: 18.8-28.2 m", fontsize=10)
+    ax_i.set_title(
+        "interface level (eq 4.28), hourly samples, colours as above; dashed: setpoint; dotted: 18.8-28.2 m",
+        fontsize=10,
+    )
     ax_i.grid(alpha=0.3)
     fig.tight_layout()
     return fig
@@ -465,7 +514,9 @@ def _plot_step_responses(d: FigureData, plt) -> object:
     ax_i.set_xlabel("time after the step (min)")
     ax_i.set_ylabel("interface, thesis scale (m)")
     ax_i.set_title(f"interface (eq 4.28) after F_m x {d.fm_factor:g}, open loop", fontsize=10)
-    right = ax_i.secondary_yaxis("right", functions=(lambda t: (t - 23.5) / 9.4 + 1.0, lambda i: 23.5 + 9.4 * (i - 1.0)))
+    right = ax_i.secondary_yaxis(
+        "right", functions=(lambda t: (t - 23.5) / 9.4 + 1.0, lambda i: 23.5 + 9.4 * (i - 1.0))
+    )
     right.set_ylabel("froth thickness (m)")
     ax_i.grid(alpha=0.3)
     tr = d.ft_step
@@ -473,9 +524,13 @@ def _plot_step_responses(d: FigureData, plt) -> object:
     ax_d.plot(hours, tr.tailings_density.numpy(), "o-", color="C1", ms=3)
     ax_d.set_xlabel("time after the step (h)")
     ax_d.set_ylabel("tailings density (kg/m^3)")
-    ax_d.set_title(f"tailings density (eq 4.6) after F_t x {d.ft_factor:g}\n(interface PI on, density loop off)", fontsize=10)
+    ax_d.set_title(
+        f"tailings density (eq 4.6) after F_t x {d.ft_factor:g}\n(interface PI on, density loop off)", fontsize=10
+    )
     ax_d.grid(alpha=0.3)
-    fig.suptitle("Step responses from the nominal steady state (table 5): I rises with F_m, density falls with F_t", fontsize=10)
+    fig.suptitle(
+        "Step responses from the nominal steady state (table 5): I rises with F_m, density falls with F_t", fontsize=10
+    )
     fig.tight_layout()
     return fig
 
@@ -485,7 +540,9 @@ def _plot_closed_loop(d: FigureData, plt) -> object:
     hours = np.arange(tr.thesis_interface_level.numel())
     fig, (ax_i, ax_d) = plt.subplots(2, 1, figsize=(8.5, 5), sharex=True)
     ax_i.plot(hours, tr.thesis_interface_level.numpy(), color="C0", lw=0.6, label="interface")
-    ax_i.axhline(float(_thesis(d.params.froth_thickness, d.params)), color="k", lw=0.8, ls="--", label="setpoint 23.5 m")
+    ax_i.axhline(
+        float(_thesis(d.params.froth_thickness, d.params)), color="k", lw=0.8, ls="--", label="setpoint 23.5 m"
+    )
     lo, hi = ENVELOPE_THESIS_M
     ax_i.axhspan(lo, hi, color="C2", alpha=0.08)
     for b in ENVELOPE_THESIS_M:
@@ -497,7 +554,9 @@ def _plot_closed_loop(d: FigureData, plt) -> object:
     ax_i.legend(fontsize=8, loc="upper center", ncol=2)
     ax_d.plot(hours, tr.tailings_density.numpy(), color="C1", lw=0.6, label="tailings density")
     ax_d.axhline(SANDING_THRESHOLD, color="C3", lw=1.0, ls=":", label=f"sanding threshold {SANDING_THRESHOLD:g}")
-    ax_d.axhline(DENSITY_SETPOINT, color="k", lw=0.8, ls="--", label=f"density PI setpoint {DENSITY_SETPOINT:g} (limit mode)")
+    ax_d.axhline(
+        DENSITY_SETPOINT, color="k", lw=0.8, ls="--", label=f"density PI setpoint {DENSITY_SETPOINT:g} (limit mode)"
+    )
     d_min = float(tr.tailings_density.min())
     ax_d.set_ylim(min(d_min, DENSITY_SETPOINT) - 5.0, SANDING_THRESHOLD + 12.0)
     ax_d.set_ylabel("tailings density (kg/m^3)")
@@ -601,21 +660,29 @@ def main(argv: list[str] | None = None) -> int:
     print("| scenario | scheme | max interface error (m) | max fraction error | finite |")
     print("|---|---|---:|---:|---|")
     for r in integration_errors(p):
-        print(f"| {r['scenario']} | {r['scheme']} | {r['interface_err_m']:.2e} | {r['fraction_err']:.2e} | {r['finite']} |")
+        print(
+            f"| {r['scenario']} | {r['scheme']} | {r['interface_err_m']:.2e} | {r['fraction_err']:.2e} | {r['finite']} |"
+        )
 
     print("\n## 3. Steady-state RR against interface level\n")
     # 0.5-1.5 m in steps of 1/40 m for the figure; the table prints every 10th (0.25 m)
     levels = torch.tensor([0.5 + k / 40 for k in range(41)], dtype=torch.float64)
-    print("| froth thickness (m) | thesis scale (m) | RR thesis-faithful | RR stratified_draw | F_m stratified (m^3/s) |")
+    print(
+        "| froth thickness (m) | thesis scale (m) | RR thesis-faithful | RR stratified_draw | F_m stratified (m^3/s) |"
+    )
     print("|---:|---:|---:|---:|---:|")
     rr = steady_rr(p, levels)
     for k, lv in enumerate(levels.tolist()):
         if k % 10:
             continue
-        print(f"| {lv:.2f} | {float(to_thesis_level(lv, p)):.1f} | {float(rr[False][0][k]):.4f} | {float(rr[True][0][k]):.4f} | {float(rr[True][1][k]):.4f} |")
+        print(
+            f"| {lv:.2f} | {float(to_thesis_level(lv, p)):.1f} | {float(rr[False][0][k]):.4f} | {float(rr[True][0][k]):.4f} | {float(rr[True][1][k]):.4f} |"
+        )
 
     print("\n## 4. RR transient after interface setpoint moves (thesis-faithful, PI on F_m, move at hour 2)\n")
-    print("| move (thesis m) | RR before | max hourly RR | max per-minute RR | hours with RR > 1 (per-minute) | RR at hour 24 | mean RR over 24 h |")
+    print(
+        "| move (thesis m) | RR before | max hourly RR | max per-minute RR | hours with RR > 1 (per-minute) | RR at hour 24 | mean RR over 24 h |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|")
     transients = {}
     for a, b in ((23.5, 22.3), (28.2, 18.8), (18.8, 28.2)):
@@ -648,10 +715,14 @@ def main(argv: list[str] | None = None) -> int:
     tr = ft_step = ft_step_response(p, hours=12, factor=1.05)
     print("| hour | tailings density (kg/m^3) | interface (m) | F_m (m^3/s) |\n|---:|---:|---:|---:|")
     for k in range(0, 13, 2):
-        print(f"| {k} | {float(tr.tailings_density[k]):.1f} | {float(tr.interface_level[k]):.3f} | {float(tr.middlings_flow[k]):.3f} |")
+        print(
+            f"| {k} | {float(tr.tailings_density[k]):.1f} | {float(tr.interface_level[k]):.3f} | {float(tr.middlings_flow[k]):.3f} |"
+        )
 
     hours = 400 if args.quick else args.hours
-    print(f"\n## 6. {hours} h under the two PI loops, ±30 % white ore noise of the bitumen volume fraction (per 1-minute iteration)\n")
+    print(
+        f"\n## 6. {hours} h under the two PI loops, ±30 % white ore noise of the bitumen volume fraction (per 1-minute iteration)\n"
+    )
     t0 = time.perf_counter()
     tr = envelope_episode(p, hours)
     elapsed = time.perf_counter() - t0
@@ -680,7 +751,9 @@ def main(argv: list[str] | None = None) -> int:
     print("\n## 7. Recovery over 2 h windows after a 28.2 -> 18.8 m move (env, PI policy, move at hour 4)\n")
     roll = window_rr_drawdown(p)
     m = roll["next", "measurement"]
-    print("| hours | interface at the end (thesis m) | RR eq 4.13 at the end | RR over the window | RR, froth inventory corrected |")
+    print(
+        "| hours | interface at the end (thesis m) | RR eq 4.13 at the end | RR over the window | RR, froth inventory corrected |"
+    )
     print("|---|---:|---:|---:|---:|")
     for k in range(1, 24, 2):
         print(
@@ -697,8 +770,12 @@ def main(argv: list[str] | None = None) -> int:
         f" window from the regulated value {float((m['recovery_rate_corrected'][after] - regulated).abs().max()):.1e}."
     )
 
-    print("\n## 8. Ore noise hold time (env, PI policy, setpoint 23.5 m, ±30 % of the bitumen volume fraction, 4 copies x 400 h)\n")
-    print("| hold | interface min / max (thesis m) | IAE per hour (m) | hours outside 18.8-28.2 | max tailings density | RR over the episode | std of 2 h RR windows |")
+    print(
+        "\n## 8. Ore noise hold time (env, PI policy, setpoint 23.5 m, ±30 % of the bitumen volume fraction, 4 copies x 400 h)\n"
+    )
+    print(
+        "| hold | interface min / max (thesis m) | IAE per hour (m) | hours outside 18.8-28.2 | max tailings density | RR over the episode | std of 2 h RR windows |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|")
     for hold, r in ore_hold_episodes(p).items():
         outside = r["violations"]["interface_low"] + r["violations"]["interface_high"]

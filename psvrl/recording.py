@@ -245,7 +245,11 @@ def _episodes(rollout: Any) -> list:
 
 
 def build_blueprint(
-    spec: RecordingSpec, agents: Mapping[str, str], episodes: int, task: Mapping[str, Any], absent: frozenset = frozenset()
+    spec: RecordingSpec,
+    agents: Mapping[str, str],
+    episodes: int,
+    task: Mapping[str, Any],
+    absent: frozenset = frozenset(),
 ) -> Any:
     """The blueprint of a recording of ``episodes`` episodes of ``agents`` (entity root -> label);
     ``absent``: the paths of optional series the rollouts lack (a plot of none of its series is left out)."""
@@ -344,7 +348,9 @@ def record_episodes(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)  # the CLI checked out= before any episode ran
     with atomic_path(path) as tmp:
-        _write_recording(tmp, spec, per_agent, labels, task, dt, summary, drawing=drawing, recording_name=recording_name)
+        _write_recording(
+            tmp, spec, per_agent, labels, task, dt, summary, drawing=drawing, recording_name=recording_name
+        )
     return path
 
 

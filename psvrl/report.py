@@ -341,7 +341,9 @@ def plot_servo(entry: Entry, path: Path) -> Path:
             value = reference.limits[c]
             ax.axhline(value, color="C3", linewidth=0.8, linestyle=":", label=f"{limits[c].name} ({value:g})")
         ax.set_title(plot.name)
-        ax.ticklabel_format(axis="y", useOffset=False)  # a near-constant series (the PSV's constant ore) reads as its value
+        ax.ticklabel_format(
+            axis="y", useOffset=False
+        )  # a near-constant series (the PSV's constant ore) reads as its value
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         if k + ncols >= len(plots):  # the lowest panel of its column
@@ -364,7 +366,9 @@ def metrics_table(entries: Sequence[Entry]) -> str:
     """
     columns = report_spec(entries[0].task).columns
     lines = [
-        "| input | controller | frames | episodes | last-10 % mean return | " + " | ".join(c.header for c in columns) + " |",
+        "| input | controller | frames | episodes | last-10 % mean return | "
+        + " | ".join(c.header for c in columns)
+        + " |",
         "|---" * (5 + len(columns)) + "|",
     ]
     seen_pi: list[dict] = []
@@ -416,7 +420,9 @@ def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", bas
     if len(tasks) > 1:
         raise ReportError(f"the inputs are of tasks {tasks}; a report reads inputs of one task")
     if oracle and heldout > 0 and oracle not in get_task(tasks[0]).baselines:
-        raise ReportError(f"oracle={oracle!r} is not a baseline of task {tasks[0]!r}; its baselines: {sorted(get_task(tasks[0]).baselines)}")
+        raise ReportError(
+            f"oracle={oracle!r} is not a baseline of task {tasks[0]!r}; its baselines: {sorted(get_task(tasks[0]).baselines)}"
+        )
     out.mkdir(exist_ok=True)
     files = []
     runs = [e for e in entries if e.returns]

@@ -25,10 +25,10 @@ import gymnasium
 import numpy as np
 import torch
 from gymnasium.vector import AutoresetMode
-
-import psvrl.gym  # noqa: F401  (registers the ids; imports torchrl keeping the start method)
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 from tensordict.nn import TensorDictModule
+
+import psvrl.gym  # noqa: F401  (registers the ids; imports torchrl keeping the start method)
 
 __all__ = ["SB3VecEnv", "as_torchrl_policy", "make_sb3_vec_env"]
 

@@ -32,6 +32,7 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
 
+
 # Hypothesis keeps an example database and a constants cache under ./.hypothesis; no test may
 # write into the working tree, so both go to a temporary folder removed at exit. Examples are
 # derandomized: a property test draws the same cases on every run (seeds are fixed).

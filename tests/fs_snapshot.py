@@ -7,7 +7,6 @@ import os
 import stat
 from pathlib import Path
 
-
 BIG = 8 * 2**20  # bytes
 
 

@@ -63,24 +63,45 @@ CASES = [
         2,
         "frames_per_batch=100",
         "multiple",
-    ),  # fmt: skip
+    ),
     _case("train-initial", "psvrl.train", f"task.initial=foo {T}", 2, "task.initial='foo'", "nominal"),
     _case("train-model-head", "psvrl.train", f"model.head=bogus {T}", 2, "model.head", "allowed"),
     _case("train-logger", "psvrl.train", f"logger=bogus {T}", 2, "logger='bogus'", "allowed"),
     _case("train-recording-every", "psvrl.train", f"recording.every=-1 {T}", 2, "recording.every", "allowed"),
     _case("train-bc-expert", "psvrl.train", f"algo.bc_expert=bogus {T}", 2, "algo.bc_expert", "allowed"),
     _case(
-        "train-psv-coerce-band", "psvrl.train", "task=psv_interface task.coerce.band=bogus progress=false", 2,
-        "band='bogus'", "expert",
-    ),  # fmt: skip
+        "train-psv-coerce-band",
+        "psvrl.train",
+        "task=psv_interface task.coerce.band=bogus progress=false",
+        2,
+        "band='bogus'",
+        "expert",
+    ),
     _case("train-missing-schedule", "psvrl.train", f"task.setpoints=nope.csv {T}", 2, "nope.csv", "no such file"),
     _case("train-bad-schedule", "psvrl.train", f"task.setpoints=bad.csv {T}", 2, "bad.csv", "row 3"),
-    _case("train-init-policy-missing", "psvrl.train", f"init_policy=gone.pt {T}", 2, "init_policy='gone.pt'",
-          "no such checkpoint file"),  # fmt: skip
-    _case("train-init-policy-other-model", "psvrl.train", f"init_policy=runs/done/best.pt {T}", 2,
-          "other model settings", "head="),  # fmt: skip
-    _case("train-init-policy-and-bc", "psvrl.train", f"init_policy=pretrained algo.bc_expert=pi {T}", 2,
-          "give one of them"),  # fmt: skip
+    _case(
+        "train-init-policy-missing",
+        "psvrl.train",
+        f"init_policy=gone.pt {T}",
+        2,
+        "init_policy='gone.pt'",
+        "no such checkpoint file",
+    ),
+    _case(
+        "train-init-policy-other-model",
+        "psvrl.train",
+        f"init_policy=runs/done/best.pt {T}",
+        2,
+        "other model settings",
+        "head=",
+    ),
+    _case(
+        "train-init-policy-and-bc",
+        "psvrl.train",
+        f"init_policy=pretrained algo.bc_expert=pi {T}",
+        2,
+        "give one of them",
+    ),
     # --- train: where it writes
     _case("train-into-finished-run", "psvrl.train", f"hydra.run.dir=runs/done {T}", 2, "already holds a training run"),
     _case("train-into-nonempty-dir", "psvrl.train", f"hydra.run.dir=. {T}", 2, "already holds", "untouched"),
@@ -108,7 +129,7 @@ CASES = [
         "evil.pt",
         "not loaded",
         absent=("weights_only", "PWNED"),
-    ),  # fmt: skip
+    ),
     _case("evaluate-foreign-torch-file", "psvrl.evaluate", "policy=other.pt", 2, "not a psvrl checkpoint"),
     _case("evaluate-checkpoint-is-dir", "psvrl.evaluate", "policy=runs/done", 2, "directory", "best.pt"),
     _case(
@@ -118,11 +139,11 @@ CASES = [
         2,
         "trained on task 'qt_servo'",
         "task=qt_servo",
-    ),  # fmt: skip
+    ),
     # --- evaluate: schedules and output paths
     _case(
         "evaluate-out-under-file", "psvrl.evaluate", "policy=pi out=plain.txt/x.json", 2, "plain.txt", "not a folder"
-    ),  # fmt: skip
+    ),
     _case("evaluate-out-missing-folder", "psvrl.evaluate", "policy=pi out=nodir/x.json", 2, "does not exist"),
     _case("evaluate-out-is-dir", "psvrl.evaluate", "policy=pi out=runs", 2, "is a directory"),
     _case("evaluate-out-proc", "psvrl.evaluate", "policy=pi out=/proc/x.json", 2, "/proc", "cannot create"),
@@ -134,7 +155,7 @@ CASES = [
         "huge.csv",
         "MiB",
         "limit",
-    ),  # fmt: skip
+    ),
     _case(
         "evaluate-schedule-unreachable",
         "psvrl.evaluate",
@@ -142,16 +163,33 @@ CASES = [
         2,
         "row 3",
         "not reachable",
-    ),  # fmt: skip
+    ),
     _case("evaluate-schedule-not-csv", "psvrl.evaluate", "policy=pi task.setpoints=sched", 2, "allowed"),
     _case("evaluate-initial", "psvrl.evaluate", "policy=pi task.initial=foo", 2, "task.initial"),
     _case("evaluate-seed-type", "psvrl.evaluate", "policy=pi seed=abc", 1, "seed"),
-    _case("evaluate-psv-schedule-too-large", "psvrl.evaluate", "task=psv_interface policy=pi task.setpoints=huge_psv.csv",
-          2, "interface setpoint schedule", "limit"),  # fmt: skip
-    _case("evaluate-psv-bad-ore", "psvrl.evaluate", "task=psv_interface policy=pi task.ore=bad_ore.csv", 2,
-          "ore profile", "line 3"),  # fmt: skip
-    _case("evaluate-psv-out-missing-folder", "psvrl.evaluate", "task=psv_interface policy=pi out=nodir/x.json", 2,
-          "does not exist"),  # fmt: skip
+    _case(
+        "evaluate-psv-schedule-too-large",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.setpoints=huge_psv.csv",
+        2,
+        "interface setpoint schedule",
+        "limit",
+    ),
+    _case(
+        "evaluate-psv-bad-ore",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.ore=bad_ore.csv",
+        2,
+        "ore profile",
+        "line 3",
+    ),
+    _case(
+        "evaluate-psv-out-missing-folder",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi out=nodir/x.json",
+        2,
+        "does not exist",
+    ),
     # --- record
     _case("record-out-suffix", "psvrl.record", "policy=pi out=episode.txt", 2, ".rrd"),
     _case("record-out-missing-folder", "psvrl.record", "policy=pi out=nodir/e.rrd", 2, "does not exist"),
@@ -161,12 +199,19 @@ CASES = [
     _case("record-pi-twice", "psvrl.record", "policy=pi compare=pi", 2, "twice"),
     _case(
         "record-code-checkpoint", "psvrl.record", "policy=evil.pt out=e.rrd", 2, "not loaded", absent=("weights_only",)
-    ),  # fmt: skip
+    ),
     # --- compare, report, cohort
     _case("compare-unknown-policy", "psvrl.compare", "--policies bogus --heldout 1", 2, "policy='bogus'"),
     _case("compare-heldout", "psvrl.compare", "--heldout 0", 2, "--heldout=0"),
     _case("compare-json-missing-folder", "psvrl.compare", "--policies pi --json nodir/x.json", 2, "does not exist"),
-    _case("compare-unknown-task", "psvrl.compare", "--task cstr --policies pi", 2, "task 'cstr' is not known", "cstr_servo"),
+    _case(
+        "compare-unknown-task",
+        "psvrl.compare",
+        "--task cstr --policies pi",
+        2,
+        "task 'cstr' is not known",
+        "cstr_servo",
+    ),
     _case("compare-set-unknown-key", "psvrl.compare", "--task cstr_servo --policies pi --set foo=1", 2, "--set", "foo"),
     _case("report-no-out", "psvrl.report", "runs/done", 2, "out=DIR"),
     _case("report-missing-input", "psvrl.report", "runs/nope out=rep", 2, "runs/nope"),
@@ -234,7 +279,7 @@ def run_cli(module: str, args: tuple[str, ...], cwd: Path) -> tuple[int, str, st
                 code = result if isinstance(result, int) else 0
             except SystemExit as exc:
                 code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-            except Exception:  # a raw traceback is what a user would get: exit 1
+            except Exception:  # noqa: BLE001 (a raw traceback is what a user would get: exit 1)
                 traceback.print_exc()
                 code = 1
     finally:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import pytest
 import torch
 
@@ -30,7 +32,7 @@ def test_round_trip_and_export(tmp_path) -> None:
 
 def test_failed_save_keeps_the_previous_file(tmp_path) -> None:
     path = save_checkpoint(tmp_path / "last.pt", {"frames": 1})
-    with pytest.raises(Exception):
+    with pytest.raises((pickle.PicklingError, AttributeError)):
         save_checkpoint(path, {"frames": 2, "bad": lambda: None})  # not picklable
     assert load_checkpoint(path)["frames"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]  # no temporary file left behind
@@ -51,10 +53,17 @@ def test_corrupt_or_foreign_files_are_clear_errors(tmp_path) -> None:
 
 def test_export_keeps_each_groups_actor_only(tmp_path) -> None:
     groups = {
-        "agent": {"actor": {"w": torch.ones(2)}, "critic": {"w": torch.zeros(3)}, "optimizer": {"state": {}}, "obs_dim": 10},
+        "agent": {
+            "actor": {"w": torch.ones(2)},
+            "critic": {"w": torch.zeros(3)},
+            "optimizer": {"state": {}},
+            "obs_dim": 10,
+        },
         "other": {"actor": {"w": torch.full((2,), 2.0)}, "critic": {"w": torch.zeros(3)}, "obs_dim": 4},
     }
-    src = save_checkpoint(tmp_path / "best.pt", {"groups": groups, "model": {}, "task": {"name": "qt_servo"}, "obs_dim": 10})
+    src = save_checkpoint(
+        tmp_path / "best.pt", {"groups": groups, "model": {}, "task": {"name": "qt_servo"}, "obs_dim": 10}
+    )
     small = load_checkpoint(export_policy(src, tmp_path / "policy.pt"))
     assert set(small["groups"]) == {"agent", "other"} and "actor" not in small
     assert all(set(entry) == {"actor", "obs_dim"} for entry in small["groups"].values())

@@ -48,11 +48,17 @@ def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-@pytest.mark.parametrize(("batch", "workers", "envs", "frames"), [("total", 4, 4, 3200), ("per_worker", 4, 1, 800), ("per_worker", 16, 1, 3200)])
+@pytest.mark.parametrize(
+    ("batch", "workers", "envs", "frames"),
+    [("total", 4, 4, 3200), ("per_worker", 4, 1, 800), ("per_worker", 16, 1, 3200)],
+)
 def test_preset_sizes_the_batch_by_treatment(batch: str, workers: int, envs: int, frames: int) -> None:
     register_configs()
     with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["sweep=cohort", f"cohort.batch={batch}", f"collector.num_workers={workers}"])
+        cfg = compose(
+            config_name="config",
+            overrides=["sweep=cohort", f"cohort.batch={batch}", f"collector.num_workers={workers}"],
+        )
     assert cfg.collector.kind == "multi_sync" and cfg.collector.envs_per_worker == envs
     assert cfg.collector.frames_per_batch == frames
     assert cfg.collector.total_frames % frames == 0
@@ -63,7 +69,9 @@ def test_preset_sizes_the_batch_by_treatment(batch: str, workers: int, envs: int
     [("multi_sync", "total", 8, 10), ("multi_async", "total", 8, 80), ("multi_async", "total", 1, 10),
      ("multi_sync", "per_worker", 1, 160), ("multi_sync", "per_worker", 16, 10), ("multi_async", "per_worker", 4, 160)],
 )  # fmt: skip
-def test_preset_validates_after_the_same_frames_whatever_the_collector(kind: str, batch: str, workers: int, every: int) -> None:
+def test_preset_validates_after_the_same_frames_whatever_the_collector(
+    kind: str, batch: str, workers: int, every: int
+) -> None:
     # an update learns from a sync batch or one worker's share of it (async): the cadence in
     # updates differs, the frames between validations do not
     register_configs()

@@ -106,7 +106,10 @@ def test_compare_cstr_reads_its_columns_from_the_task() -> None:
     assert table[0] == "| policy | schedule | C_A MSE [mol²/L²] | C_A IAE [mol/L] | T_c variance [K²] | return |"
     assert len(table) == 4  # header, rule, 2 rows: no published row
     assert table[3].startswith(f"| pi | 2 held-out (mean) | {results['pi']['heldout']['mse']:.3e} |")
-    assert analysis_markdown(results, 2, None, "cstr_servo") == [] and gap_markdown(results, 2, task_name="cstr_servo") == ""
+    assert (
+        analysis_markdown(results, 2, None, "cstr_servo") == []
+        and gap_markdown(results, 2, task_name="cstr_servo") == ""
+    )
 
 
 def test_compare_psv_on_short_episodes() -> None:
@@ -162,4 +165,3 @@ def test_the_shift_moves_the_plant_not_the_controllers_model() -> None:
     given = {**task, "model_plant": {**task["plant"], "gamma1": 0.5}}
     assert shifted_task(given, {"gamma1": 0.40})["model_plant"]["gamma1"] == 0.5  # a model named is kept
     assert "model_plant" not in shifted_task({"plant": {"k": 1.0}}, {"k": 2.0})  # other tasks: the plant only
-

@@ -39,7 +39,13 @@ def test_overrides_reach_typed_fields() -> None:
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(
             config_name="config",
-            overrides=["collector=multi_sync", "collector.num_workers=4", "algo.lr=3e-4", "seed=1", "task.plant.gamma1=0.30"],
+            overrides=[
+                "collector=multi_sync",
+                "collector.num_workers=4",
+                "algo.lr=3e-4",
+                "seed=1",
+                "task.plant.gamma1=0.30",
+            ],
         )
     assert cfg.collector.num_workers == 4 and cfg.algo.lr == pytest.approx(3e-4)
     assert cfg.seed == 1 and cfg.task.plant.gamma1 == pytest.approx(0.30)
@@ -55,12 +61,16 @@ def test_overrides_reach_typed_fields() -> None:
     ],
 )
 def test_bad_overrides_are_rejected(override: str, error: type[Exception]) -> None:
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        with pytest.raises((error, ConfigCompositionException)):
-            compose(config_name="config", overrides=[override])
+    with (
+        initialize_config_dir(config_dir=str(CONF), version_base="1.3"),
+        pytest.raises((error, ConfigCompositionException)),
+    ):
+        compose(config_name="config", overrides=[override])
 
 
 def test_unknown_group_option_names_the_options() -> None:
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        with pytest.raises(ConfigCompositionException, match="algo/ppo"):
-            compose(config_name="config", overrides=["algo=ppo"])
+    with (
+        initialize_config_dir(config_dir=str(CONF), version_base="1.3"),
+        pytest.raises(ConfigCompositionException, match="algo/ppo"),
+    ):
+        compose(config_name="config", overrides=["algo=ppo"])

@@ -13,11 +13,11 @@ from psvrl.config import MPCConfig
 
 pytest.importorskip("casadi")
 
-from psvrl.dagger import dagger  # noqa: E402
-from psvrl.envs.factory import make_qt_env  # noqa: E402
-from psvrl.experiment import evaluate_policy  # noqa: E402
-from psvrl.policies import make_policy  # noqa: E402
-from psvrl.tasks.qt_servo_schema import QTTaskConfig  # noqa: E402
+from psvrl.dagger import dagger
+from psvrl.envs.factory import make_qt_env
+from psvrl.experiment import evaluate_policy
+from psvrl.policies import make_policy
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 
 def test_dagger_labels_are_cached_and_the_policy_loads(tmp_path: Path) -> None:
@@ -96,4 +96,3 @@ def test_dagger_command_refuses_bad_model_and_task_fields(tmp_path: Path, capsys
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
     assert not out.exists()  # refused before anything is written or solved
-

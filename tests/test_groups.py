@@ -78,7 +78,7 @@ class TwoIntegrators(EnvBase):
         self.x = self.x + 0.5 * moves
         out = self._obs()
         for i, g in enumerate(AGENTS):
-            out.set((g, "reward"), -self.x[:, i : i + 1] ** 2)
+            out.set((g, "reward"), -(self.x[:, i : i + 1] ** 2))
         out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
         out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
         return out
@@ -196,7 +196,9 @@ def test_groups_train_together_and_loss_bc_pulls_toward_the_expert() -> None:
     torch.manual_seed(1)
     # the expert of group a, a module on its own keys: a = -x (clamped), written at ("a", "expert", "action")
     expert = TensorDictModule(
-        lambda obs: (-obs[..., :1]).clamp(-0.99, 0.99), in_keys=[("a", "observation")], out_keys=[("a", "expert", "action")]
+        lambda obs: (-obs[..., :1]).clamp(-0.99, 0.99),
+        in_keys=[("a", "observation")],
+        out_keys=[("a", "expert", "action")],
     )
     algo = AlgoConfig(**{**vars(ALGO), "terms": ["bc"], "bc": BCTermConfig(weight=1.0)})
     # b has no expert: its own terms leave bc out
@@ -218,7 +220,9 @@ def test_a_group_replaced_by_a_controller_acts_and_the_other_learns() -> None:
     torch.manual_seed(2)
 
     def proportional(env):
-        return TensorDictModule(lambda obs: (-2.0 * obs[..., :1]).clamp(-1, 1), [("b", "observation")], [("b", "action")])
+        return TensorDictModule(
+            lambda obs: (-2.0 * obs[..., :1]).clamp(-1, 1), [("b", "observation")], [("b", "action")]
+        )
 
     groups = [group("a"), group("b", controller=proportional)]
     assert trained_group_names(groups, []) == ["a"]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import psvrl.gym  # noqa: F401  (registers the ids)
+import psvrl.gym
 
 SHORT = {
     "psvrl/QuadrupleTank-v0": {"episode_steps": 6},

@@ -63,7 +63,9 @@ def test_single_env_steps_floats_and_follows_the_float64_torchrl_env(extra: dict
         td = ref.step(td)
         nxt = td["next"]
         for name, value in zip(names, copies.state):
-            np.testing.assert_allclose(value, nxt["plant", name].numpy().reshape(np.shape(value)), rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(
+                value, nxt["plant", name].numpy().reshape(np.shape(value)), rtol=1e-9, atol=1e-12
+            )
         np.testing.assert_allclose(obs, nxt["observation"].numpy(), atol=1e-6)  # float32 observations
         assert reward == pytest.approx(float(nxt["reward"]), abs=1e-5)
         assert (terminated, truncated) == (False, bool(nxt["truncated"]))
@@ -82,7 +84,7 @@ def test_single_env_follows_the_default_float32_torchrl_env():
     td = ref.reset()
     np.testing.assert_allclose(obs, td["observation"].numpy(), atol=ATOL)
     for a in _actions(5):
-        obs, reward, terminated, truncated, info = env.step(a)
+        obs, reward, _terminated, truncated, info = env.step(a)
         td["action"] = torch.from_numpy(np.clip(a, -1, 1))
         td = ref.step(td)
         nxt = td["next"]
@@ -120,7 +122,7 @@ def test_vector_env_follows_the_torchrl_batched_env_through_autoresets():
     td = ref.reset()
     np.testing.assert_allclose(obs, td["observation"].numpy(), atol=ATOL)
     for k, a in enumerate(_actions(5, 3)):
-        obs, reward, _, truncated, info = vec.step(a)
+        obs, reward, _, truncated, _info = vec.step(a)
         td["action"] = torch.from_numpy(np.clip(a, -1, 1))
         td, root = ref.step_and_maybe_reset(td)
         assert np.array_equal(truncated, td["next", "truncated"].numpy().reshape(3)), k

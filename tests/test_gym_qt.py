@@ -80,7 +80,7 @@ def test_vector_env_follows_the_torchrl_batched_env_through_autoresets():
     np.testing.assert_allclose(obs, td["observation"].numpy(), atol=ATOL)
     ends = 0
     for k, a in enumerate(_actions(60, n, seed=1)):
-        obs, reward, terminated, truncated, info = vec.step(a)
+        obs, reward, _terminated, truncated, info = vec.step(a)
         td["action"] = torch.from_numpy(np.clip(a, -1, 1) * task["dv_max"])
         td, nxt_root = ref.step_and_maybe_reset(td)
         nxt = td["next"]

@@ -6,13 +6,14 @@ both ore bases, keyed by the ore's bitumen volume fraction.
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
 import pytest
 import torch
 
-import psvrl.psv_optimum as psv_optimum
+from psvrl import psv_optimum
 from psvrl.envs.plants.psv import BITUMEN, ore_fractions_by_volume, psv_variant
 from psvrl.psv_metrics import PSV_INTERFACE_LIMITS, PSVPrices
 from psvrl.psv_optimum import main, optimum, oracle_table, ore_bitumen_mass, ore_bitumen_volume
@@ -97,7 +98,7 @@ def test_env_table_matches_the_refined_optimum_off_its_grid_and_rises_with_grade
     assert oracle_table("extended", PSVPrices(), list(table.bitumen_volume)) is table  # memoised
     assert table.bitumen_volume[0] <= 0.7 * NOMINAL_VOLUME and table.bitumen_volume[-1] >= 1.3 * NOMINAL_VOLUME
     best = table.best_setpoint
-    assert all(b > a for a, b in zip(best, best[1:]))  # richer ore -> thicker froth
+    assert all(b > a for a, b in itertools.pairwise(best))  # richer ore -> thicker froth
     assert all(PSV_INTERFACE_LIMITS[0] < x < PSV_INTERFACE_LIMITS[1] for x in best)
     assert all(j > r for j, r in zip(table.objective_best, table.objective_regulated))
     volume = 0.725 * NOMINAL_VOLUME  # between grid points, lean: the stratified draw's side

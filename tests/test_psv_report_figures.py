@@ -10,10 +10,10 @@ import pytest
 import torch
 
 pytest.importorskip("matplotlib")
-import matplotlib.image as mpimg  # noqa: E402
+import matplotlib.image as mpimg
 
-from psvrl import psv_report  # noqa: E402
-from psvrl.envs.plants.psv import PSVParams  # noqa: E402
+from psvrl import psv_report
+from psvrl.envs.plants.psv import PSVParams
 
 
 @pytest.fixture(scope="module")

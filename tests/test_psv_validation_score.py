@@ -16,7 +16,10 @@ def test_fewer_hours_outside_the_constraints_beat_a_higher_return() -> None:
     better = {**within, "episode_return": -1400.0}
     assert psv_validation_score(better) > psv_validation_score(within)
     # sanding before the interface: 0.25 h over 1480 is worse than 12 more hours outside 18.8-28.2 m
-    interface = {"episode_return": -1500.0, "violations": {"interface_low": 12.0, "interface_high": 0.0, "sanding": 0.0}}
+    interface = {
+        "episode_return": -1500.0,
+        "violations": {"interface_low": 12.0, "interface_high": 0.0, "sanding": 0.0},
+    }
     assert psv_validation_score(interface) > psv_validation_score(outside)
     assert get_task("psv_interface").validation_score is psv_validation_score
 

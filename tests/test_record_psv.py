@@ -32,7 +32,9 @@ def recorded(tmp_path_factory: pytest.TempPathFactory):
     csv = folder / "moves.csv"
     csv.write_text(SCHEDULE)
     out = folder / "psv.rrd"
-    cfg = _compose("task=psv_interface", "policy=pi", f"task.episode_hours={HOURS}", f"task.setpoints={csv}", f"out={out}")
+    cfg = _compose(
+        "task=psv_interface", "policy=pi", f"task.episode_hours={HOURS}", f"task.setpoints={csv}", f"out={out}"
+    )
     result = record(cfg)
     return result, read_recording(out)
 
@@ -188,7 +190,8 @@ def test_each_agent_has_its_own_entity_path(tmp_path: Path) -> None:
     for agent in ("interface_agent", "sanding_agent"):
         assert {f"/policy/episode_0/{agent}/action", f"/policy/episode_0/{agent}/reward"} <= rec.entities
     np.testing.assert_array_equal(
-        rec.scalars["/policy/episode_0/sanding_agent/reward"].values, rollout["next", "sanding", "reward"][:, 0].double().numpy()
+        rec.scalars["/policy/episode_0/sanding_agent/reward"].values,
+        rollout["next", "sanding", "reward"][:, 0].double().numpy(),
     )
     assert "sanding agent: reward per hour (eq 4.51)" in rec.views
     alone = tmp_path / "alone.rrd"

@@ -168,7 +168,9 @@ def test_report_of_a_cstr_run_and_recording(tiny_cstr_run: Path, tmp_path: Path)
     table = (out / "metrics.md").read_text()
     assert table.splitlines()[0].endswith("| C_A MSE [mol²/L²] | C_A IAE [mol/L] | T_c variance [K²] | return |")
     # the run's row: the task's metrics of best.pt on the standard schedule (float32 there, float64 here)
-    expected = evaluate(_compose("evaluate", "task=cstr_servo", f"policy={tiny_cstr_run / 'best.pt'}", "task.episode_steps=32"))
+    expected = evaluate(
+        _compose("evaluate", "task=cstr_servo", f"policy={tiny_cstr_run / 'best.pt'}", "task.episode_steps=32")
+    )
     got = result["metrics"][run]["metrics"]["best.pt"]
     for name in ("mse", "iae", "tc_var", "episode_return"):
         assert got[name] == pytest.approx(expected[name], rel=1e-4, abs=1e-9), name
@@ -187,13 +189,19 @@ def test_inputs_of_two_tasks_and_a_missing_oracle_are_refused(
 ) -> None:
     out = f"out={tmp_path / 'r'}"
     _fails(capsys, [str(tiny_recorded_run), str(tiny_cstr_run), out], "a report reads inputs of one task")
-    _fails(capsys, [str(tiny_cstr_run), out, "heldout=1", "oracle=mpc"], "oracle='mpc' is not a baseline of task 'cstr_servo'")
+    _fails(
+        capsys,
+        [str(tiny_cstr_run), out, "heldout=1", "oracle=mpc"],
+        "oracle='mpc' is not a baseline of task 'cstr_servo'",
+    )
     assert not (tmp_path / "r").exists()
 
 
 def test_a_recording_of_a_task_without_series_metrics_is_named(tmp_path: Path, capsys) -> None:
     """The PSV's recording holds hourly samples only: the report asks for its run directory instead."""
-    rec = record(_compose("record", "task=psv_interface", "policy=pi", "task.episode_hours=4", f"out={tmp_path / 'psv.rrd'}"))
+    rec = record(
+        _compose("record", "task=psv_interface", "policy=pi", "task.episode_hours=4", f"out={tmp_path / 'psv.rrd'}")
+    )
     _fails(capsys, [str(rec["path"]), f"out={tmp_path / 'r'}"], "task 'psv_interface' measures no recorded series")
     assert not (tmp_path / "r").exists()
 

@@ -37,7 +37,7 @@ def test_adapter_reports_ends_as_sb3_expects_and_trains():
     obs = venv.reset()
     assert obs.shape == (3, 12) and obs.dtype == np.float32
     for step in range(1, 5):
-        obs, reward, dones, infos = venv.step(np.zeros((3, 2), np.float32))
+        obs, _reward, dones, infos = venv.step(np.zeros((3, 2), np.float32))
     assert dones.all() and step == 4
     for info in infos:
         assert info["TimeLimit.truncated"] and info["terminal_observation"].shape == (12,)

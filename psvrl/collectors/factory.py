@@ -86,7 +86,6 @@ def _make_ray_collector(collector: Any, env_fns: list[Callable[..., Any]], polic
     return ray_collector
 
 
-
 def make_collector(
     collector: Any,
     make_env: Callable[..., Any],
@@ -126,7 +125,12 @@ def make_collector(
             f"envs_per_worker = {envs_total} (every env copy steps the same number of times)"
         )
     # The policies here need no extra env transforms: opt out of torchrl 0.15's auto-registration.
-    common = dict(frames_per_batch=frames, total_frames=total, trust_policy=True, auto_register_policy_transforms=False)
+    common = {
+        "frames_per_batch": frames,
+        "total_frames": total,
+        "trust_policy": True,
+        "auto_register_policy_transforms": False,
+    }
     if kind == "single":
         env_fn = functools.partial(make_env, num_envs=per_worker, seed=seed)
         return Collector(env_fn, policy, **common)

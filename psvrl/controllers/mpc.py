@@ -107,8 +107,16 @@ def check_options(options: Any) -> MPCConfig:
             problems.append(f"mpc.{name}={value!r} must be a finite number >= 0")
     if isinstance(cfg.track_weight, (int, float)) and cfg.track_weight == 0:
         problems.append("mpc.track_weight=0 would leave nothing to track; allowed: a number > 0")
-    weights = list(cfg.tank_weights) if isinstance(cfg.tank_weights, (list, tuple)) or hasattr(cfg.tank_weights, "__len__") else None
-    if not (weights and len(weights) == 2 and all(isinstance(w, (int, float)) and math.isfinite(w) and w > 0 for w in weights)):
+    weights = (
+        list(cfg.tank_weights)
+        if isinstance(cfg.tank_weights, (list, tuple)) or hasattr(cfg.tank_weights, "__len__")
+        else None
+    )
+    if not (
+        weights
+        and len(weights) == 2
+        and all(isinstance(w, (int, float)) and math.isfinite(w) and w > 0 for w in weights)
+    ):
         problems.append(f"mpc.tank_weights={cfg.tank_weights!r} must be two finite numbers > 0 (h1, h2)")
     else:
         cfg.tank_weights = [float(w) for w in weights]
@@ -164,9 +172,7 @@ def _model_step(ca, h, v, w, plant, dt: float, substeps: int):
         chord = level / math.sqrt(SQRT_FLOOR) * (1.5 - 0.5 * level / SQRT_FLOOR)
         root = ca.if_else(level >= SQRT_FLOOR, ca.sqrt(ca.fmax(level, SQRT_FLOOR)), chord)
         outflow = hole * ca.sqrt(two_g) * root
-        inflow = ca.vertcat(
-            gain[0] * v[0] + outflow[2], gain[1] * v[1] + outflow[3], gain[2] * v[1], gain[3] * v[0]
-        )
+        inflow = ca.vertcat(gain[0] * v[0] + outflow[2], gain[1] * v[1] + outflow[3], gain[2] * v[1], gain[3] * v[0])
         h = h + (inflow - outflow) / area * h_dt
         if i == substeps - 1:
             h = h + w
@@ -390,7 +396,11 @@ class MPCPolicy(TensorDictModuleBase):
         state["h_prev"] = h_meas
         if ok:
             x = np.asarray(sol["x"]).reshape(-1)
-            state["x"], state["lam_x"], state["lam_g"] = x, np.asarray(sol["lam_x"]).reshape(-1), np.asarray(sol["lam_g"]).reshape(-1)
+            state["x"], state["lam_x"], state["lam_g"] = (
+                x,
+                np.asarray(sol["lam_x"]).reshape(-1),
+                np.asarray(sol["lam_g"]).reshape(-1),
+            )
             plan = x[: 2 * n].reshape(n, 2)
             state["plan"] = plan[1:]
             move = plan[0] - v

@@ -91,7 +91,9 @@ class PSVPIGains:
             if not getattr(self, name) > 0:
                 raise ValueError(f"PSVPIGains.{name}={getattr(self, name)!r} must be > 0")
         if not 0 <= self.interface_setpoint_weight <= 1:
-            raise ValueError(f"PSVPIGains.interface_setpoint_weight={self.interface_setpoint_weight!r} must lie in [0, 1]")
+            raise ValueError(
+                f"PSVPIGains.interface_setpoint_weight={self.interface_setpoint_weight!r} must lie in [0, 1]"
+            )
         if not 0 < self.bound < 1:
             raise ValueError(f"PSVPIGains.bound={self.bound!r} must lie in (0, 1)")
         if self.density_mode not in ("limit", "regulate"):
@@ -179,7 +181,9 @@ class PSVPIController:
         f_t = self.tailings_flow(e_d, prev_d, tailings_flow) if density_loop else tailings_flow
         return f_m, f_t, PSVPIState(interface_level, interface_setpoint, e_d, torch.ones_like(memory.started))
 
-    def tailings_flow(self, error: torch.Tensor, previous_error: torch.Tensor, tailings_flow: torch.Tensor) -> torch.Tensor:
+    def tailings_flow(
+        self, error: torch.Tensor, previous_error: torch.Tensor, tailings_flow: torch.Tensor
+    ) -> torch.Tensor:
         """The density loop alone: new F_t from the density error ``rho_t - rho_SP`` and the previous one."""
         g = self.gains
         d_ft = g.density_kp * ((error - previous_error) + self.dt_hours / g.density_ti * error)
@@ -240,7 +244,7 @@ def closed_loop(
     if controller is None:
         f_bar = float(inputs.middlings_flow.flatten()[0]) if nominal_middlings_flow is None else nominal_middlings_flow
         controller = PSVPIController(f_bar, params.tailings_flow)
-    steps = int(round(SECONDS_PER_HOUR / dt))
+    steps = round(SECONDS_PER_HOUR / dt)
     memory = controller.reset(state.froth_volume)
     cols: dict[str, list[torch.Tensor]] = {k: [] for k in ClosedLoopTrace._fields[:8]}
     rr_minutes, bitumen = [], []

@@ -22,9 +22,7 @@ __all__ = ["evaluate_gains", "tune_pi"]
 
 
 @torch.no_grad()
-def evaluate_gains(
-    task: QTTaskConfig, gains: list[PIGains], schedules: torch.Tensor
-) -> torch.Tensor:
+def evaluate_gains(task: QTTaskConfig, gains: list[PIGains], schedules: torch.Tensor) -> torch.Tensor:
     """MSE ``[len(gains), 2]`` of each gain set, averaged over ``schedules [K, steps, 2]``."""
     g, k = len(gains), schedules.shape[0]
     env = make_qt_env(task, num_envs=g * k, setpoints="standard")
@@ -32,7 +30,9 @@ def evaluate_gains(
     base._fixed_schedule = schedules.repeat(g, 1, 1).to(base.device)
     policy = PIPolicy(gains[0], dt=base.dt, dv_max=base.dv_max)
     policy.kp = torch.tensor([[x.kp1, x.kp2] for x in gains]).repeat_interleave(k, 0)
-    policy.ki = torch.tensor([[x.kp1 * base.dt / x.ti1, x.kp2 * base.dt / x.ti2] for x in gains]).repeat_interleave(k, 0)
+    policy.ki = torch.tensor([[x.kp1 * base.dt / x.ti1, x.kp2 * base.dt / x.ti2] for x in gains]).repeat_interleave(
+        k, 0
+    )
     policy.crossed = torch.tensor([[x.crossed] for x in gains]).repeat_interleave(k, 0)
     td = base.reset()
     previous = td["setpoint", "h"] - td["measurement", "h"][..., :2]

@@ -65,7 +65,9 @@ OBSERVATIONS: dict[str, list] = {
         ("estimate", "disturbance"),
     ],
 }
-DISTURBANCE_SCALE = 0.05  # cm a step: the estimate's scale in the observation (about 0.04-0.07 under the held-out shift)
+DISTURBANCE_SCALE = (
+    0.05  # cm a step: the estimate's scale in the observation (about 0.04-0.07 under the held-out shift)
+)
 
 
 # What the critic sees (``task.critic_observation``): the actor's observation, or that plus
@@ -172,14 +174,18 @@ def make_qt_env(
         height = params.tank_height
         extra += [
             SchedulePreview(loc=height / 2, scale=height / 4),
-            CatTensors(in_keys=["observation", ("critic", "preview")], out_key="critic_observation", del_keys=False, sort=False),
+            CatTensors(
+                in_keys=["observation", ("critic", "preview")], out_key="critic_observation", del_keys=False, sort=False
+            ),
         ]
     observer = []  # the disturbance estimate, on the controller's model (not the env's plant)
     if ("estimate", "disturbance") in OBSERVATIONS[task["observation"]]:
         model = plant_params({"plant": task["model_plant"]}) if task.get("model_plant") else params
         # the gain of the MPC's default estimator: what the policy sees is the default MPC's estimate
         gain = MPCConfig().estimator_gain
-        observer.append(DisturbanceEstimate(model.to_tensordict(), dt=float(task["dt"]), substeps=int(task["substeps"]), gain=gain))
+        observer.append(
+            DisturbanceEstimate(model.to_tensordict(), dt=float(task["dt"]), substeps=int(task["substeps"]), gain=gain)
+        )
     reward = task.get("reward", "thesis")
     if reward not in REWARDS:
         raise ValueError(f"task.reward={reward!r}; allowed: {list(REWARDS)}")

@@ -243,7 +243,9 @@ class HierarchicalEnv(EnvBase):
         self.trace = bool(trace)
         self._low_actions = {_key(k) for k in low_env.full_action_spec.keys(True, True)}
         # a step's rewards and flags (every agent group's), not part of the low state
-        self._flags = tuple(dict.fromkeys([*_FLAGS, *(_key(k) for k in low_env.reward_keys), *(_key(k) for k in low_env.done_keys)]))
+        self._flags = tuple(
+            dict.fromkeys([*_FLAGS, *(_key(k) for k in low_env.reward_keys), *(_key(k) for k in low_env.done_keys)])
+        )
         self._make_specs()
 
     @property
@@ -271,7 +273,9 @@ class HierarchicalEnv(EnvBase):
         self.action_spec = self.command.action_spec(shape, dev, dtype)
         self.reward_spec = Unbounded(shape=(*shape, 1), dtype=dtype, device=dev)
         bool_spec = Categorical(2, shape=(*shape, 1), dtype=torch.bool, device=dev)
-        self.done_spec = Composite(done=bool_spec, terminated=bool_spec.clone(), truncated=bool_spec.clone(), shape=shape)
+        self.done_spec = Composite(
+            done=bool_spec, terminated=bool_spec.clone(), truncated=bool_spec.clone(), shape=shape
+        )
 
     # ---------------------------------------------------------------- helpers
     def _done(self, low_next: TensorDictBase) -> dict:
@@ -357,5 +361,7 @@ def low_steps(rollout: TensorDictBase) -> TensorDictBase:
     """The low-level steps of a rollout of a ``trace=True`` hierarchical env, ``[*B, T * steps]``."""
     block = rollout.get(("next", LOW_STEPS), None)
     if block is None:
-        raise ValueError("low_steps: the rollout has no ('next', 'low_steps'): build the HierarchicalEnv with trace=True")
+        raise ValueError(
+            "low_steps: the rollout has no ('next', 'low_steps'): build the HierarchicalEnv with trace=True"
+        )
     return block.reshape(*block.shape[:-2], block.shape[-2] * block.shape[-1])

@@ -263,7 +263,10 @@ class PSVPlantEnv(EnvBase):
         self.setpoint_range, self.setpoint_move_max = (low, high), setpoint_move_max
         self.initial = initial
         self.density_setpoint = float(density_setpoint)
-        self._ore_flow, self._flood_flow = float(self.plant.ore_flow), float(self.plant.flood_flow)  # properties, read every step
+        self._ore_flow, self._flood_flow = (
+            float(self.plant.ore_flow),
+            float(self.plant.flood_flow),
+        )  # properties, read every step
 
         p = self.plant
         if plant_copies is None:
@@ -277,7 +280,10 @@ class PSVPlantEnv(EnvBase):
         self.nominal_tailings_flow = p.tailings_flow
         f_m_bar = self.nominal_middlings_flow
         self.middlings_bounds = ((1 - middlings_bound) * f_m_bar, (1 + middlings_bound) * f_m_bar)  # eq 4.33
-        self.tailings_bounds = ((1 - tailings_bound) * p.tailings_flow, (1 + tailings_bound) * p.tailings_flow)  # eq 4.49
+        self.tailings_bounds = (
+            (1 - tailings_bound) * p.tailings_flow,
+            (1 + tailings_bound) * p.tailings_flow,
+        )  # eq 4.49
         self._nominal_state = PSVState(*(x.to(self.device, dtype) for x in nominal_state))
 
         self._generator = torch.Generator()
@@ -348,7 +354,6 @@ class PSVPlantEnv(EnvBase):
         if not bool(torch.isfinite(values).all()):
             raise ValueError("PSVPlantEnv: schedule values must be finite")
         return values.to(self.device, self.dtype_).expand(*self.batch_size, hours).clone()
-
 
     @property
     def episode_steps(self) -> int:

@@ -71,9 +71,9 @@ __all__ = [
     "make_psv_hour_env",
     "make_psv_train_env",
     "make_psv_validation_env",
+    "psv_expert",
     "psv_hour_transforms",
     "psv_observation_norm",
-    "psv_expert",
     "psv_pi_gains",
     "psv_plant_params",
     "psv_spread_params",
@@ -153,7 +153,9 @@ def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int) -> list
                 f = 1.0 + spread * (2.0 * torch.rand(len(value), generator=gen, dtype=torch.float64) - 1.0)
                 changes[name] = tuple(v * float(x) for v, x in zip(value, f))
             else:
-                changes[name] = value * (1.0 + spread * (2.0 * float(torch.rand((), generator=gen, dtype=torch.float64)) - 1.0))
+                changes[name] = value * (
+                    1.0 + spread * (2.0 * float(torch.rand((), generator=gen, dtype=torch.float64)) - 1.0)
+                )
         plants.append(base.replace(**changes))
     return plants
 
@@ -461,10 +463,23 @@ def psv_hour_transforms(
         MultiRateHold(steps, PSV_HOUR_AGGREGATES),
         FeedCut(steps),
         density_loop,
-        IncrementalAction("action", ("command", "F_m"), ("plant", "F_m"), scale=action_flow, low=base.middlings_bounds[0], high=base.middlings_bounds[1]),
+        IncrementalAction(
+            "action",
+            ("command", "F_m"),
+            ("plant", "F_m"),
+            scale=action_flow,
+            low=base.middlings_bounds[0],
+            high=base.middlings_bounds[1],
+        ),
         StepChange([(m, "interface")], [(m, "interface_change")]),
         RecoveryWindow(),
-        TrackingError(("setpoint", "interface"), (m, "interface"), ("setpoint", "interface_error"), components=None, measured_minus_setpoint=True),
+        TrackingError(
+            ("setpoint", "interface"),
+            (m, "interface"),
+            ("setpoint", "interface_error"),
+            components=None,
+            measured_minus_setpoint=True,
+        ),
         ControllerInLoop(
             PSVInterfaceExpert(gains, base.plant.thesis_level_per_metre, action_flow),
             when="after_step",

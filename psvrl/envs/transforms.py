@@ -302,8 +302,8 @@ class MultiRateHold(Transform):
 
     @staticmethod
     def _fold_done(done: dict, values) -> None:
-        for key in done:
-            done[key] = done[key] | values[key]
+        for key, flag in done.items():
+            done[key] = flag | values[key]
 
     def _parent_block(self, held: dict, next_tensordict: TensorDictBase, acc: dict, done: dict) -> TensorDictBase:
         parent = self.parent

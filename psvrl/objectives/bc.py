@@ -63,7 +63,13 @@ class BehaviourCloningLoss(LossModule):
     out_keys = ["loss_bc", "bc_weight"]
 
     def __init__(
-        self, actor: nn.Module, *, weight: float = 1.0, schedule: str = "constant", decay_frames: int = 0, loss: str = "nll"
+        self,
+        actor: nn.Module,
+        *,
+        weight: float = 1.0,
+        schedule: str = "constant",
+        decay_frames: int = 0,
+        loss: str = "nll",
     ) -> None:
         super().__init__()
         if loss not in BC_LOSSES:

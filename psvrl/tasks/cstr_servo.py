@@ -198,7 +198,7 @@ class CSTREnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         shape = self.batch_size
         mask = torch.ones(shape, dtype=torch.bool)
-        if tensordict is not None and "_reset" in tensordict:
+        if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(shape)
         n = int(mask.sum()) if shape else 1
         if self._fixed_schedule is not None:
@@ -483,7 +483,9 @@ CSTR_COMPARISON = ComparisonSpec(columns=_CSTR_COLUMNS, outputs=(TrackedOutput("
 CSTR_REPORT = ReportSpec(
     columns=_CSTR_COLUMNS, series_metrics=cstr_series_metrics, grid_columns=3, time_unit=("min", 60.0)
 )
-CSTR_COHORT = CohortSpec(summary=(Column("C_A MSE [mol²/L²]", ("mse",), ".2e"),), summary_what="C_A MSE")  # no published cohort study
+CSTR_COHORT = CohortSpec(
+    summary=(Column("C_A MSE [mol²/L²]", ("mse",), ".2e"),), summary_what="C_A MSE"
+)  # no published cohort study
 
 
 register_task(

@@ -103,9 +103,7 @@ SUPERVISOR_AGGREGATES = {
 _EXTRA = ("recovery_rate", "recovery_rate_corrected", "rr_setpoint", "rr_error", "economic", "economic_gain",
           "economic_corrected", "economic_gain_corrected", "setpoint", "interface", "setpoint_move",
           "negative_move")  # fmt: skip
-_HIERARCHY_ONLY = {f for f in PSVHierarchyConfig.__dataclass_fields__} - set(
-    PSVTaskConfig.__dataclass_fields__
-)
+_HIERARCHY_ONLY = {f for f in PSVHierarchyConfig.__dataclass_fields__} - set(PSVTaskConfig.__dataclass_fields__)
 
 
 def _task(task: Any) -> dict:
@@ -128,7 +126,12 @@ def _task(task: Any) -> dict:
         raise ValueError(f"task.setpoint_move={move!r} must be a number in (0, half the setpoint range]")
     for key in ("move_penalty", "limit_penalty"):
         penalty = task[key]
-        if not (isinstance(penalty, (int, float)) and not isinstance(penalty, bool) and math.isfinite(penalty) and penalty >= 0):
+        if not (
+            isinstance(penalty, (int, float))
+            and not isinstance(penalty, bool)
+            and math.isfinite(penalty)
+            and penalty >= 0
+        ):
             raise ValueError(f"task.{key}={penalty!r} must be a finite number >= 0")
     return task
 
@@ -181,7 +184,9 @@ def _low_policy(task: Mapping, low_env: Any) -> TensorDictModuleBase:
         checkpoint = load_task_checkpoint(task["interface_policy"], "psv_interface", what="task.interface_policy")
         modules.append(group_actor_from_checkpoint(checkpoint, "agent", low_env))
     if task["sanding_policy"] != "pi":
-        checkpoint = load_task_checkpoint(_sanding_spec(task["sanding_policy"]), "psv_interface", what="task.sanding_policy")
+        checkpoint = load_task_checkpoint(
+            _sanding_spec(task["sanding_policy"]), "psv_interface", what="task.sanding_policy"
+        )
         modules.append(group_actor_from_checkpoint(checkpoint, "psv_sanding", low_env))
     return compose_policy(modules).eval()
 
@@ -206,9 +211,12 @@ def _observe(rr_setpoint: float, j_ref: float, steps: int):
             # the froth held back (or drained) over the block, valued as if it had overflowed
             bitumen_held, water_solids_held = _froth_holdup(low)
             bitumen_before, water_solids_before = _froth_holdup(step_input.get("low"))
-            corrected_economic = economic_rate(
-                b_froth + bitumen_held - bitumen_before, water_solids + water_solids_held - water_solids_before
-            ) / steps
+            corrected_economic = (
+                economic_rate(
+                    b_froth + bitumen_held - bitumen_before, water_solids + water_solids_held - water_solids_before
+                )
+                / steps
+            )
         values = {
             "recovery_rate": rr,
             "recovery_rate_corrected": corrected,
@@ -303,7 +311,9 @@ def make_psv_hierarchy_env(
     task = _task(task)
     spec = setpoints or task["setpoints"]
     if spec not in ("held", "standard", "random"):
-        raise ValueError(f"task.setpoints={spec!r}: in psv_hierarchy the supervisor sets the interface setpoint (allowed: 'held')")
+        raise ValueError(
+            f"task.setpoints={spec!r}: in psv_hierarchy the supervisor sets the interface setpoint (allowed: 'held')"
+        )
     low_task = _low_task(task)
     low_env = make_psv_env(low_task, num_envs=num_envs, seed=seed, setpoints="held", device=device, role=role)
     steps = int(task["supervisor_hours"])
@@ -317,9 +327,11 @@ def make_psv_hierarchy_env(
         observe=_observe(rr_setpoint, j_ref, steps),
         extra_observation={(_S, k): Unbounded(shape=(1,)) for k in _EXTRA},
         reward=_reward(
-            task["reward"], float(task["move_penalty"]), float(task["limit_penalty"]),
+            task["reward"],
+            float(task["move_penalty"]),
+            float(task["limit_penalty"]),
             (float(task["setpoint_low"]), float(task["setpoint_high"])),
-        ),  # fmt: skip
+        ),
         trace=trace,
     )
     ore_nominal = float(low_env.base_env.plant.ore_volume_fractions[0])
@@ -394,8 +406,10 @@ def format_psv_hierarchy_table(result: dict) -> str:
         ("correlation of lab sample and setpoint", f"{s['ore_tracking']:.3f}"),
         ("RR over 2 h windows, raw / inventory-corrected", f"{s['rr_window_mean']:.4f} / {s['rr_corrected_mean']:.4f}"),
         ("economic objective, inventory-corrected [$/h]", f"{s['economic_corrected_mean']:.1f}"),
-        ("economic gain over regulated steady, raw / inventory-corrected [%]",
-         f"{s['economic_gain_mean']:+.2f} / {s['economic_gain_corrected_mean']:+.2f}"),
+        (
+            "economic gain over regulated steady, raw / inventory-corrected [%]",
+            f"{s['economic_gain_mean']:+.2f} / {s['economic_gain_corrected_mean']:+.2f}",
+        ),
         ("supervisor return", f"{s['episode_return']:.2f}"),
     ]
     lines = ["| supervisor | value |", "|---|---|", *(f"| {a} | {b} |" for a, b in rows)]
@@ -438,7 +452,11 @@ def _fixed_setpoint(task: Mapping, value: Any) -> float:
 
 def _regulated(task: Mapping, env: Any, options: Any = None) -> tuple:
     task = _task(task)
-    return env, SetpointTarget(REGULATED_SETPOINT, _command(task)), {"policy": "regulated", "setpoint": REGULATED_SETPOINT}
+    return (
+        env,
+        SetpointTarget(REGULATED_SETPOINT, _command(task)),
+        {"policy": "regulated", "setpoint": REGULATED_SETPOINT},
+    )
 
 
 def _fixed(task: Mapping, env: Any, options: Any = None) -> tuple:
@@ -477,7 +495,9 @@ def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> tuple[fl
     return best, scores
 
 
-def best_fixed_setpoint(task: Any, seed: int = BEST_FIXED_SEED, points: int = 21, copies: int = 8) -> tuple[float, list]:
+def best_fixed_setpoint(
+    task: Any, seed: int = BEST_FIXED_SEED, points: int = 21, copies: int = 8
+) -> tuple[float, list]:
     """The fixed setpoint (m) best on the training ore: a sweep of ``points`` setpoints over the
     range, each over ``copies`` training episodes of the same ore (seed ``seed``; episodes of
     ``task.train_episode_hours``, or the task's default 100 h, whatever an evaluation's length), scored by the
@@ -511,8 +531,10 @@ def _hierarchy_summary(rollout: TensorDictBase) -> dict:
 
 def _hierarchy_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:
     lines = [
-        "| supervisor | setpoint mean [m] | RR (2 h windows) raw / corrected | economic gain, corrected [%] | "
-        "h interface outside 18.8–28.2 m | h over 1480 kg/m³ | return |",
+        (
+            "| supervisor | setpoint mean [m] | RR (2 h windows) raw / corrected | economic gain, corrected [%] | "
+            "h interface outside 18.8–28.2 m | h over 1480 kg/m³ | return |"
+        ),
         "|---|---|---|---|---|---|---|",
     ]
     for agent, m in metrics.items():
@@ -533,7 +555,9 @@ def _recording() -> Any:
         Series("supervisor/action", ("action",), 0, "input", "supervisor action", step_after=True),
         Series("supervisor/reward", ("reward",), 0, "outcome", "supervisor reward"),
         Series("supervisor/rr_window", (_S, "recovery_rate"), 0, "state", "RR over 2 h"),
-        Series("supervisor/rr_corrected", (_S, "recovery_rate_corrected"), 0, "state", "RR inventory-corrected", shade=1),
+        Series(
+            "supervisor/rr_corrected", (_S, "recovery_rate_corrected"), 0, "state", "RR inventory-corrected", shade=1
+        ),
         Series("supervisor/economic_gain", (_S, "economic_gain_corrected"), 0, "state", "economic gain (corrected) %"),
         Series("ore/lab_sample", (_S, "ore_sample"), 0, "state", "lab sample: ore bitumen", shared=True),
         # the plant and the low-level agents at the end of each block
@@ -542,11 +566,27 @@ def _recording() -> Any:
         Series("flow/F_m", (low, "plant", "F_m"), 0, "state", "F_m"),
         Series("flow/F_t", (low, "plant", "F_t"), 0, "state", "F_t"),
         # each low-level hour of a block: the interface agent's moves (hour 1 and hour 2)
-        Series("interface_agent/move_hour_1", (LOW_STEPS_KEY, "action"), 0, "outcome", "ΔF_m, 1st hour", step_after=True),
-        Series("interface_agent/move_hour_2", (LOW_STEPS_KEY, "action"), 1, "outcome", "ΔF_m, 2nd hour",
-               step_after=True, shade=1),  # fmt: skip
-        Series("sanding_agent/move_hour_1", (LOW_STEPS_KEY, "sanding", "action"), 0, "outcome", "ΔF_t, 1st hour",
-               step_after=True, optional=True),  # fmt: skip
+        Series(
+            "interface_agent/move_hour_1", (LOW_STEPS_KEY, "action"), 0, "outcome", "ΔF_m, 1st hour", step_after=True
+        ),
+        Series(
+            "interface_agent/move_hour_2",
+            (LOW_STEPS_KEY, "action"),
+            1,
+            "outcome",
+            "ΔF_m, 2nd hour",
+            step_after=True,
+            shade=1,
+        ),
+        Series(
+            "sanding_agent/move_hour_1",
+            (LOW_STEPS_KEY, "sanding", "action"),
+            0,
+            "outcome",
+            "ΔF_t, 1st hour",
+            step_after=True,
+            optional=True,
+        ),
     )
     return RecordingSpec(
         task="psv_hierarchy",
@@ -559,8 +599,11 @@ def _recording() -> Any:
         columns=(
             (  # figure 4.11: recovery, interface (and setpoint), middlings flow
                 Plot("recovery rate over 2 h (figure 4.11a)", ("supervisor/rr_window", "supervisor/rr_corrected")),
-                Plot("interface and setpoint [m] (figure 4.11b)", ("supervisor/setpoint", "interface"),
-                     ("interface_low", "interface_high")),  # fmt: skip
+                Plot(
+                    "interface and setpoint [m] (figure 4.11b)",
+                    ("supervisor/setpoint", "interface"),
+                    ("interface_low", "interface_high"),
+                ),
                 Plot("F_m, middlings [m³/s] (figure 4.11c)", ("flow/F_m",)),
                 Plot("ore: the 2-hourly lab sample", ("ore/lab_sample",)),
             ),
@@ -568,7 +611,10 @@ def _recording() -> Any:
                 Plot("supervisor action", ("supervisor/action",)),
                 Plot("supervisor reward", ("supervisor/reward",)),
                 Plot("economic gain over regulated, inventory-corrected [%]", ("supervisor/economic_gain",)),
-                Plot("interface agent: moves in the block's hours", ("interface_agent/move_hour_1", "interface_agent/move_hour_2")),
+                Plot(
+                    "interface agent: moves in the block's hours",
+                    ("interface_agent/move_hour_1", "interface_agent/move_hour_2"),
+                ),
                 Plot("tailings density [kg/m³]", ("tailings_density",), ("sanding",)),
                 Plot("sanding agent: move", ("sanding_agent/move_hour_1",)),
             ),
@@ -614,6 +660,7 @@ def _comparison() -> Any:
 
     return ComparisonSpec(columns=_columns(), outputs=())
 
+
 def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
     """The steady-state optimum of the present ore, re-solved every supervisory step.
 
@@ -649,11 +696,22 @@ register_task(
         make_env=make_psv_hierarchy_env,
         metrics=psv_hierarchy_metrics,
         format_table=format_psv_hierarchy_table,
-        summary_keys=("supervisor", "rr_mean", "rr_inventory_corrected", "economic_mean", "violations", "episode_return"),
+        summary_keys=(
+            "supervisor",
+            "rr_mean",
+            "rr_inventory_corrected",
+            "economic_mean",
+            "violations",
+            "episode_return",
+        ),
         # pi: the conventional scheme, the regulated interface (the same as regulated; every task has a pi)
         baselines={
-            "regulated": _regulated, "pi": _regulated, "fixed": _fixed, "best_fixed": _best_fixed_policy, "oracle": _oracle,
-        },  # fmt: skip
+            "regulated": _regulated,
+            "pi": _regulated,
+            "fixed": _fixed,
+            "best_fixed": _best_fixed_policy,
+            "oracle": _oracle,
+        },
         actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},
         recording=_recording(),
         report=_report(),
@@ -668,6 +726,11 @@ register_task(
         train_env=make_psv_hierarchy_train_env,
         validation_env=make_psv_hierarchy_validation_env,
         # the supervisor's networks: §4.4.1's sizes with the move head (docs/psv_model.md, "The hierarchy")
-        train_overrides={"model": "psv_supervisor", "algo": "supervisor", "collector": "psv_supervisor", "eval_every": "16"},
+        train_overrides={
+            "model": "psv_supervisor",
+            "algo": "supervisor",
+            "collector": "psv_supervisor",
+            "eval_every": "16",
+        },
     )
 )

@@ -43,7 +43,9 @@ class PSVHierarchyConfig(PSVTaskConfig):
     move_penalty: float = 0.5  # economic reward: - this x |dI_SP| (m), eq 4.44's weight
     # economic reward: - this x (m by which the block's interface left 18.8-28.2 m + (rho_t - 1480) / 20 kg/m^3)
     limit_penalty: float = 10.0
-    supervisor_observation: str = "lab"  # thesis (eq 4.38: RR, RR_SP) | lab (+ the lab sample, the setpoint, the interface)
+    supervisor_observation: str = (
+        "lab"  # thesis (eq 4.38: RR, RR_SP) | lab (+ the lab sample, the setpoint, the interface)
+    )
     supervisor_critic: str = "actor"  # actor | thesis (eqs 4.42-4.43: dRR, -dI_SP)
     # the low-level policies: the interface PI (pi), the shipped interface agent (pretrained) or a
     # psv_interface checkpoint (PATH); the sanding PI in the env (pi), the shipped sanding agent

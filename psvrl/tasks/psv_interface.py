@@ -69,6 +69,8 @@ def _pi(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
 
 # ---------------------------------------------------------------------- agent groups
 SANDING_GROUP_ACTION = ("sanding", "action")
+
+
 # the sanding agent (§4.3.5 "Sanding Prevention", §4.4.4): actor input eq 4.45 (+ the held F_t and
 # the density change, task.sanding.observation), its critic reads the same, reward eq 4.51;
 # the done entries are the env's (one episode clock for both agents)
@@ -183,9 +185,11 @@ def _psv_summary(rollout: Any) -> dict:
 def _psv_markdown(metrics: Mapping[str, Mapping], labels: Mapping[str, str]) -> str:
     """The ``/summary`` table of :func:`_psv_summary` results, one row per agent."""
     lines = [
-        "| controller | mean abs interface error [m] | max tailings density [kg/m³] | mean recovery rate | "
-        f"h outside {PSV_ENVELOPE['interface_low']:g}–{PSV_ENVELOPE['interface_high']:g} m | "
-        f"h over {PSV_SANDING_THRESHOLD:g} kg/m³ | h outside envelope | return |",
+        (
+            "| controller | mean abs interface error [m] | max tailings density [kg/m³] | mean recovery rate | "
+            f"h outside {PSV_ENVELOPE['interface_low']:g}–{PSV_ENVELOPE['interface_high']:g} m | "
+            f"h over {PSV_SANDING_THRESHOLD:g} kg/m³ | h outside envelope | return |"
+        ),
         "|---|---|---|---|---|---|---|---|",
     ]
     for agent, m in metrics.items():
@@ -260,7 +264,9 @@ def _psv_log_vessel(rec: Any, entity: str, episode: Any, task: Mapping[str, Any]
     strips[:, 0, 0], strips[:, 1, 0], strips[:, :, 1] = -1.0, w + 1.0, y[:, None]
     rec.log(f"{entity}/setpoint", rr.LineStrips2D.from_fields(colors=[SHARED_COLOR], radii=[0.08]), static=True)
     rec.send_columns(
-        f"{entity}/setpoint", indexes=indexes, columns=rr.LineStrips2D.columns(strips=list(strips)).partition([1] * steps)
+        f"{entity}/setpoint",
+        indexes=indexes,
+        columns=rr.LineStrips2D.columns(strips=list(strips)).partition([1] * steps),
     )
 
 
@@ -287,17 +293,33 @@ PSV_RECORDING = RecordingSpec(
         Series("interface_agent/action", ("action",), 0, "input", "ΔF_m (normalised)", step_after=True),
         Series("interface_agent/reward", ("reward",), 0, "outcome", "interface reward"),
         Series(
-            "sanding_agent/action", SANDING_GROUP_ACTION, 0, "input", "ΔF_t (normalised)", step_after=True, optional=True
+            "sanding_agent/action",
+            SANDING_GROUP_ACTION,
+            0,
+            "input",
+            "ΔF_t (normalised)",
+            step_after=True,
+            optional=True,
         ),
         Series("sanding_agent/reward", ("sanding", "reward"), 0, "outcome", "sanding reward (eq 4.51)", optional=True),
         Series(
-            "setpoint/interface", ("setpoint", "interface"), 0, "input", "interface setpoint",
-            shared=True, step_after=True,
-        ),  # fmt: skip
+            "setpoint/interface",
+            ("setpoint", "interface"),
+            0,
+            "input",
+            "interface setpoint",
+            shared=True,
+            step_after=True,
+        ),
         Series(
-            "setpoint/tailings_density", ("setpoint", "tailings_density"), 0, "input", "density setpoint",
-            shared=True, step_after=True,
-        ),  # fmt: skip
+            "setpoint/tailings_density",
+            ("setpoint", "tailings_density"),
+            0,
+            "input",
+            "density setpoint",
+            shared=True,
+            step_after=True,
+        ),
         Series("ore/bitumen", ("measurement", "ore_bitumen"), 0, "state", "ore bitumen fraction", shared=True),
     ),
     constraints=(
@@ -305,10 +327,14 @@ PSV_RECORDING = RecordingSpec(
         Constraint("interface_high", "interface high limit", lambda task: PSV_ENVELOPE["interface_high"]),
         Constraint("sanding", "sanding threshold", lambda task: PSV_SANDING_THRESHOLD),
         Constraint(
-            "F_m_min", "F_m −20 % (eq 4.33)", lambda task: (1 - float(task["middlings_bound"])) * _psv_middlings_flow(task)
+            "F_m_min",
+            "F_m −20 % (eq 4.33)",
+            lambda task: (1 - float(task["middlings_bound"])) * _psv_middlings_flow(task),
         ),
         Constraint(
-            "F_m_max", "F_m +20 % (eq 4.33)", lambda task: (1 + float(task["middlings_bound"])) * _psv_middlings_flow(task)
+            "F_m_max",
+            "F_m +20 % (eq 4.33)",
+            lambda task: (1 + float(task["middlings_bound"])) * _psv_middlings_flow(task),
         ),
         Constraint(
             "F_t_min", "F_t −20 % (eq 4.49)", lambda task: (1 - _psv_tailings_bound()) * _psv_params(task).tailings_flow
@@ -319,7 +345,11 @@ PSV_RECORDING = RecordingSpec(
     ),
     columns=(
         (  # figures 4.9-4.12: interface against its setpoint, tailings density, recovery rate
-            Plot("interface against setpoint [m]", ("setpoint/interface", "interface"), ("interface_low", "interface_high")),
+            Plot(
+                "interface against setpoint [m]",
+                ("setpoint/interface", "interface"),
+                ("interface_low", "interface_high"),
+            ),
             Plot("tailings density [kg/m³]", ("setpoint/tailings_density", "tailings_density"), ("sanding",)),
             Plot("recovery rate (eq 4.13)", ("recovery_rate",)),
             Plot("ore bitumen (volume fraction)", ("ore/bitumen",)),

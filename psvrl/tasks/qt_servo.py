@@ -83,16 +83,33 @@ THESIS_TRACKING = {
 # of each cohort's best policy (psvrl.cohort).
 THESIS_COHORT_TRACKING = {
     "h1": (
-        "3.3", 1,
-        {1: (0.2133, 326.4506, 0.2413), 4: (0.2280, 391.3606, 0.2849), 8: (0.2091, 389.3436, 0.2207), 16: (0.2175, 362.5388, 0.2268)},
+        "3.3",
+        1,
+        {
+            1: (0.2133, 326.4506, 0.2413),
+            4: (0.2280, 391.3606, 0.2849),
+            8: (0.2091, 389.3436, 0.2207),
+            16: (0.2175, 362.5388, 0.2268),
+        },
     ),
     "h2": (
-        "3.4", 2,
-        {1: (0.1485, 388.8634, 0.2343), 4: (0.1558, 319.5568, 0.2847), 8: (0.1792, 504.7661, 0.2209), 16: (0.1435, 351.7604, 0.2160)},
+        "3.4",
+        2,
+        {
+            1: (0.1485, 388.8634, 0.2343),
+            4: (0.1558, 319.5568, 0.2847),
+            8: (0.1792, 504.7661, 0.2209),
+            16: (0.1435, 351.7604, 0.2160),
+        },
     ),
 }
 # Table 3.2 (A3C, 15,000 episodes a cohort): workers -> highest reward, convergence episode, variance.
-THESIS_TABLE_3_2 = {1: (-878.9, 5291, 32341), 4: (-949.9, 5394, 37680), 8: (-917.8, 8349, 54854), 16: (-1016.9, 8559, 230400)}
+THESIS_TABLE_3_2 = {
+    1: (-878.9, 5291, 32341),
+    4: (-949.9, 5394, 37680),
+    8: (-917.8, 8349, 54854),
+    16: (-1016.9, 8559, 230400),
+}
 # psvrl.compare's process shift: Table 3.1's valve ratios 0.35, 0.35 moved by +-0.05
 QT_PROCESS_SHIFT = {"gamma1": 0.40, "gamma2": 0.30}
 
@@ -184,8 +201,10 @@ def split_markdown(results: Mapping[str, Mapping], heldout: int, window: int) ->
     """``psvrl.compare``'s second table: the MSE within ``window`` steps of a setpoint change, and the rest."""
     minutes = window * 5 / 60
     lines = [
-        f"| policy | schedule | h1 MSE, {window} steps after a change [cm²] | h2 MSE, after a change | "
-        "h1 MSE, the rest | h2 MSE, the rest |",
+        (
+            f"| policy | schedule | h1 MSE, {window} steps after a change [cm²] | h2 MSE, after a change | "
+            "h1 MSE, the rest | h2 MSE, the rest |"
+        ),
         "|---|---|---|---|---|---|",
     ]
     for spec, row in results.items():
@@ -401,7 +420,9 @@ QT_RECORDING = RecordingSpec(
 
 # ---------------------------------------------------------------------- tables (compare, report, cohort)
 def _per_level(header: str, metric: str, fmt: str) -> tuple[Column, ...]:
-    return tuple(Column(header.format(level=level, pump=f"v{PAIRED_PUMP[level] + 1}"), (level, metric), fmt) for level in LEVELS)
+    return tuple(
+        Column(header.format(level=level, pump=f"v{PAIRED_PUMP[level] + 1}"), (level, metric), fmt) for level in LEVELS
+    )
 
 
 QT_COMPARISON = ComparisonSpec(  # Tables 3.3-3.4 on our schedules, the thesis's 1-worker row beside
@@ -438,7 +459,11 @@ QT_COHORT = CohortSpec(  # §3.4.2-3.4.4
     tables=tuple(
         CohortTable(
             f"Table {number} (tank {tank} level, best policy, standard schedule)",
-            (Column("MSE [cm²]", (level, "mse"), ".4f"), Column("IAE", (level, "iae"), ".1f"), Column("VC", (level, "vc"), ".4f")),
+            (
+                Column("MSE [cm²]", (level, "mse"), ".4f"),
+                Column("IAE", (level, "iae"), ".1f"),
+                Column("VC", (level, "vc"), ".4f"),
+            ),
             table,
         )
         for level, (number, tank, table) in THESIS_COHORT_TRACKING.items()

@@ -8,7 +8,6 @@ and recording spec.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional
 
 __all__ = ["QTPlantConfig", "QTTaskConfig"]
 
@@ -59,4 +58,4 @@ class QTTaskConfig:
     # the plant of the controller's own model where an observation needs one (the disturbance
     # estimate of observation=voltages_integral_disturbance); null: task.plant. psvrl.compare's
     # process shift moves task.plant and keeps this at the nominal plant
-    model_plant: Optional[QTPlantConfig] = None
+    model_plant: QTPlantConfig | None = None

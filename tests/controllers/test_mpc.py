@@ -14,13 +14,13 @@ import torch
 
 pytest.importorskip("casadi")  # the optional extra `mpc`; `make test` installs it
 
-from psvrl.config import MPCConfig  # noqa: E402
-from psvrl.controllers.mpc import MPCPolicy, check_options  # noqa: E402
-from psvrl.envs.factory import make_qt_env  # noqa: E402
-from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step  # noqa: E402
-from psvrl.experiment import HELDOUT_SEED, evaluate_policy  # noqa: E402
-from psvrl.policies import make_policy  # noqa: E402
-from psvrl.tasks.qt_servo_schema import QTTaskConfig  # noqa: E402
+from psvrl.config import MPCConfig
+from psvrl.controllers.mpc import MPCPolicy, check_options
+from psvrl.envs.factory import make_qt_env
+from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
+from psvrl.experiment import HELDOUT_SEED, evaluate_policy
+from psvrl.policies import make_policy
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -148,7 +148,9 @@ def test_a_perfect_model_needs_no_estimator_on_a_shifted_plant(tmp_path: Path) -
     csv.write_text("time_s,h1_sp,h2_sp\n0,12,14\n")
     task, shifted = _task(300), _task(300, gamma1=0.40, gamma2=0.30)
     task["setpoints"] = shifted["setpoints"] = str(csv)
-    _, rollout, info = _run("mpc", task, env_task=shifted, setpoints=str(csv), mpc={"estimator": "none", "model": "env"})
+    _, rollout, info = _run(
+        "mpc", task, env_task=shifted, setpoints=str(csv), mpc={"estimator": "none", "model": "env"}
+    )
     error = rollout["setpoint", "h"] - rollout["next", "plant", "h"][..., :2]
     assert float(error[250:].abs().max()) < 0.02
     assert info["mpc"]["options"]["model"] == "env"
@@ -253,7 +255,9 @@ def test_evaluate_cli_writes_the_solver_counts(tmp_path: Path) -> None:
     assert result["policy"] == "mpc"
     assert result["mpc"]["solves"] == 6 and result["mpc"]["failed_solves"] >= 1
     assert result["mpc"]["options"]["max_iter"] == 1
-    bad = subprocess.run(cmd[:4] + ["mpc.horizon=0", f"out={out}"], cwd=tmp_path, capture_output=True, text=True, env=_env())
+    bad = subprocess.run(
+        cmd[:4] + ["mpc.horizon=0", f"out={out}"], cwd=tmp_path, capture_output=True, text=True, env=_env()
+    )
     assert bad.returncode == 2 and "mpc.horizon=0" in bad.stderr
     assert json.loads(out.read_text()) == result  # the earlier file is left untouched
 

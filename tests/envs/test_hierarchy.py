@@ -86,7 +86,7 @@ def test_a_supervisor_moving_the_setpoint_equals_the_same_setpoints_as_a_schedul
     reference = plain.rollout(12, _low_policy(low, plain), break_when_any_done=False)
     for key in [INTERFACE, "observation", "action", ("expert", "action"), ("next", "measurement", "interface"),
                 ("next", "plant", "F_m"), ("next", "reward"), ("next", "measurement", "tailings_density")]:  # fmt: skip
-        torch.testing.assert_close(hourly[key], reference[key], rtol=0, atol=1e-6, msg=lambda m: f"{key}: {m}")
+        torch.testing.assert_close(hourly[key], reference[key], rtol=0, atol=1e-6, msg=lambda m, key=key: f"{key}: {m}")
     assert float((hourly["action"] - reference["action"]).abs().max()) < 1e-6
 
 

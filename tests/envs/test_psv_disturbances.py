@@ -27,7 +27,9 @@ def test_white_noise_acts_on_the_bitumen_volume_fraction_and_is_seeded():
     torch.testing.assert_close(ore_fractions_by_volume(P, nominal), ore_fractions(P))
 
 
-@pytest.mark.parametrize("hold,same,differs", [("minute", None, (0, 1)), ("hour", (0, 59), (1, 0)), ("2h", (1, 59), (2, 0))])
+@pytest.mark.parametrize(
+    "hold,same,differs", [("minute", None, (0, 1)), ("hour", (0, 59), (1, 0)), ("2h", (1, 59), (2, 0))]
+)
 def test_white_noise_holds_for_minute_hour_or_lab_sample(hold, same, differs):
     ore = WhiteNoiseOre(P, 0.3, seed=1, hold=hold)
     first = ore(0, 0)[0].clone()

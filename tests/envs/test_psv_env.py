@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import pickle
-
 import dataclasses
+import pickle
 
 import pytest
 import torch
@@ -17,8 +16,8 @@ from psvrl.controllers.psv_pi import PSVInterfacePIPolicy, closed_loop
 from psvrl.envs.plants.psv import BITUMEN, PSVParams, from_thesis_level, nominal_inputs, ore_fractions
 from psvrl.envs.psv import PSV_STANDARD_SCHEDULE, expand_level_schedule, read_level_schedule_csv
 from psvrl.envs.psv_factory import PSV_OBSERVATIONS, make_psv_env, make_psv_hour_env
-from psvrl.tasks.psv_interface_schema import PSVPlantConfig, PSVTaskConfig
 from psvrl.psv_metrics import psv_metrics
+from psvrl.tasks.psv_interface_schema import PSVPlantConfig, PSVTaskConfig
 
 HOURS = 12  # short schedules keep resets cheap; a step is 60 plant iterations (~10-30 ms)
 P = PSVParams()

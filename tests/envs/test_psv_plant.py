@@ -44,7 +44,14 @@ from psvrl.envs.plants.psv import (
 
 P = PSVParams()
 F64 = torch.float64
-GOLDEN_MOVES = ((1.00, 1.00, 0.11), (0.95, 1.00, 0.11), (1.03, 0.97, 0.13), (1.00, 1.03, 0.09), (1.02, 1.00, 0.12), (0.99, 1.00, 0.10))
+GOLDEN_MOVES = (
+    (1.00, 1.00, 0.11),
+    (0.95, 1.00, 0.11),
+    (1.03, 0.97, 0.13),
+    (1.00, 1.03, 0.09),
+    (1.02, 1.00, 0.12),
+    (0.99, 1.00, 0.10),
+)
 
 
 @pytest.fixture(scope="module")
@@ -386,7 +393,14 @@ def test_interface_rises_with_middlings_flow_and_tailings_density_falls_with_tai
 def _golden_segments(inputs):
     fm, ft = float(inputs.middlings_flow), float(inputs.tailings_flow)
     return [
-        (1, inputs._replace(middlings_flow=torch.tensor(fm * a, dtype=F64), tailings_flow=torch.tensor(ft * b, dtype=F64), ore=ore_fractions(P, grade)))
+        (
+            1,
+            inputs._replace(
+                middlings_flow=torch.tensor(fm * a, dtype=F64),
+                tailings_flow=torch.tensor(ft * b, dtype=F64),
+                ore=ore_fractions(P, grade),
+            ),
+        )
         for a, b, grade in GOLDEN_MOVES
     ]
 

@@ -86,7 +86,10 @@ def test_minute_equals_the_torch_step_over_the_domain(variant: str, substeps: in
         # which branches of the step this case reached (from the torch side)
         h = 60.0 / substeps
         r = transport(state, inputs, c, dt=h)
-        bounds = ((float(c.min_volume) - float(state.froth_volume)) / h, (float(state.middlings_volume) - float(c.min_volume)) / h)
+        bounds = (
+            (float(c.min_volume) - float(state.froth_volume)) / h,
+            (float(state.middlings_volume) - float(c.min_volume)) / h,
+        )
         branches["floor"] += int(any(abs(float(r.froth_rate) - b) < 1e-12 for b in bounds))
         branches["starved"] += int(float(r.middlings_flow) < f_m - 1e-12 or float(r.tailings_flow) < f_t - 1e-12)
         branches["down"] += int(float(r.down.sum()) > 0)

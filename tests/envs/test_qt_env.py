@@ -81,7 +81,7 @@ def test_the_disturbance_estimate_is_zero_on_the_models_own_plant(small_task, ac
 
         shape = env.action_spec.shape
 
-        def random_moves(td):
+        def random_moves(td, shape=shape):
             return td.set("action", 0.5 * (2.0 * torch.rand(shape, generator=action_generator) - 1.0))
 
         rollout = env.rollout(STEPS, random_moves, break_when_any_done=False)
@@ -221,7 +221,7 @@ def test_reward_is_eq_3_18_penalty_by_hand():
 
 
 def test_reward_lambda_scales_the_effort_term():
-    td_kwargs = dict(batch_size=(1,), episode_steps=STEPS, seed=0, schedule=STANDARD_SCHEDULE)
+    td_kwargs = {"batch_size": (1,), "episode_steps": STEPS, "seed": 0, "schedule": STANDARD_SCHEDULE}
     action = torch.tensor([[0.4, 0.4]])
     rewards = []
     for lam in (0.0, 1.0):
@@ -327,7 +327,7 @@ def test_random_start_is_near_first_setpoint_steady_state():
 
 
 def test_in_place_parameter_edit_takes_effect_next_step():
-    kwargs = dict(batch_size=(2,), episode_steps=STEPS, seed=0, schedule=STANDARD_SCHEDULE)
+    kwargs = {"batch_size": (2,), "episode_steps": STEPS, "seed": 0, "schedule": STANDARD_SCHEDULE}
     env = QuadrupleTankEnv(**kwargs)
     td = env.reset().set("action", torch.zeros(2, 2))
     before = env.step(td.clone())["next", "plant", "h"]

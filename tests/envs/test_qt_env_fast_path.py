@@ -85,7 +85,7 @@ def test_env_survives_pickling_with_its_schedule_layout() -> None:
 # torch.compile's first use imports a module of torch that warns about its own deprecated API.
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
 def test_compiled_core_agrees_with_eager() -> None:
-    kwargs = dict(batch_size=(4,), episode_steps=30, noise_std=0.1, initial="random", seed=2)
+    kwargs = {"batch_size": (4,), "episode_steps": 30, "noise_std": 0.1, "initial": "random", "seed": 2}
     eager, compiled = _rollout(QuadrupleTankEnv(**kwargs)), _rollout(QuadrupleTankEnv(**kwargs, compile_core=True))
     for key in eager.keys(True, True):
         if eager[key].is_floating_point():

@@ -129,7 +129,7 @@ def write_golden(path: Path) -> None:
 def _load_golden(data_dir: Path) -> dict[str, torch.Tensor]:
     with (data_dir / "qt_golden.csv").open(newline="") as handle:
         rows = list(csv.DictReader(handle))
-    col = lambda names: torch.tensor([[float(r[n]) for n in names] for r in rows], dtype=torch.float64)  # noqa: E731
+    col = lambda names: torch.tensor([[float(r[n]) for n in names] for r in rows], dtype=torch.float64)
     return {
         "v": col(["v1", "v2"])[:-1],
         "ref": col([f"h{i}_ref" for i in range(1, 5)]),
@@ -138,9 +138,7 @@ def _load_golden(data_dir: Path) -> dict[str, torch.Tensor]:
 
 
 # --------------------------------------------------------------------------- equilibria
-@pytest.mark.parametrize(
-    "plant", [{}, MINIMUM_PHASE], ids=["non_minimum_phase_0.35_0.35", "minimum_phase_0.7_0.6"]
-)
+@pytest.mark.parametrize("plant", [{}, MINIMUM_PHASE], ids=["non_minimum_phase_0.35_0.35", "minimum_phase_0.7_0.6"])
 @pytest.mark.parametrize("voltages", [(3.15, 3.15), (2.0, 3.5), (4.0, 1.5), (0.5, 0.5)])
 def test_steady_state_levels_are_equilibria(plant, voltages):
     params = _f64(QuadrupleTankParams(**plant))
@@ -175,9 +173,7 @@ def test_table_3_1_levels_are_not_an_equilibrium(thesis_params_f64):
     assert (rates[:2] > 0).all() and (rates[2:] < 0).all()
 
     computed = steady_state_levels(v, thesis_params_f64)
-    torch.testing.assert_close(
-        computed, torch.tensor([10.5, 15.9, 4.6, 6.5], dtype=torch.float64), atol=0.05, rtol=0.0
-    )
+    torch.testing.assert_close(computed, torch.tensor([10.5, 15.9, 4.6, 6.5], dtype=torch.float64), atol=0.05, rtol=0.0)
     assert derivatives(computed, v, thesis_params_f64).abs().max() < 1e-12
     # The bottom levels nearly agree with the table, the upper ones do not.
     assert (computed[:2] - table[:2]).abs().max() < 0.15

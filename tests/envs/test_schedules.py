@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import pytest
 import torch
 
@@ -24,7 +26,7 @@ def _runs(values: torch.Tensor) -> list[int]:
     """Lengths of the runs of equal consecutive rows of ``values [steps, 2]``."""
     change = (values[1:] != values[:-1]).any(-1).nonzero().flatten() + 1
     edges = [0, *change.tolist(), values.shape[0]]
-    return [b - a for a, b in zip(edges[:-1], edges[1:])]
+    return [b - a for a, b in itertools.pairwise(edges)]
 
 
 # --------------------------------------------------------------------------- random schedules
@@ -79,8 +81,13 @@ def test_random_schedules_raise_when_region_is_empty():
 
 @pytest.mark.parametrize(
     "changes",
-    [{"v_low": 5.0, "v_high": 4.0}, {"min_level": 0.0}, {"hold_min_steps": 0}, {"hold_min_steps": 9,
-     "hold_max_steps": 8}, {"max_fill": 1.5}],
+    [
+        {"v_low": 5.0, "v_high": 4.0},
+        {"min_level": 0.0},
+        {"hold_min_steps": 0},
+        {"hold_min_steps": 9, "hold_max_steps": 8},
+        {"max_fill": 1.5},
+    ],
 )
 def test_region_validation(changes):
     with pytest.raises(ValueError, match="reachable region"):
@@ -206,7 +213,9 @@ def test_fast_and_row_by_row_parsers_agree(tmp_path, text):
 
 def test_long_schedule_is_read_whole_and_fast_path_checks_every_row(tmp_path):
     n = 20_000
-    lines = ["time_s,h1_sp,h2_sp"] + [f"{5 * k},{12 if (k // 100) % 2 else 9},{14 if (k // 100) % 2 else 12}" for k in range(n)]
+    lines = ["time_s,h1_sp,h2_sp"] + [
+        f"{5 * k},{12 if (k // 100) % 2 else 9},{14 if (k // 100) % 2 else 12}" for k in range(n)
+    ]
     path = _write(tmp_path, "\n".join(lines) + "\n")
     params = QuadrupleTankParams().to_tensordict()
     rows = read_schedule_csv(path, params)
@@ -227,7 +236,7 @@ def test_standard_schedule_is_reachable_and_well_formed():
     v = steady_state_voltages(points, params)
     assert ((v >= 2.4) & (v <= 3.9)).all()
     times = [t for t, _h1, _h2 in STANDARD_SCHEDULE]
-    assert times[0] == 0.0 and all(b > a for a, b in zip(times[:-1], times[1:]))
+    assert times[0] == 0.0 and all(b > a for a, b in itertools.pairwise(times))
     assert times[-1] < 1800 * 5.0  # every point acts within one 2.5 h episode
 
 

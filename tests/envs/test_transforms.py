@@ -167,7 +167,10 @@ class _Toy(EnvBase):
         super().__init__(batch_size=torch.Size(batch_size))
         scalar = lambda: Unbounded(shape=(*self.batch_size, 1))
         self.observation_spec = Composite(x=scalar(), doubled=scalar(), inflow=scalar(), shape=self.batch_size)
-        self.action_spec = Composite(command=Composite(u=Bounded(-1.0, 1.0, shape=(*self.batch_size, 1)), shape=self.batch_size), shape=self.batch_size)
+        self.action_spec = Composite(
+            command=Composite(u=Bounded(-1.0, 1.0, shape=(*self.batch_size, 1)), shape=self.batch_size),
+            shape=self.batch_size,
+        )
         self.reward_spec = scalar()
         self.done_spec = Composite(
             done=Categorical(2, shape=(*self.batch_size, 1), dtype=torch.bool),
@@ -305,7 +308,10 @@ def test_multi_rate_hold_observes_once_per_block_and_calls_the_hook_every_inner_
 def test_multi_rate_hold_nests_and_keeps_rows_on_partial_reset() -> None:
     # a "supervisor" block of 2 over blocks of 3 inner steps: 6 plant steps per outer step
     base = _Toy((2,))
-    inner = Compose(MultiRateHold(3, {"inflow": "sum"}), IncrementalAction("action", ("command", "u"), "x", scale=0.5, low=-1.0, high=1.0))
+    inner = Compose(
+        MultiRateHold(3, {"inflow": "sum"}),
+        IncrementalAction("action", ("command", "u"), "x", scale=0.5, low=-1.0, high=1.0),
+    )
     # (TorchRL flattens the nesting into one Compose: the outer hold then steps its parent)
     env = TransformedEnv(
         TransformedEnv(base, inner, auto_unwrap=True),

@@ -41,7 +41,9 @@ def test_actor_samples_and_deterministic_mode(env, distribution: str) -> None:
     torch.testing.assert_close(d1, d2)
     # initial std is init_std in units of the action bound (0.5 V)
     out = actor(td.clone())
-    torch.testing.assert_close(out["scale"], torch.full((8, 2), 0.2 * (0.5 if distribution == "normal" else 1.0)), atol=2e-3, rtol=0)
+    torch.testing.assert_close(
+        out["scale"], torch.full((8, 2), 0.2 * (0.5 if distribution == "normal" else 1.0)), atol=2e-3, rtol=0
+    )
     if distribution == "tanh_normal":
         assert (a1.abs() <= 0.5).all()
 
@@ -62,7 +64,11 @@ def test_critics_shapes(env) -> None:
 
 @pytest.mark.parametrize(
     ("field", "value", "match"),
-    [("actor_activation", "swish", "activation 'swish'"), ("actor_hidden", [], "actor_hidden"), ("distribution", "beta", "distribution")],
+    [
+        ("actor_activation", "swish", "activation 'swish'"),
+        ("actor_hidden", [], "actor_hidden"),
+        ("distribution", "beta", "distribution"),
+    ],
 )
 def test_bad_model_config(env, field: str, value, match: str) -> None:
     with pytest.raises(ValueError, match=match):
@@ -72,7 +78,13 @@ def test_bad_model_config(env, field: str, value, match: str) -> None:
 @pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
 def test_target_head_moves_toward_its_target(env, distribution: str) -> None:
     actuator = env.observation_spec_unbatched["plant", "v"]
-    actor = make_actor(ModelConfig(head="target", distribution=distribution), 8, env.action_spec_unbatched, actuator_key=("plant", "v"), actuator_spec=actuator)
+    actor = make_actor(
+        ModelConfig(head="target", distribution=distribution),
+        8,
+        env.action_spec_unbatched,
+        actuator_key=("plant", "v"),
+        actuator_spec=actuator,
+    )
     td = env.reset()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         low = td.clone()
@@ -124,7 +136,9 @@ def test_residual_pi_head_is_trainable() -> None:
     task = QTTaskConfig(observation="voltages_integral", episode_steps=50)
     env = make_qt_env(task, num_envs=4, seed=1)
     actor = make_actor(
-        ModelConfig(head="residual_pi"), env.observation_spec["observation"].shape[-1], env.action_spec_unbatched,
+        ModelConfig(head="residual_pi"),
+        env.observation_spec["observation"].shape[-1],
+        env.action_spec_unbatched,
         **actor_kwargs(env),
     )
     td = env.rollout(20, actor, break_when_any_done=False)
@@ -197,7 +211,9 @@ def test_pi_heads_start_as_the_cstr_pi(head: str) -> None:
     env = spec.make_env(task, num_envs=4, seed=3)
     env, pi, _ = spec.baseline("pi")(task, env, None)
     actor = make_actor(
-        ModelConfig(head=head, init_std=0.1), env.observation_spec["observation"].shape[-1], env.action_spec_unbatched,
+        ModelConfig(head=head, init_std=0.1),
+        env.observation_spec["observation"].shape[-1],
+        env.action_spec_unbatched,
         **spec.actor_kwargs(env),
     )
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():

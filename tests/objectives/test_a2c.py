@@ -19,7 +19,9 @@ from psvrl.tasks.qt_servo_schema import QTTaskConfig
 def setup():
     torch.manual_seed(0)
     # the 8-input layout (eq 3.12 + v); the critic reads the actor's observation
-    env = make_qt_env(QTTaskConfig(episode_steps=50, observation="voltages", critic_observation="actor"), num_envs=4, seed=0)
+    env = make_qt_env(
+        QTTaskConfig(episode_steps=50, observation="voltages", critic_observation="actor"), num_envs=4, seed=0
+    )
     actor = make_actor(ModelConfig(), 8, env.action_spec_unbatched)
     critic = make_state_value_critic(ModelConfig(), 8)
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
@@ -108,7 +110,9 @@ def test_fresh_frames_are_untouched_by_the_stale_correction(setup) -> None:
     make_objective(AlgoConfig(stale_correction="none"), actor, critic).estimate(plain)
     tagged = batch.clone()
     tagged.set("policy_version", torch.full(batch.batch_size, 3, dtype=torch.long))
-    stats = make_objective(AlgoConfig(stale_correction="truncated_is"), actor, critic).estimate(tagged, policy_version=3)
+    stats = make_objective(AlgoConfig(stale_correction="truncated_is"), actor, critic).estimate(
+        tagged, policy_version=3
+    )
     assert torch.equal(tagged["advantage"], plain["advantage"])  # bit for bit
     assert stats == {"staleness": 0.0, "stale_frac": 0.0}
 
@@ -134,15 +138,24 @@ def test_stale_frames_get_the_truncated_importance_weight(setup) -> None:
     assert 0 < stats["is_weight"] < 1  # the perturbation makes some stale actions less likely
     torch.testing.assert_close(torch.tensor(stats["is_weight"]), rho[:, :10].mean(), rtol=1e-5, atol=1e-6)
     # without the correction the staleness is still measured
-    assert make_objective(AlgoConfig(stale_correction="none"), actor, critic).estimate(batch.clone(), policy_version=2)[
-        "stale_frac"
-    ] == 0.5
+    assert (
+        make_objective(AlgoConfig(stale_correction="none"), actor, critic).estimate(batch.clone(), policy_version=2)[
+            "stale_frac"
+        ]
+        == 0.5
+    )
 
 
 @pytest.mark.parametrize(
     ("field", "value", "match"),
-    [("stale_correction", "vtrace", "stale_correction='vtrace'"), ("is_rho_max", 0.0, "is_rho_max"),
-     ("optimizer", "sgd2", "optimizer"), ("estimator", "mc", "estimator"), ("gamma", 1.5, "gamma"), ("lr", -1.0, "lr")],
+    [
+        ("stale_correction", "vtrace", "stale_correction='vtrace'"),
+        ("is_rho_max", 0.0, "is_rho_max"),
+        ("optimizer", "sgd2", "optimizer"),
+        ("estimator", "mc", "estimator"),
+        ("gamma", 1.5, "gamma"),
+        ("lr", -1.0, "lr"),
+    ],
 )
 def test_bad_algo_config(setup, field: str, value, match: str) -> None:
     _, actor, critic, _ = setup

@@ -99,7 +99,9 @@ def test_mse_form_is_the_deterministic_action_error() -> None:
 def test_bc_term_from_algo_config_and_bad_settings() -> None:
     actor, batch = _actor_and_batch()
     algo = AlgoConfig(terms=["bc"], bc=BCTermConfig(weight=0.5, expert_key="teacher.move"))
-    objective = make_objective(algo, actor, make_state_value_critic(ModelConfig(critic_hidden=[8]), 3), extra_terms=("bc",))
+    objective = make_objective(
+        algo, actor, make_state_value_critic(ModelConfig(critic_hidden=[8]), 3), extra_terms=("bc",)
+    )
     assert objective.terms["bc"].tensor_keys.expert_action == ("teacher", "move")
     with pytest.raises(KeyError, match=r"no expert action at \('teacher', 'move'\)"):
         objective.terms["bc"](batch)

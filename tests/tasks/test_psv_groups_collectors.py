@@ -46,7 +46,9 @@ def test_a_killed_two_group_run_resumes_to_the_uninterrupted_end_state(tmp_path:
     assert _rows(reference) == _rows(killed)
     header = (killed / "metrics.csv").read_text().splitlines()[0]
     assert "agent/loss_bc" in header and "psv_sanding/loss_objective" in header
-    assert json.loads((reference / "validation.json").read_text()) == json.loads((killed / "validation.json").read_text())
+    assert json.loads((reference / "validation.json").read_text()) == json.loads(
+        (killed / "validation.json").read_text()
+    )
     assert _eval(reference) == _eval(killed)
 
 

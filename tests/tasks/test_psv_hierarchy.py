@@ -85,14 +85,25 @@ def test_bad_task_values_are_refused() -> None:
 
 def test_evaluate_cli_writes_the_supervisor_block_and_refuses_bad_input(tmp_path: Path) -> None:
     out = tmp_path / "h.json"
-    args = [sys.executable, "-m", "psvrl.evaluate", "task=psv_hierarchy", "task.episode_hours=8", "task.steps_per_hour=6"]
-    done = subprocess.run([*args, "policy=fixed:24.7", f"out={out}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    args = [
+        sys.executable,
+        "-m",
+        "psvrl.evaluate",
+        "task=psv_hierarchy",
+        "task.episode_hours=8",
+        "task.steps_per_hour=6",
+    ]
+    done = subprocess.run(
+        [*args, "policy=fixed:24.7", f"out={out}"], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(out.read_text())
     assert result["supervisor"]["setpoint_final"] == pytest.approx(24.7, abs=1e-5) and result["policy"] == "fixed:24.7"
     assert {"rr_mean", "rr_inventory_corrected", "economic_mean", "violations"} <= set(result)
     before = out.read_bytes()
-    bad = subprocess.run([*args, "policy=fixed:high", f"out={out}"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [*args, "policy=fixed:high", f"out={out}"], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     assert bad.returncode == 2 and "fixed:high" in bad.stderr
     assert out.read_bytes() == before
 
@@ -136,7 +147,12 @@ def test_a_recording_of_a_hierarchical_episode(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr[-2000:]
     rec = read_recording(rrd)
     for agent in ("policy", "pi"):
-        for part in ("supervisor/setpoint", "supervisor/action", "interface_agent/move_hour_1", "interface_agent/move_hour_2"):
+        for part in (
+            "supervisor/setpoint",
+            "supervisor/action",
+            "interface_agent/move_hour_1",
+            "interface_agent/move_hour_2",
+        ):
             assert f"/{agent}/episode_0/{part}" in rec.scalars
     setpoint = rec.scalars["/policy/episode_0/supervisor/setpoint"]
     assert [float(t) for t in setpoint.time[:3]] == [0.0, 7200.0, 14400.0]  # one sample per 2 h step
@@ -160,11 +176,16 @@ def test_a_killed_supervisor_run_resumes_to_the_uninterrupted_end_state(tmp_path
     assert not (killed / "last.pt").exists()
     done = _finish(_train(f"resume={killed}"), timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]
-    a, b = load_checkpoint(reference / "last.pt")["groups"]["agent"], load_checkpoint(killed / "last.pt")["groups"]["agent"]
+    a, b = (
+        load_checkpoint(reference / "last.pt")["groups"]["agent"],
+        load_checkpoint(killed / "last.pt")["groups"]["agent"],
+    )
     for part in ("actor", "critic"):
         assert all(torch.equal(a[part][k], b[part][k]) for k in a[part])
     assert _rows(reference) == _rows(killed)
-    assert json.loads((reference / "validation.json").read_text()) == json.loads((killed / "validation.json").read_text())
+    assert json.loads((reference / "validation.json").read_text()) == json.loads(
+        (killed / "validation.json").read_text()
+    )
     assert _eval(reference) == _eval(killed)
 
 

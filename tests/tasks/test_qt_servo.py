@@ -99,9 +99,7 @@ def test_transient_split_counts_the_window_after_each_change() -> None:
     level[0:3, 0] -= 1.0  # errors of 1 cm right after the start ...
     level[8:10, 0] -= 2.0  # ... and of 2 cm right after the move
     level[15, 1] -= 0.5  # an error outside both windows
-    rollout = TensorDict(
-        {"setpoint": {"h": setpoint}, "next": {"plant": {"h": level}}}, batch_size=[T]
-    )
+    rollout = TensorDict({"setpoint": {"h": setpoint}, "next": {"plant": {"h": level}}}, batch_size=[T])
     split = transient_split(rollout, window=4)
     # transient samples: steps 0-3 and 8-11 (8 samples)
     assert abs(split["h1"]["transient"] - (3 * 1.0 + 2 * 4.0) / 8) < 1e-6

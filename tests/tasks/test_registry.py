@@ -40,19 +40,27 @@ def test_every_task_module_registers_one_task_with_its_schema_in_the_config_stor
 def test_a_duplicate_task_is_an_error_and_an_unknown_one_names_the_registered():
     with pytest.raises(KeyError, match="task 'qt_servo' is already registered"):
         register_task(get_task("qt_servo"))
-    with pytest.raises(ValueError, match=re.escape(f"task 'no_such_task' is not known; registered tasks: {sorted(TASKS)}")):
+    with pytest.raises(
+        ValueError, match=re.escape(f"task 'no_such_task' is not known; registered tasks: {sorted(TASKS)}")
+    ):
         get_task("no_such_task")
 
 
 def test_baselines_are_the_tasks_own():
     qt, psv = get_task("qt_servo"), get_task("psv_interface")
     assert list(qt.baselines) == ["pi", "mpc"] and list(psv.baselines) == ["pi"]
-    with pytest.raises(ValueError, match=r"policy='lqr' is not a baseline of task 'qt_servo'; its baselines: \['mpc', 'pi'\]"):
+    with pytest.raises(
+        ValueError, match=r"policy='lqr' is not a baseline of task 'qt_servo'; its baselines: \['mpc', 'pi'\]"
+    ):
         qt.baseline("lqr")
     env = make_qt_env(QTTaskConfig(episode_steps=4))
     assert task_of_env(env) is qt
     kwargs = qt.actor_kwargs(env)
-    assert kwargs["actuator_key"] == ("plant", "v") and kwargs["dt"] == 5.0 and kwargs["loop_gains"].actuator_of_loop == (1, 0)
+    assert (
+        kwargs["actuator_key"] == ("plant", "v")
+        and kwargs["dt"] == 5.0
+        and kwargs["loop_gains"].actuator_of_loop == (1, 0)
+    )
 
 
 @pytest.mark.parametrize("name", sorted(TASKS))
@@ -92,7 +100,9 @@ def test_every_tasks_tables_read_numbers_its_metrics_have(name):
         if spec.report.series_metrics is not None:
             recorded = spec.report.series_metrics({s.path: series_values(rollout, s)[0] for s in recording.series})
             for column in spec.report.columns:
-                np.testing.assert_allclose(metric_at(recorded, column.path), metric_at(metrics, column.path), rtol=1e-4, atol=1e-9)
+                np.testing.assert_allclose(
+                    metric_at(recorded, column.path), metric_at(metrics, column.path), rtol=1e-4, atol=1e-9
+                )
     for column in columns:
         column.cell(metrics)  # the path exists and its value takes the format
 
@@ -116,7 +126,9 @@ class _Hold(TensorDictModuleBase):
 
 
 def _toy_env(task, *, num_envs=0, seed=0, setpoints=None):
-    return make_qt_env(QTTaskConfig(episode_steps=6, initial="nominal"), num_envs=num_envs, seed=seed, setpoints=setpoints)
+    return make_qt_env(
+        QTTaskConfig(episode_steps=6, initial="nominal"), num_envs=num_envs, seed=seed, setpoints=setpoints
+    )
 
 
 def _toy_metrics(rollout):
@@ -139,7 +151,9 @@ def test_a_third_task_runs_through_the_generic_entry_points(monkeypatch):
     assert info == {"policy": "hold"}
     metrics, rollout = evaluate_policy(env, policy, metrics=toy.metrics)
     assert metrics["steps"] == 6 and (rollout["action"] == 0).all()
-    with pytest.raises(ValueError, match=r"policy='pi' is not a baseline of task 'toy_servo'; its baselines: \['hold'\]"):
+    with pytest.raises(
+        ValueError, match=r"policy='pi' is not a baseline of task 'toy_servo'; its baselines: \['hold'\]"
+    ):
         make_policy("pi", task, env)
     with pytest.raises(ValueError, match=r"allowed are 'pretrained', 'hold' or the path of a checkpoint file"):
         policy_path("bogus", "toy_servo")

@@ -98,19 +98,35 @@ class PSVParams:
 
     # --- geometry
     vessel_diameter: float = 25.0  # m, public PSV diameters are 24-30 m (PSV_MODEL "plant facts")
-    settling_volume: float = 4000.0  # m^3, froth + middlings (V_f + V_m, constant, eqs 4.1/4.8): 8.1 m of cylinder at 25 m; assumption
+    settling_volume: float = (
+        4000.0  # m^3, froth + middlings (V_f + V_m, constant, eqs 4.1/4.8): 8.1 m of cylinder at 25 m; assumption
+    )
     tailings_volume: float = 1500.0  # m^3, V_t (constant, §4.2.4): the cone below the middlings; assumption
-    mixer_volume: float = 300.0  # m^3, V_mix (eq 4.12): 2.4 min of the nominal 2.075 m^3/s feed, a pump-box scale; assumption
+    mixer_volume: float = (
+        300.0  # m^3, V_mix (eq 4.12): 2.4 min of the nominal 2.075 m^3/s feed, a pump-box scale; assumption
+    )
     min_layer_thickness: float = 0.05  # m, floor of V_f/A and V_m/A (not in the thesis: keeps 1/V finite)
     # --- materials
     rho_water: float = 1000.0  # kg/m^3, water (thesis: constant species densities, §4.2.1)
-    rho_bitumen: float = 1000.0  # kg/m^3, Athabasca bitumen ~1000-1010; it floats on the denser suspension (eq 4.5 uses rho_i)
+    rho_bitumen: float = (
+        1000.0  # kg/m^3, Athabasca bitumen ~1000-1010; it floats on the denser suspension (eq 4.5 uses rho_i)
+    )
     rho_solids: float = 2650.0  # kg/m^3, quartz sand
-    viscosity: float = 5.5e-4  # Pa s, water at ~50 C (hot-water extraction); thesis: middlings viscosity = water's (§4.2.1)
+    viscosity: float = (
+        5.5e-4  # Pa s, water at ~50 C (hot-water extraction); thesis: middlings viscosity = water's (§4.2.1)
+    )
     g: float = 9.81  # m/s^2 (Table 4.1 prints the unit m^2/s^-1)
     # --- particle classes (§4.2.1: three sizes each; no numbers in the thesis)
-    bitumen_diameters: tuple[float, float, float] = (0.15e-3, 0.3e-3, 0.6e-3)  # m, droplets of order 0.1-1 mm; picked by a scan (docs) so that the regulated RR is near Table 4.3's 0.761
-    solids_diameters: tuple[float, float, float] = (10e-6, 75e-6, 250e-6)  # m, clay fines (<44 um), fine sand, Athabasca sand median ~200 um; assumption
+    bitumen_diameters: tuple[float, float, float] = (
+        0.15e-3,
+        0.3e-3,
+        0.6e-3,
+    )  # m, droplets of order 0.1-1 mm; picked by a scan (docs) so that the regulated RR is near Table 4.3's 0.761
+    solids_diameters: tuple[float, float, float] = (
+        10e-6,
+        75e-6,
+        250e-6,
+    )  # m, clay fines (<44 um), fine sand, Athabasca sand median ~200 um; assumption
     # Swanson shape factors (eq 4.5 as read here): theta^2 is the Newton-regime drag coefficient,
     # eps the Stokes-drag multiplier. Spheres: C_D = 0.44, eps = 1 (Stokes' law). Platelet
     # fines (§4.2.1): disc broadside C_D ~1.17, eps ~1.3 (order of a disc's dynamic shape
@@ -126,14 +142,22 @@ class PSVParams:
     ore_tonnage: float = 5000.0  # t/h, a large PSV's ore rate (PSV_MODEL); assumption
     ore_bitumen_mass: float = 0.11  # -, Athabasca ore ~11 wt% bitumen (public, PSV_MODEL)
     ore_water_mass: float = 0.05  # -, ~5 wt% connate water (public, PSV_MODEL); solids are the rest (84 wt%)
-    solids_size_split: tuple[float, float, float] = (0.18, 0.41, 0.41)  # -, fines <44 um are 15-20 % of mineral (public); rest halved
+    solids_size_split: tuple[float, float, float] = (
+        0.18,
+        0.41,
+        0.41,
+    )  # -, fines <44 um are 15-20 % of mineral (public); rest halved
     bitumen_size_split: tuple[float, float, float] = (1 / 3, 1 / 3, 1 / 3)  # -, equal thirds; assumption
     feed_density: float = 1350.0  # kg/m^3, PSV feed after flood water (sets F_fl): below the 1500-1580 of hydrotransport slurry, flood water ~2x ore by volume as in PSV_MODEL; assumption
-    tailings_flow: float = 1.3  # m^3/s, nominal F_t (the bar of eq 4.49): nominal rho_t ~1450 kg/m^3, under the 1480 of §4.4.4; assumption
+    tailings_flow: float = (
+        1.3  # m^3/s, nominal F_t (the bar of eq 4.49): nominal rho_t ~1450 kg/m^3, under the 1480 of §4.4.4; assumption
+    )
     froth_thickness: float = 1.0  # m, nominal interface I = V_f/A (eq 4.28) in model units; assumption
     # --- thesis interface scale (§4.3.5: setpoints 18.8-28.2 m, moves of +-1.2 m)
     thesis_level_nominal: float = 23.5  # m, midpoint of 18.8-28.2 (both are 23.5 -+ 20 %), mapped onto froth_thickness
-    thesis_level_per_metre: float = 9.4  # thesis-m per model-m: 18.8-28.2 m <-> 0.5-1.5 m of froth, +-1.2 m <-> +-0.128 m; assumption (docs)
+    thesis_level_per_metre: float = (
+        9.4  # thesis-m per model-m: 18.8-28.2 m <-> 0.5-1.5 m of froth, +-1.2 m <-> +-0.128 m; assumption (docs)
+    )
     # --- optional mechanism, off in the thesis-faithful configuration
     stratified_draw: bool = False  # entrain froth into the middlings draw near the nozzle (not in the thesis)
     nozzle_depth: float = 2.75  # m below the froth top, fixed: 1.75 m under the nominal interface, about the critical distance at nominal F_m, so froth is drawn only as the interface falls toward it; assumption
@@ -170,7 +194,11 @@ class PSVParams:
             if len(value) != 3 or min(value) < 0 or abs(sum(value) - 1.0) > 1e-9:
                 problems.append(f"{name}={value!r} must be 3 non-negative shares summing to 1")
         if not problems:
-            if not (0 < self.ore_bitumen_mass and 0 <= self.ore_water_mass and self.ore_bitumen_mass + self.ore_water_mass < 1):
+            if not (
+                0 < self.ore_bitumen_mass
+                and 0 <= self.ore_water_mass
+                and self.ore_bitumen_mass + self.ore_water_mass < 1
+            ):
                 problems.append("ore_bitumen_mass + ore_water_mass must lie in (0, 1) (solids are the rest)")
             if not self.rho_bitumen < self.rho_solids:
                 problems.append("rho_bitumen must be below rho_solids")
@@ -204,7 +232,11 @@ class PSVParams:
     def ore_volume_fractions(self) -> tuple[float, float, float]:
         """(bitumen, water, solids) volume fractions of the ore from its mass fractions."""
         solids_mass = 1.0 - self.ore_bitumen_mass - self.ore_water_mass
-        vols = (self.ore_bitumen_mass / self.rho_bitumen, self.ore_water_mass / self.rho_water, solids_mass / self.rho_solids)
+        vols = (
+            self.ore_bitumen_mass / self.rho_bitumen,
+            self.ore_water_mass / self.rho_water,
+            solids_mass / self.rho_solids,
+        )
         total = sum(vols)
         return tuple(v / total for v in vols)  # type: ignore[return-value]
 
@@ -319,9 +351,7 @@ def plant_coefficients(params: TensorDict) -> PSVCoefficients:
     """Gather the constants of eqs 4.1-4.12 from ``params`` (batch shape ``[...]``)."""
     d = torch.cat([params["bitumen_diameters"], params["solids_diameters"]], dim=-1)
     rho_w = params["rho_water"]
-    rho_species = torch.stack(
-        [params["rho_bitumen"]] * 3 + [params["rho_solids"]] * 3, dim=-1
-    )  # [..., 6]
+    rho_species = torch.stack([params["rho_bitumen"]] * 3 + [params["rho_solids"]] * 3, dim=-1)  # [..., 6]
     g = params["g"].unsqueeze(-1)
     area = math.pi / 4.0 * params["vessel_diameter"] ** 2
 
@@ -400,9 +430,7 @@ def settling_velocities(layers: torch.Tensor, c: PSVCoefficients) -> tuple[torch
     return free * hinder.unsqueeze(-1), rho
 
 
-def transport(
-    state: PSVState, inputs: PSVInputs, c: PSVCoefficients, dt: float | None = None
-) -> Transport:
+def transport(state: PSVState, inputs: PSVInputs, c: PSVCoefficients, dt: float | None = None) -> Transport:
     """Transfer rates at ``state`` (eqs 4.3, 4.7, 4.10, 4.11 with the corrections of the docs).
 
     ``dt`` (s) is the step the rates will be held for: the froth and middlings floors then
@@ -469,7 +497,7 @@ def transport(
     phi_f = state.froth.sum(-1)
     entering = (area * rel.squeeze(-1)).clamp_min(0.0)
     fill_time = 60.0 if dt is None else dt
-    room = (phi_max * entering + (phi_max - phi_f).clamp_min(0.0) * state.froth_volume / fill_time)
+    room = phi_max * entering + (phi_max - phi_f).clamp_min(0.0) * state.froth_volume / fill_time
     demand = (up * state.middlings).sum(-1)
     up = up * (room / demand.clamp_min(1e-30)).clamp(max=1.0).unsqueeze(-1)
     # the carried slurry brings its own water (it is below packing), so it is not capped
@@ -597,9 +625,7 @@ def step_from_coefficients(
     return state, StepFlows(*totals)
 
 
-def step(
-    state: PSVState, inputs: PSVInputs, params: TensorDict, dt: float = 60.0, substeps: int = 1
-) -> PSVState:
+def step(state: PSVState, inputs: PSVInputs, params: TensorDict, dt: float = 60.0, substeps: int = 1) -> PSVState:
     """Advance the plant ``dt`` seconds (default: one of the thesis's 1-minute iterations, §4.3.5)."""
     return step_from_coefficients(state, inputs, plant_coefficients(params), dt, substeps)[0]
 
@@ -626,7 +652,9 @@ def outputs(state: PSVState, inputs: PSVInputs, c: PSVCoefficients) -> PSVOutput
     ore_bitumen = inputs.ore_flow * inputs.ore[..., BITUMEN].sum(-1)
     froth_bitumen = state.froth[..., BITUMEN].sum(-1)
     level = state.froth_volume / c.area
-    to_middlings = (r.middlings_flow - r.entrained) * state.middlings[..., BITUMEN].sum(-1) + r.entrained * froth_bitumen
+    to_middlings = (r.middlings_flow - r.entrained) * state.middlings[..., BITUMEN].sum(
+        -1
+    ) + r.entrained * froth_bitumen
     return PSVOutputs(
         interface_level=level,
         thesis_interface_level=c.thesis_level_nominal + (level - c.froth_thickness) * c.thesis_level_per_metre,
@@ -643,7 +671,9 @@ def outputs(state: PSVState, inputs: PSVInputs, c: PSVCoefficients) -> PSVOutput
 
 
 # -------------------------------------------------------------------- operating points
-def ore_fractions(params: PSVParams, bitumen_mass: float | torch.Tensor | None = None, dtype=torch.float64) -> torch.Tensor:
+def ore_fractions(
+    params: PSVParams, bitumen_mass: float | torch.Tensor | None = None, dtype=torch.float64
+) -> torch.Tensor:
     """Ore volume fractions ``[..., 6]`` for a bitumen mass fraction (default: the nominal grade).
 
     The connate water mass fraction is held; solids make up the rest. Size splits as in params.
@@ -658,7 +688,9 @@ def ore_fractions(params: PSVParams, bitumen_mass: float | torch.Tensor | None =
     return torch.cat([(vb / total).unsqueeze(-1) * bsplit, (vs / total).unsqueeze(-1) * ssplit], dim=-1)
 
 
-def ore_fractions_by_volume(params: PSVParams, bitumen_volume: float | torch.Tensor, dtype=torch.float64) -> torch.Tensor:
+def ore_fractions_by_volume(
+    params: PSVParams, bitumen_volume: float | torch.Tensor, dtype=torch.float64
+) -> torch.Tensor:
     """Ore volume fractions ``[..., 6]`` for a bitumen *volume* fraction alpha_b^ore (eq 4.12's variable).
 
     The connate water's volume fraction is held at the nominal ore's; solids make up the rest.
@@ -688,7 +720,13 @@ def inputs_like(
     def full(x):
         return torch.as_tensor(x, dtype=dtype).expand(shape).clone()
 
-    return PSVInputs(full(middlings_flow), full(tailings_flow), full(ore_flow), full(flood_flow), torch.as_tensor(ore, dtype=dtype).expand(*shape, 6).clone())
+    return PSVInputs(
+        full(middlings_flow),
+        full(tailings_flow),
+        full(ore_flow),
+        full(flood_flow),
+        torch.as_tensor(ore, dtype=dtype).expand(*shape, 6).clone(),
+    )
 
 
 def initial_state(params: PSVParams, batch_shape=(), dtype=torch.float64) -> PSVState:
@@ -769,7 +807,9 @@ def steady_state(
     """
     if ore is not None and bitumen_mass is not None:
         raise ValueError("steady_state: give ore or bitumen_mass, not both")
-    thickness = torch.as_tensor(params.froth_thickness if froth_thickness is None else froth_thickness, dtype=torch.float64)
+    thickness = torch.as_tensor(
+        params.froth_thickness if froth_thickness is None else froth_thickness, dtype=torch.float64
+    )
     shape = thickness.shape
     c = plant_coefficients(params.to_tensordict(shape))
     state = initial_state(params, shape)
@@ -791,7 +831,7 @@ def steady_state(
         return inputs._replace(middlings_flow=f_m)
 
     held = hold(state)
-    for k in range(int(math.ceil(hours * SECONDS_PER_HOUR / dt))):
+    for k in range(math.ceil(hours * SECONDS_PER_HOUR / dt)):
         state, _ = step_from_coefficients(state, held, c, dt)
         state = state._replace(froth_volume=vf.clone(), middlings_volume=params.settling_volume - vf)
         held = hold(state)

@@ -129,7 +129,9 @@ def load_ore_profile(path: str | Path, max_bitumen: float = 0.5) -> OreProfile:
         rows = list(csv.reader(handle))
     rows = [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]
     if not rows:
-        raise ValueError(f"ore profile {path}: the file is empty (expected a header time_h,bitumen_fraction[,ore_flow])")
+        raise ValueError(
+            f"ore profile {path}: the file is empty (expected a header time_h,bitumen_fraction[,ore_flow])"
+        )
     header_line, header = rows[0]
     header = [h.strip() for h in header]
     if header not in (["time_h", "bitumen_fraction"], ["time_h", "bitumen_fraction", "ore_flow"]):
@@ -142,7 +144,9 @@ def load_ore_profile(path: str | Path, max_bitumen: float = 0.5) -> OreProfile:
     times, bitumen, flows = [], [], []
     for line, row in rows[1:]:
         if len(row) != len(header):
-            raise ValueError(f"ore profile {path}, line {line}: {len(row)} values, expected {len(header)} ({','.join(header)})")
+            raise ValueError(
+                f"ore profile {path}, line {line}: {len(row)} values, expected {len(header)} ({','.join(header)})"
+            )
         values = []
         for name, cell in zip(header, row):
             try:

@@ -89,7 +89,9 @@ def scalar_coefficients(c: PSVCoefficients) -> ScalarCoefficients:
         froth_carryover=one(c.froth_carryover),
         carryover_length=one(c.carryover_length),
         g=one(c.g),
-        settling=tuple(zip(*(per_class(x) for x in (c.species_density, c.stokes_numerator, c.inertial_factor, c.viscous_term)))),
+        settling=tuple(
+            zip(*(per_class(x) for x in (c.species_density, c.stokes_numerator, c.inertial_factor, c.viscous_term)))
+        ),
     )
 
 
@@ -158,7 +160,9 @@ def minute(
             d = density - rho_t
             v_t.append(stokes * d / (inertial * sqrt(abs(d) * rho_t) + viscous) * hin_t)
         # eq 4.7 with the bulk flux, the denominator guarded
-        num = (a_m[0] * v_m[0] + a_m[1] * v_m[1] + a_m[2] * v_m[2]) - (a_f[0] * v_f[0] + a_f[1] * v_f[1] + a_f[2] * v_f[2])
+        num = (a_m[0] * v_m[0] + a_m[1] * v_m[1] + a_m[2] * v_m[2]) - (
+            a_f[0] * v_f[0] + a_f[1] * v_f[1] + a_f[2] * v_f[2]
+        )
         jump = (a_m[0] + a_m[1] + a_m[2]) - (a_f[0] + a_f[1] + a_f[2])
         jump = min(jump, -c.wallis_min_jump) if jump < 0 else max(jump, c.wallis_min_jump)
         v_i = num / jump - bulk_up
@@ -196,7 +200,9 @@ def minute(
             p_f, q_f = vf0 * a_f[j] / den_f, u / den_f
             den_t = den_t0 + from_t
             p_t, q_t = vt * a_t[j] / den_t, to_t / den_t
-            xm = (vm0 * a_m[j] + h_feed * xx + down * p_f + from_t * p_t) / (den_m0 + u + to_t - down * q_f - from_t * q_t)
+            xm = (vm0 * a_m[j] + h_feed * xx + down * p_f + from_t * p_t) / (
+                den_m0 + u + to_t - down * q_f - from_t * q_t
+            )
             xf = p_f + q_f * xm
             x_f.append(xf)
             x_m.append(xm)

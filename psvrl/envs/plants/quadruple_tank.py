@@ -214,9 +214,7 @@ def steady_state_levels(v: torch.Tensor, params: TensorDict) -> torch.Tensor:
     g1, g2 = params["gamma1"], params["gamma2"]
     two_g = 2.0 * params["g"]
     q1, q2 = k1 * v[..., 0], k2 * v[..., 1]
-    out = torch.stack(
-        [g1 * q1 + (1 - g2) * q2, g2 * q2 + (1 - g1) * q1, (1 - g2) * q2, (1 - g1) * q1], dim=-1
-    )
+    out = torch.stack([g1 * q1 + (1 - g2) * q2, g2 * q2 + (1 - g1) * q1, (1 - g2) * q2, (1 - g1) * q1], dim=-1)
     hole = _stack_params(params, "a1", "a2", "a3", "a4")
     return (out / hole) ** 2 / two_g.unsqueeze(-1)
 
