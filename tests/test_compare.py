@@ -53,7 +53,7 @@ def test_gap_to_oracle_shares() -> None:
 
 def test_compare_with_the_mpc_and_a_process_shift() -> None:
     """Short episodes: the gap table, the shifted set on the nominal schedules, the solver counts."""
-    pytest.importorskip("casadi")
+    pytest.importorskip("casadi", reason="the optional extra `mpc` (pip install -e '.[mpc]'; make test installs it)")
     from psvrl.compare import gap_markdown
     from psvrl.experiment import HELDOUT_SEED
     from psvrl.tasks import get_task

@@ -11,7 +11,7 @@ import torch
 
 from psvrl.config import MPCConfig
 
-pytest.importorskip("casadi")
+pytest.importorskip("casadi", reason="the optional extra `mpc` (pip install -e '.[mpc]'; make test installs it)")
 
 from psvrl.dagger import dagger
 from psvrl.envs.factory import make_qt_env

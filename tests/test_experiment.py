@@ -2,7 +2,13 @@
 
 ``tests/data/experiment_reference.json`` holds a tiny run (3 batches of 128 frames, a BC warm
 start from the PI) made by the code before agent groups (its ``about`` says which): its
-metrics.csv rows, bc.json and eval.json. The same overrides must give the same numbers.
+metrics.csv rows, bc.json and eval.json. The same overrides must give the same numbers, to
+within :data:`RTOL`: the file was written on one machine, and float32 results differ in their
+last bits between CPUs. Three A2C updates and the rollouts between them carry that round-off
+into every later number; another x86-64 CPU (AMD EPYC) ended up to 3.8e-6 (relative) from
+the stored figures (the worst: the first update's policy loss). ``RTOL`` = 1e-3 is 260 times
+that, room for CPUs whose kernels round further apart, while another update rule, loss term, seed or batch order moves the returns and losses
+by percent. Counters (episodes, frames, batches, staleness) and the text fields are equal.
 """
 
 from __future__ import annotations
@@ -18,6 +24,33 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 TIMING = ("wall_s", "frames_per_s")
+RTOL = 1e-3  # float32 round-off between CPUs, carried through three updates (module docstring)
+
+
+def _is_float_text(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return not text.lstrip("-").isdigit()  # an integer counter stays text, compared exactly
+
+
+def _close(got, want, where: str = "") -> None:
+    """``got`` equals ``want`` (nested dicts, lists, numbers or the CSV's strings), floats to RTOL."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and sorted(got) == sorted(want), f"{where}: keys {sorted(got)} != {sorted(want)}"
+        for key in want:
+            _close(got[key], want[key], f"{where}.{key}")
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), f"{where}: {got!r} != {want!r}"
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
+            _close(g, w, f"{where}[{i}]")
+    elif isinstance(want, str) and _is_float_text(want):
+        _close(float(got), float(want), where)  # a float of metrics.csv, as text
+    elif isinstance(want, float) and not isinstance(got, bool):
+        assert got == pytest.approx(want, rel=RTOL), f"{where}: {got!r} != {want!r} (rel {RTOL})"
+    else:
+        assert got == want, f"{where}: {got!r} != {want!r}"
 
 
 def _train(*args: str) -> subprocess.CompletedProcess:
@@ -47,11 +80,15 @@ def test_same_numbers_as_before_agent_groups(reference: dict, tmp_path: Path) ->
     # the old columns first, in their order; the new ones after them
     assert [k for k in header if k not in TIMING][: len(before)] == before
     assert header[-2:] == ["loss_bc", "bc_weight"]
-    assert [{k: r[k] for k in before} for r in rows] == reference["metrics"]
+    _close([{k: r[k] for k in before} for r in rows], reference["metrics"], "metrics.csv")
     assert all(r["loss_bc"] == "" for r in rows)  # no bc term in this run
-    assert json.loads((tmp_path / "bc.json").read_text()) == reference["bc"]  # the warm start by loss_bc's mse
+    _close(
+        json.loads((tmp_path / "bc.json").read_text()), reference["bc"], "bc.json"
+    )  # the warm start by loss_bc's mse
     result = json.loads((tmp_path / "eval.json").read_text())
-    assert {k: v for k, v in result.items() if k not in ("train_wall_s", "peak_rss_mb")} == reference["eval"]
+    _close(
+        {k: v for k, v in result.items() if k not in ("train_wall_s", "peak_rss_mb")}, reference["eval"], "eval.json"
+    )
 
 
 def _experiment(overrides: list[str], run_dir: Path):

@@ -134,6 +134,7 @@ def test_vector_env_follows_the_torchrl_batched_env_through_autoresets():
 
 
 def test_checkers_pass_without_warnings_and_make_vec_env_runs():
+    pytest.importorskip("stable_baselines3", reason="the optional extra `sb3` (make test installs it)")
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
     from stable_baselines3.common.env_util import make_vec_env
 

@@ -214,7 +214,8 @@ def test_corrupt_or_foreign_checkpoint_is_a_clear_error(runs: dict[str, Path], t
         pytest.param(
             "ray",
             marks=pytest.mark.skipif(
-                importlib.util.find_spec("ray") is None, reason="ray is not installed (make test installs it)"
+                importlib.util.find_spec("ray") is None,
+                reason="the optional extra `ray` is not installed (make test installs it)",
             ),
         ),
     ],

@@ -8,6 +8,11 @@ import warnings
 import gymnasium
 import numpy as np
 import pytest
+
+pytest.importorskip(
+    "stable_baselines3", reason="the optional extra `sb3` (pip install -e '.[sb3]'; make test installs it)"
+)
+
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.env_util import make_vec_env

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-pytest.importorskip("casadi")  # the optional extra `mpc`; `make test` installs it
+pytest.importorskip("casadi", reason="the optional extra `mpc` (pip install -e '.[mpc]'; make test installs it)")
 
 from psvrl.config import MPCConfig
 from psvrl.controllers.mpc import MPCPolicy, check_options

@@ -39,7 +39,12 @@ def test_cloning_brings_the_actor_to_the_expert() -> None:
 
 def test_warm_start_is_the_loss_bc_mse_and_matches_the_code_before() -> None:
     """The warm start minimises BehaviourCloningLoss(loss="mse"); on this setup the code from
-    before loss terms (its own MSE loop) ended at the two numbers below (same seeds)."""
+    before loss terms (its own MSE loop) ended at the two numbers below (same seeds).
+
+    They were stored on one machine; float32 round-off differs between CPUs in the last bits,
+    and the 12 Adam steps carry it along: another x86-64 CPU (AMD EPYC) ended 5e-7 (relative)
+    from them. A relative 1e-4 is 200 times that, while another loss, batch order or seed
+    moves the final loss by percent."""
     torch.manual_seed(0)
     make_env = functools.partial(make_qt_env, QTTaskConfig(observation="voltages_integral", episode_steps=60))
     data = collect_expert(make_env, "pi", num_envs=2, steps=60, seed=5)
@@ -48,8 +53,8 @@ def test_warm_start_is_the_loss_bc_mse_and_matches_the_code_before() -> None:
         ModelConfig(actor_activation="tanh", head="target"), 12, env.action_spec_unbatched,
         actuator_key=("plant", "v"), actuator_spec=env.observation_spec_unbatched["plant", "v"],
     )  # fmt: skip
-    assert pretrain_actor(actor, data, epochs=3, batch_size=32, seed=2) == 0.08786537498235703
-    assert float(sum(p.sum() for p in actor.parameters())) == 2.1560211181640625
+    assert pretrain_actor(actor, data, epochs=3, batch_size=32, seed=2) == pytest.approx(0.08786537498235703, rel=1e-4)
+    assert float(sum(p.sum() for p in actor.parameters())) == pytest.approx(2.1560211181640625, rel=1e-4)
 
 
 def _actor_and_batch(distribution: str = "tanh_normal", n: int = 64):
