@@ -9,7 +9,7 @@ TORCH_SPEC ?= torch==2.13.0
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.psvrl-installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: train test lint bench install
+.PHONY: train test lint wheel-check bench install
 
 install: $(STAMP)
 
@@ -35,6 +35,11 @@ test: lint
 lint: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
+
+# Build the wheel, install it into a fresh venv outside the repository, evaluate and train from
+# another directory (.ci/wheel_check; CI runs it after `make test`).
+wheel-check: $(STAMP)
+	TORCH_SPEC="$(TORCH_SPEC)" PYTHON="$(PYTHON)" bash .ci/wheel_check
 
 bench: $(STAMP)
 	$(PY) -m benchmarks.qt_throughput $(ARGS)

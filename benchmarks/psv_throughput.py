@@ -183,7 +183,7 @@ def bench_training(head: str = "move", batches: int = 2, overrides: tuple[str, .
     from psvrl.train import with_task_overrides
 
     register_configs()
-    conf = Path(__file__).resolve().parents[1] / "conf"
+    conf = Path(__file__).resolve().parents[1] / "psvrl" / "conf"
     args = ["task=psv_interface", f"model.head={head}", "progress=false", "checkpoint.every=0", *overrides]
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])

@@ -169,10 +169,10 @@ class _BookkeepingOnlyEnv(QuadrupleTankEnv):
 
 
 def default_task() -> dict:
-    """The training default's task: ``conf/task/qt_servo.yaml`` over the ``QTTaskConfig`` schema."""
+    """The training default's task: ``psvrl/conf/task/qt_servo.yaml`` over the ``QTTaskConfig`` schema."""
     from omegaconf import OmegaConf
 
-    yaml = OmegaConf.load(Path(__file__).resolve().parents[1] / "conf" / "task" / "qt_servo.yaml")
+    yaml = OmegaConf.load(Path(__file__).resolve().parents[1] / "psvrl" / "conf" / "task" / "qt_servo.yaml")
     yaml.pop("defaults", None)
     return OmegaConf.to_container(OmegaConf.merge(OmegaConf.structured(QTTaskConfig), yaml), resolve=True)
 

@@ -41,7 +41,7 @@ from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.files import atomic_write, check_output_path
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.tables import ComparisonSpec, metric_at
-from psvrl.tasks import TASKS, get_task, task_part
+from psvrl.tasks import TASKS, explicit_fields, get_task, task_part
 
 DEFAULT_TASK = "qt_servo"  # without --task and without a checkpoint among the policies
 
@@ -80,7 +80,7 @@ def compare(
     for spec in policies:
         t = dict(task or vars(task_spec.schema()))
         t["plant"] = dict(vars(t["plant"])) if not isinstance(t["plant"], dict) else t["plant"]
-        t.update(checkpoint_task_overrides(spec, t["name"]))
+        t.update(checkpoint_task_overrides(spec, t["name"], t))
         make_env = task_spec.make_env
         sets = [
             ("standard", t, {"num_envs": 0, "setpoints": "standard"}),
@@ -111,11 +111,12 @@ def compare(
 
 def shifted_task(task: dict, shift: dict) -> dict:
     """``task`` with the plant parameters of ``shift`` moved; where the task has a
-    ``model_plant`` (the plant of a controller's own model, e.g. ``qt_servo``'s disturbance
-    observer) left at its default, that stays the unshifted plant: the controller is not told."""
+    ``model_plant`` (the plant of a controller's own model, e.g. ``qt_servo``'s observation
+    normalisation and disturbance observer), its fields left null stay the unshifted plant's:
+    the controller is not told."""
     shifted = {**task, "plant": {**task["plant"], **shift}}
-    if "model_plant" in task and not task["model_plant"]:
-        shifted["model_plant"] = dict(task["plant"])
+    if "model_plant" in task:
+        shifted["model_plant"] = {**task["plant"], **explicit_fields(task["model_plant"])}
     return shifted
 
 
@@ -261,7 +262,7 @@ def task_config(task_name: str, overrides: Sequence[str]) -> dict | None:
     for item in overrides:
         key, sep, _ = item.partition("=")
         if not sep or not key:
-            raise ValueError(f"--set {item!r}: allowed is KEY=VALUE (a key of conf/task/{task_name}.yaml)")
+            raise ValueError(f"--set {item!r}: allowed is KEY=VALUE (a key of psvrl/conf/task/{task_name}.yaml)")
     cfg = OmegaConf.structured(get_task(task_name).schema())
     try:
         cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
@@ -295,7 +296,7 @@ def main() -> None:
     )
     parser.add_argument(
         "--set", nargs="*", default=[], metavar="KEY=VALUE", dest="overrides",
-        help="task config overrides (keys of conf/task/NAME.yaml, e.g. episode_steps=200, plant.KEY=VALUE)",
+        help="task config overrides (keys of psvrl/conf/task/NAME.yaml, e.g. episode_steps=200, plant.KEY=VALUE)",
     )  # fmt: skip
     args = parser.parse_args()
     if args.json is not None:

@@ -3,7 +3,7 @@
 A task's schema is its own (``TaskSpec.schema``, beside the task in ``psvrl/tasks/``);
 :func:`register_configs` stores every registered task's.
 
-Each YAML under ``conf/`` is validated against the dataclass of its group: a wrong type or
+Each YAML under ``psvrl/conf/`` is validated against the dataclass of its group: a wrong type or
 an unknown key fails at start-up with Hydra's message and exit code 1, before any work.
 """
 
@@ -130,7 +130,7 @@ class CheckpointConfig:
 
 @dataclass
 class CohortConfig:
-    """How a worker-cohort sweep sizes each job's batch (conf/sweep/cohort.yaml; thesis §3.4.2).
+    """How a worker-cohort sweep sizes each job's batch (psvrl/conf/sweep/cohort.yaml; thesis §3.4.2).
 
     ``batch=""`` (the default) leaves ``collector.envs_per_worker`` and ``frames_per_batch``
     as given. The cohort preset sets them from these keys instead:
@@ -171,7 +171,7 @@ class TrainConfig:
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     cohort: CohortConfig = field(default_factory=CohortConfig)
-    sweep: str = ""  # the sweep preset (conf/sweep/) the run belongs to; set by the preset itself
+    sweep: str = ""  # the sweep preset (psvrl/conf/sweep/) the run belongs to; set by the preset itself
     resume: str = ""  # RUN_DIR: continue that run from its newest checkpoint, with its own config
     init_policy: str = ""  # PATH of a checkpoint whose actor this run starts from (same model and observation)
 
@@ -314,7 +314,7 @@ def cohort_every(every_frames: int, frames_per_batch: int, kind: str, workers: i
 
 
 def phase_frames(hours: Any, workers: Any, envs_per_worker: Any) -> int:
-    """Frames of a first phase of ``hours`` env steps in every env copy (``conf/algo/coerced.yaml``)."""
+    """Frames of a first phase of ``hours`` env steps in every env copy (``psvrl/conf/algo/coerced.yaml``)."""
     return int(hours) * int(workers) * int(envs_per_worker)
 
 
@@ -322,7 +322,7 @@ def register_configs() -> None:
     """Register the schemas under the names the YAML files' ``defaults`` refer to.
 
     The task schemas are the registered tasks' (``schema/task/NAME``, ``TaskSpec.schema``).
-    Also registers the resolvers ``conf/config.yaml`` uses to run a resumed job in the
+    Also registers the resolvers ``psvrl/conf/config.yaml`` uses to run a resumed job in the
     directory it resumes (``psvrl_run_dir``, ``psvrl_output_subdir``) and those the cohort
     sweep preset sizes its batches with (``psvrl_cohort_*``) and the one coerced learning's
     ``algo.bc.decay_frames`` follows its first phase with (``psvrl_phase_frames``).

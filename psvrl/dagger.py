@@ -42,7 +42,7 @@ from psvrl.controllers.mpc import check_options
 from psvrl.experiment import VALIDATION_SEED, evaluate_policy
 from psvrl.modules import make_actor
 from psvrl.objectives.bc import pretrain_actor
-from psvrl.policies import make_policy
+from psvrl.policies import controller_model, make_policy
 from psvrl.tables import metric_at
 from psvrl.tasks import get_task
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
@@ -111,6 +111,7 @@ def dagger(
     task = dict(task or dataclasses.asdict(QTTaskConfig()))
     model = model or DEFAULT_MODEL
     spec = get_task(task["name"])
+    task.update(controller_model(spec, task))  # resolved, so saved with the policy
     if "mpc" not in spec.baselines or spec.comparison is None:
         raise ValueError(
             f"psvrl.dagger imitates the task's MPC; task {task['name']!r} has none (its baselines: {sorted(spec.baselines)})"

@@ -43,7 +43,7 @@ def evaluate(cfg: DictConfig) -> dict:
     if cfg.out:
         check_output_path(str(cfg.out))  # before the episode, not after it
     task = OmegaConf.to_container(cfg.task, resolve=True)
-    task.update(checkpoint_task_overrides(cfg.policy, task["name"]))
+    task.update(checkpoint_task_overrides(cfg.policy, task["name"], task))
     spec = get_task(task["name"])
     episodes = cfg.get("episodes", 1)
     if not (isinstance(episodes, int) and not isinstance(episodes, bool) and episodes >= 1):
@@ -56,7 +56,7 @@ def evaluate(cfg: DictConfig) -> dict:
     return {**metrics, **info, "schedule": task["setpoints"], **layout, **batched}
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="evaluate")
+@hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     result = refusing(evaluate, cfg)
     print(format_table(result, cfg.task.name))

@@ -111,6 +111,17 @@ class Experiment:
                 f"{sorted(n for n, t in TASKS.items() if t.trainable)}"
             )
         self.task_spec = get_task(self.task["name"])
+        # the controller's own model (qt_servo: task.model_plant), resolved and so saved with every
+        # checkpoint: a resumed run's from its checkpoint, a fine-tuned policy's from its start
+        from psvrl.policies import controller_model, load_task_checkpoint
+
+        init_policy = str(cfg_value(cfg, "init_policy", "") or "")
+        model_source = None
+        if self.resumed is not None:
+            model_source = self.resumed.get("task")
+        elif init_policy:
+            model_source = load_task_checkpoint(init_policy, self.task["name"], what="init_policy")["task"]
+        self.task.update(controller_model(self.task_spec, self.task, model_source))
         self.make_env = functools.partial(make_task_env, self.task)
         probe = self.make_env(num_envs=1, seed=int(cfg.seed))
         # the agent groups (psvrl.groups): which keys each actor reads and writes
@@ -144,7 +155,6 @@ class Experiment:
         # 4a. optional start from a trained actor (init_policy=PATH), e.g. A2C fine-tuning of a
         # DAgger or BC policy; checked against this run's model and observation before any work
         self.init_report: dict | None = None
-        init_policy = str(cfg_value(cfg, "init_policy", "") or "")
         if cfg.algo.bc_expert and len(self.learners) != 1:
             raise ValueError(
                 f"algo.bc_expert={cfg.algo.bc_expert!r} warm-starts the one actor of a single-agent task; this task "

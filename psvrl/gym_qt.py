@@ -382,7 +382,7 @@ class QuadrupleTankGymEnv(OneCopyEnv):
     Description:
         Make the bottom levels h1, h2 of the quadruple tank (eqs 3.8-3.11, Table 3.1) follow a
         setpoint schedule by moving the two pump voltages; the task of
-        :func:`psvrl.envs.factory.make_qt_env` (default: ``conf/task/qt_servo.yaml``'s).
+        :func:`psvrl.envs.factory.make_qt_env` (default: ``psvrl/conf/task/qt_servo.yaml``'s).
 
     Action Space:
         ``Box(-1, 1, (2,), float32)``, mapped onto the voltage moves ``±task.dv_max`` V per

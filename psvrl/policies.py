@@ -5,7 +5,7 @@ The baselines and the actor's task-specific arguments are the task's (:class:`ps
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -19,12 +19,13 @@ from psvrl.checkpoint import DEFAULT_GROUP, CheckpointError, checkpoint_groups, 
 from psvrl.config import ModelConfig
 from psvrl.groups import compose_policy, rekey_actor, task_groups
 from psvrl.modules import make_actor
-from psvrl.tasks import TASKS, TaskSpec, get_task, task_of_env
+from psvrl.tasks import TASKS, TaskSpec, explicit_fields, get_task, task_of_env
 
 __all__ = [
     "actor_from_checkpoint",
     "checkpoint_task_overrides",
     "collect_expert",
+    "controller_model",
     "group_actor_from_checkpoint",
     "load_task_checkpoint",
     "make_policy",
@@ -188,11 +189,14 @@ def load_task_checkpoint(spec: str, task_name: str, what: str = "policy") -> dic
     return checkpoint
 
 
-def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
+def checkpoint_task_overrides(spec: str, task_name: str, task: Mapping | None = None) -> dict:
     """The task keys a checkpoint fixes, or {} for a baseline of the task: the task's
-    ``TaskSpec.checkpoint_keys`` (its observation layout, ...) and, where its agent groups are
-    not the single default one, the task's ``TaskSpec.group_keys`` (which decide the groups,
-    e.g. the PSV's ``density_control``)."""
+    ``TaskSpec.checkpoint_keys`` (its observation layout, ...), where its agent groups are
+    not the single default one the task's ``TaskSpec.group_keys`` (which decide the groups,
+    e.g. the PSV's ``density_control``), and the controller's own model it was trained with
+    (``TaskSpec.controller_model``: ``qt_servo``'s ``model_plant``, its plant where a checkpoint
+    predates the key), each field of it under the field ``task`` (the user's config) sets
+    explicitly: ``task.plant.*`` moves the plant, not what the policy's inputs are computed with."""
     task_spec = get_task(task_name)
     if _is_baseline(task_spec, spec):
         return {}
@@ -201,4 +205,15 @@ def checkpoint_task_overrides(spec: str, task_name: str) -> dict:
     overrides = {key: saved[key] for key in task_spec.checkpoint_keys if key in saved}
     if sorted(checkpoint_groups(checkpoint)) != [DEFAULT_GROUP]:
         overrides.update({key: saved[key] for key in task_spec.group_keys if key in saved})
+    overrides.update(controller_model(task_spec, task or {}, saved))
     return overrides
+
+
+def controller_model(task_spec: TaskSpec, task: Mapping, saved: Mapping | None = None) -> dict:
+    """The task keys of the controller's own model (``TaskSpec.controller_model``), resolved:
+    those of ``saved`` (a checkpoint's task: the model its policy was trained with), else of
+    ``task``, each field under the one ``task`` sets explicitly; {} where the task has none."""
+    if task_spec.controller_model is None:
+        return {}
+    resolved = task_spec.controller_model(saved if saved is not None else task)
+    return {key: {**model, **explicit_fields(task.get(key))} for key, model in resolved.items()}

@@ -64,7 +64,7 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
     task = OmegaConf.to_container(cfg.task, resolve=True)
     recording_spec = get_recording_spec(task["name"])  # fail before simulating
     _check_controllers(task["name"], str(cfg.policy), compare)
-    task.update(checkpoint_task_overrides(str(cfg.policy), task["name"]))
+    task.update(checkpoint_task_overrides(str(cfg.policy), task["name"], task))
     make_env = get_task(task["name"]).make_env
     steps = recording_spec.episode_steps(task) if recording_spec.episode_steps is not None else None
     num_envs = episodes if episodes > 1 else 0
@@ -108,7 +108,7 @@ def _deterministic_rollout(env: Any, policy: Any, steps: int) -> Any:
         return env.rollout(steps, policy, break_when_any_done=False)
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="record")
+@hydra.main(version_base="1.3", config_path="conf", config_name="record")
 def main(cfg: DictConfig) -> None:
     result = refusing(record, cfg)
     path = result["path"]

@@ -4,13 +4,13 @@ Hydra creates ``hydra.run.dir`` and writes ``.hydra/{config,hydra,overrides}.yam
 file there before the task function runs, so a training that is then refused (a second
 training into the same directory, a bad resume, ``algo.lr=-1``) would already have changed
 the file system: the first run's ``.hydra`` record rewritten, an empty run directory left
-behind. :class:`RunDirGuard`, a Hydra callback of ``conf/config.yaml``, runs before that:
+behind. :class:`RunDirGuard`, a Hydra callback of ``psvrl/conf/config.yaml``, runs before that:
 
 1. it pins ``hydra.run.dir`` (so ``${now:...}`` resolves once) and refuses, with exit status
    2 and nothing created, a fresh run into a directory that already holds files, and a
    resume of a directory that is not a resumable run;
 2. it turns Hydra's own record off (``hydra.output_subdir`` null; the job log goes to
-   stdout, ``conf/config.yaml``) and remembers which folders Hydra is about to create.
+   stdout, ``psvrl/conf/config.yaml``) and remembers which folders Hydra is about to create.
 
 ``psvrl.train`` then validates the whole configuration (building the experiment) and only
 after that calls :func:`write_record`, which writes the same ``.hydra`` record atomically

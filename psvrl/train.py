@@ -33,7 +33,7 @@ from psvrl.tasks import get_task
 register_configs()
 
 
-@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     from psvrl.experiment import Experiment
     from psvrl.rundir import current_plan, discard_created, open_train_log, write_record
@@ -87,11 +87,11 @@ def _build_experiment(cfg: DictConfig, run_dir: Path, overrides: list[str]):
     return Experiment(cfg, run_dir, resume=bool(cfg.resume))
 
 
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+CONF_DIR = Path(__file__).resolve().parent / "conf"
 
 
 def _task_name(choice: str, depth: int = 0) -> str:
-    """The ``name`` of ``conf/task/CHOICE.yaml``, following its defaults (e.g. a plant variant's yaml)."""
+    """The ``name`` of ``psvrl/conf/task/CHOICE.yaml``, following its defaults (e.g. a plant variant's yaml)."""
     from omegaconf import OmegaConf
 
     node = OmegaConf.load(CONF_DIR / "task" / f"{choice}.yaml")

@@ -118,6 +118,26 @@ CASES = [
     _case("resume-in-multirun", "psvrl.train", "--multirun resume=runs/killed", 2, "multirun", "one run"),
     # --- evaluate: policies and checkpoints
     _case("evaluate-unknown-policy", "psvrl.evaluate", "policy=bogus", 2, "policy='bogus'", "allowed"),
+    _case(
+        "evaluate-model-plant-out-of-range",
+        "psvrl.evaluate",
+        "task.model_plant.gamma1=1.5",
+        2,
+        "task.model_plant",
+        "gamma1=1.5",
+        "between 0 and 1",
+    ),
+    _case(
+        "evaluate-model-plant-not-a-number",
+        "psvrl.evaluate",
+        "task.model_plant.gamma1=abc",
+        1,
+        "task.model_plant.gamma1",
+        "abc",
+    ),
+    _case(
+        "evaluate-model-plant-unknown-field", "psvrl.evaluate", "task.model_plant.foo=1", 1, "foo", "QTModelPlantConfig"
+    ),
     _case("evaluate-missing-checkpoint", "psvrl.evaluate", "policy=gone.pt", 2, "gone.pt", "no such checkpoint file"),
     _case("evaluate-empty-checkpoint", "psvrl.evaluate", "policy=empty.pt", 2, "empty.pt", "empty", "best.pt"),
     _case("evaluate-text-checkpoint", "psvrl.evaluate", "policy=text.pt", 2, "text.pt", "not a torch checkpoint"),
@@ -268,7 +288,7 @@ def run_cli(module: str, args: tuple[str, ...], cwd: Path) -> tuple[int, str, st
     out, err = io.StringIO(), io.StringIO()
     argv, old_cwd, old_main = sys.argv, os.getcwd(), os.environ.get("HYDRA_MAIN_MODULE")
     sys.argv = [module.replace(".", "/") + ".py", *args]
-    # Hydra finds conf/ beside the entry point's file as under `python -m`, not as package "conf"
+    # Hydra finds psvrl/conf/ beside the entry point's file (under `python -m`: the package psvrl.conf)
     os.environ["HYDRA_MAIN_MODULE"] = "__main__"
     os.chdir(cwd)
     code = 0

@@ -54,7 +54,7 @@ def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
 )
 def test_preset_sizes_the_batch_by_treatment(batch: str, workers: int, envs: int, frames: int) -> None:
     register_configs()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
         cfg = compose(
             config_name="config",
             overrides=["sweep=cohort", f"cohort.batch={batch}", f"collector.num_workers={workers}"],
@@ -76,7 +76,7 @@ def test_preset_validates_after_the_same_frames_whatever_the_collector(
     # updates differs, the frames between validations do not
     register_configs()
     overrides = ["sweep=cohort", f"collector.kind={kind}", f"cohort.batch={batch}", f"collector.num_workers={workers}"]
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
     assert cfg.eval_every == every and cfg.checkpoint.every == every
     update = cfg.collector.frames_per_batch // (workers if kind == "multi_async" else 1)

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
 
 from psvrl.compare import compare, to_markdown
 from psvrl.tasks.qt_servo import THESIS_TRACKING as THESIS
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_compare_pi_and_pretrained_table() -> None:
@@ -161,7 +164,55 @@ def test_the_shift_moves_the_plant_not_the_controllers_model() -> None:
     task = dataclasses.asdict(QTTaskConfig())
     shifted = shifted_task(task, {"gamma1": 0.40, "gamma2": 0.30})
     assert (shifted["plant"]["gamma1"], shifted["plant"]["gamma2"]) == (0.40, 0.30)
-    assert shifted["model_plant"] == task["plant"] and task["model_plant"] is None  # the input is not edited
-    given = {**task, "model_plant": {**task["plant"], "gamma1": 0.5}}
+    assert shifted["model_plant"] == task["plant"]  # every field the controller was not told: the nominal plant's
+    assert set(task["model_plant"].values()) == {None}  # the input is not edited
+    given = {**task, "model_plant": {**task["model_plant"], "gamma1": 0.5}}
     assert shifted_task(given, {"gamma1": 0.40})["model_plant"]["gamma1"] == 0.5  # a model named is kept
     assert "model_plant" not in shifted_task({"plant": {"k": 1.0}}, {"k": 2.0})  # other tasks: the plant only
+
+
+QT_SHIFT = {"gamma1": 0.40, "gamma2": 0.30}  # the README's process shift
+
+
+@pytest.mark.parametrize("policy", ["pretrained", "qt_servo_scheduled_pi.pt"])
+def test_evaluate_under_task_plant_scores_what_compare_shift_does(policy: str, tmp_path) -> None:
+    """A policy carries the model its inputs are computed with (the observation's normalisation,
+    the disturbance observer): ``psvrl.evaluate task.plant.KEY=X`` moves the plant and not the
+    policy's model, exactly as ``psvrl.compare --shift KEY=X`` does (on the same schedule, the
+    standard one here: compare's shifted set is built by the same ``shifted_task``)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from psvrl.compare import shifted_task
+    from psvrl.config import register_configs
+    from psvrl.evaluate import evaluate
+    from psvrl.policies import checkpoint_task_overrides, make_policy, pretrained_path
+    from psvrl.rollouts import evaluate_policy
+    from psvrl.tasks import get_task
+
+    spec = policy if policy == "pretrained" else str(pretrained_path("qt_servo").with_name(policy))
+    plant = [f"task.plant.{key}={value}" for key, value in QT_SHIFT.items()]
+    register_configs()
+    with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
+        cfg = compose(config_name="evaluate", overrides=[f"policy={spec}", "task.setpoints=standard", *plant])
+        told = compose(
+            config_name="evaluate",
+            overrides=[
+                f"policy={spec}",
+                "task.setpoints=standard",
+                *plant,
+                *(p.replace("plant", "model_plant") for p in plant),
+            ],
+        )
+        task = OmegaConf.to_container(compose(config_name="evaluate").task, resolve=True)
+    evaluated = evaluate(cfg)
+    task.update(checkpoint_task_overrides(spec, "qt_servo", task))
+    env = get_task("qt_servo").make_env(shifted_task(task, QT_SHIFT), num_envs=0, setpoints="standard")
+    env, actor, _ = make_policy(spec, task, env)
+    compared, _ = evaluate_policy(env, actor)
+    for tank in ("h1", "h2"):
+        assert evaluated[tank]["mse"] == pytest.approx(compared[tank]["mse"], rel=1e-6), tank
+    if task["observation"] == "voltages_integral_disturbance":  # the shipped default: its observer's model
+        # told the shift on purpose (task.model_plant.*), the policy's observer moves with it
+        moved = evaluate(told)
+        assert abs(moved["h1"]["mse"] - evaluated["h1"]["mse"]) > 1e-3 * evaluated["h1"]["mse"]

@@ -98,7 +98,7 @@ def _experiment(overrides: list[str], run_dir: Path):
     from psvrl.experiment import Experiment
 
     register_configs()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
     return Experiment(cfg, run_dir, callbacks=[])
 

@@ -25,7 +25,7 @@ from psvrl.tasks.qt_servo import QT_RECORDING
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 REPO = Path(__file__).resolve().parents[1]
-CONF = REPO / "conf"
+CONF = REPO / "psvrl" / "conf"
 register_configs()
 STEPS = 60  # 5 min of plant time: short, the checks are about layout and lengths
 

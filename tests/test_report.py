@@ -25,7 +25,7 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def _compose(name: str, *overrides: str):
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
         return compose(config_name=name, overrides=list(overrides))
 
 

@@ -27,6 +27,7 @@ from psvrl.envs.transforms import (  # the tracking terms live with the other ge
     SquaredErrorReward,
     TrackingError,
 )
+from psvrl.tasks.qt_servo_schema import controller_plant
 
 __all__ = [
     "CRITIC_OBSERVATIONS",
@@ -55,7 +56,7 @@ OBSERVATIONS: dict[str, list] = {
         ("setpoint", "error"),
         ("setpoint", "error_integral"),
     ],
-    # + the offset-free MPC's disturbance estimate (DisturbanceEstimate, on task.model_plant)
+    # + the offset-free MPC's disturbance estimate (DisturbanceEstimate, on the controller's model: task.model_plant)
     "voltages_integral_disturbance": [
         ("measurement", "h"),
         ("setpoint", "h"),
@@ -165,13 +166,19 @@ def make_qt_env(
         seed=seed,
         device=device,
     )
-    loc, scale = observation_norm(task, params)
+    # the controller's own model (task.model_plant over task.plant; a checkpoint's once loaded):
+    # what the policy's inputs are computed with, apart from the plant the env steps
+    try:
+        model = plant_params({"plant": controller_plant(task)})
+    except ValueError as exc:  # a value given deliberately (task.model_plant.KEY=X): name the node
+        raise ValueError(f"task.model_plant (the controller's own model): {exc}") from None
+    loc, scale = observation_norm(task, model)
     critic_obs = task.get("critic_observation", "actor")
     if critic_obs not in CRITIC_OBSERVATIONS:
         raise ValueError(f"task.critic_observation={critic_obs!r}; allowed: {list(CRITIC_OBSERVATIONS)}")
     extra = []  # reward shaping and the critic's privileged input, when configured
     if critic_obs == "preview":
-        height = params.tank_height
+        height = model.tank_height
         extra += [
             SchedulePreview(loc=height / 2, scale=height / 4),
             CatTensors(
@@ -180,7 +187,6 @@ def make_qt_env(
         ]
     observer = []  # the disturbance estimate, on the controller's model (not the env's plant)
     if ("estimate", "disturbance") in OBSERVATIONS[task["observation"]]:
-        model = plant_params({"plant": task["model_plant"]}) if task.get("model_plant") else params
         # the gain of the MPC's default estimator: what the policy sees is the default MPC's estimate
         gain = MPCConfig().estimator_gain
         observer.append(

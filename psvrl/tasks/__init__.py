@@ -9,12 +9,13 @@ naming its variables. :data:`TASKS` imports the modules of :data:`TASK_MODULES` 
 first lookup: importing this package (or a task's schema module, which the env factories
 do) imports no task.
 
-Adding a task is a new module here, its ``conf/task/NAME.yaml`` and one line in
+Adding a task is a new module here, its ``psvrl/conf/task/NAME.yaml`` and one line in
 :data:`TASK_MODULES` (``docs/adding_a_plant.md``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -22,7 +23,26 @@ from typing import Any
 
 from psvrl.registry import Registry
 
-__all__ = ["TASKS", "TASK_MODULES", "TaskSpec", "get_task", "register_task", "task_of_env", "task_part"]
+__all__ = [
+    "TASKS",
+    "TASK_MODULES",
+    "TaskSpec",
+    "explicit_fields",
+    "get_task",
+    "register_task",
+    "task_of_env",
+    "task_part",
+]
+
+
+def explicit_fields(node: Any) -> dict:
+    """The fields of a config node (None, a mapping, a dataclass or a DictConfig) that are not null."""
+    if node is None:
+        return {}
+    if dataclasses.is_dataclass(node):
+        node = dataclasses.asdict(node)
+    return {key: value for key, value in dict(node).items() if value is not None}
+
 
 # The modules that register a task, one line each.
 TASK_MODULES = (
@@ -45,7 +65,7 @@ class TaskSpec:
 
     Attributes:
         name: the Hydra ``task.name``; also the schema's ConfigStore name
-            (``schema/task/NAME``, what ``conf/task/NAME.yaml``'s defaults name).
+            (``schema/task/NAME``, what ``psvrl/conf/task/NAME.yaml``'s defaults name).
         schema: the task's config dataclass (every key of its YAML, typed).
         make_env: ``make_env(task_cfg, *, num_envs=0, seed=0, setpoints=None, device="cpu")``
             -> ``TransformedEnv``: ``task_cfg`` the task's schema (dataclass, DictConfig or
@@ -89,6 +109,13 @@ class TaskSpec:
         checkpoint_keys: the task keys a checkpoint fixes when it is evaluated (its actor reads
             and acts by them: the observation layout, an action's meaning), taken from the
             checkpoint's saved task (:func:`psvrl.policies.checkpoint_task_overrides`).
+        controller_model: ``controller_model(task) -> {key: value}``, the task keys that say
+            the controller's own model of the plant (what its observation is computed with: a
+            normalisation, an observer's model; ``qt_servo``: ``model_plant``), resolved from
+            ``task`` (a run's, or a checkpoint's saved task). A run saves them resolved in its
+            checkpoints; loading a checkpoint restores them, each field under the one the user
+            sets explicitly (:func:`psvrl.policies.checkpoint_task_overrides`), so that
+            ``task.plant.*`` moves only the plant. None: the task's controllers have no model.
         train_stats: extra columns of ``metrics.csv``, ``(name, fn)`` pairs with
             ``fn(batch) -> float`` of each collected batch (e.g. the share of its steps in
             coerced learning's first phase); written on every row of the batch's episodes.
@@ -117,6 +144,7 @@ class TaskSpec:
     groups: Callable[[Any], tuple] | None = None
     group_keys: tuple[str, ...] = ()
     checkpoint_keys: tuple[str, ...] = ("observation",)
+    controller_model: Callable[[Any], dict] | None = None
     validation_score: Callable[[dict], float] | None = None
     train_env: Callable[..., Any] | None = None
     validation_env: Callable[..., Any] | None = None

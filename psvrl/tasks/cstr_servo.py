@@ -6,7 +6,7 @@ setpoint schedule on the low-conversion branch, ``C_A`` in 0.85-0.92 mol/L (``T_
 296-301.4 K at steady state), with ``T_c`` held in ``[295, 302] K``, below the branch's fold
 (docs/adding_a_plant.md walks through this module).
 
-* schema: :class:`CSTRTaskConfig` (``conf/task/cstr_servo.yaml``);
+* schema: :class:`CSTRTaskConfig` (``psvrl/conf/task/cstr_servo.yaml``);
 * env: :class:`CSTREnv` (a control step of 15 s = 0.25 min, two RK4 sub-steps, ``T_c`` held)
   and :func:`make_cstr_env` (the generic tracking transforms of :mod:`psvrl.envs.transforms`);
 * metrics: MSE and IAE of ``C_A`` and the variance of ``T_c``, :func:`cstr_metrics`;
@@ -67,7 +67,7 @@ CSTRPlantConfig = dataclasses.make_dataclass(
 
 @dataclass
 class CSTRTaskConfig:
-    """The CSTR servo task; every key of ``conf/task/cstr_servo.yaml``."""
+    """The CSTR servo task; every key of ``psvrl/conf/task/cstr_servo.yaml``."""
 
     name: str = "cstr_servo"
     plant: Any = field(default_factory=CSTRPlantConfig)
@@ -140,7 +140,9 @@ class CSTREnv(EnvBase):
             ("initial", cfg["initial"] in ("nominal", "random")),
         ):
             if not ok:
-                raise ValueError(f"CSTREnv: task.{name}={cfg[name]!r} is not allowed (see conf/task/cstr_servo.yaml)")
+                raise ValueError(
+                    f"CSTREnv: task.{name}={cfg[name]!r} is not allowed (see psvrl/conf/task/cstr_servo.yaml)"
+                )
         self.plant = CSTRParams(**cfg["plant"])
         self.params = self.plant.to_tensordict(self.batch_size)
         self.episode_steps, self.dt, self.substeps = int(steps), float(cfg["dt"]), int(substeps)

@@ -1,4 +1,4 @@
-"""The typed Hydra schema of the ``psv_hierarchy`` task (``conf/task/psv_hierarchy.yaml``).
+"""The typed Hydra schema of the ``psv_hierarchy`` task (``psvrl/conf/task/psv_hierarchy.yaml``).
 
 The hierarchy's low level is the interface task's env (:func:`psvrl.envs.psv_factory.make_psv_env`),
 so the schema extends :class:`~psvrl.tasks.psv_interface_schema.PSVTaskConfig` with the

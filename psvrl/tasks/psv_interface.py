@@ -1,6 +1,6 @@
 """The PSV interface-level task ``psv_interface`` (thesis §4.3.5, §4.4.2): everything task-specific in one place.
 
-* schema: :class:`~psvrl.tasks.psv_interface_schema.PSVTaskConfig` (``conf/task/psv_interface.yaml``);
+* schema: :class:`~psvrl.tasks.psv_interface_schema.PSVTaskConfig` (``psvrl/conf/task/psv_interface.yaml``);
 * env: :func:`psvrl.envs.psv_factory.make_psv_env`;
 * metrics: :func:`psvrl.psv_metrics.psv_metrics` (Tables 4.2-4.3, §4.4.4) and its table;
 * baselines: ``pi``, the env's conventional interface PI played as a policy

@@ -1,4 +1,4 @@
-"""The typed Hydra schema of the ``psv_interface`` task (``conf/task/psv_interface.yaml``).
+"""The typed Hydra schema of the ``psv_interface`` task (``psvrl/conf/task/psv_interface.yaml``).
 
 Apart from :mod:`psvrl.tasks.psv_interface` so that the env factory
 (:func:`psvrl.envs.psv_factory.make_psv_env`, which fills a task's missing keys from these

@@ -1,6 +1,6 @@
 """The quadruple-tank servo task ``qt_servo`` (thesis chapter 3): everything task-specific in one place.
 
-* schema: :class:`~psvrl.tasks.qt_servo_schema.QTTaskConfig` (``conf/task/qt_servo.yaml``);
+* schema: :class:`~psvrl.tasks.qt_servo_schema.QTTaskConfig` (``psvrl/conf/task/qt_servo.yaml``);
 * env: :func:`psvrl.envs.factory.make_qt_env`;
 * metrics: MSE, IAE and VC per bottom tank (Tables 3.3-3.4), :func:`tracking_metrics`, and
   their table;
@@ -42,7 +42,7 @@ from psvrl.tables import (
     TrackedOutput,
 )
 from psvrl.tasks import TaskSpec, register_task
-from psvrl.tasks.qt_servo_schema import QTTaskConfig
+from psvrl.tasks.qt_servo_schema import QTTaskConfig, controller_plant
 
 __all__ = [
     "ACTUATOR_KEY",
@@ -265,11 +265,11 @@ def _pi(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
 
 
 def _mpc(task: Mapping[str, Any], env: Any, options: Any = None) -> tuple:
-    """The NMPC with the model of ``task.plant`` (else the env's plant: a BC expert gets no task;
-    ``mpc.model=env``: each env copy's own plant)."""
+    """The NMPC with the controller's model (``task.model_plant`` over ``task.plant``; else the
+    env's plant: a BC expert gets no task; ``mpc.model=env``: each env copy's own plant)."""
     base = env.base_env
     if "plant" in task:
-        plant = plant_params(task)
+        plant = plant_params({"plant": controller_plant(task)})
     else:  # the env's plant, its first copy's where copies differ
         plant = base.plant[0] if isinstance(base.plant, (list, tuple)) else base.plant
     # mpc.model=env: each copy's own plant (base.plant is a list where the copies differ)
@@ -476,6 +476,7 @@ register_task(
         name="qt_servo",
         schema=QTTaskConfig,
         make_env=make_qt_env,
+        controller_model=lambda task: {"model_plant": controller_plant(task)},
         metrics=tracking_metrics,
         format_table=format_tracking_table,
         summary_keys=(*LEVELS, "episode_return"),

@@ -7,9 +7,14 @@ and recording spec.
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any, Optional
 
-__all__ = ["QTPlantConfig", "QTTaskConfig"]
+from psvrl.tasks import explicit_fields
+
+__all__ = ["QTModelPlantConfig", "QTPlantConfig", "QTTaskConfig", "controller_plant"]
 
 
 @dataclass
@@ -34,6 +39,27 @@ class QTPlantConfig:
     v_max: float = 6.0
 
 
+# task.model_plant: the controller's own model of the plant, field by field. A field left null
+# is the trained policy's model (the plant of its checkpoint) or, for a run being trained and
+# for the baselines, task.plant; a number gives the controller that value deliberately
+# (e.g. task.model_plant.gamma1=0.30 for an observer that believes gamma1 = 0.30).
+QTModelPlantConfig = dataclasses.make_dataclass(
+    "QTModelPlantConfig",
+    [(f.name, Optional[float], None) for f in dataclasses.fields(QTPlantConfig)],  # noqa: UP045 (OmegaConf's Optional)
+)
+QTModelPlantConfig.__doc__ = "The controller's own model of the plant: each QTPlantConfig field, null where not given."
+QTModelPlantConfig.__module__ = __name__
+
+
+def controller_plant(task: Any) -> dict:
+    """The plant the controller's inputs are computed with: ``task.plant`` with the fields that
+    ``task.model_plant`` sets (a checkpoint's, once loaded: :func:`psvrl.policies.checkpoint_task_overrides`)."""
+    get = task.get if isinstance(task, Mapping) else lambda key, default=None: getattr(task, key, default)
+    plant = get("plant")
+    plant = dataclasses.asdict(plant) if dataclasses.is_dataclass(plant) else dict(plant)
+    return {**plant, **explicit_fields(get("model_plant"))}
+
+
 @dataclass
 class QTTaskConfig:
     """The quadruple-tank servo task (thesis chapter 3)."""
@@ -55,7 +81,9 @@ class QTTaskConfig:
     reward: str = "thesis"  # thesis (eq 3.18, |e|) | squared (e^2 in place of |e|)
     critic_observation: str = "preview"  # actor (the critic sees the actor's input) | preview (+ schedule preview)
     param_spread: float = 0.0  # relative spread of per-copy plant parameters (§3.2.3)
-    # the plant of the controller's own model where an observation needs one (the disturbance
-    # estimate of observation=voltages_integral_disturbance); null: task.plant. psvrl.compare's
-    # process shift moves task.plant and keeps this at the nominal plant
-    model_plant: QTPlantConfig | None = None
+    # the controller's own model of the plant, field by field (QTModelPlantConfig): what the
+    # observation's normalisation and the disturbance estimate of
+    # observation=voltages_integral_disturbance are computed with, and the MPC's model. Null
+    # fields: a checkpoint's own model (saved with it), else task.plant. So task.plant.KEY=X
+    # moves only the plant; task.model_plant.KEY=X tells the controller deliberately
+    model_plant: QTModelPlantConfig = field(default_factory=QTModelPlantConfig)

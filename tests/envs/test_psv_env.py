@@ -430,7 +430,7 @@ def test_extended_task_yaml_is_the_extended_variant():
     from psvrl.envs.psv_factory import psv_plant_params
 
     register_configs()
-    conf = Path(__file__).resolve().parents[2] / "conf"
+    conf = Path(__file__).resolve().parents[2] / "psvrl" / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="evaluate", overrides=["task=psv_interface_extended"])
     task = OmegaConf.to_container(cfg.task, resolve=True)

@@ -417,10 +417,12 @@ def test_env_states_stay_physical_under_admissible_actions(h0, v0, moves):
 
 
 def test_schema_defaults_are_the_training_task():
-    """QTTaskConfig() (and the gymnasium env built from it) is conf/task/qt_servo.yaml's task."""
+    """QTTaskConfig() (and the gymnasium env built from it) is psvrl/conf/task/qt_servo.yaml's task."""
     import yaml
 
-    yaml_task = yaml.safe_load((Path(__file__).resolve().parents[2] / "conf" / "task" / "qt_servo.yaml").read_text())
+    yaml_task = yaml.safe_load(
+        (Path(__file__).resolve().parents[2] / "psvrl" / "conf" / "task" / "qt_servo.yaml").read_text()
+    )
     schema = dataclasses.asdict(QTTaskConfig())
     differing = {k: (v, schema[k]) for k, v in yaml_task.items() if k in schema and k != "plant" and v != schema[k]}
     assert differing == {}

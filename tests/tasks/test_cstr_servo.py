@@ -110,7 +110,7 @@ def test_a_tiny_training_run_goes_through_the_experiment(model, tmp_path):
     from psvrl.experiment import Experiment
 
     register_configs()
-    conf = Path(__file__).resolve().parents[2] / "conf"
+    conf = Path(__file__).resolve().parents[2] / "psvrl" / "conf"
     overrides = [
         "task=cstr_servo",
         f"model={model}",

@@ -42,7 +42,7 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
         "checkpoint.every=0",
     ]  # fmt: skip
     register_configs()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
     Experiment(cfg, run, callbacks=[]).run()
     config = (run / "config.yaml").read_text()
@@ -96,7 +96,7 @@ def _compose(args: list[str]):
     from psvrl.config import register_configs
 
     register_configs()
-    with initialize_config_dir(config_dir=str(REPO / "conf"), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
         return compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
 
 
