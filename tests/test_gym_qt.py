@@ -237,6 +237,7 @@ def test_step_after_the_end_without_reset_is_an_error():
 
 
 def test_importing_psvrl_gym_and_sb3_keeps_the_multiprocessing_start_method():
+    pytest.importorskip("stable_baselines3", reason="the optional extra `sb3` (make test installs it)")
     # a user's script with no __main__ guard: with the platform's start method (fork on
     # Linux) gymnasium's AsyncVectorEnv works; under the spawn TorchRL would set, it fails
     code = (

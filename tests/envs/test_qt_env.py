@@ -79,10 +79,8 @@ def test_the_disturbance_estimate_is_zero_on_the_models_own_plant(small_task, ac
         small_task.param_spread = spread
         env = make_qt_env(small_task, num_envs=4, seed=0, setpoints="random")
 
-        shape = env.action_spec.shape
-
-        def random_moves(td, shape=shape):
-            return td.set("action", 0.5 * (2.0 * torch.rand(shape, generator=action_generator) - 1.0))
+        def random_moves(td):  # two pump moves per copy (the shape from td: no loop variable)
+            return td.set("action", 0.5 * (2.0 * torch.rand((*td.batch_size, 2), generator=action_generator) - 1.0))
 
         rollout = env.rollout(STEPS, random_moves, break_when_any_done=False)
         w = float(rollout["next", "estimate", "disturbance"].abs().max())
