@@ -171,15 +171,28 @@ def test_the_shift_moves_the_plant_not_the_controllers_model() -> None:
     assert "model_plant" not in shifted_task({"plant": {"k": 1.0}}, {"k": 2.0})  # other tasks: the plant only
 
 
-QT_SHIFT = {"gamma1": 0.40, "gamma2": 0.30}  # the README's process shift
+# (task, policy, shift, task overrides, whether the policy's inputs depend on the shifted
+# parameters): every shipped policy, short PSV episodes. The scheduled-PI policy's observation
+# has no disturbance estimate, so nothing it computes depends on the valve ratios.
+SHIPPED = [
+    ("qt_servo", "pretrained", {"gamma1": 0.40, "gamma2": 0.30}, [], True),  # the README's process shift
+    ("qt_servo", "qt_servo_scheduled_pi.pt", {"gamma1": 0.40, "gamma2": 0.30}, [], False),
+    ("psv_interface", "pretrained", {"tailings_flow": 1.2}, ["episode_hours=24"], True),
+    ("psv_interface", "psv_sanding.pt", {"tailings_flow": 1.2}, ["episode_hours=24"], True),
+    ("psv_hierarchy", "pretrained", {"tailings_flow": 1.2}, ["episode_hours=24"], True),
+]
 
 
-@pytest.mark.parametrize("policy", ["pretrained", "qt_servo_scheduled_pi.pt"])
-def test_evaluate_under_task_plant_scores_what_compare_shift_does(policy: str, tmp_path) -> None:
+@pytest.mark.parametrize(
+    ("task_name", "policy", "shift", "overrides", "reads_the_model"), SHIPPED, ids=[f"{t}-{p}" for t, p, *_ in SHIPPED]
+)
+def test_evaluate_under_task_plant_scores_what_compare_shift_does(task_name, policy, shift, overrides, reads_the_model):
     """A policy carries the model its inputs are computed with (the observation's normalisation,
-    the disturbance observer): ``psvrl.evaluate task.plant.KEY=X`` moves the plant and not the
-    policy's model, exactly as ``psvrl.compare --shift KEY=X`` does (on the same schedule, the
-    standard one here: compare's shifted set is built by the same ``shifted_task``)."""
+    the disturbance observer, the PSV's flows per unit of action): ``psvrl.evaluate
+    task.plant.KEY=X`` moves the plant and not the policy's model, exactly as ``psvrl.compare
+    --shift KEY=X`` does (on the same schedule, the standard one here: compare's shifted set is
+    built by the same ``shifted_task``); told the shift on purpose (``task.model_plant.KEY=X``),
+    the policy scores otherwise."""
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
@@ -191,28 +204,22 @@ def test_evaluate_under_task_plant_scores_what_compare_shift_does(policy: str, t
     from psvrl.tasks import get_task
 
     spec = policy if policy == "pretrained" else str(pretrained_path("qt_servo").with_name(policy))
-    plant = [f"task.plant.{key}={value}" for key, value in QT_SHIFT.items()]
+    base = [f"task={task_name}", f"policy={spec}", "task.setpoints=standard", *(f"task.{o}" for o in overrides)]
+    plant = [f"task.plant.{key}={value}" for key, value in shift.items()]
     register_configs()
     with initialize_config_dir(config_dir=str(REPO / "psvrl" / "conf"), version_base="1.3"):
-        cfg = compose(config_name="evaluate", overrides=[f"policy={spec}", "task.setpoints=standard", *plant])
+        cfg = compose(config_name="evaluate", overrides=[*base, *plant])
         told = compose(
-            config_name="evaluate",
-            overrides=[
-                f"policy={spec}",
-                "task.setpoints=standard",
-                *plant,
-                *(p.replace("plant", "model_plant") for p in plant),
-            ],
+            config_name="evaluate", overrides=[*base, *plant, *(p.replace(".plant.", ".model_plant.") for p in plant)]
         )
-        task = OmegaConf.to_container(compose(config_name="evaluate").task, resolve=True)
+        task = OmegaConf.to_container(compose(config_name="evaluate", overrides=base).task, resolve=True)
     evaluated = evaluate(cfg)
-    task.update(checkpoint_task_overrides(spec, "qt_servo", task))
-    env = get_task("qt_servo").make_env(shifted_task(task, QT_SHIFT), num_envs=0, setpoints="standard")
+    task_spec = get_task(task_name)
+    task.update(checkpoint_task_overrides(spec, task_name, task))
+    # the seed of evaluate's episode (the hierarchy's ore noise is drawn from it)
+    env = task_spec.make_env(shifted_task(task, shift), num_envs=0, seed=int(cfg.seed), setpoints="standard")
     env, actor, _ = make_policy(spec, task, env)
-    compared, _ = evaluate_policy(env, actor)
-    for tank in ("h1", "h2"):
-        assert evaluated[tank]["mse"] == pytest.approx(compared[tank]["mse"], rel=1e-6), tank
-    if task["observation"] == "voltages_integral_disturbance":  # the shipped default: its observer's model
-        # told the shift on purpose (task.model_plant.*), the policy's observer moves with it
-        moved = evaluate(told)
-        assert abs(moved["h1"]["mse"] - evaluated["h1"]["mse"]) > 1e-3 * evaluated["h1"]["mse"]
+    compared, _ = evaluate_policy(env, actor, metrics=task_spec.metrics)
+    assert {k: evaluated[k] for k in compared} == compared  # one process, the same operations: equal
+    moved = evaluate(told)
+    assert (moved["episode_return"] != pytest.approx(evaluated["episode_return"], rel=1e-6)) == reads_the_model

@@ -27,7 +27,7 @@ from psvrl.envs.transforms import (  # the tracking terms live with the other ge
     SquaredErrorReward,
     TrackingError,
 )
-from psvrl.tasks.qt_servo_schema import controller_plant
+from psvrl.tasks import controller_plant
 
 __all__ = [
     "CRITIC_OBSERVATIONS",

@@ -34,7 +34,7 @@ from psvrl.controllers.psv_pi import (
     PSVInterfaceExpert,
     PSVPIGains,
 )
-from psvrl.envs.plants.psv import PSV_VARIANTS, PSVParams, psv_variant
+from psvrl.envs.plants.psv import PSV_VARIANTS, PSVParams, nominal_inputs, psv_variant
 from psvrl.envs.psv import (
     PSV_STANDARD_SCHEDULE,
     SPREAD_FIELDS,
@@ -57,6 +57,7 @@ from psvrl.envs.transforms import (
     TrackingError,
 )
 from psvrl.psv_metrics import PSV_SANDING_THRESHOLD
+from psvrl.tasks import controller_plant
 from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVSandingConfig, PSVTaskConfig
 
 __all__ = [
@@ -176,8 +177,46 @@ def _resolve_setpoints(spec: str) -> str | tuple:
 SANDING_DENSITY_SCALE = 20.0  # kg/m^3 of density per unit of the sanding agent's normalised input
 
 
-def psv_observation_norm(keys: list, task: Mapping, nominal_middlings_flow: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Fixed loc/scale from the physical ranges: the setpoint range and the eq 4.33 F_m range map to ±2."""
+@dataclasses.dataclass(frozen=True)
+class PSVControllerModel:
+    """What the PSV's controllers compute from their model of the plant (``task.model_plant``
+    over ``task.plant``), apart from the plant the env steps: eq 4.33's F_m-bar (the move's
+    flow per unit of action and the F_m normalisation), the nominal F_t (the sanding move's,
+    the density PI's rest flow and the F_t normalisation) and eq 4.28's metres of thesis
+    level per metre of froth (the expert PI's)."""
+
+    middlings_flow: float  # m^3/s, F_m-bar
+    tailings_flow: float  # m^3/s
+    level_per_metre: float
+
+    @classmethod
+    def of(cls, params: PSVParams, nominal_middlings_flow: float | None = None) -> PSVControllerModel:
+        """The model of plant ``params`` (``nominal_middlings_flow``: its F_m-bar where already solved)."""
+        if nominal_middlings_flow is None:
+            nominal_middlings_flow = float(nominal_inputs(params)[1].middlings_flow)
+        return cls(float(nominal_middlings_flow), float(params.tailings_flow), float(params.thesis_level_per_metre))
+
+    @classmethod
+    def of_env(cls, base: PSVPlantEnv) -> PSVControllerModel:
+        """The model that is the env's own plant (the default: no ``task.model_plant`` field set)."""
+        return cls.of(base.plant, base.nominal_middlings_flow)
+
+
+def psv_controller_model(task: Mapping, base: PSVPlantEnv) -> PSVControllerModel:
+    """The controllers' model of ``task`` (``task.model_plant`` over ``task.plant``) for the env ``base``."""
+    try:
+        params = psv_plant_params({"plant": controller_plant(task)})
+    except ValueError as exc:  # a value given deliberately (task.model_plant.KEY=X): name the node
+        raise ValueError(f"task.model_plant (the controllers' own model): {exc}") from None
+    if params == base.plant:
+        return PSVControllerModel.of_env(base)
+    return PSVControllerModel.of(params)
+
+
+def psv_observation_norm(keys: list, task: Mapping, model: PSVControllerModel) -> tuple[torch.Tensor, torch.Tensor]:
+    """Fixed loc/scale from the physical ranges: the setpoint range and the eq 4.33 F_m range map to
+    ±2 (F_m-bar and the nominal F_t of the controllers' ``model``)."""
+    nominal_middlings_flow = model.middlings_flow
     low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
     half = (high - low) / 4
     loc, scale = [], []
@@ -187,8 +226,8 @@ def psv_observation_norm(keys: list, task: Mapping, nominal_middlings_flow: floa
             loc.append(nominal_middlings_flow)
             scale.append(2 * bound * nominal_middlings_flow / 4)
         elif key == ("plant", "F_t"):  # eq 4.49's ±20 % range -> ±2
-            loc.append(float(psv_plant_params(task).tailings_flow))
-            scale.append(2 * float(PSVPIGains().bound) * float(psv_plant_params(task).tailings_flow) / 4)
+            loc.append(model.tailings_flow)
+            scale.append(2 * float(PSVPIGains().bound) * model.tailings_flow / 4)
         elif key[-1] == "tailings_density":  # density and its setpoint: 20 kg/m^3 (the setpoint's margin) -> 1
             loc.append(float(task["density_setpoint"]))
             scale.append(SANDING_DENSITY_SCALE)
@@ -275,8 +314,10 @@ def make_psv_env(
         dtype=dtype,
         plant_copies=copies,
     )
+    model = psv_controller_model(task, base)
     hour = psv_hour_transforms(
         base,
+        model=model,
         density_control=task["density_control"],
         action_scale=float(task["action_scale"]),
         reward_lambda=float(task["reward_lambda"]),
@@ -287,7 +328,7 @@ def make_psv_env(
         sanding_threshold_penalty=float(sanding["threshold_penalty"]),
     )
     keys = PSV_OBSERVATIONS[task["observation"]]
-    loc, scale = (x.to(dtype) for x in psv_observation_norm(keys, task, base.nominal_middlings_flow))
+    loc, scale = (x.to(dtype) for x in psv_observation_norm(keys, task, model))
     transforms = [
         *hour,
         StepCounter(max_steps=hours),  # truncation at 4000 h (§4.4.2)
@@ -295,14 +336,14 @@ def make_psv_env(
     ]
     critic_keys = PSV_CRITIC_OBSERVATIONS[task["critic_observation"]]
     if critic_keys is not None:
-        c_loc, c_scale = (x.to(dtype) for x in psv_observation_norm(critic_keys, task, base.nominal_middlings_flow))
+        c_loc, c_scale = (x.to(dtype) for x in psv_observation_norm(critic_keys, task, model))
         transforms += flat_normalised(critic_keys, "critic_observation", c_loc, c_scale, device)
     if task["density_control"] != "agent":
         transforms.append(RewardSum())
         return _with_controls(TransformedEnv(base, Compose(*transforms)), task)
     # the sanding agent group's input and its own episode return (docs/psv_model.md, "The sanding agent")
     s_keys = SANDING_OBSERVATIONS[sanding["observation"]]
-    s_loc, s_scale = (x.to(dtype) for x in psv_observation_norm(s_keys, task, base.nominal_middlings_flow))
+    s_loc, s_scale = (x.to(dtype) for x in psv_observation_norm(s_keys, task, model))
     transforms += [
         *flat_normalised(s_keys, SANDING_OBSERVATION, s_loc, s_scale, device),
         RewardSum(in_keys=["reward"], out_keys=["episode_reward"]),
@@ -379,8 +420,12 @@ def psv_hour_transforms(
     training: bool = False,
     sanding_scale: float = 0.1,
     sanding_threshold_penalty: float = 0.0,
+    model: PSVControllerModel | None = None,
 ) -> list[Transform]:
     """The transforms that make one control step (1 h, §4.3.5) of the plant env ``base``.
+
+    ``model``: what the controllers compute from their model of the plant (the flows per unit
+    of action, the expert's level scale, the density PI's rest flow); None: ``base``'s plant.
 
     In Compose order (the inverse transforms, which act on the step's input, run from the
     last to the first):
@@ -440,20 +485,21 @@ def psv_hour_transforms(
             raise ValueError(f"PSV hour: {name}={value!r} is not allowed")
     gains = pi_gains or PSVPIGains()
     steps = base.steps_per_hour
-    action_flow = float(action_scale) * base.nominal_middlings_flow  # m^3/s at |a| = 1
+    model = model or PSVControllerModel.of_env(base)
+    action_flow = float(action_scale) * model.middlings_flow  # m^3/s at |a| = 1
     shape, dtype, device = (*base.batch_size, 1), base.dtype_, base.device
     m = "measurement"
-    sanding_flow = float(sanding_scale) * base.nominal_tailings_flow  # m^3/s at |a| = 1
+    sanding_flow = float(sanding_scale) * model.tailings_flow  # m^3/s at |a| = 1
     if density_control == "agent":  # the sanding agent, eqs 4.47-4.49, active above its setpoint (§4.4.4)
         density_loop: Transform = LimitingAction(
             ("sanding", "action"), ("command", "F_t"), ("plant", "F_t"),
             scale=sanding_flow, low=base.tailings_bounds[0], high=base.tailings_bounds[1],
             measured_key=(m, "tailings_density"), limit_key=("setpoint", "tailings_density"),
-            rest=base.nominal_tailings_flow, active_key=("sanding", "active"),
+            rest=model.tailings_flow, active_key=("sanding", "active"),
         )  # fmt: skip
     else:
         density_loop = ControllerInLoop(
-            PSVDensityLoop(base.nominal_tailings_flow, gains, active=density_control == "pi"),
+            PSVDensityLoop(model.tailings_flow, gains, active=density_control == "pi"),
             when="before_step",
             memory=[("controller", "density_error")],
             init=PSVDensityLoopInit(),
@@ -481,7 +527,7 @@ def psv_hour_transforms(
             measured_minus_setpoint=True,
         ),
         ControllerInLoop(
-            PSVInterfaceExpert(gains, base.plant.thesis_level_per_metre, action_flow),
+            PSVInterfaceExpert(gains, model.level_per_metre, action_flow),
             when="after_step",
             previous=[(m, "interface"), ("setpoint", "interface")],
             specs={
@@ -506,7 +552,7 @@ def psv_hour_transforms(
                 (m, "tailings_density_max"), PSV_SANDING_THRESHOLD, sanding_threshold_penalty, ("sanding", "reward")
             ),
             ControllerInLoop(
-                PSVDensityExpert(base.nominal_tailings_flow, gains, sanding_flow),
+                PSVDensityExpert(model.tailings_flow, gains, sanding_flow),
                 when="after_step",
                 previous=[(m, "tailings_density"), ("setpoint", "tailings_density")],
                 specs={SANDING_EXPERT_KEY: Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device)},

@@ -27,12 +27,22 @@ __all__ = [
     "TASKS",
     "TASK_MODULES",
     "TaskSpec",
+    "controller_plant",
     "explicit_fields",
     "get_task",
     "register_task",
     "task_of_env",
     "task_part",
 ]
+
+
+def controller_plant(task: Any) -> dict:
+    """The plant a controller's inputs are computed with: ``task.plant`` with the fields that
+    ``task.model_plant`` sets (a checkpoint's, once loaded: :func:`psvrl.policies.checkpoint_task_overrides`)."""
+    get = task.get if isinstance(task, Mapping) else lambda key, default=None: getattr(task, key, default)
+    plant = get("plant")
+    plant = dataclasses.asdict(plant) if dataclasses.is_dataclass(plant) else dict(plant)
+    return {**plant, **explicit_fields(get("model_plant"))}
 
 
 def explicit_fields(node: Any) -> dict:

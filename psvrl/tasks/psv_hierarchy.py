@@ -60,7 +60,7 @@ from psvrl.psv_metrics import (
     format_psv_table,
     psv_metrics,
 )
-from psvrl.tasks import TaskSpec, register_task
+from psvrl.tasks import TaskSpec, controller_plant, register_task
 from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
@@ -165,7 +165,13 @@ def _low_task(task: Mapping) -> dict:
     low = {k: v for k, v in task.items() if k not in _HIERARCHY_ONLY}
     low["name"], low["setpoints"] = "psv_interface", "held"
     if task["interface_policy"] != "pi":
-        low.update(checkpoint_task_overrides(task["interface_policy"], "psv_interface"))
+        saved = checkpoint_task_overrides(task["interface_policy"], "psv_interface")
+        # the low level's controllers keep the hierarchy's own model (its checkpoint's, else its
+        # plant), not the interface checkpoint's: the shipped interface agent was trained on the
+        # thesis plant, and the hierarchy's supervisor was trained over it with the extended
+        # plant's F_m-bar (1.7 % lower) as its model (docs/design.md, "A policy carries its own model")
+        saved.pop("model_plant", None)
+        low.update(saved)
     if task["sanding_policy"] != "pi":
         low["density_control"] = "agent"
         saved = checkpoint_task_overrides(_sanding_spec(task["sanding_policy"]), "psv_interface")
@@ -693,6 +699,7 @@ register_task(
     TaskSpec(
         name="psv_hierarchy",
         schema=PSVHierarchyConfig,
+        controller_model=lambda task: {"model_plant": controller_plant(task)},
         make_env=make_psv_hierarchy_env,
         metrics=psv_hierarchy_metrics,
         format_table=format_psv_hierarchy_table,

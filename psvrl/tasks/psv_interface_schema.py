@@ -10,10 +10,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass, field
+from typing import Optional
 
 from psvrl.envs.plants.psv import PSVParams
 
-__all__ = ["PSVCoerceConfig", "PSVPlantConfig", "PSVSandingConfig", "PSVTaskConfig"]
+__all__ = ["PSVCoerceConfig", "PSVModelPlantConfig", "PSVPlantConfig", "PSVSandingConfig", "PSVTaskConfig"]
 
 
 def _plant_config_fields() -> list[tuple]:
@@ -31,6 +32,19 @@ def _plant_config_fields() -> list[tuple]:
 PSVPlantConfig = dataclasses.make_dataclass("PSVPlantConfig", _plant_config_fields())
 PSVPlantConfig.__module__ = __name__
 PSVPlantConfig.__doc__ = "PSV parameters (see :class:`psvrl.envs.plants.psv.PSVParams`, which validates them)."
+
+# task.model_plant: the controller's own model of the plant, field by field (as qt_servo's): what
+# the agents' observation normalisation, the move's and the sanding move's flow per unit of
+# action, the expert PI's level scale and the density PI's rest flow are computed with. Null
+# fields: a checkpoint's own model (saved with it), else task.plant.
+PSVModelPlantConfig = dataclasses.make_dataclass(
+    "PSVModelPlantConfig",
+    [("variant", Optional[str], None)] + [(name, Optional[kind], None) for name, kind, _ in _plant_config_fields()],  # noqa: UP045 (OmegaConf's Optional)
+)
+PSVModelPlantConfig.__module__ = __name__
+PSVModelPlantConfig.__doc__ = (
+    "The controllers' own model of the PSV: each PSVPlantConfig field (and variant), null where not given."
+)
 
 
 @dataclass
@@ -67,6 +81,7 @@ class PSVTaskConfig:
 
     name: str = "psv_interface"
     plant: PSVPlantConfig = field(default_factory=PSVPlantConfig)  # task.plant.stratified_draw=true etc.
+    model_plant: PSVModelPlantConfig = field(default_factory=PSVModelPlantConfig)  # the controllers' model (above)
     episode_hours: int = 4000  # §4.4.2: training episodes of 4000 h (evaluation episodes here)
     # training and validation episodes (psvrl.train); null: episode_hours. Shorter ones give
     # more episodes (and validations) per hour of compute; docs/psv_model.md ("Training")

@@ -41,8 +41,8 @@ from psvrl.tables import (
     RolloutAnalysis,
     TrackedOutput,
 )
-from psvrl.tasks import TaskSpec, register_task
-from psvrl.tasks.qt_servo_schema import QTTaskConfig, controller_plant
+from psvrl.tasks import TaskSpec, controller_plant, register_task
+from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = [
     "ACTUATOR_KEY",

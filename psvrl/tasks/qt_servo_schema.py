@@ -8,13 +8,10 @@ and recording spec.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Optional
 
-from psvrl.tasks import explicit_fields
-
-__all__ = ["QTModelPlantConfig", "QTPlantConfig", "QTTaskConfig", "controller_plant"]
+__all__ = ["QTModelPlantConfig", "QTPlantConfig", "QTTaskConfig"]
 
 
 @dataclass
@@ -49,15 +46,6 @@ QTModelPlantConfig = dataclasses.make_dataclass(
 )
 QTModelPlantConfig.__doc__ = "The controller's own model of the plant: each QTPlantConfig field, null where not given."
 QTModelPlantConfig.__module__ = __name__
-
-
-def controller_plant(task: Any) -> dict:
-    """The plant the controller's inputs are computed with: ``task.plant`` with the fields that
-    ``task.model_plant`` sets (a checkpoint's, once loaded: :func:`psvrl.policies.checkpoint_task_overrides`)."""
-    get = task.get if isinstance(task, Mapping) else lambda key, default=None: getattr(task, key, default)
-    plant = get("plant")
-    plant = dataclasses.asdict(plant) if dataclasses.is_dataclass(plant) else dict(plant)
-    return {**plant, **explicit_fields(get("model_plant"))}
 
 
 @dataclass
