@@ -10,7 +10,39 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["convergence_episode", "variance_after_convergence"]
+__all__ = ["convergence_episode", "cost_report", "variance_after_convergence"]
+
+
+def cost_report(rollout, costs: Sequence, step_hours: float = 1.0) -> dict:
+    """Each declared cost of ``rollout`` (``[..., T]``, its ``("next", "cost")`` ``[..., T, n]``),
+    against its budget: ``{name: {unit, total, hours, worst, budget, held, held_episodes}}``.
+
+    ``total``: the cost summed over the episode (mean over leading episodes); ``hours``: the
+    hours of the steps with any of this cost (``step_hours`` each); ``worst``: the highest
+    cost of one step (of any episode); ``budget``: ``budget_rate x T`` (:class:`psvrl.tasks.CostSpec`);
+    ``held``: the mean total within the budget (the constrained MDP's constraint is on the
+    expectation); ``held_episodes``: the share of episodes within it.
+    """
+    cost = rollout["next", "cost"].double()
+    if cost.shape[-1] != len(costs):
+        raise ValueError(f"the env writes {cost.shape[-1]} costs, the task declares {len(costs)}")
+    steps = cost.shape[-2]
+    report = {}
+    for i, spec in enumerate(costs):
+        per_step = cost[..., i]
+        total = per_step.sum(-1).reshape(-1)
+        budget = float(spec.budget_rate) * steps
+        within = total <= budget * (1 + 1e-9) + 1e-12  # round-off of a sum that equals its budget
+        report[spec.name] = {
+            "unit": spec.unit,
+            "total": float(total.mean()),
+            "hours": float((per_step > 0).double().sum(-1).mean()) * float(step_hours),
+            "worst": float(per_step.max()) if per_step.numel() else 0.0,
+            "budget": budget,
+            "held": bool(float(total.mean()) <= budget * (1 + 1e-9) + 1e-12),
+            "held_episodes": float(within.double().mean()),
+        }
+    return report
 
 
 def convergence_episode(returns: Sequence[float] | torch.Tensor, tolerance: float = 0.10) -> int:

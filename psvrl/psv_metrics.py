@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
+from psvrl.tasks import CostSpec
+
 __all__ = [
     "PSV_INTERFACE_LIMITS",
     "PSV_LEVEL_RESOLUTION",
@@ -29,6 +31,49 @@ PSV_SANDING_THRESHOLD = 1480.0  # kg/m^3, §4.4.4: tailings denser than this san
 # thesis m (0.1 mm of froth): an interface this close to a limit counts as inside. No level
 # instrument resolves it, and even a steady start drifts by ~1e-4 m/h (docs/psv_model.md).
 PSV_LEVEL_RESOLUTION = 1e-3
+
+
+# The PSV's constraints as costs (a constrained MDP, docs/design.md "Costs and budgets"), each
+# a function of one minute's measurement; the hour's mean over its 60 minutes is the hour's
+# cost: hours outside and the integral of the distance outside, in units x h.
+def interface_outside_minute(level: torch.Tensor) -> torch.Tensor:
+    """1 in a minute whose interface (thesis m) is outside :data:`PSV_INTERFACE_LIMITS` (by more
+    than :data:`PSV_LEVEL_RESOLUTION`, as ``violations`` counts), else 0."""
+    low, high = PSV_INTERFACE_LIMITS
+    return ((level < low - PSV_LEVEL_RESOLUTION) | (level > high + PSV_LEVEL_RESOLUTION)).to(level.dtype)
+
+
+def interface_excess_minute(level: torch.Tensor) -> torch.Tensor:
+    """The interface's distance outside :data:`PSV_INTERFACE_LIMITS` (thesis m) in a minute that
+    :func:`interface_outside_minute` counts, else 0 (an overshoot of a setpoint on a limit by
+    less than the resolution is neither)."""
+    low, high = PSV_INTERFACE_LIMITS
+    return ((low - level).clamp_min(0.0) + (level - high).clamp_min(0.0)) * interface_outside_minute(level)
+
+
+def sanding_minute(density: torch.Tensor) -> torch.Tensor:
+    """1 in a minute whose tailings density is above :data:`PSV_SANDING_THRESHOLD`, else 0."""
+    return (density > PSV_SANDING_THRESHOLD).to(density.dtype)
+
+
+def sanding_excess_minute(density: torch.Tensor) -> torch.Tensor:
+    """The tailings density's excess over :data:`PSV_SANDING_THRESHOLD` (kg/m^3; 0 below it)."""
+    return (density - PSV_SANDING_THRESHOLD).clamp_min(0.0)
+
+
+def psv_costs(
+    interface_hours: float = 0.0, interface_mh: float = 0.0, sanding_hours: float = 0.0, sanding_excess: float = 0.0
+):
+    """The PSV tasks' constraints (``TaskSpec.costs``), the env's ``("next", "cost")`` in this
+    order; the arguments are the budgets per 1000 h."""
+    return (
+        CostSpec(
+            "interface_outside", "h", interface_hours / 1000.0, "hours of the interface outside 18.8-28.2 m (§4.3.5)"
+        ),
+        CostSpec("interface_excess", "m h", interface_mh / 1000.0, "the integral of its distance outside that range"),
+        CostSpec("sanding", "h", sanding_hours / 1000.0, "hours of the tailings density above 1480 kg/m^3 (§4.4.4)"),
+        CostSpec("sanding_excess", "kg/m^3 h", sanding_excess / 1000.0, "the integral of its excess over 1480 kg/m^3"),
+    )
 
 
 @dataclass(frozen=True)

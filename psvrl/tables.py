@@ -26,6 +26,7 @@ __all__ = [
     "CohortTable",
     "Column",
     "ComparisonSpec",
+    "CostColumn",
     "ReferenceRow",
     "ReportSpec",
     "RolloutAnalysis",
@@ -60,6 +61,18 @@ class Column:
 
     def cell(self, metrics: Mapping[str, Any]) -> str:
         return format(metric_at(metrics, self.path), self.fmt)
+
+
+@dataclass(frozen=True)
+class CostColumn(Column):
+    """A declared cost's episode total beside its budget (``path``: ``("costs", NAME)`` of the
+    metrics, :func:`psvrl.metrics.cost_report`), marked where the budget did not hold, so that no
+    row of a table wins by spending more of a limit unseen."""
+
+    def cell(self, metrics: Mapping[str, Any]) -> str:
+        cost = metric_at(metrics, self.path)
+        over = "" if cost["held"] else " over"
+        return f"{format(cost['total'], self.fmt)} / {format(cost['budget'], self.fmt)}{over}"
 
 
 @dataclass(frozen=True)

@@ -236,6 +236,10 @@ class HierarchicalEnv(EnvBase):
         self.aggregations: dict = {}
         for out_key, how in (aggregate or {}).items():
             agg = how if isinstance(how, Aggregate) else Aggregate(str(how))
+            if agg.map is not None:
+                raise ValueError(
+                    f"HierarchicalEnv: {out_key!r}: Aggregate.map is not supported here (aggregate a mapped key of the low env)"
+                )
             source = _key(out_key if agg.source is None else agg.source)
             self.aggregations[_key(out_key)] = (agg.how, source, agg.include_start)
         self.observe_fn, self.reward_fn = observe, reward

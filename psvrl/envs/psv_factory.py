@@ -56,7 +56,13 @@ from psvrl.envs.transforms import (
     ThresholdPenalty,
     TrackingError,
 )
-from psvrl.psv_metrics import PSV_SANDING_THRESHOLD
+from psvrl.psv_metrics import (
+    PSV_SANDING_THRESHOLD,
+    interface_excess_minute,
+    interface_outside_minute,
+    sanding_excess_minute,
+    sanding_minute,
+)
 from psvrl.tasks import controller_plant
 from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVSandingConfig, PSVTaskConfig
 
@@ -406,7 +412,13 @@ PSV_HOUR_AGGREGATES = {
     ("measurement", "tailings_density_max"): Aggregate("max", ("measurement", "tailings_density"), include_start=True),
     ("measurement", "interface_min"): Aggregate("min", ("measurement", "interface"), include_start=True),
     ("measurement", "interface_max"): Aggregate("max", ("measurement", "interface"), include_start=True),
+    # the hour's costs (psvrl.psv_metrics; the task's CostSpecs): means over its minutes
+    ("costs", "interface_outside"): Aggregate("mean", ("measurement", "interface"), map=interface_outside_minute),
+    ("costs", "interface_excess"): Aggregate("mean", ("measurement", "interface"), map=interface_excess_minute),
+    ("costs", "sanding"): Aggregate("mean", ("measurement", "tailings_density"), map=sanding_minute),
+    ("costs", "sanding_excess"): Aggregate("mean", ("measurement", "tailings_density"), map=sanding_excess_minute),
 }
+PSV_COST_KEYS = [key for key in PSV_HOUR_AGGREGATES if key[0] == "costs"]
 
 
 def psv_hour_transforms(
@@ -507,6 +519,7 @@ def psv_hour_transforms(
         )
     transforms: list[Transform] = [
         MultiRateHold(steps, PSV_HOUR_AGGREGATES),
+        CatTensors(in_keys=PSV_COST_KEYS, out_key="cost", del_keys=False, sort=False),  # the cost vector
         FeedCut(steps),
         density_loop,
         IncrementalAction(

@@ -125,11 +125,15 @@ class Aggregate:
         include_start: also fold the value of ``source`` at the block's start (the step's
             input): a ``max`` is then the highest value at any instant of the block, its
             start included.
+        map: a function of ``source`` applied at every inner step before the fold (and at
+            reset), e.g. a level's distance outside a band, whose ``mean`` over an hour of
+            minutes is its integral in units x h.
     """
 
     how: str
     source: tuple | str | None = None
     include_start: bool = False
+    map: Callable[[torch.Tensor], torch.Tensor] | None = None
 
     def __post_init__(self) -> None:
         if self.how not in AGGREGATIONS:
@@ -210,12 +214,19 @@ class MultiRateHold(Transform):
         self.steps = steps
         self.step_hook = step_hook
         self.aggregations: dict[tuple, tuple[str, tuple, bool]] = {}
+        self._maps: dict[tuple, Callable] = {}  # out key -> Aggregate.map, where given
         for out_key, how in (aggregate or {}).items():
             agg = how if isinstance(how, Aggregate) else Aggregate(str(how))
             source = _key(out_key if agg.source is None else agg.source)
             self.aggregations[_key(out_key)] = (agg.how, source, agg.include_start)
-        # (out key, fold or None for "last", source), read once per inner step
-        self._folds = [(k, _FOLD.get(how), source) for k, (how, source, _) in self.aggregations.items()]
+            if agg.map is not None:
+                if _key(out_key) == source:
+                    raise ValueError(f"MultiRateHold: {out_key!r} maps its own source; give the map another output key")
+                self._maps[_key(out_key)] = agg.map
+        # (out key, fold or None for "last", source, map or None), read once per inner step
+        self._folds = [
+            (k, _FOLD.get(how), source, self._maps.get(k)) for k, (how, source, _) in self.aggregations.items()
+        ]
         self._held_keys: list | None = None
 
     # -- keys
@@ -268,8 +279,11 @@ class MultiRateHold(Transform):
 
     def _first(self, acc: dict, values, start) -> None:
         for out_key, (how, source, include_start) in self.aggregations.items():
-            value = values[source]
-            acc[out_key] = _FOLD[how](start[source], value) if include_start else value
+            fn = self._maps.get(out_key)
+            value = values[source] if fn is None else fn(values[source])
+            if include_start:
+                value = _FOLD[how](start[source] if fn is None else fn(start[source]), value)
+            acc[out_key] = value
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         pending = self.__dict__.pop("_pending", None)
@@ -297,8 +311,9 @@ class MultiRateHold(Transform):
         return next_tensordict
 
     def _fold(self, acc: dict, values) -> None:
-        for out_key, fold, source in self._folds:
-            acc[out_key] = values[source] if fold is None else fold(acc[out_key], values[source])
+        for out_key, fold, source, fn in self._folds:
+            value = values[source] if fn is None else fn(values[source])
+            acc[out_key] = value if fold is None else fold(acc[out_key], value)
 
     @staticmethod
     def _fold_done(done: dict, values) -> None:
@@ -322,7 +337,8 @@ class MultiRateHold(Transform):
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         for out_key, (_, source, _) in self.aggregations.items():
             if out_key != source:
-                fresh = tensordict_reset.get(source).clone()
+                fn = self._maps.get(out_key)
+                fresh = tensordict_reset.get(source).clone() if fn is None else fn(tensordict_reset.get(source))
                 tensordict_reset.set(out_key, kept_on_partial_reset(tensordict, out_key, fresh))
         return tensordict_reset
 

@@ -26,6 +26,7 @@ from psvrl.registry import Registry
 __all__ = [
     "TASKS",
     "TASK_MODULES",
+    "CostSpec",
     "TaskSpec",
     "controller_plant",
     "explicit_fields",
@@ -67,6 +68,26 @@ Baseline = Callable[[Mapping[str, Any], Any, Any], tuple]
 
 def _no_actor_kwargs(env: Any) -> dict:
     return {}
+
+
+@dataclass(frozen=True)
+class CostSpec:
+    """One constraint of a task, a cost with a budget (a constrained MDP, docs/design.md "Costs
+    and budgets"): the task's env writes every cost of a step, in :attr:`TaskSpec.costs`'
+    order, as the vector ``("next", "cost")``, never folded into the reward.
+
+    Attributes:
+        name: the cost's name (a key of the ``costs`` of evaluate's JSON).
+        unit: the unit of one step's cost (e.g. ``h`` for hours outside, ``m h`` for the
+            integral of a distance outside a band).
+        budget_rate: the budget per step; an episode of ``T`` steps may spend ``budget_rate x T``.
+        description: what is counted, with its source.
+    """
+
+    name: str
+    unit: str
+    budget_rate: float
+    description: str = ""
 
 
 @dataclass(frozen=True)
@@ -126,6 +147,10 @@ class TaskSpec:
             checkpoints; loading a checkpoint restores them, each field under the one the user
             sets explicitly (:func:`psvrl.policies.checkpoint_task_overrides`), so that
             ``task.plant.*`` moves only the plant. None: the task's controllers have no model.
+        costs: the task's constraints (:class:`CostSpec`), in the order of the env's
+            ``("next", "cost")`` vector; empty: none. ``psvrl.evaluate`` and ``psvrl.compare``
+            report each cost's total, hours, worst step and whether its budget held.
+        cost_step_hours: the hours of one env step (for the costs' ``hours``), or a function of the env giving them.
         train_stats: extra columns of ``metrics.csv``, ``(name, fn)`` pairs with
             ``fn(batch) -> float`` of each collected batch (e.g. the share of its steps in
             coerced learning's first phase); written on every row of the batch's episodes.
@@ -155,6 +180,8 @@ class TaskSpec:
     group_keys: tuple[str, ...] = ()
     checkpoint_keys: tuple[str, ...] = ("observation",)
     controller_model: Callable[[Any], dict] | None = None
+    costs: tuple[CostSpec, ...] = ()
+    cost_step_hours: float | Callable[[Any], float] = 1.0
     validation_score: Callable[[dict], float] | None = None
     train_env: Callable[..., Any] | None = None
     validation_env: Callable[..., Any] | None = None

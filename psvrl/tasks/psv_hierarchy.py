@@ -58,6 +58,7 @@ from psvrl.psv_metrics import (
     PSVPrices,
     economic_rate,
     format_psv_table,
+    psv_costs,
     psv_metrics,
 )
 from psvrl.tasks import TaskSpec, controller_plant, register_task
@@ -99,6 +100,8 @@ SUPERVISOR_AGGREGATES = {
     (_S, "interface_max"): Aggregate("max", ("measurement", "interface_max")),
     (_S, "interface_min"): Aggregate("min", ("measurement", "interface_min")),
     (_S, "tailings_density_max"): Aggregate("max", ("measurement", "tailings_density_max")),
+    # the block's costs (the low env's hourly cost vector, summed: hours and integrals of its 2 h)
+    "cost": Aggregate("sum", "cost"),
 }
 _EXTRA = ("recovery_rate", "recovery_rate_corrected", "rr_setpoint", "rr_error", "economic", "economic_gain",
           "economic_corrected", "economic_gain_corrected", "setpoint", "interface", "setpoint_move",
@@ -663,8 +666,9 @@ def _comparison() -> Any:
     Table 4.3's figures for one episode and the mean of ``--heldout`` (the setpoint is the
     supervisor's: both sets differ in their ore only); no MSE gap table (the oracle is a policy here)."""
     from psvrl.tables import ComparisonSpec
+    from psvrl.tasks.psv_interface_tables import psv_cost_columns
 
-    return ComparisonSpec(columns=_columns(), outputs=())
+    return ComparisonSpec(columns=(*_columns(), *psv_cost_columns()), outputs=())
 
 
 def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
@@ -695,6 +699,13 @@ def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
     return env, policy, {"policy": "oracle", "variant": variant}
 
 
+# the default budgets (issue "the PSV hierarchy, unblocked"): what the regulated interface (23.5 m,
+# the thesis's conventional operation) spends under the task's ore, per 1000 h, rounded up. Measured
+# on 16 training episodes of 1000 h (python -m psvrl.evaluate task=psv_hierarchy policy=regulated
+# task.episode_hours=1000 episodes=16 seed=1): 0.899 h outside 18.8-28.2 m (by the minute; 7.0 hours
+# had a minute outside), 0.372 m h, none above 1480 kg/m^3
+PSV_HIERARCHY_COSTS = psv_costs(interface_hours=0.90, interface_mh=0.38)
+
 register_task(
     TaskSpec(
         name="psv_hierarchy",
@@ -702,6 +713,8 @@ register_task(
         controller_model=lambda task: {"model_plant": controller_plant(task)},
         make_env=make_psv_hierarchy_env,
         metrics=psv_hierarchy_metrics,
+        costs=PSV_HIERARCHY_COSTS,
+        cost_step_hours=lambda env: float(env.base_env.steps),  # a supervisor step: its block of hours (§4.3.6)
         format_table=format_psv_hierarchy_table,
         summary_keys=(
             "supervisor",

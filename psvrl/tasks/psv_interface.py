@@ -49,7 +49,7 @@ from psvrl.envs.psv_factory import (
     psv_plant_params,
 )
 from psvrl.groups import AgentGroup, default_groups
-from psvrl.psv_metrics import format_psv_table, psv_metrics, psv_validation_score
+from psvrl.psv_metrics import format_psv_table, psv_costs, psv_metrics, psv_validation_score
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
 from psvrl.tasks import TaskSpec, controller_plant, register_task
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
@@ -371,11 +371,17 @@ PSV_RECORDING = RecordingSpec(
 )
 
 
+# the default budgets: what the interface PI (the regulated interface, §4.4.2) spends on the task's
+# evaluation episode: none (python -m psvrl.evaluate task=psv_interface policy=pi: 0 h outside the
+# range, 0 h above 1480 kg/m^3 over the 4000 h of the standard schedule with constant ore)
+PSV_INTERFACE_COSTS = psv_costs()
+
 register_task(
     TaskSpec(
         name="psv_interface",
         schema=PSVTaskConfig,
         controller_model=lambda task: {"model_plant": controller_plant(task)},
+        costs=PSV_INTERFACE_COSTS,
         make_env=make_psv_env,
         metrics=psv_metrics,
         format_table=format_psv_table,

@@ -11,9 +11,9 @@ few for the minute-wise figures, so recordings of this task are not reported).
 
 from __future__ import annotations
 
-from psvrl.tables import Column, ComparisonSpec, ReportSpec, TrackedOutput
+from psvrl.tables import Column, ComparisonSpec, CostColumn, ReportSpec, TrackedOutput
 
-__all__ = ["PSV_COMPARISON", "PSV_REPORT"]
+__all__ = ["PSV_COMPARISON", "PSV_REPORT", "psv_cost_columns"]
 
 PSV_COLUMNS = (
     Column("interface MSE [m²]", ("interface", "mse"), ".4g"),  # constant ore: 1e-3 and less
@@ -24,8 +24,21 @@ PSV_COLUMNS = (
     Column("h over the sanding threshold", ("violations", "sanding"), "g"),
     Column("return", ("episode_return",), ".1f"),
 )
+
+
+def psv_cost_columns() -> tuple:
+    """``psvrl.compare``'s columns of the PSV's costs (``psvrl.psv_metrics.psv_costs``): each
+    episode total beside its budget, so that no row wins by spending more of a limit."""
+    return (
+        CostColumn("h outside 18.8-28.2 m / budget", ("costs", "interface_outside"), ".4g"),
+        CostColumn("m h outside / budget", ("costs", "interface_excess"), ".4g"),
+        CostColumn("h over 1480 kg/m³ / budget", ("costs", "sanding"), ".4g"),
+    )
+
+
 PSV_COMPARISON = ComparisonSpec(
-    columns=PSV_COLUMNS, outputs=(TrackedOutput("interface", ("interface", "mse"), "m²", ".4g"),)
+    columns=(*PSV_COLUMNS, *psv_cost_columns()),
+    outputs=(TrackedOutput("interface", ("interface", "mse"), "m²", ".4g"),),
 )
 PSV_REPORT = ReportSpec(
     columns=PSV_COLUMNS,

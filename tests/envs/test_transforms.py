@@ -237,6 +237,8 @@ AGG = {
     ("block", "inflow_mean"): Aggregate("mean", "inflow"),
     ("block", "x_max"): Aggregate("max", "x", include_start=True),
     ("block", "x_min"): Aggregate("min", "x"),
+    # a mapped source, as the PSV's costs: the share of inner steps with x below -5
+    ("block", "x_below"): Aggregate("mean", "x", map=lambda x: (x < -5).to(x.dtype)),
 }
 
 
@@ -267,6 +269,7 @@ def test_multi_rate_hold_aggregates_and_matches_the_parent_path(batch) -> None:
             td = step_mdp(td)
         runs.append(torch.stack(out))
     assert (runs[0] == runs[1]).all()  # the dict path is the TensorDict path, bit for bit
+    assert 0 < float(runs[0]["block", "x_below"].sum()) < runs[0]["block", "x_below"].numel()  # the map acts
     # by hand: the command u = clip(x + 0.5 a) is held for 4 inner steps with their noise
     env = _ToyPlain(batch)
     env.set_seed(0)
@@ -285,6 +288,7 @@ def test_multi_rate_hold_aggregates_and_matches_the_parent_path(batch) -> None:
         start = runs[0][k - 1]["x"] if k else torch.zeros(*batch, 1)
         torch.testing.assert_close(step["block", "x_max"], torch.stack([start, *xs]).amax(0))
         torch.testing.assert_close(step["block", "x_min"], torch.stack(xs).amin(0))
+        torch.testing.assert_close(step["block", "x_below"], (torch.stack(xs) < -5).float().mean(0))
         torch.testing.assert_close(step["x"], x)
         torch.testing.assert_close(step["doubled"], 2 * x)
         torch.testing.assert_close(step["reward"], -x.abs())  # "last": the last inner step's

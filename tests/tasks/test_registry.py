@@ -70,6 +70,7 @@ def test_every_tasks_tables_read_numbers_its_metrics_have(name):
     import numpy as np
 
     from psvrl.recording import series_values
+    from psvrl.rollouts import with_costs
     from psvrl.tables import metric_at
 
     spec = get_task(name)
@@ -77,7 +78,7 @@ def test_every_tasks_tables_read_numbers_its_metrics_have(name):
     env = spec.make_env(spec.schema(), seed=0, setpoints="random")
     env, policy, _ = make_policy("pi", task, env)
     rollout = env.rollout(4, policy, break_when_any_done=False)  # a few steps: the keys, not the figures
-    metrics = spec.metrics(rollout)
+    metrics = with_costs(spec.metrics(rollout), rollout, env)  # as evaluate's: the declared costs too
     columns = []
     if spec.comparison is not None:
         columns += spec.comparison.columns
