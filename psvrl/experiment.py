@@ -58,6 +58,22 @@ CSV_FIELDS = [
 LOSS_FIELDS = ["loss_objective", "loss_critic", "loss_entropy", "entropy", "loss_bc", "bc_weight"]
 
 
+def check_run_counts(cfg: Any) -> None:
+    """The run's counts, before any work: a negative ``collector.total_frames`` would train
+    forever (TorchRL reads a negative total as endless) and a negative ``checkpoint.every``
+    checkpoint every batch; each refusal names the value and what is allowed."""
+    counts = (
+        ("collector.total_frames", cfg_value(cfg.collector, "total_frames"), 1),
+        ("checkpoint.every", cfg_value(cfg.checkpoint, "every", 0), 0),
+        ("checkpoint.keep", cfg_value(cfg.checkpoint, "keep", 1), 1),
+        ("eval_every", cfg_value(cfg, "eval_every", 0), 0),
+    )
+    for name, value, least in counts:
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            meaning = " (0: never)" if least == 0 else ""
+            raise ValueError(f"{name}={value!r}: allowed is an integer >= {least}{meaning}")
+
+
 def make_task_env(task: dict, role: str = "evaluate", **kwargs):
     """Module-level (picklable) env constructor for collectors. ``role``: ``"train"`` (the
     task's ``train_env``, e.g. coerced), ``"validate"`` (its ``validation_env``) or
@@ -99,6 +115,7 @@ class Experiment:
                 )
         if cfg_value(cfg, "out", ""):
             check_output_path(str(cfg.out))
+        check_run_counts(cfg)
         # 1. seed and threads
         torch.manual_seed(int(cfg.seed))
         if int(cfg.num_threads) > 0:

@@ -49,6 +49,17 @@ T = " ".join(TINY)
 CASES = [
     # --- train: config values
     _case("train-lr-negative", "psvrl.train", f"algo.lr=-1 {T}", 2, "algo.lr=-1", "> 0"),
+    _case(
+        "train-total-frames-negative",
+        "psvrl.train",
+        f"{T} collector.total_frames=-100",
+        2,
+        "collector.total_frames=-100",
+        ">= 1",
+    ),
+    _case(
+        "train-checkpoint-every-negative", "psvrl.train", f"{T} checkpoint.every=-1", 2, "checkpoint.every=-1", ">= 0"
+    ),
     _case("train-lr-not-a-number", "psvrl.train", f"algo.lr=abc {T}", 1, "algo.lr", "abc"),
     _case("train-unknown-key", "psvrl.train", f"algo.foo=1 {T}", 1, "foo"),
     _case("train-unknown-algo", "psvrl.train", f"algo=ppo {T}", 1, "algo/ppo", "a2c"),
