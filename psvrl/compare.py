@@ -41,7 +41,7 @@ from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.files import atomic_write, check_output_path
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.tables import ComparisonSpec, metric_at
-from psvrl.tasks import TASKS, explicit_fields, get_task, task_part
+from psvrl.tasks import TASKS, controller_plant, get_task, task_part
 
 DEFAULT_TASK = "qt_servo"  # without --task and without a checkpoint among the policies
 
@@ -116,7 +116,7 @@ def shifted_task(task: dict, shift: dict) -> dict:
     the controller is not told."""
     shifted = {**task, "plant": {**task["plant"], **shift}}
     if "model_plant" in task:
-        shifted["model_plant"] = {**task["plant"], **explicit_fields(task["model_plant"])}
+        shifted["model_plant"] = controller_plant(task)
     return shifted
 
 

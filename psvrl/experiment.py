@@ -133,11 +133,13 @@ class Experiment:
         from psvrl.policies import controller_model, load_task_checkpoint
 
         init_policy = str(cfg_value(cfg, "init_policy", "") or "")
+        initial = None  # the init_policy checkpoint, loaded once (its actor is loaded in 4a)
         model_source = None
         if self.resumed is not None:
             model_source = self.resumed.get("task")
         elif init_policy:
-            model_source = load_task_checkpoint(init_policy, self.task["name"], what="init_policy")["task"]
+            initial = load_task_checkpoint(init_policy, self.task["name"], what="init_policy")
+            model_source = initial["task"]
         self.task.update(controller_model(self.task_spec, self.task, model_source))
         self.make_env = functools.partial(make_task_env, self.task)
         probe = self.make_env(num_envs=1, seed=int(cfg.seed))
@@ -183,7 +185,7 @@ class Experiment:
                 "give one of them"
             )
         if init_policy and self.resumed is None:  # a resumed actor comes from its checkpoint
-            self.init_report = self._load_initial_actor(init_policy)
+            self.init_report = self._load_initial_actor(init_policy, initial)
         # 4b. optional warm start: clone an expert controller into the actor (coerced learning); in place,
         # so the objective, which shares the actor's parameters, trains the clone
         self.bc_report: dict | None = None
@@ -282,11 +284,9 @@ class Experiment:
     def optimizer(self) -> torch.optim.Optimizer | None:
         return self._first.optimizer
 
-    def _load_initial_actor(self, spec: str) -> dict:
-        """Load the actor of checkpoint ``spec`` into this run's actor; its model and observation must match."""
-        from psvrl.policies import load_task_checkpoint
-
-        checkpoint = load_task_checkpoint(spec, self.task["name"], what="init_policy")
+    def _load_initial_actor(self, spec: str, checkpoint: dict) -> dict:
+        """Load the actor of ``checkpoint`` (``init_policy=spec``) into this run's actor; its model
+        and observation must match."""
         # fields a checkpoint predates take their defaults, as when the policy is evaluated
         saved = dataclasses.asdict(ModelConfig(**(checkpoint.get("model") or {})))
         differs = [

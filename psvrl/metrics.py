@@ -32,15 +32,15 @@ def cost_report(rollout, costs: Sequence, step_hours: float = 1.0) -> dict:
         per_step = cost[..., i]
         total = per_step.sum(-1).reshape(-1)
         budget = float(spec.budget_rate) * steps
-        within = total <= budget * (1 + 1e-9) + 1e-12  # round-off of a sum that equals its budget
+        limit = budget * (1 + 1e-9) + 1e-12  # room for the round-off of a sum that equals its budget
         report[spec.name] = {
             "unit": spec.unit,
             "total": float(total.mean()),
             "hours": float((per_step > 0).double().sum(-1).mean()) * float(step_hours),
             "worst": float(per_step.max()) if per_step.numel() else 0.0,
             "budget": budget,
-            "held": bool(float(total.mean()) <= budget * (1 + 1e-9) + 1e-12),
-            "held_episodes": float(within.double().mean()),
+            "held": bool(float(total.mean()) <= limit),
+            "held_episodes": float((total <= limit).double().mean()),
         }
     return report
 

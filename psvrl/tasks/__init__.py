@@ -31,6 +31,7 @@ __all__ = [
     "controller_plant",
     "explicit_fields",
     "get_task",
+    "model_plant_model",
     "register_task",
     "task_of_env",
     "task_part",
@@ -44,6 +45,12 @@ def controller_plant(task: Any) -> dict:
     plant = get("plant")
     plant = dataclasses.asdict(plant) if dataclasses.is_dataclass(plant) else dict(plant)
     return {**plant, **explicit_fields(get("model_plant"))}
+
+
+def model_plant_model(task: Any) -> dict:
+    """``TaskSpec.controller_model`` of a task whose controllers' model is ``task.model_plant``
+    over ``task.plant`` (the quadruple tank, the PSV tasks): that key, resolved."""
+    return {"model_plant": controller_plant(task)}
 
 
 def explicit_fields(node: Any) -> dict:

@@ -61,7 +61,7 @@ from psvrl.psv_metrics import (
     psv_costs,
     psv_metrics,
 )
-from psvrl.tasks import TaskSpec, controller_plant, register_task
+from psvrl.tasks import TaskSpec, model_plant_model, register_task
 from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 
@@ -710,7 +710,7 @@ register_task(
     TaskSpec(
         name="psv_hierarchy",
         schema=PSVHierarchyConfig,
-        controller_model=lambda task: {"model_plant": controller_plant(task)},
+        controller_model=model_plant_model,
         make_env=make_psv_hierarchy_env,
         metrics=psv_hierarchy_metrics,
         costs=PSV_HIERARCHY_COSTS,

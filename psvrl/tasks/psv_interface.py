@@ -51,7 +51,7 @@ from psvrl.envs.psv_factory import (
 from psvrl.groups import AgentGroup, default_groups
 from psvrl.psv_metrics import format_psv_table, psv_costs, psv_metrics, psv_validation_score
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
-from psvrl.tasks import TaskSpec, controller_plant, register_task
+from psvrl.tasks import TaskSpec, model_plant_model, register_task
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 from psvrl.tasks.psv_interface_tables import PSV_COMPARISON, PSV_REPORT
 
@@ -380,7 +380,7 @@ register_task(
     TaskSpec(
         name="psv_interface",
         schema=PSVTaskConfig,
-        controller_model=lambda task: {"model_plant": controller_plant(task)},
+        controller_model=model_plant_model,
         costs=PSV_INTERFACE_COSTS,
         make_env=make_psv_env,
         metrics=psv_metrics,

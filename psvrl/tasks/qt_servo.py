@@ -41,7 +41,7 @@ from psvrl.tables import (
     RolloutAnalysis,
     TrackedOutput,
 )
-from psvrl.tasks import TaskSpec, controller_plant, register_task
+from psvrl.tasks import TaskSpec, controller_plant, model_plant_model, register_task
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = [
@@ -476,7 +476,7 @@ register_task(
         name="qt_servo",
         schema=QTTaskConfig,
         make_env=make_qt_env,
-        controller_model=lambda task: {"model_plant": controller_plant(task)},
+        controller_model=model_plant_model,
         metrics=tracking_metrics,
         format_table=format_tracking_table,
         summary_keys=(*LEVELS, "episode_return"),
