@@ -24,6 +24,7 @@ __all__ = [
     "CheckpointConfig",
     "CohortConfig",
     "CollectorConfig",
+    "ConstraintTermConfig",
     "EvaluateConfig",
     "MPCConfig",
     "ModelConfig",
@@ -64,6 +65,23 @@ class BCTermConfig:
 
 
 @dataclass
+class ConstraintTermConfig:
+    """The constrained term ``loss_constraint`` (``algo.terms=[constraint]``; psvrl.objectives.lagrangian):
+    a cost critic and one Lagrange multiplier per cost, updated once per batch by the PID rule
+    on the batch's cost per evaluation episode (docs/design.md, "Constrained learning")."""
+
+    costs: list[str] = field(default_factory=list)  # the task's costs to keep; empty: the agent group's (all)
+    budgets: dict[str, float] = field(default_factory=dict)  # per evaluation episode; missing: the task's
+    # the PID gains (kp = kd = 0: gradient ascent on lambda at rate ki); chosen on the toy CMDP of
+    # tests/objectives/test_constrained_bandit.py, where they settle at its known multiplier (docs/design.md)
+    kp: float = 2.0
+    ki: float = 0.1
+    kd: float = 0.0
+    initial: float = 0.0  # lambda before the first batch
+    critic_coeff: float = 0.5  # weight of loss_cost_critic
+
+
+@dataclass
 class AlgoConfig:
     """A2C with entropy bonus (eqs 3.6-3.7, 4.27), plus the loss terms ``terms`` names."""
 
@@ -89,8 +107,11 @@ class AlgoConfig:
     # truncated_is (advantage x min(is_rho_max, pi/mu), IMPALA's policy-gradient weight)
     stale_correction: str = "truncated_is"
     is_rho_max: float = 1.0
-    terms: list[str] = field(default_factory=list)  # loss terms beside a2c (psvrl.objectives.LOSS_TERMS): bc
+    terms: list[str] = field(
+        default_factory=list
+    )  # loss terms beside a2c (psvrl.objectives.LOSS_TERMS): bc, constraint
     bc: BCTermConfig = field(default_factory=BCTermConfig)
+    constraint: ConstraintTermConfig = field(default_factory=ConstraintTermConfig)
     # agent groups that learn (psvrl.groups); the others act frozen or by their controller.
     # Empty: every group with an actor
     train_groups: list[str] = field(default_factory=list)

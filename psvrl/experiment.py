@@ -56,6 +56,8 @@ CSV_FIELDS = [
 ]  # fmt: skip
 # the loss columns; a task with several agent groups logs them per group as "<group>/<name>"
 LOSS_FIELDS = ["loss_objective", "loss_critic", "loss_entropy", "entropy", "loss_bc", "bc_weight"]
+# a constrained group's columns per cost ("<column>/<cost>"), from its term's outputs
+CONSTRAINT_FIELDS = {"lambda": "lambda", "cost": "episode_cost", "budget": "budget"}
 
 
 def check_run_counts(cfg: Any) -> None:
@@ -161,8 +163,10 @@ class Experiment:
             critic_dim = probe.observation_spec[group.critic_in_key].shape[-1]
             critic = rekey_critic(make_state_value_critic(cfg.model, critic_dim, in_key=group.critic_in_key), group)
             self.learners[group.name] = GroupLearner.create(
-                cfg.algo, group, actor, critic, obs_dim, trains=group.name in train_names
-            )
+                cfg.algo, group, actor, critic, obs_dim, trains=group.name in train_names,
+                costs=self.task_spec.costs, horizon=self._cost_horizon(), step_hours=self._cost_step_hours(probe),
+                model=cfg.model, critic_dim=critic_dim,
+            )  # fmt: skip
             acting.append(actor)
         if not self.learners:
             raise ValueError(f"task={self.task['name']!r}: every agent group runs by a controller; nothing to train")
@@ -224,6 +228,7 @@ class Experiment:
         self.batches = 0
         self.episodes = 0
         self.best_return = -math.inf
+        self.best_over = -math.inf  # minus the budgets best.pt's validation broke (constrained runs)
         self.returns: list[float] = []
         self.resumes = 0
         self.wall_before = 0.0  # training seconds of the runs this one resumes
@@ -239,6 +244,20 @@ class Experiment:
                 os.replace(rrd, rrd.with_name(f"training.until-resume-{self.resumes}.rrd"))
         self.callbacks = list(callbacks) if callbacks is not None else make_callbacks(cfg, self.run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
+
+    def _cost_horizon(self) -> float:
+        """The task's evaluation episode in steps: the episode whose budget the constrained term
+        keeps (its multipliers compare the batch's cost per step times this with the budget)."""
+        recording = self.task_spec.recording
+        steps = getattr(recording, "episode_steps", None)
+        if callable(steps):
+            return float(steps(self.task))
+        return float(self.task.get("episode_steps") or 1)
+
+    def _cost_step_hours(self, probe: Any) -> float:
+        """The hours of one step of the task's env (``TaskSpec.cost_step_hours``; budgets are per hour)."""
+        hours = self.task_spec.cost_step_hours
+        return float(hours(probe) if callable(hours) else hours)
 
     def _build_actor(self, group: AgentGroup, probe: Any, obs_dim: int) -> torch.nn.Module:
         """The actor of ``group`` on root keys (``rekey_actor`` moves it to the group's keys).
@@ -346,6 +365,7 @@ class Experiment:
             "config": json.dumps(self.config),
             "episodes": int(self.episodes),
             "best_return": float(self.best_return),
+            "best_over": float(self.best_over),
             "wall_s": float(wall),
             "resumes": int(self.resumes),
             "eval_rows": json.dumps(eval_rows),
@@ -370,8 +390,10 @@ class Experiment:
             learner.critic.load_state_dict(entries[name]["critic"])
             if learner.optimizer is not None:
                 learner.optimizer.load_state_dict(entries[name]["optimizer"])
+            learner.load_constraint(entries[name], where=f"resume from {state['path']!r}")
         self.frames, self.batches, self.episodes = int(state["frames"]), int(state["batches"]), int(state["episodes"])
         self.best_return = float(state["best_return"])
+        self.best_over = float(state.get("best_over", -math.inf if math.isinf(self.best_return) else 0.0))
         if "stale" in state:  # checkpoints from before the staleness totals start them at zero
             self.stale.update(json.loads(state["stale"]))
         self.resumes = int(state["resumes"]) + 1
@@ -403,6 +425,24 @@ class Experiment:
             "correction": str(cfg_value(self.cfg.algo, "stale_correction", "none")),
         }
 
+    def budgets_over(self, metrics: dict) -> list[str]:
+        """The costs a constrained group keeps (``algo.terms=[constraint]``) whose validation total
+        exceeds its training budget, scaled from the evaluation episode to the validation's length."""
+        over = []
+        report = metrics.get("costs") or {}
+        for learner in self.trained:
+            term = learner.constraint
+            if term is None:
+                continue
+            for name, budget in zip(term.names, term.multiplier.budget.tolist(), strict=True):
+                entry = report.get(name)
+                if entry is None:
+                    continue
+                limit = budget / term.horizon * float(entry["steps"])
+                if entry["total"] > limit * (1 + 1e-9) + 1e-12:
+                    over.append(f"{learner.group.name}/{name}" if len(self.trained) > 1 else name)
+        return over
+
     def _validate(self) -> dict:
         self.policy.eval()
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
@@ -410,14 +450,17 @@ class Experiment:
         self.policy.train()
         score_fn = self.task_spec.validation_score
         score = float(metrics["episode_return"] if score_fn is None else score_fn(metrics))
-        improved = score > self.best_return
+        over = self.budgets_over(metrics)
+        # a constrained run ranks by the budgets kept first, then by the score (without the term: the score)
+        improved = (-len(over), score) > (self.best_over, self.best_return)
         if improved:
-            self.best_return = score
+            self.best_return, self.best_over = score, -len(over)
             self._save("best.pt", {"validation": metrics})
         log.info(
-            "validation at %d frames (%d updates): return %.2f%s%s",
+            "validation at %d frames (%d updates): return %.2f%s%s%s",
             self.frames, self.batches, metrics["episode_return"],
-            "" if score_fn is None else f", score {score:.2f}", ", new best.pt" if improved else "",
+            "" if score_fn is None else f", score {score:.2f}",
+            f", over budget: {', '.join(over)}" if over else "", ", new best.pt" if improved else "",
         )  # fmt: skip
         for callback in self.callbacks:
             callback.on_validation(self, metrics, rollout)
@@ -544,20 +587,42 @@ class Experiment:
         return group_losses, stale
 
     def csv_fields(self) -> list[str]:
-        """metrics.csv's columns: :data:`CSV_FIELDS`, with several groups each group's losses, then the task's ``train_stats``."""
+        """metrics.csv's columns: :data:`CSV_FIELDS`, with several groups each group's losses, then
+        the task's ``train_stats``, then the constrained terms' columns (:meth:`_constraint_fields`)."""
         stats = [name for name, _ in self.task_spec.train_stats]
+        constrained = [f for learner in self.trained for f in self._constraint_fields(learner)]
         if len(self.trained) <= 1:
-            return CSV_FIELDS + stats
-        return CSV_FIELDS + [f"{learner.group.name}/{k}" for learner in self.trained for k in LOSS_FIELDS] + stats
+            return CSV_FIELDS + stats + constrained
+        groups = [f"{learner.group.name}/{k}" for learner in self.trained for k in LOSS_FIELDS]
+        return CSV_FIELDS + groups + stats + constrained
+
+    def _constraint_fields(self, learner: GroupLearner) -> list[str]:
+        """A constrained group's columns: its two losses, then per cost its multiplier, the batch's
+        cost per evaluation episode and the budget (``<group>/`` first where several groups train)."""
+        term = learner.constraint
+        if term is None:
+            return []
+        prefix = "" if len(self.trained) <= 1 else f"{learner.group.name}/"
+        per_cost = [f"{prefix}{k}/{name}" for name in term.names for k in CONSTRAINT_FIELDS]
+        return [f"{prefix}loss_constraint", f"{prefix}loss_cost_critic", *per_cost]
 
     def _logged_losses(self, group_losses: dict) -> dict[str, float]:
         """The loss columns of a batch: plain names for one trained group, ``<group>/<name>`` for several."""
         single = len(group_losses) == 1
         logged = {}
         for name, losses in group_losses.items():
+            prefix = "" if single else f"{name}/"
             for k in LOSS_FIELDS:
                 if k in losses.keys():
-                    logged[k if single else f"{name}/{k}"] = float(losses[k].detach())
+                    logged[prefix + k] = float(losses[k].detach())
+            term = self.learners[name].constraint
+            if term is None:
+                continue
+            for k in ("loss_constraint", "loss_cost_critic"):
+                logged[prefix + k] = float(losses[k].detach())
+            for k, key in CONSTRAINT_FIELDS.items():
+                for i, cost in enumerate(term.names):
+                    logged[f"{prefix}{k}/{cost}"] = float(losses[key][i])
         return logged
 
     def _finished_returns(self, batch) -> list[float]:

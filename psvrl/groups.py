@@ -35,7 +35,7 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor, ValueOperator
 
 from psvrl.config import as_dict, cfg_value
-from psvrl.modules import make_actor
+from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import Objective, make_objective, make_optimizer
 from psvrl.objectives.bc import expert_key
 from psvrl.tasks import get_task
@@ -73,6 +73,8 @@ class AgentGroup:
             ``{"head": "move"}`` for a group without a PI in the PI heads' form).
         actor_kwargs: ``actor_kwargs(env) -> dict``, this group's task arguments of
             :func:`psvrl.modules.make_actor`; None: the task's (``TaskSpec.actor_kwargs``).
+        costs: the task's costs (``TaskSpec.costs`` names) this group's constrained term keeps
+            (``algo.terms=[constraint]``) unless ``algo.constraint.costs`` names others; None: all.
     """
 
     name: str = "agent"
@@ -87,6 +89,7 @@ class AgentGroup:
     terms: tuple[str, ...] | None = None
     model: tuple[tuple[str, Any], ...] = ()
     actor_kwargs: Callable[[Any], dict] | None = field(default=None, compare=False)
+    costs: tuple[str, ...] | None = None
 
     def actor_model(self, model: Any) -> Any:
         """The run's ``model`` settings with this group's replacements (a ``ModelConfig``-like mapping)."""
@@ -113,6 +116,31 @@ class AgentGroup:
     @property
     def critic_in_key(self) -> NestedKey:
         return self.observation_key if self.critic_key is None else self.critic_key
+
+    def kept_costs(self, algo: Any, costs: Sequence[Any]) -> list[tuple[int, Any]]:
+        """``(index, CostSpec)`` of the task's costs this group's constrained term keeps:
+        ``algo.constraint.costs`` where it names some, else the group's ``costs`` (None: all)."""
+        names = [spec.name for spec in costs]
+        chosen = list(cfg_value(cfg_value(algo, "constraint", {}), "costs", []) or [])
+        if not costs:
+            raise ValueError(
+                f"algo.terms=[constraint] for agent group {self.name!r}: the task declares no costs (TaskSpec.costs); "
+                "tasks with costs: psv_interface, psv_hierarchy"
+            )
+        unknown = [c for c in chosen if c not in names]
+        if unknown:
+            raise ValueError(f"algo.constraint.costs names {unknown}; the task's costs: {names}")
+        if not chosen:
+            chosen = names if self.costs is None else [c for c in names if c in self.costs]
+        return [(names.index(c), costs[names.index(c)]) for c in chosen]
+
+    def constraint_kwargs(self, algo: Any, costs: Sequence[Any], horizon: float, model: Any, critic_dim: int) -> dict:
+        """:func:`psvrl.objectives.lagrangian.make_constraint_loss`'s task arguments for this group:
+        the costs it keeps and a cost critic (the critic's shape, one output per cost) on its keys."""
+        kept = self.kept_costs(algo, costs)
+        critic = make_state_value_critic(model, critic_dim, in_key=self.critic_in_key, outputs=len(kept))
+        cost_critic = ValueOperator(critic.module, in_keys=[self.critic_in_key], out_keys=[self.key("cost_value")])
+        return {"costs": kept, "cost_critic": cost_critic, "horizon": float(horizon)}
 
     def loss_keys(self) -> dict[str, NestedKey]:
         """The ``set_keys`` of its A2C loss (TorchRL's ``_AcceptedKeys`` names)."""
@@ -205,15 +233,44 @@ class GroupLearner:
     optimizer: torch.optim.Optimizer | None = None
 
     @classmethod
-    def create(cls, algo: Any, group: AgentGroup, actor: nn.Module, critic: nn.Module, obs_dim: int, trains: bool):
-        """Build the objective (A2C plus ``algo.terms``) and optimiser of a trained group."""
+    def create(
+        cls,
+        algo: Any,
+        group: AgentGroup,
+        actor: nn.Module,
+        critic: nn.Module,
+        obs_dim: int,
+        trains: bool,
+        *,
+        costs: Sequence[Any] = (),
+        horizon: float = 1.0,
+        step_hours: float = 1.0,
+        model: Any = None,
+        critic_dim: int | None = None,
+    ):
+        """Build the objective (A2C plus ``algo.terms``) and optimiser of a trained group.
+
+        ``costs``: the task's ``CostSpec``s (the env's cost vector, in order), ``horizon`` its
+        evaluation episode in steps, ``step_hours`` the hours of a step (``TaskSpec.cost_step_hours``), ``model`` and ``critic_dim`` the critic's settings and input
+        size: what the constrained term (``algo.terms=[constraint]``) builds its cost critic from.
+        """
         learner = cls(group, actor, critic, int(obs_dim))
         if trains:
             terms = tuple(cfg_value(algo, "terms", ()) or ()) if group.terms is None else tuple(group.terms)
             keys = group.loss_keys()
+            term_kwargs: dict[str, dict] = {}
             if "bc" in terms:  # the expert's action beside the group's own keys
                 keys["expert_action"] = group.key(*expert_key(algo))
-            learner.objective = make_objective(algo, actor, critic, extra_terms=terms, keys=keys)
+            if "constraint" in terms:
+                for leaf in ("cost_value", "cost_advantage", "cost_value_target"):
+                    keys[leaf] = group.key(leaf)
+                term_kwargs["constraint"] = {
+                    **group.constraint_kwargs(algo, costs, horizon, model, critic_dim or obs_dim),
+                    "step_hours": float(step_hours),
+                }
+            learner.objective = make_objective(
+                algo, actor, critic, extra_terms=terms, keys=keys, term_kwargs=term_kwargs
+            )
             learner.optimizer = make_optimizer(algo, learner.objective.parameters())
         return learner
 
@@ -262,7 +319,36 @@ class GroupLearner:
         }
         if self.optimizer is not None:
             entry["optimizer"] = self.optimizer.state_dict()
+        constraint = self.constraint
+        if constraint is not None:  # its cost critic and multipliers (resume=, psvrl.objectives.lagrangian)
+            entry["constraint"] = {
+                "cost_critic": constraint.cost_critic.state_dict(),
+                "multiplier": constraint.multiplier.state_dict(),
+                "episode_cost": constraint.episode_cost.clone(),
+            }
         return entry
+
+    @property
+    def constraint(self) -> Any:
+        """The group's constrained term (``algo.terms=[constraint]``), or None."""
+        if self.objective is None or "constraint" not in self.objective.terms:
+            return None
+        return self.objective.terms["constraint"]
+
+    def load_constraint(self, entry: dict, where: str) -> None:
+        """Restore the constrained term's state from a checkpoint entry (``groups.<name>``)."""
+        constraint = self.constraint
+        if constraint is None:
+            return
+        saved = entry.get("constraint")
+        if saved is None:
+            raise ValueError(
+                f"{where}: agent group {self.group.name!r} trains with algo.terms=[constraint], but the checkpoint "
+                "holds no constrained term's state (its run trained without it)"
+            )
+        constraint.cost_critic.load_state_dict(saved["cost_critic"])
+        constraint.multiplier.load_state_dict(saved["multiplier"])
+        constraint.episode_cost.copy_(saved["episode_cost"])
 
 
 def compose_policy(modules: Sequence[nn.Module]) -> nn.Module:

@@ -15,13 +15,14 @@ __all__ = ["convergence_episode", "cost_report", "variance_after_convergence"]
 
 def cost_report(rollout, costs: Sequence, step_hours: float = 1.0) -> dict:
     """Each declared cost of ``rollout`` (``[..., T]``, its ``("next", "cost")`` ``[..., T, n]``),
-    against its budget: ``{name: {unit, total, hours, worst, budget, held, held_episodes}}``.
+    against its budget: ``{name: {unit, total, hours, worst, budget, held, held_episodes, steps}}``.
 
     ``total``: the cost summed over the episode (mean over leading episodes); ``hours``: the
     hours of the steps with any of this cost (``step_hours`` each); ``worst``: the highest
-    cost of one step (of any episode); ``budget``: ``budget_rate x T`` (:class:`psvrl.tasks.CostSpec`);
+    cost of one step (of any episode); ``budget``: ``budget_rate x T x step_hours``
+    (:class:`psvrl.tasks.CostSpec`: a rate per hour, per step where a step is not in hours);
     ``held``: the mean total within the budget (the constrained MDP's constraint is on the
-    expectation); ``held_episodes``: the share of episodes within it.
+    expectation); ``held_episodes``: the share of episodes within it; ``steps``: ``T``.
     """
     cost = rollout["next", "cost"].double()
     if cost.shape[-1] != len(costs):
@@ -31,7 +32,7 @@ def cost_report(rollout, costs: Sequence, step_hours: float = 1.0) -> dict:
     for i, spec in enumerate(costs):
         per_step = cost[..., i]
         total = per_step.sum(-1).reshape(-1)
-        budget = float(spec.budget_rate) * steps
+        budget = float(spec.budget_rate) * steps * float(step_hours)  # a rate per hour of the episode
         limit = budget * (1 + 1e-9) + 1e-12  # room for the round-off of a sum that equals its budget
         report[spec.name] = {
             "unit": spec.unit,
@@ -41,6 +42,7 @@ def cost_report(rollout, costs: Sequence, step_hours: float = 1.0) -> dict:
             "budget": budget,
             "held": bool(float(total.mean()) <= limit),
             "held_episodes": float((total <= limit).double().mean()),
+            "steps": int(steps),
         }
     return report
 

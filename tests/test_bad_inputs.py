@@ -50,6 +50,34 @@ CASES = [
     # --- train: config values
     _case("train-lr-negative", "psvrl.train", f"algo.lr=-1 {T}", 2, "algo.lr=-1", "> 0"),
     _case(
+        "train-constraint-without-costs",
+        "psvrl.train",
+        f"{T} algo.terms=[constraint]",
+        2,
+        "algo.terms=[constraint]",
+        "declares no costs",
+        "psv_interface",
+    ),
+    _case(
+        "train-constraint-unknown-cost",
+        "psvrl.train",
+        f"task=psv_interface {T.replace('task.episode_steps=64', 'task.episode_hours=8')} algo.terms=[bc,constraint] "
+        "algo.constraint.costs=[interface_outside,overflow]",
+        2,
+        "['overflow']",
+        "interface_outside",
+        "sanding_excess",
+    ),
+    _case(
+        "train-constraint-gain-negative",
+        "psvrl.train",
+        f"task=psv_interface {T.replace('task.episode_steps=64', 'task.episode_hours=8')} algo.terms=[bc,constraint] "
+        "algo.constraint.ki=-1",
+        2,
+        "algo.constraint.ki=-1",
+        ">= 0",
+    ),
+    _case(
         "train-total-frames-negative",
         "psvrl.train",
         f"{T} collector.total_frames=-100",

@@ -44,7 +44,8 @@ def test_the_hours_costs_are_the_shares_of_minutes_outside_and_agree_with_the_ho
 
 
 def test_the_cost_report_sums_counts_and_judges_the_budget():
-    costs = (CostSpec("a", "h", budget_rate=0.25), CostSpec("b", "m h", budget_rate=0.0))
+    # budgets are rates per hour: 4 steps of 2 h at 0.125 per hour may spend 1.0
+    costs = (CostSpec("a", "h", budget_rate=0.125), CostSpec("b", "m h", budget_rate=0.0))
     per_step = torch.tensor(
         [[[0.0, 0.0], [0.5, 0.0], [1.0, 0.2], [0.0, 0.0]], [[0.0, 0.0]] * 4]
     )  # 2 episodes x 4 steps

@@ -317,25 +317,26 @@ class _Scale(nn.Module):
         return loc * self.bound, scale * self.bound
 
 
-def _critic_mlp(model: Any, in_features: int) -> MLP:
+def _critic_mlp(model: Any, in_features: int, out_features: int = 1) -> MLP:
     hidden = list(cfg_value(model, "critic_hidden"))
     if not hidden or any(int(h) < 1 for h in hidden):
         raise ValueError(f"model.critic_hidden={hidden!r} must be a non-empty list of positive sizes")
     return MLP(
         in_features=in_features,
-        out_features=1,
+        out_features=int(out_features),
         num_cells=hidden,
         activation_class=_activation(cfg_value(model, "critic_activation")),
     )
 
 
-def make_state_value_critic(model: Any, obs_dim: int, in_key: str = "observation") -> ValueOperator:
+def make_state_value_critic(model: Any, obs_dim: int, in_key: str = "observation", outputs: int = 1) -> ValueOperator:
     """V(s): the thesis's critic shape (one hidden layer of 100) without the action input.
 
     ``in_key`` is ``"observation"`` (the actor's input) or ``"critic_observation"`` (the
-    actor's input plus privileged features, ``task.critic_observation=preview``).
+    actor's input plus privileged features, ``task.critic_observation=preview``); ``outputs``
+    values per state (the constrained term's cost critic: one per cost).
     """
-    return ValueOperator(_critic_mlp(model, obs_dim), in_keys=[in_key], out_keys=["state_value"])
+    return ValueOperator(_critic_mlp(model, obs_dim, outputs), in_keys=[in_key], out_keys=["state_value"])
 
 
 def make_action_value_critic(model: Any, obs_dim: int, act_dim: int) -> ValueOperator:

@@ -1,4 +1,5 @@
-"""Loss terms and optimisers: A2C (``a2c``) and behavioural cloning (``bc``) in :data:`LOSS_TERMS`."""
+"""Loss terms and optimisers: A2C (``a2c``), behavioural cloning (``bc``) and the constrained
+term (``constraint``: a cost critic and Lagrange multipliers) in :data:`LOSS_TERMS`."""
 
 from psvrl.objectives.a2c import (
     LOSS_TERMS,
@@ -9,13 +10,17 @@ from psvrl.objectives.a2c import (
     register_loss_term,
 )
 from psvrl.objectives.bc import BehaviourCloningLoss, make_bc_loss
+from psvrl.objectives.lagrangian import ConstraintLoss, LagrangeMultiplier, make_constraint_loss
 
 __all__ = [
     "LOSS_TERMS",
     "BehaviourCloningLoss",
+    "ConstraintLoss",
+    "LagrangeMultiplier",
     "Objective",
     "make_a2c_loss",
     "make_bc_loss",
+    "make_constraint_loss",
     "make_objective",
     "make_optimizer",
     "register_loss_term",

@@ -135,21 +135,29 @@ class Objective(nn.Module):
             # The critic regresses scaled returns; the logged episode rewards stay unscaled.
             batch.set(("next", keys.reward), batch["next", keys.reward] * self.reward_scale)
         self.a2c.value_estimator(batch)
+        # what turns a cost advantage into the reward advantage's units (psvrl.objectives.lagrangian)
+        advantage_scale = self.reward_scale
         if self.normalize_advantage:
             adv = batch[keys.advantage]
-            batch.set(keys.advantage, (adv - adv.mean()) / adv.std().clamp_min(1e-8))
+            std = adv.std().clamp_min(1e-8)
+            batch.set(keys.advantage, (adv - adv.mean()) / std)
+            advantage_scale = self.reward_scale / float(std)
         stats = {"staleness": 0.0, "stale_frac": 0.0}
-        if policy_version is None or "policy_version" not in batch.keys():
-            return stats
-        behind = (int(policy_version) - batch["policy_version"]).clamp_min(0)  # shape: the batch's
-        stale = behind > 0
-        stats["staleness"] = float(behind.float().mean())
-        stats["stale_frac"] = float(stale.float().mean())
-        if self.stale_correction == "truncated_is" and bool(stale.any()):
-            rho = self.importance_weights(batch).clamp(max=self.rho_max)
-            rho = torch.where(stale, rho, torch.ones_like(rho))  # fresh frames: weight 1 exactly
-            batch.set(keys.advantage, batch[keys.advantage] * rho.unsqueeze(-1))
-            stats["is_weight"] = float(rho[stale].mean())
+        rho = None
+        if policy_version is not None and "policy_version" in batch.keys():
+            behind = (int(policy_version) - batch["policy_version"]).clamp_min(0)  # shape: the batch's
+            stale = behind > 0
+            stats["staleness"] = float(behind.float().mean())
+            stats["stale_frac"] = float(stale.float().mean())
+            if self.stale_correction == "truncated_is" and bool(stale.any()):
+                rho = self.importance_weights(batch).clamp(max=self.rho_max)
+                rho = torch.where(stale, rho, torch.ones_like(rho))  # fresh frames: weight 1 exactly
+                batch.set(keys.advantage, batch[keys.advantage] * rho.unsqueeze(-1))
+                stats["is_weight"] = float(rho[stale].mean())
+        for term in self.terms.values():  # the constrained term: its multipliers, then its advantages
+            if hasattr(term, "update_multiplier"):
+                term.update_multiplier(batch)
+                term.estimate(batch, advantage_scale=advantage_scale, weight=rho)
         return stats
 
     def importance_weights(self, batch: TensorDictBase) -> torch.Tensor:
@@ -186,25 +194,36 @@ class Objective(nn.Module):
         """
         groups: dict[str, list[nn.Parameter]] = {"actor": [], "critic": []}
         for name, param in self.named_parameters():
-            groups["critic" if "critic_network_params" in name else "actor"].append(param)
+            if "cost_critic" in name:  # the constrained term's critic, clipped on its own
+                groups.setdefault("cost_critic", []).append(param)
+            else:
+                groups["critic" if "critic_network_params" in name else "actor"].append(param)
         return groups
 
     @staticmethod
     def total(losses: TensorDictBase, critic_only: bool = False) -> torch.Tensor:
-        """Sum of every ``loss_*`` entry (only ``loss_critic`` while the critic warms up)."""
+        """Sum of every ``loss_*`` entry (only the critics' while they warm up)."""
         if critic_only:
+            if "loss_cost_critic" in losses.keys():  # the constrained term's critic warms up too
+                return losses["loss_critic"] + losses["loss_cost_critic"]
             return losses["loss_critic"]
         return sum(v for k, v in losses.items() if k.startswith("loss_"))
 
 
 def make_objective(
-    algo: Any, actor: nn.Module, critic: nn.Module, extra_terms: tuple[str, ...] = (), keys: dict | None = None
+    algo: Any,
+    actor: nn.Module,
+    critic: nn.Module,
+    extra_terms: tuple[str, ...] = (),
+    keys: dict | None = None,
+    term_kwargs: dict[str, dict] | None = None,
 ) -> Objective:
     """The A2C objective plus any registered ``extra_terms`` (``algo.terms``).
 
     ``keys``: the terms' ``set_keys`` (TorchRL ``_AcceptedKeys`` names: ``action``,
     ``reward``, ``advantage``, ...) for an agent group on nested keys
     (:meth:`psvrl.groups.AgentGroup.loss_keys`); each term takes the keys it accepts.
+    ``term_kwargs``: a term's further arguments by name (the constrained term's costs).
     """
     terms = {"a2c": LOSS_TERMS["a2c"](algo, actor, critic, keys=keys)}
     for name in extra_terms:
@@ -212,7 +231,7 @@ def make_objective(
             raise ValueError(f"algo.terms: loss term {name!r} is not registered; known: {sorted(LOSS_TERMS)}")
         if name in terms:
             raise ValueError(f"algo.terms names {name!r} twice (a2c is always there)")
-        terms[name] = LOSS_TERMS[name](algo, actor, critic, keys=keys)
+        terms[name] = LOSS_TERMS[name](algo, actor, critic, keys=keys, **(term_kwargs or {}).get(name, {}))
     return Objective(
         terms,
         normalize_advantage=bool(cfg_value(algo, "normalize_advantage")),

@@ -87,7 +87,9 @@ class CostSpec:
         name: the cost's name (a key of the ``costs`` of evaluate's JSON).
         unit: the unit of one step's cost (e.g. ``h`` for hours outside, ``m h`` for the
             integral of a distance outside a band).
-        budget_rate: the budget per step; an episode of ``T`` steps may spend ``budget_rate x T``.
+        budget_rate: the budget per hour (``TaskSpec.cost_step_hours`` of them a step; per step
+            where the task's steps are not in hours, ``cost_step_hours = 1``): an episode of ``T``
+            steps may spend ``budget_rate x T x cost_step_hours``.
         description: what is counted, with its source.
     """
 
@@ -157,7 +159,8 @@ class TaskSpec:
         costs: the task's constraints (:class:`CostSpec`), in the order of the env's
             ``("next", "cost")`` vector; empty: none. ``psvrl.evaluate`` and ``psvrl.compare``
             report each cost's total, hours, worst step and whether its budget held.
-        cost_step_hours: the hours of one env step (for the costs' ``hours``), or a function of the env giving them.
+        cost_step_hours: the hours of one env step (for the costs' ``hours`` and budgets), or a
+            function of the env giving them.
         train_stats: extra columns of ``metrics.csv``, ``(name, fn)`` pairs with
             ``fn(batch) -> float`` of each collected batch (e.g. the share of its steps in
             coerced learning's first phase); written on every row of the batch's episodes.

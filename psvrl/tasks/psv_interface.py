@@ -90,6 +90,8 @@ PSV_SANDING_GROUP = AgentGroup(
     # the sanding actor is the thesis's move head whatever model.head the interface agent has
     model=(("head", "move"),),
     actor_kwargs=_sanding_actor_kwargs,
+    # algo.terms=[constraint]: the sanding agent keeps the tailings' limit (the interface's is the interface agent's)
+    costs=("sanding", "sanding_excess"),
 )
 
 
@@ -104,6 +106,8 @@ def psv_groups(env: Any) -> tuple[AgentGroup, ...]:
     """
     controls = getattr(env, "psv_controls", {"interface": "agent", "density": "pi"})
     (interface,) = default_groups(env)
+    # algo.terms=[constraint]: the interface agent keeps the interface's range, the density loop the tailings'
+    interface = dataclasses.replace(interface, costs=("interface_outside", "interface_excess"))
     if controls["interface"] == "pi":
         interface = dataclasses.replace(interface, controller=_interface_pi)
     if controls["density"] != "agent":

@@ -100,7 +100,7 @@ def test_the_constraint_term_pushes_the_policy_away_from_costly_actions():
     before = actor.get_dist(batch.select("observation")).log_prob(batch["action"]).detach()
     optimiser = torch.optim.SGD(actor.parameters(), lr=0.05)
     out = term(batch)
-    assert set(out.keys()) == {"loss_constraint", "loss_cost_critic", "lambda"}
+    assert set(out.keys()) == {"loss_constraint", "loss_cost_critic", "lambda", "episode_cost", "budget"}
     assert float(out["lambda"][0]) == 1.0
     optimiser.zero_grad()
     out["loss_constraint"].backward()

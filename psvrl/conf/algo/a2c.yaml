@@ -24,7 +24,7 @@ bc_envs: 64
 bc_epochs: 30
 stale_correction: truncated_is  # frames of older weights (multi_async): weight min(1, pi/mu); none: as A3C
 is_rho_max: 1.0
-terms: []             # loss terms beside a2c: [bc] adds loss_bc (psvrl.objectives.bc)
+terms: []             # loss terms beside a2c: [bc] adds loss_bc (psvrl.objectives.bc), [constraint] loss_constraint
 bc:
   weight: 1.0
   schedule: constant  # constant | linear (to 0 at decay_frames)
@@ -32,3 +32,11 @@ bc:
   loss: nll           # nll: -log pi(expert action | s); mse: deterministic action to the expert's
   expert_key: expert.action
 train_groups: []      # agent groups that learn (psvrl.groups); empty: all with an actor
+constraint:           # algo.terms=[constraint] (psvrl.objectives.lagrangian; docs/design.md "Costs and budgets")
+  costs: []           # the task's costs to keep; empty: each agent group's own
+  budgets: {}         # NAME: budget per evaluation episode; missing: the task's
+  kp: 2.0             # the PID rule's gains (kp = kd = 0: gradient ascent on lambda at rate ki)
+  ki: 0.1
+  kd: 0.0
+  initial: 0.0
+  critic_coeff: 0.5
