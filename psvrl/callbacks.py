@@ -134,12 +134,25 @@ class LoggerCallback(Callback):
         self.logger.log_scalar("eval/episode_return", float(metrics["episode_return"]), step=step)
         for level, values in metrics.items():
             if isinstance(values, Mapping):
-                for name, value in values.items():
-                    self.logger.log_scalar(f"eval/{level}_{name}", float(value), step=step)
+                for name, value in _numbers(values, level):
+                    self.logger.log_scalar(f"eval/{name}", value, step=step)
 
     def on_end(self, experiment: Any, result: Mapping[str, Any]) -> None:
         self.logger.log_hparams(experiment.config)
         self.logger.shutdown()
+
+
+def _numbers(values: Mapping[str, Any], prefix: str) -> list[tuple[str, float]]:
+    """The numbers of a nested metrics dict as ``(prefix_key_subkey, value)``, e.g. a cost's
+    ``costs_overflow_total``; texts (a cost's unit) are left out, flags count as 0 or 1."""
+    out = []
+    for name, value in values.items():
+        key = f"{prefix}_{name}"
+        if isinstance(value, Mapping):
+            out += _numbers(value, key)
+        elif isinstance(value, (int, float)):
+            out.append((key, float(value)))
+    return out
 
 
 def make_callbacks(cfg: Any, run_dir: str | Path) -> list[Callback]:

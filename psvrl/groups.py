@@ -38,7 +38,7 @@ from psvrl.config import as_dict, cfg_value
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import Objective, make_objective, make_optimizer
 from psvrl.objectives.bc import expert_key
-from psvrl.tasks import get_task
+from psvrl.tasks import TASKS, get_task
 
 __all__ = [
     "ROOT_GROUP",
@@ -125,7 +125,7 @@ class AgentGroup:
         if not costs:
             raise ValueError(
                 f"algo.terms=[constraint] for agent group {self.name!r}: the task declares no costs (TaskSpec.costs); "
-                "tasks with costs: psv_interface, psv_hierarchy"
+                f"tasks with costs: {', '.join(sorted(n for n, t in TASKS.items() if t.costs))}"
             )
         unknown = [c for c in chosen if c not in names]
         if unknown:

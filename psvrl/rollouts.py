@@ -43,12 +43,13 @@ def evaluate_policy(
 
 
 def with_costs(metrics: dict, rollout: TensorDictBase, env) -> dict:
-    """``metrics`` with the rollout's declared costs under ``"costs"`` where the env's task
-    declares some (``TaskSpec.costs``) and the env writes them (:func:`psvrl.metrics.cost_report`)."""
-    if ("next", "cost") not in rollout.keys(True):
-        return metrics
+    """``metrics`` with the rollout's declared costs under ``"costs"`` (:func:`psvrl.metrics.cost_report`):
+    empty where the env's task declares none (``TaskSpec.costs``), so that every task's JSON says
+    what it was held to; unchanged where the env writes no cost vector (a bare env)."""
     task = task_of_env(env)
     if not task.costs:
+        return {**metrics, "costs": {}}
+    if ("next", "cost") not in rollout.keys(True):
         return metrics
     hours = task.cost_step_hours(env) if callable(task.cost_step_hours) else task.cost_step_hours
     return {**metrics, "costs": cost_report(rollout, task.costs, hours)}

@@ -70,6 +70,8 @@ class CostColumn(Column):
     row of a table wins by spending more of a limit unseen."""
 
     def cell(self, metrics: Mapping[str, Any]) -> str:
+        if "costs" not in metrics:  # a published row (the thesis's): no costs to show
+            return "-"
         cost = metric_at(metrics, self.path)
         over = "" if cost["held"] else " over"
         return f"{format(cost['total'], self.fmt)} / {format(cost['budget'], self.fmt)}{over}"

@@ -52,11 +52,11 @@ CASES = [
     _case(
         "train-constraint-without-costs",
         "psvrl.train",
-        f"{T} algo.terms=[constraint]",
+        f"task=cstr_servo {T.replace('task.episode_steps=64', 'task.episode_steps=20')} algo.terms=[constraint]",
         2,
         "algo.terms=[constraint]",
         "declares no costs",
-        "psv_interface",
+        "psv_hierarchy, psv_interface, qt_servo",
     ),
     _case(
         "train-constraint-unknown-cost",

@@ -104,7 +104,11 @@ def test_compare_cstr_reads_its_columns_from_the_task() -> None:
     results = compare(["pi"], heldout=2, task_name="cstr_servo")
     for label in ("standard", "heldout"):
         m = results["pi"][label]
-        assert 0 < m["mse"] < 1e-3 and m["episode_return"] < 0 and set(m) == {"mse", "iae", "tc_var", "episode_return"}
+        assert (
+            0 < m["mse"] < 1e-3
+            and m["episode_return"] < 0
+            and set(m) == {"mse", "iae", "tc_var", "episode_return", "costs"}
+        )
     table = to_markdown(results, 2, "cstr_servo").splitlines()
     assert table[0] == "| policy | schedule | C_A MSE [mol²/L²] | C_A IAE [mol/L] | T_c variance [K²] | return |"
     assert len(table) == 4  # header, rule, 2 rows: no published row

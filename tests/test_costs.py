@@ -69,3 +69,40 @@ def test_evaluate_and_compare_show_the_costs_beside_their_budgets(capsys):
         assert {"unit", "total", "hours", "worst", "budget", "held", "held_episodes"} <= set(costs["sanding"])
     table = to_markdown(results, heldout=1, task_name="psv_interface")
     assert "h outside 18.8-28.2 m / budget" in table and "h over 1480 kg/m³ / budget" in table
+
+
+def test_the_quadruple_tank_counts_the_hours_a_tank_spills():
+    """qt_servo's one cost, ``overflow``: the hours of the 5 s steps with a tank at its 20 cm brim,
+    where the plant clips the level. Both pumps at full voltage fill the tanks to the brim within
+    minutes and keep them there; the tuned PI never reaches it on the standard schedule."""
+    from tensordict.nn import TensorDictModule
+
+    from psvrl.policies import make_policy
+    from psvrl.rollouts import evaluate_policy
+
+    spec = get_task("qt_servo")
+    task = {**vars(spec.schema()), "episode_steps": 360}  # 30 min
+    env = spec.make_env(task, num_envs=2, seed=1)
+    flood = TensorDictModule(lambda obs: torch.ones(*obs.shape[:-1], 2), in_keys=["observation"], out_keys=["action"])
+    metrics, rollout = evaluate_policy(env, flood, metrics=spec.metrics)
+    overflow = metrics["costs"]["overflow"]
+    at_brim = (rollout["next", "plant", "h"] >= 20.0 - 1e-3).any(-1)  # the plant's own clip
+    assert overflow["hours"] == pytest.approx(float(at_brim.double().sum(-1).mean()) * 5 / 3600, rel=1e-9)
+    assert 0.1 < overflow["total"] < 0.5 and overflow["budget"] == 0.0 and not overflow["held"]
+    env = spec.make_env(task, num_envs=0, seed=1, setpoints="standard")
+    env, pi, _ = make_policy("pi", task, env)
+    metrics, _ = evaluate_policy(env, pi, metrics=spec.metrics)
+    assert metrics["costs"]["overflow"]["total"] == 0.0 and metrics["costs"]["overflow"]["held"]
+
+
+def test_a_task_without_costs_says_so_and_a_published_row_has_none():
+    """The CSTR declares no cost (its limits are the plant's clips and the action bounds): its
+    JSON carries an empty ``costs``; the quadruple tank's table shows the thesis's row without one."""
+    from psvrl.compare import compare, to_markdown
+
+    cstr = compare(["pi"], heldout=1, task={**vars(get_task("cstr_servo").schema()), "episode_steps": 20})
+    assert cstr["pi"]["standard"]["costs"] == {}
+    qt = compare(["pi"], heldout=1, task={**vars(get_task("qt_servo").schema()), "episode_steps": 60})
+    table = to_markdown(qt, heldout=1, task_name="qt_servo")
+    assert "h at a tank's brim / budget" in table.splitlines()[0]
+    assert table.splitlines()[-1].endswith("| - |")  # the thesis's row: no cost

@@ -86,6 +86,9 @@ def test_same_numbers_as_before_agent_groups(reference: dict, tmp_path: Path) ->
         json.loads((tmp_path / "bc.json").read_text()), reference["bc"], "bc.json"
     )  # the warm start by loss_bc's mse
     result = json.loads((tmp_path / "eval.json").read_text())
+    # written since the reference was stored: the task's costs (qt_servo's overflow)
+    for level in (result, result["heldout_random_16"]):
+        assert level.pop("costs")["overflow"]["total"] >= 0.0
     _close(
         {k: v for k, v in result.items() if k not in ("train_wall_s", "peak_rss_mb")}, reference["eval"], "eval.json"
     )

@@ -17,7 +17,12 @@ at reset, and on the first step after a reset (``is_init``) the proportional ter
 kicked by the jump from zero.
 
 Gains come from :func:`psvrl.controllers.tune.tune_pi` (a grid search on random training
-schedules, never on the evaluation schedule); the defaults below are its result.
+schedules, never on the evaluation schedule); the defaults below are its result before the
+tuner kept the overflow budget. They fill a tank to its brim for 10 s and 35 s on 2 of its 8
+training schedules (none of the 16 held-out ones); within the budget it now returns Kp1 = 3.0,
+Ti1 = 60, Kp2 = 0.3, Ti2 = 100 (training MSE 0.3568 / 1.0828 cm² against 0.3272 / 1.1041). The
+defaults stay, as every quadruple-tank figure of the README is measured with them (README, "PI
+baseline").
 """
 
 from __future__ import annotations
@@ -37,7 +42,8 @@ __all__ = ["PIGains", "PIPolicy", "attach_pi"]
 class PIGains:
     """Gains of the two loops, loop 1 controlling h1 and loop 2 controlling h2.
 
-    Kp in V/cm, Ti in s. The defaults are tuned by ``python -m psvrl.controllers.tune``.
+    Kp in V/cm, Ti in s. The defaults are tuned by ``python -m psvrl.controllers.tune`` (before
+    its overflow budget: module docstring).
     """
 
     kp1: float = 1.2

@@ -3,7 +3,8 @@
 ``python -m psvrl.controllers.tune`` evaluates every gain combination on the same set of
 random training schedules (seeded, never the README's standard schedule nor the held-out
 evaluation schedules), all in one batched rollout, and prints the gains with the lowest
-sum of the two levels' MSE.
+sum of the two levels' MSE among those that keep the task's budget there: no step with a tank
+at its brim (``qt_servo``'s ``overflow`` cost, budget 0; docs/design.md "Costs and budgets").
 """
 
 from __future__ import annotations
@@ -22,8 +23,14 @@ __all__ = ["evaluate_gains", "tune_pi"]
 
 
 @torch.no_grad()
-def evaluate_gains(task: QTTaskConfig, gains: list[PIGains], schedules: torch.Tensor) -> torch.Tensor:
-    """MSE ``[len(gains), 2]`` of each gain set, averaged over ``schedules [K, steps, 2]``."""
+def evaluate_gains(
+    task: QTTaskConfig, gains: list[PIGains], schedules: torch.Tensor, overflow: bool = False
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+    """MSE ``[len(gains), 2]`` of each gain set, averaged over ``schedules [K, steps, 2]``; with
+    ``overflow``, also each set's hours per schedule with a tank at its brim ``[len(gains)]``
+    (the ``overflow`` cost of :data:`psvrl.tasks.qt_servo.QT_COSTS`, counted as the env does)."""
+    from psvrl.envs.factory import QT_BRIM_TOLERANCE
+
     g, k = len(gains), schedules.shape[0]
     env = make_qt_env(task, num_envs=g * k, setpoints="standard")
     base = env.base_env
@@ -37,6 +44,8 @@ def evaluate_gains(task: QTTaskConfig, gains: list[PIGains], schedules: torch.Te
     td = base.reset()
     previous = td["setpoint", "h"] - td["measurement", "h"][..., :2]
     sq = torch.zeros(g * k, 2)
+    at_brim = torch.zeros(g * k)
+    brim = plant_params(task).tank_height - QT_BRIM_TOLERANCE
     for _ in range(base.episode_steps):
         td.set(("controller", "error"), previous)
         policy(td)
@@ -44,12 +53,18 @@ def evaluate_gains(task: QTTaskConfig, gains: list[PIGains], schedules: torch.Te
         del td["next"]
         out = base._step(td)
         sq += (td["setpoint", "h"] - out["plant", "h"][..., :2]) ** 2
+        at_brim += (out["plant", "h"] >= brim).any(-1).float()
         td = out.exclude("reward", "done", "terminated")
-    return (sq / base.episode_steps).reshape(g, k, 2).mean(1)
+    mse = (sq / base.episode_steps).reshape(g, k, 2).mean(1)
+    if not overflow:
+        return mse
+    return mse, (at_brim * base.dt / 3600.0).reshape(g, k).mean(1)
 
 
 def tune_pi(task: QTTaskConfig | None = None, n_schedules: int = 8, seed: int = 12345) -> tuple[PIGains, torch.Tensor]:
-    """Grid-search Kp and Ti of both loops; returns the best gains and their MSE ``[2]``."""
+    """Grid-search Kp and Ti of both loops; returns the best gains and their MSE ``[2]``: the
+    lowest summed MSE among the gain sets that never fill a tank to its brim on the training
+    schedules (comparisons at equal violations), of all of them where every set does."""
     task = task or QTTaskConfig()
     params = plant_params(task)
     gen = torch.Generator().manual_seed(seed)
@@ -61,8 +76,12 @@ def tune_pi(task: QTTaskConfig | None = None, n_schedules: int = 8, seed: int = 
     tis = [15.0, 20.0, 30.0, 45.0, 60.0, 80.0, 100.0, 150.0, 250.0, 400.0]
     loop = list(itertools.product(kps, tis))
     grid = [PIGains(a, b, c, d, crossed) for (a, b), (c, d) in itertools.product(loop, loop)]
-    mse = torch.cat([evaluate_gains(task, grid[i : i + 300], schedules) for i in range(0, len(grid), 300)])
-    best = int(mse.sum(-1).argmin())
+    parts = [evaluate_gains(task, grid[i : i + 300], schedules, overflow=True) for i in range(0, len(grid), 300)]
+    mse = torch.cat([m for m, _ in parts])
+    spills = torch.cat([o for _, o in parts])
+    kept = spills <= 0.0  # the overflow budget is 0
+    score = mse.sum(-1).masked_fill(~kept, float("inf")) if bool(kept.any()) else mse.sum(-1)
+    best = int(score.argmin())
     return grid[best], mse[best]
 
 

@@ -22,6 +22,7 @@ from psvrl.envs.transforms import (  # the tracking terms live with the other ge
     PREVIEW_STEPS,
     DisturbanceEstimate,
     ErrorIntegral,
+    LimitCost,
     PreviousError,
     SchedulePreview,
     SquaredErrorReward,
@@ -94,6 +95,10 @@ def resolve_schedule(spec: str, task: Any, params: QuadrupleTankParams) -> str |
             raise ValueError(f"setpoints={spec!r}: allowed are 'random', 'standard' or the path of a CSV file")
         rows = read_schedule_csv(path, params.to_tensordict())
     return expand_schedule(rows, int(task["episode_steps"]), float(task["dt"]))
+
+
+# cm: the plant clips a level to its tank's height exactly; within 10 µm of it counts as at the brim
+QT_BRIM_TOLERANCE = 1e-3
 
 
 def _spread_params(base: QuadrupleTankParams, n: int, spread: float, seed: int) -> list[QuadrupleTankParams]:
@@ -206,6 +211,9 @@ def make_qt_env(
         CatTensors(in_keys=OBSERVATIONS[task["observation"]], out_key="observation", del_keys=False, sort=False),
         ObservationNorm(loc=loc.to(device), scale=scale.to(device), in_keys=["observation"], standard_normal=True),
         *extra,
+        # the cost vector (TaskSpec.costs, qt_servo: overflow): hours of the steps with a tank at its
+        # brim, where the plant clips the level (the water spills); the plant's own height
+        LimitCost(("plant", "h"), params.tank_height - QT_BRIM_TOLERANCE, step_hours=float(task["dt"]) / 3600.0),
         RewardSum(),
     )
     return TransformedEnv(env, transforms)

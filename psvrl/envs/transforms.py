@@ -62,6 +62,7 @@ __all__ = [
     "ErrorIntegral",
     "IncrementalAction",
     "InnerStepper",
+    "LimitCost",
     "LimitingAction",
     "MultiRateHold",
     "PreviousError",
@@ -899,6 +900,44 @@ class TrackingError(Transform):
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         setpoint = observation_spec[self.setpoint_key]
         observation_spec[self.out_key] = Unbounded(shape=setpoint.shape, dtype=setpoint.dtype, device=setpoint.device)
+        return observation_spec
+
+
+class LimitCost(Transform):
+    """A task's cost vector ``out_key`` (``"cost"``, ``[..., 1]``): the hours of a step in which
+    any entry of ``in_key`` is at or beyond ``limit`` (``above=True``: ``>= limit``; else ``<=``),
+    ``step_hours`` for such a step and 0 otherwise (a constrained MDP's cost, never folded into the
+    reward; docs/design.md, "Costs and budgets"). 0 at reset.
+
+    Example: the quadruple tank's overflow, a level at its tank's brim, where the plant clips it
+    (``LimitCost(("plant", "h"), tank_height, step_hours=5 / 3600)``).
+    """
+
+    def __init__(self, in_key, limit: float, *, step_hours: float, above: bool = True, out_key="cost") -> None:
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        if not (math.isfinite(float(limit)) and float(step_hours) > 0):
+            raise ValueError(f"LimitCost: limit={limit!r} must be finite and step_hours={step_hours!r} > 0")
+        self.in_key, self.out_key = _key(in_key), _key(out_key)
+        self.limit, self.step_hours, self.above = float(limit), float(step_hours), bool(above)
+
+    def _cost(self, values: torch.Tensor) -> torch.Tensor:
+        beyond = values >= self.limit if self.above else values <= self.limit
+        return beyond.any(-1, keepdim=True).to(values.dtype) * self.step_hours
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        next_tensordict.set(self.out_key, self._cost(next_tensordict[self.in_key]))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        values = tensordict_reset[self.in_key]
+        tensordict_reset.set(
+            self.out_key, torch.zeros((*values.shape[:-1], 1), dtype=values.dtype, device=values.device)
+        )
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        spec = observation_spec[self.in_key]
+        observation_spec[self.out_key] = Unbounded(shape=(*spec.shape[:-1], 1), dtype=spec.dtype, device=spec.device)
         return observation_spec
 
 

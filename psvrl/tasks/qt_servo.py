@@ -36,12 +36,13 @@ from psvrl.tables import (
     CohortTable,
     Column,
     ComparisonSpec,
+    CostColumn,
     ReferenceRow,
     ReportSpec,
     RolloutAnalysis,
     TrackedOutput,
 )
-from psvrl.tasks import TaskSpec, controller_plant, model_plant_model, register_task
+from psvrl.tasks import CostSpec, TaskSpec, controller_plant, model_plant_model, register_task
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = [
@@ -418,6 +419,13 @@ QT_RECORDING = RecordingSpec(
 )
 
 
+# ---------------------------------------------------------------------- costs
+# the tank's limit (a constrained MDP's cost, docs/design.md "Costs and budgets"): a tank at its
+# brim (20 cm, QuadrupleTankParams.tank_height) spills and the plant clips its level, the failure
+# of an untuned learner (SB3's default A2C pins the levels there); no spill is allowed
+QT_COSTS = (CostSpec("overflow", "h", 0.0, "hours of the steps with a tank at its brim (the plant clips the level)"),)
+
+
 # ---------------------------------------------------------------------- tables (compare, report, cohort)
 def _per_level(header: str, metric: str, fmt: str) -> tuple[Column, ...]:
     return tuple(
@@ -430,6 +438,7 @@ QT_COMPARISON = ComparisonSpec(  # Tables 3.3-3.4 on our schedules, the thesis's
         *_per_level("{level} MSE [cm²]", "mse", ".4f"),
         *_per_level("{level} IAE", "iae", ".0f"),
         *_per_level("VC ({level}↔{pump})", "vc", ".3f"),
+        CostColumn("h at a tank's brim / budget", ("costs", "overflow"), ".4g"),
     ),
     outputs=tuple(TrackedOutput(level, (level, "mse"), "cm²") for level in LEVELS),
     references=(ReferenceRow("thesis A3C, 1 worker (Tables 3.3-3.4)", "the thesis's own", THESIS_TRACKING),),
@@ -477,6 +486,8 @@ register_task(
         schema=QTTaskConfig,
         make_env=make_qt_env,
         controller_model=model_plant_model,
+        costs=QT_COSTS,
+        cost_step_hours=lambda env: float(env.base_env.dt) / 3600.0,  # a 5 s step (§3.4)
         metrics=tracking_metrics,
         format_table=format_tracking_table,
         summary_keys=(*LEVELS, "episode_return"),

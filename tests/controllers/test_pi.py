@@ -135,6 +135,19 @@ def test_evaluate_gains_matches_rollout_mse():
     torch.testing.assert_close(mse[0], torch.tensor([m["h1"]["mse"], m["h2"]["mse"]]), rtol=1e-4, atol=1e-6)
 
 
+def test_evaluate_gains_counts_the_overflow_the_env_charges():
+    """The tuner's overflow hours (what tune_pi keeps at the budget of 0) are the env's ``overflow``
+    cost on the same closed loop: none for the tuned gains, some for gains that fill a tank to its
+    brim (kp = 5 and Ti = 15 s on both loops; the levels clipped at 20 cm)."""
+    task = QTTaskConfig(episode_steps=720)
+    schedule = expand_schedule(STANDARD_SCHEDULE, 720, 5.0).unsqueeze(0)
+    wild = PIGains(5.0, 15.0, 5.0, 15.0, crossed=TUNED.crossed)
+    _, hours = evaluate_gains(task, [TUNED, wild], schedule, overflow=True)
+    charged = [float(_closed_loop(g, steps=720)["next", "cost"].double().sum()) for g in (TUNED, wild)]
+    assert float(hours[0]) == charged[0] == 0.0
+    assert float(hours[1]) > 0.05 and float(hours[1]) == pytest.approx(charged[1], rel=1e-6)
+
+
 def test_evaluate_gains_uses_each_gain_sets_pairing():
     task = QTTaskConfig(episode_steps=200)
     schedule = expand_schedule(STANDARD_SCHEDULE, 200, 5.0).unsqueeze(0)

@@ -84,7 +84,7 @@ def test_the_simc_pi_tracks_the_standard_schedule_and_beats_holding_the_coolant(
     # the last 5 min of the last setpoint (0.90 mol/L): the integral action removes the offset
     gap = (rollout["next", "plant", "c_a"][-20:, 0] - 0.90).abs()
     assert float(gap[-1]) < 1e-3 and bool((gap[1:] <= gap[:-1]).all())
-    assert set(pi_metrics) == {"mse", "iae", "tc_var", "episode_return"}
+    assert set(pi_metrics) == {"mse", "iae", "tc_var", "episode_return", "costs"} and pi_metrics["costs"] == {}
     assert "| C_A |" in spec.format_table(pi_metrics)
 
 
