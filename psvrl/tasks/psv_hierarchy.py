@@ -53,6 +53,7 @@ from psvrl.envs.plants.psv import BITUMEN, psv_variant
 from psvrl.envs.psv_factory import flat_normalised, make_psv_env, psv_plant_params
 from psvrl.envs.transforms import Aggregate
 from psvrl.groups import compose_policy
+from psvrl.metrics import cost_report
 from psvrl.psv_metrics import (
     PSV_SANDING_THRESHOLD,
     PSVPrices,
@@ -481,17 +482,17 @@ BEST_FIXED_SEED = 0  # the training runs' ore (psvrl.train's default seed); eval
 
 
 @functools.lru_cache(maxsize=8)
-def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> tuple[float, list]:
+def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> list:
     task = json.loads(task_json)
     low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
     grid = torch.linspace(low, high, points, dtype=torch.float64).tolist()
-    scores = []
-    for level in grid:
+    hours = int(task["train_episode_hours"] or PSVHierarchyConfig.episode_hours)
+    steps = hours // int(task["supervisor_hours"])
+
+    def run(level: float) -> tuple[float, dict]:
         env = make_psv_hierarchy_env(
-            {**task, "episode_hours": int(task["train_episode_hours"] or PSVHierarchyConfig.episode_hours)},
-            num_envs=copies, seed=seed, role="train", trace=False,
-        )  # fmt: skip
-        steps = int(task["train_episode_hours"] or PSVHierarchyConfig.episode_hours) // int(task["supervisor_hours"])
+            {**task, "episode_hours": hours}, num_envs=copies, seed=seed, role="train", trace=False
+        )
         with torch.no_grad():
             rollout = env.rollout(steps, SetpointTarget(level, _command(task)), break_when_any_done=False)
         s = rollout["next", _S]
@@ -499,28 +500,53 @@ def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> tuple[fl
             score = float(s["economic_corrected"].double().mean())
         else:
             score = float(s["bitumen_froth"].double().sum() / s["bitumen_in"].double().sum())
-        scores.append([level, score])
-    best = max(scores, key=lambda p: p[1])[0]
-    return best, scores
+        return score, cost_report(rollout, PSV_HIERARCHY_COSTS, float(env.base_env.steps))
+
+    runs = {level: run(level) for level in grid}
+    near = [level for level in grid if abs(level - REGULATED_SETPOINT) < 1e-9]
+    regulated = runs[near[0]] if near else run(REGULATED_SETPOINT)
+    # a budget is what the regulated interface spends (PSV_HIERARCHY_COSTS); on the sweep's own
+    # episodes that is its spend there where it exceeds the declared one
+    limits = {name: max(c["budget"], regulated[1][name]["total"]) for name, c in regulated[1].items()}
+    return [
+        [level, score, all(c["total"] <= limits[name] * (1 + 1e-9) + 1e-12 for name, c in costs.items())]
+        for level, (score, costs) in runs.items()
+    ]
 
 
 def best_fixed_setpoint(
-    task: Any, seed: int = BEST_FIXED_SEED, points: int = 21, copies: int = 8
+    task: Any, seed: int = BEST_FIXED_SEED, points: int = 21, copies: int = 8, within_budget: bool = True
 ) -> tuple[float, list]:
-    """The fixed setpoint (m) best on the training ore: a sweep of ``points`` setpoints over the
-    range, each over ``copies`` training episodes of the same ore (seed ``seed``; episodes of
-    ``task.train_episode_hours``, or the task's default 100 h, whatever an evaluation's length), scored by the
-    mean economic objective (``task.reward=economic``) or the episodes' windowed RR (``thesis``).
-    Returns ``(best, [[setpoint, score], ...])``; memoised per task."""
+    """The fixed setpoint (m) best on the training ore among those that keep the task's budgets
+    there: a sweep of ``points`` setpoints over the range, each over ``copies`` training episodes
+    of the same ore (seed ``seed``; episodes of ``task.train_episode_hours``, or the task's
+    default 100 h, whatever an evaluation's length), scored by the mean economic objective
+    (``task.reward=economic``) or the episodes' windowed RR (``thesis``); a setpoint keeps the
+    budgets where each cost's mean episode total is within its budget (``psvrl.metrics.cost_report``)
+    or within what the regulated interface (23.5 m, whose spend the budgets are) spends on the
+    same episodes, where that is more.
+    Where none keeps them, the best of all; ``within_budget=False``: the best of all whatever
+    they spend (``policy=best_fixed_budget_blind``). Returns ``(best, [[setpoint, score, kept],
+    ...])``; the sweep memoised per task."""
     task = _task(task)
-    return _best_fixed(json.dumps(task, sort_keys=True, default=str), int(seed), int(points), int(copies))
+    scores = _best_fixed(json.dumps(task, sort_keys=True, default=str), int(seed), int(points), int(copies))
+    # comparisons at equal violations: the best of the setpoints that keep every budget on the training ore
+    kept = [p for p in scores if p[2]] if within_budget else scores
+    return max(kept or scores, key=lambda p: p[1])[0], scores
 
 
-def _best_fixed_policy(task: Mapping, env: Any, options: Any = None) -> tuple:
+def _best_fixed_policy(task: Mapping, env: Any, options: Any = None, within_budget: bool = True) -> tuple:
     task = _task(task)
-    level, scores = best_fixed_setpoint(task)
-    info = {"policy": "best_fixed", "setpoint": level, "sweep": scores, "sweep_seed": BEST_FIXED_SEED}
+    level, scores = best_fixed_setpoint(task, within_budget=within_budget)
+    info = {
+        "policy": "best_fixed" if within_budget else "best_fixed_budget_blind", "setpoint": level,
+        "sweep": scores, "sweep_seed": BEST_FIXED_SEED, "within_budget": any(p[2] for p in scores if p[0] == level),
+    }  # fmt: skip
     return env, SetpointTarget(level, _command(task)), info
+
+
+def _best_fixed_blind_policy(task: Mapping, env: Any, options: Any = None) -> tuple:
+    return _best_fixed_policy(task, env, options, within_budget=False)
 
 
 # ---------------------------------------------------------------------- recording
@@ -672,7 +698,8 @@ def _comparison() -> Any:
 
 
 def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
-    """The steady-state optimum of the present ore, re-solved every supervisory step.
+    """The steady-state optimum of the present ore, re-solved every supervisory step, blind to the
+    budgets (``policy=oracle_budget_blind``; ``oracle`` is the same).
 
     The setpoint of :func:`psvrl.psv_optimum.oracle_table` (the plant's own variant and the
     objective's prices, keyed by the ore's bitumen volume fraction) at the true grade of the
@@ -696,7 +723,7 @@ def _oracle(task: Mapping, env: Any, options: Any = None) -> tuple:
         return table.setpoint(td.get(grade)).to(td.get(grade).dtype)
 
     policy = SetpointTarget(target, _command(task), reads=(grade,))
-    return env, policy, {"policy": "oracle", "variant": variant}
+    return env, policy, {"policy": "oracle_budget_blind", "variant": variant}
 
 
 # the default budgets (issue "the PSV hierarchy, unblocked"): what the regulated interface (23.5 m,
@@ -729,7 +756,11 @@ register_task(
             "regulated": _regulated,
             "pi": _regulated,
             "fixed": _fixed,
-            "best_fixed": _best_fixed_policy,
+            "best_fixed": _best_fixed_policy,  # the best on the training ore within the budgets
+            "best_fixed_budget_blind": _best_fixed_blind_policy,  # the best there whatever it spends
+            # the steady optimum of the present ore: it maximises the objective and cannot see the
+            # budgets, as its name says ("oracle", its name before the budgets, is the same)
+            "oracle_budget_blind": _oracle,
             "oracle": _oracle,
         },
         actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},

@@ -129,7 +129,7 @@ def test_the_oracle_follows_the_steady_optimum_of_the_present_ore() -> None:
     plant = {"variant": "extended"}
     oracle, info = _evaluate("oracle", ore="constant", plant=plant)
     best = float(oracle_table("extended").setpoint(torch.tensor(0.2306)))
-    assert info["policy"] == "oracle" and 25.0 < best < 26.0
+    assert info["policy"] == "oracle_budget_blind" and 25.0 < best < 26.0
     assert oracle["supervisor"]["setpoint_final"] == pytest.approx(best, abs=0.05)
     # on a varying ore it moves the setpoint with the grade: more than one level over the episode
     noisy, _ = _evaluate("oracle", num_envs=0, plant=plant, ore_hold="2h")
@@ -208,3 +208,21 @@ def test_the_shipped_supervisor_evaluates_and_moves_toward_the_thick_froth_optim
     assert 24.5 < shipped["supervisor"]["setpoint_final"] < 26.5
     regulated, _ = _evaluate("regulated", ore="constant", episode_hours=24)
     assert shipped["supervisor"]["economic_corrected_mean"] > regulated["supervisor"]["economic_corrected_mean"]
+
+
+def test_best_fixed_is_the_best_setpoint_that_keeps_the_budgets_on_the_training_ore() -> None:
+    """Comparisons at equal violations: ``best_fixed`` is the best-scoring setpoint of the sweep
+    among those whose training episodes keep every budget, ``best_fixed_budget_blind`` the best of
+    all; a sweep over the range under 12 h ore steps has setpoints above 28.2 m's reach that break
+    the interface's budget and score higher (the measured trade the README's hierarchy table shows)."""
+    from psvrl.tasks.psv_hierarchy import best_fixed_setpoint
+
+    task = {"train_episode_hours": 100}
+    kept, sweep = best_fixed_setpoint(task, points=5, copies=4)
+    blind, same = best_fixed_setpoint(task, points=5, copies=4, within_budget=False)
+    assert sweep == same and len(sweep) == 5 and all(len(p) == 3 for p in sweep)
+    assert any(p[2] for p in sweep) and not all(p[2] for p in sweep)
+    assert kept == max((p for p in sweep if p[2]), key=lambda p: p[1])[0]
+    assert blind == max(sweep, key=lambda p: p[1])[0]
+    score = {p[0]: p[1] for p in sweep}
+    assert score[blind] > score[kept]  # spending the budget buys objective: why the rows must be ranked with it
