@@ -11,6 +11,7 @@ hold ``actor``, ``critic``, ``optimizer`` and ``obs_dim`` at the top level:
 from __future__ import annotations
 
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,15 @@ import torch
 
 from psvrl.files import atomic_path
 
-__all__ = ["DEFAULT_GROUP", "CheckpointError", "checkpoint_groups", "group_entry", "load_checkpoint", "save_checkpoint"]
+__all__ = [
+    "DEFAULT_GROUP",
+    "CheckpointError",
+    "checkpoint_groups",
+    "group_entry",
+    "load_checkpoint",
+    "load_weights",
+    "save_checkpoint",
+]
 
 FORMAT = "psvrl-checkpoint-1"
 
@@ -54,6 +63,18 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
             f"checkpoint {str(path)!r} is not a torch checkpoint (a {size}-byte file that is not a torch.save "
             f"archive; a truncated copy or another file type?); {remedy}"
         )
+    try:  # the archive's CRCs: torch.load reads a changed record without noticing (NaN or wild weights)
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is damaged: its archive cannot be read ({exc}); {remedy}"
+        ) from None
+    if bad is not None:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} is damaged: its record {bad!r} fails its CRC check (the file changed after "
+            f"it was written); {remedy}"
+        )
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:
@@ -70,7 +91,44 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(
             f"checkpoint {str(path)!r} is a torch file but not a psvrl checkpoint (format {FORMAT!r} expected); {remedy}"
         )
+    missing = [key for key in ("model", "task") if not isinstance(data.get(key), dict)]
+    if missing or ("groups" not in data and "actor" not in data):
+        what = ", ".join(repr(k) for k in missing) or "'groups'"
+        raise CheckpointError(f"checkpoint {str(path)!r} has no {what} entry: an incomplete psvrl checkpoint; {remedy}")
+    _check_finite_weights(data, path)
     return data
+
+
+def _check_finite_weights(data: dict[str, Any], path: Path) -> None:
+    """Every network weight (each group's actor, critic and cost critic) finite, or an error naming the first
+    tensor that is not; the multipliers' state may hold NaN by design (no cost seen yet)."""
+    legacy = "groups" not in data  # a checkpoint from before groups: its actor and critic at the top level
+    groups = {DEFAULT_GROUP: {k: data[k] for k in ("actor", "critic") if k in data}} if legacy else data["groups"]
+    for name, entry in groups.items():
+        if not isinstance(entry, dict):
+            raise CheckpointError(f"checkpoint {str(path)!r}: its agent group {name!r} is not an entry of weights")
+        nets = {part: entry.get(part) for part in ("actor", "critic")}
+        nets["constraint.cost_critic"] = (entry.get("constraint") or {}).get("cost_critic")
+        for part, state in nets.items():
+            for key, tensor in (state or {}).items():
+                if torch.is_tensor(tensor) and tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                    bad = int((~torch.isfinite(tensor)).sum())
+                    raise CheckpointError(
+                        f"checkpoint {str(path)!r}: {'' if legacy else f'groups.{name}.'}{part}.{key} holds {bad} of "
+                        f"{tensor.numel()} "
+                        "values that are NaN or infinite: damaged weights, not loaded"
+                    )
+
+
+def load_weights(module: torch.nn.Module, state: dict[str, Any], where: str) -> None:
+    """``module.load_state_dict(state)``, a mismatch of keys or shapes a :class:`CheckpointError`
+    naming ``where`` and the first tensor that does not fit (the checkpoint is of another model)."""
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, KeyError, TypeError) as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        detail = lines[1] if len(lines) > 1 else (lines[0] if lines else type(exc).__name__)
+        raise CheckpointError(f"{where}: its weights do not fit the model it names ({detail})") from None
 
 
 # the group of a single-agent run, and the group a checkpoint from before groups holds

@@ -18,14 +18,12 @@ naming the value; an existing ``out`` is left untouched.
 
 from __future__ import annotations
 
-import json
-
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from psvrl.cli import refusing
 from psvrl.config import register_configs
-from psvrl.files import atomic_write, check_output_path
+from psvrl.files import atomic_write, check_output_path, metrics_json
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.rollouts import evaluate_policy
 from psvrl.tasks import get_task
@@ -61,7 +59,7 @@ def main(cfg: DictConfig) -> None:
     result = refusing(evaluate, cfg)
     print(format_table(result, cfg.task.name))
     if cfg.out:
-        print(f"wrote {atomic_write(cfg.out, json.dumps(result, indent=2))}")
+        print(f"wrote {atomic_write(cfg.out, metrics_json(result))}")
 
 
 if __name__ == "__main__":

@@ -28,10 +28,10 @@ import torch
 from omegaconf import OmegaConf
 
 from psvrl.callbacks import Callback, make_callbacks
-from psvrl.checkpoint import checkpoint_groups, save_checkpoint
+from psvrl.checkpoint import checkpoint_groups, load_weights, save_checkpoint
 from psvrl.collectors import make_collector
 from psvrl.config import ModelConfig, cfg_value
-from psvrl.files import atomic_write, check_output_path
+from psvrl.files import atomic_write, check_output_path, metrics_json
 from psvrl.groups import (
     AgentGroup,
     GroupLearner,
@@ -338,7 +338,7 @@ class Experiment:
                     f"set task.observation={checkpoint['task'].get('observation')}"
                 )
         for learner, entry in pairs:
-            learner.actor.load_state_dict(entry["actor"])
+            load_weights(learner.actor, entry["actor"], f"init_policy={spec!r} (agent group {learner.group.name!r})")
         return {"init_policy": spec, "frames": checkpoint.get("frames")}
 
     # ------------------------------------------------------------------ callbacks
@@ -694,7 +694,7 @@ class Experiment:
             "peak_rss_mb": _peak_rss_mb(),
             "staleness": self.staleness_summary(),
         }
-        text = json.dumps(result, indent=2)
+        text = metrics_json(result)  # NaN as null, listed under non_finite (bare NaN is not JSON)
         atomic_write(self.run_dir / "eval.json", text)
         log.info("finished after %d frames in %.1f s: eval.json written", self.frames, train_wall)
         if self.cfg.out:

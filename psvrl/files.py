@@ -13,10 +13,13 @@ path that cannot be written is refused at once, not after a whole episode ran.
 from __future__ import annotations
 
 import contextlib
+import json
+import math
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 __all__ = [
     "MAX_CSV_BYTES",
@@ -66,6 +69,28 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def metrics_json(result: Any) -> str:
+    """``result`` as JSON text that any parser reads: a non-finite number (NaN, an infinity; bare
+    ``NaN`` is not JSON) becomes ``null``, and ``non_finite`` at the top level lists where each was
+    (``"h1.mse"``), so that nothing reads as a number that is not one."""
+    where: list[str] = []
+
+    def clean(value: Any, path: str) -> Any:
+        if isinstance(value, float) and not math.isfinite(value):
+            where.append(path)
+            return None
+        if isinstance(value, dict):
+            return {k: clean(v, f"{path}.{k}" if path else str(k)) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [clean(v, f"{path}[{i}]") for i, v in enumerate(value)]
+        return value
+
+    cleaned = clean(result, "")
+    if where and isinstance(cleaned, dict):
+        cleaned["non_finite"] = where
+    return json.dumps(cleaned, indent=2, allow_nan=False)
 
 
 def atomic_write(path: str | Path, data: str | bytes) -> Path:

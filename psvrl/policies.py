@@ -15,7 +15,14 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import TransformedEnv
 
-from psvrl.checkpoint import DEFAULT_GROUP, CheckpointError, checkpoint_groups, group_entry, load_checkpoint
+from psvrl.checkpoint import (
+    DEFAULT_GROUP,
+    CheckpointError,
+    checkpoint_groups,
+    group_entry,
+    load_checkpoint,
+    load_weights,
+)
 from psvrl.config import ModelConfig
 from psvrl.groups import compose_policy, rekey_actor, task_groups
 from psvrl.modules import make_actor
@@ -53,7 +60,7 @@ def actor_from_checkpoint(checkpoint: dict, env: TransformedEnv) -> nn.Module:
         )
     task_spec = get_task(checkpoint["task"]["name"])
     actor = make_actor(model, obs_dim, env.action_spec_unbatched, **task_spec.actor_kwargs(env))
-    actor.load_state_dict(group_entry(checkpoint)["actor"])  # either layout (psvrl.checkpoint)
+    load_weights(actor, group_entry(checkpoint)["actor"], "the checkpoint's actor")  # either layout
     return actor.eval()
 
 
@@ -91,7 +98,7 @@ def _group_actor(checkpoint: dict, group: Any, env: TransformedEnv, task_spec: T
     actor = rekey_actor(
         group.build_actor(ModelConfig(**checkpoint["model"]), env, obs_dim, task_spec.actor_kwargs), group
     )
-    actor.load_state_dict(entries[group.name]["actor"])
+    load_weights(actor, entries[group.name]["actor"], f"the checkpoint's agent group {group.name!r}")
     return actor.eval()
 
 

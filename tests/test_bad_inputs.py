@@ -190,6 +190,30 @@ CASES = [
         absent=("weights_only", "PWNED"),
     ),
     _case("evaluate-foreign-torch-file", "psvrl.evaluate", "policy=other.pt", 2, "not a psvrl checkpoint"),
+    # damaged checkpoints (issue: hostile inputs, second round): refused before any weight is used
+    _case("evaluate-overwritten-checkpoint", "psvrl.evaluate", "policy=damaged.pt", 2, "damaged.pt", "damaged", "CRC"),
+    _case("train-init-overwritten-checkpoint", "psvrl.train", f"init_policy=damaged.pt {T}", 2, "damaged.pt", "CRC"),
+    _case("record-overwritten-checkpoint", "psvrl.record", "policy=damaged.pt out=d.rrd", 2, "damaged.pt", "CRC"),
+    _case(
+        "evaluate-nan-weights",
+        "psvrl.evaluate",
+        "policy=nan.pt",
+        2,
+        "nan.pt",
+        "NaN or infinite",
+        "actor.",
+    ),
+    _case("evaluate-checkpoint-without-model", "psvrl.evaluate", "policy=nomodel.pt", 2, "nomodel.pt", "'model'"),
+    _case("evaluate-actor-of-another-shape", "psvrl.evaluate", "policy=shape.pt", 2, "do not fit", "size mismatch"),
+    _case(
+        "train-init-actor-of-another-shape",
+        "psvrl.train",
+        f"init_policy=shape.pt {T} model.actor_hidden=[128,128] model.critic_activation=sigmoid model.head=move "
+        "model.init_std=0.05 task.observation=voltages_integral_disturbance",
+        2,
+        "shape.pt",
+        "do not fit",
+    ),
     _case("evaluate-checkpoint-is-dir", "psvrl.evaluate", "policy=runs/done", 2, "directory", "best.pt"),
     _case(
         "evaluate-wrong-task",
@@ -309,6 +333,7 @@ def workspace(tmp_path_factory: pytest.TempPathFactory, tiny_recorded_run: Path)
     (root / "text.pt").write_text("hello\n")
     torch.save({"weights": _Evil()}, root / "evil.pt")
     torch.save({"a": torch.zeros(2)}, root / "other.pt")
+    _damaged_checkpoints(root)
     (root / "bad.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n-5,9,12\n")
     (root / "unreachable.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n600,12,99\n")
     (root / "bad_ore.csv").write_text("time_h,bitumen_fraction\n0,0.11\n5,abc\n")
@@ -319,6 +344,26 @@ def workspace(tmp_path_factory: pytest.TempPathFactory, tiny_recorded_run: Path)
         handle.write(b"time_s,h1_sp,h2_sp\n0,12,14\n")
         handle.truncate(65 * 2**20)
     return root
+
+
+def _damaged_checkpoints(root: Path) -> None:
+    """The shipped QT policy damaged four ways: 256 bytes overwritten in the middle of the file (its
+    CRCs no longer match), a NaN weight saved cleanly, no ``model`` entry, an actor tensor of another shape."""
+    from psvrl.checkpoint import save_checkpoint
+    from psvrl.policies import pretrained_path
+
+    source = pretrained_path("qt_servo")
+    data = bytearray(source.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 256] = bytes(range(256))
+    (root / "damaged.pt").write_bytes(bytes(data))
+    checkpoint = torch.load(source, weights_only=True)
+    checkpoint.pop("format")
+    name, weight = next(iter(checkpoint["actor"].items()))
+    save_checkpoint(root / "nan.pt", {**checkpoint, "actor": {**checkpoint["actor"], name: weight * float("nan")}})
+    save_checkpoint(root / "nomodel.pt", {k: v for k, v in checkpoint.items() if k != "model"})
+    wrong = {**checkpoint["actor"], name: torch.zeros(weight.shape[0] + 1, *weight.shape[1:])}
+    save_checkpoint(root / "shape.pt", {**checkpoint, "actor": wrong})
 
 
 def run_cli(module: str, args: tuple[str, ...], cwd: Path) -> tuple[int, str, str]:

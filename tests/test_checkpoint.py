@@ -31,9 +31,10 @@ def test_round_trip_and_export(tmp_path) -> None:
 
 
 def test_failed_save_keeps_the_previous_file(tmp_path) -> None:
-    path = save_checkpoint(tmp_path / "last.pt", {"frames": 1})
+    policy = {"actor": {"w": torch.ones(2)}, "model": {}, "task": {"name": "qt_servo"}}
+    path = save_checkpoint(tmp_path / "last.pt", {**policy, "frames": 1})
     with pytest.raises((pickle.PicklingError, AttributeError)):
-        save_checkpoint(path, {"frames": 2, "bad": lambda: None})  # not picklable
+        save_checkpoint(path, {**policy, "frames": 2, "bad": lambda: None})  # not picklable
     assert load_checkpoint(path)["frames"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]  # no temporary file left behind
 
