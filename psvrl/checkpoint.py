@@ -45,8 +45,12 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     return path
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint written by :func:`save_checkpoint` (tensors and plain types only)."""
+def load_checkpoint(path: str | Path, *, policy: bool = True) -> dict[str, Any]:
+    """Load a checkpoint written by :func:`save_checkpoint` (tensors and plain types only).
+
+    ``policy``: the file is a policy's checkpoint (a run's, or an export): its ``model`` and
+    ``task`` entries must be there and its network weights finite; ``False`` for other files of
+    the format (DAgger's cached labels), whose archive is still checked."""
     path = Path(path)
     if not path.exists():
         raise CheckpointError(f"checkpoint {str(path)!r}: no such file")
@@ -91,6 +95,8 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(
             f"checkpoint {str(path)!r} is a torch file but not a psvrl checkpoint (format {FORMAT!r} expected); {remedy}"
         )
+    if not policy:
+        return data
     missing = [key for key in ("model", "task") if not isinstance(data.get(key), dict)]
     if missing or ("groups" not in data and "actor" not in data):
         what = ", ".join(repr(k) for k in missing) or "'groups'"

@@ -176,7 +176,7 @@ def dagger(
 def _load_labels(path: Path, settings: dict) -> tuple[TensorDictBase, dict] | None:
     if not path.is_file():
         return None
-    stored = load_checkpoint(path)
+    stored = load_checkpoint(path, policy=False)  # labels, not a policy
     if json.loads(stored["settings"]) != json.loads(json.dumps(settings)):
         return None  # labels of other settings: solve again (the file is replaced)
     data = TensorDict(stored["data"]).auto_batch_size_(1)
