@@ -174,6 +174,12 @@ def export_policy(src: str | Path, dst: str | Path) -> Path:
     state, so the file stays small. A checkpoint from before groups is exported as it was
     (top-level ``actor``).
     """
+    from psvrl.files import check_output_path
+
+    try:
+        check_output_path(dst, what="export destination")  # before the source is read; no folder is created
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
     data = load_checkpoint(src)
     out = {k: data[k] for k in POLICY_KEYS if k in data}
     if "groups" in data:
@@ -199,6 +205,10 @@ def main(argv: list[str] | None = None) -> None:
         out = export_policy(args.src, args.dst)
     except CheckpointError as exc:
         parser.exit(2, f"error: {exc}\n")
+    except Exception:  # noqa: BLE001 (not refused: a bug, said as one)
+        from psvrl.errors import bug
+
+        bug()
     print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB)")
 
 

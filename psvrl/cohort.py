@@ -40,6 +40,7 @@ from typing import Any
 
 import yaml
 
+from psvrl.cli import reporting_bugs
 from psvrl.files import atomic_write, check_output_path
 from psvrl.metrics import convergence_episode
 from psvrl.tables import CohortSpec, metric_at
@@ -78,7 +79,16 @@ def _job_config(path: Path) -> dict:
     """The resolved config the run wrote, else the one Hydra composed (jobs that failed early)."""
     for candidate in (path / "config.yaml", path / ".hydra" / "config.yaml"):
         if candidate.is_file():
-            return yaml.safe_load(candidate.read_text()) or {}
+            try:
+                cfg = yaml.safe_load(candidate.read_text(encoding="utf-8")) or {}
+            except (yaml.YAMLError, UnicodeDecodeError) as exc:
+                first = " ".join(str(exc).split())[:200]
+                raise ValueError(f"job config {str(candidate)!r} is not YAML ({first})") from None
+            if not isinstance(cfg, dict):
+                raise ValueError(
+                    f"job config {str(candidate)!r} holds a {type(cfg).__name__}, not a mapping of config keys"
+                )
+            return cfg
     return {}
 
 
@@ -118,24 +128,34 @@ def read_jobs(multirun_dir: str | Path) -> list[Job]:
     jobs = []
     for path in dirs:
         cfg = _job_config(path)
-        collector, cohort = cfg.get("collector", {}), cfg.get("cohort", {})
+        collector, cohort = (cfg.get(k) if isinstance(cfg.get(k), dict) else {} for k in ("collector", "cohort"))
         job = Job(
             path=path,
             kind=str(collector.get("kind", "?")),
             batch=str(cohort.get("batch", "")),
             workers=int(collector.get("num_workers", 0) or 0),
             seed=int(cfg.get("seed", 0) or 0),
-            task=str((cfg.get("task") or {}).get("name", "?")),
+            task=str(cfg["task"].get("name", "?") if isinstance(cfg.get("task"), dict) else "?"),
             # runs from before the option existed had no stale-frame correction
-            correction=str((cfg.get("algo") or {}).get("stale_correction", "none")),
+            correction=str(
+                cfg["algo"].get("stale_correction", "none") if isinstance(cfg.get("algo"), dict) else "none"
+            ),
         )
         metrics = path / "metrics.csv"
         if metrics.is_file():
-            with metrics.open(newline="") as handle:
-                job.returns = [float(row["return"]) for row in csv.DictReader(handle) if row.get("return")]
+            try:
+                with metrics.open(newline="", encoding="utf-8") as handle:
+                    job.returns = [float(row["return"]) for row in csv.DictReader(handle) if row.get("return")]
+            except (ValueError, UnicodeDecodeError, csv.Error) as exc:
+                raise ValueError(f"{str(metrics)!r}: a return that is not a number ({exc})") from None
         job.batches = _updates(collector, job)
         if (path / "eval.json").is_file():
-            job.eval = json.loads((path / "eval.json").read_text())
+            try:
+                job.eval = json.loads((path / "eval.json").read_text(encoding="utf-8"))
+            except (ValueError, UnicodeDecodeError) as exc:
+                raise ValueError(f"{str(path / 'eval.json')!r} is not JSON ({exc})") from None
+            if not isinstance(job.eval, dict):
+                raise ValueError(f"{str(path / 'eval.json')!r} holds a {type(job.eval).__name__}, not an object")
         else:
             job.error = _failure(path)
         if job.eval is not None and not job.returns:
@@ -315,6 +335,7 @@ def _variance(values: list[float]) -> float:
     return statistics.variance(values) if len(values) >= 2 else 0.0
 
 
+@reporting_bugs
 def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     out = None
@@ -335,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     try:
         jobs = read_jobs(rest[0])
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if not jobs:

@@ -37,8 +37,10 @@ from typing import Any
 
 import torch
 
+from psvrl.cli import reporting_bugs
 from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.files import atomic_write, check_output_path
+from psvrl.limits import check_size
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.tables import ComparisonSpec, metric_at
 from psvrl.tasks import TASKS, controller_plant, get_task, task_part
@@ -264,15 +266,24 @@ def task_config(task_name: str, overrides: Sequence[str]) -> dict | None:
         if not sep or not key:
             raise ValueError(f"--set {item!r}: allowed is KEY=VALUE (a key of psvrl/conf/task/{task_name}.yaml)")
     cfg = OmegaConf.structured(get_task(task_name).schema())
+    unknown = sorted({item.partition("=")[0].split(".")[0] for item in overrides} - set(cfg.keys()))
+    if unknown:
+        raise ValueError(f"--set: unknown task field(s) {unknown}; allowed: {sorted(cfg.keys())}")
     try:
         cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
     except OmegaConfBaseException as exc:
         raise ValueError(f"--set {' '.join(overrides)}: {exc}".splitlines()[0]) from None
     if cfg.name != task_name:
         raise ValueError(f"--set name={cfg.name}: use --task to choose the task")
-    return OmegaConf.to_container(cfg, resolve=True)
+    task = OmegaConf.to_container(cfg, resolve=True)
+    try:  # the env checks every value's range (what psvrl.train does): before any policy runs
+        get_task(task_name).make_env(task, num_envs=0, seed=0)
+    except ValueError as exc:
+        raise ValueError(f"--set {' '.join(overrides)}: {exc}") from None
+    return task
 
 
+@reporting_bugs
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policies", nargs="+", default=["pretrained", "pi"], help="pretrained | pi | PATH ...")
@@ -306,6 +317,10 @@ def main() -> None:
             parser.exit(2, f"error: {exc}\n")
     if args.heldout < 1:
         parser.error(f"--heldout={args.heldout} must be >= 1")
+    try:
+        check_size("episodes", args.heldout, option="--heldout")
+    except ValueError as exc:
+        parser.exit(2, f"error: {exc}\n")
     if args.window is not None and args.window < 1:
         parser.error(f"--window={args.window} must be >= 1 step")
     torch.manual_seed(0)

@@ -37,9 +37,12 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.checkpoint import load_checkpoint, save_checkpoint
+from psvrl.cli import reporting_bugs
 from psvrl.config import ModelConfig
 from psvrl.controllers.mpc import check_options
 from psvrl.experiment import VALIDATION_SEED, evaluate_policy
+from psvrl.files import check_output_dir
+from psvrl.limits import check_size
 from psvrl.modules import make_actor
 from psvrl.objectives.bc import pretrain_actor
 from psvrl.policies import controller_model, make_policy
@@ -107,6 +110,7 @@ def dagger(
     """Run DAgger into ``out``; returns the log written to ``out/dagger.json``."""
     if iterations < 1 or envs < 1 or epochs < 1:
         raise ValueError(f"iterations={iterations}, envs={envs}, epochs={epochs}: each must be >= 1")
+    check_size("episodes", envs, option="--envs")
     torch.manual_seed(seed)
     task = dict(task or dataclasses.asdict(QTTaskConfig()))
     model = model or DEFAULT_MODEL
@@ -124,7 +128,8 @@ def dagger(
     obs_dim = probe.observation_spec["observation"].shape[-1]
     actor = make_actor(model, obs_dim, probe.action_spec_unbatched, **spec.actor_kwargs(probe))
     keep = list(dict.fromkeys(actor.in_keys))  # the states' keys the actor reads
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_dir(out, what="--out")
+    out.mkdir(exist_ok=True)
     # the MPC's options as resolved (defaults included), so that labels cached under other
     # defaults are solved again rather than reused
     resolved_mpc = dataclasses.asdict(check_options(mpc))
@@ -183,6 +188,7 @@ def _load_labels(path: Path, settings: dict) -> tuple[TensorDictBase, dict] | No
     return data, json.loads(stored["stats"])
 
 
+@reporting_bugs
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m psvrl.dagger", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -201,6 +207,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
+        check_output_dir(args.out, what="--out")  # before any label is solved
         from psvrl.compare import _key_values
         from psvrl.controllers.mpc import check_options
 
@@ -215,8 +222,9 @@ def main(argv: list[str] | None = None) -> None:
                 raise ValueError(f"{option}: unknown {what} field(s) {unknown}; allowed: {sorted(known)}")
             return values
 
-        task = dataclasses.asdict(QTTaskConfig())
-        task.update(fields(args.set, "--set", "task", task))
+        from psvrl.compare import task_config
+
+        task = task_config("qt_servo", args.set) or dataclasses.asdict(QTTaskConfig())  # typed and range-checked
         model = dataclasses.replace(
             DEFAULT_MODEL, **fields(args.model, "--model", "model", dataclasses.asdict(DEFAULT_MODEL))
         )

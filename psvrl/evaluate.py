@@ -21,9 +21,10 @@ from __future__ import annotations
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from psvrl.cli import refusing
+from psvrl.cli import refusing, with_override_check
 from psvrl.config import register_configs
 from psvrl.files import atomic_write, check_output_path, metrics_json
+from psvrl.limits import check_size
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.rollouts import evaluate_policy
 from psvrl.tasks import get_task
@@ -46,6 +47,7 @@ def evaluate(cfg: DictConfig) -> dict:
     episodes = cfg.get("episodes", 1)
     if not (isinstance(episodes, int) and not isinstance(episodes, bool) and episodes >= 1):
         raise ValueError(f"episodes={episodes!r} must be an integer >= 1 (episodes batched in one env)")
+    check_size("episodes", episodes)
     env = spec.make_env(task, num_envs=episodes if episodes > 1 else 0, seed=int(cfg.seed), setpoints=task["setpoints"])
     env, policy, info = make_policy(cfg.policy, task, env, mpc=cfg.get("mpc"))
     metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics)
@@ -54,6 +56,7 @@ def evaluate(cfg: DictConfig) -> dict:
     return {**metrics, **info, "schedule": task["setpoints"], **layout, **batched}
 
 
+@with_override_check
 @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
 def main(cfg: DictConfig) -> None:
     result = refusing(evaluate, cfg)

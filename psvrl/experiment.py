@@ -31,7 +31,7 @@ from psvrl.callbacks import Callback, make_callbacks
 from psvrl.checkpoint import checkpoint_groups, load_weights, save_checkpoint
 from psvrl.collectors import make_collector
 from psvrl.config import ModelConfig, cfg_value
-from psvrl.files import atomic_write, check_output_path, metrics_json
+from psvrl.files import atomic_write, check_output_path, metrics_json, remove_interrupted_writes
 from psvrl.groups import (
     AgentGroup,
     GroupLearner,
@@ -482,6 +482,10 @@ class Experiment:
         else:  # the first start's provenance stays; each resume adds its own
             name = f"provenance.resume-{self.resumes}.json"
             atomic_write(self.run_dir / name, json.dumps(run_provenance(), indent=1))
+            # a write the kill interrupted left its temporary file (the file it was to replace is whole)
+            for folder in (self.run_dir, self.run_dir / "checkpoints"):
+                for path in remove_interrupted_writes(folder):
+                    log.warning("removed %s, left by a write the interrupted run did not finish", path)
         checkpoint_every = int(cfg.checkpoint.every)
         total = int(cfg.collector.total_frames)
         csv_path = self.run_dir / "metrics.csv"

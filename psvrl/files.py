@@ -26,9 +26,12 @@ __all__ = [
     "OutputPathError",
     "atomic_path",
     "atomic_write",
+    "check_input_file",
     "check_input_size",
+    "check_output_dir",
     "check_output_path",
     "file_mode",
+    "remove_interrupted_writes",
 ]
 
 # Input CSVs (schedules, ore profiles) above this are refused unread: an episode reads only
@@ -104,6 +107,20 @@ def atomic_write(path: str | Path, data: str | bytes) -> Path:
     return path
 
 
+def _probe_writable(folder: Path, what: str, out: str | Path) -> None:
+    """Create and remove a file in ``folder`` (``os.access`` passes /proc and read-only mounts for root)."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{what}={str(out)!r}: the folder {str(folder)!r} is not writable")
+    try:
+        fd, probe_name = tempfile.mkstemp(prefix=".psvrl.", suffix=".probe", dir=folder)
+    except OSError as exc:
+        raise OutputPathError(
+            f"{what}={str(out)!r}: cannot create a file in {str(folder)!r} ({exc.strerror})"
+        ) from None
+    os.close(fd)
+    os.unlink(probe_name)
+
+
 def check_output_path(out: str | Path, *, what: str = "out", suffixes: tuple[str, ...] = ()) -> Path:
     """Check that ``out`` can be written as a file, before any work is done; returns it as a Path.
 
@@ -135,18 +152,71 @@ def check_output_path(out: str | Path, *, what: str = "out", suffixes: tuple[str
         raise OutputPathError(f"{what}={str(out)!r}: {str(probe)!r} is a file, not a folder")
     if not parent.is_dir():
         raise OutputPathError(f"{what}={str(out)!r}: {str(parent)!r} is not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise OutputPathError(f"{what}={str(out)!r}: the folder {str(parent)!r} is not writable")
-    # /proc, read-only mounts and the like pass os.access for root: try to create a file there
-    try:
-        fd, probe_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=parent)
-    except OSError as exc:
-        raise OutputPathError(
-            f"{what}={str(out)!r}: cannot create a file in {str(parent)!r} ({exc.strerror})"
-        ) from None
-    os.close(fd)
-    os.unlink(probe_name)
+    _probe_writable(parent, what, out)
     return path
+
+
+def check_output_dir(out: str | Path, *, what: str = "out", parents: bool = False) -> Path:
+    """Check that ``out`` can be an output folder, before any work is done; returns it as a Path.
+
+    An existing folder must be writable; a new one is created by the command later, in a folder
+    that exists (``parents=False``: a typo above it is refused, not created) or, with
+    ``parents=True`` (Hydra's run directories, ``outputs/DATE/TIME``), below the first existing
+    folder on its path, which must be a folder and writable. Nothing is created here.
+
+    Raises:
+        OutputPathError: naming ``what``, the value and the reason.
+    """
+    path = Path(out)
+    if not str(out):
+        raise OutputPathError(f"{what}='': give a folder path")
+    if path.exists():
+        if not path.is_dir():
+            raise OutputPathError(f"{what}={str(out)!r} is a file; give a folder")
+        _probe_writable(path, what, out)
+        return path
+    probe = path.parent
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise OutputPathError(f"{what}={str(out)!r}: {str(probe)!r} is a file, not a folder")
+    if not parents and probe != path.parent:
+        raise OutputPathError(
+            f"{what}={str(out)!r}: the folder {str(path.parent)!r} does not exist (create it first; psvrl creates "
+            "only the output folder itself)"
+        )
+    _probe_writable(probe, what, out)
+    return path
+
+
+def check_input_file(path: str | Path, what: str) -> Path:
+    """Refuse an input that is not a readable regular file (``ValueError`` naming it and what it is).
+
+    A missing path says "no such file"; a directory, a FIFO, a socket or a device says which it
+    is (a FIFO would block the command until something writes to it, a device would be read
+    forever), before anything is opened.
+    """
+    import stat
+
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise ValueError(f"{what} {str(path)!r}: no such file") from None
+    except OSError as exc:
+        raise ValueError(f"{what} {str(path)!r}: cannot be read ({exc.strerror})") from None
+    if stat.S_ISREG(mode):
+        if not os.access(path, os.R_OK):
+            raise ValueError(f"{what} {str(path)!r}: the file is not readable")
+        return path
+    kind = (
+        "a directory" if stat.S_ISDIR(mode)
+        else "a FIFO (named pipe)" if stat.S_ISFIFO(mode)
+        else "a socket" if stat.S_ISSOCK(mode)
+        else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode)
+        else "not a regular file"
+    )  # fmt: skip
+    raise ValueError(f"{what} {str(path)!r} is {kind}; give the path of a CSV file")
 
 
 def check_input_size(path: str | Path, what: str, limit: int = MAX_CSV_BYTES) -> None:
@@ -157,3 +227,21 @@ def check_input_size(path: str | Path, what: str, limit: int = MAX_CSV_BYTES) ->
             f"{what} {str(path)!r} is {size / 2**20:.1f} MiB; the limit is {limit // 2**20} MiB: keep the rows an "
             "episode needs"
         )
+
+
+def remove_interrupted_writes(folder: str | Path) -> list[Path]:
+    """Remove the temporary files of :func:`atomic_path` that an interrupted write left in ``folder``
+    (``.NAME.XXXXXXXX.tmp``: a process killed between creating one and renaming it); returns them.
+
+    Only for a folder one process owns (a resumed run's directory and its checkpoints): another
+    process's write in progress would lose its temporary file.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    removed = []
+    for path in sorted(folder.glob(".*.tmp")):
+        if path.is_file() and not path.is_symlink():
+            path.unlink()
+            removed.append(path)
+    return removed

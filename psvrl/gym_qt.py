@@ -48,7 +48,19 @@ def task_dict(defaults: Any, task: Mapping | Any | None) -> dict:
     base = dataclasses.asdict(defaults)
     if task is None:
         return base
-    overrides = dataclasses.asdict(task) if dataclasses.is_dataclass(task) else dict(task)
+    if dataclasses.is_dataclass(task) and not isinstance(task, type):
+        overrides = dataclasses.asdict(task)
+    elif isinstance(task, Mapping):
+        overrides = dict(task)
+    else:
+        length = "episode_hours" if "episode_hours" in base else "episode_steps"
+        raise ValueError(
+            f"task={task!r}: give a dict of the task's fields (e.g. task={{'{length}': 100}}) or its config "
+            f"dataclass ({type(defaults).__name__}); the env id chooses the task"
+        )
+    bad_keys = [k for k in overrides if not isinstance(k, str)]
+    if bad_keys:
+        raise ValueError(f"task field names must be strings, got {bad_keys!r}; allowed: {sorted(base)}")
     unknown = sorted(set(overrides) - set(base))
     if unknown:
         raise ValueError(f"unknown task field(s) {unknown}; allowed: {sorted(base)}")

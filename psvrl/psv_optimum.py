@@ -45,6 +45,7 @@ from pathlib import Path
 
 import torch
 
+from psvrl.cli import reporting_bugs
 from psvrl.envs.plants.psv import (
     BITUMEN,
     PSV_VARIANTS,
@@ -59,7 +60,8 @@ from psvrl.envs.plants.psv import (
     psv_variant,
     steady_state,
 )
-from psvrl.files import atomic_write
+from psvrl.files import atomic_write, check_output_path
+from psvrl.limits import check_size
 from psvrl.psv_metrics import PSV_INTERFACE_LIMITS, PSVPrices, economic_rate
 
 __all__ = [
@@ -409,6 +411,9 @@ def _parse(argv: list[str]) -> dict:
         raise ValueError(f"points / prices: {exc}") from None
     if points < 3:
         raise ValueError(f"points={points!r} must be >= 3")
+    check_size("points", points)
+    if args["out"]:
+        check_output_path(args["out"])  # before the minutes of work, not after them
     parsed = {
         "variant": args["variant"],
         "points": points,
@@ -429,6 +434,7 @@ def _parse(argv: list[str]) -> dict:
             ) from None
         if not (0 < low < high and math.isfinite(high) and n >= 2):
             raise ValueError(f"grid={args['grid']!r}: need 0 < LOW < HIGH and an integer N >= 2")
+        check_size("grid", n, option="grid N")
         nominal, water = psv_variant(args["variant"]).ore_volume_fractions[:2]
         if high * nominal >= 1.0 - water:
             raise ValueError(
@@ -490,6 +496,7 @@ def format_oracle_table(table: OracleTable) -> str:
     return "\n".join(lines)
 
 
+@reporting_bugs
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _parse(sys.argv[1:] if argv is None else argv)
@@ -517,8 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"({elapsed:.1f} s)")
     if args["out"]:
         path = Path(args["out"])
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(path, json.dumps(result, indent=2))
+        atomic_write(path, json.dumps(result, indent=2))  # out= was checked before any work
         print(f"wrote {path}")
     return 0
 

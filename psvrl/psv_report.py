@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from psvrl.cli import reporting_bugs
 from psvrl.controllers.psv_pi import ClosedLoopTrace, PSVPIController, closed_loop
 from psvrl.envs.plants.psv import (
     BITUMEN,
@@ -62,7 +63,7 @@ from psvrl.envs.plants.psv import (
     to_thesis_level,
 )
 from psvrl.envs.plants.psv_disturbances import WhiteNoiseOre
-from psvrl.files import atomic_path
+from psvrl.files import atomic_path, check_output_dir
 
 __all__ = [
     "FIGURE_NAMES",
@@ -395,23 +396,23 @@ class FigureDirError(ValueError):
     """``--figures`` names something that cannot hold the figures."""
 
 
-def figure_dir(path: str | os.PathLike) -> Path:
-    """Check ``path`` can hold the figures, creating it (and parents) if missing; returns it.
+def figure_dir(path: str | os.PathLike, *, create: bool = True) -> Path:
+    """Check ``path`` can hold the figures (an existing writable folder, or a new one in an existing
+    folder: psvrl does not create the folders above it); with ``create``, make it; returns it.
 
     Raises :class:`FigureDirError` if it is an existing non-directory, cannot be created or is not
-    writable, so that a bad path fails before the report's minutes of simulation.
+    writable, so that a bad path fails before the report's minutes of simulation (the command line
+    checks with ``create=False`` first, so that a refused run leaves no folder behind).
     """
     out = Path(path)
     if out.exists() and not out.is_dir():
-        raise FigureDirError(
-            f"--figures {str(out)!r} exists and is not a directory; give a directory (created if missing)"
-        )
+        raise FigureDirError(f"--figures {str(out)!r} exists and is not a directory; give a directory")
     try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise FigureDirError(f"--figures {str(out)!r}: cannot create the directory ({exc.strerror or exc})") from exc
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise FigureDirError(f"--figures {str(out)!r}: directory is not writable")
+        check_output_dir(out, what="--figures")
+    except ValueError as exc:
+        raise FigureDirError(f"{exc}; cannot create the directory there") from None
+    if create:
+        out.mkdir(exist_ok=True)
     return out
 
 
@@ -599,6 +600,7 @@ def _mass_percent(x: torch.Tensor, p: PSVParams) -> tuple[float, float, float]:
     return tuple(100 * m / m.sum())
 
 
+@reporting_bugs
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=int, default=4000, help="length of the noisy PI episode (h)")
@@ -619,7 +621,7 @@ def main(argv: list[str] | None = None) -> int:
         except ImportError:
             ap.error("--figures needs matplotlib (pip install matplotlib), or pass --no-figures")
         try:
-            fig_dir = figure_dir(args.figures)
+            fig_dir = figure_dir(args.figures, create=False)
         except FigureDirError as exc:
             ap.error(str(exc))
     torch.set_num_threads(1)

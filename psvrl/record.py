@@ -30,9 +30,10 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.checkpoint import load_checkpoint
-from psvrl.cli import refusing
+from psvrl.cli import refusing, with_override_check
 from psvrl.config import register_configs
 from psvrl.files import check_output_path
+from psvrl.limits import check_size
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.recording import get_recording_spec, record_episodes, table_markdown
 from psvrl.tasks import get_task
@@ -56,6 +57,7 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
     episodes = int(cfg.episodes)
     if episodes < 1:
         raise ValueError(f"episodes={episodes!r}: allowed is an integer >= 1")
+    check_size("episodes", episodes)
     compare = str(cfg.compare)
     if compare not in ("", "pi"):
         raise ValueError(f"compare={compare!r}: allowed are '' (the policy alone) or 'pi' (its PI baseline)")
@@ -108,6 +110,7 @@ def _deterministic_rollout(env: Any, policy: Any, steps: int) -> Any:
         return env.rollout(steps, policy, break_when_any_done=False)
 
 
+@with_override_check
 @hydra.main(version_base="1.3", config_path="conf", config_name="record")
 def main(cfg: DictConfig) -> None:
     result = refusing(record, cfg)

@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from psvrl.cli import reporting_bugs
 from psvrl.files import atomic_path, atomic_write, check_output_path
 from psvrl.recording import SHARED_ROOT, RecordingError, read_recording, series_values
 from psvrl.tables import ReportSpec
@@ -488,6 +489,7 @@ def _split_settings(argv: Sequence[str]) -> tuple[list[str], dict[str, str]]:
     return inputs, settings
 
 
+@reporting_bugs
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m psvrl.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter

@@ -30,9 +30,17 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from psvrl.cli import refuse
-from psvrl.files import atomic_write
+from psvrl.files import atomic_write, check_output_dir
 
-__all__ = ["RunDirGuard", "RunPlan", "current_plan", "discard_created", "open_train_log", "write_record"]
+__all__ = [
+    "RunDirGuard",
+    "RunPlan",
+    "current_plan",
+    "discard_created",
+    "discard_refused_sweep",
+    "open_train_log",
+    "write_record",
+]
 
 try:  # Hydra >= 1.1
     from hydra.experimental.callback import Callback
@@ -50,6 +58,7 @@ class RunPlan:
 
 
 _PLAN: RunPlan | None = None
+_SWEEP: RunPlan | None = None  # the sweep directory of a --multirun, and the folders it creates
 
 
 def current_plan() -> RunPlan | None:
@@ -109,6 +118,11 @@ class RunDirGuard(Callback):
                     f"run directory {str(run_dir)!r} already holds {what} ({shown}); it is left untouched: choose "
                     "a new hydra.run.dir, or continue a run there with resume=RUN_DIR"
                 )
+        if not resume:
+            try:  # under a file, in a read-only folder: refused before Hydra creates anything
+                check_output_dir(run_dir, what="hydra.run.dir", parents=True)
+            except ValueError as exc:
+                refuse(str(exc))
         _PLAN = RunPlan(run_dir, str(subdir or ".hydra"), _missing_folders(run_dir))
 
     def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
@@ -117,6 +131,31 @@ class RunDirGuard(Callback):
                 f"resume={OmegaConf.select(config, 'resume')!r} continues one run; it cannot be part of a "
                 "--multirun sweep (run python -m psvrl.train resume=RUN_DIR for each run)"
             )
+        global _SWEEP
+        sweep_dir = OmegaConf.select(config, "hydra.sweep.dir")
+        if sweep_dir:
+            try:
+                check_output_dir(str(sweep_dir), what="hydra.sweep.dir", parents=True)
+            except ValueError as exc:
+                refuse(str(exc))
+            with read_write(config.hydra):
+                config.hydra.sweep.dir = str(sweep_dir)  # resolved once, as the run directory
+            _SWEEP = RunPlan(Path(str(sweep_dir)), "", _missing_folders(Path(str(sweep_dir))))
+
+
+def discard_refused_sweep() -> None:
+    """After a ``--multirun`` that failed before any job started (a bad override of a sweep: Hydra
+    composes each job's config only after writing ``multirun.yaml``): remove that file and the
+    folders this invocation created, so that a refused sweep leaves nothing. A sweep with a job
+    directory is a sweep that ran, and is left as it is."""
+    if _SWEEP is None or not _SWEEP.run_dir.is_dir():
+        return
+    entries = {p.name for p in _SWEEP.run_dir.iterdir()}
+    if entries - {"multirun.yaml"}:
+        return
+    (_SWEEP.run_dir / "multirun.yaml").unlink(missing_ok=True)
+    if _SWEEP.created:
+        discard_created(_SWEEP)
 
 
 def discard_created(plan: RunPlan | None) -> None:

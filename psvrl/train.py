@@ -16,6 +16,7 @@ failed jobs and their errors.
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 import traceback
@@ -26,13 +27,31 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from psvrl.cli import refusing
+from psvrl.cli import refusing, with_override_check
 from psvrl.config import register_configs
 from psvrl.tasks import get_task
 
 register_configs()
 
 
+def _discarding_refused_sweep(main):
+    """A ``--multirun`` that fails before its first job leaves no ``multirun.yaml`` (psvrl.rundir)."""
+
+    @functools.wraps(main)
+    def entry(*args, **kwargs):
+        try:
+            return main(*args, **kwargs)
+        except BaseException:
+            from psvrl.rundir import discard_refused_sweep
+
+            discard_refused_sweep()
+            raise
+
+    return entry
+
+
+@_discarding_refused_sweep
+@with_override_check
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     from psvrl.experiment import Experiment

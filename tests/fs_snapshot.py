@@ -28,6 +28,8 @@ def snapshot(root: str | Path) -> dict[str, tuple]:
                 out[rel] = ("link", os.readlink(path), None)
             elif stat.S_ISDIR(info.st_mode):
                 out[rel] = ("dir", stat.S_IMODE(info.st_mode), None)
+            elif not stat.S_ISREG(info.st_mode):  # a FIFO, socket or device: reading it would block
+                out[rel] = ("special", stat.S_IFMT(info.st_mode), stat.S_IMODE(info.st_mode))
             elif info.st_size > BIG:  # size and time stand in for the bytes of a large file
                 out[rel] = ("file", stat.S_IMODE(info.st_mode), (info.st_size, info.st_mtime_ns))
             else:

@@ -49,6 +49,13 @@ T = " ".join(TINY)
 CASES = [
     # --- train: config values
     _case("train-lr-negative", "psvrl.train", f"algo.lr=-1 {T}", 2, "algo.lr=-1", "> 0"),
+    # an infinite step trained to NaN weights and failed only when best.pt was read back
+    _case("train-lr-infinite", "psvrl.train", f"algo.lr=inf {T}", 2, "algo.lr=inf", "finite"),
+    _case("train-grad-norm-negative", "psvrl.train", f"algo.max_grad_norm=-1 {T}", 2, "algo.max_grad_norm=-1", "> 0"),
+    _case("train-critic-coeff-negative", "psvrl.train", f"algo.critic_coeff=-1 {T}", 2, "algo.critic_coeff", "> 0"),
+    _case("train-entropy-coeff-nan", "psvrl.train", f"algo.entropy_coeff=nan {T}", 2, "algo.entropy_coeff=nan"),
+    _case("train-gae-lambda-above-one", "psvrl.train", f"algo.gae_lambda=2 {T}", 2, "algo.gae_lambda", "[0, 1]"),
+    _case("train-minibatches-zero", "psvrl.train", f"algo.num_minibatches=0 {T}", 2, "num_minibatches=0", ">= 1"),
     _case(
         "train-constraint-without-costs",
         "psvrl.train",
@@ -304,6 +311,153 @@ CASES = [
     _case("cohort-missing-dir", "psvrl.cohort", "multirun/nope", 2, "multirun/nope"),
     _case("cohort-no-jobs", "psvrl.cohort", "nojobs", 2, "no Hydra job directory"),
     _case("cohort-out-missing-folder", "psvrl.cohort", "runs out=nodir/c.md", 2, "does not exist"),
+    # --- second round: numbers that mean something else (ranges and sizes, before any work)
+    _case(
+        "evaluate-psv-setpoint-above-the-range",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.setpoints=sp500.csv",
+        2,
+        "sp500.csv",
+        "time_h=10",
+        "500 m",
+        "18.8-28.2",
+    ),
+    _case(
+        "evaluate-psv-setpoint-negative",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.setpoints=spneg.csv",
+        2,
+        "spneg.csv",
+        "-5 m",
+        "outside",
+    ),
+    _case(
+        "train-psv-setpoint-above-the-range",
+        "psvrl.train",
+        "task=psv_interface task.setpoints=sp500.csv progress=false",
+        2,
+        "sp500.csv",
+        "setpoint range",
+    ),
+    _case(
+        "evaluate-psv-setpoint-range-outside-the-vessel",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.setpoint_high=200",
+        2,
+        "setpoint_range=(18.8, 200)",
+        "leaves the vessel",
+    ),
+    _case(
+        "evaluate-huge-episode",
+        "psvrl.evaluate",
+        "policy=pi task.episode_steps=100000000",
+        2,
+        "task.episode_steps=100000000",
+        "1,000,000",
+        "PSVRL_ALLOW_LONG=1",
+    ),
+    _case(
+        "train-huge-episode", "psvrl.train", f"{T} task.episode_steps=100000000", 2, "episode_steps", "PSVRL_ALLOW_LONG"
+    ),
+    _case(
+        "evaluate-psv-huge-episode",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.episode_hours=10000000",
+        2,
+        "task.episode_hours=10000000",
+        "PSVRL_ALLOW_LONG",
+    ),
+    _case("evaluate-huge-batch", "psvrl.evaluate", "policy=pi episodes=1000000", 2, "episodes=1000000", "4,096"),
+    _case("record-huge-batch", "psvrl.record", "policy=pi episodes=1000000 out=e.rrd", 2, "episodes=1000000", "4,096"),
+    _case("compare-huge-heldout", "psvrl.compare", "--policies pi --heldout 1000000", 2, "--heldout=1000000"),
+    _case("optimum-huge-points", "psvrl.psv_optimum", "points=2000000", 2, "points=2000000", "PSVRL_ALLOW_LONG"),
+    _case("optimum-huge-grid", "psvrl.psv_optimum", "table=1 grid=0.6:1.4:100000", 2, "grid N=100000"),
+    _case("optimum-points-too-few", "psvrl.psv_optimum", "points=2", 2, "points=2", ">= 3"),
+    _case(
+        "compare-set-negative-length",
+        "psvrl.compare",
+        "--policies pi --heldout 1 --set episode_steps=-5",
+        2,
+        "--set episode_steps=-5",
+        "integer >= 1",
+        absent=("arange", "step sign"),
+    ),
+    _case(
+        "compare-psv-set-negative-noise",
+        "psvrl.compare",
+        "--task psv_interface --policies pi --heldout 1 --set ore_noise=-0.3",
+        2,
+        "ore_noise=-0.3",
+        "[0, 1)",
+    ),
+    _case("dagger-set-not-a-number", "psvrl.dagger", "--out d --set episode_steps=abc", 2, "episode_steps", "abc"),
+    _case("dagger-set-negative", "psvrl.dagger", "--out d --set episode_steps=-5", 2, "episode_steps=-5", ">= 1"),
+    _case("dagger-set-unknown-field", "psvrl.dagger", "--out d --set foo=1", 2, "['foo']", "episode_steps"),
+    _case("dagger-huge-envs", "psvrl.dagger", "--out d --envs 100000", 2, "--envs=100000", "PSVRL_ALLOW_LONG"),
+    # --- input files that are not files
+    _case(
+        "evaluate-schedule-is-a-directory", "psvrl.evaluate", "policy=pi task.setpoints=adir.csv", 2, "is a directory"
+    ),
+    _case("evaluate-schedule-is-a-fifo", "psvrl.evaluate", "policy=pi task.setpoints=fifo.csv", 2, "fifo.csv", "FIFO"),
+    _case(
+        "evaluate-psv-schedule-is-a-fifo",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.setpoints=fifo.csv",
+        2,
+        "interface setpoint schedule",
+        "FIFO",
+    ),
+    _case(
+        "evaluate-psv-ore-is-a-directory",
+        "psvrl.evaluate",
+        "task=psv_interface policy=pi task.ore=adir.csv",
+        2,
+        "ore profile",
+        "is a directory",
+    ),
+    _case("cohort-config-not-yaml", "psvrl.cohort", "badjobs", 2, "config.yaml", "is not YAML"),
+    _case("cohort-eval-not-json", "psvrl.cohort", "badeval", 2, "eval.json", "is not JSON"),
+    # --- every output path checked before any work, no folder created that was not asked for
+    _case(
+        "train-run-dir-under-a-file", "psvrl.train", f"hydra.run.dir=plain.txt/run {T}", 2, "plain.txt", "not a folder"
+    ),
+    _case("train-run-dir-unwritable", "psvrl.train", f"hydra.run.dir=/proc/psvrl-run {T}", 2, "/proc", "cannot create"),
+    _case(
+        "train-sweep-dir-under-a-file",
+        "psvrl.train",
+        f"--multirun hydra.sweep.dir=plain.txt/sweep {T}",
+        2,
+        "hydra.sweep.dir",
+        "not a folder",
+    ),
+    _case("train-refused-sweep", "psvrl.train", f"--multirun hydra.sweep.dir=sweeps/a algo.lr=abc,0.1 {T}", 1, "abc"),
+    _case(
+        "optimum-out-under-a-file",
+        "psvrl.psv_optimum",
+        "grades=0.11 out=plain.txt/o.json",
+        2,
+        "plain.txt",
+        "not a folder",
+    ),
+    _case("optimum-out-missing-folder", "psvrl.psv_optimum", "grades=0.11 out=nodir/o.json", 2, "does not exist"),
+    _case("optimum-out-unwritable", "psvrl.psv_optimum", "grades=0.11 out=/proc/o.json", 2, "cannot create"),
+    _case("dagger-out-is-a-file", "psvrl.dagger", "--out plain.txt", 2, "--out='plain.txt'", "is a file"),
+    _case("dagger-out-missing-parent", "psvrl.dagger", "--out nodir/d", 2, "nodir", "does not exist"),
+    _case(
+        "export-missing-folder",
+        "psvrl.checkpoint",
+        "export runs/done/best.pt nodir/p.pt",
+        2,
+        "export destination",
+        "does not exist",
+    ),
+    _case("export-under-a-file", "psvrl.checkpoint", "export runs/done/best.pt plain.txt/p.pt", 2, "not a folder"),
+    _case("export-unwritable", "psvrl.checkpoint", "export runs/done/best.pt /proc/p.pt", 2, "cannot create"),
+    _case("export-damaged-source", "psvrl.checkpoint", "export damaged.pt p.pt", 2, "damaged.pt", "CRC"),
+    _case("psv-report-figures-missing-parent", "psvrl.psv_report", "--figures nodir/fig", 2, "does not exist"),
+    # --- messages that name the problem
+    _case("evaluate-non-ascii-unquoted", "psvrl.evaluate", "policy=pi out=\u00e9.json", 2, "quotes", "out='"),
+    _case("train-non-ascii-unquoted", "psvrl.train", f"hydra.run.dir=runs/\u00e9t\u00e9 {T}", 2, "non-ascii"),
 ]
 
 
@@ -334,6 +488,16 @@ def workspace(tmp_path_factory: pytest.TempPathFactory, tiny_recorded_run: Path)
     torch.save({"weights": _Evil()}, root / "evil.pt")
     torch.save({"a": torch.zeros(2)}, root / "other.pt")
     _damaged_checkpoints(root)
+    (root / "sp500.csv").write_text("time_h,interface_setpoint\n0,23.5\n10,500\n")
+    (root / "spneg.csv").write_text("time_h,interface_setpoint\n0,23.5\n10,-5\n")
+    (root / "adir.csv").mkdir()
+    os.mkfifo(root / "fifo.csv")  # reading it would block the command until something writes to it
+    (root / "badjobs" / "0" / ".hydra").mkdir(parents=True)
+    (root / "badjobs" / "0" / ".hydra" / "config.yaml").write_text("collector: [1, 2\nseed: }\n")
+    shutil.copytree(runs / "done", root / "badeval" / "0")
+    (root / "badeval" / "0" / ".hydra").mkdir(exist_ok=True)
+    (root / "badeval" / "0" / ".hydra" / "config.yaml").write_text("seed: 0\n")
+    (root / "badeval" / "0" / "eval.json").write_text("{not json")
     (root / "bad.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n-5,9,12\n")
     (root / "unreachable.csv").write_text("time_s,h1_sp,h2_sp\n0,12,14\n600,12,99\n")
     (root / "bad_ore.csv").write_text("time_h,bitumen_fraction\n0,0.11\n5,abc\n")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import gymnasium
@@ -81,6 +82,23 @@ def test_module_prefixed_id_unknown_fields_and_render_mode():
         gymnasium.make("psvrl/PSVInterface-v0", task={"episode_length": 2})
     with pytest.raises(ValueError, match="render_mode"):
         psvrl.gym.QuadrupleTankGymEnv(render_mode="human")
+
+
+@pytest.mark.parametrize("env_id", sorted(SHORT))
+def test_constructor_mistakes_are_named(env_id, tmp_path):
+    """A task name, a number or a list where the task's fields belong; a schedule out of range; a FIFO."""
+    for task in ("qt_servo", 3, [("episode_steps", 5)]):
+        with pytest.raises(ValueError, match=r"task=.*give a dict of the task's fields.*the env id chooses the task"):
+            gymnasium.make(env_id, task=task)
+    fifo = tmp_path / "fifo.csv"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError, match="FIFO"):
+        gymnasium.make(env_id, task={**SHORT[env_id], "setpoints": str(fifo)})
+    if "PSV" in env_id:
+        high = tmp_path / "high.csv"
+        high.write_text("time_h,interface_setpoint\n0,23.5\n1,500\n")
+        with pytest.raises(ValueError, match=r"high.csv', time_h=1: setpoint 500 m is outside .* 18.8-28.2 m"):
+            gymnasium.make(env_id, task={**SHORT[env_id], "setpoints": str(high)})
 
 
 @pytest.mark.parametrize("env_id", sorted(SHORT))

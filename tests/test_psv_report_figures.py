@@ -37,7 +37,10 @@ def short_data() -> psv_report.FigureData:
 
 
 def test_write_figures_writes_readable_pngs(short_data, tmp_path):
-    out = tmp_path / "img" / "nested"  # created with parents
+    with pytest.raises(psv_report.FigureDirError, match="does not exist"):  # no folder above it is created
+        psv_report.write_figures(short_data, tmp_path / "img" / "nested")
+    assert not (tmp_path / "img").exists()
+    out = tmp_path / "img"  # created: the folder asked for
     paths = psv_report.write_figures(short_data, out)
     assert [q.name for q in paths] == list(psv_report.FIGURE_NAMES)
     assert sorted(q.name for q in out.iterdir()) == sorted(psv_report.FIGURE_NAMES)  # no temp files left

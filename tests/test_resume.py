@@ -167,13 +167,20 @@ def test_killed_run_resumes_to_the_uninterrupted_end_state(runs: dict[str, Path]
     assert not (killed / "eval.json").exists() and not (killed / "last.pt").exists()
     kept = checkpoint_paths(killed)
     assert kept and len(kept) <= 2  # checkpoint.keep=2 (the newest may be batch 12 if it got there)
+    # a SIGKILL between creating a write's temporary file and renaming it leaves the temporary file
+    leftovers = [killed / "checkpoints" / ".batch_00000012.pt.k1ll3d00.tmp", killed / ".metrics.csv.k1ll3d00.tmp"]
+    for path in leftovers:
+        path.write_bytes(b"")
     # an override that changes the run is refused, and nothing in the run is touched
     before = {p.name: p.read_bytes() for p in kept}
     proc = _finish(_train(f"resume={killed}", "algo.lr=0.1"))
     assert proc.returncode == 2 and "algo.lr" in proc.stderr, proc.stderr[-2000:]
     assert {p.name: p.read_bytes() for p in checkpoint_paths(killed)} == before
+    assert all(path.exists() for path in leftovers)
     proc = _finish(_train(f"resume={killed}", "progress=false"))
     assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not any(path.exists() for path in leftovers)  # the resumed run removed them and said so
+    assert sum(f"removed {path}" in proc.stdout + proc.stderr for path in leftovers) == 2, proc.stdout[-2000:]
     _assert_same_state(runs["reference"], killed)
     assert (killed / "provenance.resume-1.json").is_file() and (killed / "provenance.json").is_file()
     # the run has finished: resuming it again is refused

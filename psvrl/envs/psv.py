@@ -33,10 +33,12 @@ from psvrl.envs.plants.psv import (
     outputs,
     plant_coefficients,
     step_from_coefficients,
+    to_thesis_level,
 )
 from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
 from psvrl.envs.transforms import kept_on_partial_reset
-from psvrl.files import check_input_size
+from psvrl.files import check_input_file, check_input_size
+from psvrl.limits import check_size
 
 __all__ = [
     "PSV_STANDARD_SCHEDULE",
@@ -90,8 +92,7 @@ def expand_level_schedule(rows: Sequence[tuple[float, float]], hours: int) -> to
 def read_level_schedule_csv(path: str | Path) -> list[tuple[float, float]]:
     """Read ``time_h,interface_setpoint`` (thesis m); errors name the file and the line."""
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"interface setpoint schedule {str(path)!r}: no such file")
+    check_input_file(path, "interface setpoint schedule")
     check_input_size(path, "interface setpoint schedule")
     with path.open(newline="", encoding="utf-8-sig") as handle:  # a spreadsheet's byte-order mark is fine
         rows = [(n, r) for n, r in enumerate(csv.reader(handle), start=1) if any(c.strip() for c in r)]
@@ -237,25 +238,35 @@ class PSVPlantEnv(EnvBase):
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         low, high = (float(x) for x in setpoint_range)
-        for name, value, ok in (
-            ("episode_hours", episode_hours, _positive_int(episode_hours)),
-            ("steps_per_hour", steps_per_hour, _positive_int(steps_per_hour)),
-            ("substeps", substeps, _positive_int(substeps)),
-            ("setpoint_period_hours", setpoint_period_hours, _positive_int(setpoint_period_hours)),
-            ("setpoint_range", setpoint_range, math.isfinite(low) and math.isfinite(high) and low < high),
-            ("setpoint_move_max", setpoint_move_max, _move_ok(setpoint_move_max, high - low)),
-            ("initial", initial, initial in ("nominal", "random")),
-            ("ore_noise", ore_noise, 0 <= ore_noise < 1),
-            ("ore_hold", ore_hold, ore_hold in ORE_HOLDS),
-            ("density_setpoint", density_setpoint, math.isfinite(float(density_setpoint))),
-            ("middlings_bound", middlings_bound, 0 < middlings_bound < 1),
-            ("tailings_bound", tailings_bound, 0 < tailings_bound < 1),
-        ):
+        for name, value, ok, allowed in (
+            ("episode_hours", episode_hours, _positive_int(episode_hours), "an integer >= 1"),
+            ("steps_per_hour", steps_per_hour, _positive_int(steps_per_hour), "an integer >= 1"),
+            ("substeps", substeps, _positive_int(substeps), "an integer >= 1"),
+            ("setpoint_period_hours", setpoint_period_hours, _positive_int(setpoint_period_hours), "an integer >= 1"),
+            ("setpoint_range", setpoint_range, math.isfinite(low) and math.isfinite(high) and low < high,
+             "finite (low, high) with low < high"),
+            ("setpoint_move_max", setpoint_move_max, _move_ok(setpoint_move_max, high - low),
+             "None or in (0, half the setpoint range]"),
+            ("initial", initial, initial in ("nominal", "random"), "'nominal', 'random'"),
+            ("ore_noise", ore_noise, 0 <= ore_noise < 1, "in [0, 1)"),
+            ("ore_hold", ore_hold, ore_hold in ORE_HOLDS, f"{list(ORE_HOLDS)}"),
+            ("density_setpoint", density_setpoint, math.isfinite(float(density_setpoint)), "a finite kg/m^3"),
+            ("middlings_bound", middlings_bound, 0 < middlings_bound < 1, "in (0, 1)"),
+            ("tailings_bound", tailings_bound, 0 < tailings_bound < 1, "in (0, 1)"),
+        ):  # fmt: skip
             if not ok:
-                raise ValueError(f"PSVPlantEnv: {name}={value!r} is not allowed")
+                raise ValueError(f"PSVPlantEnv: {name}={value!r} is not allowed; allowed: {allowed}")
+        check_size("episode_hours", episode_hours, option="task.episode_hours")
         if dtype not in (torch.float32, torch.float64):
             raise ValueError(f"PSVPlantEnv: dtype={dtype!r}; allowed: torch.float32, torch.float64")
         self.plant = params or PSVParams()
+        vessel = sorted(to_thesis_level(x, self.plant) for x in (0.0, self.plant.settling_height))
+        self.vessel_levels = (float(vessel[0]), float(vessel[1]))
+        if not (vessel[0] <= low and high <= vessel[1]):
+            raise ValueError(
+                f"PSVPlantEnv: setpoint_range=({low:g}, {high:g}) m leaves the vessel, whose interface spans "
+                f"{vessel[0]:.2f}-{vessel[1]:.2f} m on the thesis scale (an empty froth to an empty middlings zone)"
+            )
         self.dtype_ = dtype
         self.episode_hours, self.steps_per_hour, self.substeps = episode_hours, steps_per_hour, substeps
         self.plant_dt = SECONDS_PER_HOUR / steps_per_hour
@@ -353,6 +364,15 @@ class PSVPlantEnv(EnvBase):
             values = expand_level_schedule(schedule, hours)
         if not bool(torch.isfinite(values).all()):
             raise ValueError("PSVPlantEnv: schedule values must be finite")
+        low, high = self.vessel_levels  # a schedule file is held to the task's range (psv_factory)
+        room = 1e-6 * max(abs(low), abs(high))  # a float32 schedule's round-off
+        outside = ((values < low - room) | (values > high + room)).nonzero()
+        if len(outside):
+            hour, value = int(outside[0][-1]), float(values[tuple(outside[0])])
+            raise ValueError(
+                f"interface setpoint {value:g} m (from hour {hour} of the schedule) is outside the vessel, whose "
+                f"interface spans {low:.2f}-{high:.2f} m on the thesis scale"
+            )
         return values.to(self.device, self.dtype_).expand(*self.batch_size, hours).clone()
 
     @property

@@ -167,7 +167,7 @@ def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int) -> list
     return plants
 
 
-def _resolve_setpoints(spec: str) -> str | tuple:
+def _resolve_setpoints(spec: str, low: float, high: float) -> str | tuple:
     if spec in ("random", "constant", "held"):  # held: a supervisor sets it (psvrl.envs.hierarchy)
         return spec
     if spec == "standard":
@@ -177,7 +177,14 @@ def _resolve_setpoints(spec: str) -> str | tuple:
         raise ValueError(
             f"setpoints={spec!r}: allowed are 'random', 'constant', 'standard', 'held' or the path of a CSV file"
         )
-    return tuple(read_level_schedule_csv(path))
+    rows = tuple(read_level_schedule_csv(path))
+    for time_h, level in rows:  # a user's file within the task's range (the env checks the vessel for any schedule)
+        if not low - 1e-9 <= level <= high + 1e-9:
+            raise ValueError(
+                f"interface setpoint schedule {str(path)!r}, time_h={time_h:g}: setpoint {level:g} m is outside the "
+                f"task's setpoint range {low:g}-{high:g} m (task.setpoint_low, task.setpoint_high; §4.3.6)"
+            )
+    return rows
 
 
 SANDING_DENSITY_SCALE = 20.0  # kg/m^3 of density per unit of the sanding agent's normalised input
@@ -305,7 +312,9 @@ def make_psv_env(
         episode_hours=hours,
         steps_per_hour=int(task["steps_per_hour"]),
         substeps=int(task["substeps"]),
-        schedule=_resolve_setpoints(setpoints or task["setpoints"]),
+        schedule=_resolve_setpoints(
+            setpoints or task["setpoints"], float(task["setpoint_low"]), float(task["setpoint_high"])
+        ),
         setpoint_period_hours=int(task["setpoint_period_hours"]),
         setpoint_range=(float(task["setpoint_low"]), float(task["setpoint_high"])),
         setpoint_move_max=None if task["setpoint_move_max"] is None else float(task["setpoint_move_max"]),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -19,6 +20,7 @@ from psvrl.envs.plants.quadruple_tank import (
     steady_state_voltages,
 )
 from psvrl.envs.schedules import ReachableRegion, expand_schedule, random_schedules
+from psvrl.limits import check_size
 
 __all__ = ["QuadrupleTankEnv", "stack_params"]
 
@@ -188,16 +190,17 @@ class QuadrupleTankEnv(EnvBase):
         compile_core: bool = False,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
-        for name, value, ok in (
-            ("episode_steps", episode_steps, isinstance(episode_steps, int) and episode_steps >= 1),
-            ("dt", dt, dt > 0),
-            ("substeps", substeps, isinstance(substeps, int) and substeps >= 1),
-            ("dv_max", dv_max, dv_max > 0),
-            ("reward_lambda", reward_lambda, reward_lambda >= 0),
-            ("noise_std", noise_std, noise_std >= 0),
+        for name, value, ok, allowed in (
+            ("episode_steps", episode_steps, isinstance(episode_steps, int) and episode_steps >= 1, "an integer >= 1"),
+            ("dt", dt, dt > 0, "> 0 s"),
+            ("substeps", substeps, isinstance(substeps, int) and substeps >= 1, "an integer >= 1"),
+            ("dv_max", dv_max, dv_max > 0, "> 0 V"),
+            ("reward_lambda", reward_lambda, reward_lambda >= 0, ">= 0"),
+            ("noise_std", noise_std, noise_std >= 0, ">= 0 cm"),
         ):
-            if not ok:
-                raise ValueError(f"QuadrupleTankEnv: {name}={value!r} is not allowed")
+            if not (ok and math.isfinite(float(value))):
+                raise ValueError(f"QuadrupleTankEnv: {name}={value!r} is not allowed; allowed: {allowed}")
+        check_size("episode_steps", episode_steps, option="task.episode_steps")
         if initial not in ("nominal", "random"):
             raise ValueError(f"QuadrupleTankEnv: initial={initial!r}; allowed: 'nominal', 'random'")
         self.plant = params if isinstance(params, QuadrupleTankParams) else (params or QuadrupleTankParams())

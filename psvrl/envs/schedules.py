@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDict
 
 from psvrl.envs.plants.quadruple_tank import steady_state_levels, steady_state_voltages
-from psvrl.files import MAX_CSV_BYTES, check_input_size
+from psvrl.files import MAX_CSV_BYTES, check_input_file, check_input_size
 
 __all__ = [
     "MAX_SCHEDULE_BYTES",
@@ -177,9 +177,8 @@ def read_schedule_csv(path: str | Path, params: TensorDict | None = None) -> tor
         ScheduleError: naming the file, the row (1-based, the header is row 1) and the fault.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ScheduleError(f"setpoint schedule {str(path)!r}: no such file")
     try:
+        check_input_file(path, "setpoint schedule")
         check_input_size(path, "setpoint schedule", MAX_SCHEDULE_BYTES)
     except ValueError as exc:
         raise ScheduleError(str(exc)) from None

@@ -17,6 +17,7 @@ current version keep weight 1 exactly, so synchronous runs are unchanged.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -42,8 +43,35 @@ def apply_keys(term: LossModule, keys: dict | None) -> LossModule:
     return term
 
 
+# the numbers of ``algo`` with a meaning in a range: (field, test, what is allowed)
+_ALGO_RANGES = (
+    ("lr", lambda x: 0 < x < math.inf, "a finite number > 0"),
+    ("gae_lambda", lambda x: 0 <= x <= 1, "in [0, 1]"),
+    ("entropy_coeff", lambda x: 0 <= x < math.inf, "a finite number >= 0"),
+    ("critic_coeff", lambda x: 0 < x < math.inf, "a finite number > 0"),
+    ("max_grad_norm", lambda x: 0 < x <= math.inf, "> 0 (inf: no clipping)"),
+    ("reward_scale", lambda x: 0 < x < math.inf, "a finite number > 0"),
+    ("is_rho_max", lambda x: 0 < x <= math.inf, "> 0"),
+    ("num_minibatches", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
+    ("critic_warmup_batches", lambda x: x >= 0 and x == int(x), "an integer >= 0"),
+    ("bc_envs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
+    ("bc_epochs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
+)
+
+
+def check_algo_numbers(algo: Any) -> None:
+    """Refuse an ``algo`` number outside its range (NaN included), naming the field and what is allowed."""
+    for name, ok, allowed in _ALGO_RANGES:
+        value = cfg_value(algo, name, None)
+        if value is None:
+            continue
+        if not ok(float(value)) or math.isnan(float(value)):
+            raise ValueError(f"algo.{name}={value!r} is not allowed; allowed: {allowed}")
+
+
 def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | None = None) -> A2CLoss:
     """A2CLoss with entropy bonus and the configured value estimator (``keys``: its ``set_keys``)."""
+    check_algo_numbers(algo)
     if cfg_value(algo, "loss_critic_type") not in ("l2", "smooth_l1", "l1"):
         raise ValueError(f"algo.loss_critic_type={cfg_value(algo, 'loss_critic_type')!r}; allowed: l2, smooth_l1, l1")
     estimator = cfg_value(algo, "estimator")
@@ -244,8 +272,8 @@ def make_objective(
 def make_optimizer(algo: Any, parameters) -> torch.optim.Optimizer:
     """RMSprop (the thesis's optimiser, §3.2.2) or Adam."""
     lr = float(cfg_value(algo, "lr"))
-    if not lr > 0:
-        raise ValueError(f"algo.lr={lr!r} must be > 0")
+    if not 0 < lr < math.inf:
+        raise ValueError(f"algo.lr={lr!r} must be > 0 and finite")
     name = cfg_value(algo, "optimizer")
     if name == "rmsprop":
         return torch.optim.RMSprop(parameters, lr=lr, alpha=0.99, eps=1e-5)

@@ -38,6 +38,7 @@ from torchrl.envs import CatTensors, Compose, EnvBase, ObservationNorm, RewardSu
 
 from psvrl.envs.plants.cstr import CSTRParams, rk4_step, steady_state_of_concentration
 from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError
+from psvrl.limits import check_size
 from psvrl.modules.models import LoopGains
 from psvrl.recording import Constraint, Plot, RecordingSpec, Series
 from psvrl.tables import CohortSpec, Column, ComparisonSpec, ReportSpec, TrackedOutput
@@ -143,6 +144,7 @@ class CSTREnv(EnvBase):
                 raise ValueError(
                     f"CSTREnv: task.{name}={cfg[name]!r} is not allowed (see psvrl/conf/task/cstr_servo.yaml)"
                 )
+        check_size("episode_steps", steps, option="task.episode_steps")
         self.plant = CSTRParams(**cfg["plant"])
         self.params = self.plant.to_tensordict(self.batch_size)
         self.episode_steps, self.dt, self.substeps = int(steps), float(cfg["dt"]), int(substeps)

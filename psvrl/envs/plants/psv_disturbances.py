@@ -28,7 +28,7 @@ from pathlib import Path
 import torch
 
 from psvrl.envs.plants.psv import PSVParams, ore_fractions, ore_fractions_by_volume
-from psvrl.files import check_input_size
+from psvrl.files import check_input_file, check_input_size
 
 __all__ = ["ORE_HOLDS", "ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
 
@@ -122,8 +122,7 @@ def load_ore_profile(path: str | Path, max_bitumen: float = 0.5) -> OreProfile:
     flows > 0.
     """
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"ore profile {path}: no such file")
+    check_input_file(path, "ore profile")
     check_input_size(path, "ore profile")
     with path.open(newline="", encoding="utf-8-sig") as handle:  # a spreadsheet's byte-order mark is fine
         rows = list(csv.reader(handle))
