@@ -101,7 +101,7 @@ def compare(
             if label == "shift" and comparison.pin_schedules is not None:
                 comparison.pin_schedules(env, make_env(t, num_envs=heldout, seed=HELDOUT_SEED, setpoints="random"))
             env, policy, info = make_policy(spec, t, env, mpc=mpc)
-            metrics, rollout = evaluate_policy(env, policy)
+            metrics, rollout = evaluate_policy(env, policy, progress=f"{spec} {label}")
             row[label] = dict(metrics)
             for analysis in comparison.analyses:
                 row[label][analysis.key] = analysis.compute(rollout, window or analysis.window)

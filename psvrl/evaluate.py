@@ -50,7 +50,7 @@ def evaluate(cfg: DictConfig) -> dict:
     check_size("episodes", episodes)
     env = spec.make_env(task, num_envs=episodes if episodes > 1 else 0, seed=int(cfg.seed), setpoints=task["setpoints"])
     env, policy, info = make_policy(cfg.policy, task, env, mpc=cfg.get("mpc"))
-    metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics)
+    metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics, progress=f"evaluate {cfg.policy}")
     layout = {"observation": task["observation"]} if "observation" in task else {}
     batched = {"episodes": episodes} if episodes > 1 else {}
     return {**metrics, **info, "schedule": task["setpoints"], **layout, **batched}

@@ -256,8 +256,7 @@ class Experiment:
 
     def _cost_step_hours(self, probe: Any) -> float:
         """The hours of one step of the task's env (``TaskSpec.cost_step_hours``; budgets are per hour)."""
-        hours = self.task_spec.cost_step_hours
-        return float(hours(probe) if callable(hours) else hours)
+        return self.task_spec.step_hours(probe)
 
     def _build_actor(self, group: AgentGroup, probe: Any, obs_dim: int) -> torch.nn.Module:
         """The actor of ``group`` on root keys (``rekey_actor`` moves it to the group's keys).

@@ -36,6 +36,7 @@ from psvrl.files import check_output_path
 from psvrl.limits import check_size
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.recording import get_recording_spec, record_episodes, table_markdown
+from psvrl.rollouts import Ticking, progress_bar
 from psvrl.tasks import get_task
 
 register_configs()
@@ -76,7 +77,7 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
             continue
         env = make_env(task, num_envs=num_envs, seed=int(cfg.seed), setpoints=task["setpoints"])
         env, policy, _ = make_policy(spec, task, env, mpc=cfg.get("mpc"))
-        rollouts[agent] = _deterministic_rollout(env, policy, int(steps or env.base_env.episode_steps))
+        rollouts[agent] = _deterministic_rollout(env, policy, int(steps or env.base_env.episode_steps), spec)
         metrics[agent] = recording_spec.summary(rollouts[agent]) if recording_spec.summary else {}
         # a checkpoint by its file's name, a baseline by its own (fixed:25.5 keeps its decimals)
         named = spec == "pretrained" or not (Path(spec).suffix == ".pt" or Path(spec).exists())
@@ -105,9 +106,13 @@ def _check_controllers(task_name: str, policy: str, compare: str) -> None:
 
 
 @torch.no_grad()
-def _deterministic_rollout(env: Any, policy: Any, steps: int) -> Any:
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        return env.rollout(steps, policy, break_when_any_done=False)
+def _deterministic_rollout(env: Any, policy: Any, steps: int, desc: str = "") -> Any:
+    bar = progress_bar(env, steps, f"record {desc}")  # shown once the episode has run a few seconds
+    try:
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return env.rollout(steps, Ticking(policy, bar), break_when_any_done=False)
+    finally:
+        bar.close()
 
 
 @with_override_check

@@ -225,12 +225,12 @@ def _servo_from_run(run_dir: Path, schedule: str, baseline: bool) -> tuple[str, 
     make_env = get_task(task["name"]).make_env
     env = make_env(task, num_envs=0, seed=HELDOUT_SEED, setpoints=schedule)
     policy = policy_from_checkpoint(checkpoint, env)
-    _, rollout = evaluate_policy(env, policy)
+    _, rollout = evaluate_policy(env, policy, progress=f"report {run_dir.name}/best.pt")
     trajectories = [trajectory_from_rollout(rollout, task, "best.pt")]
     if baseline:
         env = make_env(task, num_envs=0, seed=HELDOUT_SEED, setpoints=schedule)
         env, pi, _ = make_policy("pi", task, env)
-        _, rollout = evaluate_policy(env, pi)
+        _, rollout = evaluate_policy(env, pi, progress="report PI")
         trajectories.append(trajectory_from_rollout(rollout, task, "PI"))
     return str(task["name"]), trajectories, checkpoint.get("frames")
 

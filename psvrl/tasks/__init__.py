@@ -201,6 +201,11 @@ class TaskSpec:
     report: Any = None
     cohort: Any = None
 
+    def step_hours(self, env: Any) -> float:
+        """The hours of one step of ``env`` (``cost_step_hours``, a number or a function of the env)."""
+        hours = self.cost_step_hours
+        return float(hours(env) if callable(hours) else hours)
+
     def baseline(self, name: str) -> Baseline:
         """The baseline controller ``name``; a ValueError names this task's baselines."""
         if name not in self.baselines:
