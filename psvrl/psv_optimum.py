@@ -14,6 +14,7 @@ Examples:
     python -m psvrl.psv_optimum variant=thesis
     python -m psvrl.psv_optimum variant=extended grades=0.11 points=41 treatment_price=125
     python -m psvrl.psv_optimum table=1 variant=extended out=oracle.json
+    python -m psvrl.psv_optimum grades=0.11 plant.nozzle_depth=3.025   # the middlings nozzle 10 % deeper
 
 Arguments (``key=value``): ``variant`` (thesis | extended, default extended), ``grades`` (ore
 bitumen mass fractions, default 0.09,0.11,0.13), ``points`` (curve points, default 21),
@@ -21,7 +22,10 @@ bitumen mass fractions, default 0.09,0.11,0.13), ``points`` (curve points, defau
 ``basis`` (env | params, :data:`ORE_BASES`; default params per grade, env for the table),
 ``table=1`` (the oracle's table instead of the per-grade curves) with ``grid=LOW:HIGH:N``
 (ore bitumen volume fractions, multiples of the nominal; default 0.6:1.4:17), ``out`` (JSON
-file, written atomically). Bad input exits with status 2 and names the value.
+file, written atomically), and in the per-grade mode ``plant.FIELD=VALUE`` (a number of
+:class:`~psvrl.envs.plants.psv.PSVParams` over the variant, e.g. ``plant.nozzle_depth=2.475``:
+the optimum's sensitivity to a parameter, ``docs/psv_model.md``). Bad input exits with status
+2 and names the value.
 
 Writes ``{"variant", "objective", "prices", "basis", "seconds", "grades": [{"bitumen_fraction",
 "basis", "best_setpoint", "objective_best", "objective_regulated", "rr_best", "rr_regulated",
@@ -184,22 +188,25 @@ def steady_objective(
     return r["objective"], r["rr"]
 
 
-def optimum(variant: str, grade: float, prices: PSVPrices, points: int = 21, basis: str = "params") -> dict:
+def optimum(
+    variant: str, grade: float, prices: PSVPrices, points: int = 21, basis: str = "params", plant: dict | None = None
+) -> dict:
     """The curve over the setpoint range and the refined best setpoint for one grade.
 
     ``grade``: the ore's bitumen mass fraction (connate water 5 wt %). ``basis="params"``
     solves ``psv_variant(variant, ore_bitumen_mass=grade)``; ``basis="env"`` the env's ore of
-    the same bitumen volume fraction (:data:`ORE_BASES`).
+    the same bitumen volume fraction (:data:`ORE_BASES`). ``plant``: field changes over the variant.
     """
     try:
         from scipy.optimize import minimize_scalar
     except ImportError:
         raise ValueError("python -m psvrl.psv_optimum needs scipy: pip install 'psvrl[psv]'") from None
     _check_basis(basis)
+    plant = dict(plant or {})
     if basis == "params":
-        params, conditions = psv_variant(variant, ore_bitumen_mass=grade), {}
+        params, conditions = psv_variant(variant, **plant, ore_bitumen_mass=grade), {}
     else:
-        params = psv_variant(variant)
+        params = psv_variant(variant, **plant)
         volume = float(ore_bitumen_volume(params, grade))
         conditions = {k: x[0] for k, x in _ore_conditions(params, (volume,), "env").items()}
     low, high = PSV_INTERFACE_LIMITS
@@ -386,15 +393,38 @@ def _oracle_table(variant: str, prices: PSVPrices, grades: tuple[float, ...], po
     )
 
 
+def _plant_number(key: str, value: str) -> float:
+    """The value of ``plant.FIELD=VALUE``: a finite number of a numeric PSVParams field."""
+    field_name = key[len("plant.") :]
+    fields = {f.name: f for f in dataclasses.fields(PSVParams)}
+    numeric = sorted(n for n, f in fields.items() if f.type in ("float", float, "int", int) and n != "ore_bitumen_mass")
+    if field_name not in numeric:
+        raise ValueError(f"{key}: not a number of PSVParams (grades= sets the ore's); allowed: {', '.join(numeric)}")
+    try:
+        number = float(value)
+    except ValueError:
+        raise ValueError(f"{key}={value!r}: expected a number") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{key}={value!r}: expected a finite number")
+    return number
+
+
 def _parse(argv: list[str]) -> dict:
     args = {"variant": "extended", "grades": "0.09,0.11,0.13", "points": "21", "out": "",
             "bitumen_price": str(PSVPrices.bitumen), "treatment_price": str(PSVPrices.froth_treatment),
             "table": "0", "basis": "", "grid": ":".join(f"{x:g}" for x in DEFAULT_GRID)}  # fmt: skip
     given = set()
+    plant: dict[str, float] = {}
     for token in argv:
         key, sep, value = token.partition("=")
+        if sep and key.startswith("plant."):
+            plant[key[len("plant.") :]] = _plant_number(key, value)
+            continue
         if not sep or key not in args:
-            raise ValueError(f"argument {token!r}: expected key=value with key one of {sorted(args)}")
+            raise ValueError(
+                f"argument {token!r}: expected key=value with key one of {sorted(args)} or plant.FIELD (a number of"
+                " PSVParams)"
+            )
         args[key] = value
         given.add(key)
     if args["variant"] not in PSV_VARIANTS:
@@ -422,6 +452,14 @@ def _parse(argv: list[str]) -> dict:
         "table": table,
         "basis": basis,
     }
+    if plant:
+        if table:
+            raise ValueError(f"plant.{next(iter(plant))}=...: plant changes are for the per-grade mode (table=0)")
+        try:
+            psv_variant(args["variant"], **plant)  # PSVParams checks each value
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"plant changes {plant}: {exc}") from None
+    parsed["plant"] = plant
     if table:
         if "grades" in given:
             raise ValueError(f"grades={args['grades']!r} is for the per-grade mode; table=1 takes grid=LOW:HIGH:N")
@@ -517,7 +555,13 @@ def main(argv: list[str] | None = None) -> int:
         result["table"] = table.to_dict()["rows"]
         print(format_oracle_table(table))
     else:
-        result["grades"] = [optimum(args["variant"], g, prices, args["points"], args["basis"]) for g in args["grades"]]
+        result["plant"] = args["plant"]
+        from tqdm import tqdm
+
+        grades = tqdm(args["grades"], desc="psv_optimum", unit="grade", delay=3.0, leave=False)  # after a few s
+        result["grades"] = [
+            optimum(args["variant"], g, prices, args["points"], args["basis"], args["plant"]) for g in grades
+        ]
         print(format_table(result))
     elapsed = time.perf_counter() - t0
     result["seconds"] = round(elapsed, 2)

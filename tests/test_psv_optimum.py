@@ -66,6 +66,11 @@ def test_thesis_plant_gives_a_flat_curve(tmp_path: Path):
         (["table=1", "grid=0.6:1.4:inf"], "grid='0.6:1.4:inf'"),
         (["table=1", "grid=0.6:1.4:1"], "grid='0.6:1.4:1'"),
         (["grid=0.6:1.4:5"], "grid='0.6:1.4:5' is for table=1"),
+        (["plant.nozzle_dept=3"], "plant.nozzle_dept: not a number of PSVParams"),
+        (["plant.nozzle_depth=abc"], "plant.nozzle_depth='abc': expected a number"),
+        (["plant.nozzle_depth=-3"], "nozzle_depth=-3.0 must be a finite number > 0"),
+        (["plant.ore_bitumen_mass=0.1"], "grades= sets the ore's"),
+        (["table=1", "plant.nozzle_depth=3"], "plant changes are for the per-grade mode"),
     ],
 )
 def test_bad_arguments_exit_2_and_name_the_value(args, message, tmp_path: Path, capsys):
@@ -150,3 +155,14 @@ def test_a_state_that_is_not_steady_is_an_error(monkeypatch):
     monkeypatch.setattr(psv_optimum, "STEADY_RATE", 0.0)  # every residual rate counts as unconverged
     with pytest.raises(RuntimeError, match="no steady state at setpoint 23.500"):
         psv_optimum.steady_objective(EXTENDED, torch.tensor([23.5], dtype=torch.float64), PSVPrices())
+
+
+def test_a_plant_change_moves_the_optimum(tmp_path: Path, capsys):
+    """The middlings nozzle's depth sets the extended plant's optimum (docs/psv_model.md, "The
+    optimum's one parameter"): 10 % deeper moves it up by about 2 m."""
+    out = tmp_path / "deep.json"
+    assert main(["grades=0.11", "points=11", "plant.nozzle_depth=3.025", f"out={out}"]) == 0
+    deep = json.loads(out.read_text())
+    nominal = optimum("extended", 0.11, PSVPrices(), points=11)
+    assert deep["plant"] == {"nozzle_depth": 3.025}
+    assert 1.5 < deep["grades"][0]["best_setpoint"] - nominal["best_setpoint"] < 2.7

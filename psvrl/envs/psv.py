@@ -56,6 +56,9 @@ N_CLASSES = len(CLASSES)
 # Geometry, ore and flows stay shared, so F_m-bar, the eq 4.33 bounds and the start are the
 # nominal plant's, as an operator's design values are for a plant that is not quite known.
 SPREAD_FIELDS = ("bitumen_diameters", "solids_diameters", "viscosity")
+# what may differ between copies of one env: the settling parameters (task.param_spread) and the
+# middlings nozzle's depth (task.nozzle_depth_spread); not the operating point
+COPY_FIELDS = (*SPREAD_FIELDS, "nozzle_depth")
 
 # (time_h, interface setpoint in thesis m): a fixed evaluation schedule with a setpoint move
 # every 400 h (§4.4.2) in both directions and of several sizes, inside 18.8-28.2 m (§4.3.5).
@@ -327,7 +330,7 @@ class PSVPlantEnv(EnvBase):
         self._make_specs()
 
     def _copies_tensordict(self, base: PSVParams, copies: Sequence[PSVParams], dtype: torch.dtype) -> TensorDict:
-        """Per-copy parameters ``[*batch_size]``; copies may differ from ``base`` in SPREAD_FIELDS only."""
+        """Per-copy parameters ``[*batch_size]``; copies may differ from ``base`` in COPY_FIELDS only."""
         copies = list(copies)
         if len(copies) != self.batch_size.numel() or not self.batch_size:
             raise ValueError(
@@ -335,10 +338,10 @@ class PSVPlantEnv(EnvBase):
             )
         for i, q in enumerate(copies):
             other = {f.name for f in dataclasses.fields(PSVParams) if getattr(q, f.name) != getattr(base, f.name)}
-            if other - set(SPREAD_FIELDS):
+            if other - set(COPY_FIELDS):
                 raise ValueError(
-                    f"PSVPlantEnv: plant_copies[{i}] differs from params in {sorted(other - set(SPREAD_FIELDS))};"
-                    f" only {list(SPREAD_FIELDS)} may vary per copy (the operating point is params')"
+                    f"PSVPlantEnv: plant_copies[{i}] differs from params in {sorted(other - set(COPY_FIELDS))};"
+                    f" only {list(COPY_FIELDS)} may vary per copy (the operating point is params')"
                 )
         return torch.stack([q.to_tensordict(dtype=dtype) for q in copies]).reshape(self.batch_size)
 

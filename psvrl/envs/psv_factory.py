@@ -146,14 +146,20 @@ def psv_plant_params(task: Mapping) -> PSVParams:
     return psv_variant(variant, **{k: v for k, v in fields.items() if v != getattr(defaults, k)})
 
 
-def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int) -> list[PSVParams]:
+def psv_spread_params(base: PSVParams, n: int, spread: float, seed: int, depth_spread: float = 0.0) -> list[PSVParams]:
     """``n`` plants whose settling parameters (:data:`~psvrl.envs.psv.SPREAD_FIELDS`: each
     particle diameter and the viscosity) are ``base``'s times ``1 + spread U(-1, 1)``,
-    independently, from a generator of their own (``seed``)."""
+    independently, from a generator of their own (``seed``); with ``depth_spread``, the middlings
+    nozzle's depth times ``1 + depth_spread U(-1, 1)`` too, from a generator of its own (so that
+    the settling parameters' draws do not change with it)."""
     gen = torch.Generator().manual_seed(int(seed) + 7919)
+    depth_gen = torch.Generator().manual_seed(int(seed) + 104_723)
     plants = []
     for _ in range(n):
         changes = {}
+        if depth_spread > 0:
+            u = 2.0 * float(torch.rand((), generator=depth_gen, dtype=torch.float64)) - 1.0
+            changes["nozzle_depth"] = base.nozzle_depth * (1.0 + depth_spread * u)
         for name in SPREAD_FIELDS:
             value = getattr(base, name)
             if isinstance(value, tuple):
@@ -305,7 +311,11 @@ def make_psv_env(
     sanding = psv_sanding_config(task)
     params = psv_plant_params(task)
     spread = check_spread(task)
-    copies = psv_spread_params(params, num_envs, spread, seed) if spread > 0 and num_envs else None
+    depth_spread = float(task.get("nozzle_depth_spread", 0.0) or 0.0)
+    if not 0.0 <= depth_spread < 1.0:
+        raise ValueError(f"task.nozzle_depth_spread={depth_spread!r} must lie in [0, 1)")
+    spread_any = (spread > 0 or depth_spread > 0) and num_envs
+    copies = psv_spread_params(params, num_envs, spread, seed, depth_spread) if spread_any else None
     base = PSVPlantEnv(
         params,
         batch_size=(num_envs,) if num_envs else (),

@@ -37,7 +37,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
@@ -367,13 +367,22 @@ def make_psv_hierarchy_validation_env(task: Any, **kwargs: Any) -> TransformedEn
 
 
 # ---------------------------------------------------------------------- metrics
+# A deliberate setpoint move: above 0.05 m in a supervisory step (about 4 % of eq 4.41's 1.2 m
+# bound, and the resolution best_fixed is found to); a policy's jitter below it is not a move.
+SETPOINT_MOVE_THRESHOLD = 0.05  # thesis m
+# A signal varies when its standard deviation exceeds this share of its magnitude: float32
+# round-off of a constant (about 6e-8 relative) must not read as a variation.
+VARIES_RTOL = 1e-5
+
+
 def psv_hierarchy_metrics(rollout: TensorDictBase) -> dict:
     """The interface task's figures of the hours under the supervisor (:func:`psv_metrics`), and the supervisor's.
 
     ``episode_return`` is the supervisor's (validation picks ``best.pt`` by it); the low level's
     is ``low_episode_return``. ``supervisor``: ``setpoint_mean`` (m, over the hours),
-    ``setpoint_final`` (m), ``setpoint_moves`` (supervisory steps that moved it), ``ore_tracking``
-    (the correlation over every step of the lab sample it read and the setpoint it set), and the
+    ``setpoint_final`` (m), ``setpoint_moves`` (supervisory steps that moved it by more than
+    :data:`SETPOINT_MOVE_THRESHOLD`), ``ore_tracking`` (the correlation over every step of the lab
+    sample it read and the setpoint it set; NaN, written ``null``, where either is constant), and the
     means over its steps of the windowed RR, the inventory-corrected RR and the economic gain (%).
     """
     hours = low_steps(rollout)
@@ -390,11 +399,13 @@ def psv_hierarchy_metrics(rollout: TensorDictBase) -> dict:
     sample = rollout.get((_S, "ore_sample"))[..., 0].reshape(-1).double()
     chosen = s.get("setpoint")[..., 0].reshape(-1).double()
     both = torch.stack([sample, chosen])
-    tracking = float(torch.corrcoef(both)[0, 1]) if bool((both.std(-1) > 1e-9).all()) else float("nan")
+    # a signal that is constant to float32 round-off (constant ore, a held setpoint) has no correlation
+    varies = both.std(-1) > VARIES_RTOL * both.abs().amax(-1).clamp_min(1e-12)
+    tracking = float(torch.corrcoef(both)[0, 1]) if bool(varies.all()) else float("nan")
     result["supervisor"] = {
         "setpoint_mean": mean(setpoint),
         "setpoint_final": mean(setpoint[..., -1]),
-        "setpoint_moves": mean((s.get("setpoint_move")[..., 0].abs() > 1e-6).double().sum(-1)),
+        "setpoint_moves": mean((s.get("setpoint_move")[..., 0].abs() > SETPOINT_MOVE_THRESHOLD).double().sum(-1)),
         "ore_tracking": tracking,  # correlation of the lab sample read and the setpoint set (NaN: either constant)
         "rr_window_mean": mean(s.get("recovery_rate")),
         "rr_corrected_mean": mean(s.get("recovery_rate_corrected")),
@@ -481,58 +492,176 @@ def _fixed(task: Mapping, env: Any, options: Any = None) -> tuple:
 BEST_FIXED_SEED = 0  # the training runs' ore (psvrl.train's default seed); evaluations use 700001
 
 
-@functools.lru_cache(maxsize=8)
-def _best_fixed(task_json: str, seed: int, points: int, copies: int) -> list:
+GENERATED_ORES = ("constant", "noise")  # ore the task draws itself; anything else is a file
+
+
+def sweep_task(task: Mapping) -> dict:
+    """The task ``best_fixed`` is chosen on: the training ore, never the evaluation's own. An ore
+    profile file (``task.ore=FILE.csv``) is evaluation data, so the sweep draws the task's
+    default noise instead (with ``task.ore_hold``); constant and noise ore are what training uses."""
+    task = dict(task)
+    if task["ore"] not in GENERATED_ORES:
+        task["ore"] = PSVHierarchyConfig.ore
+    return task
+
+
+@functools.lru_cache(maxsize=1024)
+def _sweep_run(task_json: str, seed: int, copies: int, level: float, slope: float = 0.0) -> tuple[float, dict]:
+    """Score and cost report over ``copies`` training episodes of the fixed setpoint ``level``
+    (``slope`` 0) or of the rule ``level + slope x (lab sample / nominal - 1)`` (:class:`GradeRule`)."""
     task = json.loads(task_json)
-    low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
-    grid = torch.linspace(low, high, points, dtype=torch.float64).tolist()
     hours = int(task["train_episode_hours"] or PSVHierarchyConfig.episode_hours)
-    steps = hours // int(task["supervisor_hours"])
+    env = make_psv_hierarchy_env(
+        {**task, "episode_hours": hours}, num_envs=copies, seed=seed, role="train", trace=False
+    )
+    if slope == 0.0:
+        policy = SetpointTarget(level, _command(task))
+    else:
+        policy = _rule_target(task, env, level, slope)
+    with torch.no_grad():
+        rollout = env.rollout(hours // int(task["supervisor_hours"]), policy, break_when_any_done=False)
+    s = rollout["next", _S]
+    if task["reward"] == "economic":
+        score = float(s["economic_corrected"].double().mean())
+    else:
+        score = float(s["bitumen_froth"].double().sum() / s["bitumen_in"].double().sum())
+    return score, cost_report(rollout, PSV_HIERARCHY_COSTS, float(env.base_env.steps))
 
-    def run(level: float) -> tuple[float, dict]:
-        env = make_psv_hierarchy_env(
-            {**task, "episode_hours": hours}, num_envs=copies, seed=seed, role="train", trace=False
-        )
-        with torch.no_grad():
-            rollout = env.rollout(steps, SetpointTarget(level, _command(task)), break_when_any_done=False)
-        s = rollout["next", _S]
-        if task["reward"] == "economic":
-            score = float(s["economic_corrected"].double().mean())
+
+def _golden_section(f: Callable[[float], float], a: float, b: float, tol: float) -> None:
+    """Golden-section search of ``f``'s maximum on ``[a, b]`` down to a bracket of ``tol`` (its values are
+    kept by ``f`` itself); a unimodal score on an interval of kept setpoints is what it assumes."""
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > tol:
+        if fc >= fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = f(c)
         else:
-            score = float(s["bitumen_froth"].double().sum() / s["bitumen_in"].double().sum())
-        return score, cost_report(rollout, PSV_HIERARCHY_COSTS, float(env.base_env.steps))
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = f(d)
 
-    runs = {level: run(level) for level in grid}
-    near = [level for level in grid if abs(level - REGULATED_SETPOINT) < 1e-9]
-    regulated = runs[near[0]] if near else run(REGULATED_SETPOINT)
-    # a budget is what the regulated interface spends (PSV_HIERARCHY_COSTS); on the sweep's own
-    # episodes that is its spend there where it exceeds the declared one
-    limits = {name: max(c["budget"], regulated[1][name]["total"]) for name, c in regulated[1].items()}
-    return [
-        [level, score, all(c["total"] <= limits[name] * (1 + 1e-9) + 1e-12 for name, c in costs.items())]
-        for level, (score, costs) in runs.items()
-    ]
+
+class _Sweep:
+    """Runs of fixed setpoints and grade rules on the training ore (:func:`sweep_task`), and
+    whether each keeps the budgets: each cost's mean episode total within its budget or within
+    what the regulated interface (23.5 m, whose spend the budgets are) spends on the same
+    episodes, where that is more."""
+
+    def __init__(self, task: Mapping, seed: int, copies: int) -> None:
+        self.task = sweep_task(_task(task))
+        self.key, self.seed, self.copies = json.dumps(self.task, sort_keys=True, default=str), int(seed), int(copies)
+        self.runs: dict[tuple[float, float], tuple[float, dict]] = {}
+        regulated = _sweep_run(self.key, self.seed, self.copies, REGULATED_SETPOINT)[1]
+        self.limits = {name: max(c["budget"], c["total"]) for name, c in regulated.items()}
+
+    def run(self, level: float, slope: float = 0.0) -> tuple[float, dict]:
+        point = (round(float(level), 9), round(float(slope), 9))
+        if point not in self.runs:
+            self.runs[point] = _sweep_run(self.key, self.seed, self.copies, *point)
+        return self.runs[point]
+
+    def kept(self, level: float, slope: float = 0.0) -> bool:
+        costs = self.run(level, slope)[1]
+        return all(c["total"] <= self.limits[n] * (1 + 1e-9) + 1e-12 for n, c in costs.items())
+
+    def best(self, points, within_budget: bool):
+        # comparisons at equal violations: the best of those that keep every budget on the training ore
+        chosen = [p for p in points if self.kept(*p)] if within_budget else list(points)
+        return max(chosen or points, key=lambda p: self.run(*p)[0])
 
 
 def best_fixed_setpoint(
-    task: Any, seed: int = BEST_FIXED_SEED, points: int = 21, copies: int = 8, within_budget: bool = True
+    task: Any,
+    seed: int = BEST_FIXED_SEED,
+    points: int = 21,
+    copies: int = 8,
+    within_budget: bool = True,
+    resolution: float | None = 0.05,
 ) -> tuple[float, list]:
     """The fixed setpoint (m) best on the training ore among those that keep the task's budgets
-    there: a sweep of ``points`` setpoints over the range, each over ``copies`` training episodes
-    of the same ore (seed ``seed``; episodes of ``task.train_episode_hours``, or the task's
-    default 100 h, whatever an evaluation's length), scored by the mean economic objective
-    (``task.reward=economic``) or the episodes' windowed RR (``thesis``); a setpoint keeps the
-    budgets where each cost's mean episode total is within its budget (``psvrl.metrics.cost_report``)
-    or within what the regulated interface (23.5 m, whose spend the budgets are) spends on the
-    same episodes, where that is more.
+    there: a sweep of ``points`` setpoints over the range, then a golden-section search between
+    the best one's neighbours down to ``resolution`` m (None: the grid alone; the budget-blind
+    choice is the grid's, as before the budgets), each setpoint over
+    ``copies`` training episodes of the same ore (seed ``seed``; episodes of
+    ``task.train_episode_hours``, or the task's default 100 h, whatever an evaluation's length;
+    an ore file is replaced by the training noise, :func:`sweep_task`), scored by the mean
+    economic objective (``task.reward=economic``) or the episodes' windowed RR (``thesis``); a
+    setpoint keeps the budgets as :class:`_Sweep` says.
     Where none keeps them, the best of all; ``within_budget=False``: the best of all whatever
     they spend (``policy=best_fixed_budget_blind``). Returns ``(best, [[setpoint, score, kept],
-    ...])``; the sweep memoised per task."""
-    task = _task(task)
-    scores = _best_fixed(json.dumps(task, sort_keys=True, default=str), int(seed), int(points), int(copies))
-    # comparisons at equal violations: the best of the setpoints that keep every budget on the training ore
-    kept = [p for p in scores if p[2]] if within_budget else scores
-    return max(kept or scores, key=lambda p: p[1])[0], scores
+    ...])`` over every setpoint tried, in order of setpoint; each run memoised per process."""
+    sweep = _Sweep(task, seed, copies)
+    low, high = float(sweep.task["setpoint_low"]), float(sweep.task["setpoint_high"])
+    grid = [round(level, 9) for level in torch.linspace(low, high, int(points), dtype=torch.float64).tolist()]
+    for level in grid:
+        sweep.run(level)
+    if resolution is not None and within_budget and len(grid) > 1:
+        k = grid.index(sweep.best([(lv, 0.0) for lv in grid], within_budget)[0])
+        a, b = grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)]
+        _golden_section(lambda lv: sweep.run(lv)[0] if sweep.kept(lv) else -math.inf, a, b, float(resolution))
+    tried = sorted(level for level, slope in sweep.runs if slope == 0.0)
+    best = sweep.best([(lv, 0.0) for lv in tried], within_budget)[0]
+    return best, [[lv, sweep.run(lv)[0], sweep.kept(lv)] for lv in tried]
+
+
+# the rule's slopes tried: m of setpoint per unit of relative grade (10: 3 m over a ±30 % grade)
+RULE_SLOPES = (0.0, 2.5, 5.0, 7.5, 10.0)
+
+
+class GradeRule(TensorDictModuleBase):
+    """The setpoint a plant engineer would write: ``a + b x (lab sample / nominal grade - 1)``,
+    clipped to the setpoint range and reached at eq 4.41's rate (at most 1.2 m a step)."""
+
+    def __init__(self, level: float, slope: float, nominal: float, command: SetpointMove, low: float, high: float):
+        super().__init__()
+        self.level, self.slope, self.nominal = float(level), float(slope), float(nominal)
+        self.low, self.high = float(low), float(high)
+        sample = (_S, "ore_sample")
+        self.inner = SetpointTarget(self._target, command, reads=(sample,))
+        self.in_keys, self.out_keys = self.inner.in_keys, ["action"]
+
+    def _target(self, td: TensorDictBase) -> torch.Tensor:
+        sample = td.get((_S, "ore_sample"))
+        return (self.level + self.slope * (sample / self.nominal - 1.0)).clamp(self.low, self.high)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return self.inner(td)
+
+
+def _rule_target(task: Mapping, env: Any, level: float, slope: float) -> GradeRule:
+    nominal = float(psv_plant_params(task).ore_volume_fractions[0])  # the lab sample's units (volume fraction)
+    return GradeRule(level, slope, nominal, _command(task), float(task["setpoint_low"]), float(task["setpoint_high"]))
+
+
+def best_rule(
+    task: Any,
+    seed: int = BEST_FIXED_SEED,
+    copies: int = 8,
+    slopes: tuple[float, ...] = RULE_SLOPES,
+    resolution: float = 0.05,
+    points: int = 21,
+) -> tuple[tuple[float, float], list]:
+    """The best grade rule ``(a, b)`` on the training ore among those that keep the budgets
+    (:class:`_Sweep`): for each slope ``b`` of ``slopes``, the best intercept ``a`` by a
+    golden-section search over the setpoint range down to ``resolution`` m (for ``b`` = 0 the
+    fixed setpoint's own sweep, :func:`best_fixed_setpoint`), then the best of those. Returns
+    ``((a, b), [[a, b, score, kept], ...])`` over every rule tried."""
+    sweep = _Sweep(task, seed, copies)
+    low, high = float(sweep.task["setpoint_low"]), float(sweep.task["setpoint_high"])
+    for slope in slopes:
+        if slope == 0.0:  # the fixed setpoints' sweep (memoised: its runs cost nothing twice)
+            for level, _, _ in best_fixed_setpoint(task, seed, points, copies, resolution=resolution)[1]:
+                sweep.run(level)
+        else:
+            score = functools.partial(lambda a, b: sweep.run(a, b)[0] if sweep.kept(a, b) else -math.inf, b=slope)
+            _golden_section(score, low, high, resolution)
+    tried = sorted(p for p in sweep.runs if p[1] in {round(float(b), 9) for b in slopes})
+    best = sweep.best(tried, within_budget=True)
+    return best, [[a, b, sweep.run(a, b)[0], sweep.kept(a, b)] for a, b in tried]
 
 
 def _best_fixed_policy(task: Mapping, env: Any, options: Any = None, within_budget: bool = True) -> tuple:
@@ -540,9 +669,20 @@ def _best_fixed_policy(task: Mapping, env: Any, options: Any = None, within_budg
     level, scores = best_fixed_setpoint(task, within_budget=within_budget)
     info = {
         "policy": "best_fixed" if within_budget else "best_fixed_budget_blind", "setpoint": level,
-        "sweep": scores, "sweep_seed": BEST_FIXED_SEED, "within_budget": any(p[2] for p in scores if p[0] == level),
+        "sweep": scores, "sweep_seed": BEST_FIXED_SEED, "sweep_ore": sweep_task(task)["ore"],
+        "within_budget": any(p[2] for p in scores if p[0] == level),
     }  # fmt: skip
     return env, SetpointTarget(level, _command(task)), info
+
+
+def _rule_policy(task: Mapping, env: Any, options: Any = None) -> tuple:
+    task = _task(task)
+    (level, slope), tried = best_rule(task)
+    info = {
+        "policy": "rule", "intercept": level, "slope": slope, "sweep": tried, "sweep_seed": BEST_FIXED_SEED,
+        "sweep_ore": sweep_task(task)["ore"], "within_budget": any(p[3] for p in tried if p[:2] == [level, slope]),
+    }  # fmt: skip
+    return env, _rule_target(task, env, level, slope), info
 
 
 def _best_fixed_blind_policy(task: Mapping, env: Any, options: Any = None) -> tuple:
@@ -758,6 +898,8 @@ register_task(
             "fixed": _fixed,
             "best_fixed": _best_fixed_policy,  # the best on the training ore within the budgets
             "best_fixed_budget_blind": _best_fixed_blind_policy,  # the best there whatever it spends
+            # a + b (lab grade / nominal - 1): the best grade rule on the training ore within the budgets
+            "rule": _rule_policy,
             # the steady optimum of the present ore: it maximises the objective and cannot see the
             # budgets, as its name says ("oracle", its name before the budgets, is the same)
             "oracle_budget_blind": _oracle,

@@ -107,6 +107,9 @@ class PSVTaskConfig:
     observation: str = "markov"  # thesis (eq 4.29) | markov (+ F_m, interface change)
     critic_observation: str = "actor"  # actor | thesis (eq 4.34: the interface error alone)
     param_spread: float = 0.0  # per-copy settling parameters (sizes, viscosity) x (1 ± spread), batched envs
+    # per-copy middlings nozzle depth x (1 ± spread), batched envs: the parameter that sets the
+    # extended plant's optimum (docs/psv_model.md, "The optimum's one parameter"); no controller sees it
+    nozzle_depth_spread: float = 0.0
     coerce: PSVCoerceConfig = field(default_factory=PSVCoerceConfig)  # coerced learning, training envs only
     # who moves F_m: agent (the interface agent, the root agent group) | pi (the interface PI, as
     # the group's controller: the sanding agent trains alone); with pi nothing is coerced

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,15 @@ from tests.test_resume import _finish, _rows, _train
 
 ROOT = Path(__file__).resolve().parents[2]
 SHORT = {"name": "psv_hierarchy", "episode_hours": 12, "steps_per_hour": 12}
+
+
+def _full(task: dict) -> dict:
+    """The hierarchy task's whole config with ``task``'s fields."""
+    import dataclasses
+
+    from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
+
+    return {**dataclasses.asdict(PSVHierarchyConfig()), **task}
 
 
 def _evaluate(policy: str, num_envs: int = 2, **task) -> tuple[dict, dict]:
@@ -51,6 +61,10 @@ def test_fixed_setpoints_are_reached_at_the_eq_4_41_rate_and_held() -> None:
     assert fixed["supervisor"]["setpoint_moves"] == 3  # 2.5 m at <= 1.2 m per 2 h step
     with pytest.raises(ValueError, match=r"fixed:31.*\[18.8, 28.2\]"):
         _evaluate("fixed:31")
+    # on constant ore the lab sample is constant (to float32 round-off): no correlation, not 1.000
+    steady, _ = _evaluate("fixed:26.0", ore="constant")
+    assert math.isnan(steady["supervisor"]["ore_tracking"])
+    assert steady["supervisor"]["setpoint_moves"] == 3
 
 
 def test_in_the_thesis_plant_a_setpoint_gains_only_inventory() -> None:
@@ -218,11 +232,73 @@ def test_best_fixed_is_the_best_setpoint_that_keeps_the_budgets_on_the_training_
     from psvrl.tasks.psv_hierarchy import best_fixed_setpoint
 
     task = {"train_episode_hours": 100}
-    kept, sweep = best_fixed_setpoint(task, points=5, copies=4)
-    blind, same = best_fixed_setpoint(task, points=5, copies=4, within_budget=False)
+    kept, sweep = best_fixed_setpoint(task, points=5, copies=4, resolution=None)
+    blind, same = best_fixed_setpoint(task, points=5, copies=4, within_budget=False, resolution=None)
     assert sweep == same and len(sweep) == 5 and all(len(p) == 3 for p in sweep)
     assert any(p[2] for p in sweep) and not all(p[2] for p in sweep)
     assert kept == max((p for p in sweep if p[2]), key=lambda p: p[1])[0]
     assert blind == max(sweep, key=lambda p: p[1])[0]
     score = {p[0]: p[1] for p in sweep}
     assert score[blind] > score[kept]  # spending the budget buys objective: why the rows must be ranked with it
+    # refined between the grid's neighbours to 0.05 m: a kept setpoint at least as good as the grid's
+    fine, tried = best_fixed_setpoint(task, points=5, copies=4, resolution=0.05)
+    assert {p[0] for p in sweep} < {p[0] for p in tried} and len(tried) >= 5 + 6
+    refined = {p[0]: p for p in tried}[fine]
+    assert refined[2] and refined[1] >= score[kept] and abs(fine - kept) <= (28.2 - 18.8) / 4
+    near = sorted(abs(p[0] - fine) for p in tried if p[0] != fine)
+    assert near[0] < 0.05 + 1e-9  # a neighbour tried within the resolution
+    # an ore file is evaluation data: the sweep runs on the training noise, never on the file
+    from psvrl.tasks.psv_hierarchy import sweep_task
+
+    assert sweep_task({**_full(task), "ore": "held_out_ore.csv"})["ore"] == "noise"
+    assert sweep_task({**_full(task), "ore": "constant"})["ore"] == "constant"
+
+
+def test_nozzle_depth_spread_moves_the_depth_per_copy_and_nothing_else() -> None:
+    """The extended plant's optimum is set by the middlings nozzle's depth (docs/psv_model.md): a
+    per-episode spread of it, unseen by any controller, so that a setpoint tuned on the nominal
+    plant is not the answer by construction."""
+    from psvrl.envs.plants.psv import psv_variant
+    from psvrl.envs.psv_factory import psv_spread_params
+
+    base = psv_variant("extended")
+    plants = psv_spread_params(base, 8, 0.0, seed=3, depth_spread=0.1)
+    depths = [p.nozzle_depth for p in plants]
+    assert all(abs(d / base.nozzle_depth - 1) <= 0.1 for d in depths) and len(set(depths)) == 8
+    assert all(p.replace(nozzle_depth=base.nozzle_depth) == base for p in plants)
+    settling = psv_spread_params(base, 4, 0.2, seed=3)
+    both = psv_spread_params(base, 4, 0.2, seed=3, depth_spread=0.1)
+    assert [p.viscosity for p in settling] == [p.viscosity for p in both]  # its own generator
+    nominal, _ = _evaluate("fixed:26.0", num_envs=3, ore="constant")
+    spread, _ = _evaluate("fixed:26.0", num_envs=3, ore="constant", nozzle_depth_spread=0.1)
+    objective = ("supervisor", "economic_corrected_mean")
+    assert spread[objective[0]][objective[1]] != pytest.approx(nominal[objective[0]][objective[1]], rel=1e-4)
+    with pytest.raises(ValueError, match=r"nozzle_depth_spread=1.5 must lie in \[0, 1\)"):
+        _evaluate("fixed:26.0", num_envs=3, nozzle_depth_spread=1.5)
+
+
+def test_the_grade_rule_moves_the_setpoint_with_the_lab_sample() -> None:
+    """``rule``: a + b (lab sample / nominal - 1), clipped to the range, reached at <= 1.2 m a step."""
+    from tensordict import TensorDict
+
+    from psvrl.tasks.psv_hierarchy import INTERFACE_SP, GradeRule, _command
+
+    task = _full({})
+    rule = GradeRule(24.0, 5.0, 0.2, _command(task), 18.8, 28.2)
+    sample = torch.tensor([[0.2], [0.26], [0.14], [0.6]])  # nominal, +30 %, -30 %, far above: clipped
+    td = TensorDict({("low", *INTERFACE_SP): torch.full((4, 1), 24.0), ("supervisor", "ore_sample"): sample}, [4])
+    action = rule(td)["action"]
+    moved = _command(task).action_toward(torch.tensor([[24.0], [25.5], [22.5], [28.2]]), td[("low", *INTERFACE_SP)])
+    assert torch.allclose(action, moved.to(action.dtype))
+
+
+def test_best_rule_is_the_best_rule_that_keeps_the_budgets() -> None:
+    from psvrl.tasks.psv_hierarchy import best_fixed_setpoint, best_rule
+
+    task = {"train_episode_hours": 10}
+    (level, slope), tried = best_rule(task, copies=1, slopes=(0.0, 5.0), resolution=1.0, points=3)
+    assert {p[1] for p in tried} == {0.0, 5.0} and all(len(p) == 4 for p in tried)
+    kept = [p for p in tried if p[3]]
+    assert [level, slope] == max(kept, key=lambda p: p[2])[:2]
+    fixed = best_fixed_setpoint(task, points=3, copies=1, resolution=1.0)[1]
+    assert [p[:1] + p[2:] for p in tried if p[1] == 0.0] == [[a, s, k] for a, s, k in fixed]  # b = 0: best_fixed's

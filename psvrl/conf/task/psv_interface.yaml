@@ -28,6 +28,7 @@ reward_lambda: 0.0         # 0 = eq 4.37
 observation: markov        # thesis (eq 4.29) | markov
 critic_observation: actor  # actor | thesis (eq 4.34)
 param_spread: 0.0          # per-copy settling parameters (sizes, viscosity) x (1 ± spread)
+nozzle_depth_spread: 0.0   # per-copy middlings nozzle depth x (1 ± spread): moves the extended plant's optimum
 coerce:                    # coerced learning (§4.3.5, eqs 4.52-4.53), training envs only
   hours: 1000              # phase 1, per training env copy (x the copies = algo.bc.decay_frames, computed)
   fraction: 0.05           # eq 4.52's ±5 %
