@@ -27,6 +27,7 @@ from torchrl.envs import CatTensors, ObservationNorm, StepCounter
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVInterfaceExpert, interface_move
 from psvrl.envs.plants.psv import to_thesis_level
 from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients
+from psvrl.envs.psv import GENERATED_ORES
 from psvrl.envs.psv_factory import make_psv_env
 from psvrl.envs.transforms import ActionPenalty, CoercedAction, ControllerInLoop, IncrementalAction
 from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform
@@ -210,7 +211,7 @@ class _PSVOneCopy(_PSVCopies):
     def supported(task: dict) -> bool:
         """Whether the task's hour is one this path writes out: all but an ore profile (CSV),
         whose per-minute lookups and least-feed cut keep the TorchRL step."""
-        return str(task["ore"]) in ("constant", "noise")
+        return str(task["ore"]) in GENERATED_ORES
 
     def reset_copies(self, mask: np.ndarray) -> None:
         super().reset_copies(mask)

@@ -35,7 +35,14 @@ from psvrl.envs.plants.psv import (
     step_from_coefficients,
     to_thesis_level,
 )
-from psvrl.envs.plants.psv_disturbances import ORE_HOLDS, OreProfile, ProfileOre, WhiteNoiseOre, load_ore_profile
+from psvrl.envs.plants.psv_disturbances import (
+    ORE_HOLDS,
+    BlockOre,
+    OreProfile,
+    ProfileOre,
+    WhiteNoiseOre,
+    load_ore_profile,
+)
 from psvrl.envs.transforms import kept_on_partial_reset
 from psvrl.files import check_input_file, check_input_size
 from psvrl.limits import check_size
@@ -55,6 +62,8 @@ N_CLASSES = len(CLASSES)
 # settling physics (eqs 4.4-4.5: particle sizes, viscosity), the least known of the model.
 # Geometry, ore and flows stay shared, so F_m-bar, the eq 4.33 bounds and the start are the
 # nominal plant's, as an operator's design values are for a plant that is not quite known.
+# ores the env draws itself (anything else is a profile: an OreProfile or a CSV path)
+GENERATED_ORES = ("constant", "noise", "blocks")
 SPREAD_FIELDS = ("bitumen_diameters", "solids_diameters", "viscosity")
 # what may differ between copies of one env: the settling parameters (task.param_spread) and the
 # middlings nozzle's depth (task.nozzle_depth_spread); not the operating point
@@ -308,11 +317,11 @@ class PSVPlantEnv(EnvBase):
 
         # ore disturbance (§4.4.2); the profile is looked up per copy, by each copy's own clock
         self._profile: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
-        self._noise: WhiteNoiseOre | None = None
+        self._noise: WhiteNoiseOre | BlockOre | None = None
         # plant steps of the env, all copies together: the noise's clock (a list, so that
         # counting is not an EnvBase attribute assignment, which costs microseconds a step)
         self._steps_taken = [0]
-        if isinstance(ore, OreProfile) or (isinstance(ore, (str, Path)) and str(ore) not in ("constant", "noise")):
+        if isinstance(ore, OreProfile) or (isinstance(ore, (str, Path)) and str(ore) not in GENERATED_ORES):
             profile = ore if isinstance(ore, OreProfile) else load_ore_profile(ore)
             ProfileOre(p, profile)  # its checks (bitumen + connate water < 1)
             self._profile = (
@@ -324,6 +333,8 @@ class PSVPlantEnv(EnvBase):
             self._noise = WhiteNoiseOre(
                 p, ore_noise, seed=self._noise_seed(seed), hold=ore_hold, batch_shape=self.batch_size
             )
+        elif ore == "blocks":  # mine blocks, transitions and drift, within the same ±ore_noise envelope
+            self._noise = BlockOre(p, ore_noise, seed=self._noise_seed(seed), batch_shape=self.batch_size)
         self.ore = ore
         nominal_ore = ore_fractions(p, dtype=torch.float64).to(self.device, dtype)
         self._constant_ore = nominal_ore.expand(*self.batch_size, N_CLASSES)
@@ -698,6 +709,8 @@ class PSVPlantEnv(EnvBase):
         if self._noise is not None:
             value = self._noise._value
             noise = {"last_period": self._noise._last_period, "value": None if value is None else value.clone()}
+            if isinstance(self._noise, BlockOre):
+                noise["blocks"] = self._noise.state_dict()
         return {"steps_taken": int(self._steps_taken[0]), "noise": noise}
 
     def load_resume_state(self, state: dict) -> None:
@@ -706,6 +719,8 @@ class PSVPlantEnv(EnvBase):
             self._noise._last_period = state["noise"]["last_period"]
             value = state["noise"]["value"]
             self._noise._value = None if value is None else value.clone()
+            if isinstance(self._noise, BlockOre) and "blocks" in state["noise"]:
+                self._noise.load_state_dict(state["noise"]["blocks"])
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))

@@ -50,6 +50,7 @@ from psvrl.config import as_dict, check_choice
 from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
 from psvrl.envs.hierarchy import HierarchicalEnv, SetpointMove, low_steps
 from psvrl.envs.plants.psv import BITUMEN, psv_variant
+from psvrl.envs.psv import GENERATED_ORES
 from psvrl.envs.psv_factory import flat_normalised, make_psv_env, psv_plant_params
 from psvrl.envs.transforms import Aggregate
 from psvrl.groups import compose_policy
@@ -492,13 +493,10 @@ def _fixed(task: Mapping, env: Any, options: Any = None) -> tuple:
 BEST_FIXED_SEED = 0  # the training runs' ore (psvrl.train's default seed); evaluations use 700001
 
 
-GENERATED_ORES = ("constant", "noise")  # ore the task draws itself; anything else is a file
-
-
 def sweep_task(task: Mapping) -> dict:
     """The task ``best_fixed`` is chosen on: the training ore, never the evaluation's own. An ore
     profile file (``task.ore=FILE.csv``) is evaluation data, so the sweep draws the task's
-    default noise instead (with ``task.ore_hold``); constant and noise ore are what training uses."""
+    default noise instead (with ``task.ore_hold``); constant, noise and block ore are what training uses."""
     task = dict(task)
     if task["ore"] not in GENERATED_ORES:
         task["ore"] = PSVHierarchyConfig.ore

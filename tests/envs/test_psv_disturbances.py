@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from psvrl.envs.plants.psv import PSVParams, ore_fractions, ore_fractions_by_volume
-from psvrl.envs.plants.psv_disturbances import ConstantOre, ProfileOre, WhiteNoiseOre, load_ore_profile
+from psvrl.envs.plants.psv_disturbances import BlockOre, ConstantOre, ProfileOre, WhiteNoiseOre, load_ore_profile
 
 P = PSVParams()
 
@@ -92,3 +92,42 @@ def test_ore_profile_with_a_byte_order_mark_and_one_too_large(tmp_path) -> None:
         handle.truncate(65 * 2**20)
     with pytest.raises(ValueError, match=r"ore profile .*huge.csv.* the limit is 64 MiB"):
         load_ore_profile(huge)
+
+
+def _grades(ore, hours: int, start: int = 0) -> torch.Tensor:
+    """The ore's bitumen volume fraction ``[hours, *batch]`` over ``hours`` hours of the env's clock."""
+    return torch.stack([ore(h, 0)[0][..., :3].sum(-1) for h in range(start, start + hours)])
+
+
+def test_block_ore_is_persistent_within_its_envelope_and_at_random_phase():
+    """Mine blocks of tens to hundreds of hours, moved between linearly, plus a slow drift: the
+    hour-to-hour change is small (autocorrelated, unlike the white noise), the grade stays in
+    the ±30 % envelope (plus the drift), each copy's first change comes at its own hour."""
+    nominal = P.ore_volume_fractions[0]
+    ore = BlockOre(P, 0.3, seed=3, batch_shape=(64,))
+    x = _grades(ore, 1000) / nominal - 1  # [hours, copies]
+    assert float(x.abs().max()) <= 0.45 + 1e-12 and float(x.abs().max()) > 0.2
+    steps = (x[1:] - x[:-1]).abs()
+    assert float(steps.median()) < 0.01  # most hours: within a block, drift only
+    lag1 = torch.corrcoef(torch.stack([x[:-1].flatten(), x[1:].flatten()]))[0, 1]
+    assert float(lag1) > 0.95
+    first_change = (steps > 0.3 / 6 * 0.5).float().argmax(0)  # the first hour of a transition
+    assert len(set(first_change.tolist())) > 20  # not aligned to the clock: phases differ by copy
+    white = _grades(WhiteNoiseOre(P, 0.3, seed=3, hold="12h", batch_shape=(64,)), 1000) / nominal - 1
+    assert float((white[12::12] - white[11:-1:12]).abs().median()) > 0.1  # the 12 h draws jump
+
+
+def test_block_ore_is_seeded_and_resumes_its_blocks():
+    a, b = BlockOre(P, 0.3, seed=9, batch_shape=(4,)), BlockOre(P, 0.3, seed=9, batch_shape=(4,))
+    torch.testing.assert_close(_grades(a, 300), _grades(b, 300))
+    state, generator = a.state_dict(), a.generator.get_state()
+    period, value = a._last_period, a._value
+    ahead = _grades(a, 200, start=300)
+    c = BlockOre(P, 0.3, seed=0, batch_shape=(4,))
+    c.load_state_dict(state)
+    c.generator.set_state(generator)
+    c._last_period, c._value = period, value
+    torch.testing.assert_close(_grades(c, 200, start=300), ahead)  # what a resumed run draws
+    a.generator.manual_seed(9)
+    a._last_period = None  # a reseeded env: the same blocks from the start
+    torch.testing.assert_close(_grades(a, 300), _grades(b.__class__(P, 0.3, seed=9, batch_shape=(4,)), 300))

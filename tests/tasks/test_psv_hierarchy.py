@@ -240,13 +240,14 @@ def test_best_fixed_is_the_best_setpoint_that_keeps_the_budgets_on_the_training_
     assert blind == max(sweep, key=lambda p: p[1])[0]
     score = {p[0]: p[1] for p in sweep}
     assert score[blind] > score[kept]  # spending the budget buys objective: why the rows must be ranked with it
-    # refined between the grid's neighbours to 0.05 m: a kept setpoint at least as good as the grid's
-    fine, tried = best_fixed_setpoint(task, points=5, copies=4, resolution=0.05)
-    assert {p[0] for p in sweep} < {p[0] for p in tried} and len(tried) >= 5 + 6
+    # refined between the grid's neighbours (to 0.5 m here, 0.05 m by default: fewer runs in a test),
+    # a kept setpoint at least as good as the grid's; the grid's runs are memoised, not run again
+    fine, tried = best_fixed_setpoint(task, points=5, copies=4, resolution=0.5)
+    assert {p[0] for p in sweep} < {p[0] for p in tried} and len(tried) >= 5 + 4
     refined = {p[0]: p for p in tried}[fine]
     assert refined[2] and refined[1] >= score[kept] and abs(fine - kept) <= (28.2 - 18.8) / 4
     near = sorted(abs(p[0] - fine) for p in tried if p[0] != fine)
-    assert near[0] < 0.05 + 1e-9  # a neighbour tried within the resolution
+    assert near[0] < 0.5 + 1e-9  # a neighbour tried within the resolution
     # an ore file is evaluation data: the sweep runs on the training noise, never on the file
     from psvrl.tasks.psv_hierarchy import sweep_task
 

@@ -30,7 +30,7 @@ import torch
 from psvrl.envs.plants.psv import PSVParams, ore_fractions, ore_fractions_by_volume
 from psvrl.files import check_input_file, check_input_size
 
-__all__ = ["ORE_HOLDS", "ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
+__all__ = ["ORE_HOLDS", "BlockOre", "ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
 
 
 class ConstantOre:
@@ -92,6 +92,114 @@ class WhiteNoiseOre:
             self._value = ore_fractions_by_volume(self.params, self.bitumen_volume(), dtype=self.dtype)
             self._last_period = period
         return self._value, None
+
+
+class BlockOre:
+    """An autocorrelated ore grade: mine blocks of random length, transitions and a slow drift.
+
+    Each copy's ore comes from a sequence of blocks; a block's grade is ``alpha_b,nom (1 +
+    amplitude U(-1, 1))`` (the envelope of the thesis's ±30 % noise, §4.4.2), its length
+    log-uniform in ``block_hours`` (tens to hundreds of hours), and the feed moves from one block's
+    grade to the next linearly over ``transition_hours``. On top, a slow drift: an
+    Ornstein-Uhlenbeck process of ``drift_hours`` correlation time and ``drift`` standard deviation
+    (relative to the nominal grade). The first block of every copy is entered at a random point
+    (its remaining length uniform in its length), so no change is aligned to the episode clock,
+    and every copy has its own sequence. All four numbers are assumptions (no source gives block
+    statistics for an oil-sands feed; docs/psv_model.md). One value per hour, on the env's clock
+    (as :class:`WhiteNoiseOre`), from this disturbance's own generator; it is drawn again from
+    the start after a reseed (``_last_period`` None).
+    """
+
+    def __init__(
+        self,
+        params: PSVParams,
+        amplitude: float = 0.3,
+        seed: int = 0,
+        batch_shape=(),
+        dtype=torch.float64,
+        block_hours: tuple[float, float] = (24.0, 400.0),
+        transition_hours: float = 6.0,
+        drift: float = 0.03,
+        drift_hours: float = 72.0,
+    ) -> None:
+        if not 0 <= amplitude < 1:
+            raise ValueError(f"amplitude={amplitude!r} must lie in [0, 1)")
+        if not 1.0 <= block_hours[0] <= block_hours[1]:
+            raise ValueError(f"block_hours={block_hours!r} must be (shortest, longest) with 1 <= shortest <= longest")
+        if not (transition_hours >= 1.0 and drift >= 0.0 and drift_hours > 0.0):
+            raise ValueError("transition_hours >= 1, drift >= 0 and drift_hours > 0 are required")
+        self.params, self.amplitude = params, float(amplitude)
+        self.block_hours, self.transition_hours = (
+            (float(block_hours[0]), float(block_hours[1])),
+            float(transition_hours),
+        )
+        self.drift, self.phi = float(drift), math.exp(-1.0 / float(drift_hours))
+        self.batch_shape, self.dtype = torch.Size(batch_shape), dtype
+        self.generator = torch.Generator().manual_seed(seed)
+        self._last_period, self._value = None, None
+        self._state: dict[str, torch.Tensor] = {}
+
+    def _uniform(self) -> torch.Tensor:
+        return torch.rand(self.batch_shape, generator=self.generator, dtype=torch.float64)
+
+    def _grade(self) -> torch.Tensor:
+        return self.amplitude * (2.0 * self._uniform() - 1.0)
+
+    def _length(self) -> torch.Tensor:
+        low, high = self.block_hours
+        return torch.exp(math.log(low) + (math.log(high) - math.log(low)) * self._uniform()).round().clamp_min(1.0)
+
+    def _start(self) -> None:
+        grade = self._grade()
+        normal = torch.randn(self.batch_shape, generator=self.generator, dtype=torch.float64)
+        self._state = {
+            "grade": grade, "previous": grade.clone(),
+            "left": (self._length() * self._uniform()).ceil().clamp_min(1.0),  # a random phase in the first block
+            "into": torch.full(self.batch_shape, self.transition_hours, dtype=torch.float64),  # hours into the move
+            "drift": self.drift * normal,  # the drift's stationary distribution
+        }  # fmt: skip
+
+    def _advance(self) -> None:
+        st = self._state
+        st["left"] = st["left"] - 1.0
+        new = st["left"] <= 0
+        if bool(new.any()):
+            current = self._relative() - st["drift"]  # where the feed is now: the next move starts there
+            st["previous"] = torch.where(new, current, st["previous"])
+            st["grade"] = torch.where(new, self._grade(), st["grade"])
+            st["left"] = torch.where(new, self._length(), st["left"])
+            st["into"] = torch.where(new, torch.zeros_like(st["into"]), st["into"])
+        st["into"] = (st["into"] + 1.0).clamp_max(self.transition_hours)
+        normal = torch.randn(self.batch_shape, generator=self.generator, dtype=torch.float64)
+        st["drift"] = self.phi * st["drift"] + math.sqrt(1.0 - self.phi**2) * self.drift * normal
+
+    def _relative(self) -> torch.Tensor:
+        st = self._state
+        w = st["into"] / self.transition_hours
+        return st["previous"] + (st["grade"] - st["previous"]) * w + st["drift"]
+
+    def relative_grade(self) -> torch.Tensor:
+        """The present relative deviation of the ore's bitumen volume fraction from the nominal ``[*batch_shape]``."""
+        return self._relative().clamp(-0.45, 0.45)  # a valid ore: bitumen > 0 and below 1 - connate water
+
+    def __call__(self, hour: int, step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        if self._last_period is None or not self._state:
+            self._start()
+        else:
+            for _ in range(max(0, int(hour) - int(self._last_period))):
+                self._advance()
+        if self._value is None or self._last_period != hour:
+            volume = self.params.ore_volume_fractions[0] * (1.0 + self.relative_grade())
+            self._value = ore_fractions_by_volume(self.params, volume.to(self.dtype), dtype=self.dtype)
+            self._last_period = int(hour)
+        return self._value, None
+
+    def state_dict(self) -> dict:
+        """The block sequence's state (a resumed run goes on with the same blocks)."""
+        return {k: v.clone() for k, v in self._state.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._state = {k: v.clone() for k, v in state.items()}
 
 
 @dataclass(frozen=True)
