@@ -25,7 +25,6 @@ from gymnasium.vector import AutoresetMode
 from torchrl.envs import CatTensors, ObservationNorm, StepCounter
 
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVInterfaceExpert, interface_move
-from psvrl.envs.plants.psv import to_thesis_level
 from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients
 from psvrl.envs.psv import GENERATED_ORES
 from psvrl.envs.psv_factory import make_psv_env
@@ -73,10 +72,10 @@ class _PSVCopies:
         self.count = np.zeros(self.n, np.int64)
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        p, base = self.base.plant, self.base
+        base = self.base
         # the interface can sit anywhere between an empty froth and an empty middlings zone:
         # froth thickness 0 .. settling height, on the thesis scale (eq 4.28 mapped, docs/psv_model.md)
-        ends = sorted(to_thesis_level(x, p) for x in (0.0, p.settling_height))
+        ends = base.vessel_levels
         width = ends[1] - ends[0]
         ranges = {
             ("measurement", "interface"): ends,
@@ -141,7 +140,7 @@ class _PSVCopies:
         top, left, bottom, right = 16, 72, 200, 184
         canvas.vessel(top, left, bottom, right, 1.0, color=(150, 150, 140))  # middlings fill the zone
         canvas.rect(top, left, top + froth * (bottom - top), right, (200, 160, 60))  # froth from the top
-        ends = sorted(to_thesis_level(x, p) for x in (0.0, p.settling_height))
+        ends = base.vessel_levels
         setpoint = float(self._rows(("setpoint", "interface"))[i, 0])
         # the thesis scale grows with the froth thickness, i.e. downward from the top
         canvas.mark(top, left, bottom, right, 1.0 - (setpoint - ends[0]) / (ends[1] - ends[0]))

@@ -25,9 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import hydra
-import torch
 from omegaconf import DictConfig, OmegaConf
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.checkpoint import load_checkpoint
 from psvrl.cli import refusing, with_override_check
@@ -36,7 +34,7 @@ from psvrl.files import check_output_path
 from psvrl.limits import check_size
 from psvrl.policies import checkpoint_task_overrides, make_policy
 from psvrl.recording import get_recording_spec, record_episodes, table_markdown
-from psvrl.rollouts import Ticking, progress_bar
+from psvrl.rollouts import deterministic_rollout
 from psvrl.tasks import get_task
 
 register_configs()
@@ -77,7 +75,7 @@ def record(cfg: DictConfig | Mapping[str, Any]) -> dict:
             continue
         env = make_env(task, num_envs=num_envs, seed=int(cfg.seed), setpoints=task["setpoints"])
         env, policy, _ = make_policy(spec, task, env, mpc=cfg.get("mpc"))
-        rollouts[agent] = _deterministic_rollout(env, policy, int(steps or env.base_env.episode_steps), spec)
+        rollouts[agent] = deterministic_rollout(env, policy, int(steps or env.base_env.episode_steps), f"record {spec}")
         metrics[agent] = recording_spec.summary(rollouts[agent]) if recording_spec.summary else {}
         # a checkpoint by its file's name, a baseline by its own (fixed:25.5 keeps its decimals)
         named = spec == "pretrained" or not (Path(spec).suffix == ".pt" or Path(spec).exists())
@@ -103,16 +101,6 @@ def _check_controllers(task_name: str, policy: str, compare: str) -> None:
                 f"policy={policy!r} was trained on task {trained_on!r}, not {task_name!r}; allowed are "
                 f"'pi' or the path of a checkpoint file trained on {task_name!r}"
             )
-
-
-@torch.no_grad()
-def _deterministic_rollout(env: Any, policy: Any, steps: int, desc: str = "") -> Any:
-    bar = progress_bar(env, steps, f"record {desc}")  # shown once the episode has run a few seconds
-    try:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return env.rollout(steps, Ticking(policy, bar), break_when_any_done=False)
-    finally:
-        bar.close()
 
 
 @with_override_check

@@ -17,7 +17,15 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from psvrl.metrics import cost_report
 from psvrl.tasks import task_of_env
 
-__all__ = ["HELDOUT_SEED", "VALIDATION_SEED", "Ticking", "evaluate_policy", "progress_bar", "with_costs"]
+__all__ = [
+    "HELDOUT_SEED",
+    "VALIDATION_SEED",
+    "Ticking",
+    "deterministic_rollout",
+    "evaluate_policy",
+    "progress_bar",
+    "with_costs",
+]
 
 # Seeds of the random setpoint schedules used to pick the best policy (validation) and to
 # judge it (held out). Training workers use cfg.seed + 1000 i, far from both.
@@ -74,15 +82,22 @@ def evaluate_policy(
     seconds (:func:`progress_bar`); None: no bar.
     """
     metrics = metrics or task_of_env(env).metrics
+    rollout = deterministic_rollout(env, policy, steps, progress)
+    return with_costs(metrics(rollout), rollout, env), rollout
+
+
+@torch.no_grad()
+def deterministic_rollout(env, policy, steps: int | None = None, progress: str | None = None) -> TensorDictBase:
+    """One deterministic episode of ``steps`` (default: the env's episode) per env copy, with the
+    progress bar of :func:`progress_bar` where ``progress`` labels one."""
     steps = steps or env.base_env.episode_steps
     bar = progress_bar(env, steps, progress) if progress else None
     try:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            rollout = env.rollout(steps, policy if bar is None else Ticking(policy, bar), break_when_any_done=False)
+            return env.rollout(steps, policy if bar is None else Ticking(policy, bar), break_when_any_done=False)
     finally:
         if bar is not None:
             bar.close()
-    return with_costs(metrics(rollout), rollout, env), rollout
 
 
 def with_costs(metrics: dict, rollout: TensorDictBase, env) -> dict:
