@@ -36,28 +36,37 @@ PSV_LEVEL_RESOLUTION = 1e-3
 # The PSV's constraints as costs (a constrained MDP, docs/design.md "Costs and budgets"), each
 # a function of one minute's measurement; the hour's mean over its 60 minutes is the hour's
 # cost: hours outside and the integral of the distance outside, in units x h.
-def interface_outside_minute(level: torch.Tensor) -> torch.Tensor:
+def interface_outside_minute(level: torch.Tensor | float) -> torch.Tensor | float:
     """1 in a minute whose interface (thesis m) is outside :data:`PSV_INTERFACE_LIMITS` (by more
-    than :data:`PSV_LEVEL_RESOLUTION`, as ``violations`` counts), else 0."""
+    than :data:`PSV_LEVEL_RESOLUTION`, as ``violations`` counts), else 0. A tensor or a float
+    (the batch-() plant's minutes, :meth:`psvrl.envs.psv.PSVPlantEnv.advance`)."""
     low, high = PSV_INTERFACE_LIMITS
+    if not isinstance(level, torch.Tensor):
+        return float(level < low - PSV_LEVEL_RESOLUTION or level > high + PSV_LEVEL_RESOLUTION)
     return ((level < low - PSV_LEVEL_RESOLUTION) | (level > high + PSV_LEVEL_RESOLUTION)).to(level.dtype)
 
 
-def interface_excess_minute(level: torch.Tensor) -> torch.Tensor:
+def interface_excess_minute(level: torch.Tensor | float) -> torch.Tensor | float:
     """The interface's distance outside :data:`PSV_INTERFACE_LIMITS` (thesis m) in a minute that
     :func:`interface_outside_minute` counts, else 0 (an overshoot of a setpoint on a limit by
-    less than the resolution is neither)."""
+    less than the resolution is neither). A tensor or a float."""
     low, high = PSV_INTERFACE_LIMITS
+    if not isinstance(level, torch.Tensor):
+        return (max(low - level, 0.0) + max(level - high, 0.0)) * interface_outside_minute(level)
     return ((low - level).clamp_min(0.0) + (level - high).clamp_min(0.0)) * interface_outside_minute(level)
 
 
-def sanding_minute(density: torch.Tensor) -> torch.Tensor:
-    """1 in a minute whose tailings density is above :data:`PSV_SANDING_THRESHOLD`, else 0."""
+def sanding_minute(density: torch.Tensor | float) -> torch.Tensor | float:
+    """1 in a minute whose tailings density is above :data:`PSV_SANDING_THRESHOLD`, else 0 (a tensor or a float)."""
+    if not isinstance(density, torch.Tensor):
+        return float(density > PSV_SANDING_THRESHOLD)
     return (density > PSV_SANDING_THRESHOLD).to(density.dtype)
 
 
-def sanding_excess_minute(density: torch.Tensor) -> torch.Tensor:
-    """The tailings density's excess over :data:`PSV_SANDING_THRESHOLD` (kg/m^3; 0 below it)."""
+def sanding_excess_minute(density: torch.Tensor | float) -> torch.Tensor | float:
+    """The tailings density's excess over :data:`PSV_SANDING_THRESHOLD` (kg/m^3; 0 below it; a tensor or a float)."""
+    if not isinstance(density, torch.Tensor):
+        return max(density - PSV_SANDING_THRESHOLD, 0.0)
     return (density - PSV_SANDING_THRESHOLD).clamp_min(0.0)
 
 

@@ -97,6 +97,8 @@ def deterministic_rollout(env, policy, steps: int | None = None, progress: str |
             return env.rollout(steps, policy if bar is None else Ticking(policy, bar), break_when_any_done=False)
     finally:
         if bar is not None:
+            if bar.format_dict["elapsed"] >= bar.delay:  # shown: end on the final count, whatever
+                bar.refresh()  # tqdm's refresh interval skipped (a log keeps it)
             bar.close()
 
 

@@ -18,6 +18,8 @@ from psvrl.config import register_configs
 from psvrl.tasks.qt_servo import THESIS_TABLE_3_2
 
 REPO = Path(__file__).resolve().parents[1]
+# one xdist worker for the module: its sweep fixture (about a minute) runs once, not once per worker
+pytestmark = pytest.mark.xdist_group("cohort")
 # 2 env copies shared by the workers (batch held fixed), 16 steps a batch, 32-step episodes.
 # num_workers=3 cannot share 2 copies: those two jobs fail, the four others must not.
 SWEEP = [

@@ -52,3 +52,25 @@ def test_training_rows_run_the_training_loop():
     assert row["thesis_projection_h"] == 20_000 * 4000 / row["agent_hours_per_s"] / 3600
     table = format_training_table([row], {"64": {"agent_hours_per_s": 2 * row["agent_hours_per_s"]}})
     assert table.splitlines()[2].startswith("| (e) `model.head=scheduled_pi` |") and "| 0.50 |" in table
+
+
+def test_evaluate_benchmark_rows_and_tables(tmp_path):
+    """``benchmarks.psv_evaluate`` at toy sizes: its ore profile loads, both steps run, the table
+    names the target only at the target's size (structure, never speed)."""
+    from benchmarks.psv_evaluate import bench_env as bench_eval_env
+    from benchmarks.psv_evaluate import format_tables, write_ore_profile
+    from psvrl.envs.plants.psv_disturbances import load_ore_profile
+
+    profile = write_ore_profile(tmp_path / "ore.csv", 12)
+    assert len(load_ore_profile(profile).time_h) == 12
+    floats, torch_step = bench_eval_env(str(profile), 2, True), bench_eval_env(str(profile), 2, False)
+    assert floats["finite"] and torch_step["finite"]
+    results = {
+        "settings": {"quick": True, "episode_hours": 200, "env_hours": 2},
+        "evaluate": {"ore CSV": {"wall_s": 1.0, "episode_return": -1.0}},
+        "env": {"ore CSV": {"floats": floats, "torch": torch_step, "ratio": 2.0}},
+    }
+    table = format_tables(results)
+    assert "(quick: not the target's size)" in table and "| ore CSV |" in table
+    results["settings"]["episode_hours"] = 4000
+    assert "≤ 20 s" in format_tables(results)

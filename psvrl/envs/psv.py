@@ -10,6 +10,7 @@ and the controllers in :func:`psvrl.envs.psv_factory.make_psv_env`.
 
 from __future__ import annotations
 
+import bisect
 import csv
 import dataclasses
 import math
@@ -43,6 +44,7 @@ from psvrl.envs.plants.psv_disturbances import (
     WhiteNoiseOre,
     load_ore_profile,
 )
+from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients, scalar_state
 from psvrl.envs.transforms import kept_on_partial_reset
 from psvrl.files import check_input_file, check_input_size
 from psvrl.limits import check_size
@@ -220,6 +222,14 @@ class PSVPlantEnv(EnvBase):
         plant_copies: one PSVParams per copy (batched envs only), differing from ``params`` in
             :data:`SPREAD_FIELDS` only: each copy settles by its own physics, while F_m-bar, the
             bounds and the start state are ``params``' (robustness studies, ``task.param_spread``).
+        scalar: step on Python floats (:mod:`psvrl.envs.plants.psv_scalar`, float64 whatever
+            ``dtype``) instead of torch's batched step; only at batch size ``()``, where each of
+            the torch step's ~150 tensor operations costs its dispatch and an hour of 60 minutes
+            took about 30 ms. None (the default): floats at batch size ``()``, torch otherwise.
+            The state and the measurements go back into tensors of ``dtype`` at the end of each
+            control step (:meth:`sync`, :meth:`observe`), so a float32 env rounds its state to
+            float32 once an hour instead of every minute (``tests/envs/test_psv_scalar_env.py``
+            holds it to the float64 torch env).
     """
 
     batch_locked = True
@@ -247,8 +257,13 @@ class PSVPlantEnv(EnvBase):
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
         plant_copies: Sequence[PSVParams] | None = None,
+        scalar: bool | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
+        if scalar is None:
+            scalar = len(self.batch_size) == 0 and torch.device(device).type == "cpu"
+        if scalar and len(self.batch_size) != 0:
+            raise ValueError(f"PSVPlantEnv: scalar=True needs batch_size=(), not {tuple(self.batch_size)}")
         low, high = (float(x) for x in setpoint_range)
         for name, value, ok, allowed in (
             ("episode_hours", episode_hours, _positive_int(episode_hours), "an integer >= 1"),
@@ -338,6 +353,19 @@ class PSVPlantEnv(EnvBase):
         self.ore = ore
         nominal_ore = ore_fractions(p, dtype=torch.float64).to(self.device, dtype)
         self._constant_ore = nominal_ore.expand(*self.batch_size, N_CLASSES)
+        self.scalar = bool(scalar)
+        if self.scalar:  # the float step's constants (one copy)
+            self._scalar_coeffs = scalar_coefficients(self._coeffs)
+            self._scalar_constant_ore = self._constant_ore.tolist()
+            self._scalar_draw: tuple = (None, None, None)  # the noise's last draw: (its tensor, in dtype, as floats)
+            self._scalar_stash: tuple | None = None  # sync's tensors and the float state they came from
+            self._scalar_profile: dict = {}  # profile row -> (fractions as floats, in dtype, ore flow)
+            c = self._coeffs
+            self._scalar_level_map = tuple(
+                float(x) for x in (c.area, c.thesis_level_nominal, c.froth_thickness, c.thesis_level_per_metre)
+            )
+            if self._profile is not None:
+                self._profile_times = self._profile[0].tolist()
         self._make_specs()
 
     def _copies_tensordict(self, base: PSVParams, copies: Sequence[PSVParams], dtype: torch.dtype) -> TensorDict:
@@ -575,6 +603,8 @@ class PSVPlantEnv(EnvBase):
         clock and what every plant step measures cheaply (interface, tailings density, the
         step's bitumen and froth volumes, the ore grade); :meth:`observe` the rest.
         """
+        if self.scalar:
+            return self._advance_scalar(values)
         state = values.get("_state")
         if state is None:
             state = self._state_of(values)
@@ -596,14 +626,108 @@ class PSVPlantEnv(EnvBase):
         values[_INTERFACE] = self._thesis_level(state.froth_volume.unsqueeze(-1))
         return values
 
+    def _scalar_ore(self, clock: int) -> tuple[list, torch.Tensor, float]:
+        """The ore at plant step ``clock`` as the float step reads it: fractions (floats, and the
+        tensor in ``dtype`` that :meth:`_ore_at` gives), and the ore flow (m^3/s)."""
+        if self._noise is not None:
+            fresh = self._noise(self._steps_taken[0] // self.steps_per_hour, 0)[0]
+            if fresh is not self._scalar_draw[0]:  # a new draw (hold="minute": every step)
+                as_dtype = fresh.to(self.device, self.dtype_)
+                self._scalar_draw = (fresh, as_dtype, as_dtype.tolist())
+            return self._scalar_draw[2], self._scalar_draw[1], self._ore_flow
+        if self._profile is None:
+            return self._scalar_constant_ore, self._constant_ore, self._ore_flow
+        hour, minute_ = divmod(clock, self.steps_per_hour)
+        # _profile_index on floats: the same float64 time, the same zero-order hold
+        idx = bisect.bisect_right(self._profile_times, float(hour) + float(minute_) / self.steps_per_hour) - 1
+        row = self._scalar_profile.get(idx)
+        if row is None:
+            _, bitumen, flows = self._profile
+            fractions = ore_fractions(self.plant, bitumen[idx], dtype=torch.float64).to(self.dtype_)
+            flow = self._ore_flow if flows is None else float(flows[idx])
+            row = self._scalar_profile[idx] = (fractions.tolist(), fractions, flow)
+        return row
+
+    def _advance_scalar(self, values: dict) -> dict:
+        """:meth:`advance` on floats (batch size ``()``): the state and clock kept privately as
+        ``"_scalar"``, the cheap measurements written as floats (MultiRateHold folds them as
+        such); :meth:`sync` and :meth:`observe` turn them back into tensors."""
+        held = values.get("_scalar")
+        if held is None:
+            stash = self._scalar_stash
+            if stash is not None and values[_CLOCK] is stash[1] and values[_PLANT_FROTH_VOLUME]._base is stash[0]:
+                # the tensors sync wrote: go on from the floats they came from
+                state, clock = stash[2], int(stash[1])
+            else:
+                state, clock = scalar_state(self._state_of(values)), int(values[_CLOCK])
+            self._scalar_stash = None
+        else:
+            state, clock = held
+        f_m, f_t = values[_COMMAND_F_M], values[_COMMAND_F_T]
+        commands = values.get("_commands")
+        if commands is None or commands[0] is not f_m or commands[1] is not f_t:
+            commands = values["_commands"] = (f_m, f_t, float(f_m.detach()), float(f_t.detach()))
+        ore, fractions, flow = self._scalar_ore(clock)
+        c = self._scalar_coeffs
+        state, ore_in, froth_out, froth_volume_out = minute(
+            state, commands[2], commands[3], flow, self._flood_flow, ore, c, self.plant_dt, self.substeps
+        )
+        self._steps_taken[0] += 1
+        values["_scalar"] = (state, clock + 1)
+        values["_scalar_ore"] = (fractions, flow, ore)
+        values["measurement", "ore_bitumen"] = ore[0] + ore[1] + ore[2]
+        values["measurement", "bitumen_in"] = ore_in[0] + ore_in[1] + ore_in[2]
+        values["measurement", "bitumen_froth"] = froth_out[0] + froth_out[1] + froth_out[2]
+        values["measurement", "froth_volume_out"] = froth_volume_out
+        e, tailings = c.species_excess, state[4]
+        values[_TAILINGS_DENSITY] = c.rho_water + (
+            tailings[0] * e[0] + tailings[1] * e[1] + tailings[2] * e[2]
+            + tailings[3] * e[3] + tailings[4] * e[4] + tailings[5] * e[5]
+        )  # fmt: skip
+        values[_INTERFACE] = self._scalar_level(state[0])
+        return values
+
+    def _scalar_level(self, froth_volume: float) -> float:
+        """:meth:`_thesis_level` (eq 4.28 on the thesis scale) on a float."""
+        area, nominal, thickness, per_metre = self._scalar_level_map
+        return nominal + (froth_volume / area - thickness) * per_metre
+
+    def _scalar_to_tensors(self, values: dict, stash: bool = False) -> None:
+        """The float step's private state and measurements as the tensors the torch step writes
+        (one tensor built from all the floats, then split). ``stash``: keep the float state for
+        the step that continues from these tensors (:meth:`sync`, before the block's last step),
+        so that it neither reads them back nor starts from their float32 rounding."""
+        state, clock = values.pop("_scalar")
+        fractions, flow, _ = values.pop("_scalar_ore")
+        values.pop("_commands", None)
+        measured = _SCALAR_MEASURED if stash else _SCALAR_OBSERVED  # observe: the rates and holdups too
+        flat = torch.tensor(
+            [state[0], state[1], *state[2], *state[3], *state[4], *state[5], flow, *(values[k] for k in measured)],
+            dtype=self.dtype_,
+        )
+        n = N_CLASSES
+        psv_state = PSVState(flat[0], flat[1], *(flat[2 + i * n : 2 + (i + 1) * n] for i in range(4)))
+        values["_state"] = psv_state
+        values["_inputs"] = self._inputs(values[_COMMAND_F_M], values[_COMMAND_F_T], flat[2 + 4 * n], fractions)
+        values[_CLOCK] = torch.tensor([clock], dtype=torch.int64, device=self.device)
+        start = 3 + 4 * n
+        for i, key in enumerate(measured):
+            values[key] = flat[start + i : start + i + 1]
+        self._scalar_stash = (flat, values[_CLOCK], state) if stash else None
+
     def sync(self, values: dict) -> dict:
         """The state :meth:`advance` keeps privately, written into the plant keys ``_step`` reads."""
+        if self.scalar:
+            self._scalar_to_tensors(values, stash=True)
         self._write_state(values, values.pop("_state"))
         del values["_inputs"]
         return values
 
     def observe(self, values: dict) -> dict:
         """The rest of the observation after :meth:`advance`: rates, holdups, setpoints, reward."""
+        if self.scalar:  # the rates and holdups on floats too (_scalar_outputs), then all as tensors
+            self._scalar_outputs(values)
+            self._scalar_to_tensors(values)
         state, inputs = values.pop("_state"), values.pop("_inputs")
         self._write_state(values, state)
         values["plant", "F_m"] = values[_COMMAND_F_M]
@@ -611,7 +735,9 @@ class PSVPlantEnv(EnvBase):
         time_step = values[_CLOCK] // self.steps_per_hour
         # eq 4.37 with the setpoint the step was run for (the input's)
         values["reward"] = -(values[_INTERFACE] - values[_SETPOINT]).abs()
-        self._measure(values, state, inputs, time_step, setpoint_held=self.held_setpoint)
+        if not self.scalar:
+            self._measure_outputs(values, state, inputs)
+        self._measure_setpoints(values, time_step, setpoint_held=self.held_setpoint)
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         values["done"], values["terminated"] = done, done.clone()
         return values
@@ -619,11 +745,40 @@ class PSVPlantEnv(EnvBase):
     def _measure(
         self, values: dict, state: PSVState, inputs: PSVInputs, time_step: torch.Tensor, setpoint_held: bool = False
     ) -> None:
+        self._measure_outputs(values, state, inputs)
+        self._measure_setpoints(values, time_step, setpoint_held)
+
+    def _measure_outputs(self, values: dict, state: PSVState, inputs: PSVInputs) -> None:
         o = outputs(state, inputs, self._coeffs)
         values["measurement", "recovery_rate"] = o.recovery_rate.unsqueeze(-1)
         values["measurement", "froth_flow"] = o.froth_flow.unsqueeze(-1)
         froth, plant = self._bitumen_held(state)
         values["measurement", "froth_bitumen_holdup"], values["measurement", "bitumen_holdup"] = froth, plant
+
+    def _scalar_outputs(self, values: dict) -> None:
+        """:meth:`_measure_outputs` on the float step's state: eq 4.13's recovery rate and the froth
+        flow (the flows starved to the feed, §4.2.5, as :func:`~psvrl.envs.plants.psv.transport`
+        gives them) and the bitumen holdups of :meth:`_bitumen_held`, as floats."""
+        (vf, vm, froth, middlings, tailings, mixer), _ = values["_scalar"]
+        _, flow, ore = values["_scalar_ore"]
+        _, _, f_m, f_t = values["_commands"]
+        feed = flow + self._flood_flow
+        tailings_flow = min(max(f_t, 0.0), feed)
+        froth_flow = max(feed - min(max(f_m, 0.0), feed - tailings_flow) - tailings_flow, 0.0)
+        froth_bitumen = froth[0] + froth[1] + froth[2]
+        values["measurement", "recovery_rate"] = froth_bitumen * froth_flow / (flow * (ore[0] + ore[1] + ore[2]))
+        values["measurement", "froth_flow"] = froth_flow
+        c = self._scalar_coeffs
+        held = vf * froth_bitumen
+        values["measurement", "froth_bitumen_holdup"] = held
+        values["measurement", "bitumen_holdup"] = (
+            held
+            + vm * (middlings[0] + middlings[1] + middlings[2])
+            + c.tailings_volume * (tailings[0] + tailings[1] + tailings[2])
+            + c.mixer_volume * (mixer[0] + mixer[1] + mixer[2])
+        )
+
+    def _measure_setpoints(self, values: dict, time_step: torch.Tensor, setpoint_held: bool = False) -> None:
         values["time_step"] = time_step
         if not setpoint_held:  # held: the step's input setpoint stays (schedule="held")
             values[_SETPOINT] = self._setpoint_at(time_step)
@@ -764,6 +919,23 @@ _MEASUREMENTS = (
     "froth_volume_out",
     "froth_bitumen_holdup",
     "bitumen_holdup",
+)
+# what the float step (PSVPlantEnv.scalar) measures as floats every plant step
+_SCALAR_MEASURED = (
+    ("measurement", "ore_bitumen"),
+    ("measurement", "bitumen_in"),
+    ("measurement", "bitumen_froth"),
+    ("measurement", "froth_volume_out"),
+    _TAILINGS_DENSITY,
+    _INTERFACE,
+)
+# and what it computes as floats once a control step, for the observation (PSVPlantEnv._scalar_outputs)
+_SCALAR_OBSERVED = (
+    *_SCALAR_MEASURED,
+    ("measurement", "recovery_rate"),
+    ("measurement", "froth_flow"),
+    ("measurement", "froth_bitumen_holdup"),
+    ("measurement", "bitumen_holdup"),
 )
 # what a step reads: the state, the clock, the commands and the setpoint it runs for
 _STEP_INPUTS = (

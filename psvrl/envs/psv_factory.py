@@ -279,6 +279,7 @@ def make_psv_env(
     device: str | torch.device = "cpu",
     role: str = "evaluate",
     dtype: torch.dtype = torch.float32,
+    scalar: bool | None = None,
 ) -> TransformedEnv:
     """The PSV interface-level env of ``task`` (a :class:`PSVTaskConfig`, DictConfig or mapping) with its transforms.
 
@@ -289,7 +290,9 @@ def make_psv_env(
     (``task.train_episode_hours`` long, and its :class:`~psvrl.envs.transforms.CoercedAction`
     coerces for ``task.coerce.hours`` hours); every role has the same keys and specs.
     ``dtype``: of every floating tensor (float32; float64 for precision studies, e.g. the
-    gymnasium single env, :mod:`psvrl.gym_psv`).
+    gymnasium single env, :mod:`psvrl.gym_psv`). ``scalar``: the plant's float step
+    (:class:`~psvrl.envs.psv.PSVPlantEnv`'s ``scalar``; None: at batch size ``()``, which is
+    what makes a single evaluation episode fast; False: torch's batched step everywhere).
 
     Example:
         >>> env = make_psv_env(PSVTaskConfig(episode_hours=10), num_envs=2)
@@ -338,6 +341,7 @@ def make_psv_env(
         device=device,
         dtype=dtype,
         plant_copies=copies,
+        scalar=scalar,
     )
     model = psv_controller_model(task, base)
     hour = psv_hour_transforms(

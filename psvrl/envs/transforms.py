@@ -37,6 +37,7 @@ size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
@@ -112,6 +113,15 @@ _FOLD: dict[str, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]] = {
     "min": torch.minimum,
     "any": torch.logical_or,
 }
+# the same folds on Python floats: an inner env whose fast path steps on floats (the batch-()
+# PSV plant, PSVPlantEnv.advance) hands MultiRateHold floats for its cheap measurements
+_SCALAR_FOLD: dict[str, Callable] = {
+    "sum": operator.add,
+    "mean": operator.add,
+    "max": max,
+    "min": min,
+    "any": operator.or_,
+}
 
 
 @dataclass(frozen=True)
@@ -128,7 +138,8 @@ class Aggregate:
             start included.
         map: a function of ``source`` applied at every inner step before the fold (and at
             reset), e.g. a level's distance outside a band, whose ``mean`` over an hour of
-            minutes is its integral in units x h.
+            minutes is its integral in units x h. It takes and returns a tensor, and a Python
+            float where the inner env's fast path measures in floats (the batch-() PSV plant).
     """
 
     how: str
@@ -224,9 +235,10 @@ class MultiRateHold(Transform):
                 if _key(out_key) == source:
                     raise ValueError(f"MultiRateHold: {out_key!r} maps its own source; give the map another output key")
                 self._maps[_key(out_key)] = agg.map
-        # (out key, fold or None for "last", source, map or None), read once per inner step
+        # (out key, fold or None for "last", its float form, source, map or None), read once per inner step
         self._folds = [
-            (k, _FOLD.get(how), source, self._maps.get(k)) for k, (how, source, _) in self.aggregations.items()
+            (k, _FOLD.get(how), _SCALAR_FOLD.get(how), source, self._maps.get(k))
+            for k, (how, source, _) in self.aggregations.items()
         ]
         self._held_keys: list | None = None
 
@@ -283,8 +295,18 @@ class MultiRateHold(Transform):
             fn = self._maps.get(out_key)
             value = values[source] if fn is None else fn(values[source])
             if include_start:
-                value = _FOLD[how](start[source] if fn is None else fn(start[source]), value)
+                first = start[source] if fn is None else fn(start[source])
+                if isinstance(value, torch.Tensor):
+                    value = _FOLD[how](first, value)
+                else:  # an inner step measured in floats: the start (a one-element tensor) as a float
+                    value = _SCALAR_FOLD[how](first.item(), value)
             acc[out_key] = value
+
+    def _as_tensors(self, acc: dict, like) -> None:
+        """Accumulators folded on floats (a fast path's inner steps) as tensors shaped like their sources in ``like``."""
+        for out_key, value in acc.items():
+            if not isinstance(value, torch.Tensor):
+                acc[out_key] = torch.full_like(like.get(self.aggregations[out_key][1]), value)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         pending = self.__dict__.pop("_pending", None)
@@ -292,6 +314,7 @@ class MultiRateHold(Transform):
         done = {k: next_tensordict.get(k) for k in done_keys}
         if pending is not None:  # the fast path: fold the last inner step, put the input back
             start, acc, changed = pending
+            self._as_tensors(acc, next_tensordict)
             self._fold(acc, next_tensordict)
             for k in changed:
                 if k in start:
@@ -312,9 +335,11 @@ class MultiRateHold(Transform):
         return next_tensordict
 
     def _fold(self, acc: dict, values) -> None:
-        for out_key, fold, source, fn in self._folds:
+        for out_key, fold, scalar_fold, source, fn in self._folds:
             value = values[source] if fn is None else fn(values[source])
-            acc[out_key] = value if fold is None else fold(acc[out_key], value)
+            if fold is not None:
+                value = (fold if isinstance(value, torch.Tensor) else scalar_fold)(acc[out_key], value)
+            acc[out_key] = value
 
     @staticmethod
     def _fold_done(done: dict, values) -> None:

@@ -86,16 +86,6 @@ def test_ray_collector_leaves_a_callers_ray_running() -> None:
         ray.shutdown()
 
 
-@needs_ray
-def test_train_end_to_end_with_ray_collector(tmp_path: Path) -> None:
-    run_dir = tmp_path / "run"
-    proc = _run("psvrl.train", *TINY, "collector=ray", "collector.num_workers=2", f"hydra.run.dir={run_dir}")
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    result = json.loads((run_dir / "eval.json").read_text())
-    assert set(result["h1"]) == {"mse", "iae", "vc"} and result["frames"] == 512
-    assert "kind: ray" in (run_dir / "config.yaml").read_text()
-
-
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -139,9 +129,16 @@ def test_train_attaches_to_a_running_cluster_and_leaves_it_up(tmp_path: Path) ->
         # psvrl only detached: the cluster it did not start is still there
         assert head.poll() is None
         assert _ray_cli("status", f"--address={address}").returncode == 0
-        # and a later local start (ray_address "") must not attach to this cluster
-        assert _run("psvrl.train", *TINY, "collector=ray", "collector.num_workers=2", "collector.total_frames=128",
-                    f"hydra.run.dir={tmp_path / 'local'}").returncode == 0  # fmt: skip
+        # and a later local start (ray_address "") must not attach to this cluster: the local
+        # path end to end (its own Ray, started and shut down by psvrl.train)
+        local = tmp_path / "local"
+        proc = _run("psvrl.train", *TINY, "collector=ray", "collector.num_workers=2", "collector.total_frames=128",
+                    f"hydra.run.dir={local}")  # fmt: skip
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        result = json.loads((local / "eval.json").read_text())
+        assert set(result["h1"]) == {"mse", "iae", "vc"} and result["frames"] == 128
+        assert "kind: ray" in (local / "config.yaml").read_text()
+        assert head.poll() is None  # the cluster it did not start is still up
     finally:
         head.terminate()
         try:
