@@ -97,7 +97,10 @@ class AlgoConfig:
     max_grad_norm: float = 1.0
     normalize_advantage: bool = True
     anneal_lr: bool = False
-    num_minibatches: int = 1  # gradient steps per collected batch (1 = plain A2C)
+    num_minibatches: int = 1  # minibatches per pass over a collected batch (1 = plain A2C)
+    objective: str = "a2c"  # a2c (eq 3.7) | ppo (TorchRL's ClipPPOLoss in its place; conf/algo/ppo.yaml)
+    clip_epsilon: float = 0.2  # ppo: the probability ratio clipped to 1 +- this
+    epochs: int = 1  # passes over each collected batch (1 = plain A2C)
     reward_scale: float = 0.05  # rewards are multiplied by this before returns are estimated
     critic_warmup_batches: int = 0  # batches that train only the critic before the actor moves
     bc_expert: str = ""  # "" (none) | pi | mpc (default options): clone this controller into the actor before A2C

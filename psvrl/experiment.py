@@ -56,6 +56,9 @@ CSV_FIELDS = [
 ]  # fmt: skip
 # the loss columns; a task with several agent groups logs them per group as "<group>/<name>"
 LOSS_FIELDS = ["loss_objective", "loss_critic", "loss_entropy", "entropy", "loss_bc", "bc_weight"]
+# algo.objective=ppo's further columns (ClipPPOLoss): the share of frames whose ratio was clipped,
+# and the approximate KL divergence from the policy that collected the batch
+PPO_FIELDS = ["clip_fraction", "kl_approx"]
 # a constrained group's columns per cost ("<column>/<cost>"), from its term's outputs
 CONSTRAINT_FIELDS = {"lambda": "lambda", "cost": "episode_cost", "budget": "budget"}
 
@@ -583,6 +586,7 @@ class Experiment:
             group_losses[learner.group.name], stale = learner.optimise(
                 batch, policy_version=self.weight_updates, frames=self.frames, lr=lr,
                 minibatches=int(cfg.algo.num_minibatches), max_norm=float(cfg.algo.max_grad_norm), critic_only=warmup,
+                epochs=int(cfg_value(cfg.algo, "epochs", 1)),
             )  # fmt: skip
         self._count_stale(n, stale)  # the same for every group: one policy version
         self.collector.update_policy_weights_()
@@ -594,9 +598,10 @@ class Experiment:
         the task's ``train_stats``, then the constrained terms' columns (:meth:`_constraint_fields`)."""
         stats = [name for name, _ in self.task_spec.train_stats]
         constrained = [f for learner in self.trained for f in self._constraint_fields(learner)]
+        ppo = PPO_FIELDS if cfg_value(self.cfg.algo, "objective", "a2c") == "ppo" else []
         if len(self.trained) <= 1:
-            return CSV_FIELDS + stats + constrained
-        groups = [f"{learner.group.name}/{k}" for learner in self.trained for k in LOSS_FIELDS]
+            return CSV_FIELDS + stats + constrained + ppo
+        groups = [f"{learner.group.name}/{k}" for learner in self.trained for k in (*LOSS_FIELDS, *ppo)]
         return CSV_FIELDS + groups + stats + constrained
 
     def _constraint_fields(self, learner: GroupLearner) -> list[str]:
@@ -615,7 +620,7 @@ class Experiment:
         logged = {}
         for name, losses in group_losses.items():
             prefix = "" if single else f"{name}/"
-            for k in LOSS_FIELDS:
+            for k in (*LOSS_FIELDS, *PPO_FIELDS):
                 if k in losses.keys():
                     logged[prefix + k] = float(losses[k].detach())
             term = self.learners[name].constraint

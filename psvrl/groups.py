@@ -288,26 +288,29 @@ class GroupLearner:
         minibatches: int,
         max_norm: float,
         critic_only: bool,
+        epochs: int = 1,
     ) -> tuple[TensorDictBase, dict[str, float]]:
-        """One update of this group on ``batch``: returns its last minibatch's losses and the
-        batch's staleness statistics. ``lr``: the annealed learning rate (None: unchanged)."""
+        """One update of this group on ``batch``: ``epochs`` passes of ``minibatches`` gradient
+        steps (the advantage estimated once, before them); returns its last minibatch's losses
+        and the batch's staleness statistics. ``lr``: the annealed learning rate (None: unchanged)."""
         if lr is not None:
             for group in self.optimizer.param_groups:
                 group["lr"] = lr
         self.objective.set_progress(frames)
         stale = self.objective.estimate(batch, policy_version=policy_version)
         flat = batch.reshape(-1)
-        order = torch.randperm(flat.numel()) if minibatches > 1 else torch.arange(flat.numel())
         param_groups = self.objective.parameter_groups()
         losses = None
-        for chunk in order.chunk(minibatches):
-            losses = self.objective(flat[chunk])
-            loss = self.objective.total(losses, critic_only=critic_only)
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            for params in param_groups.values():
-                torch.nn.utils.clip_grad_norm_(params, max_norm)
-            self.optimizer.step()
+        for _ in range(epochs):
+            order = torch.randperm(flat.numel()) if minibatches > 1 else torch.arange(flat.numel())
+            for chunk in order.chunk(minibatches):
+                losses = self.objective(flat[chunk])
+                loss = self.objective.total(losses, critic_only=critic_only)
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                for params in param_groups.values():
+                    torch.nn.utils.clip_grad_norm_(params, max_norm)
+                self.optimizer.step()
         return losses, stale
 
     def state(self) -> dict[str, Any]:

@@ -97,7 +97,7 @@ CASES = [
     ),
     _case("train-lr-not-a-number", "psvrl.train", f"algo.lr=abc {T}", 1, "algo.lr", "abc"),
     _case("train-unknown-key", "psvrl.train", f"algo.foo=1 {T}", 1, "foo"),
-    _case("train-unknown-algo", "psvrl.train", f"algo=ppo {T}", 1, "algo/ppo", "a2c"),
+    _case("train-unknown-algo", "psvrl.train", f"algo=sac {T}", 1, "algo/sac", "a2c"),
     _case("train-schema-as-task", "psvrl.train", f"task=qt_schema {T}", 1, "task/qt_schema", "qt_servo"),
     _case("train-unknown-task", "psvrl.train", f"task=cstr {T}", 1, "task/cstr"),
     _case("train-plant-out-of-range", "psvrl.train", f"task.plant.gamma1=2 {T}", 2, "gamma1"),

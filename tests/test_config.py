@@ -71,6 +71,6 @@ def test_bad_overrides_are_rejected(override: str, error: type[Exception]) -> No
 def test_unknown_group_option_names_the_options() -> None:
     with (
         initialize_config_dir(config_dir=str(CONF), version_base="1.3"),
-        pytest.raises(ConfigCompositionException, match="algo/ppo"),
+        pytest.raises(ConfigCompositionException, match="algo/sac"),
     ):
-        compose(config_name="config", overrides=["algo=ppo"])
+        compose(config_name="config", overrides=["algo=sac"])

@@ -1,8 +1,13 @@
-"""The A2C objective on TorchRL's :class:`~torchrl.objectives.A2CLoss`.
+"""The A2C objective on TorchRL's :class:`~torchrl.objectives.A2CLoss`, or PPO's clipped surrogate.
 
 eq 3.6 (critic regression on returns), eq 3.7 (policy gradient weighted by the advantage)
 and the entropy bonus of eq 4.27. Returns come from a TorchRL value estimator: GAE,
-TD(lambda) or one-step TD. Further terms (behavioural cloning of chapter 4 comes next) are
+TD(lambda) or one-step TD. ``algo.objective=ppo`` (``algo=ppo``) puts TorchRL's
+:class:`~torchrl.objectives.ClipPPOLoss` in eq 3.7's place (Schulman et al. 2017: the
+probability ratio to the policy that collected the batch clipped to ``1 ± algo.clip_epsilon``,
+a trust region for a policy that starts near an optimum), over ``algo.epochs`` passes of
+``algo.num_minibatches`` minibatches per batch; the rest of the pipeline (the advantage
+estimate and its normalisation, the further terms, groups, collectors, resume) is shared. Further terms (behavioural cloning of chapter 4 comes next) are
 separate loss modules registered in :data:`LOSS_TERMS`, each returning its own ``loss_*``
 keys; the trainer sums every key that starts with ``loss_``.
 
@@ -24,14 +29,23 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
-from torchrl.objectives import A2CLoss, LossModule, ValueEstimators
+from torchrl.objectives import A2CLoss, ClipPPOLoss, LossModule, ValueEstimators
 
 from psvrl.config import cfg_value
 
-__all__ = ["LOSS_TERMS", "Objective", "make_a2c_loss", "make_objective", "make_optimizer", "register_loss_term"]
+__all__ = [
+    "LOSS_TERMS",
+    "OBJECTIVES",
+    "Objective",
+    "make_a2c_loss",
+    "make_objective",
+    "make_optimizer",
+    "register_loss_term",
+]
 
 ESTIMATORS = {"gae": ValueEstimators.GAE, "td_lambda": ValueEstimators.TDLambda, "td0": ValueEstimators.TD0}
 STALE_CORRECTIONS = ("none", "truncated_is")
+OBJECTIVES = ("a2c", "ppo")  # algo.objective: the policy-gradient term
 
 
 def apply_keys(term: LossModule, keys: dict | None) -> LossModule:
@@ -56,6 +70,8 @@ _ALGO_RANGES = (
     ("critic_warmup_batches", lambda x: x >= 0 and x == int(x), "an integer >= 0"),
     ("bc_envs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
     ("bc_epochs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
+    ("epochs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
+    ("clip_epsilon", lambda x: 0 < x < 1, "in (0, 1)"),
 )
 
 
@@ -69,9 +85,15 @@ def check_algo_numbers(algo: Any) -> None:
             raise ValueError(f"algo.{name}={value!r} is not allowed; allowed: {allowed}")
 
 
-def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | None = None) -> A2CLoss:
-    """A2CLoss with entropy bonus and the configured value estimator (``keys``: its ``set_keys``)."""
+def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | None = None) -> A2CLoss | ClipPPOLoss:
+    """The policy-gradient term of ``algo.objective``: A2CLoss (``a2c``) or ClipPPOLoss (``ppo``,
+    clipped at ``algo.clip_epsilon``), with entropy bonus and the configured value estimator
+    (``keys``: its ``set_keys``). The advantage is normalised by :meth:`Objective.estimate`,
+    not by the loss, for both."""
     check_algo_numbers(algo)
+    objective = cfg_value(algo, "objective", "a2c")
+    if objective not in OBJECTIVES:
+        raise ValueError(f"algo.objective={objective!r}; allowed: {list(OBJECTIVES)}")
     if cfg_value(algo, "loss_critic_type") not in ("l2", "smooth_l1", "l1"):
         raise ValueError(f"algo.loss_critic_type={cfg_value(algo, 'loss_critic_type')!r}; allowed: l2, smooth_l1, l1")
     estimator = cfg_value(algo, "estimator")
@@ -80,14 +102,20 @@ def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | N
     gamma = float(cfg_value(algo, "gamma"))
     if not 0.0 < gamma <= 1.0:
         raise ValueError(f"algo.gamma={gamma!r} must lie in (0, 1]")
-    loss = A2CLoss(
-        actor_network=actor,
-        critic_network=critic,
-        entropy_bonus=float(cfg_value(algo, "entropy_coeff")) > 0,
-        entropy_coeff=float(cfg_value(algo, "entropy_coeff")),
-        critic_coeff=float(cfg_value(algo, "critic_coeff")),
-        loss_critic_type=cfg_value(algo, "loss_critic_type"),
-    )
+    common = {
+        "actor_network": actor,
+        "critic_network": critic,
+        "entropy_bonus": float(cfg_value(algo, "entropy_coeff")) > 0,
+        "entropy_coeff": float(cfg_value(algo, "entropy_coeff")),
+        "critic_coeff": float(cfg_value(algo, "critic_coeff")),
+        "loss_critic_type": cfg_value(algo, "loss_critic_type"),
+    }
+    if objective == "ppo":
+        loss = ClipPPOLoss(
+            **common, clip_epsilon=float(cfg_value(algo, "clip_epsilon", 0.2)), normalize_advantage=False
+        )
+    else:
+        loss = A2CLoss(**common)
     apply_keys(loss, keys)  # before the value estimator, which takes them from the loss
     hyper: dict[str, float] = {"gamma": gamma}
     if estimator in ("gae", "td_lambda"):
@@ -115,7 +143,8 @@ register_loss_term("a2c", make_a2c_loss)
 
 
 class Objective(nn.Module):
-    """The sum of registered loss terms, A2C first.
+    """The sum of registered loss terms, the policy-gradient term first (``"a2c"``: A2C's, or
+    PPO's clipped surrogate with ``algo.objective=ppo``).
 
     ``estimate(batch)`` writes ``advantage`` and ``value_target`` once per batch (with the
     advantage normalised if asked); ``forward(batch)`` returns a TensorDict with every term's
@@ -146,7 +175,8 @@ class Objective(nn.Module):
         self.rho_max = float(rho_max)
 
     @property
-    def a2c(self) -> A2CLoss:
+    def a2c(self) -> A2CLoss | ClipPPOLoss:
+        """The policy-gradient term (A2C's or PPO's): its keys, actor, critic and value estimator."""
         return self.terms["a2c"]
 
     @torch.no_grad()
