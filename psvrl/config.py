@@ -65,6 +65,15 @@ class BCTermConfig:
 
 
 @dataclass
+class AnchorTermConfig:
+    """The KL anchor ``loss_anchor`` to the starting policy (``algo.terms=[anchor]``; psvrl.objectives.anchor)."""
+
+    weight: float = 1.0  # the weight at frame 0
+    schedule: str = "constant"  # constant | linear (to 0 at decay_frames)
+    decay_frames: int = 0  # frames of the linear decay
+
+
+@dataclass
 class ConstraintTermConfig:
     """The constrained term ``loss_constraint`` (``algo.terms=[constraint]``; psvrl.objectives.lagrangian):
     a cost critic and one Lagrange multiplier per cost, updated once per batch by the PID rule
@@ -112,8 +121,9 @@ class AlgoConfig:
     is_rho_max: float = 1.0
     terms: list[str] = field(
         default_factory=list
-    )  # loss terms beside a2c (psvrl.objectives.LOSS_TERMS): bc, constraint
+    )  # loss terms beside a2c (psvrl.objectives.LOSS_TERMS): bc, anchor, constraint
     bc: BCTermConfig = field(default_factory=BCTermConfig)
+    anchor: AnchorTermConfig = field(default_factory=AnchorTermConfig)
     constraint: ConstraintTermConfig = field(default_factory=ConstraintTermConfig)
     # agent groups that learn (psvrl.groups); the others act frozen or by their controller.
     # Empty: every group with an actor

@@ -59,6 +59,8 @@ LOSS_FIELDS = ["loss_objective", "loss_critic", "loss_entropy", "entropy", "loss
 # algo.objective=ppo's further columns (ClipPPOLoss): the share of frames whose ratio was clipped,
 # and the approximate KL divergence from the policy that collected the batch
 PPO_FIELDS = ["clip_fraction", "kl_approx"]
+# algo.terms=[anchor]'s columns (psvrl.objectives.anchor)
+ANCHOR_FIELDS = ["loss_anchor", "anchor_weight", "anchor_kl"]
 # a constrained group's columns per cost ("<column>/<cost>"), from its term's outputs
 CONSTRAINT_FIELDS = {"lambda": "lambda", "cost": "episode_cost", "budget": "budget"}
 
@@ -393,6 +395,7 @@ class Experiment:
             if learner.optimizer is not None:
                 learner.optimizer.load_state_dict(entries[name]["optimizer"])
             learner.load_constraint(entries[name], where=f"resume from {state['path']!r}")
+            learner.load_anchor(entries[name])
         self.frames, self.batches, self.episodes = int(state["frames"]), int(state["batches"]), int(state["episodes"])
         self.best_return = float(state["best_return"])
         self.best_over = float(state.get("best_over", -math.inf if math.isinf(self.best_return) else 0.0))
@@ -598,10 +601,12 @@ class Experiment:
         the task's ``train_stats``, then the constrained terms' columns (:meth:`_constraint_fields`)."""
         stats = [name for name, _ in self.task_spec.train_stats]
         constrained = [f for learner in self.trained for f in self._constraint_fields(learner)]
-        ppo = PPO_FIELDS if cfg_value(self.cfg.algo, "objective", "a2c") == "ppo" else []
+        extra = PPO_FIELDS if cfg_value(self.cfg.algo, "objective", "a2c") == "ppo" else []
+        if "anchor" in list(cfg_value(self.cfg.algo, "terms", []) or []):
+            extra = extra + ANCHOR_FIELDS
         if len(self.trained) <= 1:
-            return CSV_FIELDS + stats + constrained + ppo
-        groups = [f"{learner.group.name}/{k}" for learner in self.trained for k in (*LOSS_FIELDS, *ppo)]
+            return CSV_FIELDS + stats + constrained + extra
+        groups = [f"{learner.group.name}/{k}" for learner in self.trained for k in (*LOSS_FIELDS, *extra)]
         return CSV_FIELDS + groups + stats + constrained
 
     def _constraint_fields(self, learner: GroupLearner) -> list[str]:
@@ -620,7 +625,7 @@ class Experiment:
         logged = {}
         for name, losses in group_losses.items():
             prefix = "" if single else f"{name}/"
-            for k in (*LOSS_FIELDS, *PPO_FIELDS):
+            for k in (*LOSS_FIELDS, *PPO_FIELDS, *ANCHOR_FIELDS):
                 if k in losses.keys():
                     logged[prefix + k] = float(losses[k].detach())
             term = self.learners[name].constraint

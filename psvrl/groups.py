@@ -322,6 +322,9 @@ class GroupLearner:
         }
         if self.optimizer is not None:
             entry["optimizer"] = self.optimizer.state_dict()
+        anchor = self.anchor
+        if anchor is not None and anchor.state_dict_anchor() is not None:  # the frozen starting policy
+            entry["anchor"] = anchor.state_dict_anchor()
         constraint = self.constraint
         if constraint is not None:  # its cost critic and multipliers (resume=, psvrl.objectives.lagrangian)
             entry["constraint"] = {
@@ -337,6 +340,20 @@ class GroupLearner:
         if self.objective is None or "constraint" not in self.objective.terms:
             return None
         return self.objective.terms["constraint"]
+
+    @property
+    def anchor(self) -> Any:
+        """The group's KL anchor to its starting policy (``algo.terms=[anchor]``), or None."""
+        if self.objective is None or "anchor" not in self.objective.terms:
+            return None
+        return self.objective.terms["anchor"]
+
+    def load_anchor(self, entry: dict) -> None:
+        """Restore the anchor's frozen starting policy from a checkpoint entry (``groups.<name>``);
+        an entry without one (its run had not updated yet) leaves the anchor to take the actor."""
+        anchor = self.anchor
+        if anchor is not None and entry.get("anchor") is not None:
+            anchor.load_anchor(entry["anchor"])
 
     def load_constraint(self, entry: dict, where: str) -> None:
         """Restore the constrained term's state from a checkpoint entry (``groups.<name>``)."""

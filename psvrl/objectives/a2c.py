@@ -127,6 +127,28 @@ def make_a2c_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | N
     return loss
 
 
+class ScheduledWeight:
+    """A loss term's weight: ``weight``, constant or falling linearly to 0 at ``decay_frames``
+    (``schedule="linear"``), by the frames :meth:`set_progress` was told; and no value estimator.
+    Mixed in before :class:`~torchrl.objectives.LossModule` by the ``bc`` and ``anchor`` terms."""
+
+    weight: float
+    schedule: str
+    decay_frames: int
+    frames: int = 0
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator
+
+    def set_progress(self, frames: int) -> None:
+        self.frames = int(frames)
+
+    def current_weight(self) -> float:
+        if self.schedule == "linear":
+            return self.weight * max(0.0, 1.0 - self.frames / self.decay_frames)
+        return self.weight
+
+
 # name -> factory(algo_cfg, actor, critic, keys=None) -> LossModule; one entry per loss term.
 # ``keys``: TorchRL ``_AcceptedKeys`` names -> the agent group's nested keys (apply_keys).
 LOSS_TERMS: dict[str, Callable[..., LossModule]] = {}

@@ -28,7 +28,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 
 from psvrl.config import cfg_value
-from psvrl.objectives.a2c import apply_keys, register_loss_term
+from psvrl.objectives.a2c import ScheduledWeight, apply_keys, register_loss_term
 
 __all__ = ["BC_LOSSES", "BC_SCHEDULES", "BehaviourCloningLoss", "expert_key", "make_bc_loss", "pretrain_actor"]
 
@@ -39,7 +39,7 @@ BC_SCHEDULES = ("constant", "linear")
 _BOUND_MARGIN = 1e-4
 
 
-class BehaviourCloningLoss(LossModule):
+class BehaviourCloningLoss(ScheduledWeight, LossModule):
     """``loss_bc``: the weighted negative log-likelihood (or MSE) of an expert's action.
 
     Args:
@@ -86,17 +86,6 @@ class BehaviourCloningLoss(LossModule):
         self.actor = actor  # the A2C term's actor: its parameters are the same objects
         self.weight, self.schedule, self.decay_frames, self.loss = float(weight), schedule, int(decay_frames), loss
         self.frames = 0
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass  # no value estimator
-
-    def set_progress(self, frames: int) -> None:
-        self.frames = int(frames)
-
-    def current_weight(self) -> float:
-        if self.schedule == "linear":
-            return self.weight * max(0.0, 1.0 - self.frames / self.decay_frames)
-        return self.weight
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         key = self.tensor_keys.expert_action
