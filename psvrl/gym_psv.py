@@ -25,7 +25,7 @@ from gymnasium.vector import AutoresetMode
 from torchrl.envs import CatTensors, ObservationNorm, StepCounter
 
 from psvrl.controllers.psv_pi import PSVDensityLoop, PSVInterfaceExpert, interface_move
-from psvrl.envs.plants.psv_scalar import minute, scalar_coefficients
+from psvrl.envs.plants.psv_scalar import minute
 from psvrl.envs.psv import GENERATED_ORES
 from psvrl.envs.psv_factory import make_psv_env
 from psvrl.envs.transforms import ActionPenalty, CoercedAction, ControllerInLoop, IncrementalAction
@@ -174,7 +174,7 @@ class _PSVOneCopy(_PSVCopies):
         if not self.fast:
             return
         env, base = self.env, self.base
-        self.coeffs = scalar_coefficients(base._coeffs)
+        self.coeffs = base._scalar_coeffs  # the plant env's own float step constants (batch size (): scalar)
         self.minutes, self.substeps, self.plant_dt = base.steps_per_hour, base.substeps, base.plant_dt
         self.ore_flow, self.flood_flow = base._ore_flow, base._flood_flow
         self.feed = base.plant.ore_flow + base.plant.flood_flow  # FeedCut: PSVPlantEnv.least_feed without a profile
@@ -197,13 +197,6 @@ class _PSVOneCopy(_PSVCopies):
         self.penalty = 0.0 if penalty is None else penalty.weight
         coerce = find_transform(env, CoercedAction)
         assert coerce is None or coerce.steps == 0, "an evaluation env is never coerced"
-        c = base._coeffs
-        self.level_map = (
-            float(c.area),
-            float(c.thesis_level_nominal),
-            float(c.froth_thickness),
-            float(c.thesis_level_per_metre),
-        )
         self.values: dict = {}
 
     @staticmethod
@@ -233,10 +226,6 @@ class _PSVOneCopy(_PSVCopies):
         self.clock = int(td["clock", "plant_step"])
         self.schedule = self.base.schedule.tolist()
         self.values = v
-
-    def _level(self, froth_volume: float) -> float:
-        area, nominal, thickness, per_metre = self.level_map
-        return nominal + (froth_volume / area - thickness) * per_metre  # eq 4.28, thesis scale
 
     def advance(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if not self.fast:
@@ -270,7 +259,7 @@ class _PSVOneCopy(_PSVCopies):
             )
             clock[0] += 1
         self.state, self.clock = state, self.clock + self.minutes
-        level = self._level(state[0])
+        level = base._scalar_level(state[0])  # eq 4.28, thesis scale
         tailings = c.rho_water + sum(x * e for x, e in zip(state[4], c.species_excess))  # eq 4.6
         reward = -abs(level - setpoint_before) - self.penalty * abs(action)  # eq 4.37
         time_step = self.clock // self.minutes
