@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH_SPEC)"
-	$(PY) -m pip install -q -e ".[dev,ray,sb3,mpc]"
+	$(PY) -m pip install -q -e ".[dev,ray,sb3,mpc,export]"
 	rm -f $(VENV)/.psvrl-installed-*
 	touch $@
 
