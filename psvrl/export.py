@@ -53,7 +53,6 @@ from psvrl.checkpoint import checkpoint_groups
 from psvrl.cli import refusing
 from psvrl.controllers.psv_pi import PSVInterfaceExpert
 from psvrl.envs.hierarchy import HierarchicalEnv
-from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.transforms import (
     CoercedAction,
     ControllerInLoop,
@@ -93,8 +92,10 @@ UNITS = {
     "supervisor.ore_sample": "mass fraction of bitumen in the ore",
     "supervisor.setpoint": "m (thesis level)",
     "supervisor.interface": "m (thesis level)",
-    "measurement.concentration": "mol/L",
-    "setpoint.concentration": "mol/L",
+    "plant.c_a": "mol/L",
+    "setpoint.c_a": "mol/L",
+    "plant.T": "K",
+    "plant.tc": "K",
 }
 
 
@@ -272,11 +273,8 @@ def trace_action(env: Any, action_key: Any) -> dict:
                 entry["gate"] = {"measured": key_name(t.measured_key), "limit": key_name(t.limit_key), "rest": t.rest}
             return entry
     base = env.base_env
-    if isinstance(base, QuadrupleTankEnv) and name == "action":
-        p = base.params
-        return {"op": "increment", "action": "action", "held": "plant.v", "command": "plant.v",
-                "action_low": [-base.dv_max] * 2, "action_high": [base.dv_max] * 2, "scale": [1.0, 1.0],
-                "low": _floats(p["v_min"].expand(2)), "high": _floats(p["v_max"].expand(2))}  # fmt: skip
+    if hasattr(base, "command_map") and name == "action":  # a plant env that moves its own actuator
+        return base.command_map()
     if isinstance(base, HierarchicalEnv) and name == key_name(base.command.action_key):
         c = base.command
         held = "supervisor.setpoint"

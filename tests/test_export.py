@@ -82,13 +82,13 @@ def _env_and_actor(directory: Path, num_envs: int, setpoints: str | None = None,
 @pytest.mark.parametrize(
     ("name", "num_envs", "setpoints", "changes"),
     [
-        ("qt_servo", 8, "random", {}),
-        ("qt_servo_scheduled_pi", 8, "random", {}),
-        ("psv_interface", 64, "random", {}),
+        ("qt_servo", 64, "random", {}),
+        ("qt_servo_scheduled_pi", 64, "random", {}),
+        ("psv_interface", 256, "random", {}),
         # the sanding agent was trained on constant ore, where the density hardly moves: hourly ore
         # noise (the interface agent's) makes it act
-        ("psv_sanding", 64, "random", {"ore": "noise"}),
-        ("psv_hierarchy", 64, None, {}),
+        ("psv_sanding", 256, "random", {"ore": "noise"}),
+        ("psv_hierarchy", 256, None, {}),
     ],
 )
 def test_onnx_actions_equal_torch_on_evaluation_observations(exported, name, num_envs, setpoints, changes):
@@ -299,3 +299,13 @@ def test_export_refuses_an_existing_export_and_unknown_options(exported, tmp_pat
     assert "out=DIR is required" in _refused(capsys, "pretrained")
     assert "the path of a checkpoint file" in _refused(capsys, str(tmp_path / "missing.pt"), f"out={tmp_path / 'z'}")
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_export_of_a_task_beyond_the_thesis(tiny_cstr_run, tmp_path):
+    """Any task's checkpoint exports: the CSTR example's (its coolant move map from the env's
+    ``command_map``); the export's own replay checks its card against the TorchRL env."""
+    out = export(str(tiny_cstr_run / "best.pt"), {"out": str(tmp_path / "cstr"), "metrics": "false"}, [])
+    card = reference.load_card(out)
+    (action,) = card["action"]
+    assert action["command"] == "plant.tc" and action["action_high"] == [1.0]
+    assert {i["name"] for i in card["inputs"]} >= {"plant.c_a", "setpoint.c_a", "plant.tc"}

@@ -407,5 +407,14 @@ class QuadrupleTankEnv(EnvBase):
             device=self.device,
         )
 
+    def command_map(self) -> dict:
+        """How the action becomes the pump command, for a controller outside psvrl (a
+        :mod:`psvrl.export` card's ``increment``): ``v <- clip(v + clip(a, -dv_max, dv_max), v_min, v_max)``
+        (eqs 3.14-3.15 and the pump range; one copy's parameters)."""
+        v_min, v_max = (self.params[name].reshape(-1)[0].item() for name in ("v_min", "v_max"))
+        return {"op": "increment", "action": "action", "held": "plant.v", "command": "plant.v",
+                "action_low": [-self.dv_max] * 2, "action_high": [self.dv_max] * 2, "scale": [1.0, 1.0],
+                "low": [v_min] * 2, "high": [v_max] * 2}  # fmt: skip
+
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))

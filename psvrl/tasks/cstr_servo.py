@@ -260,6 +260,13 @@ class CSTREnv(EnvBase):
             batch_size=self.batch_size,
         )
 
+    def command_map(self) -> dict:
+        """How the action becomes the coolant command, for a controller outside psvrl (a
+        :mod:`psvrl.export` card's ``increment``): ``T_c <- clip(T_c + clip(a, -dtc_max, dtc_max), Tc_min, Tc_max)``."""
+        return {"op": "increment", "action": "action", "held": "plant.tc", "command": "plant.tc",
+                "action_low": [-self.dtc_max], "action_high": [self.dtc_max], "scale": [1.0],
+                "low": [float(self.plant.Tc_min)], "high": [float(self.plant.Tc_max)]}  # fmt: skip
+
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
 
