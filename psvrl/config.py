@@ -112,6 +112,9 @@ class AlgoConfig:
     epochs: int = 1  # passes over each collected batch (1 = plain A2C)
     reward_scale: float = 0.05  # rewards are multiplied by this before returns are estimated
     critic_warmup_batches: int = 0  # batches that train only the critic before the actor moves
+    # the same warm-up in frames (null: by batches): every batch that starts before this many
+    # frames trains only the critic, whatever the batch size (ceil(frames / frames_per_batch) batches)
+    critic_warmup_frames: int | None = None
     bc_expert: str = ""  # "" (none) | pi | mpc (default options): clone this controller into the actor before A2C
     bc_envs: int = 32  # expert rollouts for cloning, one 1800-step episode each
     bc_epochs: int = 10

@@ -90,6 +90,17 @@ def make_task_env(task: dict, role: str = "evaluate", **kwargs):
     return make(task, **kwargs)
 
 
+def critic_warmup(algo: Any, batch: int, frames_before: int) -> bool:
+    """Whether batch number ``batch`` (1-based), collected after ``frames_before`` frames, trains
+    only the critic: ``algo.critic_warmup_frames`` where it is set (the batches that start before
+    that many frames, so the warm-up is the same length whatever the batch size), else the first
+    ``algo.critic_warmup_batches`` batches."""
+    frames = cfg_value(algo, "critic_warmup_frames", None)
+    if frames is not None:  # set, it replaces the count of batches (each algo preset sets one)
+        return frames_before < int(frames)
+    return batch <= int(cfg_value(algo, "critic_warmup_batches", 0))
+
+
 class Experiment:
     """A2C training of one task, configured by a resolved ``TrainConfig``.
 
@@ -583,7 +594,7 @@ class Experiment:
         self.batches += 1
         total = int(cfg.collector.total_frames)
         lr = float(cfg.algo.lr) * max(0.0, 1.0 - self.frames / total) if cfg.algo.anneal_lr else None
-        warmup = self.batches <= int(cfg.algo.critic_warmup_batches)
+        warmup = critic_warmup(cfg.algo, self.batches, self.frames - n)
         group_losses = {}
         for learner in self.trained:
             group_losses[learner.group.name], stale = learner.optimise(

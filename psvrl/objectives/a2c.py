@@ -68,6 +68,7 @@ _ALGO_RANGES = (
     ("is_rho_max", lambda x: 0 < x <= math.inf, "> 0"),
     ("num_minibatches", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
     ("critic_warmup_batches", lambda x: x >= 0 and x == int(x), "an integer >= 0"),
+    ("critic_warmup_frames", lambda x: x >= 0 and x == int(x), "an integer >= 0 (or null: the warm-up by batches)"),
     ("bc_envs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
     ("bc_epochs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),
     ("epochs", lambda x: x >= 1 and x == int(x), "an integer >= 1"),

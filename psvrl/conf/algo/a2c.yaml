@@ -19,6 +19,7 @@ anneal_lr: true
 num_minibatches: 1
 reward_scale: 0.02
 critic_warmup_batches: 25
+critic_warmup_frames: null  # the warm-up in frames instead (set, it replaces critic_warmup_batches)
 bc_expert: ""         # pi: clone the tuned PI into the actor first (model=tanh; the scheduled-PI head starts as the PI)
 bc_envs: 64
 bc_epochs: 30
