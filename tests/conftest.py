@@ -129,6 +129,19 @@ def tiny_recorded_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _train_run(TINY_RECORDED_RUN, tmp_path_factory.mktemp("recorded_run"))
 
 
+# An in-process CSTR Experiment of 128-frame batches (the frames are the caller's): no validation,
+# no checkpoints, no progress bar
+CSTR_EXPERIMENT = [
+    "task=cstr_servo",
+    "collector.envs_per_worker=4",
+    "collector.frames_per_batch=128",
+    "task.episode_steps=32",
+    "eval_every=0",
+    "checkpoint.every=0",
+    "progress=false",
+]
+
+
 # A tiny CSTR training run (32-step episodes): a run directory of a task other than the
 # quadruple tank, for the commands that read a run's task from its checkpoint (report, compare).
 TINY_CSTR_RUN = [

@@ -34,6 +34,7 @@ def test_a_run_warms_its_critic_up_for_the_frames_given(tmp_path: Path, monkeypa
     from psvrl.config import register_configs
     from psvrl.experiment import Experiment
     from psvrl.groups import GroupLearner
+    from tests.conftest import CSTR_EXPERIMENT
 
     seen: list[bool] = []
     optimise = GroupLearner.optimise
@@ -45,17 +46,7 @@ def test_a_run_warms_its_critic_up_for_the_frames_given(tmp_path: Path, monkeypa
     monkeypatch.setattr(GroupLearner, "optimise", recording)
     register_configs()
     conf = Path(__file__).resolve().parents[1] / "psvrl" / "conf"
-    overrides = [
-        "task=cstr_servo",
-        "collector.total_frames=512",
-        "collector.envs_per_worker=4",
-        "collector.frames_per_batch=128",
-        "task.episode_steps=32",
-        "eval_every=0",
-        "checkpoint.every=0",
-        "progress=false",
-        "algo.critic_warmup_frames=200",
-    ]
+    overrides = [*CSTR_EXPERIMENT, "collector.total_frames=512", "algo.critic_warmup_frames=200"]
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
         bad = compose(config_name="config", overrides=[*overrides, "algo.critic_warmup_frames=-1"])

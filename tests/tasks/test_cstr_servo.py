@@ -108,21 +108,11 @@ def test_a_tiny_training_run_goes_through_the_experiment(model, tmp_path):
 
     from psvrl.config import register_configs
     from psvrl.experiment import Experiment
+    from tests.conftest import CSTR_EXPERIMENT
 
     register_configs()
     conf = Path(__file__).resolve().parents[2] / "psvrl" / "conf"
-    overrides = [
-        "task=cstr_servo",
-        f"model={model}",
-        "collector.total_frames=384",
-        "collector.envs_per_worker=4",
-        "collector.frames_per_batch=128",
-        "task.episode_steps=32",
-        "eval_every=0",
-        "checkpoint.every=0",
-        "progress=false",
-        "algo.critic_warmup_batches=1",
-    ]
+    overrides = [*CSTR_EXPERIMENT, f"model={model}", "collector.total_frames=384", "algo.critic_warmup_batches=1"]
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="config", overrides=overrides)
     result = Experiment(cfg, tmp_path / "run", callbacks=[]).run()
