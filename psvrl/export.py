@@ -26,7 +26,9 @@ files are written into a fresh sibling directory that is renamed into place.
 Options (``key=value`` after POLICY): ``task=NAME`` (for ``pretrained``; a checkpoint names
 its task), ``group=NAME`` (the agent group; default: the checkpoint's one acting group),
 ``out=DIR`` (required), ``seed=N`` (the evaluation's), ``metrics=true|false`` (evaluate
-the policy for the card; default true) and any ``task.KEY=VALUE`` of the task's config.
+the policy for the card; default true), ``heldout=N`` (also evaluate it on ``N`` random
+schedules of the held-out seed, as a run's final evaluation does; a run directory's checkpoint
+brings its ``eval.json``'s held-out block anyway) and any ``task.KEY=VALUE`` of the task's config.
 """
 
 from __future__ import annotations
@@ -342,7 +344,7 @@ def _input_entries(env: Any, names: list[str], ops: list[dict], td: Any) -> list
 def _parse(argv: list[str]) -> tuple[str, dict, list[str]]:
     if not argv or "=" in argv[0]:
         raise ValueError("usage: python -m psvrl.export POLICY out=DIR [task=NAME] [group=NAME] [seed=N] "
-                         "[metrics=true|false] [task.KEY=VALUE ...] (POLICY: pretrained or a checkpoint file)")  # fmt: skip
+                         "[metrics=true|false] [heldout=N] [task.KEY=VALUE ...] (POLICY: pretrained or a checkpoint file)")  # fmt: skip
     options, overrides = {}, []
     for arg in argv[1:]:
         key, sep, value = arg.partition("=")
@@ -350,10 +352,10 @@ def _parse(argv: list[str]) -> tuple[str, dict, list[str]]:
             raise ValueError(f"{arg!r}: give options as key=value (out=DIR, task=NAME, group=NAME, seed=N, metrics=..)")
         if key.startswith("task."):
             overrides.append(arg)
-        elif key in ("out", "task", "group", "seed", "metrics"):
+        elif key in ("out", "task", "group", "seed", "metrics", "heldout"):
             options[key] = value
         else:
-            raise ValueError(f"unknown option {key!r}; allowed: out, task, group, seed, metrics, task.KEY")
+            raise ValueError(f"unknown option {key!r}; allowed: out, task, group, seed, metrics, heldout, task.KEY")
     if "out" not in options:
         raise ValueError("out=DIR is required: the directory the export is written to (it must not hold one)")
     return argv[0], options, overrides
@@ -401,6 +403,9 @@ def export(policy: str, options: dict, overrides: list[str]) -> Path:
     if not seed.lstrip("-").isdigit():
         raise ValueError(f"seed={seed!r} must be an integer")
     with_metrics = _flag(options.get("metrics", "true"), "metrics")
+    heldout = options.get("heldout", "0")
+    if not heldout.isdigit():
+        raise ValueError(f"heldout={heldout!r} must be an integer >= 0 (held-out random schedules to evaluate)")
     task_name = _task_of(policy, options)
     register_configs()
     with initialize_config_module("psvrl.conf", version_base="1.3"):
@@ -468,7 +473,9 @@ def export(policy: str, options: dict, overrides: list[str]) -> Path:
         "fallback": fallback,
         "metrics": {"validation": _plain(checkpoint.get("validation"))},
     }
-    with tempfile.TemporaryDirectory(dir=out.parent if out.parent.exists() else None, prefix=".export-") as tmp:
+    card["metrics"].update(_run_heldout(policy))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".export-") as tmp:
         staging = Path(tmp) / "export"
         staging.mkdir()
         export_onnx(deterministic, [i["name"] for i in card["onnx"]["inputs"]], sizes, staging / "policy.onnx")
@@ -484,12 +491,40 @@ def export(policy: str, options: dict, overrides: list[str]) -> Path:
                 f"python -m psvrl.evaluate task={task_name} policy={card['policy']['source']} seed={seed} "
                 + " ".join(overrides)
             ).strip()
+        if int(heldout) > 0:
+            card["metrics"][f"heldout_random_{heldout}"] = _heldout(spec, task, checkpoint, int(heldout))
         (staging / "card.json").write_text(json.dumps(card, indent=2) + "\n")
-        out.parent.mkdir(parents=True, exist_ok=True)
         if out.exists():
             out.rmdir()  # empty (checked above)
         os.replace(staging, out)
     return out
+
+
+def _run_heldout(policy: str) -> dict:
+    """The held-out block of the run's ``eval.json`` beside the checkpoint (a run directory's
+    ``best.pt``): what the run's own final evaluation measured on the held-out seed; {} elsewhere."""
+    if policy == "pretrained":
+        return {}
+    path = Path(policy).with_name("eval.json")
+    try:
+        run = json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return {k: v for k, v in run.items() if k.startswith("heldout_random_")} | (
+        {"heldout_source": "the run's eval.json"} if any(k.startswith("heldout_random_") for k in run) else {}
+    )
+
+
+def _heldout(spec: Any, task: dict, checkpoint: dict, episodes: int) -> dict:
+    """``episodes`` random schedules of the held-out seed, as a run's final evaluation measures them."""
+    from psvrl.policies import policy_from_checkpoint
+    from psvrl.rollouts import HELDOUT_SEED, evaluate_policy
+
+    env = spec.make_env(task, num_envs=episodes, seed=HELDOUT_SEED, setpoints="random")
+    metrics, _ = evaluate_policy(
+        env, policy_from_checkpoint(checkpoint, env), metrics=spec.metrics, progress="held-out"
+    )
+    return json.loads(metrics_json(metrics))
 
 
 def actor_size(env: Any, group: Any) -> int:

@@ -304,8 +304,13 @@ def test_export_refuses_an_existing_export_and_unknown_options(exported, tmp_pat
 def test_export_of_a_task_beyond_the_thesis(tiny_cstr_run, tmp_path):
     """Any task's checkpoint exports: the CSTR example's (its coolant move map from the env's
     ``command_map``); the export's own replay checks its card against the TorchRL env."""
-    out = export(str(tiny_cstr_run / "best.pt"), {"out": str(tmp_path / "cstr"), "metrics": "false"}, [])
+    options = {"out": str(tmp_path / "cstr"), "metrics": "false", "heldout": "2"}
+    out = export(str(tiny_cstr_run / "best.pt"), options, [])
     card = reference.load_card(out)
+    # the held-out metrics it ships with: the run's own (eval.json) and, asked for, measured anew
+    run = json.loads((tiny_cstr_run / "eval.json").read_text())
+    assert card["metrics"]["heldout_random_16"] == run["heldout_random_16"]
+    assert card["metrics"]["heldout_random_2"]["mse"] >= 0
     (action,) = card["action"]
     assert action["command"] == "plant.tc" and action["action_high"] == [1.0]
     assert {i["name"] for i in card["inputs"]} >= {"plant.c_a", "setpoint.c_a", "plant.tc"}
