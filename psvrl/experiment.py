@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 from omegaconf import OmegaConf
+from torchrl.modules import ProbabilisticActor
 
 from psvrl.callbacks import Callback, make_callbacks
 from psvrl.checkpoint import checkpoint_groups, load_weights, save_checkpoint
@@ -41,7 +42,7 @@ from psvrl.groups import (
     task_groups,
     trained_group_names,
 )
-from psvrl.modules import make_state_value_critic
+from psvrl.modules import deterministic_module, make_state_value_critic
 from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
 from psvrl.tasks import TASKS, get_task
 
@@ -190,6 +191,11 @@ class Experiment:
         self.obs_dim = next(iter(self.learners.values())).obs_dim  # the first group's (checkpoint "obs_dim")
         # the collector's policy: every group's actor or controller, one after the other
         self.policy = compose_policy(acting)
+        # the validations' policy: the same actors' deterministic actions without building their
+        # distributions (the same numbers, about a third less time a validation step)
+        self.validation_policy = compose_policy(
+            [deterministic_module(a) if isinstance(a, ProbabilisticActor) else a for a in acting]
+        )
         self._check_expert_keys(probe, acting)
         # 4a. optional start from a trained actor (init_policy=PATH), e.g. A2C fine-tuning of a
         # DAgger or BC policy; checked against this run's model and observation before any work
@@ -462,7 +468,7 @@ class Experiment:
     def _validate(self) -> dict:
         self.policy.eval()
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
-        metrics, rollout = evaluate_policy(self.validation_env, self.policy, metrics=self.task_spec.metrics)
+        metrics, rollout = evaluate_policy(self.validation_env, self.validation_policy, metrics=self.task_spec.metrics)
         self.policy.train()
         score_fn = self.task_spec.validation_score
         score = float(metrics["episode_return"] if score_fn is None else score_fn(metrics))

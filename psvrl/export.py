@@ -48,7 +48,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 from torchrl.envs import CatTensors, ObservationNorm
 
 from psvrl.checkpoint import checkpoint_groups
@@ -68,6 +67,7 @@ from psvrl.envs.transforms import (
 )
 from psvrl.files import metrics_json
 from psvrl.groups import task_groups
+from psvrl.modules.models import DeterministicActor
 
 __all__ = ["ExportError", "export", "key_name", "main"]
 
@@ -134,36 +134,6 @@ def _plain(value: Any) -> Any:
 
 
 # ------------------------------------------------------------------ the actor as an ONNX graph
-class DeterministicActor(nn.Module):
-    """The actor's deterministic action from its inputs (the ProbabilisticActor's DETERMINISTIC
-    output): ``mid + half clamp(tanh(loc), -1 + eps, 1 - eps)`` for ``TanhNormal`` (TorchRL's
-    safe tanh and affine map onto ``[low, high]``), ``loc`` for a plain Gaussian."""
-
-    def __init__(self, actor: nn.Module) -> None:
-        super().__init__()
-        params, dist = actor.module[0], actor.module[1]
-        self.net, self.in_keys = params.module, list(params.in_keys)
-        name = dist.distribution_class.__name__
-        if name not in ("TanhNormal", "IndependentNormal"):
-            raise ExportError(
-                f"the actor's distribution {name} cannot be exported; allowed: TanhNormal, IndependentNormal"
-            )
-        self.squashed = name == "TanhNormal"
-        kwargs = dist.distribution_kwargs
-        low = torch.as_tensor(kwargs.get("low", -1.0), dtype=torch.float32)
-        high = torch.as_tensor(kwargs.get("high", 1.0), dtype=torch.float32)
-        self.register_buffer("mid", (high + low) / 2)
-        self.register_buffer("span", (high - low) / 2)
-        self.low, self.high = low, high
-        self.limit = 1.0 - torch.finfo(torch.float32).resolution
-
-    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
-        loc = self.net(*inputs)[0]
-        if not self.squashed:
-            return loc
-        return self.mid + self.span * torch.tanh(loc).clamp(-self.limit, self.limit)
-
-
 def export_onnx(module: DeterministicActor, input_names: list[str], sizes: list[int], path: Path) -> None:
     """``module`` as one ONNX file at ``path`` (a dynamic batch dimension on every input)."""
     examples = tuple(torch.zeros(2, size) for size in sizes)

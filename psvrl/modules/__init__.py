@@ -1,5 +1,11 @@
 """Policy and value networks."""
 
-from psvrl.modules.models import ACTIVATIONS, make_action_value_critic, make_actor, make_state_value_critic
+from psvrl.modules.models import (
+    ACTIVATIONS,
+    deterministic_module,
+    make_action_value_critic,
+    make_actor,
+    make_state_value_critic,
+)
 
-__all__ = ["ACTIVATIONS", "make_action_value_critic", "make_actor", "make_state_value_critic"]
+__all__ = ["ACTIVATIONS", "deterministic_module", "make_action_value_critic", "make_actor", "make_state_value_critic"]

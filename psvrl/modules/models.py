@@ -23,7 +23,15 @@ from torchrl.modules import MLP, IndependentNormal, NormalParamExtractor, Probab
 
 from psvrl.config import cfg_value
 
-__all__ = ["ACTIVATIONS", "LoopGains", "make_action_value_critic", "make_actor", "make_state_value_critic"]
+__all__ = [
+    "ACTIVATIONS",
+    "DeterministicActor",
+    "LoopGains",
+    "deterministic_module",
+    "make_action_value_critic",
+    "make_actor",
+    "make_state_value_critic",
+]
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {
     "sigmoid": nn.Sigmoid,  # §3.4.1
@@ -366,3 +374,44 @@ class _CatInputs(nn.Module):
 
     def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([observation, action], dim=-1))
+
+
+class DeterministicActor(nn.Module):
+    """The actor's deterministic action from its inputs (the ProbabilisticActor's DETERMINISTIC
+    output): ``mid + half clamp(tanh(loc), -1 + eps, 1 - eps)`` for ``TanhNormal`` (TorchRL's
+    safe tanh and affine map onto ``[low, high]``), ``loc`` for a plain Gaussian."""
+
+    def __init__(self, actor: nn.Module) -> None:
+        super().__init__()
+        params, dist = actor.module[0], actor.module[1]
+        self.net, self.in_keys = params.module, list(params.in_keys)
+        name = dist.distribution_class.__name__
+        if name not in ("TanhNormal", "IndependentNormal"):
+            raise ValueError(
+                f"the actor's distribution {name} has no deterministic module; allowed: TanhNormal, IndependentNormal"
+            )
+        self.squashed = name == "TanhNormal"
+        kwargs = dist.distribution_kwargs
+        low = torch.as_tensor(kwargs.get("low", -1.0), dtype=torch.float32)
+        high = torch.as_tensor(kwargs.get("high", 1.0), dtype=torch.float32)
+        self.register_buffer("mid", (high + low) / 2)
+        self.register_buffer("span", (high - low) / 2)
+        self.low, self.high = low, high
+        self.limit = 1.0 - torch.finfo(torch.float32).resolution
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        loc = self.net(*inputs)[0]
+        if not self.squashed:
+            return loc
+        return self.mid + self.span * torch.tanh(loc).clamp(-self.limit, self.limit)
+
+
+def deterministic_module(actor: nn.Module) -> TensorDictModule:
+    """``actor``'s DETERMINISTIC action as a TensorDict module that builds no distribution: the
+    same numbers as the ProbabilisticActor under ``ExplorationType.DETERMINISTIC`` (the same
+    operations in the same order; the same networks, so it follows the actor's training), written
+    to the actor's action key. Validation rollouts use it (docs/design.md, "Where the default
+    training's time goes")."""
+    det = DeterministicActor(actor)
+    out_key = actor.module[1].out_keys[0]
+    return TensorDictModule(det, in_keys=det.in_keys, out_keys=[out_key])
