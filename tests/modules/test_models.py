@@ -223,3 +223,27 @@ def test_pi_heads_start_as_the_cstr_pi(head: str) -> None:
     moving = rollout["action"].abs() < 0.999 * bound
     assert moving.float().mean() > 0.5 and rollout["action"].abs().max() > 0.05
     torch.testing.assert_close(replay["action"][moving], rollout["action"][moving], atol=2e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
+@pytest.mark.parametrize("head", ["move", "scheduled_pi"])
+def test_the_deterministic_module_is_the_actors_deterministic_action_bit_for_bit(distribution: str, head: str):
+    """``deterministic_module`` (what validations step) gives the ProbabilisticActor's
+    DETERMINISTIC action exactly, after the weights move too (it shares the actor's networks)."""
+    from psvrl.modules import deterministic_module
+
+    env = make_qt_env(QTTaskConfig(), num_envs=64, seed=1)
+    model = ModelConfig(distribution=distribution, head=head, init_std=0.2)
+    actor = make_actor(
+        model, env.observation_spec["observation"].shape[-1], env.action_spec_unbatched, **actor_kwargs(env)
+    )
+    fast = deterministic_module(actor)
+    td = env.rollout(20, actor, break_when_any_done=False).reshape(-1)
+    for _ in range(2):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            expected = actor(td.select(*actor.in_keys).clone())["action"]
+            got = fast(td.select(*actor.in_keys).clone())["action"]
+        assert torch.equal(got, expected)
+        with torch.no_grad():  # the weights move: the module follows
+            for p in actor.parameters():
+                p.add_(0.05 * torch.randn_like(p))
