@@ -231,7 +231,7 @@ def test_best_fixed_is_the_best_setpoint_that_keeps_the_budgets_on_the_training_
     the interface's budget and score higher (the measured trade the README's hierarchy table shows)."""
     from psvrl.tasks.psv_hierarchy import best_fixed_setpoint
 
-    task = {"train_episode_hours": 100}
+    task = {"train_episode_hours": 48}
     kept, sweep = best_fixed_setpoint(task, points=5, copies=4, resolution=None)
     blind, same = best_fixed_setpoint(task, points=5, copies=4, within_budget=False, resolution=None)
     assert sweep == same and len(sweep) == 5 and all(len(p) == 3 for p in sweep)
