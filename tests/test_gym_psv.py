@@ -39,8 +39,9 @@ EXTENDED = {"stratified_draw": True, "froth_carryover": 0.7, "carryover_length":
         {"observation": "thesis", "density_control": "off", "reward_lambda": 0.3},
         {"plant": EXTENDED, "steps_per_hour": 30, "substeps": 2},
         {"ore": "blocks"},
+        {"ore": "mix", "ore_hold": "12h"},
     ],
-    ids=["default", "ore-per-minute", "thesis-obs-no-sanding-penalty", "extended-30x2", "ore-blocks"],
+    ids=["default", "ore-per-minute", "thesis-obs-no-sanding-penalty", "extended-30x2", "ore-blocks", "ore-mix"],
 )
 def test_single_env_steps_floats_and_follows_the_float64_torchrl_env(extra: dict) -> None:
     """The single env's hour on floats (gym_psv._PSVOneCopy) is the TorchRL task env's hour:

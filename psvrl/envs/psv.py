@@ -39,6 +39,7 @@ from psvrl.envs.plants.psv import (
 from psvrl.envs.plants.psv_disturbances import (
     ORE_HOLDS,
     BlockOre,
+    MixedOre,
     OreProfile,
     ProfileOre,
     WhiteNoiseOre,
@@ -65,7 +66,7 @@ N_CLASSES = len(CLASSES)
 # Geometry, ore and flows stay shared, so F_m-bar, the eq 4.33 bounds and the start are the
 # nominal plant's, as an operator's design values are for a plant that is not quite known.
 # ores the env draws itself (anything else is a profile: an OreProfile or a CSV path)
-GENERATED_ORES = ("constant", "noise", "blocks")
+GENERATED_ORES = ("constant", "noise", "blocks", "mix")
 SPREAD_FIELDS = ("bitumen_diameters", "solids_diameters", "viscosity")
 # what may differ between copies of one env: the settling parameters (task.param_spread) and the
 # middlings nozzle's depth (task.nozzle_depth_spread); not the operating point
@@ -332,7 +333,7 @@ class PSVPlantEnv(EnvBase):
 
         # ore disturbance (§4.4.2); the profile is looked up per copy, by each copy's own clock
         self._profile: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
-        self._noise: WhiteNoiseOre | BlockOre | None = None
+        self._noise: WhiteNoiseOre | BlockOre | MixedOre | None = None
         # plant steps of the env, all copies together: the noise's clock (a list, so that
         # counting is not an EnvBase attribute assignment, which costs microseconds a step)
         self._steps_taken = [0]
@@ -350,6 +351,10 @@ class PSVPlantEnv(EnvBase):
             )
         elif ore == "blocks":  # mine blocks, transitions and drift, within the same ±ore_noise envelope
             self._noise = BlockOre(p, ore_noise, seed=self._noise_seed(seed), batch_shape=self.batch_size)
+        elif ore == "mix":  # half the copies on each (the supervisor's training mix)
+            self._noise = MixedOre(
+                p, ore_noise, seed=self._noise_seed(seed), hold=ore_hold, batch_shape=self.batch_size
+            )
         self.ore = ore
         nominal_ore = ore_fractions(p, dtype=torch.float64).to(self.device, dtype)
         self._constant_ore = nominal_ore.expand(*self.batch_size, N_CLASSES)
@@ -866,6 +871,8 @@ class PSVPlantEnv(EnvBase):
             noise = {"last_period": self._noise._last_period, "value": None if value is None else value.clone()}
             if isinstance(self._noise, BlockOre):
                 noise["blocks"] = self._noise.state_dict()
+            elif isinstance(self._noise, MixedOre):
+                noise["mix"] = self._noise.state_dict()
         return {"steps_taken": int(self._steps_taken[0]), "noise": noise}
 
     def load_resume_state(self, state: dict) -> None:
@@ -876,6 +883,8 @@ class PSVPlantEnv(EnvBase):
             self._noise._value = None if value is None else value.clone()
             if isinstance(self._noise, BlockOre) and "blocks" in state["noise"]:
                 self._noise.load_state_dict(state["noise"]["blocks"])
+            elif isinstance(self._noise, MixedOre) and "mix" in state["noise"]:
+                self._noise.load_state_dict(state["noise"]["mix"])
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))

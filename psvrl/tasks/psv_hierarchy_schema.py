@@ -33,7 +33,7 @@ class PSVHierarchyConfig(PSVTaskConfig):
     plant: PSVHierarchyPlantConfig = field(default_factory=PSVHierarchyPlantConfig)
     episode_hours: int = 100  # §4.4.3: episodes of 100 h
     setpoints: str = "held"  # the supervisor sets the interface setpoint (nothing else is allowed)
-    ore: str = "noise"  # constant | noise | blocks | FILE.csv
+    ore: str = "noise"  # constant | noise | blocks | mix | FILE.csv
     ore_hold: str = "12h"  # a noise draw holds a shift: a grade the 2-hourly lab sample can act on
     supervisor_hours: int = 2  # §4.3.6: the lab sample's period, the supervisor's step
     setpoint_move: float = 1.2  # m, eq 4.41: the largest |dI_SP| per step

@@ -95,7 +95,8 @@ class PSVTaskConfig:
     setpoint_high: float = 28.2  # m, §4.3.5
     setpoint_move_max: float | None = 1.2  # m, eq 4.41; null: each setpoint uniform in the range
     initial: str = "nominal"  # nominal (23.5 m) | random (uniform in the setpoint range)
-    # constant | noise (±ore_noise white noise, §4.4.2) | blocks (mine blocks within ±ore_noise, autocorrelated) | FILE.csv
+    # constant | noise (±ore_noise white noise, §4.4.2) | blocks (mine blocks within ±ore_noise, autocorrelated) |
+    # mix (even copies one family, odd the other, the offset drawn per seed) | FILE.csv
     ore: str = "constant"
     ore_noise: float = 0.3  # §4.4.2: ±30 % of the ore's nominal bitumen volume fraction (eq 4.12's alpha_b^ore)
     ore_hold: str = "hour"  # minute | hour | 2h: how long a noise draw holds (docs/psv_model.md)

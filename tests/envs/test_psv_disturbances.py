@@ -131,3 +131,48 @@ def test_block_ore_is_seeded_and_resumes_its_blocks():
     a.generator.manual_seed(9)
     a._last_period = None  # a reseeded env: the same blocks from the start
     torch.testing.assert_close(_grades(a, 300), _grades(b.__class__(P, 0.3, seed=9, batch_shape=(4,)), 300))
+
+
+def test_mixed_ore_puts_half_the_copies_on_each_family_and_resumes():
+    """``task.ore=mix``: copies alternate between the independent draws and the mine blocks (an
+    even batch split evenly, the offset the seed's draw); each family's copies follow that ore's
+    own sequence; a saved state goes on with the same ore; a reseed starts the same ore again."""
+    from psvrl.envs.plants.psv_disturbances import MixedOre
+
+    mix = MixedOre(P, 0.3, seed=5, hold="12h", batch_shape=(8,))
+    on = mix.on_blocks
+    assert int(on.sum()) == 4 and bool((on[1:] != on[:-1]).all())  # alternating
+    grades = _grades(mix, 200)
+    white = _grades(WhiteNoiseOre(P, 0.3, seed=5, hold="12h", batch_shape=(8,)), 200)
+    blocks = _grades(BlockOre(P, 0.3, seed=6, batch_shape=(8,)), 200)
+    torch.testing.assert_close(grades[:, on], blocks[:, on])
+    torch.testing.assert_close(grades[:, ~on], white[:, ~on])
+    state = mix.state_dict()
+    ahead = _grades(mix, 100, start=200)
+    other = MixedOre(P, 0.3, seed=0, hold="12h", batch_shape=(8,))
+    other.load_state_dict(state)
+    torch.testing.assert_close(_grades(other, 100, start=200), ahead)
+    mix.generator.manual_seed(5)
+    mix._last_period = None
+    torch.testing.assert_close(_grades(mix, 200), grades)
+    offsets = {bool(MixedOre(P, 0.3, seed=s, batch_shape=()).on_blocks) for s in range(8)}
+    assert offsets == {True, False}  # a single copy's family is the seed's draw
+
+
+def test_a_mixed_ore_env_resumes_to_the_same_ore():
+    """The env's resume state (psvrl.resume's env state) carries the mixed ore: a copy built anew
+    and loaded with it draws what the original draws next, on both families."""
+    from psvrl.envs.psv_factory import make_psv_env
+    from psvrl.resume import _env_state, _restore_env_state
+    from psvrl.tasks.psv_interface_schema import PSVTaskConfig
+    from psvrl.gym_qt import task_dict
+
+    task = task_dict(PSVTaskConfig(), {"ore": "mix", "ore_hold": "12h", "episode_hours": 60, "steps_per_hour": 6})
+    env = make_psv_env(task, num_envs=4, seed=2)
+    env.rollout(30, break_when_any_done=False)
+    state = _env_state(env)
+    ahead = env.rollout(20, break_when_any_done=False, auto_reset=False, tensordict=env.reset())
+    other = make_psv_env(task, num_envs=4, seed=9)
+    _restore_env_state(other, state)
+    again = other.rollout(20, break_when_any_done=False, auto_reset=False, tensordict=other.reset())
+    torch.testing.assert_close(again["next", "measurement", "ore_bitumen"], ahead["next", "measurement", "ore_bitumen"])

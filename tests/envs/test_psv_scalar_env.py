@@ -45,6 +45,7 @@ CASES = {
     "noise_hour": {"ore": "noise", "ore_hold": "hour", "initial": "random"},
     "noise_2h_density_off": {"ore": "noise", "ore_hold": "2h", "density_control": "off"},
     "blocks": {"ore": "blocks"},
+    "mix": {"ore": "mix", "ore_hold": "12h"},
     "profile_flow_cut": {"ore": str(DATA / "psv_ore_flow_profile.csv"), "setpoints": "standard", "reward_lambda": 0.5},
     "sanding_agent": {"ore": "noise", "density_control": "agent", "interface_control": "pi"},
 }

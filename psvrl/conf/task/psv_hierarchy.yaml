@@ -13,7 +13,7 @@ plant:
 episode_hours: 100         # §4.4.3: episodes of 100 h
 train_episode_hours: null  # training and validation episodes (null: episode_hours)
 setpoints: held            # the supervisor sets the interface setpoint
-ore: noise                 # constant | noise | blocks | FILE.csv
+ore: noise                 # constant | noise | blocks | mix (half the copies each) | FILE.csv
 ore_hold: 12h              # a noise draw holds a shift: a grade the 2-hourly lab sample can act on
 coerce:
   hours: 0                 # the low level is not trained here

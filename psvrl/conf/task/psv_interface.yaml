@@ -17,7 +17,7 @@ setpoint_low: 18.8         # m, §4.3.5
 setpoint_high: 28.2        # m, §4.3.5
 setpoint_move_max: 1.2     # m, eq 4.41; null: each setpoint uniform in the range
 initial: nominal           # nominal | random
-ore: constant              # constant | noise (§4.4.2) | blocks (mine blocks) | FILE.csv
+ore: constant              # constant | noise (§4.4.2) | blocks (mine blocks) | mix (half the copies each) | FILE.csv
 ore_noise: 0.3             # ±30 % of the ore's bitumen volume fraction (eq 4.12, §4.4.2)
 ore_hold: hour             # minute | hour | 2h (lab sample): how long a noise draw holds
 density_control: pi        # pi (sanding PI on F_t inside the env) | agent (agent group psv_sanding) | off

@@ -30,7 +30,16 @@ import torch
 from psvrl.envs.plants.psv import PSVParams, ore_fractions, ore_fractions_by_volume
 from psvrl.files import check_input_file, check_input_size
 
-__all__ = ["ORE_HOLDS", "BlockOre", "ConstantOre", "OreProfile", "ProfileOre", "WhiteNoiseOre", "load_ore_profile"]
+__all__ = [
+    "ORE_HOLDS",
+    "BlockOre",
+    "ConstantOre",
+    "MixedOre",
+    "OreProfile",
+    "ProfileOre",
+    "WhiteNoiseOre",
+    "load_ore_profile",
+]
 
 
 class ConstantOre:
@@ -200,6 +209,100 @@ class BlockOre:
 
     def load_state_dict(self, state: dict) -> None:
         self._state = {k: v.clone() for k, v in state.items()}
+
+
+class _Reseed:
+    """The ``generator`` of a :class:`MixedOre`: ``manual_seed`` reseeds both ores and the split."""
+
+    def __init__(self, ore: MixedOre) -> None:
+        self.ore = ore
+
+    def manual_seed(self, seed: int) -> _Reseed:
+        self.ore.reseed(int(seed))
+        return self
+
+
+class MixedOre:
+    """Half the copies on :class:`WhiteNoiseOre` (independent draws held per ``hold``), half on
+    :class:`BlockOre` (mine blocks, transitions, drift), in the same ±``amplitude`` envelope: the
+    supervisor's training mix (the hierarchy issue: trained on a mix, validated on both).
+
+    Copy ``i`` takes the blocks where ``(i + offset) % 2 == 1``, ``offset`` (0 or 1) drawn from
+    this ore's own generator at every seed, so a batch of an even size is split evenly and a single
+    copy's family is the seed's draw. Each ore keeps its own generator (``seed`` and ``seed + 1``).
+    """
+
+    def __init__(
+        self, params: PSVParams, amplitude: float = 0.3, seed: int = 0, hold: str = "hour", batch_shape=(),
+        dtype=torch.float64,
+    ) -> None:  # fmt: skip
+        self.batch_shape, self.dtype = torch.Size(batch_shape), dtype
+        self.noise = WhiteNoiseOre(params, amplitude, seed=seed, hold=hold, batch_shape=batch_shape, dtype=dtype)
+        self.blocks = BlockOre(params, amplitude, seed=seed + 1, batch_shape=batch_shape, dtype=dtype)
+        self.generator = _Reseed(self)
+        self._cache: tuple | None = None
+        self.reseed(int(seed), draw_only=True)
+
+    def reseed(self, seed: int, draw_only: bool = False) -> None:
+        """Reseed both ores and draw the split again (``draw_only``: the ores keep their seeds)."""
+        if not draw_only:
+            self.noise.generator.manual_seed(seed)
+            self.blocks.generator.manual_seed(seed + 1)
+        split = torch.Generator().manual_seed(seed + 2)
+        offset = int(torch.randint(0, 2, (1,), generator=split))
+        n = self.batch_shape.numel() if self.batch_shape else 1
+        self.on_blocks = ((torch.arange(n) + offset) % 2 == 1).reshape(self.batch_shape)
+        self._cache = None
+
+    @property
+    def _last_period(self):
+        return self.noise._last_period
+
+    @_last_period.setter
+    def _last_period(self, value) -> None:
+        self.noise._last_period = self.blocks._last_period = value
+        self._cache = None
+
+    @property
+    def _value(self):
+        return None if self._cache is None else self._cache[2]
+
+    @_value.setter
+    def _value(self, value) -> None:
+        if value is None:
+            self.noise._value = self.blocks._value = None
+            self._cache = None
+
+    def __call__(self, hour: int, step: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        drawn, _ = self.noise(hour, step)
+        blocks, _ = self.blocks(hour, step)
+        if self._cache is None or self._cache[0] is not drawn or self._cache[1] is not blocks:
+            value = torch.where(self.on_blocks.unsqueeze(-1), blocks, drawn)
+            self._cache = (drawn, blocks, value)
+        return self._cache[2], None
+
+    def state_dict(self) -> dict:
+        """Both ores' states, their generators and the split (a resumed run goes on with the same
+        ore; :mod:`psvrl.resume` saves generators only one level down, so they travel here)."""
+
+        def value(ore):
+            return None if ore._value is None else ore._value.clone()
+
+        return {
+            "noise": {"last_period": self.noise._last_period, "value": value(self.noise),
+                      "generator": self.noise.generator.get_state()},
+            "blocks": {"last_period": self.blocks._last_period, "value": value(self.blocks),
+                       "state": self.blocks.state_dict(), "generator": self.blocks.generator.get_state()},
+            "on_blocks": self.on_blocks.clone(),
+        }  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        for ore, saved in ((self.noise, state["noise"]), (self.blocks, state["blocks"])):
+            ore._last_period, ore._value = saved["last_period"], saved["value"]
+            ore.generator.set_state(saved["generator"])
+        self.blocks.load_state_dict(state["blocks"]["state"])
+        self.on_blocks = state["on_blocks"].clone()
+        self._cache = None
 
 
 @dataclass(frozen=True)
