@@ -82,8 +82,8 @@ def _env_and_actor(directory: Path, num_envs: int, setpoints: str | None = None,
 @pytest.mark.parametrize(
     ("name", "num_envs", "setpoints", "changes"),
     [
-        ("qt_servo", 64, "random", {}),
-        ("qt_servo_scheduled_pi", 64, "random", {}),
+        ("qt_servo", 256, "random", {}),
+        ("qt_servo_scheduled_pi", 256, "random", {}),
         ("psv_interface", 256, "random", {}),
         # the sanding agent was trained on constant ore, where the density hardly moves: hourly ore
         # noise (the interface agent's) makes it act

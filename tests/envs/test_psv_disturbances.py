@@ -163,9 +163,9 @@ def test_a_mixed_ore_env_resumes_to_the_same_ore():
     """The env's resume state (psvrl.resume's env state) carries the mixed ore: a copy built anew
     and loaded with it draws what the original draws next, on both families."""
     from psvrl.envs.psv_factory import make_psv_env
+    from psvrl.gym_qt import task_dict
     from psvrl.resume import _env_state, _restore_env_state
     from psvrl.tasks.psv_interface_schema import PSVTaskConfig
-    from psvrl.gym_qt import task_dict
 
     task = task_dict(PSVTaskConfig(), {"ore": "mix", "ore_hold": "12h", "episode_hours": 60, "steps_per_hour": 6})
     env = make_psv_env(task, num_envs=4, seed=2)
