@@ -69,7 +69,7 @@ from psvrl.files import metrics_json
 from psvrl.groups import task_groups
 from psvrl.modules.models import DeterministicActor
 
-__all__ = ["ExportError", "export", "key_name", "main"]
+__all__ = ["ExportError", "export", "key_name", "main", "name_key"]
 
 CARD_FORMAT = "psvrl-policy-card-1"
 SELF_CHECK_STEPS = 48  # control steps of the replay that checks the card before it is written
@@ -110,8 +110,11 @@ def key_name(key: Any) -> str:
     return ".".join(key) if isinstance(key, tuple) else str(key)
 
 
-def _key(key: Any) -> Any:
-    return key if not isinstance(key, tuple) or len(key) > 1 else key[0]
+def name_key(name: str) -> Any:
+    """The TensorDict key a card's name stands for (:func:`key_name` undone): ``"measurement.h"``
+    -> ``("measurement", "h")``, ``"observation"`` -> ``"observation"``."""
+    parts = tuple(name.split("."))
+    return parts[0] if len(parts) == 1 else parts
 
 
 def _floats(x: Any) -> list[float]:
@@ -245,21 +248,15 @@ def trace_action(env: Any, action_key: Any) -> dict:
                 entry["gate"] = {"measured": key_name(t.measured_key), "limit": key_name(t.limit_key), "rest": t.rest}
             return entry
     base = env.base_env
-    if hasattr(base, "command_map") and name == "action":  # a plant env that moves its own actuator
+    if hasattr(base, "command_map") and name == "action":  # an env that applies its own action (a plant, a supervisor)
         return base.command_map()
-    if isinstance(base, HierarchicalEnv) and name == key_name(base.command.action_key):
-        c = base.command
-        held = "supervisor.setpoint"
-        common = {"action": "action", "held": held, "command": key_name(c.target), "low": [c.low], "high": [c.high]}
-        if c.mode == "move":
-            return {"op": "increment", **common, "action_low": [-1.0], "action_high": [1.0], "scale": [c.scale]}
-        return {"op": "setpoint_target", **common, "scale": [c.scale]}
     raise ExportError(
-        f"the action {name!r} reaches the plant through no map the exporter knows (env {type(base).__name__})"
+        f"the action {name!r} reaches the env {type(base).__name__} through no map the exporter knows: give the "
+        "env a command_map() (e.g. psvrl.envs.quadruple_tank.QuadrupleTankEnv.command_map)"
     )
 
 
-def _check_actor_fallback(kwargs: dict) -> dict:
+def _fallback_card(kwargs: dict) -> dict:
     gains = kwargs.get("loop_gains")
     if gains is None:
         return {"kind": "hold", "note": "the commands in force are held (the task gives this group no PI loops)"}
@@ -285,7 +282,7 @@ def _input_entries(env: Any, names: list[str], ops: list[dict], td: Any) -> list
             sizes = {}
             offset = 0
             for name in op["inputs"]:
-                size = int(td.get(_key(tuple(name.split("."))) if "." in name else name).numel())
+                size = int(td.get(name_key(name)).numel())
                 sizes[name] = (offset, offset + size)
                 offset += size
             for norm in ops:
@@ -295,7 +292,7 @@ def _input_entries(env: Any, names: list[str], ops: list[dict], td: Any) -> list
     specs = env.observation_spec
     entries = []
     for name in names:
-        key = _key(tuple(name.split(".")))
+        key = name_key(name)
         if key not in td.keys(True, True):
             raise ExportError(f"the controller reads {name!r}, which the env does not write")
         value = td.get(key)
@@ -397,7 +394,7 @@ def export(policy: str, options: dict, overrides: list[str]) -> Path:
     actor = group_actor_from_checkpoint(checkpoint, group_name, env)
     deterministic = DeterministicActor(actor).eval()
     kwargs = (group.actor_kwargs or spec.actor_kwargs)(env)
-    fallback = _check_actor_fallback(kwargs)
+    fallback = _fallback_card(kwargs)
     action = trace_action(env, group.action_key)
     needed = [key_name(k) for k in deterministic.in_keys]
     extra = [action["held"], *(v for k, v in (action.get("gate") or {}).items() if k != "rest")]
@@ -473,16 +470,13 @@ def export(policy: str, options: dict, overrides: list[str]) -> Path:
 def _run_heldout(policy: str) -> dict:
     """The held-out block of the run's ``eval.json`` beside the checkpoint (a run directory's
     ``best.pt``): what the run's own final evaluation measured on the held-out seed; {} elsewhere."""
-    if policy == "pretrained":
-        return {}
-    path = Path(policy).with_name("eval.json")
+    path = None if policy == "pretrained" else Path(policy).with_name("eval.json")
     try:
-        run = json.loads(path.read_text()) if path.is_file() else {}
+        run = json.loads(path.read_text()) if path is not None and path.is_file() else {}
     except (OSError, json.JSONDecodeError):
         return {}
-    return {k: v for k, v in run.items() if k.startswith("heldout_random_")} | (
-        {"heldout_source": "the run's eval.json"} if any(k.startswith("heldout_random_") for k in run) else {}
-    )
+    blocks = {k: v for k, v in run.items() if k.startswith("heldout_random_")}
+    return {**blocks, "heldout_source": "the run's eval.json"} if blocks else {}
 
 
 def _heldout(spec: Any, task: dict, checkpoint: dict, episodes: int) -> dict:
@@ -535,7 +529,7 @@ def _self_check(card: dict, directory: Path, replay: Any, actor: DeterministicAc
         sys.path.remove(str(directory))
     for t in range(replay.shape[0]):
         step = replay[t]
-        measurements = {i["name"]: _floats(step.get(_key(tuple(i["name"].split("."))))) for i in card["inputs"]}
+        measurements = {i["name"]: _floats(step.get(name_key(i["name"]))) for i in card["inputs"]}
         values = controller.pipeline(measurements)
         for item, key in zip(card["onnx"]["inputs"], actor.in_keys):
             expected = step.get(key).double().numpy().reshape(-1)

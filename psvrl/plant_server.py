@@ -40,6 +40,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from psvrl.cli import refusing
 from psvrl.deploy.reference import ActionMap
+from psvrl.export import name_key
 from psvrl.files import metrics_json
 
 __all__ = ["PROTOCOL", "RemoteGroup", "main", "serve"]
@@ -50,11 +51,6 @@ PROTOCOL = "psvrl-plant-1"
 COMMAND_TOLERANCE = 1e-6
 
 
-def _key(name: str) -> Any:
-    parts = tuple(name.split("."))
-    return parts[0] if len(parts) == 1 else parts
-
-
 class RemoteGroup(TensorDictModuleBase):
     """An agent group that acts by a client's commands: the card's inputs out, the commands in,
     the group's action set to the move that gives them (the action map inverted)."""
@@ -62,12 +58,13 @@ class RemoteGroup(TensorDictModuleBase):
     def __init__(self, card: dict, action_key: Any, reader: IO[str], writer: IO[str]) -> None:
         super().__init__()
         self.card, self.action_key, self.reader, self.writer = card, action_key, reader, writer
-        self.in_keys = [_key(i["name"]) for i in card["inputs"]]
+        self.in_keys = [name_key(i["name"]) for i in card["inputs"]]
+        self.action_map = ActionMap(card)
         self.out_keys = [action_key]
         self.step, self.checked, self.max_gap, self.held_gap, self.last_command = 0, 0, 0.0, 0.0, None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        values = {i["name"]: tensordict.get(_key(i["name"])).reshape(-1).tolist() for i in self.card["inputs"]}
+        values = {i["name"]: tensordict.get(name_key(i["name"])).reshape(-1).tolist() for i in self.card["inputs"]}
         (entry,) = self.card["action"]
         if self.last_command is not None:  # the value in force now is the last step's command
             now = np.asarray(values[entry["held"]], dtype=np.float64)
@@ -83,7 +80,7 @@ class RemoteGroup(TensorDictModuleBase):
         command = reply["values"].get(entry["command"])
         if command is None:
             raise ValueError(f"the command names {sorted(reply['values'])}; the card's output is {entry['command']!r}")
-        held_value = tensordict.get(_key(entry["held"]))
+        held_value = tensordict.get(name_key(entry["held"]))
         target = torch.tensor(command, dtype=torch.float64)
         held = held_value.to(torch.float64).reshape(-1)
         if target.shape != held.shape or not torch.isfinite(target).all():
@@ -92,7 +89,7 @@ class RemoteGroup(TensorDictModuleBase):
         action = None
         if requested is not None:  # the policy's own action, used where it gives the client's command
             inputs = {name: np.asarray(v, dtype=np.float64) for name, v in values.items()}
-            mapped = ActionMap(self.card)({entry["action"]: requested}, inputs)[entry["command"]]
+            mapped = self.action_map({entry["action"]: requested}, inputs)[entry["command"]]
             gap = float(np.max(np.abs(mapped - target.numpy()) / (1.0 + np.abs(target.numpy()))))
             self.max_gap = max(self.max_gap, gap)
             if gap <= COMMAND_TOLERANCE:

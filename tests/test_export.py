@@ -21,7 +21,7 @@ ort = pytest.importorskip("onnxruntime", reason="the exported policy runs on onn
 pytest.importorskip("onnxscript", reason="torch's ONNX exporter needs onnxscript: pip install -e '.[export]'")
 
 from psvrl.deploy import reference
-from psvrl.export import export, key_name
+from psvrl.export import export, key_name, name_key
 from psvrl.policies import pretrained_path
 
 pytestmark = pytest.mark.xdist_group("export")
@@ -105,7 +105,7 @@ def test_onnx_actions_equal_torch_on_evaluation_observations(exported, name, num
     with torch.no_grad(), reference_exploration():
         expected = actor(rollout.select(*actor.in_keys).clone()).get(_action_key(actor))
     session = ort.InferenceSession(str(directory / "policy.onnx"), providers=["CPUExecutionProvider"])
-    feeds = {i["name"]: rollout.get(_nested(i["value"])).numpy().astype(np.float32) for i in card["onnx"]["inputs"]}
+    feeds = {i["name"]: rollout.get(name_key(i["value"])).numpy().astype(np.float32) for i in card["onnx"]["inputs"]}
     got = session.run(["action"], feeds)[0]
     gap = np.abs(got - expected.numpy()).max()
     assert gap <= 1e-5, f"{name}: onnxruntime differs from torch by {gap:.2e} on {rollout.shape[0]} observations"
@@ -122,11 +122,6 @@ def reference_exploration():
 def _action_key(actor):
     keys = [k for k in actor.out_keys if key_name(k).endswith("action")]
     return keys[0]
-
-
-def _nested(name: str):
-    parts = tuple(name.split("."))
-    return parts[0] if len(parts) == 1 else parts
 
 
 # ------------------------------------------------------------------ the loop outside psvrl
@@ -200,10 +195,10 @@ def test_card_pipeline_reproduces_the_env_and_fallback_is_the_expert(exported):
     worst = 0.0
     for t in range(rollout.shape[0]):
         step = rollout[t]
-        values = pipeline({i["name"]: step.get(_nested(i["name"])).tolist() for i in card["inputs"]})
+        values = pipeline({i["name"]: step.get(name_key(i["name"])).tolist() for i in card["inputs"]})
         for item in card["onnx"]["inputs"]:
             np.testing.assert_allclose(
-                values[item["value"]], step.get(_nested(item["value"])).numpy(), rtol=1e-4, atol=1e-5
+                values[item["value"]], step.get(name_key(item["value"])).numpy(), rtol=1e-4, atol=1e-5
             )
         pi = reference.fallback_actions(card, values)["action"]
         worst = max(worst, float(np.abs(pi - step["expert", "action"].numpy()).max()))

@@ -32,7 +32,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from psvrl_reference import ActionMap, Controller, UnsafeInput, fallback_actions
+from psvrl_reference import Controller, UnsafeInput, fallback_actions
 
 __all__ = ["main", "run"]
 
@@ -52,8 +52,8 @@ def _receive(stream) -> dict:
 def _pi_commands(controller: Controller, values: dict) -> tuple[dict, dict]:
     actions = fallback_actions(controller.card, values)
     if not actions:
-        return {e["command"]: values[e["held"]].tolist() for e in controller.action_map.entries}, {}
-    commands = ActionMap(controller.card)(actions, values)
+        return controller.action_map.hold(values), {}
+    commands = controller.action_map(actions, values)
     return {k: v.tolist() for k, v in commands.items()}, {k: v.tolist() for k, v in actions.items()}
 
 

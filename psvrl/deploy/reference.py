@@ -197,6 +197,10 @@ class ActionMap:
             if entry["op"] not in ("increment", "setpoint_target"):
                 raise ValueError(f"the card's action op {entry['op']!r} is not known: 'increment', 'setpoint_target'")
 
+    def hold(self, values: Mapping) -> dict:
+        """Every command where it is: the value in force (``held``) of each entry."""
+        return {e["command"]: values[e["held"]].tolist() for e in self.entries}
+
     def __call__(self, actions: Mapping, values: Mapping) -> dict:
         commands = {}
         for e in self.entries:
@@ -283,5 +287,5 @@ class Controller:
             self.source = "fallback" if actions else "fallback_hold"
         self.actions = {name: a.tolist() for name, a in actions.items()}
         if not actions:  # hold: every command where it is
-            return {e["command"]: values[e["held"]].tolist() for e in self.action_map.entries}
+            return self.action_map.hold(values)
         return {name: command.tolist() for name, command in self.action_map(actions, values).items()}

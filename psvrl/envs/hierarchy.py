@@ -72,19 +72,36 @@ class SetpointMove:
         action_key: the supervisor's action.
         dim: the action's size (one setpoint per entry of ``target``'s last dim).
         mode: ``"move"`` or ``"target"``.
+        held_key: where the supervisor's own observation reads the setpoint in force (what a
+            controller outside psvrl moves from, :meth:`command_map`); None: not said.
     """
 
     MODES = ("move", "target")
 
     def __init__(
-        self, target, scale: float, low: float, high: float, action_key="action", dim: int = 1, mode: str = "move"
-    ) -> None:
+        self, target, scale: float, low: float, high: float, action_key="action", dim: int = 1, mode: str = "move",
+        held_key=None,
+    ) -> None:  # fmt: skip
         if not (scale > 0 and low < high):
             raise ValueError(f"SetpointMove: scale={scale!r} must be > 0 and low={low!r} < high={high!r}")
         if mode not in self.MODES:
             raise ValueError(f"SetpointMove: mode={mode!r}; allowed: {list(self.MODES)}")
         self.target, self.action_key = _key(target), _key(action_key)
         self.scale, self.low, self.high, self.dim, self.mode = float(scale), float(low), float(high), int(dim), mode
+        self.held_key = None if held_key is None else _key(held_key)
+
+    def command_map(self) -> dict:
+        """How the action becomes the setpoint, for a controller outside psvrl (a :mod:`psvrl.export`
+        card's ``increment`` in ``move`` mode, ``setpoint_target`` in ``target`` mode)."""
+        if self.held_key is None:
+            raise ValueError(
+                "SetpointMove: its held_key (the setpoint in force, as the supervisor reads it) is not set"
+            )
+        dotted = [".".join(k) if isinstance(k, tuple) else str(k) for k in (self.held_key, self.target)]
+        common = {"action": "action", "held": dotted[0], "command": dotted[1], "low": [self.low], "high": [self.high]}
+        if self.mode == "move":
+            return {"op": "increment", **common, "action_low": [-1.0], "action_high": [1.0], "scale": [self.scale]}
+        return {"op": "setpoint_target", **common, "scale": [self.scale]}
 
     def action_spec(self, batch_size: torch.Size, device, dtype) -> Composite:
         return Composite(
@@ -356,6 +373,10 @@ class HierarchicalEnv(EnvBase):
         out = self._finish(out, tensordict)
         out.set("reward", self.reward_fn(out, tensordict))
         return out
+
+    def command_map(self) -> dict:
+        """The supervisor's action as a controller outside psvrl applies it (its command's :meth:`SetpointMove.command_map`)."""
+        return self.command.command_map()
 
     def _set_seed(self, seed: int | None) -> None:
         self.low_env.set_seed(seed)

@@ -149,6 +149,15 @@ class ScheduledWeight:
             return self.weight * max(0.0, 1.0 - self.frames / self.decay_frames)
         return self.weight
 
+    @staticmethod
+    def settings(node: Any) -> dict:
+        """``weight``, ``schedule`` and ``decay_frames`` of a term's config node (``algo.bc``, ``algo.anchor``)."""
+        return {
+            "weight": float(cfg_value(node, "weight", 1.0)),
+            "schedule": str(cfg_value(node, "schedule", "constant")),
+            "decay_frames": int(cfg_value(node, "decay_frames", 0)),
+        }
+
 
 # name -> factory(algo_cfg, actor, critic, keys=None) -> LossModule; one entry per loss term.
 # ``keys``: TorchRL ``_AcceptedKeys`` names -> the agent group's nested keys (apply_keys).

@@ -106,12 +106,7 @@ class AnchorLoss(ScheduledWeight, LossModule):
 def make_anchor_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | None = None) -> AnchorLoss:
     """The ``anchor`` term of ``algo.terms`` from ``algo.anchor`` (``keys``: its ``set_keys``)."""
     anchor = cfg_value(algo, "anchor", {})
-    term = AnchorLoss(
-        actor,
-        weight=float(cfg_value(anchor, "weight", 1.0)),
-        schedule=str(cfg_value(anchor, "schedule", "constant")),
-        decay_frames=int(cfg_value(anchor, "decay_frames", 0)),
-    )
+    term = AnchorLoss(actor, **ScheduledWeight.settings(anchor))
     return apply_keys(term, keys)
 
 

@@ -123,13 +123,7 @@ def expert_key(algo: Any) -> tuple[str, ...]:
 def make_bc_loss(algo: Any, actor: nn.Module, critic: nn.Module, keys: dict | None = None) -> BehaviourCloningLoss:
     """The ``bc`` term of ``algo.terms`` from ``algo.bc`` (``keys``: its ``set_keys``, e.g. a group's)."""
     bc = cfg_value(algo, "bc", {})
-    term = BehaviourCloningLoss(
-        actor,
-        weight=float(cfg_value(bc, "weight", 1.0)),
-        schedule=str(cfg_value(bc, "schedule", "constant")),
-        decay_frames=int(cfg_value(bc, "decay_frames", 0)),
-        loss=str(cfg_value(bc, "loss", "nll")),
-    )
+    term = BehaviourCloningLoss(actor, **ScheduledWeight.settings(bc), loss=str(cfg_value(bc, "loss", "nll")))
     parts = expert_key(algo)
     term.set_keys(expert_action=parts[0] if len(parts) == 1 else parts)
     return apply_keys(term, keys)

@@ -298,7 +298,7 @@ def _command(task: Mapping) -> SetpointMove:
     """The supervisor's action on the interface setpoint (eq 4.41's bound, the 18.8-28.2 m range)."""
     return SetpointMove(
         INTERFACE_SP, float(task["setpoint_move"]), float(task["setpoint_low"]), float(task["setpoint_high"]),
-        mode=task["supervisor_action"],
+        mode=task["supervisor_action"], held_key=(_S, "setpoint"),
     )  # fmt: skip
 
 
