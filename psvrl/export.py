@@ -441,29 +441,36 @@ def export(policy: str, options: dict, overrides: list[str]) -> Path:
         "metrics": {"validation": _plain(checkpoint.get("validation"))},
     }
     card["metrics"].update(_run_heldout(policy))
+    made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]  # removed again on a failure
     out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out.parent, prefix=".export-") as tmp:
-        staging = Path(tmp) / "export"
-        staging.mkdir()
-        export_onnx(deterministic, [i["name"] for i in card["onnx"]["inputs"]], sizes, staging / "policy.onnx")
-        _copy_reference(staging)
-        (staging / "card.json").write_text(json.dumps(card, indent=2) + "\n")
-        _self_check(card, staging, replay, deterministic)
-        if with_metrics:
-            result = evaluate(cfg)
-            card["metrics"]["evaluate"] = json.loads(
-                metrics_json({k: v for k, v in result.items() if k not in ("policy", "frames")})
-            )
-            card["metrics"]["evaluate_command"] = (
-                f"python -m psvrl.evaluate task={task_name} policy={card['policy']['source']} seed={seed} "
-                + " ".join(overrides)
-            ).strip()
-        if int(heldout) > 0:
-            card["metrics"][f"heldout_random_{heldout}"] = _heldout(spec, task, checkpoint, int(heldout))
-        (staging / "card.json").write_text(json.dumps(card, indent=2) + "\n")
-        if out.exists():
-            out.rmdir()  # empty (checked above)
-        os.replace(staging, out)
+    try:
+        with tempfile.TemporaryDirectory(dir=out.parent, prefix=".export-") as tmp:
+            staging = Path(tmp) / "export"
+            staging.mkdir()
+            export_onnx(deterministic, [i["name"] for i in card["onnx"]["inputs"]], sizes, staging / "policy.onnx")
+            _copy_reference(staging)
+            (staging / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+            _self_check(card, staging, replay, deterministic)
+            if with_metrics:
+                result = evaluate(cfg)
+                card["metrics"]["evaluate"] = json.loads(
+                    metrics_json({k: v for k, v in result.items() if k not in ("policy", "frames")})
+                )
+                card["metrics"]["evaluate_command"] = (
+                    f"python -m psvrl.evaluate task={task_name} policy={card['policy']['source']} seed={seed} "
+                    + " ".join(overrides)
+                ).strip()
+            if int(heldout) > 0:
+                card["metrics"][f"heldout_random_{heldout}"] = _heldout(spec, task, checkpoint, int(heldout))
+            (staging / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+            if out.exists():
+                out.rmdir()  # empty (checked above)
+            os.replace(staging, out)
+    except BaseException:
+        for directory in made:  # the folders this export made, innermost first, if still empty
+            if directory.exists() and not any(directory.iterdir()):
+                directory.rmdir()
+        raise
     return out
 
 

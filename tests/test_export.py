@@ -159,19 +159,20 @@ def test_outside_loop_metrics_equal_evaluate(exported, name, tmp_path):
 
 
 def test_outside_loop_of_the_dagger_policy_and_why_its_moves_differ(exported, tmp_path):
-    """The shipped QT DAgger policy: tracking metrics equal evaluate's to 1e-4 relative; its
-    moves' metrics (``vc``, the return's move term) only to 5e-3, because its closed loop
-    amplifies rounding while its moves ring after the first setpoint step (docs/export.md)."""
+    """The shipped QT DAgger policy: its closed loop amplifies rounding while its moves ring after
+    the first setpoint step (docs/export.md), so the bounds are set from what was measured here
+    with margin for another CPU's rounding: MSE (3e-6 measured) to 1e-4, IAE (6e-5) to 1e-3,
+    ``vc`` (3.5e-4) to 5e-3 and the return (1.7e-3, its move term) to 1e-2."""
     directory = exported("qt_servo")
     card = reference.load_card(directory)
     result = _run_loop(directory, tmp_path)
     result.pop("loop")
     expected = card["metrics"]["evaluate"]
     for loop in ("h1", "h2"):
-        for metric in ("mse", "iae"):
-            assert result[loop][metric] == pytest.approx(expected[loop][metric], rel=1e-4)
+        assert result[loop]["mse"] == pytest.approx(expected[loop]["mse"], rel=1e-4)
+        assert result[loop]["iae"] == pytest.approx(expected[loop]["iae"], rel=1e-3)
         assert result[loop]["vc"] == pytest.approx(expected[loop]["vc"], rel=5e-3)
-    assert result["episode_return"] == pytest.approx(expected["episode_return"], rel=5e-3)
+    assert result["episode_return"] == pytest.approx(expected["episode_return"], rel=1e-2)
 
 
 def test_outside_loop_fallback_runs_the_task_pi(exported, tmp_path):
@@ -309,3 +310,18 @@ def test_export_of_a_task_beyond_the_thesis(tiny_cstr_run, tmp_path):
     (action,) = card["action"]
     assert action["command"] == "plant.tc" and action["action_high"] == [1.0]
     assert {i["name"] for i in card["inputs"]} >= {"plant.c_a", "setpoint.c_a", "plant.tc"}
+
+
+def test_a_failed_export_leaves_no_folder_behind(exported, tmp_path, monkeypatch):
+    """An export that fails after its checks (here its replay check) removes the folders it made
+    for ``out=`` and leaves nothing else: the file system as it was."""
+    import psvrl.export as export_module
+
+    def failing(*args, **kwargs):
+        raise export_module.ExportError("the replay differs (made to fail here)")
+
+    monkeypatch.setattr(export_module, "_self_check", failing)
+    before = sorted(tmp_path.iterdir())
+    with pytest.raises(export_module.ExportError, match="made to fail"):
+        export("pretrained", {"out": str(tmp_path / "new" / "deeper" / "qt"), "metrics": "false"}, [])
+    assert sorted(tmp_path.iterdir()) == before
