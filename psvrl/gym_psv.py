@@ -201,9 +201,14 @@ class _PSVOneCopy(_PSVCopies):
 
     @staticmethod
     def supported(task: dict) -> bool:
-        """Whether the task's hour is one this path writes out: all but an ore profile (CSV),
-        whose per-minute lookups and least-feed cut keep the TorchRL step."""
-        return str(task["ore"]) in GENERATED_ORES
+        """Whether the task's hour is one this path writes out: the thesis's hourly layering with
+        a generated ore; an ore profile (CSV: per-minute lookups, the least-feed cut) and the
+        plant-floor layering (``task.low_level_minutes`` < 60, ``task.ore_analyser``) keep the TorchRL step."""
+        return (
+            str(task["ore"]) in GENERATED_ORES
+            and int(task.get("low_level_minutes", 60)) == 60
+            and task.get("ore_analyser", "none") == "none"
+        )
 
     def reset_copies(self, mask: np.ndarray) -> None:
         super().reset_copies(mask)

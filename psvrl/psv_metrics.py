@@ -117,6 +117,24 @@ def _per_episode(x: torch.Tensor) -> torch.Tensor:
     return x[..., 0].double().sum(-1)
 
 
+def step_hours(rollout: TensorDictBase) -> float:
+    """The hours of one step of a PSV rollout (1 in the thesis's layering; a plant-floor
+    layering's ``task.low_level_minutes`` / 60), from its ``("clock", "hours")``."""
+    clock = rollout.get(("next", "clock", "hours"), None)
+    if clock is None:  # a rollout of before the clock's hours (or of another env): hourly steps
+        return 1.0
+    start = rollout["clock", "hours"]
+    return (
+        round(float((clock - start).double().mean()) * 3600.0) / 3600.0
+    )  # whole seconds: the float32 clock's round-off
+
+
+def _in_blocks(x: torch.Tensor, steps: int) -> torch.Tensor:
+    """``[..., T]`` -> sums over consecutive blocks of ``steps`` ``[..., T // steps]`` (a partial last block dropped)."""
+    blocks = x.shape[-1] // steps
+    return x[..., : blocks * steps].reshape(*x.shape[:-1], blocks, steps).sum(-1)
+
+
 def psv_metrics(
     rollout: TensorDictBase,
     interface_limits: tuple[float, float] = PSV_INTERFACE_LIMITS,
@@ -126,7 +144,10 @@ def psv_metrics(
     """Tracking, recovery and constraint figures of one or more PSV episodes.
 
     Args:
-        rollout: a rollout ``[..., T]`` of the PSV env (one step = one hour).
+        rollout: a rollout ``[..., T]`` of the PSV env (one step = one hour; in a plant-floor
+            layering a step of ``task.low_level_minutes``, and every figure below is still per
+            hour: the IAE and the hours weigh each step by its hours, the MSE and VC are time
+            means over the steps, the windows are 2 h of steps).
         interface_limits: (low, high) thesis m; hours with the interface outside count.
         sanding_threshold: kg/m^3; hours whose tailings density exceeds it count.
         resolution: thesis m; the interface must pass a limit by more than this to count.
@@ -167,25 +188,34 @@ def psv_metrics(
     bitumen_in = _per_episode(m["bitumen_in"])
     froth_out = _per_episode(m["bitumen_froth"])
     froth_change = _per_episode(m["froth_bitumen_change"])
-    hours = error.shape[-1]
-    # 2 h windows: the env's window RR at the end of every second hour covers hours (2k, 2k + 1)
-    windows = {
-        "raw": m["recovery_rate_window"][..., 1::2, 0].double(),
-        "corrected": m["recovery_rate_corrected"][..., 1::2, 0].double(),
-    }
+    dt = step_hours(rollout)
+    steps = error.shape[-1]
+    hours = steps * dt
+    if dt == 1.0:
+        # 2 h windows: the env's window RR at the end of every second hour covers hours (2k, 2k + 1)
+        windows = {
+            "raw": m["recovery_rate_window"][..., 1::2, 0].double(),
+            "corrected": m["recovery_rate_corrected"][..., 1::2, 0].double(),
+        }
+    else:  # a plant-floor layering's steps: the 2 h windows from the steps' sums
+        per_window = max(round(2.0 / dt), 1)
+        window_in = _in_blocks(m["bitumen_in"][..., 0].double(), per_window)
+        window_froth = _in_blocks(m["bitumen_froth"][..., 0].double(), per_window)
+        window_change = _in_blocks(m["froth_bitumen_change"][..., 0].double(), per_window)
+        windows = {"raw": window_froth / window_in, "corrected": (window_froth + window_change) / window_in}
     low, high = interface_limits
 
     def mean(x: torch.Tensor) -> float:
         return float(x.double().mean())
 
     def hours_where(mask: torch.Tensor) -> float:
-        return mean(mask[..., 0].double().sum(-1))
+        return mean(mask[..., 0].double().sum(-1)) * dt
 
     result = {
         "interface": {
             "mse": mean((error**2).mean(-1)),
-            "iae": mean(error.abs().sum(-1)),
-            "vc": mean(f_m.var(-1)) if hours > 1 else 0.0,
+            "iae": mean(error.abs().sum(-1)) * dt,
+            "vc": mean(f_m.var(-1)) if steps > 1 else 0.0,
         },
         "rho_t_max": float(m["tailings_density_max"].double().amax()),
         "rr_mean": mean(froth_out / bitumen_in),
@@ -204,7 +234,9 @@ def psv_metrics(
             )
             for name, w in windows.items()
         },
-        "economic_mean": mean(economic_rate(m["bitumen_froth"], m["froth_water_solids"])[..., 0].double().mean(-1)),
+        # $/h: a step's volumes over its hours
+        "economic_mean": mean(economic_rate(m["bitumen_froth"], m["froth_water_solids"])[..., 0].double().mean(-1))
+        / dt,
         "flow_cut_hours": hours_where(m["flow_cut"] > 0),
         "violations": {
             "interface_low": hours_where(m["interface_min"] < low - resolution),
@@ -212,7 +244,7 @@ def psv_metrics(
             "sanding": hours_where(m["tailings_density_max"] > sanding_threshold),
         },
         "episode_return": mean(nxt["reward"][..., 0].sum(-1)),
-        "hours": int(hours),
+        "hours": round(hours),
     }
     if ("sanding", "reward") in nxt.keys(True):  # the sanding agent group (density_control=agent)
         sanding_return = _per_episode(nxt["sanding", "reward"])

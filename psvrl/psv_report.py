@@ -593,6 +593,86 @@ def write_figures(data: FigureData, out_dir: str | os.PathLike) -> list[Path]:
     return paths
 
 
+def grade_step_profile(
+    params: PSVParams, hours: int, seed: int, every: float = 300.0, jitter: float = 50.0, amplitude: float = 0.25
+):
+    """An ore profile of grade steps: a new bitumen mass fraction, uniform in ±``amplitude`` of the
+    nominal, every ``every`` ± ``jitter`` hours (uniform), from ``seed`` (held-out evaluation ore)."""
+    from psvrl.envs.plants.psv_disturbances import OreProfile
+
+    g = torch.Generator().manual_seed(int(seed))
+    nominal = float(params.ore_bitumen_mass)
+    times, grades, t = [0.0], [nominal], 0.0
+    while True:
+        t += every + jitter * (2 * float(torch.rand((), generator=g)) - 1)
+        if t >= hours:
+            return OreProfile(tuple(times), tuple(grades))
+        times.append(round(t, 4))
+        grades.append(nominal * (1 + amplitude * (2 * float(torch.rand((), generator=g)) - 1)))
+
+
+PLANT_FLOOR_LAYERINGS = (
+    ("thesis: hourly PI", {}),
+    ("5-min PI", {"low_level_minutes": 5}),
+    ("5-min PI + analyser feedforward", {"low_level_minutes": 5, "ore_analyser": "nir"}),
+)
+
+
+def plant_floor_rows(hours: int = 1000, episodes: int = 4, seed: int = 700_001, margin: float = 0.5) -> list[dict]:
+    """The interface PIs of both layerings on held-out ore (``seed``): ±30 % hourly noise, mine
+    blocks and a grade-step profile (:func:`grade_step_profile`), on random setpoint schedules
+    within the range narrowed by ``margin`` on each side, and on the standard schedule (whose
+    setpoints reach 18.8 and 28.2 m)."""
+    from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+    from psvrl.envs.psv_factory import make_psv_env
+    from psvrl.psv_metrics import psv_metrics
+
+    params = PSVParams()
+    ores = (("noise ±30 %, hourly", "noise"), ("mine blocks", "blocks"),
+            ("grade steps ±25 % every 300 ± 50 h", grade_step_profile(params, hours, seed)))  # fmt: skip
+    narrowed = {"setpoints": "random", "setpoint_low": 18.8 + margin, "setpoint_high": 28.2 - margin}
+    cases = [(name, ore, narrowed) for name, ore in ores] + [
+        ("noise ±30 %, standard schedule", "noise", {"setpoints": "standard"})
+    ]
+    rows = []
+    for ore_name, ore, schedule in cases:
+        for layering, options in PLANT_FLOOR_LAYERINGS:
+            task = {"episode_hours": hours, "ore": ore, "initial": "random", **schedule, **options}
+            env = make_psv_env(
+                task, num_envs=episodes if not isinstance(ore, str) or ore != "constant" else 0, seed=seed
+            )
+            t0 = time.perf_counter()
+            r = env.rollout(env.base_env.episode_steps, PSVInterfacePIPolicy(), break_when_any_done=False)
+            m, mm = psv_metrics(r), r["next", "measurement"]
+            sp = r["setpoint", "interface"]
+            error = torch.maximum(mm["interface_max"] - sp, sp - mm["interface_min"]).amax()
+            beyond = torch.maximum(18.8 - mm["interface_min"], mm["interface_max"] - 28.2).clamp_min(0).amax()
+            cost = r["next", "cost"].double().sum(-2).mean(0)  # per episode: interface h, m h, sanding h, kg/m^3 h
+            rows.append({
+                "ore": ore_name, "layering": layering, "minutes_outside": float(cost[0]) * 60,
+                "beyond_m": float(beyond), "largest_error_m": float(error), "sanding_minutes": float(cost[2]) * 60,
+                "rho_t_max": m["rho_t_max"], "mse": m["interface"]["mse"], "iae": m["interface"]["iae"],
+                "seconds": time.perf_counter() - t0,
+            })  # fmt: skip
+    return rows
+
+
+def print_plant_floor(hours: int = 1000, episodes: int = 4, seed: int = 700_001) -> None:
+    """The plant-floor layering's table (docs/psv_model.md, "The plant-floor layering")."""
+    print(
+        f"## 10. The plant-floor layering: interface PIs on held-out ore ({episodes} copies x {hours} h, seed {seed};"
+        " random setpoints within 19.3-27.7 m unless said)\n"
+    )
+    print("| ore | loops | minutes outside 18.8-28.2 m per episode | furthest outside (m) | largest |I - I_SP| (m)"
+          " | minutes over 1480 kg/m³ | ρ_t max | MSE (m²) | IAE (m h) |")  # fmt: skip
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for r in plant_floor_rows(hours, episodes, seed):
+        print(
+            f"| {r['ore']} | {r['layering']} | {r['minutes_outside']:.1f} | {r['beyond_m']:.3f} | {r['largest_error_m']:.2f}"
+            f" | {r['sanding_minutes']:.1f} | {r['rho_t_max']:.1f} | {r['mse']:.4f} | {r['iae']:.1f} |"
+        )
+
+
 def _mass_percent(x: torch.Tensor, p: PSVParams) -> tuple[float, float, float]:
     b, s = float(x[BITUMEN].sum()), float(x[SOLIDS].sum())
     w = 1.0 - b - s
@@ -609,10 +689,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="directory for the PNG figures (created if missing; default docs/img, relative to the working directory)")  # fmt: skip
     ap.add_argument("--no-figures", action="store_true", help="print the tables only")
     ap.add_argument("--ore-steps-only", action="store_true", help="section 9 alone (12 h ore steps, extended plant)")
+    ap.add_argument("--plant-floor-only", action="store_true",
+                    help="section 10 alone (the plant-floor layering's PIs on held-out ore, --hours long, 1000 with --quick)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.ore_steps_only:
         torch.set_num_threads(1)
         print_ore_steps(psv_variant("extended"))
+        return 0
+    if args.plant_floor_only:
+        torch.set_num_threads(1)
+        print_plant_floor(hours=1000 if args.quick else args.hours)
         return 0
     fig_dir = None
     if not args.no_figures:

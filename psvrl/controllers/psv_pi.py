@@ -35,6 +35,7 @@ density gains were chosen by the step tests of ``python -m psvrl.psv_report``
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -83,6 +84,10 @@ class PSVPIGains:
     interface_setpoint_weight: float = 0.5  # beta: P acts on I - beta I_SP (0: P on measurement, 1: on the error)
     density_kp: float = 2.0e-3
     density_ti: float = 2.0
+    # the plant-floor layering's feedforward from the on-line grade analyser (task.ore_analyser=nir):
+    # dF_m += K_ff (g_k - g_k-1), g the analyser's bitumen volume fraction; (m^3/s) per unit of
+    # fraction. 0: none (the thesis's PI). Chosen by `python -m psvrl.controllers.psv_tune --feedforward`.
+    interface_feedforward: float = 0.0
     bound: float = 0.2  # ±20 % of nominal (eqs 4.33, 4.49)
     density_mode: str = "limit"  # "limit": sanding prevention only above the setpoint (§4.4.4); "regulate": two-sided
 
@@ -90,6 +95,8 @@ class PSVPIGains:
         for name in ("interface_kp", "interface_ti", "density_kp", "density_ti"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PSVPIGains.{name}={getattr(self, name)!r} must be > 0")
+        if not math.isfinite(self.interface_feedforward):
+            raise ValueError(f"PSVPIGains.interface_feedforward={self.interface_feedforward!r} must be finite")
         if not 0 <= self.interface_setpoint_weight <= 1:
             raise ValueError(
                 f"PSVPIGains.interface_setpoint_weight={self.interface_setpoint_weight!r} must lie in [0, 1]"
@@ -363,27 +370,43 @@ class PSVInterfaceExpert(TensorDictModuleBase):
         gains: the interface gains of :class:`PSVPIGains`.
         thesis_level_per_metre: thesis m per model m (docs/psv_model.md).
         action_flow: |dF_m| (m^3/s) of a move ``|a| = 1``.
+        dt_hours: the control step (1 h, §4.3.5; shorter in the plant-floor layering).
+        feedforward: read the on-line analyser's grade ``("measurement", "ore_grade")`` and add
+            ``interface_feedforward`` times its change over the step (the plant-floor layering).
     """
 
-    in_keys = [
-        ("measurement", "interface"),
-        ("setpoint", "interface"),
-        ("previous", "measurement", "interface"),
-        ("previous", "setpoint", "interface"),
-    ]
-    out_keys = [("expert", "action"), ("expert", "error"), ("expert", "error_previous")]
+    GRADE = ("measurement", "ore_grade")
 
-    def __init__(self, gains: PSVPIGains, thesis_level_per_metre: float, action_flow: float) -> None:
+    def __init__(
+        self,
+        gains: PSVPIGains,
+        thesis_level_per_metre: float,
+        action_flow: float,
+        dt_hours: float = 1.0,
+        feedforward: bool = False,
+    ) -> None:
         super().__init__()
         self.gains, self.per_metre, self.action_flow = gains, float(thesis_level_per_metre), float(action_flow)
+        self.dt_hours, self.feedforward = float(dt_hours), bool(feedforward)
+        self.in_keys = [
+            ("measurement", "interface"),
+            ("setpoint", "interface"),
+            ("previous", "measurement", "interface"),
+            ("previous", "setpoint", "interface"),
+        ] + ([self.GRADE, ("previous", *self.GRADE)] if self.feedforward else [])
+        self.out_keys = [("expert", "action"), ("expert", "error"), ("expert", "error_previous")]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         g, per_metre = self.gains, self.per_metre
-        level, setpoint, previous_level, previous_setpoint = (tensordict.get(k) for k in self.in_keys)
+        level, setpoint, previous_level, previous_setpoint = (tensordict.get(k) for k in self.in_keys[:4])
         move = interface_move(
             g.interface_kp, g.interface_ti, g.interface_setpoint_weight,
             level / per_metre, previous_level / per_metre, setpoint / per_metre, previous_setpoint / per_metre,
+            self.dt_hours,
         )  # fmt: skip
+        if self.feedforward:
+            grade, previous_grade = tensordict.get(self.GRADE), tensordict.get(("previous", *self.GRADE))
+            move = move + g.interface_feedforward * (grade - previous_grade)
         tensordict.set(("expert", "action"), (move / self.action_flow).clamp(-1.0, 1.0))
         # the same PI in the generic velocity form kp (e - e_prev) + kp dt / Ti e of the PI heads
         # (psvrl.modules.models.LoopGains), thesis m: e = I_SP - I, and e - e_prev the change of
@@ -442,6 +465,7 @@ class PSVDensityExpert(TensorDictModuleBase):
         nominal_tailings_flow: F_t-bar (m^3/s).
         gains: the density gains and mode of :class:`PSVPIGains`.
         action_flow: |dF_t| (m^3/s) of a move ``|a| = 1``.
+        dt_hours: the control step (1 h, §4.3.5).
     """
 
     in_keys = [
@@ -453,9 +477,11 @@ class PSVDensityExpert(TensorDictModuleBase):
     ]
     out_keys = [SANDING_EXPERT_KEY]
 
-    def __init__(self, nominal_tailings_flow: float, gains: PSVPIGains, action_flow: float) -> None:
+    def __init__(
+        self, nominal_tailings_flow: float, gains: PSVPIGains, action_flow: float, dt_hours: float = 1.0
+    ) -> None:
         super().__init__()
-        self.controller = PSVPIController(1.0, nominal_tailings_flow, gains)
+        self.controller = PSVPIController(1.0, nominal_tailings_flow, gains, dt_hours=dt_hours)
         self.action_flow = float(action_flow)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -225,6 +225,153 @@ def search(
     }  # fmt: skip
 
 
+class _SharedOre:
+    """An ore generator of ``S`` copies, repeated for ``C`` candidates (copy ``c S + j`` sees copy
+    ``j``'s ore): every candidate of the plant-floor search meets the same ore on a schedule."""
+
+    def __init__(self, ore, candidates: int) -> None:
+        self.ore, self.candidates = ore, int(candidates)
+
+    def __call__(self, period: int, minute: int):
+        fractions, extra = self.ore(period, minute)
+        return fractions.repeat(self.candidates, *([1] * (fractions.dim() - 1))), extra
+
+
+def plant_floor_run(
+    task: dict, gains: list[tuple[float, float, float, float]], schedules: torch.Tensor, ore: str, seed: int
+):
+    """Every candidate ``(kp, ti, beta, feedforward)`` on every schedule ``[S, H]`` in the task env
+    (``task.low_level_minutes``, the analyser where ``task.ore_analyser`` has one), all in one
+    batched env: the env's own PI (:class:`PSVInterfaceExpert`) with per-copy gains, its own
+    sanding loop and flow cut. ``ore``: ``constant``, ``noise`` or ``blocks`` (the task's
+    ``ore_noise`` and ``ore_hold``; the same draws for every candidate, from ``seed``).
+
+    Returns ``[C, S, T]`` tensors over the control steps: ``level`` (thesis m at the step's
+    end), ``level_min``, ``level_max`` (any minute), ``setpoint``, ``tailings_density_max``.
+    """
+    from types import SimpleNamespace
+
+    from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
+    from psvrl.envs.plants.psv_disturbances import BlockOre
+    from psvrl.envs.psv_factory import make_psv_env, psv_expert
+
+    c_n, (s_n, hours) = len(gains), schedules.shape
+    n = c_n * s_n
+    first = {"pi_kp": gains[0][0], "pi_ti": gains[0][1]}  # the env's own PI, its gains replaced per copy below
+    env = make_psv_env(
+        {**task, **first, "episode_hours": hours, "ore": "constant", "setpoints": "constant"}, num_envs=n, seed=seed
+    )
+    base = env.base_env
+    base._fixed_schedule = schedules.to(base.dtype_).repeat(c_n, 1)
+    if ore != "constant":
+        params, amplitude = base.plant, float(task.get("ore_noise", 0.3))
+        source = (
+            WhiteNoiseOre(params, amplitude, seed=10_007 + seed, hold=task.get("ore_hold", "hour"), batch_shape=(s_n,))
+            if ore == "noise"
+            else BlockOre(params, amplitude, seed=10_007 + seed, batch_shape=(s_n,))
+        )
+        base._noise = _SharedOre(source, c_n)
+    expert = psv_expert(env)
+
+    def column(i: int) -> torch.Tensor:
+        return torch.tensor([g[i] for g in gains], dtype=base.dtype_).repeat_interleave(s_n).reshape(n, 1)
+
+    expert.gains = SimpleNamespace(
+        interface_kp=column(0), interface_ti=column(1), interface_setpoint_weight=column(2),
+        interface_feedforward=column(3),
+    )  # fmt: skip
+    r = env.rollout(base.episode_steps, PSVInterfacePIPolicy(), break_when_any_done=False)
+    m = r["next", "measurement"]
+
+    def shaped(x: torch.Tensor) -> torch.Tensor:
+        return x[..., 0].double().reshape(c_n, s_n, -1)
+
+    return {
+        "level": shaped(m["interface"]),
+        "level_min": shaped(m["interface_min"]),
+        "level_max": shaped(m["interface_max"]),
+        "setpoint": shaped(r["setpoint", "interface"]),
+        "tailings_density_max": shaped(m["tailings_density_max"]),
+    }
+
+
+def search_plant_floor(
+    task: dict,
+    kps,
+    tis,
+    feedforwards,
+    betas=(0.5,),
+    seeds=TRAINING_SEEDS[:4],
+    hours: int = 96,
+    period: int = 12,
+    tolerance: float = 1e-4,
+    gain_margin: float = 1.25,
+    limits: tuple[float, float] = (18.8, 28.2),
+) -> dict:
+    """The plant-floor layering's PI (``task.low_level_minutes`` < 60), searched like :func:`search`
+    but in the task env itself (its period, its analyser). Objective: the IAE per schedule
+    (m h) over setpoint moves with the nominal ore, plus the same schedules under the task's
+    ore noise and under mine blocks (both ``task.ore_noise``), training seeds only. Feasible: no
+    overshoot of a move beyond ``tolerance`` with Kp, Kp / ``gain_margin`` and Kp x it (the
+    setpoint response: nominal ore, a noiseless analyser). Reported beside: how far the ore
+    moved the interface from where the same loop put it on the same schedule under the nominal
+    ore (``ore_effect_*``, m, any minute's extremes of a step): the margin that a setpoint range
+    inside the interface's range needs; and how far any minute left ``limits`` (``outside_*``,
+    m) on these schedules (docs/psv_model.md, "The plant-floor layering")."""
+    params = PSVParams()
+    schedules = training_schedules(params, seeds, hours, period)
+    dt = int(task.get("low_level_minutes", 60)) / 60
+    triples = list(itertools.product(kps, tis, betas, feedforwards))
+    factors = (1.0, 1.0 / gain_margin, gain_margin)
+    quiet = {**task, "analyser_noise": 0.0}
+    moves = plant_floor_run(
+        quiet, [(kp * f, ti, b, ff) for f in factors for kp, ti, b, ff in triples], schedules, "constant", seeds[0]
+    )
+    over = overshoot(moves).reshape(len(factors), -1)
+    clean = {k: v[: len(triples)] for k, v in moves.items()}  # the candidates' own Kp
+    iae_moves = ((moves["level"] - moves["setpoint"]).abs().sum(-1) * dt).mean(-1).reshape(len(factors), -1)[0]
+    rows = [
+        {"kp": kp, "ti": ti, "beta": b, "feedforward": ff, "iae_moves": float(iae_moves[i]),
+         "overshoot": float(over[0, i]), "overshoot_gain_margin": float(over[1:, i].max())}
+        for i, (kp, ti, b, ff) in enumerate(triples)
+    ]  # fmt: skip
+    low, high = limits
+    for ore in ("noise", "blocks"):
+        run = plant_floor_run(task, list(triples), schedules, ore, seeds[0])
+        iae = ((run["level"] - run["setpoint"]).abs().sum(-1) * dt).mean(-1)
+        outside = ((low - run["level_min"]).clamp_min(0) + (run["level_max"] - high).clamp_min(0)).amax(dim=(-2, -1))
+        effect = torch.maximum(
+            (run["level_max"] - clean["level_max"]).abs(), (run["level_min"] - clean["level_min"]).abs()
+        ).amax(dim=(-2, -1))
+        for i, row in enumerate(rows):
+            row[f"iae_{ore}"], row[f"outside_{ore}"], row[f"ore_effect_{ore}"] = (
+                float(iae[i]),
+                float(outside[i]),
+                float(effect[i]),
+            )
+    for row in rows:
+        row["iae"] = row["iae_moves"] + row["iae_noise"] + row["iae_blocks"]
+        row["feasible"] = max(row["overshoot"], row["overshoot_gain_margin"]) <= tolerance
+    feasible = [r for r in rows if r["feasible"]]
+    best = min(feasible, key=lambda r: r["iae"]) if feasible else None
+    without = [r for r in feasible if r["feedforward"] == 0]
+    return {
+        "task": {k: task[k] for k in ("low_level_minutes", "ore_analyser", "analyser_noise", "analyser_delay_minutes",
+                                      "ore_noise", "ore_hold") if k in task},
+        "seeds": list(seeds), "hours": hours, "period": period, "tolerance": tolerance, "gain_margin": gain_margin,
+        "candidates": rows, "best": best, "best_without_feedforward": min(without, key=lambda r: r["iae"]) if without else None,
+    }  # fmt: skip
+
+
+def _write_json(out: str, result: dict) -> None:
+    """``result`` as JSON at ``out``, atomically (a temporary file beside it, then renamed)."""
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, path)
+
+
 def _floats(text: str) -> list[float]:
     try:
         values = [float(x) for x in text.split(",") if x.strip()]
@@ -248,6 +395,18 @@ def main(argv: list[str] | None = None) -> int:
         "--ore-hold", default="hour", choices=["hour", "2h", "none"], help="training ore noise in the objective"
     )
     parser.add_argument("--rows", type=int, default=20, help="print the best this many candidates")
+    parser.add_argument(
+        "--plant-floor", action="store_true",
+        help="search the plant-floor layering's PI in the task env (--minutes, --analyser, --feedforward)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--minutes", type=int, default=5, help="--plant-floor: the loop's period (task.low_level_minutes)"
+    )
+    parser.add_argument("--analyser", default="nir", choices=["nir", "none"], help="--plant-floor: task.ore_analyser")
+    parser.add_argument(
+        "--feedforward", type=_floats, default=[0.0, -0.25, -0.5, -0.75, -1.0],
+        help="--plant-floor: feedforward gains, (m^3/s) per unit of bitumen volume fraction",
+    )  # fmt: skip
     parser.add_argument("--out", default="", help="write the search as JSON here (atomically)")
     args = parser.parse_args(argv)
     try:
@@ -264,6 +423,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     torch.set_num_threads(1)
     t0 = time.perf_counter()
+    if args.plant_floor:
+        return _plant_floor_main(args, t0)
     result = search(
         PSVParams(), args.kp, args.ti, args.beta, hours=args.hours, period=args.period,
         tolerance=args.tolerance, gain_margin=args.gain_margin,
@@ -284,11 +445,37 @@ def main(argv: list[str] | None = None) -> int:
         f" {result['best']}  ({time.perf_counter() - t0:.0f} s)"
     )
     if args.out:
-        path = Path(args.out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        os.replace(tmp, path)
+        _write_json(args.out, result)
+    return 0 if result["best"] is not None else 1
+
+
+def _plant_floor_main(args, t0: float) -> int:
+    from psvrl.envs.psv import CONTROL_MINUTES
+
+    if args.minutes not in CONTROL_MINUTES:
+        print(f"error: --minutes={args.minutes} is not allowed; allowed: {list(CONTROL_MINUTES)}", file=sys.stderr)
+        return 2
+    task = {"low_level_minutes": args.minutes, "ore_analyser": args.analyser}
+    feedforwards = args.feedforward if args.analyser == "nir" else [0.0]
+    result = search_plant_floor(
+        task, args.kp, args.ti, feedforwards, betas=args.beta, hours=args.hours, period=args.period,
+        tolerance=args.tolerance, gain_margin=args.gain_margin,
+    )  # fmt: skip
+    print(
+        "| Kp ((m^3/s)/m) | Ti (h) | beta | K_ff | IAE per schedule (m h) | moves | ore noise | mine blocks"
+        " | overshoot (m) | overshoot, Kp x/÷ margin (m) | ore's effect, noise / blocks (m) |"
+        "\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"
+    )
+    for r in sorted(result["candidates"], key=lambda r: r["iae"])[: args.rows]:
+        print(
+            f"| {r['kp']:g} | {r['ti']:g} | {r['beta']:g} | {r['feedforward']:g} | {r['iae']:.2f} | {r['iae_moves']:.2f}"
+            f" | {r['iae_noise']:.2f} | {r['iae_blocks']:.2f} | {r['overshoot']:.3f} | {r['overshoot_gain_margin']:.3f}"
+            f" | {r['ore_effect_noise']:.2f} / {r['ore_effect_blocks']:.2f} |"
+        )
+    print(f"\nbest: {result['best']}\nbest without feedforward: {result['best_without_feedforward']}")
+    print(f"({time.perf_counter() - t0:.0f} s)")
+    if args.out:
+        _write_json(args.out, result)
     return 0 if result["best"] is not None else 1
 
 

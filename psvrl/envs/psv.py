@@ -11,6 +11,7 @@ and the controllers in :func:`psvrl.envs.psv_factory.make_psv_env`.
 from __future__ import annotations
 
 import bisect
+import collections
 import csv
 import dataclasses
 import math
@@ -51,6 +52,7 @@ from psvrl.files import check_input_file, check_input_size
 from psvrl.limits import check_size
 
 __all__ = [
+    "CONTROL_MINUTES",
     "PSV_STANDARD_SCHEDULE",
     "SPREAD_FIELDS",
     "FeedCut",
@@ -71,6 +73,10 @@ SPREAD_FIELDS = ("bitumen_diameters", "solids_diameters", "viscosity")
 # what may differ between copies of one env: the settling parameters (task.param_spread) and the
 # middlings nozzle's depth (task.nozzle_depth_spread); not the operating point
 COPY_FIELDS = (*SPREAD_FIELDS, "nozzle_depth")
+# the control step's allowed lengths (min): the thesis's hour (§4.3.5) and the plant-floor
+# layering's 1-30 min (docs/psv_model.md), divisors of 60 so that the hourly ore draws, the
+# setpoint schedule's hours and the supervisor's blocks hold whole control steps
+CONTROL_MINUTES = (1, 2, 3, 4, 5, 6, 10, 12, 15, 20, 30, 60)
 
 # (time_h, interface setpoint in thesis m): a fixed evaluation schedule with a setpoint move
 # every 400 h (§4.4.2) in both directions and of several sizes, inside 18.8-28.2 m (§4.3.5).
@@ -146,11 +152,11 @@ class PSVPlantEnv(EnvBase):
         The Primary Separation Vessel of :mod:`psvrl.envs.plants.psv` (eqs 4.1-4.13 as
         corrected in ``docs/psv_model.md``) with its exogenous signals: the ore disturbance
         (constant, ±30 % white noise of the bitumen content, §4.4.2, or a CSV profile) and
-        the interface setpoint schedule of the interface task (one value per control step of
-        ``steps_per_hour`` plant steps). Nothing here is a controller: the flows are commands
-        from outside. The task env of :func:`psvrl.envs.psv_factory.make_psv_env` holds them
-        for an hour (:class:`~psvrl.envs.transforms.MultiRateHold`, which runs this env's
-        :meth:`advance` 60 times and :meth:`observe` once), moves F_m by the agent's action
+        the interface setpoint schedule of the interface task (one value per hour). Nothing
+        here is a controller: the flows are commands from outside. The task env of
+        :func:`psvrl.envs.psv_factory.make_psv_env` holds them for a control step of
+        ``control_minutes`` (an hour in the thesis: :class:`~psvrl.envs.transforms.MultiRateHold`
+        runs this env's :meth:`advance` 60 times and :meth:`observe` once), moves F_m by the agent's action
         and runs the sanding PI and the expert as transforms (``docs/psv_model.md``, "The
         task env: an hour of transforms").
 
@@ -173,7 +179,8 @@ class PSVPlantEnv(EnvBase):
         included), m^3. ``("setpoint", ...)``: ``interface`` (thesis m) of the control step
         the coming plant step belongs to, ``tailings_density`` (kg/m^3, the sanding loop's).
         ``"time_step"``: that control step's index; ``("clock", "plant_step")``: plant steps
-        since the reset.
+        since the reset; ``("clock", "hours")``: the same in hours (what the metrics weigh a
+        step by). ``("measurement", "ore_grade")`` with an ``analyser`` only.
 
     Rewards:
         eq 4.37 at the plant rate: ``-|I(k+1) - I_SP(k)|`` in thesis m, the setpoint the step
@@ -196,7 +203,7 @@ class PSVPlantEnv(EnvBase):
         batch_size: ``()`` or ``(N,)``.
         episode_hours: length of a setpoint schedule in control steps (4000 h, §4.4.2);
             ``episode_steps`` is the same number (the task env's steps).
-        steps_per_hour: plant iterations per control step (60, §4.3.5); substeps: plant
+        steps_per_hour: plant iterations per hour (60: the 1-minute iterations of §4.3.5); substeps: plant
             sub-steps per iteration.
         schedule: ``"random"``, ``"constant"`` (the nominal 23.5 m: the regulated-interface
             baseline of Table 4.3), a number (constant level), rows ``(time_h, level)``, a
@@ -223,6 +230,14 @@ class PSVPlantEnv(EnvBase):
         plant_copies: one PSVParams per copy (batched envs only), differing from ``params`` in
             :data:`SPREAD_FIELDS` only: each copy settles by its own physics, while F_m-bar, the
             bounds and the start state are ``params``' (robustness studies, ``task.param_spread``).
+        control_minutes: the control step (the task env's step, the low-level loops' period) in
+            minutes, one of :data:`CONTROL_MINUTES`: 60 (§4.3.5) or a plant-floor loop's 1-30.
+            ``episode_hours`` and the setpoint schedule stay in hours (a schedule's hour holds
+            for each of its control steps); ``time_step`` counts control steps.
+        analyser: an on-line ore-grade analyser (the plant-floor layering): ``(noise, delay)``
+            writes ``("measurement", "ore_grade")``, the ore's bitumen volume fraction of the
+            plant step ``delay`` steps before the control step's last, times ``1 + noise e``
+            (``e`` standard normal, its own stream, one draw per control step). None: no key.
         scalar: step on Python floats (:mod:`psvrl.envs.plants.psv_scalar`, float64 whatever
             ``dtype``) instead of torch's batched step; only at batch size ``()``, where each of
             the torch step's ~150 tensor operations costs its dispatch and an hour of 60 minutes
@@ -259,6 +274,8 @@ class PSVPlantEnv(EnvBase):
         dtype: torch.dtype = torch.float32,
         plant_copies: Sequence[PSVParams] | None = None,
         scalar: bool | None = None,
+        control_minutes: int = 60,
+        analyser: tuple[float, int] | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         if scalar is None:
@@ -279,6 +296,12 @@ class PSVPlantEnv(EnvBase):
             ("ore_noise", ore_noise, 0 <= ore_noise < 1, "in [0, 1)"),
             ("ore_hold", ore_hold, ore_hold in ORE_HOLDS, f"{list(ORE_HOLDS)}"),
             ("density_setpoint", density_setpoint, math.isfinite(float(density_setpoint)), "a finite kg/m^3"),
+            ("control_minutes", control_minutes, control_minutes in CONTROL_MINUTES
+             and (steps_per_hour * control_minutes) % 60 == 0, (f"one of {list(CONTROL_MINUTES)} (a whole number"
+             f" of plant steps of {60 / steps_per_hour:g} min each)")),
+            ("analyser", analyser, analyser is None or (len(analyser) == 2 and 0 <= float(analyser[0]) < 0.5
+             and _positive_int(int(analyser[1]) + 1) and int(analyser[1]) == analyser[1]),
+             "None or (relative noise in [0, 0.5), delay >= 0 plant steps)"),
             ("middlings_bound", middlings_bound, 0 < middlings_bound < 1, "in (0, 1)"),
             ("tailings_bound", tailings_bound, 0 < tailings_bound < 1, "in (0, 1)"),
         ):  # fmt: skip
@@ -298,6 +321,11 @@ class PSVPlantEnv(EnvBase):
         self.dtype_ = dtype
         self.episode_hours, self.steps_per_hour, self.substeps = episode_hours, steps_per_hour, substeps
         self.plant_dt = SECONDS_PER_HOUR / steps_per_hour
+        # the control step (the low-level loops' period): 60 min in the thesis (§4.3.5), shorter
+        # in the plant-floor layering (docs/psv_model.md, "The plant-floor layering")
+        self.control_minutes = int(control_minutes)
+        self.steps_per_control = steps_per_hour * self.control_minutes // 60
+        self.control_hours = self.control_minutes / 60.0
         self.setpoint_period_hours = setpoint_period_hours
         self.setpoint_range, self.setpoint_move_max = (low, high), setpoint_move_max
         self.initial = initial
@@ -358,6 +386,13 @@ class PSVPlantEnv(EnvBase):
         self.ore = ore
         nominal_ore = ore_fractions(p, dtype=torch.float64).to(self.device, dtype)
         self._constant_ore = nominal_ore.expand(*self.batch_size, N_CLASSES)
+        # the on-line grade analyser (plant-floor layering): the last delay + 1 plant steps' grades
+        self.analyser = None if analyser is None else (float(analyser[0]), int(analyser[1]))
+        if self.analyser is not None:
+            self._nominal_grade = nominal_ore[..., BITUMEN].sum(-1, keepdim=True).expand(*self.batch_size, 1)
+            self._grade_history: collections.deque = collections.deque(maxlen=self.analyser[1] + 1)
+            self._analyser_generator = torch.Generator()
+            self._analyser_generator.manual_seed(self._analyser_seed(seed))
         self.scalar = bool(scalar)
         if self.scalar:  # the float step's constants (one copy)
             self._scalar_coeffs = scalar_coefficients(self._coeffs)
@@ -424,12 +459,17 @@ class PSVPlantEnv(EnvBase):
 
     @property
     def episode_steps(self) -> int:
-        """Control steps (hours) of an episode: the task env's steps, the name the evaluation reads."""
-        return self.episode_hours
+        """Control steps of an episode (hours in the thesis's layering): the task env's steps, the
+        name the evaluation reads."""
+        return self.episode_hours * 60 // self.control_minutes
 
     @staticmethod
     def _noise_seed(seed: int | None) -> int:
         return (0 if seed is None else int(seed)) + 104_729  # its own stream, apart from the setpoint draws
+
+    @staticmethod
+    def _analyser_seed(seed: int | None) -> int:
+        return (0 if seed is None else int(seed)) + 15_485_863  # the analyser's noise: a third stream
 
     # ---------------------------------------------------------------- specs
     def _make_specs(self) -> None:
@@ -461,11 +501,12 @@ class PSVPlantEnv(EnvBase):
             ),
             measurement=Composite(
                 **{key: scalar() for key in _MEASUREMENTS},
+                **({} if self.analyser is None else {"ore_grade": scalar()}),
                 shape=shape,
             ),
             setpoint=Composite(interface=scalar(), tailings_density=scalar(), shape=shape),
             time_step=count(),
-            clock=Composite(plant_step=count(), shape=shape),
+            clock=Composite(plant_step=count(), hours=scalar(), shape=shape),
             shape=shape,
         )
         self.action_spec = Composite(
@@ -577,6 +618,8 @@ class PSVPlantEnv(EnvBase):
         return self._coeffs.rho_water.unsqueeze(-1) + (state.tailings * self._excess_tailings).sum(-1, keepdim=True)
 
     def _setpoint_at(self, time_step: torch.Tensor) -> torch.Tensor:
+        if self.control_minutes != 60:  # the schedule is hourly: its hour holds for each of its control steps
+            time_step = time_step * self.control_minutes // 60
         idx = time_step.clamp_max(self.episode_hours - 1)  # past the schedule's end the last value holds
         return torch.gather(self.schedule, -1, idx)
 
@@ -624,6 +667,8 @@ class PSVPlantEnv(EnvBase):
         values["_state"], values["_inputs"] = state, inputs
         values[_CLOCK] = clock + 1
         values["measurement", "ore_bitumen"] = fractions[..., BITUMEN].sum(-1, keepdim=True)
+        if self.analyser is not None:
+            self._grade_history.append(values["measurement", "ore_bitumen"])
         values["measurement", "bitumen_in"] = flows.ore_in[..., BITUMEN].sum(-1, keepdim=True)
         values["measurement", "bitumen_froth"] = flows.froth_out[..., BITUMEN].sum(-1, keepdim=True)
         values["measurement", "froth_volume_out"] = flows.froth_volume_out.unsqueeze(-1)
@@ -681,6 +726,8 @@ class PSVPlantEnv(EnvBase):
         values["_scalar"] = (state, clock + 1)
         values["_scalar_ore"] = (fractions, flow, ore)
         values["measurement", "ore_bitumen"] = ore[0] + ore[1] + ore[2]
+        if self.analyser is not None:
+            self._grade_history.append(values["measurement", "ore_bitumen"])
         values["measurement", "bitumen_in"] = ore_in[0] + ore_in[1] + ore_in[2]
         values["measurement", "bitumen_froth"] = froth_out[0] + froth_out[1] + froth_out[2]
         values["measurement", "froth_volume_out"] = froth_volume_out
@@ -737,12 +784,14 @@ class PSVPlantEnv(EnvBase):
         self._write_state(values, state)
         values["plant", "F_m"] = values[_COMMAND_F_M]
         values["plant", "F_t"] = values[_COMMAND_F_T]
-        time_step = values[_CLOCK] // self.steps_per_hour
+        time_step = values[_CLOCK] // self.steps_per_control
         # eq 4.37 with the setpoint the step was run for (the input's)
         values["reward"] = -(values[_INTERFACE] - values[_SETPOINT]).abs()
         if not self.scalar:
             self._measure_outputs(values, state, inputs)
         self._measure_setpoints(values, time_step, setpoint_held=self.held_setpoint)
+        if self.analyser is not None:
+            self._measure_grade(values)
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         values["done"], values["terminated"] = done, done.clone()
         return values
@@ -783,8 +832,21 @@ class PSVPlantEnv(EnvBase):
             + c.mixer_volume * (mixer[0] + mixer[1] + mixer[2])
         )
 
+    def _measure_grade(self, values: dict) -> None:
+        """The analyser's reading (``("measurement", "ore_grade")``): the grade ``delay`` plant
+        steps before the last, with its relative noise (one draw per control step)."""
+        noise, _ = self.analyser
+        grade = self._grade_history[0]
+        if not isinstance(grade, torch.Tensor):  # the float step's
+            grade = torch.tensor([grade], dtype=torch.float64, device=self.device)
+        if noise > 0:
+            e = torch.randn(*self.batch_size, 1, generator=self._analyser_generator, dtype=torch.float64)
+            grade = grade.to(torch.float64) * (1.0 + noise * e.to(self.device))
+        values["measurement", "ore_grade"] = grade.to(self.dtype_)
+
     def _measure_setpoints(self, values: dict, time_step: torch.Tensor, setpoint_held: bool = False) -> None:
         values["time_step"] = time_step
+        values["clock", "hours"] = values[_CLOCK].to(self.dtype_) / self.steps_per_hour  # plant time since the reset
         if not setpoint_held:  # held: the step's input setpoint stays (schedule="held")
             values[_SETPOINT] = self._setpoint_at(time_step)
         values["setpoint", "tailings_density"] = torch.full_like(values[_INTERFACE], self.density_setpoint)
@@ -851,7 +913,17 @@ class PSVPlantEnv(EnvBase):
             _INTERFACE: self._thesis_level(state.froth_volume.unsqueeze(-1)),
         }
         self._write_state(values, state)
-        self._measure(values, state, inputs, clock // self.steps_per_hour)
+        self._measure(values, state, inputs, clock // self.steps_per_control)
+        if self.analyser is not None:  # the reset rows' analyser has seen the nominal ore (a reset draws none)
+            nominal, depth = self._nominal_grade, self.analyser[1] + 1
+            if len(self._grade_history) < depth or bool(mask.all()) or self.scalar:
+                kept = [nominal] * depth
+            else:
+                rows = mask.reshape(*shape, 1)
+                kept = [torch.where(rows, nominal, torch.as_tensor(g, dtype=dt)) for g in self._grade_history]
+            self._grade_history.clear()
+            self._grade_history.extend(kept)
+            self._measure_grade(values)
         values["done"] = torch.zeros(*shape, 1, dtype=torch.bool, device=dev)
         values["terminated"] = values["done"].clone()
         return TensorDict(_nested(values), batch_size=shape, device=dev)
@@ -873,10 +945,18 @@ class PSVPlantEnv(EnvBase):
                 noise["blocks"] = self._noise.state_dict()
             elif isinstance(self._noise, MixedOre):
                 noise["mix"] = self._noise.state_dict()
-        return {"steps_taken": int(self._steps_taken[0]), "noise": noise}
+        state = {"steps_taken": int(self._steps_taken[0]), "noise": noise}
+        if self.analyser is not None:  # the analyser's delay line (its generator is saved with the env's)
+            state["grade_history"] = [
+                g.clone() if isinstance(g, torch.Tensor) else float(g) for g in self._grade_history
+            ]
+        return state
 
     def load_resume_state(self, state: dict) -> None:
         self._steps_taken[0] = int(state["steps_taken"])
+        if self.analyser is not None and state.get("grade_history") is not None:
+            self._grade_history.clear()
+            self._grade_history.extend(state["grade_history"])
         if self._noise is not None and state.get("noise") is not None:
             self._noise._last_period = state["noise"]["last_period"]
             value = state["noise"]["value"]
@@ -888,6 +968,8 @@ class PSVPlantEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._generator.manual_seed(0 if seed is None else int(seed))
+        if self.analyser is not None:
+            self._analyser_generator.manual_seed(self._analyser_seed(seed))
         if self._noise is not None:
             self._noise.generator.manual_seed(self._noise_seed(seed))
             # the noise's clock restarts too, so that a reseeded env draws the same ore at the

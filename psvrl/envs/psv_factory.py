@@ -34,8 +34,9 @@ from psvrl.controllers.psv_pi import (
     PSVInterfaceExpert,
     PSVPIGains,
 )
-from psvrl.envs.plants.psv import PSV_VARIANTS, PSVParams, nominal_inputs, psv_variant
+from psvrl.envs.plants.psv import BITUMEN, PSV_VARIANTS, PSVParams, nominal_inputs, ore_fractions, psv_variant
 from psvrl.envs.psv import (
+    CONTROL_MINUTES,
     PSV_STANDARD_SCHEDULE,
     SPREAD_FIELDS,
     FeedCut,
@@ -207,13 +208,17 @@ class PSVControllerModel:
     middlings_flow: float  # m^3/s, F_m-bar
     tailings_flow: float  # m^3/s
     level_per_metre: float
+    ore_grade: float = 0.0  # the nominal ore's bitumen volume fraction (the analyser's normalisation)
 
     @classmethod
     def of(cls, params: PSVParams, nominal_middlings_flow: float | None = None) -> PSVControllerModel:
         """The model of plant ``params`` (``nominal_middlings_flow``: its F_m-bar where already solved)."""
         if nominal_middlings_flow is None:
             nominal_middlings_flow = float(nominal_inputs(params)[1].middlings_flow)
-        return cls(float(nominal_middlings_flow), float(params.tailings_flow), float(params.thesis_level_per_metre))
+        grade = float(ore_fractions(params, dtype=torch.float64)[BITUMEN].sum())
+        return cls(
+            float(nominal_middlings_flow), float(params.tailings_flow), float(params.thesis_level_per_metre), grade
+        )
 
     @classmethod
     def of_env(cls, base: PSVPlantEnv) -> PSVControllerModel:
@@ -238,6 +243,8 @@ def psv_observation_norm(keys: list, task: Mapping, model: PSVControllerModel) -
     nominal_middlings_flow = model.middlings_flow
     low, high = float(task["setpoint_low"]), float(task["setpoint_high"])
     half = (high - low) / 4
+    # a control step's changes as rates per hour (the plant-floor layering's steps are shorter)
+    step_hours = low_level_minutes(task) / 60
     loc, scale = [], []
     for key in keys:
         if key == ("plant", "F_m"):
@@ -252,10 +259,16 @@ def psv_observation_norm(keys: list, task: Mapping, model: PSVControllerModel) -
             scale.append(SANDING_DENSITY_SCALE)
         elif key[-1] == "tailings_density_change":
             loc.append(0.0)
-            scale.append(SANDING_DENSITY_SCALE)
-        elif key[-1] in ("interface_change", "interface_error"):
+            scale.append(SANDING_DENSITY_SCALE * step_hours)
+        elif key[-1] == "interface_change":
+            loc.append(0.0)
+            scale.append(half * step_hours)  # a quarter of the range an hour -> 1
+        elif key[-1] == "interface_error":
             loc.append(0.0)
             scale.append(half)  # a quarter of the range -> 1
+        elif key == GRADE:  # the analyser: the ore noise's ±30 % -> ±2
+            loc.append(model.ore_grade)
+            scale.append(0.15 * model.ore_grade)
         else:
             loc.append((low + high) / 2)
             scale.append(half)
@@ -342,11 +355,16 @@ def make_psv_env(
         dtype=dtype,
         plant_copies=copies,
         scalar=scalar,
+        control_minutes=low_level_minutes(task),
+        analyser=psv_analyser(task),
     )
     model = psv_controller_model(task, base)
+    analyser = base.analyser is not None
     hour = psv_hour_transforms(
         base,
         model=model,
+        pi_gains=psv_task_pi_gains(task),
+        feedforward=analyser,
         density_control=task["density_control"],
         action_scale=float(task["action_scale"]),
         reward_lambda=float(task["reward_lambda"]),
@@ -356,11 +374,11 @@ def make_psv_env(
         sanding_scale=float(sanding["action_scale"]),
         sanding_threshold_penalty=float(sanding["threshold_penalty"]),
     )
-    keys = PSV_OBSERVATIONS[task["observation"]]
+    keys = PSV_OBSERVATIONS[task["observation"]] + ([GRADE] if analyser else [])
     loc, scale = (x.to(dtype) for x in psv_observation_norm(keys, task, model))
     transforms = [
         *hour,
-        StepCounter(max_steps=hours),  # truncation at 4000 h (§4.4.2)
+        StepCounter(max_steps=base.episode_steps),  # truncation at 4000 h (§4.4.2)
         *flat_normalised(keys, "observation", loc, scale, device),
     ]
     critic_keys = PSV_CRITIC_OBSERVATIONS[task["critic_observation"]]
@@ -379,6 +397,84 @@ def make_psv_env(
         RewardSum(in_keys=[SANDING_REWARD], out_keys=[("sanding", "episode_reward")]),
     ]
     return _with_controls(TransformedEnv(base, Compose(*transforms)), task)
+
+
+GRADE = ("measurement", "ore_grade")  # the on-line analyser's reading (task.ore_analyser=nir)
+ORE_ANALYSERS = ("none", "nir")
+# The interface PI of each layering, chosen by `python -m psvrl.controllers.psv_tune --plant-floor
+# --minutes M` on training schedules and training ore (docs/psv_model.md, "The plant-floor
+# layering"): (Kp (m^3/s) per model m, Ti h, beta, the feedforward gain on the analyser's grade in
+# (m^3/s) per unit of bitumen volume fraction). 60: the thesis's hourly PI (PSVPIGains' defaults).
+PLANT_FLOOR_GAINS: dict[int, tuple[float, float, float, float]] = {
+    60: (PSVPIGains().interface_kp, PSVPIGains().interface_ti, PSVPIGains().interface_setpoint_weight, 0.0),
+    5: (2.0, 0.25, 0.0, -0.125),
+}
+
+
+def low_level_minutes(task: Mapping) -> int:
+    """``task.low_level_minutes``, checked: the low-level loops' period (60, the thesis; 1-30 on a plant floor)."""
+    minutes = task.get("low_level_minutes", 60)
+    if isinstance(minutes, bool) or minutes not in CONTROL_MINUTES:
+        raise ValueError(
+            f"task.low_level_minutes={minutes!r} is not allowed; allowed: {list(CONTROL_MINUTES)} (60: the thesis's"
+            " hourly loops, §4.3.5; 1-30: a plant-floor layering, divisors of the hour)"
+        )
+    return int(minutes)
+
+
+def psv_analyser(task: Mapping) -> tuple[float, int] | None:
+    """``(noise, delay in plant steps)`` of ``task.ore_analyser=nir``, or None (``none``)."""
+    kind = task.get("ore_analyser", "none")
+    if kind not in ORE_ANALYSERS:
+        raise ValueError(f"task.ore_analyser={kind!r} is not allowed; allowed: {list(ORE_ANALYSERS)}")
+    if kind == "none":
+        return None
+    noise, delay = task.get("analyser_noise", 0.015), task.get("analyser_delay_minutes", 1)
+    if not (_is_number(noise) and 0 <= noise < 0.5):
+        raise ValueError(f"task.analyser_noise={noise!r} must be a number in [0, 0.5) (relative, 0.015: ±1.5 %)")
+    per_minute = int(task.get("steps_per_hour", 60)) / 60
+    if not (
+        isinstance(delay, int)
+        and not isinstance(delay, bool)
+        and delay >= 0
+        and delay * per_minute == int(delay * per_minute)
+    ):
+        raise ValueError(
+            f"task.analyser_delay_minutes={delay!r} must be an integer >= 0 (a whole number of plant steps)"
+        )
+    return float(noise), int(delay * per_minute)
+
+
+def psv_task_pi_gains(task: Mapping) -> PSVPIGains:
+    """The PI loops' gains of ``task``: the interface PI of its layering (:data:`PLANT_FLOOR_GAINS`
+    by ``task.low_level_minutes``), ``task.pi_kp`` / ``pi_ti`` / ``pi_feedforward`` over it where
+    set; the feedforward only with an analyser (``task.ore_analyser``). The density loop's are
+    :class:`PSVPIGains`' in every layering."""
+    minutes = low_level_minutes(task)
+    given = {key: task.get(key) for key in ("pi_kp", "pi_ti", "pi_feedforward")}
+    for key, value in given.items():
+        if value is not None and not (_is_number(value) and math.isfinite(value)):
+            raise ValueError(f"task.{key}={value!r} must be a finite number or null (the layering's tuned value)")
+    tuned = PLANT_FLOOR_GAINS.get(minutes)
+    if tuned is None and (given["pi_kp"] is None or given["pi_ti"] is None):
+        raise ValueError(
+            f"task.low_level_minutes={minutes}: no interface PI is tuned for this period (tuned: "
+            f"{sorted(PLANT_FLOOR_GAINS)} min); give task.pi_kp and task.pi_ti, e.g. from `python -m "
+            f"psvrl.controllers.psv_tune --plant-floor --minutes {minutes}`"
+        )
+    kp, ti, beta, feedforward = tuned or (given["pi_kp"], given["pi_ti"], 0.5, 0.0)
+    kp = kp if given["pi_kp"] is None else given["pi_kp"]
+    ti = ti if given["pi_ti"] is None else given["pi_ti"]
+    feedforward = feedforward if given["pi_feedforward"] is None else given["pi_feedforward"]
+    if task.get("ore_analyser", "none") == "none":
+        feedforward = 0.0
+    gains = PSVPIGains()
+    if (kp, ti, beta, feedforward) == (gains.interface_kp, gains.interface_ti, gains.interface_setpoint_weight, 0.0):
+        return gains
+    return dataclasses.replace(
+        gains, interface_kp=float(kp), interface_ti=float(ti), interface_setpoint_weight=float(beta),
+        interface_feedforward=float(feedforward),
+    )  # fmt: skip
 
 
 def _with_controls(env: TransformedEnv, task: Mapping) -> TransformedEnv:
@@ -444,6 +540,28 @@ PSV_HOUR_AGGREGATES = {
 PSV_COST_KEYS = [key for key in PSV_HOUR_AGGREGATES if key[0] == "costs"]
 
 
+@dataclasses.dataclass(frozen=True)
+class _InHours:
+    """A cost's per-minute map times a control step's hours: the step's mean over its minutes,
+    so scaled, is its cost in hours (or units x h) whatever the step's length."""
+
+    map: Any
+    hours: float
+
+    def __call__(self, x):
+        return self.map(x) * self.hours
+
+
+def psv_step_aggregates(step_hours: float) -> dict:
+    """:data:`PSV_HOUR_AGGREGATES` for a control step of ``step_hours`` (the costs in hours)."""
+    if step_hours == 1.0:
+        return PSV_HOUR_AGGREGATES
+    return {
+        key: dataclasses.replace(how, map=_InHours(how.map, step_hours)) if key[0] == "costs" else how
+        for key, how in PSV_HOUR_AGGREGATES.items()
+    }
+
+
 def psv_hour_transforms(
     base: PSVPlantEnv,
     *,
@@ -456,6 +574,7 @@ def psv_hour_transforms(
     sanding_scale: float = 0.1,
     sanding_threshold_penalty: float = 0.0,
     model: PSVControllerModel | None = None,
+    feedforward: bool = False,
 ) -> list[Transform]:
     """The transforms that make one control step (1 h, §4.3.5) of the plant env ``base``.
 
@@ -519,7 +638,7 @@ def psv_hour_transforms(
         if not ok:
             raise ValueError(f"PSV hour: {name}={value!r} is not allowed")
     gains = pi_gains or PSVPIGains()
-    steps = base.steps_per_hour
+    steps, dt_hours = base.steps_per_control, base.control_hours
     model = model or PSVControllerModel.of_env(base)
     action_flow = float(action_scale) * model.middlings_flow  # m^3/s at |a| = 1
     shape, dtype, device = (*base.batch_size, 1), base.dtype_, base.device
@@ -534,14 +653,14 @@ def psv_hour_transforms(
         )  # fmt: skip
     else:
         density_loop = ControllerInLoop(
-            PSVDensityLoop(model.tailings_flow, gains, active=density_control == "pi"),
+            PSVDensityLoop(model.tailings_flow, gains, active=density_control == "pi", dt_hours=dt_hours),
             when="before_step",
             memory=[("controller", "density_error")],
             init=PSVDensityLoopInit(),
             specs={("controller", "density_error"): Unbounded(shape=shape, dtype=dtype, device=device)},
         )
     transforms: list[Transform] = [
-        MultiRateHold(steps, PSV_HOUR_AGGREGATES),
+        MultiRateHold(steps, psv_step_aggregates(dt_hours)),
         CatTensors(in_keys=PSV_COST_KEYS, out_key="cost", del_keys=False, sort=False),  # the cost vector
         FeedCut(steps),
         density_loop,
@@ -563,9 +682,9 @@ def psv_hour_transforms(
             measured_minus_setpoint=True,
         ),
         ControllerInLoop(
-            PSVInterfaceExpert(gains, model.level_per_metre, action_flow),
+            PSVInterfaceExpert(gains, model.level_per_metre, action_flow, dt_hours=dt_hours, feedforward=feedforward),
             when="after_step",
-            previous=[(m, "interface"), ("setpoint", "interface")],
+            previous=[(m, "interface"), ("setpoint", "interface"), *([GRADE] if feedforward else [])],
             specs={
                 ("expert", "action"): Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device),
                 ("expert", "error"): Unbounded(shape=shape, dtype=dtype, device=device),
@@ -588,7 +707,7 @@ def psv_hour_transforms(
                 (m, "tailings_density_max"), PSV_SANDING_THRESHOLD, sanding_threshold_penalty, ("sanding", "reward")
             ),
             ControllerInLoop(
-                PSVDensityExpert(model.tailings_flow, gains, sanding_flow),
+                PSVDensityExpert(model.tailings_flow, gains, sanding_flow, dt_hours=dt_hours),
                 when="after_step",
                 previous=[(m, "tailings_density"), ("setpoint", "tailings_density")],
                 specs={SANDING_EXPERT_KEY: Bounded(-1.0, 1.0, shape=shape, dtype=dtype, device=device)},
@@ -596,11 +715,11 @@ def psv_hour_transforms(
         ]
     if reward_lambda > 0:
         transforms.append(ActionPenalty(reward_lambda))
-    transforms.append(psv_coercion(coerce, training))
+    transforms.append(psv_coercion(coerce, training, steps_per_hour=60 // base.control_minutes))
     return transforms
 
 
-def psv_coercion(coerce: Mapping | None, training: bool) -> CoercedAction:
+def psv_coercion(coerce: Mapping | None, training: bool, steps_per_hour: int = 1) -> CoercedAction:
     """The :class:`~psvrl.envs.transforms.CoercedAction` of ``task.coerce`` (inactive unless ``training``)."""
     c = {**as_dict(PSVCoerceConfig()), **dict(coerce or {})}
     unknown = sorted(set(c) - {f.name for f in dataclasses.fields(PSVCoerceConfig)})
@@ -611,7 +730,7 @@ def psv_coercion(coerce: Mapping | None, training: bool) -> CoercedAction:
     if not (isinstance(hours, int) and not isinstance(hours, bool) and hours >= 0):
         raise ValueError(f"task.coerce.hours={hours!r} must be an integer >= 0")
     return CoercedAction(
-        hours if training else 0,
+        hours * steps_per_hour if training else 0,  # its hours in control steps
         fraction=float(c["fraction"]),
         cc=float(c["cc"]),
         band=str(c["band"]),

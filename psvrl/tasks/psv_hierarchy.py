@@ -202,7 +202,7 @@ def _low_policy(task: Mapping, low_env: Any) -> TensorDictModuleBase:
     return compose_policy(modules).eval()
 
 
-def _observe(rr_setpoint: float, j_ref: float, steps: int):
+def _observe(rr_setpoint: float, j_ref: float, hours: int):
     def observe(out: TensorDictBase, step_input: TensorDictBase | None) -> TensorDictBase:
         low = out.get("low")
         b_in, b_froth = out.get((_S, "bitumen_in")), out.get((_S, "bitumen_froth"))
@@ -212,7 +212,7 @@ def _observe(rr_setpoint: float, j_ref: float, steps: int):
         rr = torch.where(started, b_froth / safe_in, instantaneous)
         corrected = torch.where(started, (b_froth + out.get((_S, "froth_bitumen_change"))) / safe_in, instantaneous)
         water_solids = out.get((_S, "froth_water_solids"))
-        economic = economic_rate(b_froth, water_solids) / steps  # $/h over the block
+        economic = economic_rate(b_froth, water_solids) / hours  # $/h over the block
         economic = torch.where(started, economic, torch.full_like(economic, j_ref))
         setpoint = low.get(INTERFACE_SP)
         if step_input is None:
@@ -226,7 +226,7 @@ def _observe(rr_setpoint: float, j_ref: float, steps: int):
                 economic_rate(
                     b_froth + bitumen_held - bitumen_before, water_solids + water_solids_held - water_solids_before
                 )
-                / steps
+                / hours
             )
         values = {
             "recovery_rate": rr,
@@ -327,7 +327,9 @@ def make_psv_hierarchy_env(
         )
     low_task = _low_task(task)
     low_env = make_psv_env(low_task, num_envs=num_envs, seed=seed, setpoints="held", device=device, role=role)
-    steps = int(task["supervisor_hours"])
+    hours = int(task["supervisor_hours"])
+    # the low level's steps in a supervisory block: hours in the thesis's layering, more on a plant floor
+    steps = hours * 60 // low_env.base_env.control_minutes
     rr_setpoint, j_ref = _references(json.dumps(as_dict(task["plant"]), sort_keys=True))
     env = HierarchicalEnv(
         low_env,
@@ -335,7 +337,7 @@ def make_psv_hierarchy_env(
         _command(task),
         steps=steps,
         aggregate=SUPERVISOR_AGGREGATES,
-        observe=_observe(rr_setpoint, j_ref, steps),
+        observe=_observe(rr_setpoint, j_ref, hours),
         extra_observation={(_S, k): Unbounded(shape=(1,)) for k in _EXTRA},
         reward=_reward(
             task["reward"],
@@ -355,6 +357,12 @@ def make_psv_hierarchy_env(
         transforms += flat_normalised(critic, "critic_observation", c_loc, c_scale, device)
     transforms.append(RewardSum())
     return TransformedEnv(env, Compose(*transforms))
+
+
+def _block_hours(env: Any) -> float:
+    """The hours of a supervisory step of ``env``: its block of low-level steps times their hours."""
+    base = env.base_env
+    return float(base.steps) * float(base.low_env.base_env.control_hours)
 
 
 def make_psv_hierarchy_train_env(task: Any, **kwargs: Any) -> TransformedEnv:
@@ -523,7 +531,7 @@ def _sweep_run(task_json: str, seed: int, copies: int, level: float, slope: floa
         score = float(s["economic_corrected"].double().mean())
     else:
         score = float(s["bitumen_froth"].double().sum() / s["bitumen_in"].double().sum())
-    return score, cost_report(rollout, PSV_HIERARCHY_COSTS, float(env.base_env.steps))
+    return score, cost_report(rollout, PSV_HIERARCHY_COSTS, float(task["supervisor_hours"]))
 
 
 def _golden_section(f: Callable[[float], float], a: float, b: float, tol: float) -> None:
@@ -879,7 +887,7 @@ register_task(
         make_env=make_psv_hierarchy_env,
         metrics=psv_hierarchy_metrics,
         costs=PSV_HIERARCHY_COSTS,
-        cost_step_hours=lambda env: float(env.base_env.steps),  # a supervisor step: its block of hours (§4.3.6)
+        cost_step_hours=_block_hours,  # a supervisor step: its block of hours (§4.3.6)
         format_table=format_psv_hierarchy_table,
         summary_keys=(
             "supervisor",
@@ -903,7 +911,7 @@ register_task(
             "oracle_budget_blind": _oracle,
             "oracle": _oracle,
         },
-        actor_kwargs=lambda env: {"dt": float(env.base_env.steps)},
+        actor_kwargs=lambda env: {"dt": _block_hours(env)},
         recording=_recording(),
         report=_report(),
         comparison=_comparison(),

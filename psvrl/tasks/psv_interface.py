@@ -41,6 +41,7 @@ from psvrl.envs.psv import PSVPlantEnv
 from psvrl.envs.psv_factory import (
     SANDING_OBSERVATION,
     SANDING_REWARD,
+    low_level_minutes,
     make_psv_env,
     make_psv_train_env,
     make_psv_validation_env,
@@ -49,7 +50,7 @@ from psvrl.envs.psv_factory import (
     psv_plant_params,
 )
 from psvrl.groups import AgentGroup, default_groups
-from psvrl.psv_metrics import format_psv_table, psv_costs, psv_metrics, psv_validation_score
+from psvrl.psv_metrics import format_psv_table, psv_costs, psv_metrics, psv_validation_score, step_hours
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values
 from psvrl.tasks import TaskSpec, model_plant_model, register_task
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
@@ -75,8 +76,8 @@ SANDING_GROUP_ACTION = ("sanding", "action")
 # the density change, task.sanding.observation), its critic reads the same, reward eq 4.51;
 # the done entries are the env's (one episode clock for both agents)
 def _sanding_actor_kwargs(env: Any) -> dict:
-    """The sanding actor's task arguments: a control step of 1 h (no PI loops: ``head=move``)."""
-    return {"dt": 1.0}
+    """The sanding actor's task arguments: the control step in hours (no PI loops: ``head=move``)."""
+    return {"dt": psv_expert(env).dt_hours}
 
 
 PSV_SANDING_GROUP = AgentGroup(
@@ -121,8 +122,9 @@ def _interface_pi(env: Any) -> PSVInterfacePIPolicy:
 
 def actor_kwargs(env: Any) -> dict:
     """:func:`psvrl.modules.make_actor`'s task arguments: the interface PI's loop (``model.head=
-    residual_pi`` or ``scheduled_pi`` start as the expert), a control step of 1 h."""
-    return {"loop_gains": psv_expert(env).loop_gains(), "dt": 1.0}
+    residual_pi`` or ``scheduled_pi`` start as the expert), the control step in hours (1 h;
+    ``task.low_level_minutes`` / 60 on a plant floor)."""
+    return {"loop_gains": psv_expert(env).loop_gains(), "dt": psv_expert(env).dt_hours}
 
 
 # ---------------------------------------------------------------------- recording
@@ -172,17 +174,18 @@ def _psv_summary(rollout: Any) -> dict:
     high = float(PSV_ENVELOPE["interface_high"])
     outside_level = (interface < low) | (interface > high)
     sanding = density > PSV_SANDING_THRESHOLD
+    dt = step_hours(rollout)  # hours a step (1; a plant-floor layering's low_level_minutes / 60)
     return {
         "interface_mae": float((interface - setpoint).abs().mean()),
         "max_tailings_density": float(density.amax(-1).mean()),
         # bitumen out over bitumen in over the episode (psv_metrics.rr_mean), not the mean of the
         # hourly eq 4.13 ratios, which a noisy ore biases upward (0.781 against 0.758 seen)
         "mean_recovery_rate": float(psv_metrics(rollout)["rr_mean"]),
-        "hours_outside_interface_limits": float(outside_level.double().sum(-1).mean()),
-        "hours_over_sanding_threshold": float(sanding.double().sum(-1).mean()),
-        "hours_outside_envelope": float((outside_level | sanding).double().sum(-1).mean()),
+        "hours_outside_interface_limits": float(outside_level.double().sum(-1).mean()) * dt,
+        "hours_over_sanding_threshold": float(sanding.double().sum(-1).mean()) * dt,
+        "hours_outside_envelope": float((outside_level | sanding).double().sum(-1).mean()) * dt,
         "episode_return": float(rollout["next", "reward"].double().sum(dim=(-2, -1)).mean()),
-        "hours": int(interface.shape[-1]),
+        "hours": round(interface.shape[-1] * dt),
     }
 
 
@@ -370,8 +373,8 @@ PSV_RECORDING = RecordingSpec(
     drawing=Drawing("vessel", _psv_log_vessel, _psv_vessel_view),
     summary=_psv_summary,
     markdown=_psv_markdown,
-    dt=lambda task: PSV_SECONDS_PER_STEP,
-    episode_steps=lambda task: int(task["episode_hours"]),
+    dt=lambda task: PSV_SECONDS_PER_STEP * low_level_minutes(task) / 60,
+    episode_steps=lambda task: int(task["episode_hours"]) * 60 // low_level_minutes(task),
 )
 
 
@@ -386,6 +389,7 @@ register_task(
         schema=PSVTaskConfig,
         controller_model=model_plant_model,
         costs=PSV_INTERFACE_COSTS,
+        cost_step_hours=lambda env: float(env.base_env.control_hours),  # 1 h (§4.3.5), shorter on a plant floor
         make_env=make_psv_env,
         metrics=psv_metrics,
         format_table=format_psv_table,
@@ -398,6 +402,8 @@ register_task(
         pretrained="psv_interface.pt",
         groups=psv_groups,
         group_keys=("density_control", "interface_control", "sanding"),
+        # a checkpoint acts at the rate and on the observation it was trained with (the plant-floor layering)
+        checkpoint_keys=("observation", "low_level_minutes", "ore_analyser"),
         train_env=make_psv_train_env,
         validation_env=make_psv_validation_env,
         # what `python -m psvrl.train task=psv_interface` trains with (docs/psv_model.md, "Training")

@@ -100,6 +100,20 @@ class PSVTaskConfig:
     ore: str = "constant"
     ore_noise: float = 0.3  # §4.4.2: ±30 % of the ore's nominal bitumen volume fraction (eq 4.12's alpha_b^ore)
     ore_hold: str = "hour"  # minute | hour | 2h: how long a noise draw holds (docs/psv_model.md)
+    # the plant-floor layering (docs/psv_model.md, "The plant-floor layering"): the low-level loops'
+    # period in minutes (60: the thesis's hour, §4.3.5; 1-30, divisors of 60: a DCS's loops), for the
+    # PIs and the agents alike; episode_hours, coerce.hours and the setpoint schedules stay in hours
+    low_level_minutes: int = 60
+    # none | nir: an on-line ore-grade analyser on the feed (its reading ("measurement", "ore_grade")
+    # in the agents' observation and the interface PI's feedforward)
+    ore_analyser: str = "none"
+    analyser_noise: float = 0.015  # relative standard deviation of a reading (±1.5 % against the lab)
+    analyser_delay_minutes: int = 1  # how old the ore a reading describes is
+    # the interface PI's gains, null: the tuned ones of the layering (PSVPIGains' at 60 min, the
+    # plant-floor table's below, psvrl.envs.psv_factory.PLANT_FLOOR_GAINS); Kp in (m^3/s) per model m, Ti in h
+    pi_kp: Optional[float] = None  # noqa: UP045
+    pi_ti: Optional[float] = None  # noqa: UP045
+    pi_feedforward: Optional[float] = None  # its feedforward gain on the analyser's grade; null: the tuned one  # noqa: UP045
     # pi (the sanding PI on F_t inside the env) | agent (the sanding agent group psv_sanding moves F_t) | off (F_t held)
     density_control: str = "pi"
     density_setpoint: float = 1460.0  # kg/m^3, under the 1480 threshold of §4.4.4

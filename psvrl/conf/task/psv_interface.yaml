@@ -20,6 +20,13 @@ initial: nominal           # nominal | random
 ore: constant              # constant | noise (§4.4.2) | blocks (mine blocks) | mix (half the copies each) | FILE.csv
 ore_noise: 0.3             # ±30 % of the ore's bitumen volume fraction (eq 4.12, §4.4.2)
 ore_hold: hour             # minute | hour | 2h (lab sample): how long a noise draw holds
+low_level_minutes: 60      # the low-level loops' period: 60 (§4.3.5) | 1-30 (plant floor, divisors of 60)
+ore_analyser: none         # none | nir (on-line grade analyser: observation and PI feedforward)
+analyser_noise: 0.015      # relative std of a reading
+analyser_delay_minutes: 1
+pi_kp: null                # the interface PI's Kp ((m^3/s) per model m); null: the layering's tuned one
+pi_ti: null                # its Ti (h); null: the layering's tuned one
+pi_feedforward: null       # its feedforward gain on the analyser's grade; null: the tuned one
 density_control: pi        # pi (sanding PI on F_t inside the env) | agent (agent group psv_sanding) | off
 density_setpoint: 1460.0   # kg/m^3, under the 1480 threshold of §4.4.4
 action_scale: 0.2          # |dF_m| per hour at |action| = 1, fraction of F_m-bar
