@@ -350,9 +350,10 @@ def cohort_every(every_frames: int, frames_per_batch: int, kind: str, workers: i
     return max(1, int(every_frames) // max(1, update))
 
 
-def phase_frames(hours: Any, workers: Any, envs_per_worker: Any) -> int:
-    """Frames of a first phase of ``hours`` env steps in every env copy (``psvrl/conf/algo/coerced.yaml``)."""
-    return int(hours) * int(workers) * int(envs_per_worker)
+def phase_frames(hours: Any, workers: Any, envs_per_worker: Any, step_minutes: Any = 60) -> int:
+    """Frames of a first phase of ``hours`` in every env copy (``psvrl/conf/algo/coerced.yaml``), an
+    env step being ``step_minutes`` long (60: an hour; a PSV plant floor's ``task.low_level_minutes``)."""
+    return int(hours) * 60 // int(step_minutes) * int(workers) * int(envs_per_worker)
 
 
 def register_configs() -> None:

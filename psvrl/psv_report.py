@@ -663,7 +663,7 @@ def print_plant_floor(hours: int = 1000, episodes: int = 4, seed: int = 700_001)
         f"## 10. The plant-floor layering: interface PIs on held-out ore ({episodes} copies x {hours} h, seed {seed};"
         " random setpoints within 19.3-27.7 m unless said)\n"
     )
-    print("| ore | loops | minutes outside 18.8-28.2 m per episode | furthest outside (m) | largest |I - I_SP| (m)"
+    print("| ore | loops | minutes outside 18.8-28.2 m per episode | furthest outside (m) | largest distance from I_SP, moves included (m)"
           " | minutes over 1480 kg/m³ | ρ_t max | MSE (m²) | IAE (m h) |")  # fmt: skip
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in plant_floor_rows(hours, episodes, seed):

@@ -15,6 +15,12 @@ The procedure (docs/psv_model.md, "Tuning the interface PI"):
 
 The chosen gains are the defaults of :class:`psvrl.controllers.psv_pi.PSVPIGains`; the tests
 check them on moves that end exactly at both limits, which the search never saw.
+
+``--plant-floor`` searches the plant-floor layering's PI (``task.low_level_minutes`` < 60, with
+or without the analyser's feedforward, ``--minutes``, ``--analyser``, ``--feedforward``) in the
+task env itself (:func:`search_plant_floor`: per-copy gains in one batched env, the nominal ore,
+the ore noise and mine blocks); its choices are ``PLANT_FLOOR_GAINS`` of
+:mod:`psvrl.envs.psv_factory` (docs/psv_model.md, "The plant-floor layering").
 """
 
 from __future__ import annotations

@@ -198,3 +198,26 @@ def test_a_bad_period_on_the_command_line_exits_non_zero_and_names_it(tmp_path):
     )  # fmt: skip
     assert done.returncode != 0 and not out.exists()
     assert "task.low_level_minutes=7" in done.stderr and "allowed" in done.stderr
+
+
+def test_coerced_learnings_phase_is_counted_in_the_layerings_steps():
+    """``algo.bc.decay_frames`` (phase 1's end) is ``task.coerce.hours`` of steps of every copy:
+    12 steps an hour in a 5-minute layering, as the env's coercion counts them."""
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    from psvrl.config import register_configs
+    from psvrl.train import with_task_overrides
+
+    conf = Path(__file__).resolve().parents[2] / "psvrl" / "conf"
+    register_configs()
+    frames = {}
+    for minutes in (60, 5):
+        args = ["task=psv_interface", "task.coerce.hours=15", "collector.num_workers=1",
+                "collector.envs_per_worker=4", f"task.low_level_minutes={minutes}"]  # fmt: skip
+        with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+            cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
+        frames[minutes] = int(cfg.algo.bc.decay_frames)
+    assert frames == {60: 15 * 4, 5: 15 * 12 * 4}
+    assert psv_coercion({"hours": 15}, training=True, steps_per_hour=12).steps * 4 == frames[5]

@@ -14,7 +14,8 @@ terms: [bc]
 bc:
   weight: 1.0
   schedule: linear
-  # phase 1's frames: task.coerce.hours x the collector's env copies (num_workers x envs_per_worker); 0 for a task without task.coerce
-  decay_frames: ${psvrl_phase_frames:${oc.select:task.coerce.hours,0},${collector.num_workers},${collector.envs_per_worker}}
+  # phase 1's frames: task.coerce.hours (in env steps: x 60 / task.low_level_minutes) x the collector's env
+  # copies (num_workers x envs_per_worker); 0 for a task without task.coerce
+  decay_frames: ${psvrl_phase_frames:${oc.select:task.coerce.hours,0},${collector.num_workers},${collector.envs_per_worker},${oc.select:task.low_level_minutes,60}}
   loss: nll
   expert_key: expert.action
