@@ -404,16 +404,24 @@ class PSVInterfaceExpert(TensorDictModuleBase):
             level / per_metre, previous_level / per_metre, setpoint / per_metre, previous_setpoint / per_metre,
             self.dt_hours,
         )  # fmt: skip
+        feedforward = None
         if self.feedforward:
             grade, previous_grade = tensordict.get(self.GRADE), tensordict.get(("previous", *self.GRADE))
-            move = move + g.interface_feedforward * (grade - previous_grade)
+            feedforward = g.interface_feedforward * (grade - previous_grade)
+            move = move + feedforward
         tensordict.set(("expert", "action"), (move / self.action_flow).clamp(-1.0, 1.0))
         # the same PI in the generic velocity form kp (e - e_prev) + kp dt / Ti e of the PI heads
         # (psvrl.modules.models.LoopGains), thesis m: e = I_SP - I, and e - e_prev the change of
         # the proportional error beta I_SP - I, so e_prev = (1 - beta) I_SP + beta I_SP,prev - I_prev
         beta = g.interface_setpoint_weight
+        error_previous = (1 - beta) * setpoint + beta * previous_setpoint - previous_level
+        if (
+            feedforward is not None
+        ):  # folded into e_prev, so that kp (e - e_prev) carries it: the heads start as this PI
+            # (the move over the heads' kp, interface_kp / (per_metre action_flow) per thesis m)
+            error_previous = error_previous - feedforward * per_metre / g.interface_kp
         tensordict.set(("expert", "error"), setpoint - level)
-        tensordict.set(("expert", "error_previous"), (1 - beta) * setpoint + beta * previous_setpoint - previous_level)
+        tensordict.set(("expert", "error_previous"), error_previous)
         return tensordict
 
     def loop_gains(self) -> LoopGains:

@@ -63,10 +63,17 @@ def test_tiny_coerced_training_end_to_end(tmp_path: Path) -> None:
     assert "heldout_random_16" in result
 
 
+# the plant-floor layering's PI (5-minute steps, beta 0) with the analyser's feedforward, which the
+# expert folds into its e_prev (docs/psv_model.md, "The plant-floor layering")
+PLANT_FLOOR = {"low_level_minutes": 5, "ore_analyser": "nir", "steps_per_hour": 12, "analyser_delay_minutes": 0}
+
+
+@pytest.mark.parametrize("layering", ["hourly", "plant_floor"])
 @pytest.mark.parametrize("head", ["residual_pi", "scheduled_pi"])
-def test_the_pi_heads_start_as_the_interface_expert(head: str) -> None:
+def test_the_pi_heads_start_as_the_interface_expert(head: str, layering: str) -> None:
     """``model.head=residual_pi|scheduled_pi`` on the PSV: the untrained actor plays the
-    conventional interface PI (setpoint weighting included) from the expert's error terms."""
+    conventional interface PI (setpoint weighting included, and on a plant floor the analyser's
+    feedforward) from the expert's error terms."""
     import torch
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -75,7 +82,8 @@ def test_the_pi_heads_start_as_the_interface_expert(head: str) -> None:
 
     spec = get_task("psv_interface")
     # setpoint moves every 10 h: the setpoint weighting acts (e_prev holds beta I_SP,prev)
-    task = spec.schema(episode_hours=40, steps_per_hour=6, setpoints="random", ore="noise", setpoint_period_hours=10)
+    layout = {"steps_per_hour": 6} if layering == "hourly" else PLANT_FLOOR
+    task = spec.schema(episode_hours=40, setpoints="random", ore="noise", setpoint_period_hours=10, **layout)
     env = spec.make_env(task, num_envs=3, seed=3)
     env, pi, _ = spec.baseline("pi")(task, env, None)
     actor = make_actor(
