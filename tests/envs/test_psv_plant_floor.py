@@ -221,3 +221,40 @@ def test_coerced_learnings_phase_is_counted_in_the_layerings_steps():
         frames[minutes] = int(cfg.algo.bc.decay_frames)
     assert frames == {60: 15 * 4, 5: 15 * 12 * 4}
     assert psv_coercion({"hours": 15}, training=True, steps_per_hour=12).steps * 4 == frames[5]
+
+
+def test_the_shipped_plant_floor_agent_acts_every_five_minutes_on_the_grade(tmp_path):
+    """``psvrl/pretrained/psv_interface_plant_floor.pt`` fixes its layering when evaluated (the
+    task keeps the thesis's defaults here) and is a working controller: on a day of hourly ore
+    draws it keeps the range and tracks about as the plant-floor PI does (its held-out figures:
+    docs/psv_model.md, "The plant-floor layering")."""
+    import json
+    import subprocess
+    import sys
+    from importlib import resources
+
+    from psvrl.policies import checkpoint_task_overrides
+
+    path = str(resources.files("psvrl") / "pretrained" / "psv_interface_plant_floor.pt")
+    fixed = checkpoint_task_overrides(path, "psv_interface")
+    assert (fixed["low_level_minutes"], fixed["ore_analyser"]) == (5, "nir")
+    results = {}
+    for name, policy, extra in (
+        ("agent", path, []),
+        ("pi", "pi", ["task.low_level_minutes=5", "task.ore_analyser=nir"]),
+    ):
+        out = tmp_path / f"{name}.json"
+        args = [
+            "task=psv_interface",
+            f"policy={policy}",
+            "task.ore=noise",
+            "task.episode_hours=24",
+            f"out={out}",
+            *extra,
+        ]
+        subprocess.run([sys.executable, "-m", "psvrl.evaluate", *args], check=True, capture_output=True, timeout=300)
+        results[name] = json.loads(out.read_text())
+    agent, pi = results["agent"], results["pi"]
+    assert agent["violations"] == pi["violations"] == {"interface_low": 0.0, "interface_high": 0.0, "sanding": 0.0}
+    assert agent["interface"]["mse"] < 1.25 * pi["interface"]["mse"]
+    assert agent["interface"]["iae"] < 1.25 * pi["interface"]["iae"]
