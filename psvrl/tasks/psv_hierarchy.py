@@ -359,6 +359,14 @@ def make_psv_hierarchy_env(
     return TransformedEnv(env, Compose(*transforms))
 
 
+# what a supervisor's checkpoint fixes when evaluated: its inputs, and the low-level layering it
+# was trained over (the plant floor's)
+SUPERVISOR_CHECKPOINT_KEYS = (
+    "observation", "supervisor_observation", "supervisor_action", "supervisor_critic",
+    "low_level_minutes", "ore_analyser",
+)  # fmt: skip
+
+
 def _block_hours(env: Any) -> float:
     """The hours of a supervisory step of ``env``: its block of low-level steps times their hours."""
     base = env.base_env
@@ -921,7 +929,7 @@ register_task(
         trainable=True,
         base_env_type=HierarchicalEnv,
         # the supervisor's input layout and the meaning of its action come with its checkpoint
-        checkpoint_keys=("observation", "supervisor_observation", "supervisor_action", "supervisor_critic"),
+        checkpoint_keys=SUPERVISOR_CHECKPOINT_KEYS,
         train_env=make_psv_hierarchy_train_env,
         validation_env=make_psv_hierarchy_validation_env,
         # the supervisor's networks: §4.4.1's sizes with the move head (docs/psv_model.md, "The hierarchy")
