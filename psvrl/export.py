@@ -88,6 +88,7 @@ UNITS = {
     "plant.F_t": "m^3/s",
     "command.F_t": "m^3/s",
     "measurement.tailings_density": "kg/m^3",
+    "measurement.ore_grade": "volume fraction (bitumen, on-line analyser)",
     "setpoint.tailings_density": "kg/m^3",
     "supervisor.recovery_rate": "fraction",
     "supervisor.rr_setpoint": "fraction",
@@ -191,9 +192,18 @@ def _transform_ops(t: Any) -> list[tuple[dict, set, set]]:
     if isinstance(t, ControllerInLoop) and isinstance(t.module, PSVInterfaceExpert):
         level, setpoint = n(("measurement", "interface")), n(("setpoint", "interface"))
         error, previous = n(("expert", "error")), n(("expert", "error_previous"))
+        g = t.module.gains
         op = {"op": "weighted_pi_errors", "measured": level, "setpoint": setpoint, "error": error,
-              "error_previous": previous, "setpoint_weight": float(t.module.gains.interface_setpoint_weight)}  # fmt: skip
-        return [(op, {error, previous}, {level, setpoint})]
+              "error_previous": previous, "setpoint_weight": float(g.interface_setpoint_weight)}  # fmt: skip
+        if not t.module.feedforward:
+            return [(op, {error, previous}, {level, setpoint})]
+        # the plant floor's analyser feedforward, folded into e_prev as the expert does (psv_pi.PSVInterfaceExpert)
+        grade = n(t.module.GRADE)
+        op.update(
+            feedforward=grade,
+            feedforward_gain=float(g.interface_feedforward) * t.module.per_metre / float(g.interface_kp),
+        )
+        return [(op, {error, previous}, {level, setpoint, grade})]
     if isinstance(t, CatTensors):
         inputs = [n(k) for k in t.in_keys]
         return [({"op": "concat", "inputs": inputs, "out": n(t.out_keys[0])}, {n(t.out_keys[0])}, set(inputs))]

@@ -36,6 +36,12 @@ POLICIES = {
     "psv_interface": ("pretrained", {"task": "psv_interface"}, ["task.episode_hours=1000"]),
     "psv_sanding": (str(SHIPPED / "psv_sanding.pt"), {"metrics": "false"}, []),
     "psv_hierarchy": ("pretrained", {"task": "psv_hierarchy", "metrics": "false"}, []),
+    # the plant floor's agent: 5-minute steps, the analyser's grade in its input and its PI head's feedforward
+    "psv_interface_plant_floor": (
+        str(SHIPPED / "psv_interface_plant_floor.pt"),
+        {"task": "psv_interface"},
+        ["task.episode_hours=24", "task.ore=noise"],
+    ),
 }
 
 
@@ -138,7 +144,7 @@ def _run_loop(directory: Path, tmp_path: Path, *extra: str) -> dict:
     return json.loads(out.read_text())
 
 
-@pytest.mark.parametrize("name", ["qt_servo_scheduled_pi", "psv_interface"])
+@pytest.mark.parametrize("name", ["qt_servo_scheduled_pi", "psv_interface", "psv_interface_plant_floor"])
 def test_outside_loop_metrics_equal_evaluate(exported, name, tmp_path):
     """The exported controller run by onnxruntime and the numpy pipeline, in a process without
     torch or psvrl, against the plant simulator: every metric of ``psvrl.evaluate`` on the
@@ -325,3 +331,14 @@ def test_a_failed_export_leaves_no_folder_behind(exported, tmp_path, monkeypatch
     with pytest.raises(export_module.ExportError, match="made to fail"):
         export("pretrained", {"out": str(tmp_path / "new" / "deeper" / "qt"), "metrics": "false"}, [])
     assert sorted(tmp_path.iterdir()) == before
+
+
+def test_the_plant_floor_agent_exports_its_rate_and_the_grade_feedforward(exported):
+    """The 5-minute agent's card: a 300 s step, the analyser's reading among its inputs and the
+    feedforward folded into the PI errors as the env's expert folds it (the export's own 48-step
+    check holds the numpy pipeline to the env's inputs)."""
+    card = reference.load_card(exported("psv_interface_plant_floor"))
+    assert card["rate"]["period_s"] == pytest.approx(300.0)
+    (op,) = [op for op in card["pipeline"] if op["op"] == "weighted_pi_errors"]
+    assert op["feedforward"] == "measurement.ore_grade" and op["feedforward_gain"] < 0
+    assert "measurement.ore_grade" in [entry["name"] for entry in card["inputs"]]

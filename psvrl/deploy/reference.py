@@ -82,12 +82,18 @@ def _error_integral(op: dict, values: dict, previous: dict | None) -> None:
 def _weighted_pi_errors(op: dict, values: dict, previous: dict | None) -> None:
     """A setpoint-weighted velocity PI's errors: e(t) = s(t) - m(t) and
     e_prev(t) = (1 - beta) s(t) + beta s(t - 1) - m(t - 1) (at reset s(t - 1) = s(t), m(t - 1) = m(t)),
-    so that e - e_prev is the change of the proportional error beta s - m."""
+    so that e - e_prev is the change of the proportional error beta s - m; with ``feedforward``
+    (a measured disturbance d), minus ``feedforward_gain`` (d(t) - d(t - 1)) (the PSV plant floor's
+    grade feedforward, carried by the PI's proportional term)."""
     m, s = values[op["measured"]], values[op["setpoint"]]
     m_prev, s_prev = (m, s) if previous is None else (previous[op["measured"]], previous[op["setpoint"]])
     beta = float(op["setpoint_weight"])
     values[op["error"]] = s - m
     values[op["error_previous"]] = (1.0 - beta) * s + beta * s_prev - m_prev
+    if "feedforward" in op:  # a measured disturbance's feedforward, folded in: e_prev -= gain (d(t) - d(t - 1))
+        d = values[op["feedforward"]]
+        d_prev = d if previous is None else previous[op["feedforward"]]
+        values[op["error_previous"]] = values[op["error_previous"]] - float(op["feedforward_gain"]) * (d - d_prev)
 
 
 def quadruple_tank_derivatives(h: np.ndarray, v: np.ndarray, c: Mapping) -> np.ndarray:
