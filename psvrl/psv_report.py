@@ -638,9 +638,7 @@ def plant_floor_rows(hours: int = 1000, episodes: int = 4, seed: int = 700_001, 
     for ore_name, ore, schedule in cases:
         for layering, options in PLANT_FLOOR_LAYERINGS:
             task = {"episode_hours": hours, "ore": ore, "initial": "random", **schedule, **options}
-            env = make_psv_env(
-                task, num_envs=episodes if not isinstance(ore, str) or ore != "constant" else 0, seed=seed
-            )
+            env = make_psv_env(task, num_envs=episodes, seed=seed)
             t0 = time.perf_counter()
             r = env.rollout(env.base_env.episode_steps, PSVInterfacePIPolicy(), break_when_any_done=False)
             m, mm = psv_metrics(r), r["next", "measurement"]

@@ -300,7 +300,7 @@ class PSVPlantEnv(EnvBase):
              and (steps_per_hour * control_minutes) % 60 == 0, (f"one of {list(CONTROL_MINUTES)} (a whole number"
              f" of plant steps of {60 / steps_per_hour:g} min each)")),
             ("analyser", analyser, analyser is None or (len(analyser) == 2 and 0 <= float(analyser[0]) < 0.5
-             and _positive_int(int(analyser[1]) + 1) and int(analyser[1]) == analyser[1]),
+             and not isinstance(analyser[1], bool) and isinstance(analyser[1], int) and analyser[1] >= 0),
              "None or (relative noise in [0, 0.5), delay >= 0 plant steps)"),
             ("middlings_bound", middlings_bound, 0 < middlings_bound < 1, "in (0, 1)"),
             ("tailings_bound", tailings_bound, 0 < tailings_bound < 1, "in (0, 1)"),
