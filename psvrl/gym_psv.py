@@ -83,6 +83,7 @@ class _PSVCopies:
             ("plant", "F_m"): base.middlings_bounds,  # eq 4.33
             ("measurement", "interface_change"): (-width, width),
             ("setpoint", "interface_error"): (-width, width),
+            ("measurement", "ore_grade"): (0.0, 1.0),  # the analyser's reading: a volume fraction (plant floor)
         }
         missing = [k for k in self.obs_keys if k not in ranges]
         if missing:

@@ -258,3 +258,22 @@ def test_the_shipped_plant_floor_agent_acts_every_five_minutes_on_the_grade(tmp_
     assert agent["violations"] == pi["violations"] == {"interface_low": 0.0, "interface_high": 0.0, "sanding": 0.0}
     assert agent["interface"]["mse"] < 1.25 * pi["interface"]["mse"]
     assert agent["interface"]["iae"] < 1.25 * pi["interface"]["iae"]
+
+
+def test_the_gymnasium_env_steps_the_plant_floor_to_its_own_length():
+    """``psvrl/PSVInterface-v0`` with the plant-floor layering: the TorchRL step (its float fast
+    path is the hourly one), the analyser's reading in the Box, truncation after the env's
+    own 12 steps an hour (pass ``max_episode_steps`` to ``gymnasium.make`` above 4000 steps)."""
+    import gymnasium as gym
+    import numpy as np
+
+    import psvrl.gym  # noqa: F401 (registers the ids)
+
+    env = gym.make("psvrl/PSVInterface-v0", task={"low_level_minutes": 5, "ore_analyser": "nir", "episode_hours": 2})
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (5,) and env.observation_space.contains(obs)
+    steps, done = 0, False
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(np.zeros(1, np.float32))
+        steps, done = steps + 1, terminated or truncated
+    assert steps == 24 and truncated and not terminated and np.isfinite(reward)
