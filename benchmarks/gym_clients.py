@@ -53,7 +53,7 @@ import numpy as np
 import torch
 
 import psvrl.gym  # noqa: F401  (registers the ids)
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.envs.quadruple_tank import _step_core
 from psvrl.gym_qt import _QTCopies, _QTOne, task_dict
 from psvrl.tasks.qt_servo_schema import QTTaskConfig

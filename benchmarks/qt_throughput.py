@@ -9,7 +9,7 @@ numpy implementation stepping one env at a time:
 * (b) :func:`~psvrl.envs.plants.quadruple_tank.euler_step` on ``[N, 4]`` tensors, eager;
 * (c) the same under :func:`torch.compile` (the first call, which compiles, is timed
   separately and left out of the rate);
-* (d) ``env.step_and_maybe_reset`` of :func:`~psvrl.envs.factory.make_qt_env` (the plant env
+* (d) ``env.step_and_maybe_reset`` of :func:`~psvrl.envs.qt_factory.make_qt_env` (the plant env
   and the task's transforms) with a zero action; then the plant env alone, the plant env
   with ``compile_core=True``, and, as the ceiling, TorchRL's own bookkeeping with a
   ``_step`` that returns a ready TensorDict;
@@ -50,8 +50,8 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 
-from psvrl.envs.factory import make_qt_env
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 

@@ -54,10 +54,10 @@ from psvrl.checkpoint import checkpoint_groups
 from psvrl.cli import refusing
 from psvrl.controllers.psv_pi import PSVInterfaceExpert
 from psvrl.envs.hierarchy import HierarchicalEnv
+from psvrl.envs.qt_factory import DisturbanceEstimate
 from psvrl.envs.transforms import (
     CoercedAction,
     ControllerInLoop,
-    DisturbanceEstimate,
     ErrorIntegral,
     IncrementalAction,
     LimitingAction,

@@ -3,7 +3,7 @@
 Both step the quadruple tank's numbers (eqs 3.8-3.11, reward eq 3.18, the task's
 observation transforms) without TensorDicts or TorchRL transforms: the vector env in numpy
 float32 on ``[N, ...]`` arrays, the single env in Python floats. They are
-built from the TorchRL task env that :func:`psvrl.envs.factory.make_qt_env` makes for the
+built from the TorchRL task env that :func:`psvrl.envs.qt_factory.make_qt_env` makes for the
 same task and seed, and read everything from it: the plant parameters (one set per copy
 with ``task.param_spread``), the Euler settings, the transforms' constants (observation keys
 and normalisation, the error integral's ``tau`` and clamp, the reward), and its reset: each
@@ -32,8 +32,8 @@ from gymnasium.vector import AutoresetMode
 from tensordict import TensorDict
 from torchrl.envs import CatTensors, ObservationNorm, StepCounter
 
-from psvrl.envs.factory import ErrorIntegral, SquaredErrorReward, make_qt_env
 from psvrl.envs.plants.quadruple_tank import plant_coefficients
+from psvrl.envs.qt_factory import ErrorIntegral, SquaredErrorReward, make_qt_env
 from psvrl.gym_common import BatchedVectorEnv, Canvas, OneCopyEnv, check_action, find_transform
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
@@ -394,7 +394,7 @@ class QuadrupleTankGymEnv(OneCopyEnv):
     Description:
         Make the bottom levels h1, h2 of the quadruple tank (eqs 3.8-3.11, Table 3.1) follow a
         setpoint schedule by moving the two pump voltages; the task of
-        :func:`psvrl.envs.factory.make_qt_env` (default: ``psvrl/conf/task/qt_servo.yaml``'s).
+        :func:`psvrl.envs.qt_factory.make_qt_env` (default: ``psvrl/conf/task/qt_servo.yaml``'s).
 
     Action Space:
         ``Box(-1, 1, (2,), float32)``, mapped onto the voltage moves ``±task.dv_max`` V per

@@ -14,7 +14,7 @@ from psvrl.config import MPCConfig
 pytest.importorskip("casadi", reason="the optional extra `mpc` (pip install -e '.[mpc]'; make test installs it)")
 
 from psvrl.dagger import dagger
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.experiment import evaluate_policy
 from psvrl.policies import make_policy
 from psvrl.tasks.qt_servo_schema import QTTaskConfig

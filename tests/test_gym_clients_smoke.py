@@ -15,8 +15,8 @@ from benchmarks.gym_clients import (
     bench_vector,
     format_report,
 )
-from psvrl.envs.factory import make_qt_env
 from psvrl.envs.psv_factory import make_psv_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.tasks.psv_interface_schema import PSVTaskConfig
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 

@@ -21,7 +21,7 @@ from gymnasium.vector import AutoresetMode
 from torchrl.envs.utils import step_mdp
 
 import psvrl.gym  # noqa: F401  (registers the ids)
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.gym_qt import QuadrupleTankGymEnv, QuadrupleTankVectorEnv, task_dict
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 

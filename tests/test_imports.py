@@ -113,3 +113,55 @@ def test_the_graph_sees_nested_imports() -> None:
 
 def test_no_import_cycles_in_psvrl() -> None:
     assert cycles(import_graph()) == []
+
+
+# The generic layers (issue 28): the transforms, the objectives, the modules and the collectors
+# serve every task and name none. A plant module is a plant's physics, its env, its task factory,
+# its task module or its controllers.
+GENERIC = ("psvrl.envs.transforms", "psvrl.objectives", "psvrl.modules", "psvrl.collectors")
+PLANT_PREFIXES = ("psvrl.envs.plants", "psvrl.tasks.", "psvrl.controllers")
+PLANT_MODULES = ("psvrl.envs.quadruple_tank", "psvrl.envs.psv", "psvrl.envs.qt_factory", "psvrl.envs.psv_factory")
+
+
+def is_plant_module(name: str) -> bool:
+    return name in PLANT_MODULES or name.startswith(PLANT_PREFIXES)
+
+
+def reached(graph: dict[str, set[str]], start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        for target in graph[todo.pop()]:
+            if target not in seen:
+                seen.add(target)
+                todo.append(target)
+    return seen
+
+
+def test_generic_layers_import_no_plant_module() -> None:
+    graph = import_graph()
+    generic = [m for m in graph if m.startswith(GENERIC)]
+    assert (
+        "psvrl.envs.transforms" in generic
+        and "psvrl.objectives.a2c" in generic
+        and "psvrl.collectors.factory" in generic
+    )
+    offending = {m: sorted(t for t in reached(graph, m) if is_plant_module(t)) for m in generic}
+    assert {m: t for m, t in offending.items() if t} == {}
+    # the checker sees a plant behind a generic-looking module: the env factory of the QT reaches its plant
+    assert "psvrl.envs.plants.quadruple_tank" in reached(graph, "psvrl.envs.qt_factory")
+
+
+def test_importing_the_generic_layers_loads_no_plant_module() -> None:
+    """At run time too (an ``importlib`` call is no edge of the graph): a fresh interpreter."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        + "".join(f"import {m}\n" for m in GENERIC)
+        + "print('\\n'.join(sorted(m for m in sys.modules if m.startswith('psvrl'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=PACKAGE.parent)
+    loaded = out.stdout.split()
+    assert "psvrl.envs.transforms" in loaded
+    assert [m for m in loaded if is_plant_module(m)] == []

@@ -15,7 +15,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from psvrl.config import register_configs
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.experiment import evaluate_policy
 from psvrl.loggers import RerunLogger
 from psvrl.policies import make_policy

@@ -65,7 +65,7 @@ def test_adapter_seeding_is_deterministic_and_needs_same_step_autoreset():
 def test_an_sb3_model_is_scored_by_psvrls_own_evaluation():
     from tensordict import TensorDict
 
-    from psvrl.envs.factory import make_qt_env
+    from psvrl.envs.qt_factory import make_qt_env
     from psvrl.experiment import evaluate_policy
     from psvrl.sb3 import as_torchrl_policy
     from psvrl.tasks.qt_servo_schema import QTTaskConfig

@@ -6,7 +6,7 @@ one step = one 1-minute iteration), the transforms that make its hour
 agent's incremental F_m move, the sanding PI and the expert's move as controllers in the
 loop, the flow cut, the hour's balances) and the transforms the task needs (step counting
 with truncation at the episode length, the flat actor input, a fixed normalisation, reward
-sums), as :func:`psvrl.envs.factory.make_qt_env` does for the quadruple tank.
+sums), as :func:`psvrl.envs.qt_factory.make_qt_env` does for the quadruple tank.
 :func:`make_psv_hour_env` is the hour alone (the env's keyword arguments, for scripts and
 tests). The task's typed schema is
 :class:`psvrl.tasks.psv_interface_schema.PSVTaskConfig`. The layout is drawn in

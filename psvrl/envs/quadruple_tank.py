@@ -125,7 +125,7 @@ class QuadrupleTankEnv(EnvBase):
         (true plus optional Gaussian noise), ``("plant", "v")`` pump voltages [V] (2),
         ``("setpoint", "h")`` bottom-tank setpoints [cm] (2) for the coming step,
         ``"time_step"`` index of the coming step. The flat actor input of eq 3.12 is built by
-        a transform (:func:`psvrl.envs.factory.make_qt_env`), not here.
+        a transform (:func:`psvrl.envs.qt_factory.make_qt_env`), not here.
 
     Rewards:
         eq 3.18 as a penalty: ``-(|h1_sp - h1| + |h2_sp - h2| + lambda (|dv1| + |dv2|))`` with

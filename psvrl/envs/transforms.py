@@ -1,6 +1,6 @@
 """Generic TorchRL transforms of psvrl's envs: rates, controllers in the loop, tracking terms.
 
-Nothing here names a plant's variables; the task factories (:mod:`psvrl.envs.factory`,
+Nothing here names a plant's variables; the task factories (:mod:`psvrl.envs.qt_factory`,
 :mod:`psvrl.envs.psv_factory`) compose them with key names. Every transform works at batch
 size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
 
@@ -30,8 +30,11 @@ size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
   its first ``steps`` steps the env applies an expert's action where the agent's lies in a
   band around it and the agent's otherwise, and replaces the reward outside the band by a
   penalty growing with the distance to the expert's action; off after them.
-* The tracking terms of the quadruple-tank task: :class:`TrackingError`, :class:`PreviousError`,
-  :class:`ErrorIntegral`, :class:`SquaredErrorReward`, :class:`SchedulePreview`.
+* The tracking terms of a servo task, on the keys its factory names: :class:`TrackingError`,
+  :class:`PreviousError`, :class:`ErrorIntegral`, :class:`SquaredErrorReward`,
+  :class:`SchedulePreview`. No transform here imports a plant or defaults to a plant's keys
+  (``tests/test_imports.py``): the quadruple tank's own observer is in
+  :mod:`psvrl.envs.qt_factory`.
 """
 
 from __future__ import annotations
@@ -48,8 +51,6 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Transform
 
-from psvrl.envs.plants.quadruple_tank import derivatives_from_coefficients, plant_coefficients
-
 __all__ = [
     "AGGREGATIONS",
     "COERCE_BANDS",
@@ -59,7 +60,6 @@ __all__ = [
     "Aggregate",
     "CoercedAction",
     "ControllerInLoop",
-    "DisturbanceEstimate",
     "ErrorIntegral",
     "IncrementalAction",
     "InnerStepper",
@@ -893,17 +893,18 @@ class StepChange(Transform):
 class TrackingError(Transform):
     """Writes ``out_key = setpoint - measured[..., :components]`` (or its negative).
 
-    Defaults are the quadruple tank's: ``("setpoint", "error") = ("setpoint", "h") -
-    ("measurement", "h")[..., :2]`` (cm). ``measured_minus_setpoint=True`` gives eq 4.35's
-    sign (``I - I_SP``); ``components=None`` takes the whole measurement.
+    The keys are the task's (the quadruple tank: ``("setpoint", "h") - ("measurement",
+    "h")[..., :2]``, cm, :mod:`psvrl.envs.qt_factory`); ``components`` takes the first entries of
+    a measurement longer than the setpoint (``None``: the whole measurement).
+    ``measured_minus_setpoint=True`` gives eq 4.35's sign (``I - I_SP``).
     """
 
     def __init__(
         self,
-        setpoint_key=("setpoint", "h"),
-        measured_key=("measurement", "h"),
+        setpoint_key,
+        measured_key,
         out_key=("setpoint", "error"),
-        components: int | None = 2,
+        components: int | None = None,
         measured_minus_setpoint: bool = False,
     ) -> None:
         super().__init__(in_keys=[setpoint_key, measured_key], out_keys=[out_key])
@@ -967,7 +968,7 @@ class LimitCost(Transform):
 
 
 class PreviousError(Transform):
-    """``("setpoint", "error_previous")``: the tracking error one step earlier (cm).
+    """``("setpoint", "error_previous")``: the tracking error one step earlier (its units).
 
     Equal to the present error at reset (so a velocity-form PI is not kicked by the jump from
     zero), kept across partial resets for the rows that go on. It is the state of the
@@ -1001,7 +1002,7 @@ class ErrorIntegral(Transform):
     ``I_{k+1} = clip(I_k + e_{k+1} dt / tau, -limit, limit)``, zero at reset. It gives a
     static policy what a PI's integrator gives the PI: a state that keeps moving until the
     error is zero, so the steady state needs no exact inverse of the plant. The clamp is the
-    anti-windup. Units: cm (an error of 1 cm held for ``tau`` seconds adds 1).
+    anti-windup. Units: the error's (an error of 1 held for ``tau`` time units of ``dt`` adds 1).
     """
 
     def __init__(self, dt: float, tau: float = 100.0, limit: float = 5.0) -> None:
@@ -1030,72 +1031,39 @@ class ErrorIntegral(Transform):
         return observation_spec
 
 
-class DisturbanceEstimate(Transform):
-    """``("estimate", "disturbance")``: the offset-free MPC's constant-disturbance estimate (cm).
-
-    The observer of ``mpc.estimator=offset_free`` (:mod:`psvrl.controllers.mpc`) as an
-    observation: with the model's one-step prediction ``p = clip(F(h_prev, v) + w)`` (the env's
-    Euler integrator of eqs 3.8-3.11 with the *model's* plant, ``w`` added before the last
-    clip), ``w <- w + gain (h - p)`` after every step, zero at reset. On the model's own plant it
-    stays 0; on another (a process shift, a copy's spread) it settles where the model predicts
-    the measured levels, which is what lets the MPC hold a setpoint without offset. A policy that
-    reads it (``task.observation=voltages_integral_disturbance``) can imitate the MPC's response
-    to a plant that is not its model; the MPC's own model differs from this one only by its
-    rounded clip and square root (<= 5e-4 cm a step).
-    """
-
-    KEY = ("estimate", "disturbance")
-
-    def __init__(self, params: TensorDictBase, dt: float, substeps: int = 1, gain: float = 0.1) -> None:
-        super().__init__(in_keys=[("measurement", "h"), ("plant", "v")], out_keys=[self.KEY])
-        self.coeffs = plant_coefficients(params)
-        self.dt, self.substeps, self.gain = float(dt), int(substeps), float(gain)
-
-    def predict(self, h: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """The model's levels after one sample from ``h`` under ``v``, plus ``w`` before the last clip."""
-        c, h_dt = self.coeffs, self.dt / self.substeps
-        for i in range(self.substeps):
-            h = h + derivatives_from_coefficients(h, v, c) * h_dt
-            if i == self.substeps - 1:
-                h = h + w
-            h = torch.clamp(h, c.empty, c.height)
-        return h
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        w = tensordict.get(self.KEY)
-        h_prev, h = tensordict["measurement", "h"], next_tensordict["measurement", "h"]
-        predicted = self.predict(h_prev, next_tensordict["plant", "v"], w)
-        next_tensordict.set(self.KEY, w + self.gain * (h - predicted))
-        return next_tensordict
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        fresh = torch.zeros_like(tensordict_reset["measurement", "h"])
-        tensordict_reset.set(self.KEY, kept_on_partial_reset(tensordict, self.KEY, fresh))
-        return tensordict_reset
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        h = observation_spec["measurement", "h"]
-        observation_spec[self.KEY] = Unbounded(shape=h.shape, device=h.device)
-        return observation_spec
-
-
 class SquaredErrorReward(Transform):
-    """Replaces eq 3.18's absolute tracking error by its square: ``-(sum e^2 + lambda sum |dv|)``.
+    """Replaces an absolute-error reward by its power: ``-(sum |e|^power + lambda sum |du|)``.
 
-    ``e = h_sp(t) - h(t + 1)`` and ``dv`` (clipped to the action bound) are exactly the terms
-    the plant env's eq 3.18 reward uses, so with ``|e|`` in place of ``e^2`` this transform
-    would give the env's reward bit for bit (tested). Squaring weighs the large errors of a
-    setpoint transient over the small persistent ones, which is what the thesis's own figure
-    of merit (Tables 3.3-3.4, MSE) measures; see docs/design.md.
+    ``e = setpoint(t) - measured(t + 1)[..., :components]`` and ``du`` the action clipped to
+    ``du_max``: with the quadruple tank's keys (``("setpoint", "h")``, ``("plant", "h")``, 2
+    components) exactly the terms of its eq 3.18 reward, so with ``power=1`` this transform gives
+    that env's reward bit for bit (tested). Squaring weighs the large errors of a setpoint
+    transient over the small persistent ones, which is what the thesis's own figure of merit
+    (Tables 3.3-3.4, MSE) measures; see docs/design.md.
     """
 
-    def __init__(self, reward_lambda: float, dv_max: float, power: float = 2.0) -> None:
+    def __init__(
+        self,
+        reward_lambda: float,
+        du_max: float,
+        *,
+        setpoint_key,
+        measured_key,
+        components: int | None = None,
+        power: float = 2.0,
+        action_key="action",
+    ) -> None:
         super().__init__(in_keys=["reward"], out_keys=["reward"])
-        self.reward_lambda, self.dv_max, self.power = float(reward_lambda), float(dv_max), float(power)
+        self.reward_lambda, self.du_max, self.power = float(reward_lambda), float(du_max), float(power)
+        self.setpoint_key, self.measured_key, self.action_key = _key(setpoint_key), _key(measured_key), _key(action_key)
+        self.components = components
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        error = tensordict["setpoint", "h"] - next_tensordict["plant", "h"][..., :2]
-        move = tensordict["action"].clamp(-self.dv_max, self.dv_max)
+        measured = next_tensordict[self.measured_key]
+        if self.components is not None:
+            measured = measured[..., : self.components]
+        error = tensordict[self.setpoint_key] - measured
+        move = tensordict[self.action_key].clamp(-self.du_max, self.du_max)
         tracking = error.abs().pow(self.power).sum(-1, keepdim=True)
         effort = move.abs().sum(-1, keepdim=True)
         next_tensordict.set("reward", -(tracking + self.reward_lambda * effort))
@@ -1105,11 +1073,8 @@ class SquaredErrorReward(Transform):
         return tensordict_reset
 
 
-PREVIEW_STEPS = (6, 24, 60, 120, 240)  # 30 s .. 20 min ahead (5 s steps of the quadruple tank)
-
-
 class SchedulePreview(Transform):
-    """Privileged critic input: the setpoints ``PREVIEW_STEPS`` ahead and the time left.
+    """Privileged critic input: the setpoints ``steps`` ahead and the time left.
 
     Writes ``("critic", "preview")`` = ``[(h_sp(t + k) - loc) / scale for k in steps]`` (two
     values per offset, normalised like the levels of the actor's observation) followed by
@@ -1117,10 +1082,11 @@ class SchedulePreview(Transform):
     schedule will jump and when the episode is truncated, which a baseline V(s) may depend
     on without biasing the policy gradient (asymmetric actor-critic, Pinto et al. 2018).
     The plant env is only read (its ``_setpoint_at(time_step)`` and ``episode_steps``), never
-    changed; ``width`` is the number of setpoints (2 for the quadruple tank).
+    changed; ``width`` is the number of setpoints (the quadruple tank's offsets and width:
+    :data:`psvrl.envs.qt_factory.PREVIEW_STEPS`, 2).
     """
 
-    def __init__(self, loc: float, scale: float, steps: tuple[int, ...] = PREVIEW_STEPS, width: int = 2) -> None:
+    def __init__(self, loc: float, scale: float, steps: tuple[int, ...], width: int) -> None:
         super().__init__(in_keys=["time_step"], out_keys=[("critic", "preview")])
         self.loc, self.scale = float(loc), float(scale)
         self.offsets = tuple(int(k) for k in steps)

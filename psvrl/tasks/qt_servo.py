@@ -1,7 +1,7 @@
 """The quadruple-tank servo task ``qt_servo`` (thesis chapter 3): everything task-specific in one place.
 
 * schema: :class:`~psvrl.tasks.qt_servo_schema.QTTaskConfig` (``psvrl/conf/task/qt_servo.yaml``);
-* env: :func:`psvrl.envs.factory.make_qt_env`;
+* env: :func:`psvrl.envs.qt_factory.make_qt_env`;
 * metrics: MSE, IAE and VC per bottom tank (Tables 3.3-3.4), :func:`tracking_metrics`, and
   their table;
 * tables: what ``psvrl.compare`` (with the thesis's row, the process shift and
@@ -27,7 +27,7 @@ from tensordict import TensorDictBase
 
 from psvrl.controllers.mpc import MPCPolicy
 from psvrl.controllers.pi import PIGains, attach_pi
-from psvrl.envs.factory import make_qt_env, plant_params
+from psvrl.envs.qt_factory import make_qt_env, plant_params
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.modules.models import LoopGains
 from psvrl.recording import SHARED_COLOR, Constraint, Drawing, Plot, RecordingSpec, Series, state_values

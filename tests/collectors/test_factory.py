@@ -8,7 +8,7 @@ import pytest
 
 from psvrl.collectors import make_collector
 from psvrl.config import CollectorConfig, ModelConfig
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.modules import make_actor
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 

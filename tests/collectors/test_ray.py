@@ -22,7 +22,7 @@ import torch
 
 from psvrl.collectors.factory import make_collector, ray_missing_message
 from psvrl.config import CollectorConfig, ModelConfig
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.modules import make_actor
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 from tests.test_train_e2e import TINY, _run

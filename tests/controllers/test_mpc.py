@@ -16,8 +16,8 @@ pytest.importorskip("casadi", reason="the optional extra `mpc` (pip install -e '
 
 from psvrl.config import MPCConfig
 from psvrl.controllers.mpc import MPCPolicy, check_options
-from psvrl.envs.factory import make_qt_env
 from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, euler_step
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.policies import make_policy
 from psvrl.tasks.qt_servo_schema import QTTaskConfig

@@ -14,13 +14,13 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from psvrl.envs.factory import OBSERVATIONS, make_qt_env, observation_norm
 from psvrl.envs.plants.quadruple_tank import (
     QuadrupleTankParams,
     euler_step,
     steady_state_levels,
     steady_state_voltages,
 )
+from psvrl.envs.qt_factory import OBSERVATIONS, make_qt_env, observation_norm
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule
 from psvrl.tasks.qt_servo_schema import QTTaskConfig

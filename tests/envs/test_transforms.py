@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torchrl.envs.utils import check_env_specs, step_mdp
 
-from psvrl.envs.factory import OBSERVATIONS, make_qt_env
+from psvrl.envs.qt_factory import OBSERVATIONS, make_qt_env
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 TASK = QTTaskConfig(observation="voltages_integral", episode_steps=50)
@@ -49,7 +49,7 @@ def test_tracking_error_is_setpoint_minus_measured_level() -> None:
 
 
 def test_schedule_preview_reads_the_coming_setpoints() -> None:
-    from psvrl.envs.factory import PREVIEW_STEPS
+    from psvrl.envs.qt_factory import PREVIEW_STEPS
 
     task = QTTaskConfig(observation="voltages_integral", episode_steps=400, critic_observation="preview")
     for n in (0, 3):
@@ -96,7 +96,7 @@ def test_unknown_critic_observation_is_rejected() -> None:
 
 
 def test_squared_reward_is_eq_3_18_with_the_error_squared() -> None:
-    from psvrl.envs.factory import SquaredErrorReward
+    from psvrl.envs.qt_factory import QT_REWARD_KEYS, SquaredErrorReward
 
     thesis = make_qt_env(QTTaskConfig(episode_steps=60), num_envs=3, seed=2)
     torch.manual_seed(0)
@@ -104,7 +104,7 @@ def test_squared_reward_is_eq_3_18_with_the_error_squared() -> None:
     reference = _rollout_with(thesis, actions)
     # with the power 1 the transform reproduces the plant env's own eq 3.18 reward
     same = make_qt_env(QTTaskConfig(episode_steps=60), num_envs=3, seed=2)
-    same = same.append_transform(SquaredErrorReward(0.25, 0.5, power=1.0))
+    same = same.append_transform(SquaredErrorReward(0.25, 0.5, power=1.0, **QT_REWARD_KEYS))
     torch.testing.assert_close(_rollout_with(same, actions)["next", "reward"], reference["next", "reward"])
     squared = make_qt_env(QTTaskConfig(episode_steps=60, reward="squared"), num_envs=3, seed=2)
     got = _rollout_with(squared, actions)

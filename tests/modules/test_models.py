@@ -8,7 +8,7 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.config import ModelConfig
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.modules import make_action_value_critic, make_actor, make_state_value_critic
 from psvrl.tasks.qt_servo import actor_kwargs
 from psvrl.tasks.qt_servo_schema import QTTaskConfig

@@ -9,7 +9,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 
 from psvrl.config import AlgoConfig, ModelConfig
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import LOSS_TERMS, make_objective, make_optimizer, register_loss_term
 from psvrl.tasks.qt_servo_schema import QTTaskConfig

@@ -11,7 +11,7 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl.config import AlgoConfig, BCTermConfig, ModelConfig
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.modules import make_actor, make_state_value_critic
 from psvrl.objectives import make_objective
 from psvrl.objectives.bc import BehaviourCloningLoss, make_bc_loss, pretrain_actor

@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 from tensordict.nn import TensorDictModuleBase
 
 from psvrl.config import register_configs
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.policies import make_policy, policy_path
 from psvrl.rollouts import evaluate_policy
 from psvrl.tasks import TASK_MODULES, TASKS, TaskSpec, get_task, register_task, task_of_env

@@ -12,21 +12,22 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, TransformedEnv
+from tensordict import TensorDictBase
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import CatTensors, Compose, ObservationNorm, RewardSum, StepCounter, Transform, TransformedEnv
 
 from psvrl.config import MPCConfig, as_dict, check_choice, check_spread
-from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams
+from psvrl.envs.plants.quadruple_tank import QuadrupleTankParams, derivatives_from_coefficients, plant_coefficients
 from psvrl.envs.quadruple_tank import QuadrupleTankEnv
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule, read_schedule_csv
 from psvrl.envs.transforms import (  # the tracking terms live with the other generic transforms
-    PREVIEW_STEPS,
-    DisturbanceEstimate,
     ErrorIntegral,
     LimitCost,
     PreviousError,
     SchedulePreview,
     SquaredErrorReward,
     TrackingError,
+    kept_on_partial_reset,
 )
 from psvrl.tasks import controller_plant
 
@@ -34,7 +35,10 @@ __all__ = [
     "CRITIC_OBSERVATIONS",
     "OBSERVATIONS",
     "PREVIEW_STEPS",
+    "QT_REWARD_KEYS",
+    "QT_TRACKING",
     "REWARDS",
+    "DisturbanceEstimate",
     "ErrorIntegral",
     "PreviousError",
     "SchedulePreview",
@@ -44,6 +48,62 @@ __all__ = [
     "plant_params",
     "resolve_schedule",
 ]
+
+PREVIEW_STEPS = (6, 24, 60, 120, 240)  # the critic's setpoint preview: 30 s .. 20 min ahead (5 s steps)
+# The quadruple tank's tracking keys: the two bottom levels' setpoints against the first two of the
+# four measured levels (cm, eq 3.12); the squared reward reads the plant's true levels as eq 3.18 does.
+QT_TRACKING = {"setpoint_key": ("setpoint", "h"), "measured_key": ("measurement", "h"), "components": 2}
+QT_REWARD_KEYS = {"setpoint_key": ("setpoint", "h"), "measured_key": ("plant", "h"), "components": 2}
+
+
+class DisturbanceEstimate(Transform):
+    """``("estimate", "disturbance")``: the offset-free MPC's constant-disturbance estimate (cm).
+
+    The observer of ``mpc.estimator=offset_free`` (:mod:`psvrl.controllers.mpc`) as an
+    observation: with the model's one-step prediction ``p = clip(F(h_prev, v) + w)`` (the env's
+    Euler integrator of eqs 3.8-3.11 with the *model's* plant, ``w`` added before the last
+    clip), ``w <- w + gain (h - p)`` after every step, zero at reset. On the model's own plant it
+    stays 0; on another (a process shift, a copy's spread) it settles where the model predicts
+    the measured levels, which is what lets the MPC hold a setpoint without offset. A policy that
+    reads it (``task.observation=voltages_integral_disturbance``) can imitate the MPC's response
+    to a plant that is not its model; the MPC's own model differs from this one only by its
+    rounded clip and square root (<= 5e-4 cm a step).
+    """
+
+    KEY = ("estimate", "disturbance")
+
+    def __init__(self, params: TensorDictBase, dt: float, substeps: int = 1, gain: float = 0.1) -> None:
+        super().__init__(in_keys=[("measurement", "h"), ("plant", "v")], out_keys=[self.KEY])
+        self.coeffs = plant_coefficients(params)
+        self.dt, self.substeps, self.gain = float(dt), int(substeps), float(gain)
+
+    def predict(self, h: torch.Tensor, v: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """The model's levels after one sample from ``h`` under ``v``, plus ``w`` before the last clip."""
+        c, h_dt = self.coeffs, self.dt / self.substeps
+        for i in range(self.substeps):
+            h = h + derivatives_from_coefficients(h, v, c) * h_dt
+            if i == self.substeps - 1:
+                h = h + w
+            h = torch.clamp(h, c.empty, c.height)
+        return h
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        w = tensordict.get(self.KEY)
+        h_prev, h = tensordict["measurement", "h"], next_tensordict["measurement", "h"]
+        predicted = self.predict(h_prev, next_tensordict["plant", "v"], w)
+        next_tensordict.set(self.KEY, w + self.gain * (h - predicted))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        fresh = torch.zeros_like(tensordict_reset["measurement", "h"])
+        tensordict_reset.set(self.KEY, kept_on_partial_reset(tensordict, self.KEY, fresh))
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        h = observation_spec["measurement", "h"]
+        observation_spec[self.KEY] = Unbounded(shape=h.shape, device=h.device)
+        return observation_spec
+
 
 # Which named keys make up the flat actor input "observation".
 OBSERVATIONS: dict[str, list] = {
@@ -185,7 +245,7 @@ def make_qt_env(
     if critic_obs == "preview":
         height = model.tank_height
         extra += [
-            SchedulePreview(loc=height / 2, scale=height / 4),
+            SchedulePreview(loc=height / 2, scale=height / 4, steps=PREVIEW_STEPS, width=2),
             CatTensors(
                 in_keys=["observation", ("critic", "preview")], out_key="critic_observation", del_keys=False, sort=False
             ),
@@ -201,10 +261,10 @@ def make_qt_env(
     if reward not in REWARDS:
         raise ValueError(f"task.reward={reward!r}; allowed: {list(REWARDS)}")
     if reward == "squared":
-        extra.insert(0, SquaredErrorReward(float(task["reward_lambda"]), float(task["dv_max"])))
+        extra.insert(0, SquaredErrorReward(float(task["reward_lambda"]), float(task["dv_max"]), **QT_REWARD_KEYS))
     transforms = Compose(
         StepCounter(max_steps=int(task["episode_steps"])),  # truncation at 2.5 h (§3.4)
-        TrackingError(),
+        TrackingError(**QT_TRACKING),
         ErrorIntegral(dt=float(task["dt"])),
         PreviousError(),
         *observer,
