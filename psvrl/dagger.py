@@ -193,6 +193,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m psvrl.dagger", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--out", type=Path, required=True, help="folder for labels, best.pt and dagger.json")
+    parser.add_argument("--task", default="qt_servo",
+                        help="the registered task to imitate its MPC on (one with policy=mpc; default qt_servo)")  # fmt: skip
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--envs", type=int, default=4, help="env copies (1800-step episodes) labelled per iteration")
     parser.add_argument("--epochs", type=int, default=200, help="passes over the aggregated data per refit")
@@ -203,7 +205,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="fields of the actor's model (default: a 2 x 128 tanh MLP whose mean is the move), "
                         "e.g. head=scheduled_pi (a PI whose gains the network schedules: integral action kept)")  # fmt: skip
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="fields of the qt_servo task, e.g. param_spread=0.15 (per-copy plants to label on)")  # fmt: skip
+                        help="fields of the task, e.g. param_spread=0.15 (qt_servo: per-copy plants to label on)")  # fmt: skip
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     try:
@@ -223,8 +225,15 @@ def main(argv: list[str] | None = None) -> None:
             return values
 
         from psvrl.compare import task_config
+        from psvrl.tasks import TASKS
 
-        task = task_config("qt_servo", args.set) or dataclasses.asdict(QTTaskConfig())  # typed and range-checked
+        if args.task not in TASKS:
+            raise ValueError(f"--task {args.task!r}; allowed: {sorted(TASKS)}")
+        mpc_tasks = sorted(n for n, t in TASKS.items() if "mpc" in t.baselines)
+        if args.task not in mpc_tasks:
+            raise ValueError(f"--task {args.task!r} has no MPC to imitate (policy=mpc); tasks with one: {mpc_tasks}")
+        # typed and range-checked
+        task = task_config(args.task, args.set) or dataclasses.asdict(get_task(args.task).schema())
         model = dataclasses.replace(
             DEFAULT_MODEL, **fields(args.model, "--model", "model", dataclasses.asdict(DEFAULT_MODEL))
         )

@@ -3,9 +3,13 @@
 ``import psvrl.gym`` registers
 
 * ``psvrl/QuadrupleTank-v0``: the quadruple-tank servo task (thesis chapter 3,
-  :func:`psvrl.envs.factory.make_qt_env`), :mod:`psvrl.gym_qt`;
+  :func:`psvrl.envs.qt_factory.make_qt_env`), :mod:`psvrl.gym_qt`;
 * ``psvrl/PSVInterface-v0``: the PSV interface-level task (thesis §4.3.5,
-  :func:`psvrl.envs.psv_factory.make_psv_env`), :mod:`psvrl.gym_psv`.
+  :func:`psvrl.envs.psv_factory.make_psv_env`), :mod:`psvrl.gym_psv`;
+* ``psvrl/<task>-v0`` for every registered task (``psvrl/cstr_servo-v0``,
+  ``psvrl/psv_hierarchy-v0``, a task of one's own), from one loop: the task's TorchRL env
+  behind gymnasium's API (:mod:`psvrl.gym_task`), or the hand-written env above where there
+  is one (``psvrl/qt_servo-v0`` and ``psvrl/psv_interface-v0`` are the two ids above).
 
 Each id has a single env (``gymnasium.make``) and a vector env on one batched plant
 (``gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")``), both
@@ -40,15 +44,20 @@ import gymnasium
 from psvrl.gym_common import import_torchrl
 from psvrl.gym_psv import PSVInterfaceGymEnv, PSVInterfaceVectorEnv
 from psvrl.gym_qt import QuadrupleTankGymEnv, QuadrupleTankVectorEnv
+from psvrl.gym_task import TaskGymEnv, TaskVectorEnv, task_env_id
 
 __all__ = [
     "ENV_IDS",
+    "TASK_FAST_IDS",
     "PSVInterfaceGymEnv",
     "PSVInterfaceVectorEnv",
     "QuadrupleTankGymEnv",
     "QuadrupleTankVectorEnv",
+    "TaskGymEnv",
+    "TaskVectorEnv",
     "import_torchrl",
     "register_envs",
+    "task_env_id",
 ]
 
 # id -> (entry point, vector entry point, max_episode_steps: the task's default length)
@@ -58,12 +67,31 @@ ENV_IDS = {
 }
 
 
+# the tasks whose psvrl/<task>-v0 is a hand-written env of ENV_IDS (faster than the TorchRL env)
+TASK_FAST_IDS = {"qt_servo": "psvrl/QuadrupleTank-v0", "psv_interface": "psvrl/PSVInterface-v0"}
+
+
 def register_envs() -> None:
-    """Register :data:`ENV_IDS` with gymnasium (again importing this module is harmless)."""
+    """Register :data:`ENV_IDS` and ``psvrl/<task>-v0`` of every task with gymnasium (again is harmless)."""
+    from psvrl.tasks import TASKS
+
     for env_id, (entry_point, vector_entry_point, max_steps) in ENV_IDS.items():
         if env_id not in gymnasium.registry:
             gymnasium.register(
                 id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point, max_episode_steps=max_steps
+            )
+    for name in TASKS:
+        env_id = task_env_id(name)
+        if env_id in gymnasium.registry:
+            continue
+        if name in TASK_FAST_IDS:
+            entry_point, vector_entry_point, max_steps = ENV_IDS[TASK_FAST_IDS[name]]
+            gymnasium.register(
+                id=env_id, entry_point=entry_point, vector_entry_point=vector_entry_point, max_episode_steps=max_steps
+            )
+        else:  # the task's own StepCounter truncates its episodes
+            gymnasium.register(
+                id=env_id, entry_point=TaskGymEnv, vector_entry_point=TaskVectorEnv, kwargs={"task_name": name}
             )
 
 

@@ -393,6 +393,8 @@ CASES = [
     _case("dagger-set-not-a-number", "psvrl.dagger", "--out d --set episode_steps=abc", 2, "episode_steps", "abc"),
     _case("dagger-set-negative", "psvrl.dagger", "--out d --set episode_steps=-5", 2, "episode_steps=-5", ">= 1"),
     _case("dagger-set-unknown-field", "psvrl.dagger", "--out d --set foo=1", 2, "['foo']", "episode_steps"),
+    _case("dagger-task-unknown", "psvrl.dagger", "--out d --task nope", 2, "--task 'nope'", "cstr_servo"),
+    _case("dagger-task-without-mpc", "psvrl.dagger", "--out d --task cstr_servo", 2, "no MPC", "['qt_servo']"),
     _case("dagger-huge-envs", "psvrl.dagger", "--out d --envs 100000", 2, "--envs=100000", "PSVRL_ALLOW_LONG"),
     # --- input files that are not files
     _case(

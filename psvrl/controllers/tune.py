@@ -1,10 +1,16 @@
 """Tune the decentralised PI of :mod:`psvrl.controllers.pi` by grid search.
 
-``python -m psvrl.controllers.tune`` evaluates every gain combination on the same set of
+``python -m psvrl.controllers.tune`` (``--task qt_servo``, the default) evaluates every gain combination on the same set of
 random training schedules (seeded, never the README's standard schedule nor the held-out
 evaluation schedules), all in one batched rollout, and prints the gains with the lowest
 sum of the two levels' MSE among those that keep the task's budget there: no step with a tank
 at its brim (``qt_servo``'s ``overflow`` cost, budget 0; docs/design.md "Costs and budgets").
+
+``--task NAME`` tunes another task's baseline PI by that task's procedure (:data:`TUNERS`):
+``psv_interface`` runs :mod:`psvrl.controllers.psv_tune` with the remaining arguments (e.g.
+``--task psv_interface --plant-floor --minutes 5``); a task whose PI is set by a rule rather than
+a search (``cstr_servo``: Skogestad's SIMC rules from the plant's step response) prints its
+gains and says so.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import itertools
 import torch
 
 from psvrl.controllers.pi import PIGains, PIPolicy
-from psvrl.envs.factory import make_qt_env, plant_params
+from psvrl.envs.qt_factory import make_qt_env, plant_params
 from psvrl.envs.schedules import ReachableRegion, random_schedules
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
@@ -29,7 +35,7 @@ def evaluate_gains(
     """MSE ``[len(gains), 2]`` of each gain set, averaged over ``schedules [K, steps, 2]``; with
     ``overflow``, also each set's hours per schedule with a tank at its brim ``[len(gains)]``
     (the ``overflow`` cost of :data:`psvrl.tasks.qt_servo.QT_COSTS`, counted as the env does)."""
-    from psvrl.envs.factory import QT_BRIM_TOLERANCE
+    from psvrl.envs.qt_factory import QT_BRIM_TOLERANCE
 
     g, k = len(gains), schedules.shape[0]
     env = make_qt_env(task, num_envs=g * k, setpoints="standard")
@@ -85,16 +91,55 @@ def tune_pi(task: QTTaskConfig | None = None, n_schedules: int = 8, seed: int = 
     return grid[best], mse[best]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
+def _cstr_rule(argv: list[str]) -> int:
+    """The CSTR's PI: SIMC gains from the plant's step response (no search to run)."""
+    import dataclasses
+
+    from psvrl.tasks import get_task
+    from psvrl.tasks.cstr_servo import simc_gains
+
+    if argv:
+        raise SystemExit(f"error: --task cstr_servo takes no further arguments, got {argv}")
+    spec = get_task("cstr_servo")
+    base = spec.make_env(dataclasses.asdict(spec.schema()), num_envs=0, seed=0).base_env  # what policy=pi builds
+    kc, ti = simc_gains(base.plant, dt=base.dt)
+    print(f"cstr_servo: the PI follows Skogestad's SIMC rules from the plant's step response (no search): "
+          f"Kc={kc:.3f} K L/mol, Ti={ti:.1f} s (psvrl.tasks.cstr_servo.simc_gains)")  # fmt: skip
+    return 0
+
+
+def _psv_interface(argv: list[str]) -> int:
+    from psvrl.controllers.psv_tune import main as psv_main
+
+    return psv_main(argv)
+
+
+# task -> its tuning procedure (the remaining command-line arguments go to it)
+TUNERS = {"psv_interface": _psv_interface, "cstr_servo": _cstr_rule}
+
+
+def main(argv: list[str] | None = None) -> int:
+    first = argparse.ArgumentParser(add_help=False)  # --task first: another task's tuner takes the rest, --help too
+    first.add_argument("--task", default="qt_servo")
+    chosen, rest = first.parse_known_args(argv)
+    if chosen.task in TUNERS:
+        return TUNERS[chosen.task](rest)
+    parser = argparse.ArgumentParser(prog="python -m psvrl.controllers.tune", description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="qt_servo", help=f"qt_servo (default), {', '.join(sorted(TUNERS))}")
     parser.add_argument("--schedules", type=int, default=8)
     parser.add_argument("--seed", type=int, default=12345)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.task != "qt_servo":
+        from psvrl.tasks import TASKS
+
+        known = "a registered task without a tuning procedure" if args.task in TASKS else "not a registered task"
+        parser.error(f"--task {args.task!r} is {known}; allowed: {['qt_servo', *sorted(TUNERS)]}")
     torch.manual_seed(0)
     gains, mse = tune_pi(n_schedules=args.schedules, seed=args.seed)
     print(f"best gains: {gains}")
     print(f"training-schedule MSE: h1 {float(mse[0]):.4f} cm^2, h2 {float(mse[1]):.4f} cm^2")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

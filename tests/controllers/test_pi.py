@@ -7,7 +7,7 @@ import torch
 
 from psvrl.controllers.pi import PIGains, PIPolicy, attach_pi
 from psvrl.controllers.tune import evaluate_gains
-from psvrl.envs.factory import make_qt_env
+from psvrl.envs.qt_factory import make_qt_env
 from psvrl.envs.schedules import STANDARD_SCHEDULE, expand_schedule
 from psvrl.tasks.qt_servo import tracking_metrics
 from psvrl.tasks.qt_servo_schema import QTPlantConfig, QTTaskConfig
@@ -178,3 +178,29 @@ def test_policy_pi_follows_the_plant_pairing():
         env = make_qt_env(task, num_envs=2, setpoints="standard")
         _, policy, info = make_policy("pi", vars(task), env)
         assert bool(policy.crossed.all()) is crossed, info
+
+
+def test_tune_takes_the_task_and_hands_it_to_its_procedure(capsys) -> None:
+    """``python -m psvrl.controllers.tune --task NAME``: each task's PI by its own procedure."""
+    import dataclasses
+
+    from psvrl.controllers.tune import main
+    from psvrl.tasks import get_task
+    from psvrl.tasks.cstr_servo import simc_gains
+
+    assert main(["--task", "cstr_servo"]) == 0
+    spec = get_task("cstr_servo")
+    base = spec.make_env(dataclasses.asdict(spec.schema()), num_envs=0, seed=0).base_env
+    kc, ti = simc_gains(base.plant, dt=base.dt)
+    assert f"Kc={kc:.3f} K L/mol, Ti={ti:.1f} s" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:  # the rest of the line goes to the PSV's tuner
+        main(["--task", "psv_interface", "--help"])
+    assert exit_info.value.code == 0 and "psvrl.controllers.psv_tune" in capsys.readouterr().out
+    for argv, words in (
+        (["--task", "psv_hierarchy"], "without a tuning procedure"),
+        (["--task", "nope"], "not a registered task"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and words in err and "['qt_servo', 'cstr_servo', 'psv_interface']" in err
