@@ -11,7 +11,33 @@ import sys
 from collections.abc import Callable
 from typing import NoReturn, TypeVar
 
-__all__ = ["bug", "reporting_bugs"]
+__all__ = ["TaskPackageError", "bug", "reporting_bugs"]
+
+
+class TaskPackageError(RuntimeError):
+    """An installed task package (entry point group ``psvrl.tasks``) that cannot be loaded: not a
+    bug of psvrl nor of the command line; commands print its message and exit 1.
+
+    It may be raised while a command's module is imported (its config registration lists the
+    tasks), before any ``main`` can catch it: creating one installs a ``sys.excepthook`` that
+    prints such an error uncaught as one line (other exceptions go to the hook before it).
+    """
+
+    def __init__(self, *args: object) -> None:
+        super().__init__(*args)
+        previous = sys.excepthook
+        if getattr(previous, "_psvrl_task_package", False):
+            return
+
+        def hook(kind, value, tb) -> None:
+            if isinstance(value, TaskPackageError):
+                print(f"error: {value}", file=sys.stderr)
+            else:
+                previous(kind, value, tb)
+
+        hook._psvrl_task_package = True
+        sys.excepthook = hook
+
 
 T = TypeVar("T")
 
@@ -20,8 +46,12 @@ def bug() -> NoReturn:
     """Print the exception being handled as a bug of psvrl (its traceback, then one line saying so); exit 1."""
     import traceback
 
+    exc = sys.exc_info()[1]
+    if isinstance(exc, TaskPackageError):
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(1)
     traceback.print_exc()
-    kind = type(sys.exc_info()[1]).__name__
+    kind = type(exc).__name__
     print(
         f"error: psvrl failed with an unexpected {kind} (the traceback above): this is a bug in psvrl, not a "
         "refusal of your input; please report it with the command line",

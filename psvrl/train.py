@@ -110,10 +110,16 @@ CONF_DIR = Path(__file__).resolve().parent / "conf"
 
 
 def _task_name(choice: str, depth: int = 0) -> str:
-    """The ``name`` of ``psvrl/conf/task/CHOICE.yaml``, following its defaults (e.g. a plant variant's yaml)."""
+    """The ``name`` of ``task/CHOICE.yaml`` (psvrl's, or an installed task package's: :func:`psvrl.tasks.task_yaml`),
+    following its defaults (e.g. a plant variant's yaml)."""
     from omegaconf import OmegaConf
 
-    node = OmegaConf.load(CONF_DIR / "task" / f"{choice}.yaml")
+    from psvrl.tasks import task_yaml
+
+    path = task_yaml(choice)
+    if path is None:
+        raise OSError(f"no task/{choice}.yaml")
+    node = OmegaConf.create(path.read_text(encoding="utf-8"))
     if "name" in node or depth > 4:
         return str(node.get("name", choice))
     for entry in node.get("defaults", []):
@@ -162,5 +168,7 @@ def _saved_task_name(run_dir: str) -> str | None:
 
 
 if __name__ == "__main__":
-    sys.argv = with_task_overrides(sys.argv)
+    from psvrl.errors import reporting_bugs
+
+    sys.argv = reporting_bugs(with_task_overrides)(sys.argv)
     main()

@@ -89,6 +89,32 @@ def kept_on_partial_reset(tensordict: TensorDictBase | None, key, fresh: torch.T
     return torch.where(keep, tensordict[key], fresh)
 
 
+def reset_rows(tensordict: TensorDictBase | None, batch_size: torch.Size) -> tuple[torch.Tensor, int]:
+    """A base env's ``_reset``: the rows it resets (``"_reset"``'s, or all) and how many fresh
+    values it draws (1 at batch size ``()``)."""
+    mask = torch.ones(batch_size, dtype=torch.bool)
+    if tensordict is not None and "_reset" in tensordict.keys():
+        mask = tensordict["_reset"].reshape(batch_size)
+    return mask, (int(mask.sum()) if batch_size else 1)
+
+
+def merge_reset_rows(
+    tensordict: TensorDictBase | None, fresh: Mapping, mask: torch.Tensor, batch_size: torch.Size
+) -> dict:
+    """A base env's reset values: each ``fresh[key]`` (``[n, ...]``, one row per reset row) in the
+    rows ``mask`` names, the present values of ``tensordict`` in the others (zeros where it has
+    none); at batch size ``()`` the one fresh row itself. The partial reset every psvrl env does."""
+    if not batch_size:
+        return {key: value[0] for key, value in fresh.items()}
+    out = {}
+    for key, value in fresh.items():
+        present = tensordict is not None and key in tensordict.keys(True)
+        full = tensordict[key].clone() if present else torch.zeros(*batch_size, *value.shape[1:], dtype=value.dtype)
+        full[mask] = value
+        out[key] = full
+    return out
+
+
 def _key(key):
     """The canonical form of a nested key (TensorDict's): a string at the root, else a tuple."""
     return unravel_key(key)

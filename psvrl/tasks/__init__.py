@@ -10,7 +10,9 @@ first lookup: importing this package (or a task's schema module, which the env f
 do) imports no task.
 
 Adding a task is a new module here, its ``psvrl/conf/task/NAME.yaml`` and one line in
-:data:`TASK_MODULES` (``docs/adding_a_plant.md``).
+:data:`TASK_MODULES` (``docs/adding_a_plant.md``), or a package of one's own that names its
+task module under the entry-point group ``psvrl.tasks`` and keeps its YAML in ``conf/task/``
+beside it (:data:`ENTRY_POINT_GROUP`; ``examples/external_task``).
 """
 
 from __future__ import annotations
@@ -24,17 +26,21 @@ from typing import Any
 from psvrl.registry import Registry
 
 __all__ = [
+    "ENTRY_POINT_GROUP",
     "TASKS",
     "TASK_MODULES",
     "CostSpec",
     "TaskSpec",
+    "config_package",
     "controller_plant",
     "explicit_fields",
     "get_task",
     "model_plant_model",
     "register_task",
+    "task_entry_points",
     "task_of_env",
     "task_part",
+    "task_yaml",
 ]
 
 
@@ -215,9 +221,58 @@ class TaskSpec:
         return self.baselines[name]
 
 
+# Tasks from outside the repository: a distribution declares its task module under this entry-point
+# group (``[project.entry-points."psvrl.tasks"] NAME = "package.module"``); the module registers
+# its TaskSpec when imported, and its Hydra configs lie in ``package/conf`` (the search path
+# plugin ``hydra_plugins/psvrl_tasks``). docs/adding_a_plant.md, "A task from outside the repository".
+ENTRY_POINT_GROUP = "psvrl.tasks"
+
+
+def task_entry_points() -> list:
+    """The installed entry points of group :data:`ENTRY_POINT_GROUP`, sorted by name."""
+    from importlib.metadata import entry_points
+
+    return sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda ep: ep.name)
+
+
+def config_package(entry_point: Any) -> str:
+    """The package whose ``task/NAME.yaml`` holds an entry point's task config: ``conf`` beside its module."""
+    module = entry_point.value.partition(":")[0].strip()
+    return f"{module.rpartition('.')[0] or module}.conf"
+
+
+def task_yaml(choice: str) -> Any:
+    """The file of ``task=CHOICE``: ``psvrl/conf/task/CHOICE.yaml``, else an installed task package's
+    ``conf/task/CHOICE.yaml`` (what Hydra's search path finds, in the same order); None if none."""
+    from importlib.resources import files
+
+    own = files("psvrl.conf") / "task" / f"{choice}.yaml"
+    if own.is_file():
+        return own
+    for ep in task_entry_points():
+        try:
+            candidate = files(config_package(ep)) / "task" / f"{choice}.yaml"
+        except (ImportError, ValueError, TypeError):
+            continue
+        if candidate.is_file():
+            return candidate
+    return None
+
+
 def _import_task_modules() -> None:
     for module in TASK_MODULES:
         importlib.import_module(module)
+    for ep in task_entry_points():
+        try:
+            importlib.import_module(ep.value.partition(":")[0].strip())
+        except Exception as exc:  # a broken task package is named, never skipped in silence
+            from psvrl.errors import TaskPackageError
+
+            dist = getattr(ep.dist, "name", "?")
+            raise TaskPackageError(
+                f"the task module {ep.value!r} (entry point {ep.name!r} of group {ENTRY_POINT_GROUP!r}, "
+                f"distribution {dist!r}) failed to import: {type(exc).__name__}: {exc}. Fix or uninstall {dist!r}"
+            ) from exc
 
 
 TASKS: Registry[TaskSpec] = Registry("task", _import_task_modules)

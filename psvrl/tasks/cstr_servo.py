@@ -37,7 +37,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import CatTensors, Compose, EnvBase, ObservationNorm, RewardSum, StepCounter, TransformedEnv
 
 from psvrl.envs.plants.cstr import CSTRParams, rk4_step, steady_state_of_concentration
-from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError
+from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError, merge_reset_rows, reset_rows
 from psvrl.limits import check_size
 from psvrl.modules.models import LoopGains
 from psvrl.recording import Constraint, Plot, RecordingSpec, Series
@@ -201,10 +201,7 @@ class CSTREnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         shape = self.batch_size
-        mask = torch.ones(shape, dtype=torch.bool)
-        if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict["_reset"].reshape(shape)
-        n = int(mask.sum()) if shape else 1
+        mask, n = reset_rows(tensordict, shape)
         if self._fixed_schedule is not None:
             schedule = self._fixed_schedule.expand(n, -1, -1)
         else:
@@ -221,16 +218,10 @@ class CSTREnv(EnvBase):
             ("plant", "tc"): tc0.clamp(self.plant.Tc_min, self.plant.Tc_max).unsqueeze(-1),
             "time_step": torch.zeros(n, 1, dtype=torch.int64),
         }
+        values = merge_reset_rows(tensordict, fresh, mask, shape)
         if shape:
-            present = tensordict is not None and ("plant", "c_a") in tensordict.keys(True)
-            values = {}
-            for key, value in fresh.items():
-                full = tensordict[key].clone() if present else torch.zeros(*shape, 1, dtype=value.dtype)
-                full[mask] = value
-                values[key] = full
             self.schedule[mask] = schedule
         else:
-            values = {key: value[0] for key, value in fresh.items()}
             self.schedule = schedule[0].clone()
         out = TensorDict(values, batch_size=shape)
         out["setpoint", "c_a"] = self._setpoint_at(out["time_step"])
