@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from psvrl.tasks.psv_interface_schema import PSVPlantConfig, PSVTaskConfig
+from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVPlantConfig, PSVTaskConfig
 
 __all__ = ["PSVHierarchyConfig", "PSVHierarchyPlantConfig"]
 
@@ -32,6 +32,10 @@ class PSVHierarchyConfig(PSVTaskConfig):
     name: str = "psv_hierarchy"
     plant: PSVHierarchyPlantConfig = field(default_factory=PSVHierarchyPlantConfig)
     episode_hours: int = 100  # §4.4.3: episodes of 100 h
+    train_episode_hours: int | None = None  # training and validation episodes (null: episode_hours)
+    coerce: PSVCoerceConfig = field(
+        default_factory=lambda: PSVCoerceConfig(hours=0)
+    )  # the low level is not trained here
     setpoints: str = "held"  # the supervisor sets the interface setpoint (nothing else is allowed)
     ore: str = "noise"  # constant | noise | blocks | mix | FILE.csv
     ore_hold: str = "12h"  # a noise draw holds a shift: a grade the 2-hourly lab sample can act on

@@ -57,7 +57,7 @@ class PSVCoerceConfig:
     envs never coerce. See docs/psv_model.md ("Coerced learning").
     """
 
-    hours: int = 0  # phase 1 per training env copy (the thesis: 1500 of 20,000 episodes of 4000 h)
+    hours: int = 1000  # phase 1 per training env copy (0: none; the thesis: 1500 of 20,000 episodes of 4000 h)
     fraction: float = 0.05  # eq 4.52's ±5 %
     band: str = "expert"  # expert: |a - a_C| < fraction |a_C| (eq 4.52) | range: < fraction A
     outside: str = "agent"  # agent: eq 4.52 as printed | clip: clipped into the band
@@ -85,7 +85,7 @@ class PSVTaskConfig:
     episode_hours: int = 4000  # §4.4.2: training episodes of 4000 h (evaluation episodes here)
     # training and validation episodes (psvrl.train); null: episode_hours. Shorter ones give
     # more episodes (and validations) per hour of compute; docs/psv_model.md ("Training")
-    train_episode_hours: int | None = None
+    train_episode_hours: int | None = 800
     steps_per_hour: int = 60  # §4.3.5: 1-minute iterations in a 1 h control step
     substeps: int = 1  # plant sub-steps per iteration
     setpoints: str = "random"  # random | constant | standard | FILE.csv (time_h,interface_setpoint)

@@ -37,6 +37,36 @@ def test_every_task_module_registers_one_task_with_its_schema_in_the_config_stor
         assert spec.recording is None or spec.recording.task == name
 
 
+def _differences(schema: dict, yaml: dict, path: str = "") -> list[tuple]:
+    out = []
+    for key in sorted(set(schema) | set(yaml)):
+        a, b = schema.get(key, "<missing>"), yaml.get(key, "<missing>")
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{path}{key}.")
+        elif a != b:
+            out.append((f"{path}{key}", a, b))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_a_tasks_yaml_and_its_schema_give_the_same_defaults(name: str) -> None:
+    """One source per fact: ``python -m psvrl.train task=NAME`` composes the YAML, while the
+    gymnasium envs, ``psvrl.compare --set`` and ``psvrl.dagger`` start from the schema's
+    defaults; they must be the same task (two of psv_interface's were not: coerce.hours 0 and
+    train_episode_hours null in the schema against 1000 and 800 in the YAML)."""
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    register_configs()
+    conf = Path(__file__).resolve().parents[2] / "psvrl" / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        composed = compose(config_name="config", overrides=[f"task={name}"]).task
+    yaml = OmegaConf.to_container(composed, resolve=False)
+    schema = OmegaConf.to_container(OmegaConf.structured(get_task(name).schema()), resolve=False)
+    assert _differences(schema, yaml) == []
+
+
 def test_a_duplicate_task_is_an_error_and_an_unknown_one_names_the_registered():
     with pytest.raises(KeyError, match="task 'qt_servo' is already registered"):
         register_task(get_task("qt_servo"))
