@@ -1,9 +1,11 @@
-"""A task from outside the repository: ``examples/external_task`` installed as a user installs it.
+"""A task from outside the repository: ``examples/external_task`` (a declared servo task,
+``two_tanks``) installed as a user installs it.
 
 The package is built and installed with pip into a folder of this test (``--target``, no
 dependencies, no network) and put on the subprocesses' ``PYTHONPATH`` only, so the suite's own
 interpreter never sees the extra task. psvrl finds the task through the entry point of group
-``psvrl.tasks`` and its YAML through Hydra's search path (``hydra_plugins/psvrl_tasks``).
+``psvrl.tasks``; a declared task needs no YAML (its schema is its Hydra node), a package with
+YAML of its own gets it through Hydra's search path (``hydra_plugins/psvrl_tasks``).
 """
 
 from __future__ import annotations
@@ -38,40 +40,53 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert (target / "psvrl_example_tank" / "conf" / "task" / "tank_level.yaml").is_file()
+    assert (target / "psvrl_example_tanks" / "two_tanks.py").is_file()
     return target
 
 
-def test_an_installed_task_package_trains_evaluates_and_has_a_gym_id(installed: Path, tmp_path: Path) -> None:
+def test_an_installed_task_package_runs_through_every_entry_point(installed: Path, tmp_path: Path) -> None:
+    """A declared two-input, two-output task (psvrl.tasks.servo) from a package of its own: train,
+    evaluate, compare, record, report and a gymnasium id, with no YAML and no edit of psvrl."""
     run = tmp_path / "run"
     train = _run(
-        ["-m", "psvrl.train", "task=tank_level", "collector.total_frames=512", "collector.envs_per_worker=4",
+        ["-m", "psvrl.train", "task=two_tanks", "collector.total_frames=512", "collector.envs_per_worker=4",
          "collector.frames_per_batch=128", "task.episode_steps=60", "eval_every=2", "progress=false",
-         "num_threads=1", "task.dq_max=0.03", f"hydra.run.dir={run}"],
+         "num_threads=1", "task.reward_lambda=0.2", f"hydra.run.dir={run}"],
         installed, tmp_path,
     )  # fmt: skip
     assert train.returncode == 0, train.stderr[-3000:]
     config = (run / "config.yaml").read_text()
-    assert "name: tank_level" in config and "dq_max: 0.03" in config  # its YAML, typed by its schema, overridden
+    assert "name: two_tanks" in config and "reward_lambda: 0.2" in config  # its schema's node, overridden
     result = json.loads((run / "eval.json").read_text())
-    assert {"mse", "iae", "episode_return"} <= set(result) and result["frames"] == 512
-    # the same interpreter state as a user's script: the registry, the gym id, evaluate of the checkpoint
-    check = _run(
-        ["-c", (
-            "import gymnasium, psvrl.gym, sys\n"
-            "from psvrl.tasks import TASKS\n"
-            "from psvrl.evaluate import main\n"
-            "assert 'tank_level' in TASKS and 'qt_servo' in TASKS\n"
-            "env = gymnasium.make('psvrl/tank_level-v0', task={'episode_steps': 5})\n"
-            "obs, _ = env.reset(seed=0)\n"
-            "assert obs.shape == (5,) and env.action_space.shape == (1,)\n"
-            f"sys.argv = ['evaluate', 'task=tank_level', 'policy={run / 'best.pt'}', 'out={tmp_path / 'e.json'}']\n"
-            "main()\n"
-        )],
-        installed, tmp_path,
-    )  # fmt: skip
+    assert {"h1", "h2", "q1_var", "episode_return"} <= set(result) and result["frames"] == 512
+    best = run / "best.pt"
+    # one interpreter as a user's script: the registry, the gym id, then each command's main
+    script = f"""
+import sys, gymnasium, psvrl.gym
+from psvrl.tasks import TASKS
+assert "two_tanks" in TASKS and "qt_servo" in TASKS
+env = gymnasium.make("psvrl/two_tanks-v0", task={{"episode_steps": 5}})
+obs, _ = env.reset(seed=0)
+assert obs.shape == (10,) and env.action_space.shape == (2,)
+from psvrl import compare, evaluate, record, report
+def call(module, *argv):
+    sys.argv = [module.__name__, *argv]
+    try:
+        module.main()
+    except SystemExit as exc:
+        assert not exc.code, (module.__name__, exc.code)
+call(evaluate, "task=two_tanks", "policy={best}", "out={tmp_path / "e.json"}")
+call(compare, "--policies", "pi", "{best}", "--heldout", "2", "--json", "{tmp_path / "compare.json"}")
+call(record, "task=two_tanks", "policy={best}", "compare=pi", "task.episode_steps=60", "out={tmp_path / "tt.rrd"}")
+call(report, "{run}", "{tmp_path / "tt.rrd"}", "out={tmp_path / "report"}")
+"""
+    check = _run(["-c", script], installed, tmp_path)
     assert check.returncode == 0, check.stderr[-3000:]
-    assert json.loads((tmp_path / "e.json").read_text())["mse"] > 0
+    assert json.loads((tmp_path / "e.json").read_text())["h2"]["mse"] > 0
+    compared = json.loads((tmp_path / "compare.json").read_text())
+    assert {"pi", str(best)} <= set(compared) and compared["pi"]["heldout"]["h2"]["mse"] > 0
+    assert (tmp_path / "tt.rrd").stat().st_size > 10_000
+    assert {"servo_run.png", "servo_tt.png", "metrics.md"} <= {p.name for p in (tmp_path / "report").iterdir()}
 
 
 def test_a_broken_task_package_is_named_not_reported_as_a_bug(installed: Path, tmp_path: Path) -> None:

@@ -1,1 +1,0 @@
-"""An example psvrl task from outside the repository (see ``psvrl_example_tank.task``)."""
