@@ -32,7 +32,7 @@ Torch runs with one thread.
 Examples:
     python -m benchmarks.gym_clients
     python -m benchmarks.gym_clients --quick --json gym_bench.json
-    python -m benchmarks.gym_clients --ppo-vs-pi 1000000   # the README's SB3 example
+    python -m benchmarks.gym_clients --ppo-vs-pi 1000000   # docs/gymnasium.md's SB3 example
     python -m benchmarks.gym_clients --psv-compile 1 10     # what limits the PSV single env
 """
 
@@ -289,7 +289,7 @@ def _pcgym_venv(n: int):
 
 
 def ppo_vs_pi(frames: int, n_envs: int = 64, seed: int = 0) -> dict:
-    """The README's SB3 example: PPO on the vector env, then psvrl's metrics beside ``policy=pi``.
+    """docs/gymnasium.md's SB3 example: PPO on the vector env, then psvrl's metrics beside ``policy=pi``.
 
     Both run one deterministic episode of the standard schedule through the TorchRL task env
     (:func:`psvrl.experiment.evaluate_policy`, Tables 3.3-3.4 metrics).
@@ -477,7 +477,7 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=None,
         metavar="FRAMES",
-        help="instead: the README's SB3 example (PPO for FRAMES frames, then psvrl's metrics beside PI)",
+        help="instead: docs/gymnasium.md's SB3 example (PPO for FRAMES frames, then psvrl's metrics beside PI)",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

@@ -1,6 +1,6 @@
 """``python -m psvrl.compare``: policies side by side on the standard and held-out schedules.
 
-Prints the Markdown tables the README quotes: the task's figures (``TaskSpec.comparison``;
+Prints the Markdown tables docs/results/ quotes: the task's figures (``TaskSpec.comparison``;
 for ``qt_servo`` level MSE, IAE and VC, Tables 3.3-3.4) of each policy on the standard
 schedule and averaged over ``--heldout`` random schedules from the held-out seed (never used
 in training or checkpoint selection), beside the published numbers the task gives (the

@@ -9,7 +9,7 @@ TorchRL env to round-off (tested). The vector env calls the batched env's own ``
 hour of 60 one-minute plant iterations, the sanding PI and the expert as transforms, the ore)
 without TorchRL's per-step bookkeeping (spec checks, ``"next"`` nesting, the ``step_mdp``
 copy), so its per-copy cost falls with N. The flat observation and its normalisation are
-computed here in numpy from their constants, read off the built env. See the README's
+computed here in numpy from their constants, read off the built env. See docs/results/benchmarks.md's
 benchmark section for the speeds.
 """
 

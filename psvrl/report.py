@@ -22,7 +22,7 @@ atomically):
 * ``compare.md`` with ``heldout=N`` (N > 0): the tables of ``psvrl.compare`` for the runs'
   ``best.pt`` and the PI, on the standard schedule and on N held-out schedules, with the
   task's extra analyses (``qt_servo``: the MSE split into setpoint transients and the rest;
-  the README's results tables); with ``oracle=mpc`` also the no-preview MPC, the
+  the results tables of docs/results/); with ``oracle=mpc`` also the no-preview MPC, the
   process-shift set and the gap-to-oracle table (``psvrl.compare``'s third table; the MPC
   takes minutes per set).
 

@@ -1,4 +1,4 @@
-"""The comparison table the README quotes."""
+"""The comparison table docs/results/quadruple_tank.md quotes."""
 
 from __future__ import annotations
 
@@ -179,7 +179,7 @@ def test_the_shift_moves_the_plant_not_the_controllers_model() -> None:
 # parameters): every shipped policy, short PSV episodes. The scheduled-PI policy's observation
 # has no disturbance estimate, so nothing it computes depends on the valve ratios.
 SHIPPED = [
-    ("qt_servo", "pretrained", {"gamma1": 0.40, "gamma2": 0.30}, [], True),  # the README's process shift
+    ("qt_servo", "pretrained", {"gamma1": 0.40, "gamma2": 0.30}, [], True),  # the results' process shift
     ("qt_servo", "qt_servo_scheduled_pi.pt", {"gamma1": 0.40, "gamma2": 0.30}, [], False),
     ("psv_interface", "pretrained", {"tailings_flow": 1.2}, ["episode_hours=24"], True),
     ("psv_interface", "psv_sanding.pt", {"tailings_flow": 1.2}, ["episode_hours=24"], True),

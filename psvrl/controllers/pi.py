@@ -21,7 +21,7 @@ schedules, never on the evaluation schedule); the defaults below are its result 
 tuner kept the overflow budget. They fill a tank to its brim for 10 s and 35 s on 2 of its 8
 training schedules (none of the 16 held-out ones); within the budget it now returns Kp1 = 3.0,
 Ti1 = 60, Kp2 = 0.3, Ti2 = 100 (training MSE 0.3568 / 1.0828 cm² against 0.3272 / 1.1041). The
-defaults stay, as every quadruple-tank figure of the README is measured with them (README, "PI
+defaults stay, as every quadruple-tank figure of docs/results/ is measured with them (docs/results/quadruple_tank.md, "PI
 baseline").
 """
 

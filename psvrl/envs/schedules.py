@@ -31,7 +31,7 @@ __all__ = [
     "read_schedule_csv",
 ]
 
-# (time_s, h1_sp, h2_sp): the README's standard servo schedule. The plant starts at the
+# (time_s, h1_sp, h2_sp): the standard servo schedule (docs/results/quadruple_tank.md). The plant starts at the
 # steady state of v1 = v2 = 3.15 V (Table 3.1) and the setpoint moves four more times. Every
 # point is a steady state of voltages inside 2.4-3.9 V.
 STANDARD_SCHEDULE: tuple[tuple[float, float, float], ...] = (

@@ -228,7 +228,7 @@ def test_best_fixed_is_the_best_setpoint_that_keeps_the_budgets_on_the_training_
     """Comparisons at equal violations: ``best_fixed`` is the best-scoring setpoint of the sweep
     among those whose training episodes keep every budget, ``best_fixed_budget_blind`` the best of
     all; a sweep over the range under 12 h ore steps has setpoints above 28.2 m's reach that break
-    the interface's budget and score higher (the measured trade the README's hierarchy table shows)."""
+    the interface's budget and score higher (the measured trade docs/results/psv.md's hierarchy table shows)."""
     from psvrl.tasks.psv_hierarchy import best_fixed_setpoint
 
     task = {"train_episode_hours": 48}
