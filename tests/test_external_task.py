@@ -79,6 +79,8 @@ call(evaluate, "task=two_tanks", "policy={best}", "out={tmp_path / "e.json"}")
 call(compare, "--policies", "pi", "{best}", "--heldout", "2", "--json", "{tmp_path / "compare.json"}")
 call(record, "task=two_tanks", "policy={best}", "compare=pi", "task.episode_steps=60", "out={tmp_path / "tt.rrd"}")
 call(report, "{run}", "{tmp_path / "tt.rrd"}", "out={tmp_path / "report"}")
+from psvrl.controllers import tune
+assert tune.main(["--task", "two_tanks", "--schedules", "1", "--json", "{tmp_path / "tune.json"}"]) == 0
 """
     check = _run(["-c", script], installed, tmp_path)
     assert check.returncode == 0, check.stderr[-3000:]
@@ -87,6 +89,8 @@ call(report, "{run}", "{tmp_path / "tt.rrd"}", "out={tmp_path / "report"}")
     assert {"pi", str(best)} <= set(compared) and compared["pi"]["heldout"]["h2"]["mse"] > 0
     assert (tmp_path / "tt.rrd").stat().st_size > 10_000
     assert {"servo_run.png", "servo_tt.png", "metrics.md"} <= {p.name for p in (tmp_path / "report").iterdir()}
+    tuned = json.loads((tmp_path / "tune.json").read_text())
+    assert tuned["best"]["score"] <= tuned["declared"]["score"] and len(tuned["best"]["gains"]) == 2
 
 
 def test_a_broken_task_package_is_named_not_reported_as_a_bug(installed: Path, tmp_path: Path) -> None:

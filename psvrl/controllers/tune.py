@@ -108,13 +108,61 @@ def _cstr_rule(argv: list[str]) -> int:
     return 0
 
 
+def _is_declared(name: str) -> bool:
+    from psvrl.tasks import TASKS
+    from psvrl.tasks.servo import declared
+
+    if name not in TASKS:
+        return False
+    try:
+        declared(name)
+    except ValueError:
+        return False
+    return True
+
+
 def _psv_interface(argv: list[str]) -> int:
     from psvrl.controllers.psv_tune import main as psv_main
 
     return psv_main(argv)
 
 
-# task -> its tuning procedure (the remaining command-line arguments go to it)
+def _declared_servo(name: str, argv: list[str]) -> int:
+    """A declared servo task's PI (psvrl.tasks.servo.tune_loops): its loops' Kp and Ti on a grid around the declared ones."""
+    import json
+
+    from psvrl.files import atomic_write, check_output_path
+    from psvrl.tasks.servo import TUNE_SEED, tune_loops
+
+    parser = argparse.ArgumentParser(prog=f"python -m psvrl.controllers.tune --task {name}")
+    parser.add_argument("--schedules", type=int, default=4, help="random training schedules per gain set")
+    parser.add_argument("--seed", type=int, default=TUNE_SEED)
+    parser.add_argument("--json", default="", help="write the result here (atomically)")
+    args = parser.parse_args(argv)
+    if args.schedules < 1:
+        parser.error(f"--schedules {args.schedules}: allowed is an integer >= 1")
+    if args.json:
+        check_output_path(args.json, what="--json")
+    result = tune_loops(name, schedules=args.schedules, seed=args.seed)
+    print(f"{name}: {result['candidates']} (Kp, Ti) per loop and round, {result['rounds']} rounds, "
+          f"{args.schedules} training schedules (seed {args.seed}); score: sum of MSE / error_scale^2")  # fmt: skip
+    print("| gains | loop | Kp | Ti [s] | score | " + " | ".join(f"{k} MSE" for k in result["best"]["mse"]) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(result["best"]["mse"]))
+    for label in ("declared", "best"):
+        row = result[label]
+        for i, g in enumerate(row["gains"]):
+            blank = " |" * len(row["mse"])
+            tail = f" {row['score']:.4g} | " + " | ".join(f"{v:.4g}" for v in row["mse"].values()) if i == 0 else blank
+            print(
+                f"| {label if i == 0 else ''} | {g['output']}<-{g['input']} | {g['kp']:.4g} | {g['ti']:.4g} |{tail} |"
+            )
+    if args.json:
+        atomic_write(args.json, json.dumps(result, indent=2))
+    return 0
+
+
+# task -> its tuning procedure (the remaining command-line arguments go to it); a declared servo
+# task (psvrl.tasks.servo) is tuned by the generic grid search of its loops
 TUNERS = {"psv_interface": _psv_interface, "cstr_servo": _cstr_rule}
 
 
@@ -124,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     chosen, rest = first.parse_known_args(argv)
     if chosen.task in TUNERS:
         return TUNERS[chosen.task](rest)
+    if chosen.task != "qt_servo" and _is_declared(chosen.task):
+        return _declared_servo(chosen.task, rest)
     parser = argparse.ArgumentParser(prog="python -m psvrl.controllers.tune", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="qt_servo", help=f"qt_servo (default), {', '.join(sorted(TUNERS))}")
     parser.add_argument("--schedules", type=int, default=8)
@@ -133,7 +183,9 @@ def main(argv: list[str] | None = None) -> int:
         from psvrl.tasks import TASKS
 
         known = "a registered task without a tuning procedure" if args.task in TASKS else "not a registered task"
-        parser.error(f"--task {args.task!r} is {known}; allowed: {['qt_servo', *sorted(TUNERS)]}")
+        parser.error(
+            f"--task {args.task!r} is {known}; allowed: {['qt_servo', *sorted(TUNERS)]} or a declared servo task"
+        )
     torch.manual_seed(0)
     gains, mse = tune_pi(n_schedules=args.schedules, seed=args.seed)
     print(f"best gains: {gains}")

@@ -31,7 +31,7 @@ moves ``[..., I]``.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -47,7 +47,10 @@ from psvrl.envs.transforms import ErrorIntegral, PreviousError, TrackingError, m
 from psvrl.limits import check_size
 from psvrl.tasks import TaskSpec, register_task
 
-__all__ = ["Loop", "ServoEnv", "ServoPI", "ServoTask", "Tracked", "Variable", "register_servo_task", "servo_task_spec"]
+__all__ = [
+    "Loop", "ServoEnv", "ServoPI", "ServoTask", "Tracked", "Variable", "declared", "register_servo_task",
+    "servo_task_spec", "tune_loops",
+]  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -231,8 +234,12 @@ class ServoEnv(EnvBase):
                                    terminated=Categorical(2, shape=(*shape, 1), dtype=torch.bool), shape=shape)  # fmt: skip
         self.schedule = torch.zeros(*shape, self.episode_steps, n_y)
 
+    fixed_schedules: torch.Tensor | None = None  # [N, steps, O]: a full reset's schedules, given (psvrl's tuner)
+
     def _schedules(self, n: int) -> torch.Tensor:
         """``n`` schedules ``[n, steps, O]``: the standard one, or uniform setpoints held a random number of steps."""
+        if self.fixed_schedules is not None and self.fixed_schedules.shape[0] == n:
+            return self.fixed_schedules.clone()
         n_y = len(self.decl.outputs)
         if self.setpoints == "standard":
             t = torch.arange(self.episode_steps, dtype=torch.float64) * self.dt
@@ -303,19 +310,26 @@ INTEGRAL_TAU_STEPS = 12  # the error integral's time constant in steps: an error
 
 
 class ServoPI(TensorDictModuleBase):
-    """The declared PI: ``du_{input(j)} = kp_j (e_j - e_prev,j) + kp_j dt / ti_j e_j``, clipped to ``du_max``."""
+    """The declared PI: ``du_{input(j)} = kp_j (e_j - e_prev,j) + kp_j dt / ti_j e_j``, clipped to ``du_max``.
+
+    ``kp``/``ti`` (``[O]``, or ``[N, O]``: one gain set per env copy, as :func:`tune_loops`
+    runs them) replace the declared gains.
+    """
 
     in_keys = [("setpoint", "error"), ("setpoint", "error_previous")]
     out_keys = ["action"]
 
-    def __init__(self, decl: ServoTask, dt: float) -> None:
+    def __init__(
+        self, decl: ServoTask, dt: float, kp: torch.Tensor | None = None, ti: torch.Tensor | None = None
+    ) -> None:
         super().__init__()
         inputs = [v.name for v in decl.inputs]
         self.pairing = torch.zeros(len(decl.outputs), len(inputs))
         for j, loop in enumerate(decl.loops):
             self.pairing[j, inputs.index(loop.input)] = 1.0
-        self.kp = torch.tensor([loop.kp for loop in decl.loops])
-        self.ki = torch.tensor([loop.kp * dt / loop.ti for loop in decl.loops])
+        self.kp = torch.tensor([loop.kp for loop in decl.loops]) if kp is None else torch.as_tensor(kp).float()
+        ti = torch.tensor([loop.ti for loop in decl.loops]) if ti is None else torch.as_tensor(ti).float()
+        self.ki = self.kp * dt / ti
         self.bound = torch.tensor(decl.du_max)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -323,6 +337,95 @@ class ServoPI(TensorDictModuleBase):
         per_loop = self.kp * (e - tensordict["setpoint", "error_previous"]) + self.ki * e
         tensordict.set("action", (per_loop @ self.pairing).clamp(-self.bound, self.bound))
         return tensordict
+
+
+def declared(name: str) -> ServoTask:
+    """The declaration of the registered servo task ``name``; a ValueError names the declared tasks."""
+    from psvrl.tasks import get_task
+
+    get_task(name)
+    if name not in _DECLARED:
+        raise ValueError(f"task {name!r} is not a declared servo task; declared: {sorted(_DECLARED)}")
+    return _DECLARED[name][0]
+
+
+TUNE_SEED = 31_415  # the tuner's training schedules: not the validation or the held-out seed
+TUNE_FACTORS = (0.25, 0.5, 0.71, 1.0, 1.41, 2.0, 4.0)  # the grid around the declared gains, Kp and Ti alike
+
+
+@torch.no_grad()
+def tune_loops(name: str, *, schedules: int = 4, factors: Sequence[float] = TUNE_FACTORS, seed: int = TUNE_SEED,
+               rounds: int = 2, task: Mapping | None = None) -> dict:  # fmt: skip
+    """Tune the declared PI of servo task ``name`` on random *training* schedules (seed ``seed``).
+
+    Coordinate search: loop by loop (``rounds`` passes over the loops), every ``(Kp, Ti)`` of
+    ``factors`` x the loop's present gains (the declared ones at first) is run at once in one
+    batched env, the other loops held; the score is the sum over outputs of the tracking MSE in
+    units of each output's ``error_scale`` squared (what the reward weighs), averaged over the
+    ``schedules``, every gain set on the same schedules. Returns the declared and the best gains
+    with their scores and MSEs; nothing is changed (the declaration's gains are the user's to edit).
+    """
+    import dataclasses as dc
+    import itertools
+
+    from psvrl.rollouts import deterministic_rollout
+
+    decl = declared(name)
+    config = _as_dict(task) if task is not None else dc.asdict(servo_schema(name)())
+    pairs = list(itertools.product(factors, repeat=2))
+    check_size("episodes", len(pairs) * schedules, option="--schedules x len(factors) ** 2")
+    factory = _EnvFactory(name)
+    drawn = factory(config, num_envs=schedules, seed=int(seed), setpoints="random").base_env._schedules(schedules)
+
+    def run(kp: torch.Tensor, ti: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Score ``[G]`` and MSE ``[G, O]`` of ``G`` gain sets (``kp``, ``ti``: ``[G, O]``)."""
+        g = kp.shape[0]
+        env = factory(config, num_envs=g * schedules, seed=int(seed), setpoints="random")
+        base = env.base_env
+        base.fixed_schedules = drawn.repeat(g, 1, 1)
+        policy = ServoPI(decl, base.dt, kp=kp.repeat_interleave(schedules, 0), ti=ti.repeat_interleave(schedules, 0))
+        rollout = deterministic_rollout(env, policy, base.episode_steps)
+        error = rollout["setpoint", "y"] - rollout["next", "plant", "y"]
+        mse = error.pow(2).mean(-2).reshape(g, schedules, -1).mean(1)
+        return (mse / base.error_scale**2).sum(-1), mse
+
+    kp = torch.tensor([[loop.kp for loop in decl.loops]])
+    ti = torch.tensor([[loop.ti for loop in decl.loops]])
+    score0, mse0 = run(kp, ti)
+    best_score, best_mse = score0[0], mse0[0]
+    for _ in range(int(rounds)):
+        for j in range(len(decl.loops)):
+            f = torch.tensor(pairs)
+            kps, tis = kp.repeat(len(pairs), 1), ti.repeat(len(pairs), 1)
+            kps[:, j] *= f[:, 0]
+            tis[:, j] *= f[:, 1]
+            score, mse = run(kps, tis)
+            i = int(score.argmin())
+            if float(score[i]) < float(best_score):
+                kp, ti, best_score, best_mse = kps[i : i + 1], tis[i : i + 1], score[i], mse[i]
+
+    def row(k: torch.Tensor, t: torch.Tensor, score: torch.Tensor, mse: torch.Tensor) -> dict:
+        gains = [{"output": loop.output, "input": loop.input, "kp": float(k[0, j]), "ti": float(t[0, j])}
+                 for j, loop in enumerate(decl.loops)]  # fmt: skip
+        return {
+            "gains": gains,
+            "score": float(score),
+            "mse": {o.state: float(mse[j]) for j, o in enumerate(decl.outputs)},
+        }
+
+    declared_kp = torch.tensor([[loop.kp for loop in decl.loops]])
+    declared_ti = torch.tensor([[loop.ti for loop in decl.loops]])
+    return {"task": name, "schedules": schedules, "seed": seed, "factors": list(factors), "rounds": rounds,
+            "candidates": len(pairs), "declared": row(declared_kp, declared_ti, score0[0], mse0[0]),
+            "best": row(kp, ti, best_score, best_mse)}  # fmt: skip
+
+
+def servo_schema(name: str) -> type:
+    """The config schema of the declared servo task ``name``."""
+    from psvrl.tasks import get_task
+
+    declared(name)
+    return get_task(name).schema
 
 
 def _metrics(decl: ServoTask) -> Callable[[TensorDictBase], dict]:

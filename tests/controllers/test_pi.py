@@ -203,4 +203,8 @@ def test_tune_takes_the_task_and_hands_it_to_its_procedure(capsys) -> None:
         with pytest.raises(SystemExit) as exit_info:
             main(argv)
         err = capsys.readouterr().err
-        assert exit_info.value.code == 2 and words in err and "['qt_servo', 'cstr_servo', 'psv_interface']" in err
+        assert (
+            exit_info.value.code == 2
+            and words in err
+            and "['qt_servo', 'cstr_servo', 'psv_interface'] or a declared servo task" in err
+        )

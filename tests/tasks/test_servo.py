@@ -182,3 +182,25 @@ def test_the_env_factory_pickles_by_name(toy) -> None:
     factory = pickle.loads(pickle.dumps(toy.make_env))
     env = factory(_task(toy), num_envs=2)
     assert type(env.base_env) is toy.base_env_type and env.base_env.decl.name == "toy_2x2"
+
+
+def test_the_tuner_searches_the_declared_loops_on_training_schedules(toy) -> None:
+    """``psvrl.controllers.tune --task NAME`` for a declared task: the declared gains' score is the
+    PI's own on the same training schedules, and the search ends no worse than it began."""
+    from psvrl.rollouts import deterministic_rollout
+    from psvrl.tasks.servo import TUNE_SEED, tune_loops
+
+    result = tune_loops("toy_2x2", schedules=3, factors=(0.5, 1.0, 2.0), rounds=1)
+    assert result["candidates"] == 9 and result["best"]["score"] <= result["declared"]["score"]
+    assert [g["kp"] for g in result["declared"]["gains"]] == pytest.approx([0.05, 0.05], rel=1e-6)  # float32
+    for g, loop in zip(result["best"]["gains"], _decl().loops):
+        assert min(abs(g["kp"] / loop.kp - f) for f in (0.5, 1.0, 2.0)) < 1e-6
+        assert min(abs(g["ti"] / loop.ti - f) for f in (0.5, 1.0, 2.0)) < 1e-6
+    # the declared row is the PI on the tuner's schedules (drawn as an env of 3 copies draws them)
+    env = toy.make_env(_task(toy), num_envs=3, seed=TUNE_SEED)
+    env, pi, _ = toy.baseline("pi")(_task(toy), env, None)
+    rollout = deterministic_rollout(env, pi)
+    mse = (rollout["setpoint", "y"] - rollout["next", "plant", "y"]).pow(2).mean(-2).mean(0)
+    assert result["declared"]["mse"]["x1"] == pytest.approx(float(mse[0]), rel=1e-5)
+    assert result["declared"]["mse"]["x2"] == pytest.approx(float(mse[1]), rel=1e-5)
+    assert result["declared"]["score"] == pytest.approx(float((mse / 0.01).sum()), rel=1e-5)
