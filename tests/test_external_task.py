@@ -107,3 +107,13 @@ def test_a_broken_task_package_is_named_not_reported_as_a_bug(installed: Path, t
     assert "'broken-task'" in proc.stderr and "needs a library that is not installed" in proc.stderr
     assert "bug in psvrl" not in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_the_guide_shows_the_examples_declaration_as_it_is() -> None:
+    """docs/adding_a_plant.md quotes the example's declaration: the quote is the file's."""
+    source = (EXAMPLE / "psvrl_example_tanks" / "two_tanks.py").read_text(encoding="utf-8")
+    declaration = source[source.index("TWO_TANKS = register_servo_task(") :].rstrip("\n")
+    guide = (REPO / "docs" / "adding_a_plant.md").read_text(encoding="utf-8")
+    assert f"```python\n{declaration}\n```" in guide
+    for line in ('two_tanks = "psvrl_example_tanks.two_tanks"', "python -m psvrl.train task=two_tanks"):
+        assert line in guide and (line in (EXAMPLE / "pyproject.toml").read_text() or "train" in line)
