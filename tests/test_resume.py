@@ -239,7 +239,7 @@ def test_multi_process_run_resumes_with_right_counters(tmp_path: Path, kind: str
         "collector.num_workers=2",
         "collector.envs_per_worker=2",
         "collector.frames_per_batch=64",
-        "collector.total_frames=1216",  # 19 batches: fresh episodes after the resume at step 64 end at the last
+        "collector.total_frames=576",  # 9 batches: fresh episodes after the resume at step 64 end at the last (64 + 2 x 40)
         "task.episode_steps=40",
         "eval_every=0",
         "checkpoint.every=4",
@@ -255,6 +255,6 @@ def test_multi_process_run_resumes_with_right_counters(tmp_path: Path, kind: str
     rows = _rows(run)
     assert [int(r["episode"]) for r in rows] == list(range(1, len(rows) + 1))  # none lost, none twice
     batches = [int(r["batch"]) for r in rows]
-    assert batches == sorted(batches) and batches[-1] == 19
-    assert int(rows[-1]["frames"]) == 1216 == _eval(run)["frames"]
-    assert load_checkpoint(run / "last.pt")["batches"] == 19
+    assert batches == sorted(batches) and batches[-1] == 9
+    assert int(rows[-1]["frames"]) == 576 == _eval(run)["frames"]
+    assert load_checkpoint(run / "last.pt")["batches"] == 9
