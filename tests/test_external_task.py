@@ -10,6 +10,7 @@ YAML of its own gets it through Hydra's search path (``hydra_plugins/psvrl_tasks
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -19,6 +20,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# the export extra (onnx, onnxruntime): `make test` installs it; without it the export step is left out
+HAS_EXPORT = all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxruntime", "onnxscript"))
 EXAMPLE = REPO / "examples" / "external_task"
 
 
@@ -46,7 +49,8 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_an_installed_task_package_runs_through_every_entry_point(installed: Path, tmp_path: Path) -> None:
     """A declared two-input, two-output task (psvrl.tasks.servo) from a package of its own: train,
-    evaluate, compare, record, report and a gymnasium id, with no YAML and no edit of psvrl."""
+    evaluate, compare, record, report, tune, export and a gymnasium id, with no YAML and no edit
+    of psvrl."""
     run = tmp_path / "run"
     train = _run(
         ["-m", "psvrl.train", "task=two_tanks", "collector.total_frames=512", "collector.envs_per_worker=4",
@@ -81,6 +85,9 @@ call(record, "task=two_tanks", "policy={best}", "compare=pi", "task.episode_step
 call(report, "{run}", "{tmp_path / "tt.rrd"}", "out={tmp_path / "report"}")
 from psvrl.controllers import tune
 assert tune.main(["--task", "two_tanks", "--schedules", "1", "--json", "{tmp_path / "tune.json"}"]) == 0
+if {HAS_EXPORT}:
+    from psvrl import export
+    call(export, "{best}", "out={tmp_path / "export"}")
 """
     check = _run(["-c", script], installed, tmp_path)
     assert check.returncode == 0, check.stderr[-3000:]
@@ -91,6 +98,15 @@ assert tune.main(["--task", "two_tanks", "--schedules", "1", "--json", "{tmp_pat
     assert {"servo_run.png", "servo_tt.png", "metrics.md"} <= {p.name for p in (tmp_path / "report").iterdir()}
     tuned = json.loads((tmp_path / "tune.json").read_text())
     assert tuned["best"]["score"] <= tuned["declared"]["score"] and len(tuned["best"]["gains"]) == 2
+    if not HAS_EXPORT:
+        return
+    # the exported controller's loop outside psvrl (numpy and onnxruntime) equals evaluate
+    loop = _run([str(tmp_path / "export" / "run_loop.py"), "--out", str(tmp_path / "loop.json")], installed, tmp_path)
+    assert loop.returncode == 0, loop.stderr[-3000:]
+    card = json.loads((tmp_path / "export" / "card.json").read_text())["metrics"]["evaluate"]
+    got = json.loads((tmp_path / "loop.json").read_text())
+    for name in ("h1", "h2"):
+        assert got[name]["mse"] == pytest.approx(card[name]["mse"], rel=1e-4)
 
 
 def test_a_broken_task_package_is_named_not_reported_as_a_bug(installed: Path, tmp_path: Path) -> None:
