@@ -11,6 +11,10 @@ atomically):
 
 * ``reward_per_episode.png``: accumulated reward per training episode of every run, raw
   and as a moving average (like thesis figure 3.5, one line per run);
+* ``validation.png`` where a run directory holds ``validation.json``: the learning curves of
+  every run's validations (the validation schedules ``best.pt`` is chosen on, never the
+  held-out ones) against the frames trained: the return, and each tracked output's MSE
+  (``TaskSpec.comparison.outputs``), one colour per run;
 * ``servo_<name>.png`` per input: the task's servo figure (``TaskSpec.report``; for
   ``qt_servo`` h1 and h2 against their setpoints and the manipulated variables v1, v2, like
   figure 3.7): a run's ``best.pt`` on the standard schedule (or ``schedule=FILE.csv``),
@@ -295,6 +299,60 @@ def plot_rewards(entries: Sequence[Entry], path: Path) -> Path:
     return path
 
 
+def load_validations(run_dir: Path) -> list[dict]:
+    """``RUN_DIR/validation.json`` (every validation of a run, in order); empty where there is none."""
+    path = run_dir / "validation.json"
+    if not run_dir.is_dir() or not path.is_file():
+        return []
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReportError(f"{path}: not a validation log of psvrl.train ({exc})") from None
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and "frames" in r for r in rows):
+        raise ReportError(f"{path}: not a validation log of psvrl.train (a list of validations with their frames)")
+    return rows
+
+
+def plot_validation(entries: Sequence[Entry], path: Path) -> Path | None:
+    """Learning curves: each run's validation return and tracked outputs' MSE against frames."""
+    import matplotlib.pyplot as plt
+
+    from psvrl.tables import metric_at
+
+    logs = [(e, load_validations(e.source)) for e in entries]
+    logs = [(e, rows) for e, rows in logs if rows]
+    if not logs:
+        return None
+    comparison = get_task(logs[0][0].task).comparison
+    outputs = list(comparison.outputs) if comparison is not None else []
+    panels = [("validation return", ("episode_return",))] + [
+        (f"validation {o.name} MSE [{o.unit}]", tuple(o.mse)) for o in outputs
+    ]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.6), squeeze=False)
+    for k, (title, key) in enumerate(panels):
+        ax = axes[0, k]
+        for i, (entry, rows) in enumerate(logs):
+            points = []
+            for row in rows:
+                try:
+                    points.append((row["frames"], float(metric_at(row, key))))
+                except (KeyError, TypeError, ValueError):
+                    continue
+            if points:
+                x, y = zip(*points)
+                ax.plot(x, y, color=f"C{i % 10}", marker="o", markersize=2.5, linewidth=1.4, label=entry.name)
+        ax.set_title(title)
+        ax.set_xlabel("frames")
+        ax.grid(alpha=0.3)
+        if k > 0:
+            ax.set_yscale("log")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)
+    return path
+
+
 def plot_servo(entry: Entry, path: Path) -> Path:
     """The task's servo figure (``ReportSpec.plots``; ``qt_servo``: figure 3.7), every controller of ``entry`` in each panel."""
     import matplotlib.pyplot as plt
@@ -429,6 +487,9 @@ def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", bas
     runs = [e for e in entries if e.returns]
     if runs:
         files.append(plot_rewards(runs, out / "reward_per_episode.png"))
+        curves = plot_validation(runs, out / "validation.png")
+        if curves is not None:
+            files.append(curves)
     for entry in entries:
         files.append(plot_servo(entry, out / f"servo_{_slug(entry.name)}.png"))
     table = metrics_table(entries)

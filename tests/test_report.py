@@ -17,7 +17,7 @@ from hydra import compose, initialize_config_dir
 from psvrl.config import register_configs
 from psvrl.evaluate import evaluate
 from psvrl.record import record
-from psvrl.report import main, moving_average, report
+from psvrl.report import Entry, main, moving_average, report
 
 REPO = Path(__file__).resolve().parents[1]
 register_configs()
@@ -47,7 +47,14 @@ def test_report_of_a_run_and_a_recording(tiny_recorded_run: Path, recording, tmp
     names = sorted(p.name for p in out.iterdir())
     run, rec = tiny_recorded_run.name, recording["path"].stem
     assert names == sorted(
-        ["reward_per_episode.png", f"servo_{run}.png", f"servo_{rec}.png", "metrics.md", "report.json"]
+        [
+            "reward_per_episode.png",
+            "validation.png",
+            f"servo_{run}.png",
+            f"servo_{rec}.png",
+            "metrics.md",
+            "report.json",
+        ]
     )
     for png in out.glob("*.png"):
         data = png.read_bytes()
@@ -161,7 +168,15 @@ def test_report_of_a_cstr_run_and_recording(tiny_cstr_run: Path, tmp_path: Path)
     result = report([tiny_cstr_run, rec["path"]], out, heldout=1, log=lambda _: None)
     run = tiny_cstr_run.name
     assert sorted(p.name for p in out.iterdir()) == sorted(
-        ["reward_per_episode.png", f"servo_{run}.png", "servo_cstr.png", "metrics.md", "report.json", "compare.md"]
+        [
+            "reward_per_episode.png",
+            "validation.png",
+            f"servo_{run}.png",
+            "servo_cstr.png",
+            "metrics.md",
+            "report.json",
+            "compare.md",
+        ]
     )
     for png in out.glob("servo_*.png"):
         assert png.read_bytes().startswith(PNG) and png.stat().st_size > 20_000, png.name
@@ -224,3 +239,26 @@ def test_a_psv_run_is_reported_with_or_without_its_sanding_agent(tmp_path: Path,
     names = {Path(f).name for f in result["files"]}
     assert {"reward_per_episode.png", "servo_run.png", "metrics.md"} <= names
     assert "interface" in (tmp_path / "out" / "metrics.md").read_text().lower()
+
+
+def test_validation_curves_are_drawn_from_the_runs_validation_log(tiny_recorded_run: Path, tmp_path: Path) -> None:
+    """``validation.png``: the learning curves of the validations ``best.pt`` is chosen on; a run
+    without validations has none, a damaged log is named."""
+    import json
+    import shutil
+
+    from psvrl.report import ReportError, load_validations, plot_validation
+
+    rows = load_validations(tiny_recorded_run)
+    logged = json.loads((tiny_recorded_run / "validation.json").read_text())
+    assert rows == logged and len(rows) >= 2 and rows[0]["frames"] < rows[-1]["frames"]
+    entry = Entry(name="run", source=tiny_recorded_run, task="qt_servo")
+    path = plot_validation([entry], tmp_path / "validation.png")
+    assert path is not None and path.read_bytes().startswith(PNG) and path.stat().st_size > 20_000
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_recorded_run, bare)
+    (bare / "validation.json").unlink()
+    assert plot_validation([Entry(name="bare", source=bare, task="qt_servo")], tmp_path / "none.png") is None
+    (bare / "validation.json").write_text('{"frames": 1}')
+    with pytest.raises(ReportError, match="validation.json: not a validation log"):
+        load_validations(bare)
