@@ -61,8 +61,10 @@ def compare(
     mpc: dict | None = None,
     shift: dict | None = None,
     task_name: str | None = None,
+    standard: bool = True,
 ) -> dict:
-    """Metrics of each policy on the standard schedule and on ``heldout`` random ones.
+    """Metrics of each policy on the standard schedule and on ``heldout`` random ones
+    (``standard=False``: the held-out ones only).
 
     The task is ``task`` (its config, a mapping with ``name``), else the default config of
     ``task_name``, else of :data:`DEFAULT_TASK`. Each set's metrics also carry the figures of
@@ -85,7 +87,7 @@ def compare(
         t.update(checkpoint_task_overrides(spec, t["name"], t))
         make_env = task_spec.make_env
         sets = [
-            ("standard", t, {"num_envs": 0, "setpoints": "standard"}),
+            *([("standard", t, {"num_envs": 0, "setpoints": "standard"})] if standard else []),
             ("heldout", t, {"num_envs": heldout, "setpoints": "random"}),
         ]
         if shift:

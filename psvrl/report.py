@@ -15,6 +15,10 @@ atomically):
   every run's validations (the validation schedules ``best.pt`` is chosen on, never the
   held-out ones) against the frames trained: the return, and each tracked output's MSE
   (``TaskSpec.comparison.outputs``), one colour per run;
+* ``heldout.png`` with ``heldout=N``: each run's held-out learning curve, the tracked outputs'
+  MSE on the N held-out schedules (``psvrl.compare``'s) of every checkpoint the run kept
+  (``RUN/checkpoints``: the newest ``checkpoint.keep`` of them, every ``checkpoint.every`` batches) and of
+  its ``last.pt``, against the frames each was saved at; ``report.json`` holds the points;
 * ``servo_<name>.png`` per input: the task's servo figure (``TaskSpec.report``; for
   ``qt_servo`` h1 and h2 against their setpoints and the manipulated variables v1, v2, like
   figure 3.7): a run's ``best.pt`` on the standard schedule (or ``schedule=FILE.csv``),
@@ -353,6 +357,57 @@ def plot_validation(entries: Sequence[Entry], path: Path) -> Path | None:
     return path
 
 
+def heldout_curve(entry: Entry, heldout: int) -> list[dict]:
+    """``[{"frames", "checkpoint", "metrics"}]``: the run's kept checkpoints and ``last.pt`` on the
+    ``heldout`` schedules of ``psvrl.compare`` (the same set, seed and metrics), by frames."""
+    from psvrl.checkpoint import load_checkpoint
+    from psvrl.compare import compare
+
+    paths = sorted((entry.source / "checkpoints").glob("batch_*.pt")) if entry.source.is_dir() else []
+    if (entry.source / "last.pt").is_file():
+        paths.append(entry.source / "last.pt")
+    points = {}
+    for path in paths:
+        try:
+            frames = int(load_checkpoint(path)["frames"])
+        except Exception as exc:  # noqa: BLE001 (any unreadable checkpoint is named)
+            raise ReportError(f"{path}: not a readable checkpoint of psvrl.train ({exc})") from None
+        if frames in points:
+            continue  # last.pt is the newest checkpoint's state where the run ended on one
+        metrics = compare([str(path)], heldout, task_name=entry.task, standard=False)[str(path)]["heldout"]
+        points[frames] = {"frames": frames, "checkpoint": path.name, "metrics": metrics}
+    return [points[f] for f in sorted(points)]
+
+
+def plot_heldout(curves: Mapping[str, list[dict]], task_name: str, path: Path) -> Path | None:
+    """The held-out learning curves: each tracked output's held-out MSE against frames, one colour per run."""
+    import matplotlib.pyplot as plt
+
+    from psvrl.tables import metric_at
+
+    curves = {name: points for name, points in curves.items() if points}
+    comparison = get_task(task_name).comparison
+    if not curves or comparison is None or not comparison.outputs:
+        return None
+    outputs = list(comparison.outputs)
+    fig, axes = plt.subplots(1, len(outputs), figsize=(5.0 * len(outputs), 3.6), squeeze=False)
+    for k, output in enumerate(outputs):
+        ax = axes[0, k]
+        for i, (name, points) in enumerate(curves.items()):
+            x = [p["frames"] for p in points]
+            y = [float(metric_at(p["metrics"], tuple(output.mse))) for p in points]
+            ax.plot(x, y, color=f"C{i % 10}", marker="o", markersize=3, linewidth=1.4, label=name)
+        ax.set_title(f"held-out {output.name} MSE [{output.unit}]")
+        ax.set_xlabel("frames")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    _atomic_savefig(fig, path)
+    plt.close(fig)
+    return path
+
+
 def plot_servo(entry: Entry, path: Path) -> Path:
     """The task's servo figure (``ReportSpec.plots``; ``qt_servo``: figure 3.7), every controller of ``entry`` in each panel."""
     import matplotlib.pyplot as plt
@@ -504,6 +559,13 @@ def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", bas
     files.append(out / "report.json")
     if heldout > 0:
         files.append(_write_compare(entries, out / "compare.md", heldout, baseline, oracle, tasks[0]))
+        curves = {e.name: heldout_curve(e, heldout) for e in runs}
+        drawn = plot_heldout(curves, tasks[0], out / "heldout.png")
+        if drawn is not None:
+            files.append(drawn)
+            for name, points in curves.items():
+                summary[name]["heldout_curve"] = points
+            atomic_write(out / "report.json", json.dumps(summary, indent=2))
     for path in files:
         log(f"wrote {path}")
     return {"files": files, "metrics": summary, "table": table}

@@ -141,18 +141,30 @@ def test_moving_average() -> None:
 
 def test_heldout_writes_the_compare_tables(tiny_recorded_run: Path, tmp_path: Path, capsys) -> None:
     """``heldout=N`` adds psvrl.compare's tables for the run's best.pt and the PI."""
+    import json
+    import shutil
+
     from psvrl.compare import compare
 
+    run = tmp_path / tiny_recorded_run.name  # a copy that kept one checkpoint: best.pt's state
+    shutil.copytree(tiny_recorded_run, run)
+    (run / "checkpoints").mkdir(exist_ok=True)
+    shutil.copy(run / "best.pt", run / "checkpoints" / "batch_00000001.pt")
     out = tmp_path / "held"
-    result = report([tiny_recorded_run], out, heldout=2, log=lambda _: None)
+    result = report([run], out, heldout=2, log=lambda _: None)
     text = (out / "compare.md").read_text()
-    assert out / "compare.md" in result["files"]
-    name = tiny_recorded_run.name
+    assert out / "compare.md" in result["files"] and out / "heldout.png" in result["files"]
+    name = run.name
     assert f"| {name} | 2 held-out (mean) |" in text and "| pi | 2 held-out (mean) |" in text
     assert "after a change" in text  # the transient split
     # the run's row is psvrl.compare's number for its best.pt
-    direct = compare([str(tiny_recorded_run / "best.pt")], 2)[str(tiny_recorded_run / "best.pt")]
+    direct = compare([str(run / "best.pt")], 2)[str(run / "best.pt")]
     assert f"| {name} | 2 held-out (mean) | {direct['heldout']['h1']['mse']:.4f} |" in text
+    # the held-out learning curve: the kept checkpoint (best.pt's weights, 0 frames) and last.pt
+    curve = json.loads((out / "report.json").read_text())[name]["heldout_curve"]
+    assert [(p["frames"], p["checkpoint"]) for p in curve] == [(0, "batch_00000001.pt"), (512, "last.pt")]
+    for key in ("h1", "h2"):
+        assert curve[0]["metrics"][key]["mse"] == pytest.approx(direct["heldout"][key]["mse"], rel=1e-6)
     _fails(capsys, [str(tiny_recorded_run), f"out={tmp_path / 'x'}", "heldout=two"], "heldout='two'")
     _fails(capsys, [str(tiny_recorded_run), f"out={tmp_path / 'x'}", "heldout=2", "oracle=lqr"], "oracle='lqr'")
 
@@ -176,6 +188,7 @@ def test_report_of_a_cstr_run_and_recording(tiny_cstr_run: Path, tmp_path: Path)
             "metrics.md",
             "report.json",
             "compare.md",
+            "heldout.png",
         ]
     )
     for png in out.glob("servo_*.png"):
