@@ -47,7 +47,7 @@ from psvrl.modules import make_actor
 from psvrl.objectives.bc import pretrain_actor
 from psvrl.policies import controller_model, make_policy
 from psvrl.tables import metric_at
-from psvrl.tasks import get_task
+from psvrl.tasks import TASKS, get_task
 from psvrl.tasks.qt_servo_schema import QTTaskConfig
 
 __all__ = ["dagger"]
@@ -118,7 +118,8 @@ def dagger(
     task.update(controller_model(spec, task))  # resolved, so saved with the policy
     if "mpc" not in spec.baselines or spec.comparison is None:
         raise ValueError(
-            f"psvrl.dagger imitates the task's MPC; task {task['name']!r} has none (its baselines: {sorted(spec.baselines)})"
+            f"psvrl.dagger imitates the task's MPC; task {task['name']!r} has none (its baselines: {sorted(spec.baselines)}); "
+            f"no MPC to imitate there: tasks with one (policy=mpc): {sorted(n for n, t in TASKS.items() if 'mpc' in t.baselines)}"
         )
 
     def make_env(**kwargs):
@@ -225,13 +226,9 @@ def main(argv: list[str] | None = None) -> None:
             return values
 
         from psvrl.compare import task_config
-        from psvrl.tasks import TASKS
 
         if args.task not in TASKS:
             raise ValueError(f"--task {args.task!r}; allowed: {sorted(TASKS)}")
-        mpc_tasks = sorted(n for n, t in TASKS.items() if "mpc" in t.baselines)
-        if args.task not in mpc_tasks:
-            raise ValueError(f"--task {args.task!r} has no MPC to imitate (policy=mpc); tasks with one: {mpc_tasks}")
         # typed and range-checked
         task = task_config(args.task, args.set) or dataclasses.asdict(get_task(args.task).schema())
         model = dataclasses.replace(

@@ -96,9 +96,9 @@ class _TaskCopies:
         self.high = np.full(dim, np.inf, np.float32)
         counter = find_transform(env, StepCounter)
         self.max_steps = int(counter.max_steps) if counter is not None and counter.max_steps is not None else 2**62
-        self.has_cost = "cost" in env.observation_spec.keys() or "cost" in env.full_reward_spec.keys()
         self.steps = np.zeros(self.n, np.int64)
         self.td = None
+        self._cost = None  # the last step's cost vector [N, k], where the task declares costs
 
     def seed(self, seed: int) -> None:
         self.env.set_seed(int(seed))
@@ -145,10 +145,7 @@ class _TaskCopies:
         return self.td[self.group.observation_key].reshape(self.n, -1).to(torch.float32).numpy().copy()
 
     def info(self) -> dict:
-        cost = getattr(self, "_cost", None)
-        if cost is None:
-            return {}
-        return {"cost": cost.copy()}
+        return {} if self._cost is None else {"cost": self._cost.copy()}
 
     def draw(self, i: int) -> np.ndarray:
         raise ValueError(

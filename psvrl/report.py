@@ -555,8 +555,6 @@ def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", bas
     files.append(out / "metrics.md")
     summary = {e.name: {"source": str(e.source), "frames": e.frames, "episodes": len(e.returns), "metrics": e.metrics}
                for e in entries}  # fmt: skip
-    atomic_write(out / "report.json", json.dumps(summary, indent=2))
-    files.append(out / "report.json")
     if heldout > 0:
         files.append(_write_compare(entries, out / "compare.md", heldout, baseline, oracle, tasks[0]))
         curves = {e.name: heldout_curve(e, heldout) for e in runs}
@@ -565,7 +563,8 @@ def report(inputs: Sequence[Path], out: Path, *, schedule: str = "standard", bas
             files.append(drawn)
             for name, points in curves.items():
                 summary[name]["heldout_curve"] = points
-            atomic_write(out / "report.json", json.dumps(summary, indent=2))
+    atomic_write(out / "report.json", json.dumps(summary, indent=2))  # once, with the curves
+    files.append(out / "report.json")
     for path in files:
         log(f"wrote {path}")
     return {"files": files, "metrics": summary, "table": table}

@@ -237,7 +237,7 @@ def task_entry_points() -> list:
 
 def config_package(entry_point: Any) -> str:
     """The package whose ``task/NAME.yaml`` holds an entry point's task config: ``conf`` beside its module."""
-    module = entry_point.value.partition(":")[0].strip()
+    module = entry_point.module
     return f"{module.rpartition('.')[0] or module}.conf"
 
 
@@ -264,7 +264,7 @@ def _import_task_modules() -> None:
         importlib.import_module(module)
     for ep in task_entry_points():
         try:
-            importlib.import_module(ep.value.partition(":")[0].strip())
+            importlib.import_module(ep.module)
         except Exception as exc:  # a broken task package is named, never skipped in silence
             from psvrl.errors import TaskPackageError
 

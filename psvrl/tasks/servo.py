@@ -365,13 +365,12 @@ def tune_loops(name: str, *, schedules: int = 4, factors: Sequence[float] = TUNE
     ``schedules``, every gain set on the same schedules. Returns the declared and the best gains
     with their scores and MSEs; nothing is changed (the declaration's gains are the user's to edit).
     """
-    import dataclasses as dc
     import itertools
 
     from psvrl.rollouts import deterministic_rollout
 
     decl = declared(name)
-    config = _as_dict(task) if task is not None else dc.asdict(servo_schema(name)())
+    config = _as_dict(task) if task is not None else dataclasses.asdict(servo_schema(name)())
     pairs = list(itertools.product(factors, repeat=2))
     check_size("episodes", len(pairs) * schedules, option="--schedules x len(factors) ** 2")
     factory = _EnvFactory(name)
