@@ -37,11 +37,14 @@ class CheckpointError(RuntimeError):
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
-    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    """Write ``payload`` to ``path`` atomically (temporary file in the same folder, then rename).
+
+    Through a file object, so that the archive's root folder is torch's fixed ``archive`` rather
+    than the temporary file's random name: the same payload gives the same bytes."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, **payload}, tmp)
+    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
+        torch.save({"format": FORMAT, **payload}, handle)
     return path
 
 

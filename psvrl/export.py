@@ -95,10 +95,6 @@ UNITS = {
     "supervisor.ore_sample": "mass fraction of bitumen in the ore",
     "supervisor.setpoint": "m (thesis level)",
     "supervisor.interface": "m (thesis level)",
-    "plant.c_a": "mol/L",
-    "setpoint.c_a": "mol/L",
-    "plant.T": "K",
-    "plant.tc": "K",
 }
 
 
@@ -300,13 +296,15 @@ def _input_entries(env: Any, names: list[str], ops: list[dict], td: Any) -> list
                     for name, (a, b) in sizes.items():
                         scales.setdefault(name, {"in": op["out"], "loc": norm["loc"][a:b], "scale": norm["scale"][a:b]})
     specs = env.observation_spec
+    base = getattr(env, "base_env", env)
+    units = {**UNITS, **(base.units() if hasattr(base, "units") else {})}  # a declared servo task's own
     entries = []
     for name in names:
         key = name_key(name)
         if key not in td.keys(True, True):
             raise ExportError(f"the controller reads {name!r}, which the env does not write")
         value = td.get(key)
-        entry = {"name": name, "size": int(value.numel()), "unit": UNITS.get(name, "see the task's docs")}
+        entry = {"name": name, "size": int(value.numel()), "unit": units.get(name, "see the task's docs")}
         spec = specs.get(key, None) if key in specs.keys(True, True) else None
         space = getattr(spec, "space", None)
         if space is not None and hasattr(space, "low") and bool((space.high - space.low).abs().max() < 1e30):
@@ -515,7 +513,8 @@ def actor_size(env: Any, group: Any) -> int:
 def _output_entry(action: dict) -> dict:
     a_max = max(abs(x) for x in action.get("action_low", [-1.0]) + action.get("action_high", [1.0]))
     moves = [s * a_max for s in action["scale"]]
-    return {"name": action["command"], "unit": UNITS.get(action["command"], "see the task's docs"),
+    unit = action.get("unit", UNITS.get(action["command"], "see the task's docs"))
+    return {"name": action["command"], "unit": unit,
             "low": action["low"], "high": action["high"], "max_move_per_step": moves,
             "held_value": action["held"]}  # fmt: skip
 

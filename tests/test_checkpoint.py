@@ -30,6 +30,14 @@ def test_round_trip_and_export(tmp_path) -> None:
     assert small["model"] == {"head": "target"} and torch.equal(small["actor"]["w"], torch.ones(2))
 
 
+def test_the_same_payload_gives_the_same_bytes(tmp_path) -> None:
+    """The archive's root folder is torch's fixed name, not the random temporary file's, so a
+    rerun's checkpoint can be compared byte for byte with the first (the CSTR declaration's check)."""
+    payload = {"actor": {"w": torch.arange(3.0)}, "model": {}, "task": {"name": "qt_servo"}, "frames": 7}
+    a, b = save_checkpoint(tmp_path / "a" / "last.pt", payload), save_checkpoint(tmp_path / "b" / "best.pt", payload)
+    assert a.read_bytes() == b.read_bytes()
+
+
 def test_failed_save_keeps_the_previous_file(tmp_path) -> None:
     policy = {"actor": {"w": torch.ones(2)}, "model": {}, "task": {"name": "qt_servo"}}
     path = save_checkpoint(tmp_path / "last.pt", {**policy, "frames": 1})

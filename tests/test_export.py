@@ -314,8 +314,11 @@ def test_export_of_a_task_beyond_the_thesis(tiny_cstr_run, tmp_path):
     assert card["metrics"]["heldout_random_16"] == run["heldout_random_16"]
     assert card["metrics"]["heldout_random_2"]["mse"] >= 0
     (action,) = card["action"]
-    assert action["command"] == "plant.tc" and action["action_high"] == [1.0]
-    assert {i["name"] for i in card["inputs"]} >= {"plant.c_a", "setpoint.c_a", "plant.tc"}
+    assert action["command"] == "plant.u" and action["action_high"] == [1.0] and action["unit"] == "T_c K"
+    inputs = {i["name"]: i["unit"] for i in card["inputs"]}
+    assert (
+        inputs["plant.x"] == "C_A mol/L, T K" and inputs["setpoint.y"] == "C_A mol/L" and inputs["plant.u"] == "T_c K"
+    )
 
 
 def test_a_failed_export_leaves_no_folder_behind(exported, tmp_path, monkeypatch):

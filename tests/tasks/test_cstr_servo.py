@@ -1,4 +1,4 @@
-"""The CSTR servo task (psvrl.tasks.cstr_servo): env specs, schedules, reward, the SIMC PI, bad input."""
+"""The CSTR servo task (psvrl.tasks.cstr_servo, a declared servo task): env specs, schedules, reward, the SIMC PI, bad input."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ from torchrl.envs.utils import check_env_specs
 from psvrl.envs.plants.cstr import CSTRParams
 from psvrl.rollouts import evaluate_policy
 from psvrl.tasks import get_task, task_of_env
-from psvrl.tasks.cstr_servo import STANDARD_CSTR_SCHEDULE, CSTRPIPolicy, CSTRTaskConfig, make_cstr_env, simc_gains
+from psvrl.tasks.cstr_servo import STANDARD_CSTR_SCHEDULE, CSTRTaskConfig, make_cstr_env, simc_gains
+from psvrl.tasks.servo import ServoPI, declared
 
 TASK = dataclasses.asdict(CSTRTaskConfig())
 
@@ -42,9 +43,9 @@ def test_reward_is_the_squared_scaled_error_plus_the_move_penalty_and_tc_holds_i
     td = env.reset()
     td["action"] = torch.tensor([[5.0], [-0.5]])  # the first is clipped to dtc_max = 1 K
     out = env.step(td)["next"]
-    tc0 = td["plant", "tc"]
-    assert torch.allclose(out["plant", "tc"], tc0 + torch.tensor([[1.0], [-0.5]]))
-    error = (td["setpoint", "c_a"] - out["plant", "c_a"]) / TASK["error_scale"]
+    tc0 = td["plant", "u"]
+    assert torch.allclose(out["plant", "u"], tc0 + torch.tensor([[1.0], [-0.5]]))
+    error = (td["setpoint", "y"] - out["plant", "y"]) / TASK["error_scale"]
     expected = -(error**2) - TASK["reward_lambda"] * torch.tensor([[1.0], [0.5]])
     assert torch.allclose(out["reward"], expected)
     td = out.clone()
@@ -52,7 +53,7 @@ def test_reward_is_the_squared_scaled_error_plus_the_move_penalty_and_tc_holds_i
     for _ in range(10):  # pushed up for 10 steps: held at Tc_max
         td = env.step(td)["next"]
         td["action"] = torch.full((2, 1), 1.0)
-    assert torch.all(td["plant", "tc"] == TASK["plant"]["Tc_max"])
+    assert torch.all(td["plant", "u"] == TASK["plant"]["Tc_max"])
 
 
 def test_a_partial_reset_keeps_the_other_copies():
@@ -64,7 +65,7 @@ def test_a_partial_reset_keeps_the_other_copies():
     td["_reset"] = torch.tensor([[True], [False], [False]])
     after = env.reset(td)
     assert int(after["time_step"][0]) == 0 and torch.equal(after["time_step"][1:], before["time_step"][1:])
-    assert torch.equal(after["plant", "c_a"][1:], before["plant", "c_a"][1:])
+    assert torch.equal(after["plant", "x"][1:], before["plant", "x"][1:])
     assert torch.equal(after["setpoint", "error_integral"][1:], before["setpoint", "error_integral"][1:])
 
 
@@ -74,25 +75,31 @@ def test_the_simc_pi_tracks_the_standard_schedule_and_beats_holding_the_coolant(
     spec = get_task("cstr_servo")
     env = make_cstr_env(TASK, setpoints="standard")
     env, pi, info = spec.baselines["pi"](TASK, env, None)
-    assert isinstance(pi, CSTRPIPolicy) and info["policy"] == "pi"
+    assert isinstance(pi, ServoPI) and info == {"policy": "pi", "gains": f"Kc={kc:.2f} K L/mol, Ti={ti:.1f} s"}
     pi_metrics, rollout = evaluate_policy(env, pi, metrics=spec.metrics)
-    hold = CSTRPIPolicy(0.0, 1.0, 15.0, 1.0)  # zero gains: never moves
+    hold = ServoPI(declared("cstr_servo"), 15.0, [0.0], [1.0])  # zero gains: never moves
     hold_metrics, _ = evaluate_policy(make_cstr_env(TASK, setpoints="standard"), hold, metrics=spec.metrics)
     assert (
         pi_metrics["mse"] < 0.3 * hold_metrics["mse"] and pi_metrics["episode_return"] > hold_metrics["episode_return"]
     )
     # the last 5 min of the last setpoint (0.90 mol/L): the integral action removes the offset
-    gap = (rollout["next", "plant", "c_a"][-20:, 0] - 0.90).abs()
+    gap = (rollout["next", "plant", "y"][-20:, 0] - 0.90).abs()
     assert float(gap[-1]) < 1e-3 and bool((gap[1:] <= gap[:-1]).all())
     assert set(pi_metrics) == {"mse", "iae", "tc_var", "episode_return", "costs"} and pi_metrics["costs"] == {}
     assert "| C_A |" in spec.format_table(pi_metrics)
 
 
 def test_bad_task_values_are_named():
-    with pytest.raises(ValueError, match=r"setpoints='bogus': allowed are 'random' or 'standard'"):
+    with pytest.raises(ValueError, match=r"setpoints='bogus'; allowed: 'random', 'standard'"):
         make_cstr_env(TASK, setpoints="bogus")
-    with pytest.raises(ValueError, match=r"task.observation='x'; allowed: \['error', 'error_integral'\]"):
+    with pytest.raises(
+        ValueError, match=r"task.observation='x' is not allowed .*observation in \('error_integral', 'error'\)"
+    ):
         make_cstr_env({**TASK, "observation": "x"})
+    with pytest.raises(ValueError, match=r"task.dtc_max=0.0 is not allowed"):  # the schema's name, not the setting's
+        make_cstr_env({**TASK, "dtc_max": 0.0})
+    with pytest.raises(ValueError, match=r"task.substeps=0 is not allowed \(an integer >= 1\)"):
+        make_cstr_env({**TASK, "substeps": 0})
     with pytest.raises(ValueError, match=r"task.setpoint_low=0.95 is not allowed"):
         make_cstr_env({**TASK, "setpoint_low": 0.95})
     with pytest.raises(ValueError, match=r"invalid CSTR parameters: V=0.0 must be a finite number > 0"):
