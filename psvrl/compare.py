@@ -38,6 +38,7 @@ from typing import Any
 import torch
 
 from psvrl.cli import reporting_bugs
+from psvrl.config import plain
 from psvrl.experiment import HELDOUT_SEED, evaluate_policy
 from psvrl.files import atomic_write, check_output_path
 from psvrl.limits import check_size
@@ -82,8 +83,7 @@ def compare(
     comparison = comparison_of(name)
     results = {}
     for spec in policies:
-        t = dict(task or vars(task_spec.schema()))
-        t["plant"] = dict(vars(t["plant"])) if not isinstance(t["plant"], dict) else t["plant"]
+        t = plain(task or task_spec.schema())  # nested configs (plant, sanding) as dicts too
         t.update(checkpoint_task_overrides(spec, t["name"], t))
         make_env = task_spec.make_env
         sets = [

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 
 from psvrl.tasks import TASKS
 
@@ -281,6 +281,20 @@ def as_dict(cfg: Any) -> dict:
     if dataclasses.is_dataclass(cfg):
         return dataclasses.asdict(cfg)
     return dict(cfg)
+
+
+def plain(cfg: Any) -> Any:
+    """A config as plain nested dicts and lists, all the way down (nested dataclasses and DictConfigs
+    included, which :func:`as_dict` keeps as they are): what JSON and a cache key need."""
+    if isinstance(cfg, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(cfg, resolve=True)
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        return {f.name: plain(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+    if isinstance(cfg, dict):
+        return {k: plain(v) for k, v in cfg.items()}
+    if isinstance(cfg, (list, tuple)):
+        return [plain(v) for v in cfg]
+    return cfg
 
 
 def check_choice(node: Any, key: str, allowed: Any, where: str = "task") -> Any:

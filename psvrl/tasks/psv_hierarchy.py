@@ -46,7 +46,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Unbounded
 from torchrl.envs import Compose, RewardSum, TransformedEnv
 
-from psvrl.config import as_dict, check_choice
+from psvrl.config import as_dict, check_choice, plain
 from psvrl.controllers.psv_pi import PSVInterfacePIPolicy
 from psvrl.envs.hierarchy import HierarchicalEnv, SetpointMove, low_steps
 from psvrl.envs.plants.psv import BITUMEN, psv_variant
@@ -566,8 +566,8 @@ class _Sweep:
     episodes, where that is more."""
 
     def __init__(self, task: Mapping, seed: int, copies: int) -> None:
-        self.task = sweep_task(_task(task))
-        self.key, self.seed, self.copies = json.dumps(self.task, sort_keys=True, default=str), int(seed), int(copies)
+        self.task = sweep_task(plain(_task(task)))  # plain all the way down: the cache key is its JSON
+        self.key, self.seed, self.copies = json.dumps(self.task, sort_keys=True), int(seed), int(copies)
         self.runs: dict[tuple[float, float], tuple[float, dict]] = {}
         regulated = _sweep_run(self.key, self.seed, self.copies, REGULATED_SETPOINT)[1]
         self.limits = {name: max(c["budget"], c["total"]) for name, c in regulated.items()}

@@ -240,6 +240,12 @@ def test_best_fixed_is_the_best_setpoint_that_keeps_the_budgets_on_the_training_
     assert blind == max(sweep, key=lambda p: p[1])[0]
     score = {p[0]: p[1] for p in sweep}
     assert score[blind] > score[kept]  # spending the budget buys objective: why the rows must be ranked with it
+    # a task whose nested configs are dataclasses (compare's, from the schema: its plant, its
+    # sanding loop) is the same sweep, from the memo (it failed to make its cache key before)
+    from psvrl.tasks.psv_hierarchy_schema import PSVHierarchyConfig
+
+    nested = {**vars(PSVHierarchyConfig()), "train_episode_hours": 48}
+    assert best_fixed_setpoint(nested, points=5, copies=4, resolution=None) == (kept, sweep)
     # refined between the grid's neighbours (to 0.5 m here, 0.05 m by default: fewer runs in a test),
     # a kept setpoint at least as good as the grid's; the grid's runs are memoised, not run again
     fine, tried = best_fixed_setpoint(task, points=5, copies=4, resolution=0.5)
