@@ -10,6 +10,8 @@ a timer around each phase of the loop, and prints one Markdown table:
   collector);
 * validation: :meth:`~psvrl.experiment.Experiment._validate` (one deterministic episode per
   validation env copy, every ``eval_every`` batches and once at the end, best.pt when it improves);
+  with ``eval_background`` (the default) the trainer's time handing validations to the second
+  process and waiting for their results;
 * checkpoints: :meth:`~psvrl.experiment.Experiment._save_resumable`;
 * final evaluation: :meth:`~psvrl.experiment.Experiment.final_evaluation` (the best checkpoint on
   the evaluation schedule and 16 held-out ones);
@@ -93,6 +95,16 @@ def profile_run(overrides: list[str]) -> dict:
         exp.collector = _TimedIterable(exp.collector, times)
         exp.learn = _timed(times, "updates", exp.learn)
         exp._validate = _timed(times, "validation", exp._validate, calls)
+        start_validator = exp._start_background_validation
+
+        def timed_validator():  # eval_background: the trainer's waits on the validation process count as validation
+            validator = start_validator()
+            if validator is not None:
+                validator.submit = _timed(times, "validation", validator.submit)
+                validator.take = _timed(times, "validation", validator.take)
+            return validator
+
+        exp._start_background_validation = timed_validator
         exp._save_resumable = _timed(times, "checkpoints", exp._save_resumable)
         exp.final_evaluation = _timed(times, "final evaluation", exp.final_evaluation)
         t0 = time.perf_counter()

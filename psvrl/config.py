@@ -202,6 +202,9 @@ class TrainConfig:
     device: str = "cpu"
     num_threads: int = 0  # torch threads in the trainer; 0 = all cores
     eval_every: int = 10  # evaluate every N collector batches (0: only at the end)
+    eval_background: bool = (
+        True  # those validations in a second process, overlapped with training (the same numbers; psvrl.validation)
+    )
     progress: bool = True
     out: str = ""  # extra path for the final evaluation JSON (besides the run directory)
     logger: str = "csv"  # csv (metrics.csv) | rerun (metrics.csv and training curves in training.rrd)

@@ -12,6 +12,8 @@ root keys, computed exactly as before groups.
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import csv
 import dataclasses
 import functools
@@ -19,6 +21,7 @@ import json
 import logging
 import math
 import os
+import pickle
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -45,6 +48,7 @@ from psvrl.groups import (
 from psvrl.modules import deterministic_module, make_state_value_critic
 from psvrl.rollouts import HELDOUT_SEED, VALIDATION_SEED, evaluate_policy
 from psvrl.tasks import TASKS, get_task
+from psvrl.validation import BackgroundValidator
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +104,9 @@ def critic_warmup(algo: Any, batch: int, frames_before: int) -> bool:
     if frames is not None:  # set, it replaces the count of batches (each algo preset sets one)
         return frames_before < int(frames)
     return batch <= int(cfg_value(algo, "critic_warmup_batches", 0))
+
+
+BACKGROUND_MIN_VALIDATIONS = 8  # eval_background: fewer validations in a run are validated in the trainer
 
 
 class Experiment:
@@ -466,10 +473,16 @@ class Experiment:
         return over
 
     def _validate(self) -> dict:
+        """A validation in the trainer: the 16 validation schedules, then :meth:`_accept_validation`."""
         self.policy.eval()
         self.validation_env.set_seed(VALIDATION_SEED)  # same schedules every time
         metrics, rollout = evaluate_policy(self.validation_env, self.validation_policy, metrics=self.task_spec.metrics)
         self.policy.train()
+        return self._accept_validation(metrics, rollout, self._payload(), self.frames, self.batches)
+
+    def _accept_validation(self, metrics: dict, rollout: Any, payload: dict, frames: int, batches: int) -> dict:
+        """A validation's result, of the weights in ``payload`` at ``frames``/``batches``: best.pt
+        (from ``payload``) where it improves, the log line, the callbacks."""
         score_fn = self.task_spec.validation_score
         score = float(metrics["episode_return"] if score_fn is None else score_fn(metrics))
         over = self.budgets_over(metrics)
@@ -477,16 +490,46 @@ class Experiment:
         improved = (-len(over), score) > (self.best_over, self.best_return)
         if improved:
             self.best_return, self.best_over = score, -len(over)
-            self._save("best.pt", {"validation": metrics})
+            save_checkpoint(self.run_dir / "best.pt", {**payload, "validation": metrics})
         log.info(
             "validation at %d frames (%d updates): return %.2f%s%s%s",
-            self.frames, self.batches, metrics["episode_return"],
+            frames, batches, metrics["episode_return"],
             "" if score_fn is None else f", score {score:.2f}",
             f", over budget: {', '.join(over)}" if over else "", ", new best.pt" if improved else "",
         )  # fmt: skip
         for callback in self.callbacks:
             callback.on_validation(self, metrics, rollout)
         return metrics
+
+    def _start_background_validation(self) -> BackgroundValidator | None:
+        """The second process for the loop's validations (``eval_background``), or None: validations
+        then run in the trainer. Not where a callback reads the validations' rollouts (a recording),
+        nor for a policy that cannot be pickled (said in the log)."""
+        if not (cfg_value(self.cfg, "eval_background", False) and int(self.cfg.eval_every)):
+            return None
+        planned = int(self.cfg.collector.total_frames) // (
+            int(self.cfg.collector.frames_per_batch) * int(self.cfg.eval_every)
+        )
+        if planned < BACKGROUND_MIN_VALIDATIONS:  # a process's start-up costs seconds of a core: not worth it
+            return None
+        hooked = [type(c).__name__ for c in self.callbacks if type(c).on_validation is not Callback.on_validation]
+        if hooked:
+            log.info("validations in the trainer: the callbacks %s read their rollouts", hooked)
+            return None
+        try:
+            return BackgroundValidator(
+                self.task, self.validation_policy, threads=torch.get_num_threads(), seed=VALIDATION_SEED
+            )
+        except (pickle.PicklingError, TypeError, AttributeError) as exc:
+            log.info("validations in the trainer: the validation policy cannot be sent to a process (%s)", exc)
+            return None
+
+    def _take_validations(self, validator: BackgroundValidator | None, eval_rows: list, results: list) -> None:
+        """Accept background validations' ``results`` in order; validation.json where any came."""
+        for (payload, frames, batches), metrics in results:
+            eval_rows.append({"frames": frames, **self._accept_validation(metrics, None, payload, frames, batches)})
+        if results:
+            atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
 
     # ------------------------------------------------------------------ loop
     def run(self) -> dict:
@@ -535,7 +578,9 @@ class Experiment:
         if self.resumed is not None:  # keep the header of the file being continued
             with csv_path.open(newline="") as existing:
                 fields = next(csv.reader(existing), None) or self.csv_fields()
-        with csv_path.open("a" if self.resumed is not None else "w", newline="") as handle:
+        validator = self._start_background_validation()
+        closing = contextlib.closing(validator) if validator is not None else contextlib.nullcontext()
+        with csv_path.open("a" if self.resumed is not None else "w", newline="") as handle, closing:
             writer = csv.DictWriter(handle, fieldnames=fields, extrasaction="ignore")
             if self.resumed is None:
                 writer.writeheader()
@@ -561,11 +606,19 @@ class Experiment:
                 for callback in self.callbacks:
                     callback.on_batch(self, batch, logged, finished)
                 # --- evaluate and checkpoint
+                if validator is not None:
+                    self._take_validations(validator, eval_rows, validator.take(block=False))
                 if cfg.eval_every and self.batches % int(cfg.eval_every) == 0:
-                    val = self._validate()
-                    eval_rows.append({"frames": self.frames, **val})
-                    atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
+                    if validator is not None:  # the weights go now; the result is taken up in order
+                        context = (copy.deepcopy(self._payload()), self.frames, self.batches)
+                        self._take_validations(validator, eval_rows, validator.submit(context))
+                    else:
+                        val = self._validate()
+                        eval_rows.append({"frames": self.frames, **val})
+                        atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
                 if checkpoint_every and self.batches % checkpoint_every == 0:
+                    if validator is not None:  # a checkpoint holds every validation before it
+                        self._take_validations(validator, eval_rows, validator.take(block=True))
                     path = self._save_resumable(eval_rows, time.perf_counter() - start, handle.tell())
                     log.info("checkpoint %s (%d frames, %d episodes)", path.name, self.frames, self.episodes)
                 if progress is not None:
@@ -576,6 +629,8 @@ class Experiment:
                         ret=f"{sum(recent) / len(recent):.0f}" if recent else "-",
                         best_val=f"{self.best_return:.0f}",
                     )
+            if validator is not None:  # the loop's last validations, before the final one
+                self._take_validations(validator, eval_rows, validator.take(block=True))
         if progress is not None:
             progress.close()
         self.collector.shutdown()

@@ -14,6 +14,7 @@ seed: 0
 device: cpu
 num_threads: 1   # torch threads in the trainer; 1 is fastest on 2 cores (benchmarks/qt_throughput.py)
 eval_every: 3
+eval_background: true   # validations in a second process, overlapped with training (the same numbers)
 progress: true
 out: ""
 checkpoint:
