@@ -21,6 +21,7 @@ when two are already waiting (bounded memory; the trainer then waits on the vali
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import pickle
 import traceback
@@ -52,7 +53,10 @@ def _worker(conn: Any, task: dict, policy_bytes: bytes, threads: int, seed: int)
         metrics_fn = get_task(task["name"]).metrics
         conn.send(("ready", None))
         while True:
-            message = conn.recv()
+            try:
+                message = conn.recv()
+            except EOFError:  # the trainer is gone (killed): nothing to answer
+                break
             if message is None:
                 break
             token, state = message
@@ -62,7 +66,8 @@ def _worker(conn: Any, task: dict, policy_bytes: bytes, threads: int, seed: int)
                 metrics, _ = evaluate_policy(env, policy, metrics=metrics_fn)
             conn.send((token, metrics))
     except Exception:  # noqa: BLE001 (any failure is reported to the trainer, which raises it)
-        conn.send(("error", traceback.format_exc()))
+        with contextlib.suppress(BrokenPipeError, OSError):
+            conn.send(("error", traceback.format_exc()))
     finally:
         conn.close()
 
