@@ -516,12 +516,20 @@ class Experiment:
         if hooked:
             log.info("validations in the trainer: the callbacks %s read their rollouts", hooked)
             return None
+        import multiprocessing
+
+        if multiprocessing.current_process().daemon:  # a pool's worker (a sweep's job) may not start processes
+            log.info("validations in the trainer: this run is a daemonic process's, which may not start one")
+            return None
         try:
             return BackgroundValidator(
                 self.task, self.validation_policy, threads=torch.get_num_threads(), seed=VALIDATION_SEED
             )
         except (pickle.PicklingError, TypeError, AttributeError) as exc:
             log.info("validations in the trainer: the validation policy cannot be sent to a process (%s)", exc)
+            return None
+        except OSError as exc:  # no process could be started (limits of the machine)
+            log.warning("validations in the trainer: no second process could be started (%s)", exc)
             return None
 
     def _take_validations(self, validator: BackgroundValidator | None, eval_rows: list, results: list) -> None:

@@ -100,3 +100,18 @@ def test_a_failing_validation_process_is_named():
             validator.take(block=True)
     finally:
         validator.close()
+
+
+def test_a_daemonic_process_validates_in_the_trainer(tmp_path, monkeypatch):
+    """A run inside a pool's worker (daemonic: it may not start processes) validates as before."""
+    import multiprocessing
+
+    from psvrl import experiment
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("no validation process from a daemonic process")
+
+    monkeypatch.setattr(experiment, "BackgroundValidator", refuse)
+    monkeypatch.setitem(multiprocessing.current_process()._config, "daemon", True)
+    result = _run(tmp_path / "run", True)
+    assert result["frames"] == 1024 and len(json.loads((tmp_path / "run" / "validation.json").read_text())) == 9
