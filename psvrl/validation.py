@@ -43,14 +43,15 @@ def _worker(conn: Any, task: dict, policy_bytes: bytes, threads: int, seed: int)
     """The validation process: build the env once, then answer ``(token, state_dict)`` until ``None``."""
     try:
         torch.set_num_threads(threads)
-        from psvrl.experiment import make_task_env
         from psvrl.rollouts import evaluate_policy
         from psvrl.tasks import get_task
 
         policy = pickle.loads(policy_bytes)
         policy.eval()
-        env = make_task_env(task, "validate", num_envs=16, seed=seed, setpoints="random")
-        metrics_fn = get_task(task["name"]).metrics
+        spec = get_task(task["name"])
+        make = spec.validation_env or spec.make_env  # as psvrl.experiment.make_task_env(task, "validate")
+        env = make(task, num_envs=16, seed=seed, setpoints="random")
+        metrics_fn = spec.metrics
         conn.send(("ready", None))
         while True:
             try:
