@@ -158,7 +158,7 @@ def test_heldout_writes_the_compare_tables(tiny_recorded_run: Path, tmp_path: Pa
     assert f"| {name} | 2 held-out (mean) |" in text and "| pi | 2 held-out (mean) |" in text
     assert "after a change" in text  # the transient split
     # the run's row is psvrl.compare's number for its best.pt
-    direct = compare([str(run / "best.pt")], 2)[str(run / "best.pt")]
+    direct = compare([str(run / "best.pt")], 2, standard=False)[str(run / "best.pt")]  # held out only
     assert f"| {name} | 2 held-out (mean) | {direct['heldout']['h1']['mse']:.4f} |" in text
     # the held-out learning curve: the kept checkpoint (best.pt's weights, 0 frames) and last.pt
     curve = json.loads((out / "report.json").read_text())[name]["heldout_curve"]
