@@ -532,7 +532,7 @@ class Experiment:
             log.warning("validations in the trainer: no second process could be started (%s)", exc)
             return None
 
-    def _take_validations(self, validator: BackgroundValidator | None, eval_rows: list, results: list) -> None:
+    def _take_validations(self, eval_rows: list, results: list) -> None:
         """Accept background validations' ``results`` in order; validation.json where any came."""
         for (payload, frames, batches), metrics in results:
             eval_rows.append({"frames": frames, **self._accept_validation(metrics, None, payload, frames, batches)})
@@ -615,18 +615,18 @@ class Experiment:
                     callback.on_batch(self, batch, logged, finished)
                 # --- evaluate and checkpoint
                 if validator is not None:
-                    self._take_validations(validator, eval_rows, validator.take(block=False))
+                    self._take_validations(eval_rows, validator.take(block=False))
                 if cfg.eval_every and self.batches % int(cfg.eval_every) == 0:
                     if validator is not None:  # the weights go now; the result is taken up in order
                         context = (copy.deepcopy(self._payload()), self.frames, self.batches)
-                        self._take_validations(validator, eval_rows, validator.submit(context))
+                        self._take_validations(eval_rows, validator.submit(context))
                     else:
                         val = self._validate()
                         eval_rows.append({"frames": self.frames, **val})
                         atomic_write(self.run_dir / "validation.json", json.dumps(eval_rows, indent=1))
                 if checkpoint_every and self.batches % checkpoint_every == 0:
                     if validator is not None:  # a checkpoint holds every validation before it
-                        self._take_validations(validator, eval_rows, validator.take(block=True))
+                        self._take_validations(eval_rows, validator.take(block=True))
                     path = self._save_resumable(eval_rows, time.perf_counter() - start, handle.tell())
                     log.info("checkpoint %s (%d frames, %d episodes)", path.name, self.frames, self.episodes)
                 if progress is not None:
@@ -638,7 +638,7 @@ class Experiment:
                         best_val=f"{self.best_return:.0f}",
                     )
             if validator is not None:  # the loop's last validations, before the final one
-                self._take_validations(validator, eval_rows, validator.take(block=True))
+                self._take_validations(eval_rows, validator.take(block=True))
         if progress is not None:
             progress.close()
         self.collector.shutdown()

@@ -59,8 +59,7 @@ class Block:
     line: int
     command: str
     lines: tuple[str, ...]
-    start: int  # index of the first content line in the page's lines
-    end: int  # index of the closing marker
+    end: int  # index of the closing marker in the page's lines (the content starts at index ``line``)
 
     def argv(self) -> list[str]:
         """The command as an argument list for this interpreter; a ResultsError if it may not be run."""
@@ -87,7 +86,7 @@ def blocks(page: Path) -> list[Block]:
             if open_at is None:
                 raise ResultsError(f"{page}:{i + 1}: {CLOSE} closes no block")
             (j, command), open_at = open_at, None
-            found.append(Block(page, j + 1, command, tuple(text[j + 1 : i]), j + 1, i))
+            found.append(Block(page, j + 1, command, tuple(text[j + 1 : i]), i))
     if open_at is not None:
         raise ResultsError(f"{page}:{open_at[0] + 1}: the results block is never closed ({CLOSE})")
     return found
@@ -149,7 +148,7 @@ def update(pages: list[Path], *, only: str | None = None, cwd: Path = ROOT) -> i
             if list(block.lines) != now:
                 replaced.append((block, now))
         for block, now in reversed(replaced):  # from the end, so the earlier indices hold
-            text[block.start : block.end] = now
+            text[block.line : block.end] = now
         if replaced:
             with atomic_path(page) as tmp:
                 tmp.write_text("\n".join(text) + "\n", encoding="utf-8")

@@ -40,7 +40,7 @@ class ValidationWorkerError(RuntimeError):
 
 
 def _worker(conn: Any, task: dict, policy_bytes: bytes, threads: int, seed: int) -> None:
-    """The validation process: build the env once, then answer ``(token, state_dict)`` until ``None``."""
+    """The validation process: build the env once, then answer each weight set until ``None``."""
     try:
         torch.set_num_threads(threads)
         from psvrl.rollouts import evaluate_policy
@@ -51,21 +51,18 @@ def _worker(conn: Any, task: dict, policy_bytes: bytes, threads: int, seed: int)
         spec = get_task(task["name"])
         make = spec.validation_env or spec.make_env  # as psvrl.experiment.make_task_env(task, "validate")
         env = make(task, num_envs=16, seed=seed, setpoints="random")
-        metrics_fn = spec.metrics
-        conn.send(("ready", None))
         while True:
             try:
-                message = conn.recv()
+                state = conn.recv()
             except EOFError:  # the trainer is gone (killed): nothing to answer
                 break
-            if message is None:
+            if state is None:
                 break
-            token, state = message
             policy.load_state_dict(state)
             env.set_seed(seed)  # the same schedules every time
             with torch.no_grad():
-                metrics, _ = evaluate_policy(env, policy, metrics=metrics_fn)
-            conn.send((token, metrics))
+                metrics, _ = evaluate_policy(env, policy, metrics=spec.metrics)
+            conn.send(("metrics", metrics))
     except Exception:  # noqa: BLE001 (any failure is reported to the trainer, which raises it)
         with contextlib.suppress(BrokenPipeError, OSError):
             conn.send(("error", traceback.format_exc()))
@@ -94,56 +91,40 @@ class BackgroundValidator:
         self._process.start()
         child.close()
         self._policy = policy
-        self._pending: deque = deque()  # (token, context) in submission order
-        self._ready = False
-        self._count = 0
+        self._pending: deque = deque()  # the contexts of the validations sent, in order
         self.max_pending = int(max_pending)
 
-    def _receive(self) -> tuple:
+    def _receive(self) -> dict:
+        """The next result (blocking); the worker's failure raised with its traceback."""
         try:
-            token, value = self._conn.recv()
+            kind, value = self._conn.recv()
         except EOFError as exc:
             raise ValidationWorkerError(
                 f"the validation process ended (exit code {self._process.exitcode}) before answering"
             ) from exc
-        if token == "error":
+        if kind == "error":
             raise ValidationWorkerError(f"the validation process failed:\n{value}")
-        return token, value
-
-    def _wait_ready(self) -> None:
-        if not self._ready:
-            token, _ = self._receive()
-            if token != "ready":
-                raise ValidationWorkerError(f"the validation process answered {token!r} before it was ready")
-            self._ready = True
+        return value
 
     def submit(self, context: Any) -> list[tuple[Any, dict]]:
         """Send the policy's present weights for a validation, ``context`` kept with it until its
         result; returns the results taken up to keep at most ``max_pending`` waiting (oldest first)."""
-        done = []
-        while len(self._pending) >= self.max_pending:
-            done.extend(self.take(block=True, limit=1))
-        self._count += 1
-        token = self._count  # results come back in order; the token is for the worker's log
-        state = {k: v.detach().clone() for k, v in self._policy.state_dict().items()}
-        self._conn.send((token, state))
-        self._pending.append((token, context))
+        done = self.take(block=True, limit=len(self._pending) - self.max_pending + 1)
+        try:
+            self._conn.send({k: v.detach().clone() for k, v in self._policy.state_dict().items()})
+        except (BrokenPipeError, OSError):  # the process is gone: raise what it said, if anything
+            self._receive()
+            raise ValidationWorkerError("the validation process is gone") from None
+        self._pending.append(context)
         return done
 
     def take(self, *, block: bool, limit: int | None = None) -> list[tuple[Any, dict]]:
         """The finished validations as ``(context, metrics)``, oldest first: those ready (``block``
         False) or every pending one (``block`` True; ``limit``: at most that many)."""
         out = []
-        while self._pending and (limit is None or len(out) < limit):
-            if not block and not (self._ready and self._conn.poll()):
-                if not self._ready and self._conn.poll():
-                    self._wait_ready()
-                    continue
-                break
-            self._wait_ready()
-            _, metrics = self._receive()
-            _, context = self._pending.popleft()
-            out.append((context, metrics))
+        while self._pending and (limit is None or len(out) < limit) and (block or self._conn.poll()):
+            metrics = self._receive()
+            out.append((self._pending.popleft(), metrics))
         return out
 
     @property

@@ -316,6 +316,7 @@ class ServoEnv(EnvBase):
         self.setpoint_range, self.hold_steps, self.setpoints = (low, high), holds, setpoints
         # a fixed schedule starts at the steady state of its first setpoint
         self.initial = cfg["initial"] if setpoints == "random" else "nominal"
+        self.observation = cfg["observation"]
         self.step_options = dict(cfg["step_options"])
         self.outputs = torch.tensor(decl.output_index())
         self.du_max = torch.tensor([float(v) for v in cfg["du_max"]])
@@ -613,17 +614,14 @@ class _EnvFactory:
         env = env_type(
             task, batch_size=(num_envs,) if num_envs else (), setpoints=setpoints or task["setpoints"], seed=seed
         )
-        cfg = settings(decl, task)
-        dt = float(cfg["dt"])
+        dt = env.dt
         # the observation's scales are the declaration's (the reward's unit may be overridden, not these)
         limit = 10.0 * max(float(o.error_scale) for o in decl.outputs)  # the integral's clamp: 10 error scales
         tau = INTEGRAL_TAU_STEPS * dt if decl.integral_tau is None else float(decl.integral_tau)
-        keys = [
-            key for key in OBSERVATION_KEYS if cfg["observation"] == "error_integral" or key[-1] != "error_integral"
-        ]
+        keys = [key for key in OBSERVATION_KEYS if env.observation == "error_integral" or key[-1] != "error_integral"]
         loc, scale = _observation_norm(decl, env, limit, keys)
         return TransformedEnv(env, Compose(
-            StepCounter(max_steps=int(cfg["episode_steps"])),
+            StepCounter(max_steps=env.episode_steps),
             TrackingError(("setpoint", "y"), ("plant", "y")),
             ErrorIntegral(dt=dt, tau=tau, limit=limit),
             PreviousError(),
