@@ -189,6 +189,10 @@ def _pages(names: list[str]) -> list[Path]:
         pages = [Path(n) for n in names]
     else:
         pages = sorted({p for pattern in DEFAULT_PAGES for p in ROOT.glob(pattern)})
+        if not pages:  # an installed wheel has no docs: nothing checked is not "every block holds"
+            raise ResultsError(
+                f"no results pages ({', '.join(DEFAULT_PAGES)}) beside psvrl here: give the pages to check"
+            )
     missing = [str(p) for p in pages if not p.is_file()]
     if missing:
         raise ResultsError(f"no such page: {missing}")

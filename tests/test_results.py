@@ -56,6 +56,14 @@ def test_update_writes_the_tables_and_check_finds_a_changed_figure(tmp_path, cap
     assert "no such page" in capsys.readouterr().err
 
 
+def test_no_default_pages_is_an_error_not_a_pass(tmp_path, monkeypatch, capsys):
+    """From an installed wheel (no docs beside the package) ``check`` with no pages refuses, exit 2."""
+    monkeypatch.setattr(results, "ROOT", tmp_path)
+    assert results.main(["check"]) == 2
+    err = capsys.readouterr().err
+    assert "no results pages" in err and "give the pages to check" in err
+
+
 def test_every_block_of_the_docs_is_a_command_that_may_run():
     """Every marked block of the default pages parses, names an allowed command of a module that
     exists, and holds at least a table's header and rule (not run here: ``python -m psvrl.results check``)."""
