@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -24,6 +24,7 @@ __all__ = [
     "deterministic_rollout",
     "evaluate_policy",
     "progress_bar",
+    "stack_steps",
     "with_costs",
 ]
 
@@ -64,7 +65,7 @@ def progress_bar(env, steps: int, desc: str):
                 dynamic_ncols=True, leave=False)  # fmt: skip
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def evaluate_policy(
     env,
     policy,
@@ -86,20 +87,85 @@ def evaluate_policy(
     return with_costs(metrics(rollout), rollout, env), rollout
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def deterministic_rollout(env, policy, steps: int | None = None, progress: str | None = None) -> TensorDictBase:
     """One deterministic episode of ``steps`` (default: the env's episode) per env copy, with the
-    progress bar of :func:`progress_bar` where ``progress`` labels one."""
+    progress bar of :func:`progress_bar` where ``progress`` labels one.
+
+    The episode is TorchRL's ``env.rollout(steps, policy, break_when_any_done=False)`` (the same
+    reset, ``policy`` call, ``step_and_maybe_reset`` and ``step`` at the end, the same tensordict),
+    with the steps stacked by :func:`stack_steps` instead of tensordict's generic stack, which
+    costs more than a tenth of a 4000 h PSV episode (``tests/test_rollouts.py`` holds the two
+    equal). Under ``torch.inference_mode``: no autograd records, which a batch-() env's small
+    tensor operations pay for (about a fifth of the PSV's hour); what it returns is not for
+    autograd. ``policy``: a callable on a tensordict (a TensorDict module).
+    """
     steps = steps or env.base_env.episode_steps
     bar = progress_bar(env, steps, progress) if progress else None
     try:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return env.rollout(steps, policy if bar is None else Ticking(policy, bar), break_when_any_done=False)
+            return _rollout(env, policy if bar is None else Ticking(policy, bar), steps)
     finally:
         if bar is not None:
             if bar.format_dict["elapsed"] >= bar.delay:  # shown: end on the final count, whatever
                 bar.refresh()  # tqdm's refresh interval skipped (a log keeps it)
             bar.close()
+
+
+def _rollout(env, policy, steps: int) -> TensorDictBase:
+    """``env.rollout(steps, policy, break_when_any_done=False)`` (TorchRL's ``_rollout_nonstop``)
+    with :func:`stack_steps`."""
+    if steps < 1:
+        raise ValueError(f"a rollout needs steps >= 1, not {steps!r}")
+    tensordict = env.reset()
+    kept = []
+    for i in range(steps):
+        out = policy(tensordict)
+        if out is not tensordict:  # a policy that does not write in place (TorchRL's update)
+            tensordict.update(out)
+        if i == steps - 1:
+            kept.append(env.step(tensordict))
+            break
+        step, tensordict = env.step_and_maybe_reset(tensordict)
+        kept.append(step)
+    return stack_steps(kept, len(env.batch_size)).refine_names(..., "time")
+
+
+def stack_steps(steps: list[TensorDictBase], dim: int) -> TensorDictBase:
+    """The tensordicts of a rollout's steps stacked along ``dim`` (a new ``time`` dim after the
+    env's batch dims), as ``LazyStackedTensorDict.maybe_dense_stack`` stacks them where they
+    all hold the same keys and tensors: one ``torch.stack`` per leaf, nested tensordicts keeping
+    their own batch sizes. Anything else (keys that differ between steps, non-tensor leaves)
+    goes to tensordict's stack."""
+    try:
+        return _stack_alike(steps, dim)
+    except _NotAlike:
+        return LazyStackedTensorDict.maybe_dense_stack(steps, dim)
+
+
+class _NotAlike(Exception):
+    pass
+
+
+def _stack_alike(tds: list[TensorDictBase], dim: int) -> TensorDictBase:
+    first = tds[0]
+    keys = list(first.keys())
+    names = set(keys)  # the same keys, in whatever order a step wrote them
+    if any(type(td) is not type(first) or td.batch_size != first.batch_size or set(td.keys()) != names for td in tds):
+        raise _NotAlike
+    out = {}
+    for key in keys:
+        values = [td.get(key) for td in tds]
+        head = values[0]
+        if isinstance(head, TensorDictBase):
+            out[key] = _stack_alike(values, dim)
+        elif type(head) is torch.Tensor and all(type(v) is torch.Tensor for v in values):
+            out[key] = torch.stack(values, dim)
+        else:
+            raise _NotAlike
+    batch = list(first.batch_size)
+    batch.insert(dim, len(tds))
+    return TensorDict(out, batch_size=batch, device=first.device, names=None)
 
 
 def with_costs(metrics: dict, rollout: TensorDictBase, env) -> dict:

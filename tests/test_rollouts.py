@@ -1,6 +1,12 @@
-"""psvrl.rollouts: a long evaluation shows its progress in plant hours (or steps) per second."""
+"""psvrl.rollouts: a long evaluation shows its progress in plant hours (or steps) per second; the
+evaluation rollout equals TorchRL's."""
 
 from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from psvrl import rollouts
 from psvrl.policies import make_policy
@@ -26,3 +32,58 @@ def test_no_progress_without_a_label(capsys):
     env, policy, _ = make_policy("pi", {**vars(task), "plant": dict(vars(task.plant))}, env)
     rollouts.evaluate_policy(env, policy)
     assert capsys.readouterr().err == ""
+
+
+def _task(name: str, **changes):
+    task = {**vars(get_task(name).schema()), **changes}
+    task["plant"] = dict(vars(task["plant"])) if not isinstance(task["plant"], dict) else task["plant"]
+    return task
+
+
+def _same_tensordict(a, b) -> None:
+    """The same keys, tensors, dtypes, batch sizes and dim names at every level."""
+    assert a.batch_size == b.batch_size and a.names == b.names and type(a) is type(b)
+    assert sorted(a.keys(True, True), key=str) == sorted(b.keys(True, True), key=str)
+    for key in a.keys(True):
+        x, y = a.get(key), b.get(key)
+        if isinstance(x, torch.Tensor):
+            assert x.dtype == y.dtype and torch.equal(x, y), key
+        else:
+            assert x.batch_size == y.batch_size, key
+
+
+@pytest.mark.parametrize(
+    ("name", "copies", "steps", "changes"),
+    [
+        ("psv_interface", 0, 30, {"episode_hours": 30}),  # batch size (): the float minute
+        ("psv_interface", 3, 12, {"episode_hours": 12, "ore": "noise"}),
+        ("qt_servo", 2, 40, {"episode_steps": 40}),
+        ("psv_hierarchy", 2, 3, {"episode_hours": 6}),  # two agent groups' keys, nested
+    ],
+)
+def test_deterministic_rollout_equals_torchrl_rollout(name, copies, steps, changes):
+    """The evaluation rollout's own loop and stack give what TorchRL's env.rollout gives."""
+    task = _task(name, **changes)
+    spec = get_task(name)
+    env = spec.make_env(task, num_envs=copies, seed=3)
+    env, policy, _ = make_policy("pi" if name != "psv_hierarchy" else "regulated", task, env)
+    env.set_seed(3)
+    ours = rollouts.deterministic_rollout(env, policy, steps)
+    env.set_seed(3)
+    with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        theirs = env.rollout(steps, policy, break_when_any_done=False)
+    assert ours.batch_size[-1] == steps and ours.names[-1] == "time"
+    _same_tensordict(ours, theirs)
+
+
+def test_steps_that_differ_in_keys_are_stacked_by_tensordict():
+    a = TensorDict({"x": torch.zeros(2), "n": {"y": torch.ones(2)}}, batch_size=[2])
+    b = TensorDict({"x": torch.ones(2), "n": {"y": torch.ones(2), "z": torch.zeros(2)}}, batch_size=[2])
+    stacked = rollouts.stack_steps([a, b], 1)  # exclusive keys: tensordict's lazy stack
+    assert stacked.batch_size == (2, 2)
+    assert torch.equal(stacked.get("x"), torch.tensor([[0.0, 1.0], [0.0, 1.0]]))
+    same = rollouts.stack_steps([a, a.clone()], 1)
+    assert type(same) is TensorDict and same.get(("n", "y")).shape == (2, 2)
+    reordered = TensorDict({"n": {"y": torch.full((2,), 2.0)}, "x": torch.full((2,), 3.0)}, batch_size=[2])
+    mixed = rollouts.stack_steps([a, reordered], 1)  # the same keys written in another order
+    assert type(mixed) is TensorDict and torch.equal(mixed.get(("n", "y"))[:, 1], torch.full((2,), 2.0))

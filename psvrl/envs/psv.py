@@ -702,11 +702,36 @@ class PSVPlantEnv(EnvBase):
         """:meth:`advance` on floats (batch size ``()``): the state and clock kept privately as
         ``"_scalar"``, the cheap measurements written as floats (MultiRateHold folds them as
         such); :meth:`sync` and :meth:`observe` turn them back into tensors."""
+        return self._advance_floats(values, 1, None)
+
+    @property
+    def series_keys(self) -> tuple:
+        """What :meth:`advance_steps` measures at every plant step as a float (the float step's
+        cheap measurements; none where the env steps in torch)."""
+        return _SCALAR_MEASURED if self.scalar else ()
+
+    def advance_steps(self, values: dict, steps: int) -> tuple[dict, dict]:
+        """``steps`` calls of :meth:`advance` from ``values`` in one loop (the inputs held), and
+        each of :attr:`series_keys` at every step as a list of ``steps`` floats: what
+        :class:`~psvrl.envs.transforms.MultiRateHold` folds. The float step only."""
+        if not self.scalar:
+            raise RuntimeError("PSVPlantEnv.advance_steps is the float step's (scalar=True)")
+        if steps < 1:
+            raise ValueError(f"PSVPlantEnv.advance_steps: steps={steps!r} must be >= 1")
+        series: dict = {key: [] for key in _SCALAR_MEASURED}
+        return self._advance_floats(values, steps, series), series
+
+    def _advance_floats(self, values: dict, steps: int, series: dict | None) -> dict:
         held = values.get("_scalar")
         if held is None:
             stash = self._scalar_stash
-            if stash is not None and values[_CLOCK] is stash[1] and values[_PLANT_FROTH_VOLUME]._base is stash[0]:
-                # the tensors sync wrote: go on from the floats they came from
+            if (
+                stash is not None
+                and values[_CLOCK] is stash[1]
+                and values[_PLANT_FROTH_VOLUME].data_ptr() == stash[0].data_ptr()
+            ):
+                # the tensors sync wrote (V_f is a view at the start of the stashed tensor; a view's
+                # _base is not kept under torch.inference_mode): go on from the floats they came from
                 state, clock = stash[2], int(stash[1])
             else:
                 state, clock = scalar_state(self._state_of(values)), int(values[_CLOCK])
@@ -717,26 +742,46 @@ class PSVPlantEnv(EnvBase):
         commands = values.get("_commands")
         if commands is None or commands[0] is not f_m or commands[1] is not f_t:
             commands = values["_commands"] = (f_m, f_t, float(f_m.detach()), float(f_t.detach()))
-        ore, fractions, flow = self._scalar_ore(clock)
-        c = self._scalar_coeffs
-        state, ore_in, froth_out, froth_volume_out = minute(
-            state, commands[2], commands[3], flow, self._flood_flow, ore, c, self.plant_dt, self.substeps
+        c, f_m, f_t = self._scalar_coeffs, commands[2], commands[3]
+        flood, dt, substeps, ore_at, taken = (
+            self._flood_flow,
+            self.plant_dt,
+            self.substeps,
+            self._scalar_ore,
+            self._steps_taken,
         )
-        self._steps_taken[0] += 1
-        values["_scalar"] = (state, clock + 1)
+        e, rho_water = c.species_excess, c.rho_water
+        area, nominal, thickness, per_metre = self._scalar_level_map
+        grades = self._grade_history if self.analyser is not None else None
+        if series is not None:
+            appends = [series[key].append for key in _SCALAR_MEASURED]
+        for _ in range(steps):
+            ore, fractions, flow = ore_at(clock)
+            state, ore_in, froth_out, froth_volume_out = minute(state, f_m, f_t, flow, flood, ore, c, dt, substeps)
+            taken[0] += 1
+            clock += 1
+            grade = ore[0] + ore[1] + ore[2]
+            if grades is not None:
+                grades.append(grade)
+            tailings = state[4]
+            measured = (
+                grade,
+                ore_in[0] + ore_in[1] + ore_in[2],
+                froth_out[0] + froth_out[1] + froth_out[2],
+                froth_volume_out,
+                rho_water + (
+                    tailings[0] * e[0] + tailings[1] * e[1] + tailings[2] * e[2]
+                    + tailings[3] * e[3] + tailings[4] * e[4] + tailings[5] * e[5]
+                ),
+                nominal + (state[0] / area - thickness) * per_metre,  # _scalar_level
+            )  # fmt: skip
+            if series is not None:
+                for append, value in zip(appends, measured):
+                    append(value)
+        values["_scalar"] = (state, clock)
         values["_scalar_ore"] = (fractions, flow, ore)
-        values["measurement", "ore_bitumen"] = ore[0] + ore[1] + ore[2]
-        if self.analyser is not None:
-            self._grade_history.append(values["measurement", "ore_bitumen"])
-        values["measurement", "bitumen_in"] = ore_in[0] + ore_in[1] + ore_in[2]
-        values["measurement", "bitumen_froth"] = froth_out[0] + froth_out[1] + froth_out[2]
-        values["measurement", "froth_volume_out"] = froth_volume_out
-        e, tailings = c.species_excess, state[4]
-        values[_TAILINGS_DENSITY] = c.rho_water + (
-            tailings[0] * e[0] + tailings[1] * e[1] + tailings[2] * e[2]
-            + tailings[3] * e[3] + tailings[4] * e[4] + tailings[5] * e[5]
-        )  # fmt: skip
-        values[_INTERFACE] = self._scalar_level(state[0])
+        for key, value in zip(_SCALAR_MEASURED, measured):
+            values[key] = value
         return values
 
     def _scalar_level(self, froth_volume: float) -> float:

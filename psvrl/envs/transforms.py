@@ -39,6 +39,7 @@ size ``()`` and ``(N,)``, and keeps the rows a partial reset does not name.
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 from collections.abc import Callable, Mapping, MutableMapping, Sequence
@@ -266,6 +267,7 @@ class MultiRateHold(Transform):
             (k, _FOLD.get(how), _SCALAR_FOLD.get(how), source, self._maps.get(k))
             for k, (how, source, _) in self.aggregations.items()
         ]
+        self._series_sources = {source for _, _, _, source, _ in self._folds}
         self._held_keys: list | None = None
 
     # -- keys
@@ -296,15 +298,22 @@ class MultiRateHold(Transform):
         values = dict(start)
         acc: dict = {}
         hook, advance = self.step_hook, base.advance
-        for k in range(self.steps - 1):
+        series_keys = getattr(base, "series_keys", ())
+        if hook is None and series_keys and self._series_sources <= set(series_keys):
+            # the base's block on floats: steps - 1 plant steps in one loop, folded from their series
             values.update(held)
-            if hook is not None:
-                hook(k, values)
-            values = advance(values)
-            if k == 0:
-                self._first(acc, values, start)
-            else:
-                self._fold(acc, values)
+            values, series = base.advance_steps(values, self.steps - 1)
+            self._fold_series(acc, series, start)
+        else:
+            for k in range(self.steps - 1):
+                values.update(held)
+                if hook is not None:
+                    hook(k, values)
+                values = advance(values)
+                if k == 0:
+                    self._first(acc, values, start)
+                else:
+                    self._fold(acc, values)
         values = base.sync(values)
         values.update(held)
         if hook is not None:
@@ -366,6 +375,26 @@ class MultiRateHold(Transform):
             if fold is not None:
                 value = (fold if isinstance(value, torch.Tensor) else scalar_fold)(acc[out_key], value)
             acc[out_key] = value
+
+    def _fold_series(self, acc: dict, series: dict, start: dict) -> None:
+        """:meth:`_first` and :meth:`_fold` over a block's inner steps at once, from the floats
+        each source took at every step (:meth:`InnerStepper.advance_steps`): the same folds in
+        the same order (a running ``+``, ``max``, ``min`` from the first step on, the start
+        first where ``include_start``), so the same floats."""
+        for out_key, (how, source, include_start) in self.aggregations.items():
+            values = series[source]
+            fn = self._maps.get(out_key)
+            if fn is not None:
+                values = [fn(v) for v in values]
+            if how == "last":
+                acc[out_key] = values[-1]
+                continue
+            fold = _SCALAR_FOLD[how]
+            if include_start:
+                first = start[source] if fn is None else fn(start[source])
+                acc[out_key] = functools.reduce(fold, values, first.item())
+            else:
+                acc[out_key] = functools.reduce(fold, values)
 
     @staticmethod
     def _fold_done(done: dict, values) -> None:

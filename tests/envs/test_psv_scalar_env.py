@@ -55,8 +55,10 @@ def _task(fields: dict) -> dict:
     return {"episode_hours": HOURS, "setpoint_period_hours": 5, **fields}
 
 
-def _rollout(fields: dict, seed: int, **kwargs):
+def _rollout(fields: dict, seed: int, prepare=None, **kwargs):
     env = make_psv_env(_task(fields), num_envs=0, seed=seed, **kwargs)
+    if prepare is not None:
+        prepare(env)
     gen = torch.Generator().manual_seed(100 + seed)
     td = env.reset()
     steps = []
@@ -121,3 +123,34 @@ def test_scalar_is_refused_for_a_batch():
     with pytest.raises(ValueError, match=r"scalar=True needs batch_size=\(\), not \(2,\)"):
         PSVPlantEnv(batch_size=(2,), scalar=True)
     assert not PSVPlantEnv(batch_size=(2,)).scalar
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_the_hours_minutes_in_one_loop_are_the_minute_by_minute_step(name):
+    """MultiRateHold runs an hour's first 59 minutes of the float step in one call
+    (``PSVPlantEnv.advance_steps``) and folds their series; with a step hook it steps them one by
+    one (``advance``) and folds each. Both give the same floats, bit for bit, in every key."""
+    env, block = _rollout(CASES[name], seed=7)
+    hold = env.transform[0]
+    assert hold.step_hook is None and set(hold._series_sources) <= set(env.base_env.series_keys)
+    minutes = []
+    original = type(env.base_env).advance_steps
+
+    def counted(self, values, steps):
+        minutes.append(steps)
+        return original(self, values, steps)
+
+    type(env.base_env).advance_steps = counted
+    try:
+        _, again = _rollout(CASES[name], seed=7)
+    finally:
+        type(env.base_env).advance_steps = original
+    assert minutes == [59] * HOURS  # the block path ran every hour
+
+    def one_by_one(task_env):
+        task_env.transform[0].step_hook = lambda k, values: None  # a hook: the minute-by-minute loop
+
+    _, stepwise = _rollout(CASES[name], seed=7, prepare=one_by_one)
+    for key in block.keys(True, True):
+        assert torch.equal(block.get(key), stepwise.get(key)), key
+        assert torch.equal(block.get(key), again.get(key)), key
