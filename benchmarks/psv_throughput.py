@@ -19,19 +19,25 @@
   ``loss_bc`` update per batch), in agent-hours per second over ``--train-batches`` batches
   after a first one, for the default head (``move``) and ``model.head=scheduled_pi``; as a
   fraction of (d) at the same 64 copies (what the actor and the learning cost), and the
-  projection of the thesis's 20,000 episodes of 4000 h (8 x 10^7 agent-hours) at that rate.
+  projection of the thesis's 20,000 episodes of 4000 h (8 x 10^7 agent-hours) at that rate;
+* (f) with ``--profile``: where the compiled step's time goes at N = 1024 (``torch.profiler``:
+  the compiled graph's kernels against Dynamo's guards and wrappers) and what the graph computes
+  (:func:`graph_census`: its tensor operations and elements of arithmetic per copy and step),
+  so the kernel's time per element of arithmetic.
 
 Each torch row is also given in plant steps per second and in "equivalent 5 s explicit
 sub-steps" per second (the review's explicit-Euler step, 12 per minute), which is the unit of
 the issue's target of 10 M/s at N = 1024; and as a multiple of (a). Targets are reported, not
 asserted. What limits it: per-operation overhead of eager torch (~80 tensor ops per step)
-below N ~ 256; above, and once compiled, the arithmetic itself (fractional powers and square
-roots of the settling law, eqs 4.4-4.5, for 18 layer-class pairs per copy and step). Timings on a shared 2-core machine vary 30-40 %
+below N ~ 256; above, and once compiled, the arithmetic itself, run at about scalar speed:
+inductor vectorises along the 6 particle classes, the states' innermost dimension (row f and
+docs/results/benchmarks.md). Timings on a shared 2-core machine vary 30-40 %
 between runs: compare ratios within one run.
 
 Examples:
     python -m benchmarks.psv_throughput
     python -m benchmarks.psv_throughput --quick --json psv_bench.json
+    python -m benchmarks.psv_throughput --sizes 1024 --env-sizes "" --profile
 """
 
 from __future__ import annotations
@@ -56,7 +62,18 @@ from psvrl.envs.plants.psv import (
     step_from_coefficients,
 )
 
-__all__ = ["bench_env", "bench_scipy", "bench_torch", "format_env_table", "format_table", "main", "run_benchmarks"]
+__all__ = [
+    "bench_env",
+    "bench_profile",
+    "bench_scipy",
+    "bench_torch",
+    "format_env_table",
+    "format_profile",
+    "format_table",
+    "graph_census",
+    "main",
+    "run_benchmarks",
+]
 
 EXPLICIT_SUBSTEPS_PER_STEP = 12  # 5 s explicit sub-steps in one 60 s iteration
 
@@ -110,8 +127,103 @@ def bench_torch(n: int, hours: float = 2.0, repeats: int = 3, dtype=torch.float3
     }
 
 
+def graph_census(n: int = 1024, dtype=torch.float32) -> dict:
+    """What ``torch.compile`` is given for one step of ``n`` copies: its FX graph's tensor
+    operations, and the elements they compute per copy (``node.meta["example_value"]``'s numel
+    over ``n``), by operation, views left out (getitem, unsqueeze, squeeze, expand, unbind: nothing
+    to compute once fused): the step's arithmetic."""
+    import collections
+
+    state, inputs, c = _batched(PSVParams(), n, dtype)
+    ops, elements = collections.Counter(), collections.Counter()
+
+    def count(gm, _example_inputs):
+        for node in gm.graph.nodes:
+            if node.op in ("call_function", "call_method"):
+                name = str(getattr(node.target, "__name__", node.target))
+                ops[name] += 1
+                value = node.meta.get("example_value")
+                if isinstance(value, torch.Tensor):
+                    elements[name] += value.numel() / n
+        return gm.forward
+
+    torch._dynamo.reset()
+    step = torch.compile(lambda s, i, cc: step_from_coefficients(s, i, cc, 60.0), backend=count, dynamic=False)
+    with torch.no_grad():
+        step(state, inputs, c)
+    torch._dynamo.reset()
+    views = {"getitem", "unsqueeze", "squeeze", "expand_as", "unbind", "expand"}
+    arithmetic = {k: v for k, v in elements.most_common() if k not in views}
+    return {"ops": sum(ops.values()), "elements_per_copy": sum(arithmetic.values()), "by_op": arithmetic}
+
+
+def bench_profile(n: int = 1024, steps: int = 60, dtype=torch.float32) -> dict:
+    """Where the compiled step's time goes at ``n`` copies (``torch.profiler``): the compiled
+    graph's kernels against Dynamo's guards and the wrappers around them, per step; with
+    :func:`graph_census`, the kernel's time per copy and per element of arithmetic."""
+    from torch.profiler import ProfilerActivity, profile
+
+    state, inputs, c = _batched(PSVParams(), n, dtype)
+    step = torch.compile(lambda s, i, cc: step_from_coefficients(s, i, cc, 60.0), dynamic=False)
+    with torch.no_grad():
+        s = state
+        for _ in range(10):  # compile and warm
+            s, _ = step(s, inputs, c)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            s, _ = step(s, inputs, c)
+        wall = (time.perf_counter() - t0) / steps
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(steps):
+                s, _ = step(s, inputs, c)
+    total = sum(e.self_cpu_time_total for e in prof.key_averages())
+    kernels = sum(e.self_cpu_time_total for e in prof.key_averages() if "CompiledFxGraph" in e.key)
+    census = graph_census(n, dtype)
+    kernel_s = wall * kernels / max(total, 1e-30)
+    return {
+        "n": n,
+        "step_us": wall * 1e6,
+        "kernel_share": kernels / max(total, 1e-30),
+        "kernel_ns_per_copy": kernel_s / n * 1e9,
+        "ns_per_element": kernel_s / n / census["elements_per_copy"] * 1e9,
+        "census": census,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def format_profile(row: dict) -> str:
+    c = row["census"]
+    top = ", ".join(f"{k} {v:.0f}" for k, v in list(c["by_op"].items())[:6])
+    return "\n".join(
+        [
+            f"| compiled step at N = {row['n']} ({row['threads']} thread(s)) | |",
+            "|---|---:|",
+            f"| wall per step | {row['step_us']:.0f} µs |",
+            f"| in the compiled graph's kernels (torch.profiler self CPU) | {100 * row['kernel_share']:.0f} % |",
+            f"| Dynamo's guards and the wrappers | {100 * (1 - row['kernel_share']):.0f} % |",
+            f"| graph: tensor operations | {c['ops']} |",
+            f"| graph: elements of arithmetic per copy and step | {c['elements_per_copy']:.0f} ({top}) |",
+            f"| kernel time per copy and step | {row['kernel_ns_per_copy']:.0f} ns |",
+            f"| kernel time per element of arithmetic | {row['ns_per_element']:.2f} ns |",
+        ]
+    )
+
+
 def bench_scipy(hours: int = 2) -> dict:
-    """One env, scipy LSODA over each hour (inputs held), on the same continuous equations."""
+    """One env, scipy LSODA over each hour (inputs held), on the same continuous equations.
+
+    Its right-hand side is torch on one env's tensors: tiny operations, which a second intra-op
+    thread only slows, so the baseline always runs with one torch thread (whatever ``--threads``
+    gives the torch rows): its best configuration."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _bench_scipy(hours)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _bench_scipy(hours: int) -> dict:
     from scipy.integrate import solve_ivp
 
     params = PSVParams()
@@ -321,6 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--env-only", action="store_true", help="only the task env rows (d)")
     ap.add_argument("--train", action="store_true", help="also the training-loop rows (e)")
     ap.add_argument("--train-batches", type=int, default=2, help="timed batches of the training-loop rows")
+    ap.add_argument("--profile", action="store_true", help="also where the compiled step's time goes at N = 1024 (f)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     env_sizes = tuple(int(x) for x in args.env_sizes.split(",")) if args.env_sizes else ()
@@ -357,6 +470,10 @@ def main(argv: list[str] | None = None) -> int:
     if train_rows:
         print()
         print(format_training_table(train_rows, env_rows))
+    if args.profile:
+        results["profile"] = bench_profile(64 if args.quick else 1024, 5 if args.quick else 60)
+        print()
+        print(format_profile(results["profile"]))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2))

@@ -74,3 +74,17 @@ def test_evaluate_benchmark_rows_and_tables(tmp_path):
     assert "(quick: not the target's size)" in table and "| ore CSV |" in table
     results["settings"]["episode_hours"] = 4000
     assert "≤ 20 s" in format_tables(results)
+
+
+def test_profile_of_the_compiled_step():
+    """The profile row's structure at a toy size: the graph's arithmetic counted per copy (the
+    implicit minute has hundreds of element operations per copy; views are left out)."""
+    from benchmarks.psv_throughput import bench_profile, format_profile
+
+    row = bench_profile(8, steps=2)
+    census = row["census"]
+    assert 100 < census["elements_per_copy"] < 5000 and census["ops"] > 50
+    assert "getitem" not in census["by_op"] and census["by_op"]["mul"] > 0
+    assert 0.0 < row["kernel_share"] <= 1.0 and row["step_us"] > 0
+    table = format_profile(row)
+    assert "graph: elements of arithmetic per copy and step" in table and "N = 8" in table
