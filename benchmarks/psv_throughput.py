@@ -29,9 +29,9 @@ Each torch row is also given in plant steps per second and in "equivalent 5 s ex
 sub-steps" per second (the review's explicit-Euler step, 12 per minute), which is the unit of
 the issue's target of 10 M/s at N = 1024; and as a multiple of (a). Targets are reported, not
 asserted. What limits it: per-operation overhead of eager torch (~80 tensor ops per step)
-below N ~ 256; above, and once compiled, the arithmetic itself, run at about scalar speed:
-inductor vectorises along the 6 particle classes, the states' innermost dimension (row f and
-docs/results/benchmarks.md). Timings on a shared 2-core machine vary 30-40 %
+below N ~ 256; above, and once compiled, the arithmetic itself, most of it the settling law's
+square roots and fractional powers (eqs 4.4-4.5, 18 layer-class pairs per copy and step; row f
+measures it, docs/results/benchmarks.md). Timings on a shared 2-core machine vary 30-40 %
 between runs: compare ratios within one run.
 
 Examples:
@@ -127,14 +127,15 @@ def bench_torch(n: int, hours: float = 2.0, repeats: int = 3, dtype=torch.float3
     }
 
 
-def graph_census(n: int = 1024, dtype=torch.float32) -> dict:
-    """What ``torch.compile`` is given for one step of ``n`` copies: its FX graph's tensor
-    operations, and the elements they compute per copy (``node.meta["example_value"]``'s numel
-    over ``n``), by operation, views left out (getitem, unsqueeze, squeeze, expand, unbind: nothing
-    to compute once fused): the step's arithmetic."""
+_VIEWS = {"getitem", "unsqueeze", "squeeze", "expand_as", "unbind", "expand"}
+
+
+def _census(fn, args: tuple, n: int) -> dict:
+    """The FX graph ``torch.compile`` is given for ``fn(*args)``: its tensor operations, and the
+    elements they compute per copy (``node.meta["example_value"]``'s numel over ``n``), by
+    operation, views left out (nothing to compute once fused)."""
     import collections
 
-    state, inputs, c = _batched(PSVParams(), n, dtype)
     ops, elements = collections.Counter(), collections.Counter()
 
     def count(gm, _example_inputs):
@@ -148,19 +149,49 @@ def graph_census(n: int = 1024, dtype=torch.float32) -> dict:
         return gm.forward
 
     torch._dynamo.reset()
-    step = torch.compile(lambda s, i, cc: step_from_coefficients(s, i, cc, 60.0), backend=count, dynamic=False)
     with torch.no_grad():
-        step(state, inputs, c)
+        torch.compile(fn, backend=count, dynamic=False)(*args)
     torch._dynamo.reset()
-    views = {"getitem", "unsqueeze", "squeeze", "expand_as", "unbind", "expand"}
-    arithmetic = {k: v for k, v in elements.most_common() if k not in views}
+    arithmetic = {k: v for k, v in elements.most_common() if k not in _VIEWS}
     return {"ops": sum(ops.values()), "elements_per_copy": sum(arithmetic.values()), "by_op": arithmetic}
+
+
+def graph_census(n: int = 1024, dtype=torch.float32) -> dict:
+    """:func:`_census` of one plant step of ``n`` copies (:func:`step_from_coefficients`, 60 s):
+    the step's arithmetic per copy."""
+    state, inputs, c = _batched(PSVParams(), n, dtype)
+    return _census(lambda s, i, cc: step_from_coefficients(s, i, cc, 60.0), (state, inputs, c), n)
+
+
+def _settling_reference(n: int, dtype, repeats: int = 5, calls: int = 200) -> dict:
+    """The settling law alone (:func:`~psvrl.envs.plants.psv.settling_velocities`, eqs 4.4-4.6
+    for the 3 layers and 6 classes of ``n`` copies), compiled: what inductor makes of a piece
+    of the same arithmetic on the same ``[N, 3, 6]`` layout, Dynamo's per-call cost included."""
+    from psvrl.envs.plants.psv import settling_velocities
+
+    state, _, c = _batched(PSVParams(), n, dtype)
+    layers = torch.stack([state.froth, state.middlings, state.tailings], -2)
+    fn = torch.compile(lambda x, cc: settling_velocities(x, cc), dynamic=False)
+    with torch.no_grad():
+        for _ in range(5):
+            fn(layers, c)
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                fn(layers, c)
+            best = min(best, (time.perf_counter() - t0) / calls)
+    census = _census(lambda x, cc: settling_velocities(x, cc), (layers, c), n)
+    return {"call_us": best * 1e6, "elements_per_copy": census["elements_per_copy"],
+            "ns_per_element": best / n / census["elements_per_copy"] * 1e9}  # fmt: skip
 
 
 def bench_profile(n: int = 1024, steps: int = 60, dtype=torch.float32) -> dict:
     """Where the compiled step's time goes at ``n`` copies (``torch.profiler``): the compiled
     graph's kernels against Dynamo's guards and the wrappers around them, per step; with
-    :func:`graph_census`, the kernel's time per copy and per element of arithmetic."""
+    :func:`graph_census`, the kernel's time per copy and per element of arithmetic; and the
+    same measure for a piece of the step compiled alone (:func:`_settling_reference`), what
+    inductor reaches on that arithmetic and layout."""
     from torch.profiler import ProfilerActivity, profile
 
     state, inputs, c = _batched(PSVParams(), n, dtype)
@@ -180,7 +211,9 @@ def bench_profile(n: int = 1024, steps: int = 60, dtype=torch.float32) -> dict:
     kernels = sum(e.self_cpu_time_total for e in prof.key_averages() if "CompiledFxGraph" in e.key)
     census = graph_census(n, dtype)
     kernel_s = wall * kernels / max(total, 1e-30)
+    reference = _settling_reference(n, dtype)
     return {
+        "reference": reference,
         "n": n,
         "step_us": wall * 1e6,
         "kernel_share": kernels / max(total, 1e-30),
@@ -192,7 +225,7 @@ def bench_profile(n: int = 1024, steps: int = 60, dtype=torch.float32) -> dict:
 
 
 def format_profile(row: dict) -> str:
-    c = row["census"]
+    c, ref = row["census"], row["reference"]
     top = ", ".join(f"{k} {v:.0f}" for k, v in list(c["by_op"].items())[:6])
     return "\n".join(
         [
@@ -205,6 +238,8 @@ def format_profile(row: dict) -> str:
             f"| graph: elements of arithmetic per copy and step | {c['elements_per_copy']:.0f} ({top}) |",
             f"| kernel time per copy and step | {row['kernel_ns_per_copy']:.0f} ns |",
             f"| kernel time per element of arithmetic | {row['ns_per_element']:.2f} ns |",
+            f"| reference: the settling law alone compiled, elements per copy | {ref['elements_per_copy']:.0f} |",
+            f"| reference: its time per element, Dynamo's call included | {ref['ns_per_element']:.3f} ns |",
         ]
     )
 

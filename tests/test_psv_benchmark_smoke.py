@@ -88,3 +88,4 @@ def test_profile_of_the_compiled_step():
     assert 0.0 < row["kernel_share"] <= 1.0 and row["step_us"] > 0
     table = format_profile(row)
     assert "graph: elements of arithmetic per copy and step" in table and "N = 8" in table
+    assert 50 < row["reference"]["elements_per_copy"] < census["elements_per_copy"]  # a part of the step
