@@ -750,8 +750,7 @@ class PSVPlantEnv(EnvBase):
             self._scalar_ore,
             self._steps_taken,
         )
-        e, rho_water = c.species_excess, c.rho_water
-        area, nominal, thickness, per_metre = self._scalar_level_map
+        e, rho_water, level = c.species_excess, c.rho_water, self._scalar_level
         grades = self._grade_history if self.analyser is not None else None
         if series is not None:
             appends = [series[key].append for key in _SCALAR_MEASURED]
@@ -773,7 +772,7 @@ class PSVPlantEnv(EnvBase):
                     tailings[0] * e[0] + tailings[1] * e[1] + tailings[2] * e[2]
                     + tailings[3] * e[3] + tailings[4] * e[4] + tailings[5] * e[5]
                 ),
-                nominal + (state[0] / area - thickness) * per_metre,  # _scalar_level
+                level(state[0]),
             )  # fmt: skip
             if series is not None:
                 for append, value in zip(appends, measured):

@@ -198,6 +198,12 @@ class InnerStepper(Protocol):
     A block of ``n`` steps runs ``advance`` ``n - 1`` times on dicts, ``sync`` once, and then
     the env's own ``_step`` (TorchRL calls it) for the last step, which observes: the
     observation, however costly, is paid once per block.
+
+    Optionally (the batch-() PSV plant's float step): ``series_keys``, the keys ``advance``
+    measures as Python floats at every step, and ``advance_steps(values, n)``, which returns
+    what ``n`` calls of ``advance`` would, and each of ``series_keys`` at every step as a list
+    of ``n`` floats. Where every aggregate's source is among them and no ``step_hook`` is
+    given, the block's first ``n - 1`` steps are one such call, folded from the series.
     """
 
     def advance(self, values: dict) -> dict: ...
@@ -378,7 +384,7 @@ class MultiRateHold(Transform):
 
     def _fold_series(self, acc: dict, series: dict, start: dict) -> None:
         """:meth:`_first` and :meth:`_fold` over a block's inner steps at once, from the floats
-        each source took at every step (:meth:`InnerStepper.advance_steps`): the same folds in
+        each source took at every step (:class:`InnerStepper`'s ``advance_steps``): the same folds in
         the same order (a running ``+``, ``max``, ``min`` from the first step on, the start
         first where ``include_start``), so the same floats."""
         for out_key, (how, source, include_start) in self.aggregations.items():

@@ -154,3 +154,15 @@ def test_the_hours_minutes_in_one_loop_are_the_minute_by_minute_step(name):
     for key in block.keys(True, True):
         assert torch.equal(block.get(key), stepwise.get(key)), key
         assert torch.equal(block.get(key), again.get(key)), key
+
+
+def test_the_float_step_is_the_same_under_inference_mode():
+    """Evaluations run under torch.inference_mode (psvrl.rollouts), where a view's ``_base`` is
+    not kept: the float step must still continue an hour's last minute from its floats, not
+    from their float32 rounding, so every key is the same as under no_grad, bit for bit."""
+    with torch.no_grad():
+        _, plain = _rollout(CASES["noise_hour"], seed=7)
+    with torch.inference_mode():
+        _, inference = _rollout(CASES["noise_hour"], seed=7)
+    for key in plain.keys(True, True):
+        assert torch.equal(plain.get(key), inference.get(key)), key
