@@ -17,9 +17,11 @@
 * (e) with ``--train``: the training loop of ``python -m psvrl.train task=psv_interface`` (its
   default settings: 64 coerced env copies, 100 h rollouts, the actor in the loop, an A2C +
   ``loss_bc`` update per batch), in agent-hours per second over ``--train-batches`` batches
-  after a first one, for the default head (``move``) and ``model.head=scheduled_pi``; as a
-  fraction of (d) at the same 64 copies (what the actor and the learning cost), and the
-  projection of the thesis's 20,000 episodes of 4000 h (8 x 10^7 agent-hours) at that rate;
+  after a first one, for ``model.head=move`` and the default ``scheduled_pi``; then
+  ``collector=psv_scale`` (1024 copies, the compiled plant minute, 25 h rollouts); as a
+  fraction of (d) at 64 copies (what the actor and the learning cost), and the projection of
+  the thesis's 20,000 episodes of 4000 h (8 x 10^7 agent-hours) at that rate, against the
+  target of 11 k agent-hours/s;
 * (f) with ``--profile``: where the compiled step's time goes at N = 1024 (``torch.profiler``:
   the compiled graph's kernels against Dynamo's guards and wrappers) and what the graph computes
   (:func:`graph_census`: its tensor operations and elements of arithmetic per copy and step),
@@ -314,12 +316,15 @@ def bench_env(n: int, hours: int = 20, repeats: int = 3) -> dict:
 THESIS_AGENT_HOURS = 20_000 * 4000  # §4.4.2: 20,000 training episodes of 4000 h
 
 
-def bench_training(head: str = "move", batches: int = 2, overrides: tuple[str, ...] = ()) -> dict:
+def bench_training(
+    head: str = "move", batches: int = 2, overrides: tuple[str, ...] = (), collector: str = "psv"
+) -> dict:
     """Agent-hours per second of the PSV training loop (collection with the actor, then the update).
 
-    The config is ``python -m psvrl.train task=psv_interface model.head=HEAD *overrides``'s; one
-    untimed batch first (the collector's start), then ``batches`` timed ones, each collected
-    and learnt from by :meth:`psvrl.experiment.Experiment.learn`, the step of its ``run``.
+    The config is ``python -m psvrl.train task=psv_interface collector=COLLECTOR model.head=HEAD
+    *overrides``'s; one untimed batch first (the collector's start, and the compiled plant's
+    compilation where it compiles), then ``batches`` timed ones, each collected and learnt from
+    by :meth:`psvrl.experiment.Experiment.learn`, the step of its ``run``.
     """
     import tempfile
 
@@ -331,42 +336,67 @@ def bench_training(head: str = "move", batches: int = 2, overrides: tuple[str, .
 
     register_configs()
     conf = Path(__file__).resolve().parents[1] / "psvrl" / "conf"
-    args = ["task=psv_interface", f"model.head={head}", "progress=false", "checkpoint.every=0", *overrides]
+    args = [
+        "task=psv_interface",
+        f"collector={collector}",
+        f"model.head={head}",
+        "progress=false",
+        "checkpoint.every=0",
+        *overrides,
+    ]
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose(config_name="config", overrides=with_task_overrides(["train", *args])[1:])
     with tempfile.TemporaryDirectory() as tmp:
         exp = Experiment(cfg, Path(tmp) / "run", callbacks=[])
-        frames, t0, stale = 0, None, {}
+        frames, t0, stale, first_s = 0, None, {}, None
+        start = time.perf_counter()
         for i, batch in enumerate(exp.collector):
             _, stale = exp.learn(batch, stale)  # the training step of Experiment.run
             if t0 is None:  # the first batch starts the collector: not timed
                 t0 = time.perf_counter()
+                first_s = t0 - start
                 continue
             frames += batch.numel()
             if i >= batches:
                 break
         wall = time.perf_counter() - t0
+        copies = int(cfg.collector.num_workers) * int(cfg.collector.envs_per_worker)
+        compiled = bool(exp.collector.env.base_env.compile_core) if hasattr(exp.collector, "env") else None
         exp.collector.shutdown()
     rate = frames / wall
-    return {"head": head, "agent_hours_per_s": rate, "frames": frames, "wall_s": wall,
+    return {"head": head, "collector": collector, "copies": copies, "compiled": compiled,
+            "frames_per_batch": int(cfg.collector.frames_per_batch), "agent_hours_per_s": rate, "frames": frames,
+            "wall_s": wall, "first_batch_s": first_s,
             "thesis_projection_h": THESIS_AGENT_HOURS / rate / 3600}  # fmt: skip
+
+
+TRAINING_TARGET = 11_000  # agent-hours/s: the thesis's 8 x 10^7 in <= 2 h (issue's acceptance)
 
 
 def format_training_table(rows: list[dict], env_rows: dict) -> str:
     base = env_rows.get("64", {}).get("agent_hours_per_s")
     lines = [
         (
-            "| PSV training loop (64 copies, `python -m psvrl.train task=psv_interface`) | agent-hours/s | of (d) at N = 64 | "
-            "20,000 × 4000 h would take |"
+            "| PSV training loop (`python -m psvrl.train task=psv_interface`) | copies | plant | agent-hours/s | "
+            "of (d) at N = 64 | first batch (s) | 20,000 × 4000 h would take |"
         ),
-        "|---|---:|---:|---:|",
+        "|---|---:|---|---:|---:|---:|---:|",
     ]
     for row in rows:
         share = f"{row['agent_hours_per_s'] / base:.2f}" if base else "-"
+        plant = {True: "compiled", False: "eager", None: "-"}[row.get("compiled")]
         lines.append(
-            f"| (e) `model.head={row['head']}` | {_si(row['agent_hours_per_s'])} | {share} | "
-            f"{row['thesis_projection_h']:.0f} h |"
+            f"| (e) `collector={row['collector']} model.head={row['head']}` | {row['copies']} | {plant} | "
+            f"{_si(row['agent_hours_per_s'])} | {share} | {row['first_batch_s']:.1f} | "
+            f"{row['thesis_projection_h']:.1f} h |"
         )
+    best = max(rows, key=lambda r: r["agent_hours_per_s"])
+    met = "met" if best["agent_hours_per_s"] >= TRAINING_TARGET else "not met"
+    lines.append("")
+    lines.append(
+        f"Target {_si(TRAINING_TARGET)} agent-hours/s (8 x 10^7 in 2 h): best {_si(best['agent_hours_per_s'])} "
+        f"at {best['copies']} copies (`collector={best['collector']}`): {met}."
+    )
     return "\n".join(lines)
 
 
@@ -476,14 +506,20 @@ def main(argv: list[str] | None = None) -> int:
     env_rows = {str(n): bench_env(n, env_hours, env_repeats) for n in env_sizes}
     train_rows = []
     if args.train:
-        small = (
-            ("collector.envs_per_worker=4", "collector.frames_per_batch=8", "task.steps_per_hour=6")
-            if args.quick
-            else ()
-        )
-        train_rows = [
-            bench_training(head, 1 if args.quick else args.train_batches, small) for head in ("move", "scheduled_pi")
-        ]
+        batches = 1 if args.quick else args.train_batches
+        if args.quick:  # a smoke test of both collectors' configs on a few copies (eager: under 256)
+            train_rows = [
+                bench_training(
+                    "scheduled_pi",
+                    batches,
+                    (f"collector.envs_per_worker={n}", f"collector.frames_per_batch={2 * n}", "task.steps_per_hour=6"),
+                    collector,
+                )
+                for collector, n in (("psv", 4), ("psv_scale", 8))
+            ]
+        else:
+            train_rows = [bench_training(head, batches) for head in ("move", "scheduled_pi")]
+            train_rows.append(bench_training("scheduled_pi", batches, collector="psv_scale"))
     if args.env_only:
         print(format_env_table(env_rows))
         if args.json is not None:

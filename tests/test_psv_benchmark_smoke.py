@@ -43,15 +43,20 @@ def test_env_rows_measure_the_task_env(capsys):
 
 
 def test_training_rows_run_the_training_loop():
-    """Row (e): the default PSV training's collect-and-learn loop, at toy size."""
-    from benchmarks.psv_throughput import bench_training, format_training_table
+    """Row (e): the default PSV training's collect-and-learn loop, at toy size; the table names
+    the copies, whether the plant is compiled and whether the target is met."""
+    from benchmarks.psv_throughput import TRAINING_TARGET, bench_training, format_training_table
 
     small = ("collector.envs_per_worker=2", "collector.frames_per_batch=4", "task.steps_per_hour=6")
     row = bench_training("scheduled_pi", batches=1, overrides=small)
-    assert row["frames"] == 4 and row["agent_hours_per_s"] > 0
+    assert row["frames"] == 4 and row["agent_hours_per_s"] > 0 and row["copies"] == 2
+    assert row["compiled"] is False and row["first_batch_s"] > 0
     assert row["thesis_projection_h"] == 20_000 * 4000 / row["agent_hours_per_s"] / 3600
     table = format_training_table([row], {"64": {"agent_hours_per_s": 2 * row["agent_hours_per_s"]}})
-    assert table.splitlines()[2].startswith("| (e) `model.head=scheduled_pi` |") and "| 0.50 |" in table
+    assert table.splitlines()[2].startswith("| (e) `collector=psv model.head=scheduled_pi` | 2 | eager |")
+    assert "| 0.50 |" in table and table.endswith(": not met.")
+    fast = {**row, "agent_hours_per_s": TRAINING_TARGET, "copies": 1024, "collector": "psv_scale"}
+    assert format_training_table([row, fast], {}).endswith("at 1024 copies (`collector=psv_scale`): met.")
 
 
 def test_evaluate_benchmark_rows_and_tables(tmp_path):

@@ -14,8 +14,9 @@ import bisect
 import collections
 import csv
 import dataclasses
+import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import torch
@@ -27,6 +28,7 @@ from psvrl.envs.plants.psv import (
     BITUMEN,
     CLASSES,
     SECONDS_PER_HOUR,
+    PSVCoefficients,
     PSVInputs,
     PSVParams,
     PSVState,
@@ -135,6 +137,43 @@ def read_level_schedule_csv(path: str | Path) -> list[tuple[float, float]]:
     if not out:
         raise ValueError(f"interface setpoint schedule {path}: no data rows after the header")
     return out
+
+
+def _thesis_level(froth_volume: torch.Tensor, c: PSVCoefficients) -> torch.Tensor:
+    """Interface on the thesis scale (m) from V_f (eq 4.28, affine map of docs/psv_model.md)."""
+    level = froth_volume / c.area.unsqueeze(-1)
+    nominal, per_metre = c.thesis_level_nominal.unsqueeze(-1), c.thesis_level_per_metre.unsqueeze(-1)
+    return nominal + (level - c.froth_thickness.unsqueeze(-1)) * per_metre
+
+
+def _tailings_density(state: PSVState, c: PSVCoefficients, excess_tailings: torch.Tensor) -> torch.Tensor:
+    """eq 4.6 for the tailings (kg/m^3, ``[*B, 1]``), as :func:`outputs` gives it, without the rates."""
+    return c.rho_water.unsqueeze(-1) + (state.tailings * excess_tailings).sum(-1, keepdim=True)
+
+
+def plant_minute(
+    state: PSVState, inputs: PSVInputs, c: PSVCoefficients, excess_tailings: torch.Tensor, dt: float, substeps: int
+) -> tuple[PSVState, tuple[torch.Tensor, ...]]:
+    """One plant step of the batched env (:func:`step_from_coefficients`, §4.3.5) and what every
+    step measures cheaply, each ``[*B, 1]``: the ore's bitumen fraction, the step's bitumen in and
+    out with the froth, its froth volume out, the tailings density (eq 4.6) and the interface on
+    the thesis scale (eq 4.28). One function so that ``compile_core=True`` compiles it as one graph."""
+    state, flows = step_from_coefficients(state, inputs, c, dt, substeps)
+    return state, (
+        inputs.ore[..., BITUMEN].sum(-1, keepdim=True),
+        flows.ore_in[..., BITUMEN].sum(-1, keepdim=True),
+        flows.froth_out[..., BITUMEN].sum(-1, keepdim=True),
+        flows.froth_volume_out.unsqueeze(-1),
+        _tailings_density(state, c, excess_tailings),
+        _thesis_level(state.froth_volume.unsqueeze(-1), c),
+    )
+
+
+@functools.cache
+def _compiled_plant_minute() -> Callable[..., tuple[PSVState, tuple[torch.Tensor, ...]]]:
+    # Built on first use and shared by all envs, so an env stays picklable. Shapes are static per
+    # env (batch_locked): each new batch shape compiles once (about 5-15 s on a 2-core CPU).
+    return torch.compile(plant_minute, dynamic=False, fullgraph=True)
 
 
 def _positive_int(value) -> bool:
@@ -246,6 +285,12 @@ class PSVPlantEnv(EnvBase):
             control step (:meth:`sync`, :meth:`observe`), so a float32 env rounds its state to
             float32 once an hour instead of every minute (``tests/envs/test_psv_scalar_env.py``
             holds it to the float64 torch env).
+        compile_core: torch's batched step (:func:`plant_minute`) as one ``torch.compile`` graph
+            (inductor, static shapes: each batch shape compiles once, at its first step). About
+            4x the eager env's rate at 64 copies and more at 1024 (docs/results/benchmarks.md);
+            the compiled kernels round differently, so trajectories differ from the eager step's
+            by float32 rounding (``tests/envs/test_psv_compiled.py`` holds both to the float64 env).
+            Needs ``scalar=False``; None for ``scalar`` then means False.
     """
 
     batch_locked = True
@@ -276,12 +321,18 @@ class PSVPlantEnv(EnvBase):
         scalar: bool | None = None,
         control_minutes: int = 60,
         analyser: tuple[float, int] | None = None,
+        compile_core: bool = False,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size(batch_size))
         if scalar is None:
-            scalar = len(self.batch_size) == 0 and torch.device(device).type == "cpu"
+            scalar = len(self.batch_size) == 0 and torch.device(device).type == "cpu" and not compile_core
         if scalar and len(self.batch_size) != 0:
             raise ValueError(f"PSVPlantEnv: scalar=True needs batch_size=(), not {tuple(self.batch_size)}")
+        if not isinstance(compile_core, bool):
+            raise TypeError(f"PSVPlantEnv: compile_core={compile_core!r} must be True or False")
+        if compile_core and scalar:
+            raise ValueError("PSVPlantEnv: compile_core=True compiles torch's batched step; it needs scalar=False")
+        self.compile_core = compile_core
         low, high = (float(x) for x in setpoint_range)
         for name, value, ok, allowed in (
             ("episode_hours", episode_hours, _positive_int(episode_hours), "an integer >= 1"),
@@ -523,10 +574,7 @@ class PSVPlantEnv(EnvBase):
     # ---------------------------------------------------------------- helpers
     def _thesis_level(self, froth_volume: torch.Tensor) -> torch.Tensor:
         """Interface on the thesis scale (m) from V_f (eq 4.28, affine map of docs/psv_model.md)."""
-        c = self._coeffs
-        level = froth_volume / c.area.unsqueeze(-1)
-        nominal, per_metre = c.thesis_level_nominal.unsqueeze(-1), c.thesis_level_per_metre.unsqueeze(-1)
-        return nominal + (level - c.froth_thickness.unsqueeze(-1)) * per_metre
+        return _thesis_level(froth_volume, self._coeffs)
 
     def _random_schedules(self, start_level: torch.Tensor) -> torch.Tensor:
         """``[n, episode_hours]`` setpoints: a new one every ``setpoint_period_hours`` (§4.4.2)."""
@@ -615,7 +663,7 @@ class PSVPlantEnv(EnvBase):
 
     def _tailings_density(self, state: PSVState) -> torch.Tensor:
         """eq 4.6 for the tailings (kg/m^3, ``[*B, 1]``), as :func:`outputs` gives it, without the rates."""
-        return self._coeffs.rho_water.unsqueeze(-1) + (state.tailings * self._excess_tailings).sum(-1, keepdim=True)
+        return _tailings_density(state, self._coeffs, self._excess_tailings)
 
     def _setpoint_at(self, time_step: torch.Tensor) -> torch.Tensor:
         if self.control_minutes != 60:  # the schedule is hourly: its hour holds for each of its control steps
@@ -662,18 +710,21 @@ class PSVPlantEnv(EnvBase):
         else:
             fractions, flow = self._ore_at(clock // self.steps_per_hour, clock % self.steps_per_hour)
         inputs = self._inputs(values[_COMMAND_F_M], values[_COMMAND_F_T], flow, fractions)
-        state, flows = step_from_coefficients(state, inputs, self._coeffs, self.plant_dt, self.substeps)
+        core = _compiled_plant_minute() if self.compile_core else plant_minute
+        state, measured = core(state, inputs, self._coeffs, self._excess_tailings, self.plant_dt, self.substeps)
         self._steps_taken[0] += 1
         values["_state"], values["_inputs"] = state, inputs
         values[_CLOCK] = clock + 1
-        values["measurement", "ore_bitumen"] = fractions[..., BITUMEN].sum(-1, keepdim=True)
+        (
+            values["measurement", "ore_bitumen"],
+            values["measurement", "bitumen_in"],
+            values["measurement", "bitumen_froth"],
+            values["measurement", "froth_volume_out"],
+            values[_TAILINGS_DENSITY],
+            values[_INTERFACE],
+        ) = measured
         if self.analyser is not None:
             self._grade_history.append(values["measurement", "ore_bitumen"])
-        values["measurement", "bitumen_in"] = flows.ore_in[..., BITUMEN].sum(-1, keepdim=True)
-        values["measurement", "bitumen_froth"] = flows.froth_out[..., BITUMEN].sum(-1, keepdim=True)
-        values["measurement", "froth_volume_out"] = flows.froth_volume_out.unsqueeze(-1)
-        values[_TAILINGS_DENSITY] = self._tailings_density(state)
-        values[_INTERFACE] = self._thesis_level(state.froth_volume.unsqueeze(-1))
         return values
 
     def _scalar_ore(self, clock: int) -> tuple[list, torch.Tensor, float]:

@@ -68,6 +68,7 @@ from psvrl.tasks import controller_plant
 from psvrl.tasks.psv_interface_schema import PSVCoerceConfig, PSVSandingConfig, PSVTaskConfig
 
 __all__ = [
+    "COMPILE_AUTO_COPIES",
     "DENSITY_CONTROLS",
     "INTERFACE_CONTROLS",
     "PSV_CRITIC_OBSERVATIONS",
@@ -79,6 +80,7 @@ __all__ = [
     "make_psv_hour_env",
     "make_psv_train_env",
     "make_psv_validation_env",
+    "psv_compile_core",
     "psv_expert",
     "psv_hour_transforms",
     "psv_observation_norm",
@@ -357,6 +359,7 @@ def make_psv_env(
         scalar=scalar,
         control_minutes=low_level_minutes(task),
         analyser=psv_analyser(task),
+        compile_core=psv_compile_core(task, num_envs),
     )
     model = psv_controller_model(task, base)
     analyser = base.analyser is not None
@@ -409,6 +412,23 @@ PLANT_FLOOR_GAINS: dict[int, tuple[float, float, float, float]] = {
     60: (PSVPIGains().interface_kp, PSVPIGains().interface_ti, PSVPIGains().interface_setpoint_weight, 0.0),
     5: (2.0, 0.25, 0.0, -0.125),
 }
+
+
+# ``task.compile_core=null``: batched envs of this many copies or more step the compiled plant minute,
+# where its one-off compilation (5-15 s on a 2-core CPU) is repaid within the first batches
+# (docs/results/benchmarks.md, "PSV training at scale"); smaller ones, the default training's 64
+# copies included, step the eager one and keep its numbers to the bit.
+COMPILE_AUTO_COPIES = 256
+
+
+def psv_compile_core(task: Mapping, num_envs: int) -> bool:
+    """Whether the env of ``num_envs`` copies steps the compiled plant (``task.compile_core``, checked)."""
+    value = task.get("compile_core")
+    if value is not None and not isinstance(value, bool):
+        raise ValueError(f"task.compile_core={value!r} is not allowed; allowed: true, false, null (auto)")
+    if num_envs == 0:  # batch size (): the float step is faster than any torch step there
+        return False
+    return num_envs >= COMPILE_AUTO_COPIES if value is None else value
 
 
 def low_level_minutes(task: Mapping) -> int:

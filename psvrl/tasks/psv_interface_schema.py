@@ -88,6 +88,10 @@ class PSVTaskConfig:
     train_episode_hours: int | None = 800
     steps_per_hour: int = 60  # §4.3.5: 1-minute iterations in a 1 h control step
     substeps: int = 1  # plant sub-steps per iteration
+    # batched envs: the plant minute under torch.compile, one graph (the eager step to float32
+    # rounding; docs/results/benchmarks.md); null: at 256 copies or more (psv_factory.COMPILE_AUTO_COPIES).
+    # Batch-() envs keep the float step
+    compile_core: bool | None = None
     setpoints: str = "random"  # random | constant | standard | FILE.csv (time_h,interface_setpoint)
     eval_setpoints: str = "standard"  # the same choices, for evaluation
     setpoint_period_hours: int = 400  # §4.4.2: a setpoint change every 400 h

@@ -10,6 +10,7 @@ episode_hours: 4000        # §4.4.2: episodes of 4000 h (evaluation)
 train_episode_hours: 800   # training and validation episodes (null: episode_hours); docs/psv_model.md
 steps_per_hour: 60         # §4.3.5: 1-min iterations in a 1 h control step
 substeps: 1
+compile_core: null         # batched envs: the plant minute under torch.compile; null: at >= 256 copies (benchmarks.md)
 setpoints: random          # random | constant | standard | FILE.csv (time_h,interface_setpoint)
 eval_setpoints: standard
 setpoint_period_hours: 400 # §4.4.2
