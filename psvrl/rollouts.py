@@ -7,6 +7,8 @@ callbacks -> record`` then has no way back (``tests/test_imports.py``).
 
 from __future__ import annotations
 
+import contextlib
+import gc
 from collections.abc import Callable
 
 import torch
@@ -23,6 +25,7 @@ __all__ = [
     "Ticking",
     "deterministic_rollout",
     "evaluate_policy",
+    "gc_paused",
     "progress_bar",
     "stack_steps",
     "with_costs",
@@ -84,7 +87,8 @@ def evaluate_policy(
     """
     metrics = metrics or task_of_env(env).metrics
     rollout = deterministic_rollout(env, policy, steps, progress)
-    return with_costs(metrics(rollout), rollout, env), rollout
+    with gc_paused():
+        return with_costs(metrics(rollout), rollout, env), rollout
 
 
 @torch.inference_mode()
@@ -103,13 +107,31 @@ def deterministic_rollout(env, policy, steps: int | None = None, progress: str |
     steps = steps or env.base_env.episode_steps
     bar = progress_bar(env, steps, progress) if progress else None
     try:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
+        with set_exploration_type(ExplorationType.DETERMINISTIC), gc_paused():
             return _rollout(env, policy if bar is None else Ticking(policy, bar), steps)
     finally:
         if bar is not None:
             if bar.format_dict["elapsed"] >= bar.delay:  # shown: end on the final count, whatever
                 bar.refresh()  # tqdm's refresh interval skipped (a log keeps it)
             bar.close()
+
+
+@contextlib.contextmanager
+def gc_paused():
+    """Python's cyclic garbage collector off for the block (then on again if it was on).
+
+    A rollout keeps every step's tensordict alive, so the collector's full passes, each walking
+    every tracked object (about 380,000 after psvrl's imports), came three times in a 4000 h PSV
+    episode and took 1.1 s of its 14 s (measured with ``gc.callbacks``); an episode creates next
+    to no reference cycles, and what it does create is collected at the next pass after the block.
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _rollout(env, policy, steps: int) -> TensorDictBase:

@@ -87,3 +87,30 @@ def test_steps_that_differ_in_keys_are_stacked_by_tensordict():
     reordered = TensorDict({"n": {"y": torch.full((2,), 2.0)}, "x": torch.full((2,), 3.0)}, batch_size=[2])
     mixed = rollouts.stack_steps([a, reordered], 1)  # the same keys written in another order
     assert type(mixed) is TensorDict and torch.equal(mixed.get(("n", "y"))[:, 1], torch.full((2,), 2.0))
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_the_garbage_collector_pauses_for_the_episode_only(enabled):
+    """An evaluation episode runs with Python's cyclic collector off (its full passes over every
+    step kept alive cost about a tenth of a 4000 h PSV episode) and leaves it as it found it."""
+    import gc
+
+    task = _task("qt_servo", episode_steps=4)
+    env = get_task("qt_servo").make_env(task)
+    env, policy, _ = make_policy("pi", task, env)
+    seen = []
+
+    def watching(td):
+        seen.append(gc.isenabled())
+        return policy(td)
+
+    was = gc.isenabled()
+    try:
+        (gc.enable if enabled else gc.disable)()
+        rollouts.evaluate_policy(env, watching)
+        assert seen == [False] * 4 and gc.isenabled() is enabled
+        with pytest.raises(RuntimeError, match="boom"), rollouts.gc_paused():
+            raise RuntimeError("boom")
+        assert gc.isenabled() is enabled  # on again after a failure inside
+    finally:
+        (gc.enable if was else gc.disable)()
