@@ -81,6 +81,8 @@ def compare(
         raise ValueError(f"task config {name!r} given with task_name={task_name!r}")
     task_spec = get_task(name)
     comparison = comparison_of(name)
+    for spec in policies:  # every policy named is checked (its file, its task) before the first episode runs
+        checkpoint_task_overrides(spec, name)
     results = {}
     for spec in policies:
         t = plain(task or task_spec.schema())  # nested configs (plant, sanding) as dicts too

@@ -131,6 +131,18 @@ def test_compare_psv_on_short_episodes() -> None:
     assert "| pi | 2 held-out (mean) |" in table
 
 
+def test_a_missing_policy_is_refused_before_the_first_episode(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A bad name anywhere in the list fails at once, not after the earlier policies' episodes (minutes for the PSV)."""
+    import psvrl.compare as compare_module
+
+    def no_episodes(*args, **kwargs):
+        raise AssertionError("an episode ran before the policies were checked")
+
+    monkeypatch.setattr(compare_module, "evaluate_policy", no_episodes)
+    with pytest.raises(ValueError, match=r"policy='runs/gone/best.pt': no such checkpoint file"):
+        compare(["pi", "runs/gone/best.pt"], heldout=1, task_name="psv_interface")
+
+
 def test_cli_takes_the_task_from_a_checkpoint_and_names_bad_tasks(
     tiny_cstr_run, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, tmp_path
 ) -> None:
