@@ -98,6 +98,7 @@ def _build_experiment(cfg: DictConfig, run_dir: Path, overrides: list[str]):
     """The run's :class:`~psvrl.experiment.Experiment`; with ``resume=RUN_DIR``, that run's, continued."""
     from psvrl.experiment import Experiment
 
+    check_finetune_preset(HydraConfig.get().runtime.choices.get("finetune"), str(cfg.task.name))
     if cfg.resume:
         from psvrl.resume import resume_config
 
@@ -107,6 +108,17 @@ def _build_experiment(cfg: DictConfig, run_dir: Path, overrides: list[str]):
 
 
 CONF_DIR = Path(__file__).resolve().parent / "conf"
+
+
+def check_finetune_preset(preset: str | None, task_name: str) -> None:
+    """``finetune=NAME`` is the fine-tuning preset of task NAME (``conf/finetune/NAME.yaml``): refused with another task."""
+    if preset in (None, "null") or preset == task_name:
+        return
+    available = sorted(p.stem for p in (CONF_DIR / "finetune").glob("*.yaml"))
+    raise ValueError(
+        f"finetune={preset} is the fine-tuning preset of task {preset!r}, and this run's task is {task_name!r}; "
+        f"allowed: finetune=TASK for the tasks with one ({', '.join(available)}), with task=TASK"
+    )
 
 
 def _task_name(choice: str, depth: int = 0) -> str:

@@ -7,6 +7,7 @@ defaults:
   - collector: single
   - _self_
   - sweep: null  # sweep=cohort: the worker-cohort study (conf/sweep/cohort.yaml)
+  - finetune: null  # finetune=qt_servo: phase 2 from the shipped policy (conf/finetune/qt_servo.yaml)
   # the job log goes to stdout; psvrl.train opens RUN_DIR/train.log once the run is validated
   - override hydra/job_logging: stdout
 
