@@ -25,6 +25,8 @@ def test_every_group_option_composes(group: str, option: str) -> None:
     with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
         cfg = compose(config_name="config", overrides=[f"{group}={option}"])
     OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
+    if "# @package _global_" in (CONF / group / f"{option}.yaml").read_text():
+        return  # a preset over the whole config (finetune=...): no node of its own
     assert cfg[group] is not None
 
 
