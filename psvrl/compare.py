@@ -81,12 +81,14 @@ def compare(
         raise ValueError(f"task config {name!r} given with task_name={task_name!r}")
     task_spec = get_task(name)
     comparison = comparison_of(name)
-    for spec in policies:  # every policy named is checked (its file, its task) before the first episode runs
-        checkpoint_task_overrides(spec, name)
-    results = {}
+    tasks = {}  # each policy's task config: every policy named is checked (its file, its task) before any episode
     for spec in policies:
         t = plain(task or task_spec.schema())  # nested configs (plant, sanding) as dicts too
         t.update(checkpoint_task_overrides(spec, t["name"], t))
+        tasks[spec] = t
+    results = {}
+    for spec in policies:
+        t = tasks[spec]
         make_env = task_spec.make_env
         sets = [
             *([("standard", t, {"num_envs": 0, "setpoints": "standard"})] if standard else []),
