@@ -173,11 +173,19 @@ def _stack_alike(tds: list[TensorDictBase], dim: int) -> TensorDictBase:
     first = tds[0]
     keys = list(first.keys())
     names = set(keys)  # the same keys, in whatever order a step wrote them
-    if any(type(td) is not type(first) or td.batch_size != first.batch_size or set(td.keys()) != names for td in tds):
-        raise _NotAlike
+    columns: dict = {key: [] for key in keys}
+    appends = [(key, columns[key].append) for key in keys]
+    for td in tds:  # each step's entries read once (``items``: a third of the time of a ``get`` per key)
+        if type(td) is not type(first) or td.batch_size != first.batch_size:
+            raise _NotAlike
+        entries = dict(td.items())
+        if entries.keys() != names:
+            raise _NotAlike
+        for key, append in appends:
+            append(entries[key])
     out = {}
     for key in keys:
-        values = [td.get(key) for td in tds]
+        values = columns[key]
         head = values[0]
         if isinstance(head, TensorDictBase):
             out[key] = _stack_alike(values, dim)

@@ -457,6 +457,7 @@ class PSVPlantEnv(EnvBase):
             )
             if self._profile is not None:
                 self._profile_times = self._profile[0].tolist()
+            self._scalar_span: tuple = (math.inf, -math.inf, None)  # the last profile row and its [start, end) hours
         self._make_specs()
 
     def _copies_tensordict(self, base: PSVParams, copies: Sequence[PSVParams], dtype: torch.dtype) -> TensorDict:
@@ -740,13 +741,20 @@ class PSVPlantEnv(EnvBase):
             return self._scalar_constant_ore, self._constant_ore, self._ore_flow
         hour, minute_ = divmod(clock, self.steps_per_hour)
         # _profile_index on floats: the same float64 time, the same zero-order hold
-        idx = bisect.bisect_right(self._profile_times, float(hour) + float(minute_) / self.steps_per_hour) - 1
+        time_h = float(hour) + float(minute_) / self.steps_per_hour
+        low, high, row = self._scalar_span
+        if low <= time_h < high:  # the row of the step before (times[idx] <= t < times[idx + 1])
+            return row
+        times = self._profile_times
+        idx = bisect.bisect_right(times, time_h) - 1
         row = self._scalar_profile.get(idx)
         if row is None:
             _, bitumen, flows = self._profile
             fractions = ore_fractions(self.plant, bitumen[idx], dtype=torch.float64).to(self.dtype_)
             flow = self._ore_flow if flows is None else float(flows[idx])
             row = self._scalar_profile[idx] = (fractions.tolist(), fractions, flow)
+        if idx >= 0:
+            self._scalar_span = (times[idx], times[idx + 1] if idx + 1 < len(times) else math.inf, row)
         return row
 
     def _advance_scalar(self, values: dict) -> dict:
@@ -801,10 +809,13 @@ class PSVPlantEnv(EnvBase):
             self._scalar_ore,
             self._steps_taken,
         )
-        e, rho_water, level = c.species_excess, c.rho_water, self._scalar_level
+        e0, e1, e2, e3, e4, e5 = c.species_excess
+        rho_water = c.rho_water
+        area, nominal, thickness, per_metre = self._scalar_level_map  # _scalar_level, inline
         grades = self._grade_history if self.analyser is not None else None
-        if series is not None:
-            appends = [series[key].append for key in _SCALAR_MEASURED]
+        # each of _SCALAR_MEASURED at every step (a block's series; kept here where none is asked for)
+        kept = series if series is not None else {key: [] for key in _SCALAR_MEASURED}
+        a_grade, a_in, a_froth, a_volume, a_density, a_level = (kept[key].append for key in _SCALAR_MEASURED)
         for _ in range(steps):
             ore, fractions, flow = ore_at(clock)
             state, ore_in, froth_out, froth_volume_out = minute(state, f_m, f_t, flow, flood, ore, c, dt, substeps)
@@ -813,21 +824,14 @@ class PSVPlantEnv(EnvBase):
             grade = ore[0] + ore[1] + ore[2]
             if grades is not None:
                 grades.append(grade)
-            tailings = state[4]
-            measured = (
-                grade,
-                ore_in[0] + ore_in[1] + ore_in[2],
-                froth_out[0] + froth_out[1] + froth_out[2],
-                froth_volume_out,
-                rho_water + (
-                    tailings[0] * e[0] + tailings[1] * e[1] + tailings[2] * e[2]
-                    + tailings[3] * e[3] + tailings[4] * e[4] + tailings[5] * e[5]
-                ),
-                level(state[0]),
-            )  # fmt: skip
-            if series is not None:
-                for append, value in zip(appends, measured):
-                    append(value)
+            t0, t1, t2, t3, t4, t5 = state[4]
+            a_grade(grade)
+            a_in(ore_in[0] + ore_in[1] + ore_in[2])
+            a_froth(froth_out[0] + froth_out[1] + froth_out[2])
+            a_volume(froth_volume_out)
+            a_density(rho_water + (t0 * e0 + t1 * e1 + t2 * e2 + t3 * e3 + t4 * e4 + t5 * e5))
+            a_level(nominal + (state[0] / area - thickness) * per_metre)  # _scalar_level
+        measured = [kept[key][-1] for key in _SCALAR_MEASURED]
         values["_scalar"] = (state, clock)
         values["_scalar_ore"] = (fractions, flow, ore)
         for key, value in zip(_SCALAR_MEASURED, measured):

@@ -115,7 +115,8 @@ def tensor_state(state: tuple, like: PSVState) -> PSVState:
 
 
 def _hinder(layer: list, c: ScalarCoefficients) -> tuple[float, float]:
-    """Eq 4.6's density and eq 4.4's hindrance factor of one layer (psv.settling_velocities)."""
+    """Eq 4.6's density and eq 4.4's hindrance factor of one layer (psv.settling_velocities);
+    :func:`minute` writes the same arithmetic out inline."""
     e = c.species_excess
     rho = c.rho_water + (
         layer[0] * e[0] + layer[1] * e[1] + layer[2] * e[2] + layer[3] * e[3] + layer[4] * e[4] + layer[5] * e[5]
@@ -123,6 +124,12 @@ def _hinder(layer: list, c: ScalarCoefficients) -> tuple[float, float]:
     phi = min(max(layer[0] + layer[1] + layer[2] + layer[3] + layer[4] + layer[5], 0.0), 1.0)
     base = max(1.0 - c.hindered_coefficient * phi, 0.0)
     return rho, base**c.hindered_exponent / (1.0 + c.hindered_denominator * phi ** (1.0 / 3.0))
+
+
+# In minute() ``max(a, b)`` is written ``b if b > a else a`` and ``min(a, b)`` ``b if b < a else a``:
+# what the builtins return for every pair of floats, NaN and signed zeros included (they keep
+# the first argument unless the second compares greater / less), without a call each; about
+# 45 of them an iteration were a fifth of its time.
 
 
 def minute(
@@ -137,50 +144,80 @@ def minute(
     """
     h = dt / substeps
     area, vt, vx = c.area, c.tailings_volume, c.mixer_volume
-    phi_max = 1.0 / c.hindered_coefficient
+    e0, e1, e2, e3, e4, e5 = c.species_excess
+    rho_water, k_hin, n_hin, d_hin = c.rho_water, c.hindered_coefficient, c.hindered_exponent, c.hindered_denominator
+    third = 1.0 / 3.0
+    settling = c.settling
+    phi_max = 1.0 / k_hin
     sqrt = math.sqrt
     ore_in, froth_out, froth_volume_out = [0.0] * 6, [0.0] * 6, 0.0
     vf0, vm0, a_f, a_m, a_t, a_x = state
     feed = f_ore + f_fl
-    tailings_flow = min(max(f_t, 0.0), feed)
-    middlings_flow = min(max(f_m, 0.0), feed - tailings_flow)
-    froth_flow = max(feed - middlings_flow - tailings_flow, 0.0)  # §4.2.5, F_f >= 0
+    tailings_flow = 0.0 if 0.0 > f_t else f_t
+    tailings_flow = feed if feed < tailings_flow else tailings_flow
+    middlings_flow = 0.0 if 0.0 > f_m else f_m
+    room_m = feed - tailings_flow
+    middlings_flow = room_m if room_m < middlings_flow else middlings_flow
+    froth_flow = feed - middlings_flow - tailings_flow
+    froth_flow = 0.0 if 0.0 > froth_flow else froth_flow  # §4.2.5, F_f >= 0
     bulk_up = froth_flow / area
+    ha = h * area
     for _ in range(substeps):
         # --- transport (psv.transport with dt = h): eqs 4.4-4.6 per layer and class
-        rho_f, hin_f = _hinder(a_f, c)
-        rho_m, hin_m = _hinder(a_m, c)
-        rho_t, hin_t = _hinder(a_t, c)
         v_f, v_m, v_t = [], [], []
-        for density, stokes, inertial, viscous in c.settling:
-            d = density - rho_f
-            v_f.append(stokes * d / (inertial * sqrt(abs(d) * rho_f) + viscous) * hin_f)  # eq 4.5 (docs)
-            d = density - rho_m
-            v_m.append(stokes * d / (inertial * sqrt(abs(d) * rho_m) + viscous) * hin_m)
-            d = density - rho_t
-            v_t.append(stokes * d / (inertial * sqrt(abs(d) * rho_t) + viscous) * hin_t)
+        for layer, out in ((a_f, v_f), (a_m, v_m), (a_t, v_t)):  # _hinder, then eq 4.5 (docs) per class
+            l0, l1, l2, l3, l4, l5 = layer
+            rho = rho_water + (l0 * e0 + l1 * e1 + l2 * e2 + l3 * e3 + l4 * e4 + l5 * e5)
+            phi = l0 + l1 + l2 + l3 + l4 + l5
+            phi = 0.0 if 0.0 > phi else phi
+            phi = 1.0 if 1.0 < phi else phi
+            base = 1.0 - k_hin * phi
+            base = 0.0 if 0.0 > base else base
+            hin = base**n_hin / (1.0 + d_hin * phi**third)
+            for density, stokes, inertial, viscous in settling:
+                d = density - rho
+                out.append(stokes * d / (inertial * sqrt(abs(d) * rho) + viscous) * hin)
+            if out is v_f:
+                rho_f = rho
+            elif out is v_m:
+                rho_m = rho
         # eq 4.7 with the bulk flux, the denominator guarded
         num = (a_m[0] * v_m[0] + a_m[1] * v_m[1] + a_m[2] * v_m[2]) - (
             a_f[0] * v_f[0] + a_f[1] * v_f[1] + a_f[2] * v_f[2]
         )
         jump = (a_m[0] + a_m[1] + a_m[2]) - (a_f[0] + a_f[1] + a_f[2])
-        jump = min(jump, -c.wallis_min_jump) if jump < 0 else max(jump, c.wallis_min_jump)
+        if jump < 0:
+            guard = -c.wallis_min_jump
+            jump = guard if guard < jump else jump
+        else:
+            guard = c.wallis_min_jump
+            jump = guard if guard > jump else jump
         v_i = num / jump - bulk_up
         thickness = vf0 / area
-        distance = max(c.nozzle_depth - thickness, 0.0)
-        g_reduced = c.g * max((rho_m - rho_f) / rho_m, 1e-3)
-        critical = max(middlings_flow / (c.craya_froude * sqrt(g_reduced)), 1e-12) ** 0.4
-        entrained = min(max(1.0 - distance / critical, 0.0), 1.0) ** 2 * c.stratified * middlings_flow
+        distance = c.nozzle_depth - thickness
+        distance = 0.0 if 0.0 > distance else distance
+        contrast = (rho_m - rho_f) / rho_m
+        g_reduced = c.g * (1e-3 if 1e-3 > contrast else contrast)
+        critical = middlings_flow / (c.craya_froude * sqrt(g_reduced))
+        critical = (1e-12 if 1e-12 > critical else critical) ** 0.4
+        closeness = 1.0 - distance / critical
+        closeness = 0.0 if 0.0 > closeness else closeness
+        closeness = 1.0 if 1.0 < closeness else closeness
+        entrained = closeness**2 * c.stratified * middlings_flow
         carried = c.froth_carryover * froth_flow * math.exp(-thickness / c.carryover_length)
         froth_rate = area * v_i - entrained + carried
-        froth_rate = min(max(froth_rate, (c.min_volume - vf0) / h), (vm0 - c.min_volume) / h)
+        low, high = (c.min_volume - vf0) / h, (vm0 - c.min_volume) / h
+        froth_rate = low if low > froth_rate else froth_rate
+        froth_rate = high if high < froth_rate else froth_rate
         rel = (froth_rate + entrained - carried) / area + bulk_up
         # eq 4.3 / 4.10 upwinded, the flux into the froth capped at its packing room
-        up = [area * max(rel - v, 0.0) for v in v_m]
+        up = [area * (0.0 if 0.0 > rel - v else rel - v) for v in v_m]
         demand = up[0] * a_m[0] + up[1] * a_m[1] + up[2] * a_m[2] + up[3] * a_m[3] + up[4] * a_m[4] + up[5] * a_m[5]
         phi_f = a_f[0] + a_f[1] + a_f[2] + a_f[3] + a_f[4] + a_f[5]
-        room = phi_max * max(area * rel, 0.0) + max(phi_max - phi_f, 0.0) * vf0 / h
-        share = min(room / max(demand, 1e-30), 1.0)
+        inflow, free = area * rel, phi_max - phi_f
+        room = phi_max * (0.0 if 0.0 > inflow else inflow) + (0.0 if 0.0 > free else free) * vf0 / h
+        share = room / (1e-30 if 1e-30 > demand else demand)
+        share = 1.0 if 1.0 < share else share
         # --- the implicit solve (psv.step_from_coefficients), per class
         vf1 = vf0 + h * froth_rate
         vm1 = c.settling_volume - vf1
@@ -192,10 +229,13 @@ def minute(
         x_f, x_m, x_t, x_x = [], [], [], []
         for j in _J:
             u = h * (up[j] * share + carried)
-            down = h * area * max(v_f[j] - rel, 0.0)
+            sinking = v_f[j] - rel
+            down = ha * (0.0 if 0.0 > sinking else sinking)
             through = tailings_flow + area * v_t[j]  # eq 4.11, upwinded
-            to_t, from_t = h * max(through, 0.0), h * max(-through, 0.0)
-            xx = (vx * a_x[j] + h_ore * ore[j]) / den_x
+            to_t = h * (0.0 if 0.0 > through else through)
+            from_t = h * (0.0 if 0.0 > -through else -through)
+            ore_j = h_ore * ore[j]
+            xx = (vx * a_x[j] + ore_j) / den_x
             den_f = den_f0 + down
             p_f, q_f = vf0 * a_f[j] / den_f, u / den_f
             den_t = den_t0 + from_t
@@ -208,7 +248,7 @@ def minute(
             x_m.append(xm)
             x_t.append(p_t + q_t * xm)
             x_x.append(xx)
-            ore_in[j] += h_ore * ore[j]
+            ore_in[j] += ore_j
             froth_out[j] += h_ff * xf
         froth_volume_out += h_ff
         # froth packing: what the froth cannot hold at 1/1.45 goes back to the middlings
