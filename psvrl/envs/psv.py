@@ -451,6 +451,7 @@ class PSVPlantEnv(EnvBase):
             self._scalar_draw: tuple = (None, None, None)  # the noise's last draw: (its tensor, in dtype, as floats)
             self._scalar_stash: tuple | None = None  # sync's tensors and the float state they came from
             self._scalar_profile: dict = {}  # profile row -> (fractions as floats, in dtype, ore flow)
+            self._scalar_profile_rows: tuple | None = None  # every profile row's fractions (in dtype, as floats)
             c = self._coeffs
             self._scalar_level_map = tuple(
                 float(x) for x in (c.area, c.thesis_level_nominal, c.froth_thickness, c.thesis_level_per_metre)
@@ -750,9 +751,12 @@ class PSVPlantEnv(EnvBase):
         row = self._scalar_profile.get(idx)
         if row is None:
             _, bitumen, flows = self._profile
-            fractions = ore_fractions(self.plant, bitumen[idx], dtype=torch.float64).to(self.dtype_)
+            every = self._scalar_profile_rows
+            if every is None:  # every row's fractions in one call (elementwise + - * /: each row's own floats)
+                fractions = ore_fractions(self.plant, bitumen, dtype=torch.float64).to(self.dtype_)
+                every = self._scalar_profile_rows = (fractions, fractions.tolist())
             flow = self._ore_flow if flows is None else float(flows[idx])
-            row = self._scalar_profile[idx] = (fractions.tolist(), fractions, flow)
+            row = self._scalar_profile[idx] = (every[1][idx], every[0][idx].clone(), flow)
         if idx >= 0:
             self._scalar_span = (times[idx], times[idx + 1] if idx + 1 < len(times) else math.inf, row)
         return row
