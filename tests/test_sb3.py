@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 import warnings
 
 import gymnasium
@@ -20,6 +21,14 @@ from stable_baselines3.common.env_util import make_vec_env
 from psvrl.sb3 import SB3VecEnv, make_sb3_vec_env
 
 QT = "psvrl/QuadrupleTank-v0"
+
+
+@pytest.fixture(autouse=True)
+def _sb3_log_folder_in_tmp_path(tmp_path, monkeypatch):
+    """SB3's default logger makes a folder ``SB3-<date>`` in the temp dir at every ``learn``:
+    here in the test's own tmp_path, not left behind in the machine's temp dir."""
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
 
 
 def test_sb3_env_checker_passes_without_warnings():
