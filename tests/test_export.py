@@ -36,6 +36,7 @@ POLICIES = {
     "psv_interface": ("pretrained", {"task": "psv_interface"}, ["task.episode_hours=1000"]),
     "psv_sanding": (str(SHIPPED / "psv_sanding.pt"), {"metrics": "false"}, []),
     "psv_hierarchy": ("pretrained", {"task": "psv_hierarchy", "metrics": "false"}, []),
+    "psv_hierarchy_constrained": (str(SHIPPED / "psv_hierarchy_constrained.pt"), {"metrics": "false"}, []),
     # the plant floor's agent: 5-minute steps, the analyser's grade in its input and its PI head's feedforward
     "psv_interface_plant_floor": (
         str(SHIPPED / "psv_interface_plant_floor.pt"),
@@ -95,6 +96,7 @@ def _env_and_actor(directory: Path, num_envs: int, setpoints: str | None = None,
         # noise (the interface agent's) makes it act
         ("psv_sanding", 256, "random", {"ore": "noise"}),
         ("psv_hierarchy", 256, None, {}),
+        ("psv_hierarchy_constrained", 256, None, {}),
     ],
 )
 def test_onnx_actions_equal_torch_on_evaluation_observations(exported, name, num_envs, setpoints, changes):

@@ -224,6 +224,30 @@ def test_the_shipped_supervisor_evaluates_and_moves_toward_the_thick_froth_optim
     assert shipped["supervisor"]["economic_corrected_mean"] > regulated["supervisor"]["economic_corrected_mean"]
 
 
+def test_the_shipped_constrained_supervisor_spends_less_of_the_interface_budget() -> None:
+    """``psvrl/pretrained/psv_hierarchy_constrained.pt``: trained on the ore mix under the
+    constrained loss, its best.pt the last validation that kept every budget; on the same 12 h
+    draws it spends fewer interface hours outside 18.8-28.2 m than the budget-blind shipped
+    supervisor (measured 0.36 against 0.82 h here; 0.129 against 0.403 on the docs' 16 x 100 h)
+    and still earns more than the regulated interface."""
+    from psvrl.checkpoint import load_checkpoint
+    from psvrl.policies import pretrained_path
+
+    path = pretrained_path("psv_hierarchy").with_name("psv_hierarchy_constrained.pt")
+    card = load_checkpoint(path)
+    assert card["task"]["ore"] == "mix"
+    assert all(cost["held"] for cost in card["validation"]["costs"].values())
+    outside = {}
+    for policy in ("pretrained", str(path), "regulated"):
+        metrics, _ = _evaluate(policy, num_envs=8, episode_hours=100)
+        outside[policy] = (
+            metrics["costs"]["interface_outside"]["total"],
+            metrics["supervisor"]["economic_corrected_mean"],
+        )
+    assert outside[str(path)][0] < outside["pretrained"][0]
+    assert outside[str(path)][1] > outside["regulated"][1]
+
+
 def test_best_fixed_is_the_best_setpoint_that_keeps_the_budgets_on_the_training_ore() -> None:
     """Comparisons at equal violations: ``best_fixed`` is the best-scoring setpoint of the sweep
     among those whose training episodes keep every budget, ``best_fixed_budget_blind`` the best of
