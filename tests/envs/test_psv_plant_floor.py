@@ -277,3 +277,26 @@ def test_the_gymnasium_env_steps_the_plant_floor_to_its_own_length():
         obs, reward, terminated, truncated, _ = env.step(np.zeros(1, np.float32))
         steps, done = steps + 1, terminated or truncated
     assert steps == 24 and truncated and not terminated and np.isfinite(reward)
+
+
+def test_the_shipped_plant_floor_sanding_agent_keeps_the_threshold_every_minute():
+    """``psvrl/pretrained/psv_sanding_plant_floor.pt`` (the sanding agent trained at the 5-minute
+    rate, the interface by its PI) fixes its layering and controls when evaluated, and on a day
+    of hourly ore draws keeps the tailings under 1480 kg/m^3 in every minute and the interface in
+    its range (its held-out figures: docs/psv_model.md, "The plant-floor layering")."""
+    from importlib import resources
+
+    from psvrl.policies import checkpoint_task_overrides, make_policy
+    from psvrl.rollouts import evaluate_policy
+    from psvrl.tasks import get_task
+
+    path = str(resources.files("psvrl") / "pretrained" / "psv_sanding_plant_floor.pt")
+    fixed = checkpoint_task_overrides(path, "psv_interface")
+    assert (fixed["low_level_minutes"], fixed["ore_analyser"], fixed["density_control"]) == (5, "nir", "agent")
+    spec = get_task("psv_interface")
+    task = {"name": "psv_interface", "ore": "noise", "episode_hours": 24, **fixed}
+    env = spec.make_env(task, num_envs=0, seed=700_001)
+    env, actor, _ = make_policy(path, task, env)
+    metrics, _ = evaluate_policy(env, actor, metrics=spec.metrics)
+    assert metrics["violations"] == {"interface_low": 0.0, "interface_high": 0.0, "sanding": 0.0}
+    assert metrics["rho_t_max"] < 1480.0
