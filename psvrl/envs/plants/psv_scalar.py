@@ -114,18 +114,6 @@ def tensor_state(state: tuple, like: PSVState) -> PSVState:
     )
 
 
-def _hinder(layer: list, c: ScalarCoefficients) -> tuple[float, float]:
-    """Eq 4.6's density and eq 4.4's hindrance factor of one layer (psv.settling_velocities);
-    :func:`minute` writes the same arithmetic out inline."""
-    e = c.species_excess
-    rho = c.rho_water + (
-        layer[0] * e[0] + layer[1] * e[1] + layer[2] * e[2] + layer[3] * e[3] + layer[4] * e[4] + layer[5] * e[5]
-    )
-    phi = min(max(layer[0] + layer[1] + layer[2] + layer[3] + layer[4] + layer[5], 0.0), 1.0)
-    base = max(1.0 - c.hindered_coefficient * phi, 0.0)
-    return rho, base**c.hindered_exponent / (1.0 + c.hindered_denominator * phi ** (1.0 / 3.0))
-
-
 # In minute() ``max(a, b)`` is written ``b if b > a else a`` and ``min(a, b)`` ``b if b < a else a``:
 # what the builtins return for every pair of floats, NaN and signed zeros included (they keep
 # the first argument unless the second compares greater / less), without a call each; about
@@ -165,7 +153,8 @@ def minute(
     for _ in range(substeps):
         # --- transport (psv.transport with dt = h): eqs 4.4-4.6 per layer and class
         v_f, v_m, v_t = [], [], []
-        for layer, out in ((a_f, v_f), (a_m, v_m), (a_t, v_t)):  # _hinder, then eq 4.5 (docs) per class
+        densities = []
+        for layer, out in ((a_f, v_f), (a_m, v_m), (a_t, v_t)):  # eq 4.6's density, eq 4.4's hindrance, eq 4.5 (docs)
             l0, l1, l2, l3, l4, l5 = layer
             rho = rho_water + (l0 * e0 + l1 * e1 + l2 * e2 + l3 * e3 + l4 * e4 + l5 * e5)
             phi = l0 + l1 + l2 + l3 + l4 + l5
@@ -177,10 +166,8 @@ def minute(
             for density, stokes, inertial, viscous in settling:
                 d = density - rho
                 out.append(stokes * d / (inertial * sqrt(abs(d) * rho) + viscous) * hin)
-            if out is v_f:
-                rho_f = rho
-            elif out is v_m:
-                rho_m = rho
+            densities.append(rho)
+        rho_f, rho_m, _ = densities
         # eq 4.7 with the bulk flux, the denominator guarded
         num = (a_m[0] * v_m[0] + a_m[1] * v_m[1] + a_m[2] * v_m[2]) - (
             a_f[0] * v_f[0] + a_f[1] * v_f[1] + a_f[2] * v_f[2]
